@@ -1,0 +1,1 @@
+"""Pipelines: training, reconstruction and evaluation, composed from recon/ and nets/."""

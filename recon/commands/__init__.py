@@ -1,0 +1,1 @@
+# subcommands of the recon CLI: one module each (see recon/cli.py)

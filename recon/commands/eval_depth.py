@@ -1,0 +1,13 @@
+"""`recon eval-depth` (not implemented yet)."""
+
+HELP = "(not implemented yet)"
+
+
+def add_arguments(parser) -> None:
+    pass
+
+
+def run(args) -> int:
+    from recon.errors import ReconError
+
+    raise ReconError("`recon eval-depth` is not implemented yet")

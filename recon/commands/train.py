@@ -1,0 +1,13 @@
+"""`recon train` (not implemented yet)."""
+
+HELP = "(not implemented yet)"
+
+
+def add_arguments(parser) -> None:
+    pass
+
+
+def run(args) -> int:
+    from recon.errors import ReconError
+
+    raise ReconError("`recon train` is not implemented yet")
