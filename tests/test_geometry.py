@@ -100,3 +100,19 @@ def test_chain_relative_poses_recovers_absolute():
 def test_backproject_rejects_bad_shape(shape):
     with pytest.raises(ValueError, match="depth must be"):
         g.backproject(torch.ones(shape), torch.eye(3)[None])
+
+
+def test_tum_round_trip_and_format(tmp_path):
+    from recon.trajectory import read_tum, write_tum
+
+    rots = Rotation.random(5, random_state=7)
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, :3, :3] = rots.as_matrix()
+    T[:, :3, 3] = np.arange(15).reshape(5, 3) * 1.5
+    p = write_tum(tmp_path / "t.txt", T)
+    lines = p.read_text().splitlines()
+    assert len(lines) == 5
+    assert all(len(l.split(" ")) == 8 and "  " not in l and not l.endswith(" ") for l in lines)
+    ts, T2 = read_tum(p)
+    np.testing.assert_allclose(ts, np.arange(5))
+    np.testing.assert_allclose(T2, T, atol=1e-7)
