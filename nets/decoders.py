@@ -1,0 +1,108 @@
+"""Decoders: the Monodepth2 depth decoder (also AFNet's and OFNet's, paper Table 1) and the
+Monodepth2 pose decoder.
+
+Module names are the project's own and stable (``upconv.<level>``, ``iconv.<level>``,
+``heads.<scale>``; ``squeeze``, ``conv1``, ``conv2``, ``head``). The mapping to the reference
+implementation's key names (``decoder.0`` ... ``decoder.13``, ``net.0`` ... ``net.3``) lives in
+``recon.checkpoints`` only.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nets.resnet import scaled
+
+DECODER_CHANNELS = (16, 32, 64, 128, 256)  # per level 0..4 (level l at stride 2^l)
+NUM_SCALES = 4
+
+
+class ConvBlock(nn.Module):
+    """3x3 convolution (reflection padding) + ELU."""
+
+    def __init__(self, in_ch: int, out_ch: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_ch, out_ch, 3, padding=1, padding_mode="reflect")
+        self.nonlin = nn.ELU(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.nonlin(self.conv(x))
+
+
+class PyramidDecoder(nn.Module):
+    """U-Net decoder over a 5-level encoder pyramid with output heads at scales 0..3.
+
+    For level l = 4..0: ``upconv[l]`` (3x3 + ELU), nearest x2 upsampling, concatenation with
+    encoder feature l-1 (none at level 0), ``iconv[l]`` (3x3 + ELU); at levels 0..3 a head
+    (3x3 conv to ``out_channels``) then ``activation``. Channels 16, 32, 64, 128, 256 at width 1.
+
+    head_padding: "reflect" (depth, AFNet) or "zeros" (OFNet's plain heads).
+    forward(features: 5 tensors from ``ResNetEncoder``) -> list of 4 (B, out_channels,
+    H / 2^s, W / 2^s), s = 0..3.
+    """
+
+    def __init__(self, num_ch_enc: list[int], out_channels: int,
+                 activation: Literal["sigmoid", "tanh", "linear"], head_padding: Literal["reflect", "zeros"] = "reflect",
+                 width: float = 1.0):
+        super().__init__()
+        ch = [scaled(c, width) for c in DECODER_CHANNELS]
+        self.activation = activation
+        self.upconv = nn.ModuleList()
+        self.iconv = nn.ModuleList()
+        for level in range(5):
+            in_up = num_ch_enc[-1] if level == 4 else ch[level + 1]
+            self.upconv.append(ConvBlock(in_up, ch[level]))
+            in_i = ch[level] + (num_ch_enc[level - 1] if level > 0 else 0)
+            self.iconv.append(ConvBlock(in_i, ch[level]))
+        self.heads = nn.ModuleList(
+            nn.Conv2d(ch[s], out_channels, 3, padding=1, padding_mode=head_padding) for s in range(NUM_SCALES)
+        )
+
+    def forward(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
+        outputs: list[torch.Tensor | None] = [None] * NUM_SCALES
+        x = features[-1]
+        for level in range(4, -1, -1):
+            x = self.upconv[level](x)
+            x = F.interpolate(x, scale_factor=2.0, mode="nearest")
+            if level > 0:
+                x = torch.cat([x, features[level - 1]], dim=1)
+            x = self.iconv[level](x)
+            if level < NUM_SCALES:
+                y = self.heads[level](x)
+                if self.activation == "sigmoid":
+                    y = torch.sigmoid(y)
+                elif self.activation == "tanh":
+                    y = torch.tanh(y)
+                outputs[level] = y
+        return outputs  # type: ignore[return-value]
+
+
+class PoseDecoder(nn.Module):
+    """Monodepth2 pose decoder for one stacked pair.
+
+    ``squeeze`` 1x1 C->256, ReLU, ``conv1`` 3x3 256->256, ReLU, ``conv2`` 3x3 256->256, ReLU,
+    ``head`` 1x1 256->12, mean over space, times ``scale``; viewed as (B, 2, 1, 6) like the
+    reference, of which only frame 0 is used: returns (B, 6) = (axis-angle 3, translation 3).
+    scale: 0.001 for AF-SfMLearner weights, 0.01 for Monodepth2's.
+    """
+
+    def __init__(self, in_channels: int, width: float = 1.0, scale: float = 0.001):
+        super().__init__()
+        ch = scaled(256, width)
+        self.scale = scale
+        self.squeeze = nn.Conv2d(in_channels, ch, 1)
+        self.conv1 = nn.Conv2d(ch, ch, 3, 1, 1)
+        self.conv2 = nn.Conv2d(ch, ch, 3, 1, 1)
+        self.head = nn.Conv2d(ch, 6 * 2, 1)
+        self.relu = nn.ReLU()
+
+    def forward(self, feature: torch.Tensor) -> torch.Tensor:
+        x = self.relu(self.squeeze(feature))
+        x = self.relu(self.conv1(x))
+        x = self.relu(self.conv2(x))
+        x = self.head(x).mean(dim=(2, 3))
+        return (self.scale * x).view(-1, 2, 6)[:, 0]
