@@ -122,6 +122,30 @@ def resize(x: torch.Tensor, size: Sequence[int], mode: str = "bilinear") -> torc
     return F.interpolate(x, size=tuple(size), mode=mode, align_corners=ALIGN_CORNERS)
 
 
+def flow_to_pixels(flow: torch.Tensor) -> torch.Tensor:
+    """Dense flow -> the pixel coordinates it points to.
+
+    flow: (B, 2, H, W) pixels, channels ``(du, dv)`` = (horizontal, vertical). Returns
+    ``pixel grid + flow`` as (B, H, W, 2) ``(u, v)``, the layout ``sample`` takes.
+    """
+    if flow.dim() != 4 or flow.shape[1] != 2:
+        raise ValueError(f"flow must be (B,2,H,W), got {tuple(flow.shape)}")
+    grid = pixel_grid(flow.shape[-2], flow.shape[-1], flow.device, flow.dtype)[:2]
+    return (grid.unsqueeze(0) + flow).permute(0, 2, 3, 1)
+
+
+def warp_by_flow(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """Backward-warp ``image`` (B, C, H, W) by ``flow`` (B, 2, H, W) pixels ``(du, dv)``.
+
+    Output pixel ``(u, v)`` is ``image`` sampled bilinearly at ``(u + du, v + dv)``, border
+    padding outside. (The released OFNet predicts channels in ``(dv, du)`` order; the
+    checkpoint adapter, not this function, must swap them.)
+    """
+    if image.shape[0] != flow.shape[0] or image.shape[-2:] != flow.shape[-2:]:
+        raise ValueError(f"image {tuple(image.shape)} and flow {tuple(flow.shape)} differ in batch or size")
+    return sample(image, flow_to_pixels(flow), padding_mode="border")
+
+
 def rigid_flow_pixels(depth: torch.Tensor, T_src_tgt: torch.Tensor, K: torch.Tensor,
                       grid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Where each target pixel lands in the source view.

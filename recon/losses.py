@@ -1,0 +1,305 @@
+"""AF-SfMLearner's self-supervised loss, one small function per term (paper Section 3).
+
+    L_self = D + kappa * R,      R = lambda_rs * L_rs + lambda_ax * L_ax + lambda_es * L_es
+
+Where the paper and the reference implementation differ, this module follows the reference
+(it produced the released weights and the published numbers) and says so:
+
+* ``auxiliary_term`` (L_ax) is an L1 error, not the paper's Phi.
+* ``appearance_flow_smoothness`` (L_rs) and ``edge_aware_smoothness`` (L_es) use forward
+  differences averaged over channels, as the reference does; L_es is divided by 2^scale.
+* The visibility mask V comes from the scale-0 backward flow and is used for every scale.
+
+Per scale s and source frame, the caller (the training model) prepares full-resolution maps:
+
+* ``warped_source``: the source frame warped into the target by depth (upsampled from scale s
+  with ``upsample_to``) and pose, via ``geometry.rigid_flow_pixels`` + ``geometry.sample``;
+* ``registered_source``: the source frame warped by the (upsampled) forward optical flow with
+  ``geometry.warp_by_flow``;
+* ``visibility``: ``visibility_mask`` of the upsampled backward flow (OFNet on the reversed pair);
+* ``refined``: ``calibrate_brightness(target, upsample_to(af_s, size), visibility)``.
+
+``combine_scales`` then averages over source frames and scales as the reference does. The
+reference upsamples flows bilinearly *without* rescaling their values (so its OFNet learns
+full-resolution pixel flow at every scale); ``upsample_to`` does the same, ``upsample_flow``
+is there for flows that really are in pixels of their own scale.
+
+Minimum reprojection and auto-masking (Monodepth2) are not part of AF-SfMLearner's loss and
+are deliberately absent. All resampling goes through ``recon.geometry`` (align_corners=True).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from recon import geometry
+
+EPS = 1e-7
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+#: Names of the terms ``combine_scales`` knows, in the order of the paper.
+TERMS = ("data", "rs", "ax", "es")
+
+
+@dataclass
+class LossWeights:
+    """Weights of the loss terms (paper Section 4.2; the reference's option names in brackets)."""
+
+    kappa: float = 1.0  #: weight of the regulariser R against the data term D (paper Eq. 16)
+    lambda_rs: float = 0.01  #: lambda_1, residual-based AF smoothness L_rs [transform_smoothness]
+    lambda_ax: float = 0.01  #: lambda_2, auxiliary OF-registration term L_ax [transform_constraint]
+    lambda_es: float = 1e-4  #: lambda_3, edge-aware disparity smoothness L_es [disparity_smoothness]
+    ssim_alpha: float = 0.85  #: alpha of Phi: share of SSIM against L1 in the photometric error
+    visibility_threshold: float = 0.95  #: V = range map > this
+
+    def term_weight(self, name: str) -> float:
+        """Weight of term ``name`` (one of ``TERMS``) in the total."""
+        table = {"data": 1.0, "rs": self.kappa * self.lambda_rs, "ax": self.kappa * self.lambda_ax,
+                 "es": self.kappa * self.lambda_es}
+        if name not in table:
+            raise ValueError(f"unknown loss term {name!r}; expected one of {TERMS} or pass extra_weights")
+        return table[name]
+
+
+# --------------------------------------------------------------------------- helpers
+def _check_image(name: str, x: torch.Tensor, channels: int | None = None) -> None:
+    if x.dim() != 4 or (channels is not None and x.shape[1] != channels):
+        want = f"(B,{channels},H,W)" if channels is not None else "(B,C,H,W)"
+        raise ValueError(f"{name} must be {want}, got {tuple(x.shape)}")
+
+
+def _same_size(**maps: torch.Tensor) -> None:
+    sizes = {k: tuple(v.shape[-2:]) for k, v in maps.items()}
+    batches = {k: v.shape[0] for k, v in maps.items()}
+    if len(set(sizes.values())) > 1 or len(set(batches.values())) > 1:
+        shapes = ", ".join(f"{k} {tuple(v.shape)}" for k, v in maps.items())
+        raise ValueError(f"batch and spatial sizes must agree: {shapes}")
+
+
+def upsample_to(x: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+    """Bilinearly resize maps (B, C, h, w) to ``size = (H, W)`` (values unchanged), as the reference
+    upsamples disparity, AF and flow; uses ``geometry.resize`` (align_corners=True)."""
+    return geometry.resize(x, size)
+
+
+def upsample_flow(flow: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+    """Resize a flow (B, 2, h, w) given in pixels of its own resolution to ``size = (H, W)`` and
+    rescale its values so it is in pixels of the new resolution. Channels ``(du, dv)``."""
+    _check_image("flow", flow, 2)
+    H, W = size
+    h, w = flow.shape[-2:]
+    scale = flow.new_tensor([W / w, H / h]).view(1, 2, 1, 1)
+    return geometry.resize(flow, size) * scale
+
+
+def _dx(x: torch.Tensor) -> torch.Tensor:
+    """|forward difference| along width, averaged over channels: (B, C, H, W) -> (B, 1, H, W-1)."""
+    return (x[..., :, :-1] - x[..., :, 1:]).abs().mean(1, keepdim=True)
+
+
+def _dy(x: torch.Tensor) -> torch.Tensor:
+    """|forward difference| along height, averaged over channels: (B, C, H, W) -> (B, 1, H-1, W)."""
+    return (x[..., :-1, :] - x[..., 1:, :]).abs().mean(1, keepdim=True)
+
+
+def masked_mean(error: torch.Tensor, mask: torch.Tensor, eps: float = EPS) -> torch.Tensor:
+    """Sum(error * mask) / (Sum(mask) + eps) over the whole batch -> scalar.
+
+    error: (B, C, H, W); mask: broadcastable to it, e.g. (B, 1, H, W), values in [0, 1]. With C > 1
+    the mask counts once per pixel (the error should be channel-averaged first, as every caller here
+    does). The reference normalises by the batch's total mask, not per sample.
+    """
+    return (error * mask).sum() / (mask.sum() + eps)
+
+
+# --------------------------------------------------------------------------- photometric
+def ssim_loss(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Monodepth2's 3x3 SSIM dissimilarity: clamp((1 - SSIM) / 2, 0, 1).
+
+    x, y: (B, C, H, W), H, W >= 2. Statistics over 3x3 windows (uniform weights, population
+    variances) after reflection padding by 1; C1 = 0.01^2, C2 = 0.03^2 (images in [0, 1]).
+    Returns (B, C, H, W) in [0, 1]; 0 for identical images.
+    """
+    _check_image("x", x)
+    _same_size(x=x, y=y)
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return ((1 - num / den) / 2).clamp(0, 1)
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """Phi (paper Eq. 3): alpha * SSIM-loss + (1 - alpha) * |pred - target|, averaged over channels.
+
+    pred, target: (B, C, H, W) in [0, 1]. Returns (B, 1, H, W).
+    """
+    _same_size(pred=pred, target=target)
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    if alpha == 0:
+        return l1
+    return alpha * ssim_loss(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
+
+
+# --------------------------------------------------------------------------- visibility
+def range_map(flow: torch.Tensor) -> torch.Tensor:
+    """Range map R (paper Eq. 17): how much of the image lands on each pixel under ``flow``.
+
+    flow: (B, 2, H, W) pixels ``(du, dv)``; pixel (u, v) moves to (u + du, v + dv) and splats
+    bilinear weights max(0, 1-|dx|) * max(0, 1-|dy|) onto its 4 integer neighbours; neighbours
+    outside the image are dropped. Returns R: (B, 1, H, W) >= 0 (1 everywhere for zero flow).
+    Differentiable in ``flow`` (through the weights).
+    """
+    _check_image("flow", flow, 2)
+    B, _, H, W = flow.shape
+    pix = geometry.flow_to_pixels(flow).reshape(B, H * W, 2)
+    x, y = pix[..., 0], pix[..., 1]
+    x0, y0 = torch.floor(x), torch.floor(y)
+    R = flow.new_zeros(B, H * W)
+    for nx in (x0, x0 + 1):
+        for ny in (y0, y0 + 1):  # 4 neighbours, each a vectorised scatter over all pixels
+            weight = (1 - (x - nx).abs()) * (1 - (y - ny).abs())
+            inside = (nx >= 0) & (nx <= W - 1) & (ny >= 0) & (ny <= H - 1)
+            index = (ny.clamp(0, H - 1) * W + nx.clamp(0, W - 1)).long()
+            R = R.scatter_add(1, index, weight * inside.to(weight.dtype))
+    return R.reshape(B, 1, H, W)
+
+
+def visibility_mask(backward_flow: torch.Tensor, threshold: float = 0.95) -> torch.Tensor:
+    """Visibility mask V = R > threshold (paper Eq. 18), float, no gradient.
+
+    backward_flow: (B, 2, H, W) pixels ``(du, dv)``: OFNet on the reversed pair, i.e. for each
+    source pixel where it lands in the target. Target pixels that nothing lands on (occluded or
+    out of view in the source) get V = 0. Returns (B, 1, H, W) in {0, 1}.
+    """
+    with torch.no_grad():
+        return (range_map(backward_flow) > threshold).to(backward_flow.dtype)
+
+
+# --------------------------------------------------------------------------- appearance
+def calibrate_brightness(target: torch.Tensor, appearance_flow: torch.Tensor,
+                         visibility: torch.Tensor) -> torch.Tensor:
+    """Brightness-calibrated ("refined") target clamp(I_t + C * V, 0, 1) (paper Eq. 15).
+
+    target: (B, 3, H, W) in [0, 1]; appearance_flow C: (B, 3, H, W) at the same resolution
+    (``upsample_to`` it first); visibility V: (B, 1, H, W), detached here as in the reference.
+    Returns (B, 3, H, W) in [0, 1]; gradients reach C (where V = 1 and not clamped), not V.
+    """
+    _check_image("target", target)
+    _check_image("visibility", visibility, 1)
+    if appearance_flow.shape != target.shape:
+        raise ValueError(f"appearance_flow {tuple(appearance_flow.shape)} must match target "
+                         f"{tuple(target.shape)}; upsample it with upsample_to first")
+    _same_size(target=target, visibility=visibility)
+    return (target + appearance_flow * visibility.detach()).clamp(0, 1)
+
+
+# --------------------------------------------------------------------------- loss terms
+def data_term(warped_source: torch.Tensor, refined_target: torch.Tensor, visibility: torch.Tensor,
+              alpha: float = 0.85) -> torch.Tensor:
+    """Data-fidelity term D (paper Eq. 16) for one source frame and scale -> scalar.
+
+    warped_source I^{s->t}: (B, 3, H, W), the source warped by depth and pose; refined_target:
+    (B, 3, H, W), ``calibrate_brightness`` output; visibility: (B, 1, H, W) (detached).
+    Returns Sum(V * Phi) / Sum(V) (the reference's normalisation of the paper's sum).
+    """
+    _same_size(warped_source=warped_source, refined_target=refined_target, visibility=visibility)
+    return masked_mean(photometric_error(warped_source, refined_target, alpha), visibility.detach())
+
+
+def auxiliary_term(registered_source: torch.Tensor, refined_target: torch.Tensor,
+                   visibility: torch.Tensor) -> torch.Tensor:
+    """Auxiliary term L_ax for one source frame and scale -> scalar.
+
+    registered_source: (B, 3, H, W), the source warped by the forward optical flow
+    (``geometry.warp_by_flow``); refined_target: (B, 3, H, W); visibility: (B, 1, H, W) (detached).
+    Returns Sum(V * mean_c |refined - registered|) / Sum(V). The paper writes Phi here; the
+    reference uses this L1 error, and so do we. Gradients reach both images (AF through refined,
+    OF through registered); the reference's stage two freezes OFNet and passes the registered
+    source detached, which the caller reproduces with ``registered_source.detach()``.
+    """
+    _same_size(registered_source=registered_source, refined_target=refined_target, visibility=visibility)
+    l1 = (refined_target - registered_source).abs().mean(1, keepdim=True)
+    return masked_mean(l1, visibility.detach())
+
+
+def appearance_flow_smoothness(af: torch.Tensor, target: torch.Tensor, registered_source: torch.Tensor,
+                               visibility: torch.Tensor) -> torch.Tensor:
+    """Residual-based smoothness L_rs (paper Eq. 20) for one source frame and scale -> scalar.
+
+    af: (B, 3, H, W) appearance flow at full resolution; target, registered_source: (B, 3, H, W);
+    visibility: (B, 1, H, W). Convention (the reference's): forward differences
+    g_x = mean_c |a(u) - a(u+1)| (likewise g_y, and for the residual r = I_t - I_registered),
+    weighted by exp(-g(r)), masked by V at the first pixel of each pair, normalised by that
+    mask's sum, and the x and y parts added:
+        L_rs = Sum(g_x(C) e^{-g_x(r)} V_x) / Sum V_x + Sum(g_y(C) e^{-g_y(r)} V_y) / Sum V_y.
+    The residual weight carries no gradient (as in the reference, which detaches the registered
+    source); only ``af`` is penalised.
+    """
+    _same_size(af=af, target=target, registered_source=registered_source, visibility=visibility)
+    residual = (target - registered_source).detach()
+    v = visibility.detach()
+    wx, wy = torch.exp(-_dx(residual)), torch.exp(-_dy(residual))
+    return (masked_mean(_dx(af) * wx, v[..., :, :-1]) + masked_mean(_dy(af) * wy, v[..., :-1, :]))
+
+
+def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
+    """Edge-aware disparity smoothness L_es (paper Eq. 21), divided by 2^scale -> scalar.
+
+    disp: (B, 1, h, w) sigmoid disparity at ``scale``; image: (B, 3, h, w), the target at the same
+    resolution. The disparity is divided by its per-image mean (scale invariance), then
+        (mean(|d_x disp| e^{-g_x(I)}) + mean(|d_y disp| e^{-g_y(I)})) / 2^scale,
+    with forward differences and g = channel-mean |forward difference| of the image (Monodepth2).
+    Gradients reach ``disp`` only.
+    """
+    _check_image("disp", disp, 1)
+    _same_size(disp=disp, image=image)
+    norm = disp / (disp.mean(dim=(2, 3), keepdim=True) + EPS)
+    image = image.detach()
+    gx = _dx(norm) * torch.exp(-_dx(image))
+    gy = _dy(norm) * torch.exp(-_dy(image))
+    return (gx.mean() + gy.mean()) / 2**scale
+
+
+# --------------------------------------------------------------------------- combination
+def combine_scales(per_scale: Sequence[Mapping[str, torch.Tensor | Sequence[torch.Tensor]]],
+                   weights: LossWeights | None = None,
+                   extra_weights: Mapping[str, float] | None = None) -> dict[str, torch.Tensor]:
+    """Average the terms over source frames and scales and weight them, as the reference does.
+
+    per_scale: one mapping per scale (0..3); each maps a term name to either a scalar tensor or
+    a sequence of scalars, one per source frame (averaged: the reference sums the two sources and
+    halves). Terms from ``TERMS`` ("data", "rs", "ax", "es"; pass "es" already divided by 2^scale,
+    as ``edge_aware_smoothness`` returns it) use ``weights``; any other name needs a weight in
+    ``extra_weights``. A term may be missing at some scales (e.g. no AF in stage one); it is
+    averaged over all scales all the same, like the reference's per-scale sum / num_scales.
+    Returns {name: scale-averaged unweighted term} plus "total" = Sum_name weight * term.
+    """
+    if not per_scale:
+        raise ValueError("combine_scales needs at least one scale")
+    weights = weights or LossWeights()
+    extra = dict(extra_weights or {})
+    n = len(per_scale)
+    out: dict[str, torch.Tensor] = {}
+    for terms in per_scale:
+        for name, value in terms.items():
+            if isinstance(value, torch.Tensor):
+                v = value.reshape(-1).mean()
+            else:
+                v = torch.stack([t.reshape(()) for t in value]).mean()
+            out[name] = out.get(name, 0.0) + v / n
+    total = 0.0
+    for name, value in out.items():
+        w = extra[name] if name in extra else weights.term_weight(name)
+        total = total + w * value
+    out["total"] = total
+    return out
