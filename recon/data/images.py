@@ -41,3 +41,33 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     import cv2
 
     return cv2.resize(depth, (int(size[0]), int(size[1])), interpolation=cv2.INTER_NEAREST)
+
+
+def check_frame_size(image: np.ndarray, path: str | Path, size: tuple[int, int], first_path: str | Path) -> np.ndarray:
+    """Raise ReconError if ``image`` (H, W, 3) is not ``size = (W, H)``, the size of ``first_path``."""
+    h, w = image.shape[:2]
+    if (w, h) != tuple(size):
+        raise ReconError(
+            f"{path}: frame is {w}x{h} but {first_path} is {size[0]}x{size[1]}; all frames of a sequence "
+            "must have the same size (resize or remove the odd frames)")
+    return image
+
+
+def check_depth_values(depth: np.ndarray, source: str | Path, nan_is_unknown: bool = False) -> np.ndarray:
+    """Validate a GT depth map (H, W) in mm; returns a float32 copy with unknown pixels 0.
+
+    NaN is an error unless ``nan_is_unknown`` (formats that document NaN as "unknown", such as
+    SCARED's scene_points TIFFs); +-inf and negative values are always errors.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    nan = np.isnan(depth)
+    if nan.any() and not nan_is_unknown:
+        raise ReconError(f"{source}: GT depth contains {int(nan.sum())} NaN values; "
+                         "re-export the depth with 0 for unknown pixels")
+    if np.isinf(depth).any():
+        raise ReconError(f"{source}: GT depth contains {int(np.isinf(depth).sum())} infinite values; "
+                         "re-export the depth with 0 for unknown pixels")
+    if (depth < 0).any():
+        raise ReconError(f"{source}: GT depth contains negative values (min {float(np.nanmin(depth)):.3g}); "
+                         "depth must be >= 0 mm with 0 for unknown pixels")
+    return np.where(nan, np.float32(0), depth).astype(np.float32)

@@ -1,0 +1,528 @@
+"""SCARED (EndoVis 2019) keyframes, in the reference's extracted layout and as downloaded.
+
+Extracted layout (what users of the reference hold; also what ``recon synth`` writes)::
+
+    keyframe/image_02/data/0000000001.png ...                  left frames, 1-based (.jpg accepted)
+    keyframe/image_02/data/groundtruth/scene_points000000.tiff  0-based: PNG i <-> TIFF i-1
+    keyframe/image_02/data/frame_data/frame_data000000.json     0-based like the TIFFs
+    keyframe/endoscope_calibration.yaml                         optional (cv2.FileStorage)
+
+Download layout, read in place (no extraction step)::
+
+    keyframe/data/rgb.mp4                 W x 2H frames: left view on top, right view below
+    keyframe/data/frame_data.tar.gz       members frame_data%06d.json (matched by basename)
+    keyframe/data/scene_points.tar.gz     members scene_points%06d.tiff (matched by basename)
+    keyframe/endoscope_calibration.yaml
+
+Conventions:
+
+* GT depth (mm) is the Z channel of the scene_points TIFF: OpenCV reads the XYZ image in BGR
+  order, so Z is channel 0. Raw TIFFs cover the stacked left/right frame; only the top rows
+  (the left view) are used when the TIFF is taller than the image. Zeros and NaN mark unknown
+  points (NaN is documented as "unknown" for SCARED, so here it becomes 0 rather than an
+  error); +-inf or negative depth is an error naming the file.
+* ``camera-pose`` maps points of the keyframe's left camera into the current camera, so
+  ``T_world_cam = inv(camera-pose)`` with **world = the keyframe camera** as the files define
+  it (frame 0 is the origin only if its pose is the identity; nothing is re-based).
+* Intrinsics (``intrinsics="auto"``): ``M1`` (or ``K1``) from ``endoscope_calibration.yaml``,
+  else ``camera-calibration.KL`` of the first frame_data file, else the reference's normalised
+  approximation (``Intrinsics.scared_normalised``); ``intrinsics="normalised"`` forces the
+  latter (what released checkpoints were trained with). Calibration values are for the
+  resolution named in the file (``width``/``height`` nodes) if present, else for the resolution
+  whose centre the principal point is near: the frames read, or SCARED's 1280x1024 views; they
+  are rescaled to the frames read.
+* Side ``r`` reads ``image_03`` (or the bottom half of the video) with ``M2``/``K2``/``KR``; GT depth
+  and poses are those of the left camera, so the right side has none.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import tarfile
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from recon.data.folder import ImageFileSequence, check_K
+from recon.data.images import check_depth_values
+from recon.data.types import Intrinsics, Sequence
+from recon.errors import ReconError
+
+SCARED_VIEW_SIZE = (1280, 1024)
+CALIBRATION_FILE = "endoscope_calibration.yaml"
+_SIDES = {"l": "image_02", "r": "image_03"}
+_CALIB_NODES = {"l": ("M1", "K1"), "r": ("M2", "K2")}
+_FRAME_DATA_K = {"l": "KL", "r": "KR"}
+_FRAME_DATA_RE = re.compile(r"frame_data(\d+)\.json$")
+_SCENE_POINTS_RE = re.compile(r"scene_points(\d+)\.tiff?$")
+
+
+# --------------------------------------------------------------------------- shared helpers
+def _check_side(side: str) -> str:
+    if side not in _SIDES:
+        raise ReconError(f"side {side!r}: unknown camera side; use 'l' (left) or 'r' (right)")
+    return side
+
+
+def calibration_size(K: np.ndarray, width: int, height: int) -> tuple[int, int]:
+    """Resolution a calibration K without a stated size is for: the frames read if its principal
+    point is near their centre, else SCARED's 1280x1024 views."""
+    near = abs(2 * K[0, 2] / width - 1) < 0.25 and abs(2 * K[1, 2] / height - 1) < 0.25
+    return (width, height) if near else SCARED_VIEW_SIZE
+
+
+def read_calibration(path: Path, side: str, width: int, height: int) -> Intrinsics:
+    """Intrinsics of ``side`` from an OpenCV FileStorage calibration, at ``width x height``."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        ok = fs.isOpened()
+    except Exception:  # cv2.error, or SystemError from the OpenCV 5 bindings on parse errors
+        ok = False
+    if not ok:
+        raise ReconError(f"{path}: malformed calibration file (not an OpenCV FileStorage YAML); "
+                         "restore it from the SCARED download or delete it to use the normalised intrinsics")
+    try:
+        K = None
+        for name in _CALIB_NODES[side]:
+            node = fs.getNode(name)
+            if not node.empty():
+                K = node.mat()
+                break
+        size = None
+        for wn, hn in (("width", "height"), ("image_width", "image_height")):
+            w, h = fs.getNode(wn), fs.getNode(hn)
+            if not w.empty() and not h.empty():
+                size = (int(w.real()), int(h.real()))
+                break
+    finally:
+        fs.release()
+    if K is None:
+        raise ReconError(f"{path}: calibration has no {' or '.join(_CALIB_NODES[side])} matrix; "
+                         "restore it from the SCARED download or delete it to use the normalised intrinsics")
+    K = check_K(np.asarray(K, dtype=np.float64).reshape(3, 3) if np.size(K) == 9 else K, path)
+    w0, h0 = size or calibration_size(K, width, height)
+    return Intrinsics.from_K(K, w0, h0).scaled(width, height)
+
+
+def _frame_data_K(data: dict, side: str, source, width: int, height: int) -> Intrinsics | None:
+    calib = data.get("camera-calibration")
+    if not isinstance(calib, dict) or _FRAME_DATA_K[side] not in calib:
+        return None
+    try:
+        K = check_K(np.asarray(calib[_FRAME_DATA_K[side]], dtype=np.float64), source)
+    except (ValueError, TypeError):
+        raise ReconError(f"{source}: malformed camera-calibration.{_FRAME_DATA_K[side]} (need a 3x3 matrix); "
+                         "fix or remove the entry") from None
+    return Intrinsics.from_K(K, *calibration_size(K, width, height)).scaled(width, height)
+
+
+def pose_from_frame_data(data: dict, source) -> np.ndarray:
+    """``T_world_cam`` (4, 4) float64 mm from a frame_data dict: the inverse of its ``camera-pose``."""
+    try:
+        T_cam_world = np.asarray(data["camera-pose"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise ReconError(f"{source}: no valid 'camera-pose' (4x4) entry; restore the file from the SCARED "
+                         "download") from None
+    if T_cam_world.shape != (4, 4) or not np.isfinite(T_cam_world).all() \
+            or not np.allclose(T_cam_world[3], [0, 0, 0, 1]) or abs(np.linalg.det(T_cam_world[:3, :3])) < 1e-6:
+        raise ReconError(f"{source}: 'camera-pose' is not a finite rigid 4x4 transform; restore the file")
+    return np.linalg.inv(T_cam_world)
+
+
+def _parse_json(raw: bytes | str, source) -> dict:
+    try:
+        data = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        raise ReconError(f"{source}: malformed JSON (truncated?); restore the file from the SCARED download") from None
+    if not isinstance(data, dict):
+        raise ReconError(f"{source}: expected a JSON object with 'camera-pose'; restore the file")
+    return data
+
+
+def depth_from_scene_points(xyz: np.ndarray | None, source, size: tuple[int, int]) -> np.ndarray:
+    """Z channel of a scene_points image read by OpenCV ([Z, Y, X]) -> (H, W) float32 mm, 0 = unknown.
+
+    ``size = (W, H)`` of the frames; a taller TIFF (raw stacked stereo frame) keeps its top H rows.
+    """
+    if xyz is None:
+        raise ReconError(f"{source}: cannot decode GT TIFF (corrupt or truncated?); restore the file")
+    depth = xyz if xyz.ndim == 2 else xyz[..., 0]
+    w, h = size
+    if depth.shape[0] > h and depth.shape[1] == w:
+        depth = depth[:h]
+    if (depth.shape[1], depth.shape[0]) != (w, h):
+        raise ReconError(f"{source}: GT is {depth.shape[1]}x{depth.shape[0]} but the frames are {w}x{h}; "
+                         "use the scene_points of this keyframe")
+    return check_depth_values(depth, source, nan_is_unknown=True)
+
+
+def _keyframe_name(root: Path) -> str:
+    return f"{root.parent.name}/{root.name}" if root.parent.name.startswith("dataset") else root.name
+
+
+def _initial_intrinsics(root: Path, side: str, width: int, height: int, mode: str,
+                        first_frame_data) -> tuple[Intrinsics, str]:
+    """(intrinsics, where they came from) following the module docstring's order."""
+    if mode not in ("auto", "calibration", "normalised"):
+        raise ReconError(f"intrinsics {mode!r}: unknown choice; use auto, calibration or normalised")
+    if mode != "normalised":
+        calib = root / CALIBRATION_FILE
+        if calib.is_file():
+            return read_calibration(calib, side, width, height), str(calib)
+        if first_frame_data is not None:
+            data, source = first_frame_data()
+            K = _frame_data_K(data, side, source, width, height) if data is not None else None
+            if K is not None:
+                return K, f"{source}:camera-calibration"
+        if mode == "calibration":
+            raise ReconError(f"{root / CALIBRATION_FILE}: calibration file missing; add it or use "
+                             "intrinsics='normalised'")
+    return Intrinsics.scared_normalised(width, height), "normalised (fx=0.82W, fy=1.02H, centre)"
+
+
+def _finish(seq, root: Path) -> None:
+    mesh = root / "gt_mesh.ply"
+    seq.gt_mesh_path = mesh if mesh.is_file() else None
+    meta = root / "sequence.json"
+    seq.generator = None
+    if meta.is_file():
+        try:
+            seq.generator = json.loads(meta.read_text())
+        except ValueError:
+            raise ReconError(f"{meta}: malformed JSON; regenerate the sequence with `recon synth`") from None
+
+
+# --------------------------------------------------------------------------- extracted layout
+class ScaredSequence(ImageFileSequence):
+    """A SCARED keyframe in the reference's extracted layout (``image_02/data/*.png``).
+
+    folder: the keyframe folder, or its ``image_02`` / ``image_02/data`` subfolder.
+    side: ``l`` (image_02) or ``r`` (image_03). intrinsics: ``auto`` | ``calibration`` | ``normalised``.
+    ``frame_ids[i]`` is the number in frame i's file name (what split files refer to).
+    """
+
+    layout = "scared"
+
+    def __init__(self, folder: str | Path, side: str = "l", intrinsics: str = "auto"):
+        folder = Path(folder)
+        side = _check_side(side)
+        if folder.name == "data" and folder.parent.name in _SIDES.values():
+            folder = folder.parent.parent
+        elif folder.name in _SIDES.values():
+            folder = folder.parent
+        self.root, self.side = folder, side
+        self.name = _keyframe_name(folder) + ("" if side == "l" else ":r")
+        data_dir = folder / _SIDES[side] / "data"
+        if not data_dir.is_dir():
+            hint = "side r needs the right frames in image_03/data" if side == "r" else \
+                "expected image_02/data/0000000001.png ... (see data/README.md)"
+            raise ReconError(f"{data_dir}: folder not found; {hint}")
+        files = [p for p in data_dir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")
+                 and p.stem.isdigit() and p.is_file()]
+        files.sort(key=lambda p: int(p.stem))
+        self.files = files
+        self.frame_ids = [int(p.stem) for p in files]
+        w, h = self._init_frames(f"{data_dir}: empty folder (no numbered .png/.jpg frames); "
+                                 "extract the frames as 0000000001.png ...")
+        gt_dir, fd_dir = data_dir / "groundtruth", data_dir / "frame_data"
+        self._gt_dir = gt_dir if side == "l" and gt_dir.is_dir() and any(gt_dir.glob("scene_points*.tif*")) else None
+        self._fd_dir = fd_dir if side == "l" and fd_dir.is_dir() and any(fd_dir.glob("frame_data*.json")) else None
+
+        def first_frame_data():
+            fd = data_dir.parent.parent / _SIDES["l"] / "data" / "frame_data"
+            p = fd / f"frame_data{self.frame_ids[0] - 1:06d}.json"
+            return (_parse_json(p.read_text(), p), p) if p.is_file() else (None, p)
+
+        self.intrinsics, self.intrinsics_source = _initial_intrinsics(folder, side, w, h, intrinsics, first_frame_data)
+        _finish(self, folder)
+
+    @property
+    def has_depth(self) -> bool:
+        return self._gt_dir is not None
+
+    @property
+    def has_poses(self) -> bool:
+        return self._fd_dir is not None
+
+    def _gt_path(self, i: int) -> Path:
+        stem = f"scene_points{self.frame_ids[i] - 1:06d}"
+        p = self._gt_dir / f"{stem}.tiff"
+        return p if p.is_file() or not (self._gt_dir / f"{stem}.tif").is_file() else self._gt_dir / f"{stem}.tif"
+
+    def _load_depth(self, i: int) -> np.ndarray | None:
+        import cv2
+
+        if self._gt_dir is None:
+            return None
+        p = self._gt_path(i)
+        if not p.is_file():
+            raise ReconError(f"{p}: GT depth file missing for {self.files[i].name}; restore it from the "
+                             "SCARED download")
+        return depth_from_scene_points(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), p, self._size)
+
+    def _load_pose(self, i: int) -> np.ndarray | None:
+        if self._fd_dir is None:
+            return None
+        p = self._fd_dir / f"frame_data{self.frame_ids[i] - 1:06d}.json"
+        if not p.is_file():
+            raise ReconError(f"{p}: GT pose file missing for {self.files[i].name}; restore it from the "
+                             "SCARED download")
+        return pose_from_frame_data(_parse_json(p.read_text(), p), p)
+
+    def summary(self) -> dict:
+        d = super().summary()
+        d["side"] = self.side
+        d["intrinsics_source"] = self.intrinsics_source
+        return d
+
+
+# --------------------------------------------------------------------------- download layout
+class VideoFrames:
+    """Sequential reader of a video's frames (BGR uint8), seeking only on non-sequential access.
+
+    Holds one decoded frame; the capture is reopened after unpickling (DataLoader workers).
+    """
+
+    MAX_SKIP = 64  # decode forward through short gaps instead of seeking
+
+    def __init__(self, path: Path):
+        import cv2
+
+        self.path = Path(path)
+        self._cap = None
+        self._next = 0
+        self._last: tuple[int, np.ndarray] | None = None
+        cap = self._open()
+        self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if self.count <= 0:
+            raise ReconError(f"{self.path}: video reports no frames (corrupt or truncated?); restore the file")
+
+    def _open(self):
+        import cv2
+
+        if self._cap is None:
+            cap = cv2.VideoCapture(str(self.path))
+            if not cap.isOpened():
+                raise ReconError(f"{self.path}: cannot open video (corrupt or unsupported codec?); "
+                                 "restore rgb.mp4 from the SCARED download")
+            self._cap, self._next = cap, 0
+        return self._cap
+
+    def read(self, i: int) -> np.ndarray:
+        """Frame i (0-based) as (2H, W, 3) BGR uint8."""
+        import cv2
+
+        if self._last is not None and self._last[0] == i:
+            return self._last[1]
+        cap = self._open()
+        if i < self._next or i - self._next > self.MAX_SKIP:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+            self._next = i
+        while self._next < i:
+            if not cap.grab():
+                break
+            self._next += 1
+        ok, frame = cap.read() if self._next == i else (False, None)
+        if not ok or frame is None:
+            self.close()
+            raise ReconError(f"{self.path}: cannot decode frame {i} of {self.count} (truncated video?); "
+                             "restore rgb.mp4 from the SCARED download")
+        self._next = i + 1
+        self._last = (i, frame)
+        return frame
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+        self._cap, self._last = None, None
+
+    def __getstate__(self):
+        return {**self.__dict__, "_cap": None, "_last": None, "_next": 0}
+
+
+class TarMembers:
+    """Sequential reader of the members of a (gzip) tar archive indexed by a number in their basename.
+
+    gzip is not seekable, so the archive is read as a stream: ``get(i)`` reads forward from the
+    current position, keeping at most ``cache_size`` members (those met before they are asked
+    for, for archives not stored in order); asking for an index already passed reopens the
+    stream. Memory does not grow with the archive's length.
+    """
+
+    def __init__(self, path: Path, pattern: re.Pattern, cache_size: int = 2):
+        self.path, self.pattern, self.cache_size = Path(path), pattern, cache_size
+        self._tar = None
+        self._max_seen = -1
+        self._cache: OrderedDict[int, bytes] = OrderedDict()
+
+    def _reopen(self):
+        self.close()
+        try:
+            self._tar = tarfile.open(self.path, mode="r|*")
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            raise ReconError(f"{self.path}: cannot read archive ({exc}); restore it from the SCARED download") from None
+        self._max_seen = -1
+
+    def _remember(self, index: int, data: bytes) -> None:
+        self._cache[index] = data
+        self._cache.move_to_end(index)
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+
+    def get(self, index: int) -> bytes:
+        """Bytes of the member whose basename number is ``index``; ReconError if there is none."""
+        if index in self._cache:
+            return self._cache[index]
+        fresh = False
+        if self._tar is None or index <= self._max_seen:
+            self._reopen()
+            fresh = True
+        while True:
+            try:
+                member = self._tar.next()
+                self._tar.members.clear()  # the stream TarFile would otherwise keep every header
+            except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
+                self.close()
+                raise ReconError(f"{self.path}: archive is corrupt or truncated ({exc}); restore it from "
+                                 "the SCARED download") from None
+            if member is None:
+                if fresh:
+                    self.close()
+                    raise ReconError(f"{self.path}: no member for frame index {index} "
+                                     f"(pattern {self.pattern.pattern}); restore the archive")
+                self._reopen()
+                fresh = True
+                continue
+            m = self.pattern.search(Path(member.name).name) if member.isfile() else None
+            if m is None:
+                continue
+            k = int(m.group(1))
+            self._max_seen = max(self._max_seen, k)
+            if k == index or index < k <= index + self.cache_size:
+                f = self._tar.extractfile(member)
+                try:
+                    data = f.read()
+                except (tarfile.TarError, OSError, EOFError) as exc:
+                    self.close()
+                    raise ReconError(f"{self.path}: archive is corrupt or truncated ({exc}); restore it") from None
+                self._remember(k, data)
+                if k == index:
+                    return data
+
+    def scan(self):
+        """Yield ``(index, bytes)`` of every matching member in one pass (for small members)."""
+        self._reopen()
+        try:
+            for member in self._tar:
+                self._tar.members.clear()
+                m = self.pattern.search(Path(member.name).name) if member.isfile() else None
+                if m is not None:
+                    yield int(m.group(1)), self._tar.extractfile(member).read()
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            raise ReconError(f"{self.path}: archive is corrupt or truncated ({exc}); restore it") from None
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self._tar is not None:
+            self._tar.close()
+        self._tar = None
+
+    def __getstate__(self):
+        return {**self.__dict__, "_tar": None, "_max_seen": -1, "_cache": OrderedDict()}
+
+
+class ScaredDownloadSequence(Sequence):
+    """A SCARED keyframe as downloaded: ``data/rgb.mp4`` + ``data/*.tar.gz``, read in place.
+
+    Frame i is video frame i (``frame_ids[i] = i + 1``, the number the extracted PNG would have),
+    with ``frame_data%06d.json`` / ``scene_points%06d.tiff`` number i. Poses are read in one pass
+    over the small frame_data archive when the sequence is opened; GT depth is streamed.
+    Sequential access decodes the video and the scene_points archive once; random access seeks
+    the video and may re-read the archive from its start (extract the keyframe for shuffled training).
+    """
+
+    layout = "scared-download"
+
+    def __init__(self, folder: str | Path, side: str = "l", intrinsics: str = "auto"):
+        folder = Path(folder)
+        side = _check_side(side)
+        if folder.name == "data" and (folder / "rgb.mp4").is_file():
+            folder = folder.parent
+        self.root, self.side = folder, side
+        self.name = _keyframe_name(folder) + ("" if side == "l" else ":r")
+        data_dir = folder / "data"
+        video = data_dir / "rgb.mp4"
+        if not video.is_file():
+            raise ReconError(f"{video}: video not found; expected the SCARED download layout (see data/README.md)")
+        self._video = VideoFrames(video)
+        stacked = self._video.read(0)
+        if stacked.shape[0] % 2:
+            raise ReconError(f"{video}: frame height {stacked.shape[0]} is odd, not a left/right stacked video; "
+                             "use the SCARED rgb.mp4")
+        h, w = stacked.shape[0] // 2, stacked.shape[1]
+        self._size = (w, h)
+
+        self._poses: dict[int, np.ndarray] = {}
+        first_data = None
+        fd = data_dir / "frame_data.tar.gz"
+        if fd.is_file():
+            for k, raw in TarMembers(fd, _FRAME_DATA_RE).scan():
+                data = _parse_json(raw, f"{fd}:frame_data{k:06d}.json")
+                if side == "l":
+                    self._poses[k] = pose_from_frame_data(data, f"{fd}:frame_data{k:06d}.json")
+                if first_data is None or k < first_data[0]:
+                    first_data = (k, data)
+        sp = data_dir / "scene_points.tar.gz"
+        self._depth = TarMembers(sp, _SCENE_POINTS_RE) if side == "l" and sp.is_file() else None
+        self.frame_ids = [i + 1 for i in range(len(self))]
+
+        def first_frame_data():
+            return (first_data[1], f"{fd}:frame_data{first_data[0]:06d}.json") if first_data else (None, fd)
+
+        self.intrinsics, self.intrinsics_source = _initial_intrinsics(folder, side, w, h, intrinsics, first_frame_data)
+        _finish(self, folder)
+
+    def __len__(self) -> int:
+        return self._video.count
+
+    @property
+    def has_depth(self) -> bool:
+        return self._depth is not None
+
+    @property
+    def has_poses(self) -> bool:
+        return bool(self._poses)
+
+    def _load_image(self, i: int) -> np.ndarray:
+        stacked = self._video.read(i)
+        h = self._size[1]
+        view = stacked[:h] if self.side == "l" else stacked[h:2 * h]
+        return np.ascontiguousarray(view[..., ::-1], dtype=np.float32) / 255.0
+
+    def _load_depth(self, i: int) -> np.ndarray | None:
+        import cv2
+
+        if self._depth is None:
+            return None
+        raw = self._depth.get(i)
+        xyz = cv2.imdecode(np.frombuffer(raw, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        return depth_from_scene_points(xyz, f"{self._depth.path}:scene_points{i:06d}.tiff", self._size)
+
+    def _load_pose(self, i: int) -> np.ndarray | None:
+        if not self._poses:
+            return None
+        if i not in self._poses:
+            raise ReconError(f"{self.root / 'data' / 'frame_data.tar.gz'}: no frame_data{i:06d}.json for "
+                             f"video frame {i}; restore the archive")
+        return self._poses[i]
+
+    def summary(self) -> dict:
+        d = super().summary()
+        d.update(layout=self.layout, size=list(self._size), side=self.side,
+                 intrinsics_source=self.intrinsics_source)
+        return d
