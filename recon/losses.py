@@ -19,13 +19,27 @@ Per scale s and source frame, the caller (the training model) prepares full-reso
 * ``visibility``: ``visibility_mask`` of the upsampled backward flow (OFNet on the reversed pair);
 * ``refined``: ``calibrate_brightness(target, upsample_to(af_s, size), visibility)``.
 
+The reference's exact recipe, per scale s and source frame (V and the L_ax registration always
+from scale 0; L_rs uses the registration of scale s; L_es the native-resolution disparity):
+
+    V      = visibility_mask(upsample_to(of_backward[0], size))
+    reg_s  = warp_by_flow(source, upsample_to(of_forward[s], size))
+    ref_s  = calibrate_brightness(target, upsample_to(af[s], size), V)
+    data   = data_term(warp(source, upsample_to(disp[s], size), pose), ref_s, V)
+    ax     = auxiliary_term(reg_0, ref_s, V)
+    rs     = appearance_flow_smoothness(upsample_to(af[s], size), target, reg_s, V)
+    es     = edge_aware_smoothness(disp[s], target_at_scale_s, s)   (once per scale, not per source)
+
 ``combine_scales`` then averages over source frames and scales as the reference does. The
 reference upsamples flows bilinearly *without* rescaling their values (so its OFNet learns
 full-resolution pixel flow at every scale); ``upsample_to`` does the same, ``upsample_flow``
 is there for flows that really are in pixels of their own scale.
 
-Minimum reprojection and auto-masking (Monodepth2) are not part of AF-SfMLearner's loss and
-are deliberately absent. All resampling goes through ``recon.geometry`` (align_corners=True).
+Stage one (OFNet alone) uses ``registration_term`` (per-pixel minimum of Phi over the sources,
+the reference's only minimum reprojection) + ``flow_smoothness``. Monodepth2's auto-masking is
+not part of AF-SfMLearner's loss and is absent. All resampling goes through ``recon.geometry``
+(align_corners=True; the reference used PyTorch's align_corners=False default when upsampling,
+which its README blames for degraded trajectories).
 """
 
 from __future__ import annotations
@@ -42,25 +56,27 @@ EPS = 1e-7
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
-#: Names of the terms ``combine_scales`` knows, in the order of the paper.
-TERMS = ("data", "rs", "ax", "es")
+#: Names of the terms ``combine_scales`` knows: stage two / end-to-end (paper order), then the
+#: OFNet-only stage one of the reference.
+TERMS = ("data", "rs", "ax", "es", "registration", "of_smooth")
 
 
 @dataclass
 class LossWeights:
-    """Weights of the loss terms (paper Section 4.2; the reference's option names in brackets)."""
+    """Weights of the loss terms (paper, "Experimental Settings"; the reference's option names in brackets)."""
 
     kappa: float = 1.0  #: weight of the regulariser R against the data term D (paper Eq. 16)
     lambda_rs: float = 0.01  #: lambda_1, residual-based AF smoothness L_rs [transform_smoothness]
     lambda_ax: float = 0.01  #: lambda_2, auxiliary OF-registration term L_ax [transform_constraint]
     lambda_es: float = 1e-4  #: lambda_3, edge-aware disparity smoothness L_es [disparity_smoothness]
+    lambda_of: float = 1e-3  #: stage one only: OF smoothness weight [position_smoothness]
     ssim_alpha: float = 0.85  #: alpha of Phi: share of SSIM against L1 in the photometric error
     visibility_threshold: float = 0.95  #: V = range map > this
 
     def term_weight(self, name: str) -> float:
         """Weight of term ``name`` (one of ``TERMS``) in the total."""
         table = {"data": 1.0, "rs": self.kappa * self.lambda_rs, "ax": self.kappa * self.lambda_ax,
-                 "es": self.kappa * self.lambda_es}
+                 "es": self.kappa * self.lambda_es, "registration": 1.0, "of_smooth": self.lambda_of}
         if name not in table:
             raise ValueError(f"unknown loss term {name!r}; expected one of {TERMS} or pass extra_weights")
         return table[name]
@@ -270,6 +286,31 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, scale: int = 
     return (gx.mean() + gy.mean()) / 2**scale
 
 
+# --------------------------------------------------------------------------- stage one (OFNet)
+def registration_term(registered_sources: Sequence[torch.Tensor], target: torch.Tensor,
+                      alpha: float = 0.85) -> torch.Tensor:
+    """Stage-one photometric term for OFNet alone -> scalar.
+
+    registered_sources: each (B, 3, H, W), one source frame warped by its forward optical flow;
+    target: (B, 3, H, W). Returns mean over pixels of min over sources of Phi. The paper says
+    stage one uses "the data fidelity loss without the AF term"; the reference's stage one uses
+    this per-pixel minimum over the sources (no V), and so do we.
+    """
+    errors = torch.cat([photometric_error(r, target, alpha) for r in registered_sources], dim=1)
+    return errors.min(dim=1).values.mean()
+
+
+def flow_smoothness(flow: torch.Tensor, scale: int = 0) -> torch.Tensor:
+    """Stage-one first-order smoothness of an optical flow, divided by 2^scale -> scalar.
+
+    flow: (B, 2, h, w) at its own scale (not upsampled, as in the reference). Returns
+    (mean |d_x flow| + mean |d_y flow|) / 2^scale, means over batch, channels and pixels; no
+    edge weighting (the reference's registration smoothness).
+    """
+    _check_image("flow", flow, 2)
+    return (_dx(flow).mean() + _dy(flow).mean()) / 2**scale
+
+
 # --------------------------------------------------------------------------- combination
 def combine_scales(per_scale: Sequence[Mapping[str, torch.Tensor | Sequence[torch.Tensor]]],
                    weights: LossWeights | None = None,
@@ -278,8 +319,9 @@ def combine_scales(per_scale: Sequence[Mapping[str, torch.Tensor | Sequence[torc
 
     per_scale: one mapping per scale (0..3); each maps a term name to either a scalar tensor or
     a sequence of scalars, one per source frame (averaged: the reference sums the two sources and
-    halves). Terms from ``TERMS`` ("data", "rs", "ax", "es"; pass "es" already divided by 2^scale,
-    as ``edge_aware_smoothness`` returns it) use ``weights``; any other name needs a weight in
+    halves). Terms from ``TERMS`` ("data", "rs", "ax", "es", and for stage one "registration",
+    "of_smooth"; pass "es"/"of_smooth" already divided by 2^scale, as ``edge_aware_smoothness`` /
+    ``flow_smoothness`` return them) use ``weights``; any other name needs a weight in
     ``extra_weights``. A term may be missing at some scales (e.g. no AF in stage one); it is
     averaged over all scales all the same, like the reference's per-scale sum / num_scales.
     Returns {name: scale-averaged unweighted term} plus "total" = Sum_name weight * term.

@@ -181,8 +181,23 @@ def test_combine_scales_weights_and_averages():
     expected = 0.5 + 0.01 * 2.0 / 4 + 0.01 * 2.0 / 4 + 1e-4 * 2.0
     assert out["total"].item() == pytest.approx(expected)
     with pytest.raises(ValueError, match="unknown loss term"):
-        L.combine_scales([{"of_smooth": t(1.0)}], w)
-    assert L.combine_scales([{"of_smooth": t(1.0)}], w, {"of_smooth": 0.5})["total"].item() == 0.5
+        L.combine_scales([{"bright": t(1.0)}], w)
+    assert L.combine_scales([{"bright": t(1.0)}], w, {"bright": 0.5})["total"].item() == 0.5
+    stage_one = L.combine_scales([{"registration": t(0.2), "of_smooth": [t(1.0), t(3.0)]}] * 2, w)
+    assert stage_one["total"].item() == pytest.approx(0.2 + 1e-3 * 2.0)
+
+
+def test_stage_one_terms_hand_computed():
+    target = torch.zeros(1, 3, 1, 2)
+    a = torch.tensor([0.3, 0.0]).view(1, 1, 1, 2).expand(1, 3, 1, 2)  # L1 per pixel 0.3, 0.0
+    b = torch.tensor([0.1, 0.6]).view(1, 1, 1, 2).expand(1, 3, 1, 2)  # 0.1, 0.6
+    # per-pixel minimum over sources: (0.1 + 0.0) / 2
+    assert L.registration_term([a, b], target, alpha=0.0).item() == pytest.approx(0.05, abs=1e-7)
+    flow = torch.zeros(1, 2, 2, 3)
+    flow[0, 0] = torch.tensor([[0.0, 1.0, 1.0], [0.0, 0.0, 4.0]])  # du
+    # x: du grads [1,0,0,4] (dv all 0) -> channel mean [.5,0,0,2] -> mean 0.625
+    # y: du grads [0,1,3] -> channel mean [0,.5,1.5] -> mean 2/3
+    assert L.flow_smoothness(flow, 1).item() == pytest.approx((0.625 + 2 / 3) / 2, rel=1e-6)
 
 
 # --------------------------------------------------------------------------- composed cases
