@@ -392,8 +392,8 @@ class TarMembers:
             if member is None:
                 if fresh:
                     self.close()
-                    raise ReconError(f"{self.path}: no member for frame index {index} "
-                                     f"(pattern {self.pattern.pattern}); restore the archive")
+                    raise ReconError(f"{self.path}: no member for frame index {index} (archive incomplete "
+                                     "or truncated?); restore it from the SCARED download")
                 self._reopen()
                 fresh = True
                 continue
