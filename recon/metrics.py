@@ -1,0 +1,397 @@
+"""Evaluation metrics of the paper, as pure functions on numpy arrays.
+
+Depth (Table 2), per frame, on the pixels where the GT is valid (``min_depth < d* < max_depth``)
+and the prediction finite:
+
+* ``abs_rel = mean(|d* - d| / d*)``, ``sq_rel = mean((d* - d)^2 / d*)``,
+  ``rmse = sqrt(mean((d* - d)^2))``, ``rmse_log = sqrt(mean((log d* - log d)^2))``,
+  ``a1, a2, a3 = mean(max(d/d*, d*/d) < 1.25^k)`` for k = 1, 2, 3.
+* Protocol: the prediction is resized to the GT size (bilinear), multiplied by the per-frame
+  median ratio ``median(d*) / median(d)`` over the valid pixels (unless disabled), then clamped
+  to ``[min_depth, max_depth]``.
+
+Pose (``T_world_cam`` camera-to-world, (N, 4, 4); positions in the GT's unit):
+
+* ``ate_snippets``: SfMLearner's k-frame snippet ATE. See its docstring for the exact definition.
+* ``ate_sim3``: RMSE of the positions after a Umeyama Sim(3) alignment of the whole trajectory.
+* ``rpe``: frame-to-frame relative pose error after the Sim(3) scale.
+
+Point clouds (mm): nearest-neighbour distances with scipy's cKDTree (``cloud_metrics``), from
+depth maps (``pointcloud_frame_metrics``, Table 9's protocol) or meshes (``mesh_metrics``).
+
+Inputs are never modified in place.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DEPTH_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+CLOUD_METRICS: tuple[str, ...] = ("accuracy", "completeness", "chamfer", "fscore", "precision", "recall")
+POINTCLOUD_METRICS: tuple[str, ...] = ("accuracy", "sq_rel", "rmse_log", "completeness", "chamfer", "fscore")
+
+
+# --------------------------------------------------------------------------- depth
+def depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
+    """Table 2's metrics on matched values. gt, pred: (M,) positive depths, same unit, M >= 1."""
+    gt = np.asarray(gt, dtype=np.float64).ravel()
+    pred = np.asarray(pred, dtype=np.float64).ravel()
+    if gt.shape != pred.shape or gt.size == 0:
+        raise ValueError(f"depth_errors: need equal non-empty arrays, got {gt.shape} and {pred.shape}")
+    thresh = np.maximum(gt / pred, pred / gt)
+    diff = gt - pred
+    return {
+        "abs_rel": float(np.mean(np.abs(diff) / gt)),
+        "sq_rel": float(np.mean(diff**2 / gt)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
+        "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
+        "a1": float(np.mean(thresh < 1.25)),
+        "a2": float(np.mean(thresh < 1.25**2)),
+        "a3": float(np.mean(thresh < 1.25**3)),
+    }
+
+
+def median_scale(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
+    """Per-frame median scaling ratio ``median(gt[mask]) / median(pred[mask])``.
+
+    pred, gt: (H, W) depths; mask: (H, W) bool, non-empty. Returns the factor to multiply pred by.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        raise ValueError("median_scale: empty mask")
+    return float(np.median(np.asarray(gt)[mask]) / np.median(np.asarray(pred)[mask]))
+
+
+def resize_to(pred: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear resize of a (h, w) map to ``shape = (H, W)`` (OpenCV); float64 copy."""
+    import cv2
+
+    pred = np.asarray(pred, dtype=np.float64)
+    if pred.shape == tuple(shape):
+        return pred.copy()
+    return cv2.resize(pred, (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_LINEAR)
+
+
+@dataclass
+class DepthFrame:
+    """A prediction prepared for evaluation against one GT frame (Table 2's protocol).
+
+    pred: (H, W) scaled and clamped prediction at the GT size; mask: (H, W) pixels evaluated;
+    gt_valid: (H, W) GT pixels in (min, max) (mask is a subset); scale: the median ratio applied (1.0 without median scaling); n_gt_valid: GT pixels in
+    (min, max); n_nonfinite_input: NaN/inf pixels of the input prediction (its own size);
+    n_excluded: GT-valid pixels dropped because the resized prediction was not finite or <= 0.
+    """
+
+    pred: np.ndarray
+    mask: np.ndarray
+    gt_valid: np.ndarray
+    scale: float
+    n_gt_valid: int
+    n_nonfinite_input: int
+    n_excluded: int
+    problem: str | None = None  # why the frame cannot be evaluated, or None
+
+    @property
+    def n_valid(self) -> int:
+        return int(self.mask.sum())
+
+
+def prepare_depth_frame(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3,
+                        max_depth: float = 150.0, median_scaling: bool = True) -> DepthFrame:
+    """Resize, mask, median-scale and clamp one predicted depth map.
+
+    pred: (h, w) depth (any unit for median scaling, else the GT's); gt: (H, W) mm, invalid
+    pixels 0/NaN or outside (min_depth, max_depth). Non-finite predicted pixels are counted
+    and excluded, never silently used. ``problem`` is set when nothing can be evaluated.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if pred.ndim != 2 or gt.ndim != 2:
+        raise ValueError(f"prepare_depth_frame: need 2-D maps, got {pred.shape} and {gt.shape}")
+    finite_in = np.isfinite(pred)
+    n_nonfinite = int(pred.size - finite_in.sum())
+    if n_nonfinite:
+        # NaN would bleed into neighbours through the bilinear filter: resize a 0-filled copy and
+        # the finite mask, and keep only pixels whose whole footprint was finite.
+        filled = np.where(finite_in, pred, 0.0)
+        resized = resize_to(filled, gt.shape)
+        ok = resize_to(finite_in.astype(np.float64), gt.shape) > 1.0 - 1e-6
+        resized[~ok] = np.nan
+    else:
+        resized = resize_to(pred, gt.shape)
+    with np.errstate(invalid="ignore"):
+        gt_valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth)
+        pred_ok = np.isfinite(resized) & (resized > 0)
+    mask = gt_valid & pred_ok
+    n_gt = int(gt_valid.sum())
+    frame = DepthFrame(pred=resized, mask=mask, gt_valid=gt_valid, scale=1.0, n_gt_valid=n_gt,
+                       n_nonfinite_input=n_nonfinite, n_excluded=int(n_gt - mask.sum()))
+    if n_gt == 0:
+        frame.problem = f"no GT pixel in ({min_depth}, {max_depth})"
+        return frame
+    if not mask.any():
+        frame.problem = "no finite positive predicted depth on the GT-valid pixels"
+        return frame
+    if median_scaling:
+        frame.scale = median_scale(resized, gt, mask)
+    scaled = np.where(mask, resized * frame.scale, 0.0)
+    frame.pred = np.clip(scaled, min_depth, max_depth)
+    return frame
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max_depth: float = 150.0,
+                  median_scaling: bool = True) -> dict[str, float]:
+    """Table 2's metrics of one frame (``DEPTH_METRICS`` keys).
+
+    pred: (h, w) depth, resized to gt's size; gt: (H, W) mm. Raises ValueError when the frame
+    has no evaluable pixel (see ``prepare_depth_frame`` for the counts).
+    """
+    f = prepare_depth_frame(pred, gt, min_depth, max_depth, median_scaling)
+    if f.problem:
+        raise ValueError(f"depth_metrics: {f.problem}")
+    return depth_errors(np.asarray(gt, dtype=np.float64)[f.mask], f.pred[f.mask])
+
+
+# --------------------------------------------------------------------------- pose
+def umeyama_alignment(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama 1991).
+
+    src, dst: (N, 3) corresponding points, N >= 3 (non-collinear for a unique R). Returns
+    ``(s, R (3, 3), t (3,))``; s = 1 when ``with_scale`` is False.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 2:
+        raise ValueError(f"umeyama_alignment: need two (N, 3) arrays, N >= 2; got {src.shape}, {dst.shape}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    var_s = np.mean(np.sum(xs**2, axis=1))
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / var_s) if (with_scale and var_s > 0) else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Angle of rotation matrices (..., 3, 3) in degrees, robust near 0 and 180 (atan2 form)."""
+    R = np.asarray(R, dtype=np.float64)
+    s = np.linalg.norm(np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                                 R[..., 1, 0] - R[..., 0, 1]], -1), axis=-1)
+    c = np.trace(R, axis1=-2, axis2=-1) - 1.0
+    return np.degrees(np.arctan2(s, c))
+
+
+def _check_poses(pred: np.ndarray, gt: np.ndarray, min_len: int) -> tuple[np.ndarray, np.ndarray]:
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if pred.ndim != 3 or pred.shape[1:] != (4, 4) or gt.shape != pred.shape:
+        raise ValueError(f"need two (N, 4, 4) pose arrays of equal length, got {pred.shape} and {gt.shape}")
+    if len(pred) < min_len:
+        raise ValueError(f"need at least {min_len} poses, got {len(pred)}")
+    return pred, gt
+
+
+@dataclass
+class SnippetErrors:
+    """Per-snippet errors. start: (S,) first frame index; ate: (S,) RMSE of the positions after
+    the least-squares scale, GT units; ate_sfmlearner: (S,) ``sqrt(sum |e|^2) / k``, the
+    normalisation of SfMLearner's and the reference's code (= ate / sqrt(k)); re: (S,) mean
+    rotation error of frames 1..k-1 in degrees; scale: (S,) the fitted scales."""
+
+    start: np.ndarray
+    ate: np.ndarray
+    ate_sfmlearner: np.ndarray
+    re: np.ndarray
+    scale: np.ndarray = field(repr=False)
+
+
+def ate_snippets(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray, snippet: int = 5) -> SnippetErrors:
+    """SfMLearner's snippet ATE and rotation error over all overlapping k-frame windows.
+
+    pred_T_world_cam, gt_T_world_cam: (N, 4, 4) camera-to-world, N >= snippet. For each window
+    j = i..i+k-1 (i = 0..N-k) both trajectories are expressed relative to the window's first
+    camera, ``P_j = inv(T_i) @ T_j`` (so position 0 is the origin for both, SfMLearner's offset
+    alignment), the prediction's positions p_j get the least-squares scale
+    ``s = sum(g_j . p_j) / sum(|p_j|^2)``, and
+
+    * ``ate`` = sqrt(mean_j |s p_j - g_j|^2) (RMSE over the k positions, GT units);
+    * ``re`` = mean over j = 1..k-1 of the angle of ``R_gt_j^T R_pred_j`` (degrees), the relative
+      rotations of frame j w.r.t. frame i (frame i's own error is 0 by construction and is not
+      averaged in).
+
+    Independent of any global similarity transform applied to either trajectory.
+    """
+    pred, gt = _check_poses(pred_T_world_cam, gt_T_world_cam, snippet)
+    if snippet < 2:
+        raise ValueError(f"snippet length must be >= 2, got {snippet}")
+    starts = np.arange(len(pred) - snippet + 1)
+    ate, ate_sfm, re, scales = [], [], [], []
+    for i in starts:
+        Pp = np.linalg.inv(pred[i]) @ pred[i : i + snippet]
+        Pg = np.linalg.inv(gt[i]) @ gt[i : i + snippet]
+        p, g = Pp[:, :3, 3], Pg[:, :3, 3]
+        denom = float(np.sum(p**2))
+        s = float(np.sum(g * p) / denom) if denom > 0 else 1.0
+        sq = np.sum((s * p - g) ** 2, axis=1)
+        ate.append(np.sqrt(sq.mean()))
+        ate_sfm.append(np.sqrt(sq.sum()) / snippet)
+        R_err = np.swapaxes(Pg[1:, :3, :3], -1, -2) @ Pp[1:, :3, :3]
+        re.append(_rotation_angle_deg(R_err).mean())
+        scales.append(s)
+    return SnippetErrors(starts, np.asarray(ate), np.asarray(ate_sfm), np.asarray(re), np.asarray(scales))
+
+
+def align_sim3(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray) -> tuple[np.ndarray, float]:
+    """Umeyama Sim(3) alignment of the positions of pred onto gt (both (N, 4, 4), N >= 3).
+
+    Returns ``(aligned (N, 4, 4), s)``: ``aligned = S @ pred`` with S = [sR | t] applied to the
+    positions and R to the orientations, i.e. a camera-to-world trajectory in the GT's frame
+    and units.
+    """
+    pred, gt = _check_poses(pred_T_world_cam, gt_T_world_cam, 3)
+    s, R, t = umeyama_alignment(pred[:, :3, 3], gt[:, :3, 3])
+    out = pred.copy()
+    out[:, :3, :3] = R @ pred[:, :3, :3]
+    out[:, :3, 3] = (s * (R @ pred[:, :3, 3].T)).T + t
+    return out, s
+
+
+def ate_sim3(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray) -> float:
+    """Full-trajectory ATE: RMSE of the positions after Sim(3) alignment (GT units). (N, 4, 4) each."""
+    aligned, _ = align_sim3(pred_T_world_cam, gt_T_world_cam)
+    gt = np.asarray(gt_T_world_cam, dtype=np.float64)
+    return float(np.sqrt(np.mean(np.sum((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))))
+
+
+def rpe(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray, scale: float | None = None) -> dict[str, float]:
+    """Frame-to-frame relative pose error.
+
+    Relative motions ``D_i = inv(T_i) @ T_{i+1}`` for both trajectories, the prediction's
+    translations multiplied by ``scale`` (default: the Sim(3) scale of ``align_sim3``), error
+    ``E_i = inv(D_gt_i) @ D_pred_i``. Returns ``rpe_trans`` = RMSE of |t(E_i)| (GT units) and
+    ``rpe_rot`` = RMSE of angle(E_i) (degrees).
+    """
+    pred, gt = _check_poses(pred_T_world_cam, gt_T_world_cam, 2)
+    if scale is None:
+        scale = align_sim3(pred, gt)[1] if len(pred) >= 3 else 1.0
+    Dp = np.linalg.inv(pred[:-1]) @ pred[1:]
+    Dg = np.linalg.inv(gt[:-1]) @ gt[1:]
+    Dp[:, :3, 3] *= scale
+    E = np.linalg.inv(Dg) @ Dp
+    return {"rpe_trans": float(np.sqrt(np.mean(np.sum(E[:, :3, 3] ** 2, axis=1)))),
+            "rpe_rot": float(np.sqrt(np.mean(_rotation_angle_deg(E[:, :3, :3]) ** 2)))}
+
+
+# --------------------------------------------------------------------------- point clouds
+def cloud_metrics(pred_points: np.ndarray, gt_points: np.ndarray, tau: float = 1.0) -> dict[str, float]:
+    """Nearest-neighbour distances between two clouds (same unit, mm).
+
+    pred_points: (M, 3); gt_points: (K, 3), both non-empty. ``accuracy`` = mean distance of
+    each predicted point to its nearest GT point; ``completeness`` = mean GT -> pred distance;
+    ``chamfer`` = their mean; ``precision`` / ``recall`` = fraction of pred / GT points within
+    ``tau`` of the other cloud; ``fscore`` = their harmonic mean (0 when both are 0).
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
+    g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0 or len(g) == 0:
+        raise ValueError(f"cloud_metrics: empty cloud (pred {len(p)}, gt {len(g)} points)")
+    d_pg = cKDTree(g).query(p, k=1)[0]
+    d_gp = cKDTree(p).query(g, k=1)[0]
+    acc, comp = float(d_pg.mean()), float(d_gp.mean())
+    prec, rec = float(np.mean(d_pg < tau)), float(np.mean(d_gp < tau))
+    f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
+    return {"accuracy": acc, "completeness": comp, "chamfer": 0.5 * (acc + comp),
+            "fscore": float(f), "precision": prec, "recall": rec}
+
+
+def pointcloud_frame_metrics(frame: DepthFrame, gt: np.ndarray, K: np.ndarray, tau: float = 1.0) -> dict[str, float]:
+    """Table 9's per-frame point-cloud metrics (``POINTCLOUD_METRICS`` keys), mm.
+
+    frame: a prepared prediction (``prepare_depth_frame``: resized, median-scaled, clamped);
+    gt: (H, W) mm; K: (3, 3) at the GT resolution. Both clouds come from
+    ``recon.geometry.backproject_np``: the predicted cloud from the evaluated pixels
+    (``frame.mask``), the GT cloud from all GT-valid pixels. ``accuracy``, ``completeness``,
+    ``chamfer``, ``fscore`` are ``cloud_metrics``; ``sq_rel`` and ``rmse_log`` are Table 2's
+    formulas applied to per-point ranges (distance from the camera centre, |p|) of the
+    pixel-matched points: ``sq_rel = mean((r* - r)^2 / r*)``, ``rmse_log = sqrt(mean((log r* -
+    log r)^2))``. (Pred and GT points of a pixel lie on one ray, so rmse_log equals the depth
+    rmse_log, and sq_rel is the depth sq_rel weighted by each ray's length per unit depth.)
+    """
+    from recon.geometry import backproject_np
+
+    if frame.problem:
+        raise ValueError(f"pointcloud_frame_metrics: {frame.problem}")
+    gt = np.asarray(gt, dtype=np.float64)
+    P = backproject_np(frame.pred, K)[frame.mask]
+    G_all = backproject_np(np.where(frame.gt_valid, gt, 0.0), K)
+    G = G_all[frame.gt_valid]
+    out = cloud_metrics(P, G, tau)
+    r_pred = np.linalg.norm(P, axis=1)
+    r_gt = np.linalg.norm(G_all[frame.mask], axis=1)
+    return {
+        "accuracy": out["accuracy"],
+        "sq_rel": float(np.mean((r_gt - r_pred) ** 2 / r_gt)),
+        "rmse_log": float(np.sqrt(np.mean((np.log(r_gt) - np.log(r_pred)) ** 2))),
+        "completeness": out["completeness"],
+        "chamfer": out["chamfer"],
+        "fscore": out["fscore"],
+    }
+
+
+def _as_trimesh(mesh):
+    import trimesh
+
+    from recon.errors import ReconError
+
+    if isinstance(mesh, trimesh.Trimesh):
+        return mesh
+    try:
+        loaded = trimesh.load(str(mesh), force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types on bad files
+        raise ReconError(f"{mesh}: cannot read mesh ({exc}); pass a valid .ply/.obj file") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise ReconError(f"{mesh}: mesh has no triangles; pass a surface mesh, not a point cloud")
+    return loaded
+
+
+def sample_mesh(mesh, n_samples: int = 200000, seed: int = 0) -> np.ndarray:
+    """Area-uniform surface samples (n_samples, 3) of a trimesh (or mesh file), fixed seed."""
+    import trimesh
+
+    m = _as_trimesh(mesh)
+    points, _ = trimesh.sample.sample_surface(m, int(n_samples), seed=seed)
+    return np.asarray(points, dtype=np.float64)
+
+
+def mesh_metrics(pred_mesh, gt_mesh=None, tau: float = 1.0, n_samples: int = 200000, seed: int = 0,
+                 crop_to_pred_bbox: bool = False, gt_points: np.ndarray | None = None) -> dict[str, float]:
+    """Distances between a reconstructed surface and the GT surface (``CLOUD_METRICS`` keys), mm.
+
+    pred_mesh, gt_mesh: ``trimesh.Trimesh`` or mesh file paths; both are sampled with
+    ``sample_surface`` (``n_samples`` points each, ``seed``). ``gt_points`` (K, 3), if given,
+    replaces the GT samples, e.g. GT restricted to the surface the cameras saw, so completeness
+    is not penalised for never-observed regions. ``crop_to_pred_bbox`` keeps only GT points
+    inside the prediction's axis-aligned bounding box grown by ``tau``.
+    """
+    P = sample_mesh(pred_mesh, n_samples, seed)
+    if gt_points is not None:
+        G = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    elif gt_mesh is not None:
+        G = sample_mesh(gt_mesh, n_samples, seed + 1)
+    else:
+        raise ValueError("mesh_metrics: pass gt_mesh or gt_points")
+    if crop_to_pred_bbox:
+        lo, hi = P.min(0) - tau, P.max(0) + tau
+        G = G[np.all((G >= lo) & (G <= hi), axis=1)]
+        if len(G) == 0:
+            raise ValueError("mesh_metrics: no GT point inside the prediction's bounding box; are both in the same frame and unit?")
+    return cloud_metrics(P, G, tau)
