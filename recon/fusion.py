@@ -1,0 +1,145 @@
+"""TSDF fusion of depth maps into a coloured surface mesh, on Open3D's tensor ``VoxelBlockGrid``.
+
+(The legacy ``ScalableTSDFVolume`` returned empty meshes on this machine; the tensor grid works on
+CPU and CUDA.) Everything is in millimetres: depth is passed in mm with ``depth_scale = 1``,
+``depth_max`` in mm, voxel size and truncation in mm. Open3D wants the extrinsic as
+world-to-camera, so ``integrate`` takes the project's camera-to-world pose and inverts it here.
+
+Defaults derived from the scene (``default_voxel_size``): voxel = clamp(median depth / 80,
+0.25, 4) mm (about 1 mm for SCARED's 50-100 mm working distance), truncation = 5 voxels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from recon.errors import ReconError
+from recon.geometry import invert_transform_np
+
+BLOCK_RESOLUTION = 16  # voxels per block edge (Open3D's default)
+
+
+@dataclass
+class FusionConfig:
+    """TSDF settings; ``None`` means derived from the scene's depth (see ``default_voxel_size``)."""
+
+    voxel_size: float | None = None  # mm
+    truncation: float | None = None  # mm; default 5 voxels
+    block_count: int = 20000  # voxel budget in blocks of 16^3 voxels (~80 kB each)
+    max_depth: float = 150.0  # mm; depth beyond is not integrated
+    min_weight: float | None = None  # marching-cubes weight threshold; default min(3, keyframes)
+    device: str = "cpu"  # cpu | cuda | auto
+
+
+@dataclass
+class Mesh:
+    """vertices: (V, 3) float32 mm; faces: (F, 3) int32; colors: (V, 3) float32 RGB [0, 1]."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+
+
+def default_voxel_size(median_depth: float) -> float:
+    """Voxel edge in mm for a scene at ``median_depth`` mm: clamp(median / 80, 0.25, 4)."""
+    if not np.isfinite(median_depth) or median_depth <= 0:
+        raise ReconError(f"median depth {median_depth}: no valid depth to size the TSDF voxels; pass --voxel-size")
+    return float(np.clip(median_depth / 80.0, 0.25, 4.0))
+
+
+def open3d_device(device: str):
+    """'cpu' | 'cuda' | 'auto' -> ``open3d.core.Device`` (auto: CUDA:0 when Open3D has it)."""
+    import open3d.core as o3c
+
+    cuda_ok = bool(getattr(o3c, "cuda", None) and o3c.cuda.is_available())
+    if device == "cuda":
+        if not cuda_ok:
+            raise ReconError("--device cuda: this Open3D build has no CUDA device; use --device cpu")
+        return o3c.Device("CUDA:0")
+    if device == "auto" and cuda_ok:
+        return o3c.Device("CUDA:0")
+    if device not in ("cpu", "auto"):
+        raise ReconError(f"device {device!r}: expected cpu, cuda or auto")
+    return o3c.Device("CPU:0")
+
+
+class TSDFVolume:
+    """A growing TSDF (attributes tsdf, weight, color) over a sparse voxel-block hash map."""
+
+    def __init__(self, voxel_size: float, truncation: float | None = None, block_count: int = 20000,
+                 max_depth: float = 150.0, device: str = "cpu"):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        if voxel_size <= 0:
+            raise ReconError(f"voxel size {voxel_size} mm: must be positive")
+        self.voxel_size = float(voxel_size)
+        self.truncation = float(truncation) if truncation is not None else 5.0 * self.voxel_size
+        if self.truncation < self.voxel_size:
+            raise ReconError(f"truncation {self.truncation} mm is below the voxel size {self.voxel_size} mm; raise --truncation")
+        self.block_count = int(block_count)
+        self.max_depth = float(max_depth)
+        self.device = open3d_device(device)
+        self.frames = 0
+        self._o3d, self._o3c = o3d, o3c
+        # Start small and let the hash map grow; the budget is enforced in ``integrate``.
+        self._grid = o3d.t.geometry.VoxelBlockGrid(
+            ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32), ((1), (1), (3)),
+            voxel_size=self.voxel_size, block_resolution=BLOCK_RESOLUTION,
+            block_count=min(self.block_count, 4096), device=self.device)
+
+    @property
+    def active_blocks(self) -> int:
+        return int(self._grid.hashmap().size())
+
+    def integrate(self, depth: np.ndarray, image: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> bool:
+        """Fuse one frame. depth: (H, W) mm (0 = unknown); image: (H, W, 3) RGB [0, 1];
+        K: (3, 3); T_world_cam: (4, 4) camera-to-world, mm. Returns False when the frame had no
+        depth within (0, max_depth] (nothing to fuse)."""
+        o3d, o3c = self._o3d, self._o3c
+        depth = np.asarray(depth, np.float32)
+        if not np.all(np.isfinite(depth)):
+            raise ReconError("depth map with NaN/inf passed to the TSDF; mask it first")
+        if image.shape[:2] != depth.shape:
+            raise ValueError(f"image {image.shape} and depth {depth.shape} differ in size")
+        if not np.any((depth > 0) & (depth <= self.max_depth)):
+            return False  # Open3D aborts on a frame that touches no block
+        dev = self.device
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)).to(dev))
+        color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(image, np.float32)).to(dev))
+        K_t = o3c.Tensor(np.asarray(K, np.float64)[:3, :3])
+        T_cam_world = o3c.Tensor(invert_transform_np(np.asarray(T_world_cam, np.float64)))
+        mult = self.truncation / self.voxel_size
+        blocks = self._grid.compute_unique_block_coordinates(depth_img, K_t, T_cam_world, 1.0, self.max_depth, mult)
+        if blocks.shape[0] == 0:
+            return False
+        self._grid.integrate(blocks, depth_img, color_img, K_t, K_t, T_cam_world, 1.0, self.max_depth, mult)
+        self.frames += 1
+        if self.active_blocks > self.block_count:
+            raise ReconError(
+                f"the scene needs more than {self.block_count} voxel blocks ({BLOCK_RESOLUTION}^3 voxels of "
+                f"{self.voxel_size:g} mm); raise --block-count or use a larger --voxel-size")
+        return True
+
+    def extract_mesh(self, min_weight: float | None = None) -> Mesh:
+        """Marching cubes on the zero level set, with vertex colours.
+
+        min_weight: voxels observed by fewer frames are ignored (default min(3, frames integrated)).
+        Raises ReconError when nothing was integrated or the surface is empty.
+        """
+        if self.frames == 0 or self.active_blocks == 0:
+            raise ReconError("nothing was integrated into the TSDF (no valid depth within --max-depth); "
+                             "check the depth source, --max-depth and --stride")
+        w = float(min(3.0, self.frames)) if min_weight is None else float(min_weight)
+        # Open3D keeps voxels with weight strictly above the threshold; each frame adds 1.
+        mesh = self._grid.extract_triangle_mesh(weight_threshold=w - 0.5).to(self._o3c.Device("CPU:0"))
+        vertices = mesh.vertex.positions.numpy().astype(np.float32)
+        faces = mesh.triangle.indices.numpy().astype(np.int32) if "indices" in mesh.triangle else np.zeros((0, 3), np.int32)
+        if len(vertices) == 0 or len(faces) == 0:
+            raise ReconError("the TSDF has no surface (empty mesh); fuse more frames (lower --stride) "
+                             "or raise --truncation / --voxel-size")
+        colors = (mesh.vertex.colors.numpy().astype(np.float32) if "colors" in mesh.vertex
+                  else np.full_like(vertices, 0.7))
+        return Mesh(vertices, faces, np.clip(colors, 0.0, 1.0))

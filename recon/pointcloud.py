@@ -1,0 +1,161 @@
+"""Coloured point clouds from depth maps, voxel downsampling, and PLY output.
+
+Units: points in millimetres (world = the first camera's frame unless said otherwise),
+colours float32 RGB in [0, 1]. PLY files are binary little-endian with float32 ``x y z`` and
+uint8 ``red green blue`` per vertex (and int32 triangle lists for meshes), which trimesh,
+Open3D, MeshLab and CloudCompare all read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from recon.geometry import backproject_np, transform_points_np
+from recon.io import write_atomic
+
+
+@dataclass
+class PointCloud:
+    """points: (M, 3) float32 mm; colors: (M, 3) float32 RGB in [0, 1]."""
+
+    points: np.ndarray
+    colors: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    @classmethod
+    def empty(cls) -> "PointCloud":
+        return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32))
+
+
+def depth_to_world_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                          max_depth: float = 150.0, min_depth: float = 1e-3) -> PointCloud:
+    """Back-project one frame into coloured world points.
+
+    depth: (H, W) mm (0 / NaN = unknown); image: (H, W, 3) float RGB [0, 1]; K: (3, 3) at that
+    resolution; T_world_cam: (4, 4) camera-to-world, mm. Pixels outside (min_depth, max_depth]
+    are dropped. Returns a PointCloud in the world frame.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2 or image.shape[:2] != depth.shape:
+        raise ValueError(f"depth (H,W) and image (H,W,3) must match, got {depth.shape} and {image.shape}")
+    valid = np.isfinite(depth) & (depth > min_depth) & (depth <= max_depth)
+    points_cam = backproject_np(np.where(valid, depth, 0.0), K)[valid]  # (M, 3)
+    points_world = transform_points_np(T_world_cam, points_cam)
+    return PointCloud(points_world.astype(np.float32), np.asarray(image, np.float32)[valid])
+
+
+def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(M, 3) -> (M,) int64 key of each point's voxel (21 bits per axis, ~2 km at 1 mm)."""
+    ijk = np.floor(points / voxel_size).astype(np.int64) + (1 << 20)
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+
+def voxel_downsample(cloud: PointCloud, voxel_size: float) -> PointCloud:
+    """One point per occupied voxel of ``voxel_size`` mm: the mean position and colour of its points."""
+    if len(cloud) == 0:
+        return cloud
+    keys = _voxel_keys(cloud.points, voxel_size)
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    pts = np.zeros((len(counts), 3), np.float64)
+    col = np.zeros((len(counts), 3), np.float64)
+    np.add.at(pts, inverse, cloud.points)
+    np.add.at(col, inverse, cloud.colors)
+    return PointCloud((pts / counts[:, None]).astype(np.float32), (col / counts[:, None]).astype(np.float32))
+
+
+class VoxelCloudAccumulator:
+    """A fused cloud that stays one point per voxel, so memory follows the scene, not the frame count.
+
+    Frames are buffered and merged every ``merge_every`` points (weighted means per voxel), which
+    keeps the per-frame cost low.
+    """
+
+    def __init__(self, voxel_size: float, merge_every: int = 1_000_000):
+        self.voxel_size = float(voxel_size)
+        self.merge_every = int(merge_every)
+        self._keys = np.zeros(0, np.int64)
+        self._sum_pts = np.zeros((0, 3), np.float64)
+        self._sum_col = np.zeros((0, 3), np.float64)
+        self._count = np.zeros(0, np.int64)
+        self._pending: list[PointCloud] = []
+        self._pending_n = 0
+
+    def add(self, cloud: PointCloud) -> None:
+        if len(cloud):
+            self._pending.append(cloud)
+            self._pending_n += len(cloud)
+        if self._pending_n >= self.merge_every:
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._pending:
+            return
+        pts = np.concatenate([c.points for c in self._pending]).astype(np.float64)
+        col = np.concatenate([c.colors for c in self._pending]).astype(np.float64)
+        self._pending, self._pending_n = [], 0
+        keys = np.concatenate([self._keys, _voxel_keys(pts, self.voxel_size)])
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        sum_pts = np.zeros((len(uniq), 3))
+        sum_col = np.zeros((len(uniq), 3))
+        count = np.zeros(len(uniq), np.int64)
+        np.add.at(sum_pts, inverse, np.concatenate([self._sum_pts, pts]))
+        np.add.at(sum_col, inverse, np.concatenate([self._sum_col, col]))
+        np.add.at(count, inverse, np.concatenate([self._count, np.ones(len(pts), np.int64)]))
+        self._keys, self._sum_pts, self._sum_col, self._count = uniq, sum_pts, sum_col, count
+
+    def cloud(self) -> PointCloud:
+        """The fused cloud: (M, 3) mean point and colour per voxel."""
+        self._merge()
+        if not len(self._count):
+            return PointCloud.empty()
+        c = self._count[:, None].astype(np.float64)
+        return PointCloud((self._sum_pts / c).astype(np.float32), (self._sum_col / c).astype(np.float32))
+
+
+def colors_to_uint8(colors: np.ndarray) -> np.ndarray:
+    """(M, 3) float [0, 1] -> (M, 3) uint8."""
+    return np.clip(np.rint(np.asarray(colors, np.float64) * 255.0), 0, 255).astype(np.uint8)
+
+
+def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None = None,
+              faces: np.ndarray | None = None) -> Path:
+    """Write a binary PLY atomically.
+
+    vertices: (V, 3) mm; colors: (V, 3) float [0, 1] or uint8; faces: (F, 3) vertex indices.
+    """
+    vertices = np.ascontiguousarray(vertices, dtype="<f4").reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        colors = np.asarray(colors)
+        colors = colors if colors.dtype == np.uint8 else colors_to_uint8(colors)
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.empty(len(vertices), dtype=fields)
+    rec["x"], rec["y"], rec["z"] = vertices.T
+    if colors is not None:
+        rec["red"], rec["green"], rec["blue"] = colors.reshape(-1, 3).T
+    header = ["ply", "format binary_little_endian 1.0", "comment recon (units: mm)",
+              f"element vertex {len(vertices)}", "property float x", "property float y", "property float z"]
+    if colors is not None:
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    face_rec = None
+    if faces is not None:
+        faces = np.asarray(faces, dtype="<i4").reshape(-1, 3)
+        face_rec = np.empty(len(faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+        face_rec["n"] = 3
+        face_rec["idx"] = faces
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    header.append("end_header")
+
+    def _write(p: Path) -> None:
+        with open(p, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(rec.tobytes())
+            if face_rec is not None:
+                f.write(face_rec.tobytes())
+
+    return write_atomic(path, _write)

@@ -1,0 +1,115 @@
+"""The rerun bridge: the only module of recon that imports rerun.
+
+Entity layout of a reconstruction recording (world = the first camera's frame, OpenCV axes
+RDF, millimetres), on the ``frame`` timeline:
+
+* ``world/trajectory``             LineStrips3D, camera centres so far
+* ``world/camera``                 Transform3D (camera-to-world) + Pinhole (K, RDF)
+* ``world/camera/image``           Image, the current frame
+* ``world/camera/depth``           DepthImage in mm (``meter = 1000``)
+* ``world/points/kf_NNNNNN``       Points3D, each keyframe's downsampled cloud (so the cloud grows)
+* ``world/mesh``                   Mesh3D, the final TSDF surface with vertex colours
+* ``flow/appearance``, ``flow/optical``, ``flow/visibility``, ``flow/refined``: AFNet/OFNet outputs
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from recon.geometry import matrix_to_quaternion_xyzw_np
+
+
+def open_recording(path: str | Path | None, spawn: bool = False, application_id: str = "recon") -> rr.RecordingStream:
+    """A recording stream saving to ``path`` (and to a spawned viewer with ``spawn``)."""
+    rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
+    sinks = []
+    if spawn:
+        rec.spawn(connect=False)
+        sinks.append(rr.GrpcSink())
+    if path is not None:
+        sinks.append(rr.FileSink(str(path)))
+    if sinks:
+        rec.set_sinks(*sinks)
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream) -> None:
+    """Flush and disconnect, which writes the file footer (a bare flush leaves the file incomplete)."""
+    rec.flush()
+    rec.disconnect()
+
+
+def set_frame(rec: rr.RecordingStream, index: int) -> None:
+    rec.set_time("frame", sequence=int(index))
+
+
+def _rgb8(image: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(np.asarray(image, np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
+def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int],
+               image: np.ndarray | None = None, depth: np.ndarray | None = None) -> None:
+    """Camera pose (4, 4) camera-to-world mm, K (3, 3), size (W, H); image (H, W, 3) [0, 1]; depth (H, W) mm."""
+    T = np.asarray(T_world_cam, np.float64)
+    rec.log("world/camera", rr.Transform3D(translation=T[:3, 3],
+                                           quaternion=rr.Quaternion(xyzw=matrix_to_quaternion_xyzw_np(T[:3, :3]))))
+    rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(K, np.float64)[:3, :3],
+                                       resolution=[int(size[0]), int(size[1])], camera_xyz=rr.ViewCoordinates.RDF))
+    if image is not None:
+        rec.log("world/camera/image", rr.Image(_rgb8(image)))
+    if depth is not None:
+        rec.log("world/camera/depth", rr.DepthImage(np.asarray(depth, np.float32), meter=1000.0))
+
+
+def log_trajectory(rec: rr.RecordingStream, positions: np.ndarray) -> None:
+    """positions: (N, 3) camera centres in mm."""
+    rec.log("world/trajectory", rr.LineStrips3D([np.asarray(positions, np.float32)], colors=[[255, 200, 0]]))
+
+
+def log_points(rec: rr.RecordingStream, name: str, points: np.ndarray, colors: np.ndarray, radius: float = 0.3) -> None:
+    """points: (M, 3) mm; colors: (M, 3) [0, 1]; logged at ``world/points/<name>``."""
+    rec.log(f"world/points/{name}", rr.Points3D(np.asarray(points, np.float32), colors=_rgb8(colors), radii=radius))
+
+
+def log_mesh(rec: rr.RecordingStream, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray) -> None:
+    """vertices: (V, 3) mm; faces: (F, 3); colors: (V, 3) [0, 1]."""
+    rec.log("world/mesh", rr.Mesh3D(vertex_positions=np.asarray(vertices, np.float32),
+                                    triangle_indices=np.asarray(faces, np.uint32),
+                                    vertex_colors=_rgb8(colors)))
+
+
+def flow_to_rgb(flow: np.ndarray, max_magnitude: float | None = None) -> np.ndarray:
+    """Optical flow (H, W, 2) pixels -> (H, W, 3) uint8, hue = direction, value = magnitude."""
+    import cv2
+
+    flow = np.asarray(flow, np.float32)
+    mag, ang = cv2.cartToPolar(flow[..., 0], flow[..., 1], angleInDegrees=True)
+    top = float(max_magnitude or max(np.percentile(mag, 99), 1e-6))
+    hsv = np.zeros((*flow.shape[:2], 3), np.uint8)
+    hsv[..., 0] = (ang / 2).astype(np.uint8)
+    hsv[..., 1] = 255
+    hsv[..., 2] = np.clip(mag / top * 255, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+
+
+def log_appearance(rec: rr.RecordingStream, appearance_flow: np.ndarray | None = None,
+                   optical_flow: np.ndarray | None = None, visibility: np.ndarray | None = None,
+                   refined: np.ndarray | None = None) -> None:
+    """AFNet/OFNet outputs of one keyframe pair (all (H, W, C) numpy).
+
+    appearance_flow: (H, W, 3) in [-1, 1] (shown as 0.5 + 0.5 C); optical_flow: (H, W, 2) pixels;
+    visibility: (H, W) in [0, 1]; refined: (H, W, 3) [0, 1], the brightness-calibrated target.
+    """
+    if appearance_flow is not None:
+        rec.log("flow/appearance", rr.Image(_rgb8(0.5 + 0.5 * np.asarray(appearance_flow))))
+    if optical_flow is not None:
+        rec.log("flow/optical", rr.Image(flow_to_rgb(optical_flow)))
+    if visibility is not None:
+        rec.log("flow/visibility", rr.Image(_rgb8(np.asarray(visibility, np.float32))))
+    if refined is not None:
+        rec.log("flow/refined", rr.Image(_rgb8(refined)))
