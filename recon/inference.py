@@ -1,0 +1,205 @@
+"""Fast inference with trained networks: the fastest correct path per device.
+
+``Predictor`` runs the networks under ``torch.inference_mode`` in batches. The fast path
+("bf16" on CPUs with AVX512-BF16/AMX, "bf16"/"fp16" on CUDA) runs an inference-only copy of
+each network with BatchNorm folded into the preceding convolutions, weights and activations
+in the reduced precision and channels_last memory layout (casting the whole network measured
+faster here than ``torch.autocast``, which re-casts the weights on every call; keeping the heads
+in float32 cost ~20% speed for little accuracy). "fp32" runs the networks as they are. Every output is float32 (poses float64) on the input's device.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+from torch import nn
+
+from recon import geometry
+from recon.errors import ReconError
+
+Precision = Literal["auto", "fp32", "bf16", "fp16"]
+_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def cpu_has_bf16() -> bool:
+    """True when this CPU computes bf16 matrix products natively (AVX512-BF16 or AMX-BF16)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        flags = ""
+    if "amx_bf16" in flags or "avx512_bf16" in flags:
+        return True
+    # without /proc/cpuinfo (macOS, Windows): oneDNN's own check
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()) and torch.backends.cpu.get_cpu_capability() != "DEFAULT"
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """"auto" -> cuda when available, else cpu; "cuda" without a GPU -> ReconError."""
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ReconError("--device cuda: no CUDA GPU is available to PyTorch here; use --device cpu or auto")
+    return dev
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """"auto" -> bf16 on CUDA GPUs that support it (else fp16) and on CPUs with native bf16,
+    else fp32. Explicit choices are checked against the device."""
+    if precision not in ("auto", *_DTYPES):
+        raise ReconError(f"--precision {precision}: unknown; use auto, fp32, bf16 or fp16")
+    if device.type == "cuda":
+        if precision == "auto":
+            return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+        return precision
+    if precision == "fp16":
+        raise ReconError("--precision fp16: half precision is for CUDA GPUs; on CPU use bf16 or fp32")
+    if precision == "auto":
+        return "bf16" if cpu_has_bf16() else "fp32"
+    return precision
+
+
+# --------------------------------------------------------------------------- inference-only copies
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold every eval-mode BatchNorm2d that directly follows a Conv2d attribute of the same
+    parent (``conv1``/``bn1``, ``downsample.0``/``downsample.1``, ...) into the conv, in place.
+    Exact up to rounding; only for inference (the BN becomes an identity)."""
+    for parent in module.modules():
+        children = dict(parent.named_children())
+        pairs = [(c, b) for c, b in (("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3"), ("0", "1"))
+                 if isinstance(children.get(c), nn.Conv2d) and isinstance(children.get(b), nn.BatchNorm2d)]
+        for conv_name, bn_name in pairs:
+            conv, bn = children[conv_name], children[bn_name]
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+            with torch.no_grad():
+                conv.weight.mul_(scale.view(-1, 1, 1, 1))
+                conv.bias = nn.Parameter((bias - bn.running_mean) * scale + bn.bias)
+            setattr(parent, bn_name, nn.Identity())
+    return module
+
+
+def _fast_copy(module: nn.Module, dtype: torch.dtype, device: torch.device) -> nn.Module:
+    """Inference-only copy: BatchNorm folded, weights in ``dtype``, channels_last."""
+    fast = fold_batchnorm(copy.deepcopy(module).eval().float()).to(device=device, dtype=dtype)
+    return fast.to(memory_format=torch.channels_last)
+
+
+@dataclass
+class AppearanceOutput:
+    """Full-resolution appearance outputs for pairs (source -> target).
+
+    af: (N, 3, H, W) appearance flow C (AFNet on [registered source, target]), in [-1, 1];
+    of: (N, 2, H, W) optical flow (du, dv) px, target pixel -> source;
+    visibility: (N, 1, H, W) V in {0, 1} (range map of the backward flow > 0.95);
+    refined: (N, 3, H, W) brightness-calibrated target clamp(I_t + C V, 0, 1);
+    registered: (N, 3, H, W) the source warped onto the target by ``of``.
+    """
+
+    af: torch.Tensor
+    of: torch.Tensor
+    visibility: torch.Tensor
+    refined: torch.Tensor
+    registered: torch.Tensor
+
+
+class Predictor:
+    """Batched inference with a ``nets.Networks``.
+
+    device: "auto" | "cpu" | "cuda" (| torch.device); precision: "auto" | "fp32" | "bf16" |
+    "fp16" (see ``resolve_precision``); batch_size: images per forward pass.
+    """
+
+    def __init__(self, networks, device: str | torch.device = "auto", precision: Precision = "auto",
+                 batch_size: int = 8):
+        if batch_size < 1:
+            raise ReconError(f"--batch-size {batch_size}: must be at least 1")
+        self.networks = networks.eval()
+        self.device = resolve_device(device)
+        self.precision = resolve_precision(precision, self.device)
+        self.dtype = _DTYPES[self.precision]
+        self.batch_size = batch_size
+        self._nets: dict[str, nn.Module] = {}
+
+    def _net(self, name: str) -> nn.Module:
+        if name not in self._nets:
+            module = getattr(self.networks, name, None)
+            if module is None:
+                raise ReconError(f"these weights have no {name} network (AFNet/OFNet missing?); use weights that "
+                                 f"include it")
+            if self.precision == "fp32":
+                self._nets[name] = module.to(self.device).eval()
+            else:
+                self._nets[name] = _fast_copy(module, self.dtype, self.device)
+        return self._nets[name]
+
+    def _prep(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(self.device, non_blocking=True)
+        if self.precision == "fp32":
+            return x.float()
+        return x.to(self.dtype).contiguous(memory_format=torch.channels_last)
+
+    @staticmethod
+    def _check(images: torch.Tensor, name: str = "images") -> None:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"{name} must be (N, 3, H, W), got {tuple(images.shape)}")
+        if images.shape[-1] % 32 or images.shape[-2] % 32:
+            raise ReconError(f"image size {images.shape[-1]}x{images.shape[-2]}: width and height must be multiples "
+                             f"of 32 for the networks; resize (e.g. --size 320x256)")
+
+    def _batches(self, n: int):
+        for i in range(0, n, self.batch_size):
+            yield slice(i, min(i + self.batch_size, n))
+
+    @torch.inference_mode()
+    def disparity(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (N, 3, H, W) RGB [0, 1] -> scale-0 sigmoid disparity (N, 1, H, W) float32."""
+        self._check(images)
+        net = self._net("depth")
+        out = [net(self._prep(images[s])).disp[0].float().contiguous() for s in self._batches(images.shape[0])]
+        return torch.cat(out).to(images.device)
+
+    def depth(self, images: torch.Tensor, min_depth: float = geometry.MIN_DEPTH,
+              max_depth: float = geometry.MAX_DEPTH) -> torch.Tensor:
+        """images: (N, 3, H, W) -> depth (N, 1, H, W) float32 in network units (min 0.1, max 150)."""
+        return geometry.disp_to_depth(self.disparity(images), min_depth, max_depth)[1]
+
+    @torch.inference_mode()
+    def relative_poses(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """source, target: (N, 3, H, W) -> T_src_tgt (N, 4, 4) float64 (maps target-camera points
+        into the source camera; Monodepth2 convention, not inverted)."""
+        self._check(source, "source")
+        self._check(target, "target")
+        net = self._net("pose")
+        mats = []
+        for s in self._batches(source.shape[0]):
+            out = net(self._prep(source[s]), self._prep(target[s]))
+            mats.append(geometry.pose_vec_to_matrix(out.axis_angle.double(), out.translation.double()))
+        return torch.cat(mats).to(source.device)
+
+    @torch.inference_mode()
+    def appearance(self, source: torch.Tensor, target: torch.Tensor) -> AppearanceOutput:
+        """source, target: (N, 3, H, W) -> AppearanceOutput at full resolution (float32)."""
+        from recon.losses import calibrate_brightness, visibility_mask
+
+        self._check(source, "source")
+        self._check(target, "target")
+        of_net, af_net = self._net("of"), self._net("af")
+        parts: list[AppearanceOutput] = []
+        for s in self._batches(source.shape[0]):
+            src, tgt = source[s].to(self.device).float(), target[s].to(self.device).float()
+            flow = of_net(self._prep(src), self._prep(tgt)).flow[0].float()
+            backward = of_net(self._prep(tgt), self._prep(src)).flow[0].float()
+            registered = geometry.warp_by_flow(src, flow)
+            vis = visibility_mask(backward)
+            af = af_net(self._prep(registered), self._prep(tgt)).flow[0].float()
+            parts.append(AppearanceOutput(af, flow, vis, calibrate_brightness(tgt, af, vis), registered))
+        cat = lambda name: torch.cat([getattr(p, name).contiguous() for p in parts]).to(source.device)  # noqa: E731
+        return AppearanceOutput(cat("af"), cat("of"), cat("visibility"), cat("refined"), cat("registered"))
