@@ -1,6 +1,6 @@
 """`recon eval-depth`: Table 2's depth metrics with 95% CIs and paired tests."""
 
-HELP = "evaluate predicted depth against GT (Table 2 metrics, median scaling, 95% CIs)"
+HELP = "evaluate predicted depth against GT (Table 2 metrics, median scaling, confidence intervals)"
 DESCRIPTION = (
     "Per frame: the prediction is resized to the GT size (bilinear), GT pixels in (min, max) are "
     "evaluated, the prediction is multiplied by median(gt)/median(pred) (unless "
