@@ -1,13 +1,51 @@
-"""`recon predict` (not implemented yet)."""
+"""`recon predict`: depth and relative poses for an image or a folder of frames."""
 
-HELP = "(not implemented yet)"
+HELP = "predict disparity/depth (and poses for a folder) with trained or released weights"
+
+DESCRIPTION = (
+    "Run DepthNet on every frame and PoseNet on consecutive pairs. Writes to --out: disp.npy "
+    "(N,H,W float32, scale-0 sigmoid disparity at the network size), depth.npy (N,H,W float32, "
+    "disparity converted with min depth 0.1 / max depth 150), for a folder of >= 2 frames "
+    "poses.npy (N-1,4,4 float64; entry i from the pair source = frame i+1, target = frame i: it "
+    "maps camera-i points into camera i+1), optional colour-mapped PNGs, and predict.json with "
+    "the settings. --weights takes a Monodepth2/AF-SfMLearner weights folder (encoder.pth, "
+    "depth.pth, pose_encoder.pth, pose.pth, ...) or a recon checkpoint file."
+)
 
 
 def add_arguments(parser) -> None:
-    pass
+    parser.add_argument("--weights", required=True,
+                        help="reference weights folder or recon checkpoint (.ckpt/.pth); loaded with "
+                             "torch.load(weights_only=True), files that would run code are refused")
+    parser.add_argument("--input", required=True,
+                        help="an image, or a folder of ordered frames (png/jpg/bmp, natural sort order)")
+    parser.add_argument("--out", required=True, help="output folder (created if missing)")
+    parser.add_argument("--size", default=None, metavar="WxH",
+                        help="network input size, multiples of 32; default: the size stored with the weights, "
+                             "else 320x256")
+    parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                        help="auto = cuda when available, else cpu")
+    parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16", "fp16"],
+                        help="auto = bf16 on CPUs with AVX512-BF16/AMX and on CUDA (fp16 on older GPUs), else "
+                             "fp32; fp32 = exact reference arithmetic")
+    parser.add_argument("--batch-size", type=int, default=8, help="frames per forward pass")
+    parser.add_argument("--png", action="store_true", help="also write colour-mapped disparity PNGs to OUT/png/")
+    parser.add_argument("--pose-scale", type=float, default=None,
+                        help="PoseNet output scale: 0.001 for AF-SfMLearner weights (used for reference folders "
+                             "when not given; a recon checkpoint keeps its own), 0.01 for Monodepth2 weights")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
 
 
 def run(args) -> int:
-    from recon.errors import ReconError
+    from pipelines.predict import PredictConfig, parse_size, predict
 
-    raise ReconError("`recon predict` is not implemented yet")
+    cfg = PredictConfig(
+        weights=args.weights, input=args.input, out=args.out,
+        size=parse_size(args.size) if args.size else None,
+        device=args.device, precision=args.precision, batch_size=args.batch_size,
+        png=args.png, pose_scale=args.pose_scale, progress=args.progress,
+    )
+    summary = predict(cfg)
+    print(f"recon predict: {summary['num_frames']} frames, {summary['num_poses']} poses "
+          f"({summary['device']}, {summary['precision']}, {summary['frames_per_second']} frames/s) -> {args.out}")
+    return 0
