@@ -280,3 +280,31 @@ def test_export_gt_and_eval_from_sequence(tmp_path):
                  "--snippet", "3", "--json", str(tmp_path / "p.json")]) == 0
     assert _json(tmp_path / "p.json")["ate_sim3"] == pytest.approx(0, abs=1e-6)
     assert main(["export-gt", "--sequence", str(tmp_path / "nothing_here"), "--out", str(out)]) == 2
+
+
+def test_synthetic_sequence_end_to_end(tmp_path):
+    synth = pytest.importorskip("recon.synth", reason="synthetic generator")
+    if not hasattr(synth, "generate"):
+        pytest.skip("recon.synth.generate not available yet")
+    seq = synth.generate(synth.SynthConfig(frames=6, width=64, height=48), tmp_path / "syn", progress=False)
+    out = tmp_path / "gt.npz"
+    assert main(["export-gt", "--sequence", str(seq), "--out", str(out), "--poses"]) == 0
+    with np.load(out) as z:
+        depth = z["data"]
+    assert depth.shape == (6, 48, 64) and (depth > 0).any()
+    assert main(["eval-pose", "--pred", str(tmp_path / "gt_poses.npz"), "--relative", "--gt", str(seq),
+                 "--snippet", "3", "--json", str(tmp_path / "p.json")]) == 0
+    assert _json(tmp_path / "p.json")["ate_sim3"] == pytest.approx(0, abs=1e-6)
+    np.save(tmp_path / "pred.npy", depth * 0.5)
+    assert main(["eval-pointcloud", "--pred", str(tmp_path / "pred.npy"), "--gt", str(seq),
+                 "--json", str(tmp_path / "c.json")]) == 0
+    r = _json(tmp_path / "c.json")
+    assert r["accuracy"]["mean"] == pytest.approx(0, abs=1e-4)
+    K_seq = json.loads((seq / "sequence.json").read_text())["K"]  # K from the sequence, not the default
+    np.testing.assert_allclose(r["settings"]["K"], K_seq, rtol=1e-6)
+    mesh = seq / "gt_mesh.ply"
+    assert main(["eval-pointcloud", "--pred", str(mesh), "--gt", str(mesh), "--samples", "5000",
+                 "--json", str(tmp_path / "m.json")]) == 0
+    # two independent uniform samplings of one surface: mean NN distance ~ 0.5 sqrt(area / n)
+    area = trimesh.load(mesh, force="mesh").area
+    assert _json(tmp_path / "m.json")["accuracy"] < math.sqrt(area / 5000)
