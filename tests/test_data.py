@@ -402,3 +402,13 @@ def test_bad_download_truncated_archive(tmp_path, capsys):
     p = kf / "data" / "scene_points.tar.gz"
     p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2])
     expect_error(capsys, ["scene_points.tar.gz", "truncated"], "--sequence", kf, "--check")
+
+
+def test_download_sequence_pickles_for_dataloader_workers(tmp_path):
+    import pickle
+
+    seq = open_sequence(str(write_download(tmp_path / "kf", n=4)))
+    seq.frame(1)  # open capture and archive stream
+    clone = pickle.loads(pickle.dumps(seq))
+    np.testing.assert_allclose(clone.frame(2).depth, expected_depth(2), atol=1e-5)
+    np.testing.assert_allclose(clone.frame(2).image, seq.frame(2).image, atol=0)
