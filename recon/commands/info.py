@@ -12,7 +12,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--sequence", "-s", required=True,
                         help="sequence spec (scared/d1k1, hamlyn/NAME, synthetic/NAME) or folder path")
     parser.add_argument("--data-root", default=None,
-                        help="data root for specs (default: $RECON_DATA, else ./data)")
+                        help="data root that specs are looked up in; None means $RECON_DATA, else ./data")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     parser.add_argument("--check", action="store_true",
                         help="read and validate every frame (and GT depth/pose) instead of only the first")
