@@ -1,0 +1,6 @@
+# Stage 1 alone: OFNet, self-supervised (photometric of the OF-registered source + flow smoothness).
+# Its final.ckpt feeds stage2.yaml (init.weights).
+base: af_stagewise.yaml
+name: stage1
+stages:
+  - {name: stage1, objective: flow, train: [of], epochs: 20}

@@ -1,0 +1,266 @@
+"""The training model: a ``Batch`` -> named outputs and a dict of named losses.
+
+One forward pass, driven by the config's switches (``pipelines.train_config.MethodConfig``) and
+the stage (objective + trained networks). Per source frame ``o`` (offsets from the batch):
+
+* correspondence (``use_cm``): OFNet on [source, target] (augmented frames) gives the forward
+  flow; the raw source warped by it is the *registered* source. OFNet on [target, source] gives
+  the backward flow and, from it, the visibility mask V (``recon.losses.visibility_mask``).
+* brightness (``brightness``): ``d3vo`` a, b from the affine net on [source, target];
+  ``endosfm`` per-channel mean/std matching to the target (``match_mean_std``). Applied to the
+  rigidly warped source and to the registered source (so also to AFNet's input: the cascade).
+* appearance (``use_af``): AFNet on [registered source, target] (raw frames) gives C at 4 scales,
+  upsampled; refined target = ``calibrate_brightness(target, C_s, V)``.
+* structure/motion: DepthNet on the target (4 scales, upsampled to full resolution), PoseNet per
+  source in the Monodepth2 order: offset < 0 feeds [I_o, I_0] and inverts, offset > 0 feeds
+  [I_0, I_o]; the matrix T_src_tgt maps target points into the source view.
+* terms per scale: D(warped source, refined target; V), L_ax(registered source, refined; V),
+  L_rs(C_s; target - registered_s; V), L_es(disp_s, target_s) / 2^s, combined by
+  ``recon.losses.combine_scales`` (mean over sources and scales, weighted).
+
+The ``flow`` objective (stage 1, OFNet alone): per scale the photometric error Phi between the
+source registered by the upsampled flow of that scale and the raw target, masked by V (no
+appearance flow), plus ``flow_smoothness``: edge-aware first-order smoothness of the flow at
+its own scale (target resized to it), divided by 2^s, weighted by ``flow_smoothness_weight``.
+
+Work the loss never uses is skipped: networks that are frozen and fed by no trained network run
+under ``torch.no_grad``; the backward flow and V are computed at scale 0 only (V of scale 0 is
+used for every scale, as in the reference); the registered source at scales 1-3 only when L_rs
+needs it; no depth/pose/AF at all in the flow objective.
+
+Networks run under autocast (``precision``) and channels_last when asked; geometry, warping and
+losses always run in float32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from recon import geometry
+from recon import losses as L
+from recon.data.batch import Batch
+
+NUM_SCALES = 4
+
+
+@dataclass
+class StepOutput:
+    """losses: {term: scalar} unweighted scale/source averages plus ``total`` (weighted sum).
+    images: detached full-resolution maps of the first source frame for sample PNGs:
+    ``depth`` (B,1,H,W) network units, ``disp``, ``refined`` (B,3,H,W), ``af`` (B,3,H,W),
+    ``flow`` (B,2,H,W) px, ``visibility`` (B,1,H,W), ``registered``, ``warped`` (B,3,H,W)."""
+
+    losses: dict[str, torch.Tensor]
+    images: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+def match_mean_std(image: torch.Tensor, reference: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
+    """Endo-SfMLearner-style brightness alignment: shift and scale each channel of ``image`` to the
+    per-image mean and standard deviation of ``reference``.
+
+    image, reference: (B, C, H, W). Returns (B, C, H, W), (image - mu_i) / sigma_i * sigma_r + mu_r.
+    """
+    mu_i = image.mean(dim=(2, 3), keepdim=True)
+    mu_r = reference.mean(dim=(2, 3), keepdim=True)
+    sd_i = image.std(dim=(2, 3), keepdim=True)
+    sd_r = reference.std(dim=(2, 3), keepdim=True)
+    return (image - mu_i) / (sd_i + eps) * sd_r + mu_r
+
+
+def flow_smoothness(flow: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
+    """Edge-aware first-order smoothness of an optical flow -> scalar.
+
+    flow: (B, 2, h, w) pixels; image: (B, 3, h, w), the target at that resolution. Forward
+    differences averaged over channels, weighted by exp(-|image gradient|), x and y means added,
+    divided by 2^scale. (Unlike L_es the flow is not mean-normalised: zero is a valid flow.)
+    """
+    def dx(x):
+        return (x[..., :, :-1] - x[..., :, 1:]).abs().mean(1, keepdim=True)
+
+    def dy(x):
+        return (x[..., :-1, :] - x[..., 1:, :]).abs().mean(1, keepdim=True)
+
+    image = image.detach()
+    return ((dx(flow) * torch.exp(-dx(image))).mean() + (dy(flow) * torch.exp(-dy(image))).mean()) / 2**scale
+
+
+def downsample(image: torch.Tensor, scale: int) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C, H/2^s, W/2^s) by area averaging (an anti-aliased resize)."""
+    return image if scale == 0 else F.avg_pool2d(image, 2**scale)
+
+
+class TrainModel(nn.Module):
+    """Wraps ``nets.Networks`` so one forward computes the losses (and DDP can wrap it).
+
+    method: ``MethodConfig``; weights: ``recon.losses.LossWeights``; flow_smoothness_weight:
+    weight of the flow objective's smoothness term. ``autocast``: a zero-argument callable
+    returning the autocast context for the networks (None = plain fp32). ``channels_last``:
+    feed the networks NHWC tensors.
+    """
+
+    def __init__(self, networks: nn.Module, method, weights: L.LossWeights, flow_smoothness_weight: float = 0.01,
+                 autocast=None, channels_last: bool = False):
+        super().__init__()
+        self.networks = networks
+        self.method = method
+        self.weights = weights
+        self.flow_smoothness_weight = float(flow_smoothness_weight)
+        self._autocast = autocast
+        self.channels_last = channels_last
+
+    # ------------------------------------------------------------------ helpers
+    def _net(self, name: str, grad: bool, *inputs):
+        """Run sub-network ``name`` (grad or no_grad) under autocast; outputs as float32."""
+        module = getattr(self.networks, name)
+        if self.channels_last:
+            inputs = tuple(x.contiguous(memory_format=torch.channels_last) for x in inputs)
+        ctx = self._autocast() if self._autocast is not None else contextlib.nullcontext()
+        with torch.set_grad_enabled(grad and torch.is_grad_enabled()), ctx:
+            out = module(*inputs)
+        return out.to(torch.float32)
+
+    @staticmethod
+    def grad_networks(objective: str, trainable: set[str], method) -> set[str]:
+        """Networks that must run with autograd: the trained ones and those a trained one feeds
+        (OFNet's registration and the affine pre-alignment feed AFNet)."""
+        grad = set(trainable)
+        if objective == "full" and method.use_af and ({"of", "affine"} & trainable):
+            grad.add("af")
+        return grad
+
+    def forward(self, batch: Batch, objective: str = "full", trainable: tuple[str, ...] = ("depth", "pose", "af"),
+                with_images: bool = False) -> dict:
+        """batch: ``Batch`` on the model's device. Returns ``StepOutput`` fields as a dict
+        (``losses``, ``images``) so DDP can traverse it."""
+        trainable = set(trainable)
+        if objective == "flow":
+            out = self._flow_objective(batch, trainable, with_images)
+        elif objective == "full":
+            out = self._full_objective(batch, trainable, with_images)
+        else:
+            raise ValueError(f"unknown objective {objective!r}")
+        return {"losses": out.losses, "images": out.images}
+
+    def _visibility(self, src_aug, tgt_aug, size) -> torch.Tensor:
+        """V (B,1,H,W) from OFNet's backward flow (reversed pair), scale 0 only, no gradient."""
+        with torch.no_grad():
+            backward = self._net("of", False, tgt_aug, src_aug).flow[0]
+            return L.visibility_mask(L.upsample_to(backward, size), self.weights.visibility_threshold)
+
+    # ------------------------------------------------------------------ stage 1
+    def _flow_objective(self, batch: Batch, trainable: set[str], with_images: bool) -> StepOutput:
+        m, w = self.method, self.weights
+        tgt, tgt_aug = batch.images[0], batch.images_aug[0]
+        size = batch.size
+        grad = "of" in trainable
+        per_scale = [{"flow_data": [], "flow_smooth": []} for _ in range(NUM_SCALES)]
+        images = {}
+        targets_s = [downsample(tgt, s) for s in range(NUM_SCALES)]
+        for i, o in enumerate(batch.source_offsets):
+            src, src_aug = batch.images[o], batch.images_aug[o]
+            flow = self._net("of", grad, src_aug, tgt_aug).flow
+            V = self._visibility(src_aug, tgt_aug, size) if m.use_visibility else torch.ones_like(tgt[:, :1])
+            for s in range(NUM_SCALES):
+                registered = geometry.warp_by_flow(src, L.upsample_to(flow[s], size))
+                per_scale[s]["flow_data"].append(L.data_term(registered, tgt, V, w.ssim_alpha))
+                per_scale[s]["flow_smooth"].append(flow_smoothness(flow[s], targets_s[s], s))
+                if with_images and i == 0 and s == 0:
+                    images = {"flow": L.upsample_to(flow[0], size), "visibility": V, "registered": registered}
+        losses = L.combine_scales(per_scale, w, {"flow_data": 1.0, "flow_smooth": self.flow_smoothness_weight})
+        return StepOutput(losses, {k: v.detach() for k, v in images.items()})
+
+    # ------------------------------------------------------------------ stage 2 / end-to-end
+    def _full_objective(self, batch: Batch, trainable: set[str], with_images: bool) -> StepOutput:
+        m, w = self.method, self.weights
+        grad = self.grad_networks("full", trainable, m)
+        tgt, tgt_aug = batch.images[0], batch.images_aug[0]
+        size = batch.size
+        K = batch.K[:, 0, :3, :3].to(torch.float32)
+        grid = geometry.pixel_grid(size[0], size[1], tgt.device, torch.float32)
+
+        disp = self._net("depth", "depth" in grad, tgt_aug).disp
+        depth_full = [geometry.disp_to_depth(L.upsample_to(d, size))[1] for d in disp]
+
+        per_scale: list[dict[str, list[torch.Tensor]]] = [{} for _ in range(NUM_SCALES)]
+
+        def add(s: int, name: str, value: torch.Tensor) -> None:
+            per_scale[s].setdefault(name, []).append(value)
+
+        images: dict[str, torch.Tensor] = {}
+        for i, o in enumerate(batch.source_offsets):
+            src, src_aug = batch.images[o], batch.images_aug[o]
+
+            # correspondence module: registration and visibility
+            registered = [src] * NUM_SCALES
+            V = torch.ones_like(tgt[:, :1])
+            flow0 = None
+            if m.use_cm:
+                flow = self._net("of", "of" in grad, src_aug, tgt_aug).flow
+                scales = range(NUM_SCALES) if (m.use_af and m.use_rs) else range(1)
+                for s in scales:
+                    up = L.upsample_to(flow[s], size)
+                    registered[s] = geometry.warp_by_flow(src, up)
+                    if s == 0:
+                        flow0 = up
+                if m.use_visibility:
+                    V = self._visibility(src_aug, tgt_aug, size)
+            reg0 = registered[0]
+            # the reference passes the registration detached unless OFNet is being trained (OFNet-dagger)
+            reg_for_loss = reg0 if "of" in trainable else reg0.detach()
+
+            # brightness transformer (affine)
+            if m.brightness == "d3vo":
+                affine = self._net("affine", "affine" in grad, src_aug, tgt_aug)
+                align = affine.apply
+            elif m.brightness == "endosfm":
+                def align(img):
+                    return match_mean_std(img, tgt)
+            else:
+                def align(img):
+                    return img
+
+            # appearance module
+            refined = [tgt] * NUM_SCALES
+            af_up = [None] * NUM_SCALES
+            if m.use_af:
+                # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
+                C = self._net("af", "af" in grad, align(reg_for_loss), tgt).flow
+                for s in range(NUM_SCALES):
+                    af_up[s] = L.upsample_to(C[s], size)
+                    refined[s] = L.calibrate_brightness(tgt, af_up[s], V)
+
+            # motion module (Monodepth2 order; see module docstring)
+            if o < 0:
+                pose = self._net("pose", "pose" in grad, src_aug, tgt_aug)
+                T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=True)
+            else:
+                pose = self._net("pose", "pose" in grad, tgt_aug, src_aug)
+                T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
+
+            for s in range(NUM_SCALES):
+                pix, _ = geometry.rigid_flow_pixels(depth_full[s], T_src_tgt, K, grid)
+                warped = align(geometry.sample(src, pix, padding_mode="border"))
+                add(s, "data", L.data_term(warped, refined[s], V, w.ssim_alpha))
+                if m.use_ax:
+                    add(s, "ax", L.auxiliary_term(align(reg_for_loss), refined[s], V))
+                if m.use_af and m.use_rs:
+                    add(s, "rs", L.appearance_flow_smoothness(af_up[s], tgt, registered[s], V))
+                if with_images and i == 0 and s == 0:
+                    images = {"warped": warped, "refined": refined[0], "visibility": V, "registered": reg0}
+                    if af_up[0] is not None:
+                        images["af"] = af_up[0]
+                    if flow0 is not None:
+                        images["flow"] = flow0
+
+        if m.use_es:
+            for s in range(NUM_SCALES):
+                add(s, "es", L.edge_aware_smoothness(disp[s], downsample(tgt, s), s))
+        losses = L.combine_scales(per_scale, w)
+        if with_images:
+            images.update(disp=L.upsample_to(disp[0], size), depth=depth_full[0])
+        return StepOutput(losses, {k: v.detach() for k, v in images.items()})

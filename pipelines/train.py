@@ -1,0 +1,718 @@
+"""The one training loop: stages of a ``TrainConfig``, resumable, single- or multi-process.
+
+    from pipelines.train import train
+    from pipelines.train_config import load_train_config
+    result = train(load_train_config("configs/af_stagewise.yaml", ["data.train=[synthetic/train1]"]), "runs/x")
+
+Run directory (only rank 0 writes):
+
+* ``config.yaml`` -- the resolved config (also stored inside every checkpoint);
+* ``latest.ckpt`` -- every ``checkpoint.every_steps`` iterations and at every epoch end; with the
+  optimiser, scheduler, RNG and data-order state (``train_state``), so ``--resume`` continues
+  exactly where it stopped; ``<stage>-epoch<NN>.ckpt`` per epoch; ``final.ckpt`` (networks +
+  config only) at the end. All written atomically (temp file + rename).
+* ``metrics.jsonl`` -- one JSON record per log step (losses, lr, samples/s) and per validation;
+* ``samples/`` -- PNGs of depth, appearance flow, optical flow, V and the refined target.
+
+Data order: epoch ``e`` of stage ``k`` visits the training snippets in a permutation seeded by
+(seed, k, e), split across ranks like ``DistributedSampler``; the augmentation draws are seeded
+per item by ``SnippetDataset`` from (seed, epoch, index). Resuming therefore only needs the
+position within the epoch, which the checkpoint stores.
+
+Distributed: launched by ``torchrun`` (WORLD_SIZE > 1) the loop initialises the process group
+(nccl on CUDA, gloo otherwise), wraps the model in DistributedDataParallel, and each rank takes
+every WORLD_SIZE-th index of the epoch's permutation. ``find_unused_parameters`` is turned on only
+for stages where a trained network has outputs the loss does not use (OFNet trained inside the
+full objective: its coarse heads feed only detached terms).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipelines.model import TrainModel
+from pipelines.train_config import TrainConfig, load_train_config
+from recon.config import save_config, to_dict
+from recon.errors import ReconError
+
+LATEST = "latest.ckpt"
+FINAL = "final.ckpt"
+METRICS = "metrics.jsonl"
+
+
+# --------------------------------------------------------------------------- results / state
+@dataclass
+class TrainResult:
+    """What ``train`` returns (serialisable with ``to_dict``)."""
+
+    run_dir: str | None
+    final_checkpoint: str | None
+    global_step: int
+    last_losses: dict[str, float] = field(default_factory=dict)
+    last_val: dict[str, float] | None = None
+    seconds: float = 0.0
+    stopped_early: bool = False
+    networks: object = field(default=None, repr=False, compare=False)
+    """The trained ``nets.Networks`` (eval mode), for notebooks and tests; not serialised."""
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "networks"}
+
+
+@dataclass
+class TrainState:
+    """Where a run is: stage index, epoch within the stage, batches done in that epoch."""
+
+    stage: int = 0
+    epoch: int = 0
+    batch: int = 0
+    stage_step: int = 0
+    global_step: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------- distributed
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+
+def init_distributed(cfg: TrainConfig, device_type: str) -> Dist:
+    """Join the process group when launched by torchrun / a spawner (WORLD_SIZE > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch.distributed as dist
+
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", str(rank)))
+    backend = cfg.ddp.backend
+    if backend == "auto":
+        backend = "nccl" if device_type == "cuda" else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend, rank=rank, world_size=world)
+    return Dist(rank=rank, world=world, local_rank=local)
+
+
+def _all_reduce_mean(value: torch.Tensor, d: Dist) -> torch.Tensor:
+    if not d.active:
+        return value
+    import torch.distributed as dist
+
+    value = value.detach().clone()
+    dist.all_reduce(value)
+    return value / d.world
+
+
+# --------------------------------------------------------------------------- devices
+def _cpu_supports_bf16() -> bool:
+    """AMX or AVX512-BF16 (Linux flags); elsewhere trust torch's AVX512 capability."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+        return "amx_bf16" in flags or "avx512_bf16" in flags
+    except OSError:
+        cap = getattr(torch.backends.cpu, "get_cpu_capability", lambda: "")()
+        return "AVX512" in str(cap)
+
+
+def select_device(kind: str, d: Dist) -> torch.device:
+    """``auto``: CUDA (``cuda:LOCAL_RANK`` under torchrun), else MPS, else CPU."""
+    if kind == "auto":
+        if torch.cuda.is_available():
+            kind = "cuda"
+        elif getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            kind = "mps"
+        else:
+            kind = "cpu"
+    if kind == "cuda":
+        if not torch.cuda.is_available():
+            raise ReconError("device.device=cuda: no CUDA device is available; use device.device=cpu or auto")
+        torch.cuda.set_device(d.local_rank % torch.cuda.device_count())
+        return torch.device("cuda", d.local_rank % torch.cuda.device_count())
+    if kind == "mps":
+        if not (getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()):
+            raise ReconError("device.device=mps: MPS is not available; use device.device=cpu or auto")
+        return torch.device("mps")
+    return torch.device("cpu")
+
+
+def select_precision(precision: str, device: torch.device) -> torch.dtype | None:
+    """Autocast dtype for the networks, or None for fp32."""
+    if precision == "fp32":
+        return None
+    if precision == "auto":
+        if device.type == "cuda":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        if device.type == "cpu" and _cpu_supports_bf16():
+            return torch.bfloat16
+        return None
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    if device.type == "cpu" and dtype == torch.float16:
+        raise ReconError("device.precision=fp16 is not supported for training on CPU; use bf16 or fp32")
+    return dtype
+
+
+# --------------------------------------------------------------------------- data
+class EpochBatches(torch.utils.data.Sampler):
+    """Batches of (epoch, index) pairs: a seeded permutation per (stage, epoch), split over ranks,
+    starting after ``start`` batches. Items carry their epoch so workers (also persistent ones)
+    draw that epoch's augmentation."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, d: Dist):
+        self.n, self.batch_size, self.seed, self.d = n, batch_size, seed, d
+        self.stage, self.epoch, self.start = 0, 0, 0
+
+    def set_position(self, stage: int, epoch: int, start: int) -> None:
+        self.stage, self.epoch, self.start = stage, epoch, start
+
+    def indices(self) -> list[int]:
+        g = torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, self.stage, self.epoch])
+                                              .generate_state(1)[0]))
+        perm = torch.randperm(self.n, generator=g).tolist()
+        per_rank = math.ceil(self.n / self.d.world)
+        perm = (perm * (1 + per_rank * self.d.world // max(self.n, 1)))[: per_rank * self.d.world]  # pad by wrapping
+        return perm[self.d.rank :: self.d.world]
+
+    def batches_per_epoch(self) -> int:
+        per_rank = math.ceil(self.n / self.d.world)
+        return max(1, per_rank // self.batch_size)  # drop_last, but at least one (smaller) batch
+
+    def __iter__(self):
+        idx = self.indices()
+        bs = min(self.batch_size, len(idx))
+        for b in range(self.start, self.batches_per_epoch()):
+            yield [(self.epoch, i) for i in idx[b * bs : (b + 1) * bs]]
+
+    def __len__(self) -> int:
+        return self.batches_per_epoch() - self.start
+
+
+class _EpochItems(torch.utils.data.Dataset):
+    """Dataset indexed by (epoch, index): sets the wrapped datasets' epoch before loading."""
+
+    def __init__(self, parts: list):
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, key):
+        epoch, index = key
+        k = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        part = self.parts[k]
+        part.set_epoch(epoch)
+        return part[index - int(self.offsets[k])]
+
+
+def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
+    from recon.data import open_sequence
+    from recon.data.dataset import SnippetDataset
+
+    dc = cfg.data
+    if not dc.train:
+        raise ReconError("config: data.train is empty; give sequences or split files, e.g. "
+                         "data.train=[synthetic/train1] (make them with `recon synth`)")
+    kw = dict(size=(dc.width, dc.height), frame_offsets=tuple(dc.frame_offsets), num_scales=4,
+              augment=dc.augment, with_depth=False, seed=cfg.seed)
+    parts, sequences = [], []
+    for entry in dc.train:
+        if entry.endswith(".txt"):
+            path = Path(entry)
+            if not path.is_file() and dc.data_root:
+                path = Path(dc.data_root) / entry
+            if not path.is_file():
+                raise ReconError(f"{entry}: split file not found; give a path to a split file (one "
+                                 f"'dataset3/keyframe4 390 l' per line) or a sequence spec")
+            parts.append(SnippetDataset.from_split(path, data_root=dc.data_root, **kw))
+        else:
+            sequences.append(open_sequence(entry, dc.data_root))
+    if sequences:
+        parts.append(SnippetDataset.from_sequences(sequences, **kw))
+    return _EpochItems(parts)
+
+
+def _collate(samples):
+    from recon.data.batch import collate
+
+    return collate(samples)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
+        "python": [list(x) if isinstance(x, tuple) else x for x in random.getstate()],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _save(path: Path, networks, cfg: TrainConfig, **extra) -> Path:
+    from recon.checkpoints import save_checkpoint
+
+    return save_checkpoint(path, networks, to_dict(cfg), **extra)
+
+
+def _full_state(state: TrainState, optimizers: dict, schedulers: dict, scaler) -> dict:
+    extra = {"train_state": state.to_dict(), "rng": _rng_state(),
+             "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+             "schedulers": {k: s.state_dict() for k, s in schedulers.items()}}
+    if scaler is not None and scaler.is_enabled():
+        extra["scaler"] = scaler.state_dict()
+    return extra
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop records written after the checkpoint being resumed (they will be redone)."""
+    if not path.is_file():
+        return
+    from recon.io import write_text_atomic
+
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a kill
+    write_text_atomic(path, "".join(k + "\n" for k in keep))
+
+
+# --------------------------------------------------------------------------- stages
+def _set_trainable(networks, trainable: set[str]) -> None:
+    """Trained networks: train mode, gradients; the others: eval mode (BatchNorm statistics
+    frozen too), no gradients."""
+    for name, module in networks.present().items():
+        on = name in trainable
+        module.train(on)
+        for p in module.parameters():
+            p.requires_grad_(on)
+
+
+def _optimizer_groups(stage, networks) -> dict[str, list[str]]:
+    if stage.update == "alternating":
+        return {"of": ["of"], "dpa": [n for n in stage.train if n != "of"]}
+    return {"main": list(stage.train)}
+
+
+def _make_optimizers(cfg: TrainConfig, stage, networks):
+    optimizers, schedulers = {}, {}
+    for key, names in _optimizer_groups(stage, networks).items():
+        params = [p for n in names for p in getattr(networks, n).parameters()]
+        opt = torch.optim.Adam(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay)
+        optimizers[key] = opt
+        schedulers[key] = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.lr_step_epochs, gamma=cfg.optim.lr_gamma)
+    return optimizers, schedulers
+
+
+def _init_networks(cfg: TrainConfig, d: Dist):
+    """Seeded random init, then ImageNet encoders (``init.imagenet``), then ``init.weights``."""
+    from nets import Networks
+
+    torch.manual_seed(cfg.seed)
+    networks = Networks(cfg.nets)
+    _init_imagenet(networks, cfg, d)
+    if cfg.init.weights:
+        from recon.checkpoints import load_networks
+
+        src, _ = load_networks(cfg.init.weights)
+        have = src.present()
+        names = cfg.init.networks if cfg.init.networks is not None else [n for n in have if n in networks.present()]
+        for name in names:
+            if name not in have or getattr(networks, name, None) is None:
+                raise ReconError(f"{cfg.init.weights}: init.networks names '{name}', which the checkpoint or this "
+                                 f"run lacks (checkpoint has {', '.join(have)})")
+            getattr(networks, name).load_state_dict(have[name].state_dict(), strict=True)
+    return networks
+
+
+def _init_imagenet(networks, cfg: TrainConfig, d: Dist) -> None:
+    mode = cfg.init.imagenet
+    if mode == "none":
+        return
+    if cfg.nets.width != 1.0:
+        if mode == "required":
+            raise ReconError(f"init.imagenet=required but nets.width={cfg.nets.width}: ImageNet weights exist only "
+                             f"for width 1.0; set nets.width=1.0 or init.imagenet=none")
+        if d.main:
+            warnings.warn(f"nets.width={cfg.nets.width}: no ImageNet weights at this width; training from scratch",
+                          stacklevel=3)
+        return
+    from recon.checkpoints import init_from_imagenet
+
+    try:
+        init_from_imagenet(networks, cfg.init.imagenet_weights)
+    except ReconError as exc:
+        if mode == "required":
+            raise
+        if d.main:
+            warnings.warn(f"ImageNet weights unavailable ({exc}); training from scratch (init.imagenet=optional)",
+                          stacklevel=3)
+
+
+# --------------------------------------------------------------------------- validation & samples
+def validate(networks, cfg: TrainConfig, device: torch.device, autocast) -> dict[str, float] | None:
+    """Mean Table 2 depth metrics (median scaling) over ``data.val_frames`` frames of each
+    validation sequence with GT depth; None when there is none."""
+    if not cfg.data.val:
+        return None
+    from recon import geometry
+    from recon.data import open_sequence
+    from recon.metrics import DEPTH_METRICS, depth_metrics
+
+    rows = []
+    was_training = networks.depth.training
+    networks.depth.eval()
+    for spec in cfg.data.val:
+        seq = open_sequence(spec, cfg.data.data_root)
+        if not seq.has_depth:
+            continue
+        idx = np.unique(np.linspace(0, len(seq) - 1, max(1, cfg.data.val_frames)).round().astype(int))
+        for i in idx:
+            full = seq.frame(int(i), with_depth=True)
+            small = seq.frame(int(i), size=(cfg.data.width, cfg.data.height))
+            img = torch.from_numpy(np.ascontiguousarray(small.image)).permute(2, 0, 1)[None].to(device)
+            with torch.no_grad(), autocast():
+                disp = networks.depth(img).disp[0].float()
+            depth = geometry.disp_to_depth(disp)[1][0, 0].cpu().numpy()
+            try:
+                rows.append(depth_metrics(depth, full.depth))
+            except ValueError:
+                continue
+    networks.depth.train(was_training)
+    if not rows:
+        return None
+    return {k: float(np.mean([r[k] for r in rows])) for k in DEPTH_METRICS}
+
+
+def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> list[Path]:
+    """First item of a batch's maps -> PNGs ``samples/step<N>_<name>.png`` (colour-mapped)."""
+    import cv2
+
+    from recon.io import write_atomic
+
+    def to_u8(x: np.ndarray) -> np.ndarray:
+        return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+    written = []
+    for name, t in images.items():
+        x = t[0].float().cpu().numpy()
+        if name in ("disp", "depth"):
+            v = x[0] if name == "disp" else 1.0 / np.maximum(x[0], 1e-6)
+            v = (v - v.min()) / max(float(v.max() - v.min()), 1e-12)
+            img = cv2.applyColorMap(to_u8(v), cv2.COLORMAP_MAGMA)
+        elif name == "af":
+            img = cv2.cvtColor(to_u8(np.abs(x).transpose(1, 2, 0) * 4.0), cv2.COLOR_RGB2BGR)  # |C| x 4 for visibility
+        elif name == "flow":
+            mag, ang = cv2.cartToPolar(x[0].astype(np.float32), x[1].astype(np.float32))
+            hsv = np.zeros((*x.shape[1:], 3), np.uint8)
+            hsv[..., 0] = (ang * 90 / np.pi).astype(np.uint8)
+            hsv[..., 1] = 255
+            hsv[..., 2] = to_u8(mag / max(float(mag.max()), 1e-6))
+            img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+        elif name == "visibility":
+            img = to_u8(x[0])
+        else:
+            img = cv2.cvtColor(to_u8(x.transpose(1, 2, 0)), cv2.COLOR_RGB2BGR)
+        path = out_dir / f"step{step:08d}_{name}.png"
+        write_atomic(path, lambda p, img=img: cv2.imwrite(str(p), img))
+        written.append(path)
+    return written
+
+
+# --------------------------------------------------------------------------- the loop
+def prepare_run(config: str | Path | None = None, overrides: list[str] | None = None,
+                out: str | Path | None = None, resume: str | Path | None = None) -> tuple[TrainConfig, Path, bool]:
+    """(config, run dir, resuming?) from CLI-style arguments. With ``resume`` the run's saved
+    config is the base (``config`` is not allowed), updated by ``overrides``."""
+    if resume is not None:
+        run_dir = Path(resume)
+        if config is not None:
+            raise ReconError("--resume continues a run with its saved config.yaml; drop --config "
+                             "(key=value overrides are still applied)")
+        if not (run_dir / "config.yaml").is_file() or not (run_dir / LATEST).is_file():
+            raise ReconError(f"{run_dir}: not a resumable run (needs config.yaml and {LATEST}); "
+                             f"pass the --out folder of an earlier `recon train`")
+        return load_train_config(run_dir / "config.yaml", overrides), run_dir, True
+    if config is None:
+        raise ReconError("give --config CONFIG.yaml (see configs/) or --resume RUN_DIR")
+    cfg = load_train_config(config, overrides)
+    run_dir = Path(out) if out is not None else Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if (run_dir / LATEST).exists():
+        raise ReconError(f"{run_dir}: already holds a run ({LATEST}); continue it with --resume {run_dir} "
+                         f"or choose another --out")
+    return cfg, run_dir, False
+
+
+def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, stop_after: int | None = None,
+          progress: bool | None = None) -> TrainResult:
+    """Run (or, with ``resume``, continue) the stages of ``cfg`` in ``run_dir``.
+
+    stop_after: end after this many global iterations (as if killed right after the last
+    checkpoint; tests). Returns ``TrainResult``; raises ``ReconError`` on a non-finite loss
+    naming the step and the last good checkpoint.
+    """
+    t_start = time.time()
+    device_kind = cfg.device.device
+    d = init_distributed(cfg, "cuda" if (device_kind in ("auto", "cuda") and torch.cuda.is_available()) else "cpu")
+    device = select_device(device_kind, d)
+    if cfg.device.threads and device.type == "cpu":
+        torch.set_num_threads(cfg.device.threads)
+    dtype = select_precision(cfg.device.precision, device)
+
+    def autocast():
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=dtype)
+
+    run_dir = Path(run_dir) if run_dir is not None else None
+    writes = d.main and run_dir is not None
+    state = TrainState()
+    ckpt = None
+    if resume:
+        from recon.checkpoints import safe_load
+
+        ckpt = safe_load(run_dir / LATEST)
+        state = TrainState(**ckpt["train_state"])
+
+    dataset = build_train_dataset(cfg)  # before anything slow: bad data paths fail first
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    if ckpt is not None:
+        from nets import Networks
+
+        networks = Networks(cfg.nets)
+        for name, module in networks.present().items():
+            module.load_state_dict(ckpt["networks"][name], strict=True)
+        _set_rng_state(ckpt["rng"])
+    else:
+        networks = _init_networks(cfg, d)
+    networks.to(device)
+    if cfg.device.channels_last:
+        networks.to(memory_format=torch.channels_last)
+
+    if writes:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, run_dir / "config.yaml")
+        if resume:
+            _truncate_metrics(run_dir / METRICS, state.global_step)
+    metrics_file = open(run_dir / METRICS, "a") if writes else None
+
+    sampler = EpochBatches(len(dataset), cfg.data.batch_size, cfg.seed, d)
+    loader_kw = dict(batch_sampler=sampler, collate_fn=_collate, num_workers=cfg.data.num_workers,
+                     pin_memory=device.type == "cuda")
+    if cfg.data.num_workers > 0:
+        loader_kw.update(persistent_workers=True, prefetch_factor=2)
+    loader = torch.utils.data.DataLoader(dataset, **loader_kw)
+
+    model = TrainModel(networks, cfg.method, cfg.losses, cfg.flow_smoothness, autocast=autocast,
+                       channels_last=cfg.device.channels_last)
+    scaler = torch.amp.GradScaler(device.type, enabled=(dtype == torch.float16 and device.type == "cuda"))
+    result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None, global_step=state.global_step)
+    last_good = str(run_dir / LATEST) if (resume and run_dir) else None
+    last_val = None
+
+    def log(record: dict) -> None:
+        if metrics_file is not None:
+            metrics_file.write(json.dumps(record) + "\n")
+            metrics_file.flush()
+
+    try:
+        for k in range(state.stage, len(cfg.stages)):
+            stage = cfg.stages[k]
+            trainable = set(stage.train)
+            _set_trainable(networks, trainable)
+            optimizers, schedulers = _make_optimizers(cfg, stage, networks)
+            if ckpt is not None and state.stage == k and ckpt.get("optimizers"):
+                for key, o in optimizers.items():
+                    o.load_state_dict(ckpt["optimizers"][key])
+                for key, s in schedulers.items():
+                    s.load_state_dict(ckpt["schedulers"][key])
+                if "scaler" in ckpt and scaler.is_enabled():
+                    scaler.load_state_dict(ckpt["scaler"])
+            step_model = model
+            if d.active:
+                from torch.nn.parallel import DistributedDataParallel as DDP
+
+                find_unused = cfg.ddp.find_unused_parameters or (stage.objective == "full" and "of" in trainable)
+                step_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                 find_unused_parameters=find_unused)
+            per_epoch = sampler.batches_per_epoch()
+            total = per_epoch * stage.epochs
+            if stage.max_steps is not None:
+                total = min(total, stage.max_steps)
+            bar = None
+            if d.main and (cfg.log.progress if progress is None else progress):
+                from tqdm import tqdm
+
+                bar = tqdm(total=total, initial=min(state.stage_step, total), desc=stage.name, unit="it",
+                           dynamic_ncols=True, file=sys.stderr)
+            stage_done = state.stage_step >= total
+            t_log, n_log = time.time(), 0
+            while not stage_done and state.epoch < stage.epochs:
+                sampler.set_position(k, state.epoch, state.batch)
+                for batch in loader:
+                    batch = batch.to(device, non_blocking=True)
+                    want_images = writes and _due(cfg.log.samples_every_steps, state.global_step + 1)
+                    losses, images, value = _iterate(step_model, batch, stage, trainable, optimizers, scaler,
+                                                     cfg, want_images, d)
+                    state.batch += 1
+                    state.stage_step += 1
+                    state.global_step += 1
+                    n_log += len(batch)
+                    if not math.isfinite(value):
+                        where = last_good or "none written yet"
+                        raise ReconError(f"step {state.global_step} (stage {stage.name}, epoch {state.epoch + 1}): "
+                                         f"loss is {value}; last good checkpoint: {where}; resume from it with a "
+                                         f"lower optim.lr or device.precision=fp32")
+                    if bar is not None:
+                        rate = n_log * d.world / max(time.time() - t_log, 1e-9)
+                        bar.set_postfix(loss=f"{value:.4f}", samples_s=f"{rate:.2f}")
+                        bar.update(1)
+                    if _due(cfg.log.every_steps, state.global_step):
+                        terms = {n: float(_all_reduce_mean(v.detach(), d)) for n, v in losses.items()}
+                        rate = n_log * d.world / max(time.time() - t_log, 1e-9)
+                        log({"step": state.global_step, "stage": stage.name, "epoch": state.epoch + 1,
+                             "lr": optimizers[next(iter(optimizers))].param_groups[0]["lr"],
+                             "loss": value, "terms": terms, "samples_per_s": rate})
+                        result.last_losses = terms
+                        t_log, n_log = time.time(), 0
+                    if want_images and images:
+                        save_samples(images, run_dir / "samples", state.global_step)
+                    if cfg.log.val_every_steps and state.global_step % cfg.log.val_every_steps == 0:
+                        last_val = _validate_and_log(networks, cfg, device, autocast, trainable, d, log, state)
+                    stage_done = state.stage_step >= total
+                    stop = stop_after is not None and state.global_step >= stop_after
+                    if writes and (stop or (cfg.checkpoint.every_steps and
+                                            state.global_step % cfg.checkpoint.every_steps == 0)):
+                        _save(run_dir / LATEST, networks, cfg, **_full_state(state, optimizers, schedulers, scaler))
+                        last_good = str(run_dir / LATEST)
+                    if stop:
+                        result.stopped_early = True
+                        return _finish(result, state, last_val, t_start)
+                    if stage_done:
+                        break
+                if state.batch >= per_epoch:
+                    # a complete epoch: step the LR schedule, checkpoint, validate, samples
+                    for s in schedulers.values():
+                        s.step()
+                    epoch_done = state.epoch + 1
+                    state.epoch, state.batch = epoch_done, 0
+                    if cfg.log.val_every_steps == 0:
+                        last_val = _validate_and_log(networks, cfg, device, autocast, trainable, d, log, state)
+                    if writes:
+                        extra = _full_state(state, optimizers, schedulers, scaler)
+                        if cfg.checkpoint.per_epoch:
+                            _save(run_dir / f"{stage.name}-epoch{epoch_done:02d}.ckpt", networks, cfg, **extra)
+                        _save(run_dir / LATEST, networks, cfg, **extra)
+                        last_good = str(run_dir / LATEST)
+                    if state.epoch >= stage.epochs:
+                        stage_done = True
+            if bar is not None:
+                bar.close()
+            del step_model  # a DDP wrapper's hooks go with it; the next stage wraps its own networks
+            state = TrainState(stage=k + 1, epoch=0, batch=0, stage_step=0, global_step=state.global_step)
+            ckpt = None
+            if writes:
+                _save(run_dir / LATEST, networks, cfg, train_state=state.to_dict(), rng=_rng_state(),
+                      optimizers={}, schedulers={})
+                last_good = str(run_dir / LATEST)
+        if cfg.data.val and last_val is None:
+            last_val = _validate_and_log(networks, cfg, device, autocast, set(), d, log, state)
+        if writes:
+            final = _save(run_dir / FINAL, networks, cfg, train_state=state.to_dict())
+            result.final_checkpoint = str(final)
+        return _finish(result, state, last_val, t_start)
+    finally:
+        if metrics_file is not None:
+            metrics_file.close()
+        networks.eval()
+        result.networks = networks
+
+
+def _finish(result: TrainResult, state: TrainState, last_val, t_start: float) -> TrainResult:
+    result.global_step = state.global_step
+    result.last_val = last_val
+    result.seconds = time.time() - t_start
+    return result
+
+
+def _due(every: int, step: int) -> bool:
+    return bool(every) and step % every == 0
+
+
+def _validate_and_log(networks, cfg, device, autocast, trainable, d: Dist, log, state: TrainState):
+    if not d.main or not cfg.data.val:
+        return None
+    val = validate(networks, cfg, device, autocast)
+    if val is not None:
+        log({"step": state.global_step, "val": val})
+    return val
+
+
+def _iterate(step_model, batch, stage, trainable: set[str], optimizers: dict, scaler, cfg: TrainConfig,
+             want_images: bool, d: Dist):
+    """One training iteration: joint = one update of every trained network; alternating = an
+    OFNet update with the others fixed, then the others with OFNet fixed (Table 7 "A")."""
+    phases = ["of", "dpa"] if stage.update == "alternating" else ["main"]
+    losses = images = None
+    value = float("nan")
+    for phase in phases:
+        for o in optimizers.values():
+            o.zero_grad(set_to_none=True)
+        out = step_model(batch, objective=stage.objective, trainable=tuple(sorted(trainable)),
+                         with_images=want_images and phase == phases[-1])
+        losses, images = out["losses"], out["images"]
+        # the mean over ranks, so every rank sees a NaN and stops together (no rank left waiting)
+        value = float(_all_reduce_mean(losses["total"].detach(), d))
+        if not math.isfinite(value):
+            return losses, images, value  # the caller stops with a message; no update from a NaN
+        scaler.scale(losses["total"]).backward()
+        opt = optimizers[phase]
+        if cfg.optim.grad_clip:
+            scaler.unscale_(opt)
+            params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+            torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
+        scaler.step(opt)
+        scaler.update()
+    return losses, images, value

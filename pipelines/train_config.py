@@ -1,0 +1,306 @@
+"""Typed training configuration: one nested dataclass per component, loaded from YAML.
+
+    cfg = load_train_config("configs/af_stagewise.yaml", ["data.batch_size=4", "stages.1.epochs=2"])
+
+A run is a list of *stages* (``stages``), each naming its objective and the networks it
+updates; the paper's schedules and every ablation row are presets of this one structure
+(``configs/*.yaml``), not separate trainers. Overrides are ``key.sub=value`` strings (values
+parsed as YAML); list entries are addressed by index (``stages.0.max_steps=10``).
+
+Switches (``method``) and the Table 5 / 6 rows they reproduce:
+
+====================  ===========================================================
+``use_af``            appearance module: AFNet predicts C, the target is refined
+``use_cm``            correspondence module: OFNet registers the source (AFNet input,
+                      L_ax) and its backward flow gives the visibility mask V
+``use_visibility``    mask the data term (and L_ax, L_rs) by V (Table 5 ID 8 off)
+``use_rs``            residual-based smoothness of C (lambda_1)
+``use_ax``            auxiliary loss: registered source vs refined target (lambda_2)
+``use_es``            edge-aware smoothness of the disparity (lambda_3; ID 7 off)
+``brightness``        ``none`` | ``d3vo``: per-image a, b from a small network (the
+                      ``affine`` net, pseudo-Siamese input [source, target]) applied to
+                      the warped and the registered source, ``a * I + b`` |
+                      ``endosfm``: Endo-SfMLearner's analytic alignment -- each channel
+                      of the warped (and registered) source is shifted and scaled to the
+                      target's per-image mean and standard deviation (no parameters).
+                      With ``use_af`` on, the affine step pre-aligns the registered
+                      source before AFNet (the cascades, Table 6 IDs 7, 8).
+====================  ===========================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from nets import NetConfig
+from recon.config import apply_overrides, from_dict, load_yaml
+from recon.errors import ReconError
+from recon.losses import LossWeights
+
+NETWORK_NAMES = ("depth", "pose", "af", "of", "affine")
+
+
+@dataclass
+class DataConfig:
+    """What to train and validate on."""
+
+    train: list[str] = field(default_factory=list)
+    """Training data: sequence specs for ``recon.data.open_sequence`` (``synthetic/train1``,
+    ``scared/d1k1``, a folder) and/or split files (``*.txt``, lines ``dataset3/keyframe4 390 l``)."""
+    val: list[str] = field(default_factory=list)
+    """Validation sequences (specs); depth metrics are computed where they have GT depth."""
+    data_root: str | None = None
+    """Root for specs and split files; default ``$RECON_DATA`` or ``./data``."""
+    width: int = 320
+    """Network input width (pixels)."""
+    height: int = 256
+    """Network input height (pixels)."""
+    frame_offsets: list[int] = field(default_factory=lambda: [0, -1, 1])
+    """Snippet frame ids relative to the target (0 first)."""
+    batch_size: int = 12
+    """Snippets per optimiser step and per process (DDP: the global batch is this x world size)."""
+    num_workers: int = 2
+    """DataLoader worker processes (0 = load in the main process)."""
+    augment: bool = True
+    """Colour jitter + horizontal flip on the network inputs (losses see the raw frames)."""
+    val_frames: int = 8
+    """Frames per validation sequence (evenly spaced)."""
+
+
+@dataclass
+class MethodConfig:
+    """Which modules and loss terms are on (the ablation switches; see the module docstring)."""
+
+    use_af: bool = True
+    """Appearance module (AFNet + brightness calibration of the target)."""
+    use_cm: bool = True
+    """Correspondence module (OFNet registration of the source + visibility mask)."""
+    use_visibility: bool = True
+    """Mask the data term by V (needs ``use_cm``)."""
+    use_rs: bool = True
+    """Residual-based smoothness loss L_rs on the appearance flow (needs ``use_af``)."""
+    use_ax: bool = True
+    """Auxiliary loss L_ax between the registered source and the refined target (needs ``use_cm``)."""
+    use_es: bool = True
+    """Edge-aware disparity smoothness L_es."""
+    brightness: Literal["none", "d3vo", "endosfm"] = "none"
+    """Affine brightness transformer: ``d3vo`` (learned a, b) or ``endosfm`` (mean/std matching)."""
+
+
+@dataclass
+class StageConfig:
+    """One training stage: its objective and the networks it updates."""
+
+    name: str = "stage2"
+    """Used in checkpoint file names and logs."""
+    objective: Literal["flow", "full"] = "full"
+    """``flow``: OFNet alone (photometric of the OF-registered source + flow smoothness, no AF);
+    ``full``: the depth/pose objective of ``method``."""
+    train: list[str] = field(default_factory=lambda: ["depth", "pose", "af"])
+    """Networks updated in this stage (of depth, pose, af, of, affine); the others are frozen:
+    eval mode, no gradients, run under ``torch.no_grad``."""
+    update: Literal["joint", "alternating"] = "joint"
+    """``alternating`` (Table 7 ID 3): each iteration first updates OFNet with the others fixed,
+    then the others with OFNet fixed; ``joint``: all of ``train`` in one step."""
+    epochs: int = 20
+    """Epochs of this stage."""
+    max_steps: int | None = None
+    """Stop the stage after this many optimiser iterations (small runs, tests); None = all epochs."""
+
+
+@dataclass
+class OptimConfig:
+    """Adam + StepLR, fresh for every stage (as the reference trains its stages)."""
+
+    lr: float = 1e-4
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.99])
+    weight_decay: float = 0.0
+    lr_step_epochs: int = 10
+    """Multiply the learning rate by ``lr_gamma`` every this many epochs."""
+    lr_gamma: float = 0.1
+    grad_clip: float | None = None
+    """Clip the global gradient norm (None = off, as the reference)."""
+
+
+@dataclass
+class InitConfig:
+    """How the networks start."""
+
+    imagenet: Literal["none", "optional", "required"] = "optional"
+    """ImageNet-initialised ResNet encoders: ``required`` fails without the weights file,
+    ``optional`` trains from scratch with a warning, ``none`` never looks."""
+    imagenet_weights: str | None = None
+    """A torchvision-layout ResNet state dict (``resnet18-*.pth``); default: the torch hub cache."""
+    weights: str | None = None
+    """Then load these weights (a project checkpoint or a reference weights folder), e.g. the
+    ``final.ckpt`` of a stage-1 run."""
+    networks: list[str] | None = None
+    """Which networks to take from ``weights`` (e.g. ``[of]``); None = all that both have."""
+
+
+@dataclass
+class CheckpointConfig:
+    every_steps: int = 500
+    """Write ``latest.ckpt`` every this many optimiser iterations (0 = only per epoch)."""
+    per_epoch: bool = True
+    """Also keep ``<stage>-epoch<NN>.ckpt`` after every epoch."""
+
+
+@dataclass
+class LogConfig:
+    every_steps: int = 10
+    """Append a record to ``metrics.jsonl`` every this many iterations."""
+    val_every_steps: int = 0
+    """Validate every this many iterations (0 = at the end of every epoch only)."""
+    samples_every_steps: int = 0
+    """Write sample PNGs (depth, AF, OF, V, refined) every this many iterations (0 = per epoch)."""
+    progress: bool = True
+    """tqdm progress bar (rank 0 only)."""
+
+
+@dataclass
+class DeviceConfig:
+    device: Literal["auto", "cpu", "cuda", "mps"] = "auto"
+    """``auto``: CUDA, else MPS, else CPU. Under torchrun each rank uses ``cuda:LOCAL_RANK``."""
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    """Autocast dtype of the networks (losses and geometry stay fp32). ``auto``: bf16 on CUDA
+    GPUs and CPUs that support it (AMX / AVX512-BF16), else fp32."""
+    channels_last: bool = True
+    """NHWC memory format for the convolutions (faster with autocast on CPU and GPU)."""
+    threads: int | None = None
+    """torch intra-op threads on CPU (None = torch's default)."""
+
+
+@dataclass
+class DDPConfig:
+    """Multi-process training, active when launched by ``torchrun`` (WORLD_SIZE > 1)."""
+
+    backend: Literal["auto", "nccl", "gloo"] = "auto"
+    """``auto``: nccl with CUDA, gloo otherwise."""
+    find_unused_parameters: bool = False
+    """Only needed for a custom network whose parameters the loss may skip; every shipped
+    stage uses all parameters of the networks it trains."""
+
+
+@dataclass
+class TrainConfig:
+    """A whole training run."""
+
+    name: str = "train"
+    seed: int = 0
+    """Seeds initialisation, data order (a permutation per epoch) and augmentation."""
+    data: DataConfig = field(default_factory=DataConfig)
+    nets: NetConfig = field(default_factory=NetConfig)
+    """Architecture; its ``use_af`` / ``use_of`` / ``use_affine`` are derived from ``method`` and ``stages``."""
+    method: MethodConfig = field(default_factory=MethodConfig)
+    losses: LossWeights = field(default_factory=LossWeights)
+    flow_smoothness: float = 0.01
+    """Weight of the flow objective's (stage 1) edge-aware smoothness of the optical flow."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    stages: list[StageConfig] = field(default_factory=lambda: [
+        StageConfig(name="stage1", objective="flow", train=["of"]),
+        StageConfig(name="stage2", objective="full", train=["depth", "pose", "af"]),
+    ])
+    init: InitConfig = field(default_factory=InitConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+    ddp: DDPConfig = field(default_factory=DDPConfig)
+
+
+# --------------------------------------------------------------------------- loading
+def _apply_indexed_overrides(data: dict, overrides: list[str]) -> dict:
+    """Like ``recon.config.apply_overrides``, plus ``stages.1.epochs=2`` indexing into lists."""
+    plain = []
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        parts = key.strip().split(".")
+        if not (sep and len(parts) >= 3 and parts[1].isdigit()):
+            plain.append(item)
+            continue
+        if parts[0] not in data and parts[0] == "stages":
+            data["stages"] = [dataclasses.asdict(s) for s in TrainConfig().stages]
+        lst, idx = data.get(parts[0]), int(parts[1])
+        if not isinstance(lst, list) or idx >= len(lst):
+            raise ReconError(f"override '{item}': '{parts[0]}' has no entry {idx}")
+        apply_overrides(lst[idx], [".".join(parts[2:]) + "=" + value])
+    return apply_overrides(data, plain)
+
+
+def load_train_config(path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """Defaults, then the YAML file (which may extend another with ``base:``), then overrides."""
+    data = load_yaml(path) if path else {}
+    _apply_indexed_overrides(data, list(overrides or []))
+    return resolve(from_dict(TrainConfig, data))
+
+
+def needs_networks(cfg: TrainConfig) -> set[str]:
+    """The networks a run builds: those its stages train or its objectives use."""
+    m = cfg.method
+    names: set[str] = set()
+    for st in cfg.stages:
+        if st.objective == "flow":
+            names.add("of")
+        else:
+            names.update({"depth", "pose"})
+            if m.use_af:
+                names.add("af")
+            if m.use_cm:
+                names.add("of")
+            if m.brightness == "d3vo":
+                names.add("affine")
+        names.update(st.train)
+    return names
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+    """Check the switches against each other and derive the network set; returns a new config."""
+    m = cfg.method
+    if not cfg.stages:
+        raise ReconError("config: 'stages' is empty; give at least one stage (see configs/af_stagewise.yaml)")
+    if m.use_visibility and not m.use_cm:
+        raise ReconError("config: method.use_visibility needs method.use_cm (V comes from OFNet's backward flow); "
+                         "set method.use_visibility=false")
+    if m.use_ax and not m.use_cm:
+        raise ReconError("config: method.use_ax needs method.use_cm (L_ax compares the OF-registered source); "
+                         "set method.use_ax=false")
+    if m.use_rs and not m.use_af:
+        raise ReconError("config: method.use_rs needs method.use_af (L_rs smooths the appearance flow); "
+                         "set method.use_rs=false")
+    if m.use_ax and not (m.use_af or m.brightness != "none"):
+        raise ReconError("config: method.use_ax needs a brightness model (use_af or brightness); set method.use_ax=false")
+    if 0 not in cfg.data.frame_offsets or cfg.data.frame_offsets[0] != 0 or len(cfg.data.frame_offsets) < 2:
+        raise ReconError(f"config: data.frame_offsets must start with 0 and name a source, got {cfg.data.frame_offsets}")
+    used_by_full = {"depth", "pose"} | ({"af"} if m.use_af else set()) | ({"of"} if m.use_cm else set()) \
+        | ({"affine"} if m.brightness == "d3vo" else set())
+    for st in cfg.stages:
+        bad = [n for n in st.train if n not in NETWORK_NAMES]
+        if bad:
+            raise ReconError(f"config: stage '{st.name}' trains unknown network '{bad[0]}'; "
+                             f"choose from {', '.join(NETWORK_NAMES)}")
+        if not st.train:
+            raise ReconError(f"config: stage '{st.name}' trains no network; list some in stages[].train")
+        used = {"of"} if st.objective == "flow" else used_by_full
+        unused = [n for n in st.train if n not in used]
+        if unused:
+            raise ReconError(f"config: stage '{st.name}' trains '{unused[0]}' but its objective "
+                             f"'{st.objective}' with these method switches never uses it; drop it from train")
+        if st.update == "alternating" and not ("of" in st.train and len(st.train) > 1):
+            raise ReconError(f"config: stage '{st.name}': update=alternating needs 'of' and another network in train")
+        if st.epochs < 1:
+            raise ReconError(f"config: stage '{st.name}': epochs must be >= 1, got {st.epochs}")
+    names = needs_networks(cfg)
+    nets = _derive_net_config(cfg.nets, names)
+    return dataclasses.replace(cfg, nets=nets)
+
+
+def _derive_net_config(nets: NetConfig, names: set[str]) -> NetConfig:
+    """Set NetConfig's optional-network flags to what the run uses."""
+    kw = {}
+    for flag, name in (("use_af", "af"), ("use_of", "of"), ("use_affine", "affine")):
+        if hasattr(nets, flag):
+            kw[flag] = name in names
+    return dataclasses.replace(nets, **kw)
