@@ -14,7 +14,7 @@ from recon.data.batch import collate
 from recon.data.dataset import SnippetDataset
 from recon.data.splits import SplitEntry, read_split, write_split
 from recon.errors import ReconError
-from tests.test_data import H, W, expected_depth, frame_bgr, write_scared
+from data_fixtures import H, W, expected_depth, frame_bgr, write_scared
 
 NET = (64, 48)
 
