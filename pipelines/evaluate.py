@@ -88,6 +88,7 @@ class PointCloudEvalConfig:
     samples: int = 200000  # mesh mode: surface samples per mesh
     seed: int = 0  # mesh mode: sampling seed
     crop_to_pred_bbox: bool = False  # mesh mode: drop GT samples outside the prediction's bbox
+    stride: int = 1  # depth mode: use every stride-th pixel (both clouds) for speed; 1 = all
     data_root: str | None = None
 
 
@@ -393,6 +394,8 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
         return {"mode": "mesh", **m, "n_pred_points": int(cfg.samples), "n_gt_points": int(cfg.samples),
                 "settings": asdict(cfg)}
 
+    if cfg.stride < 1:
+        raise ReconError(f"--stride {cfg.stride}: must be at least 1")
     gt = load_gt_depth(cfg.gt, cfg.data_root)
     pred = load_pred_depth(cfg.pred, cfg.disp)
     H, W = np.asarray(gt.frames[0]).shape
@@ -412,8 +415,13 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
         if o.gt.shape != (H, W):
             raise ReconError(f"{cfg.gt}: GT frame {o.index} is {o.gt.shape[1]}x{o.gt.shape[0]}, frame 0 is {W}x{H}; "
                              "all GT frames must share one resolution")
-        m = M.pointcloud_frame_metrics(o.frame, o.gt, K, cfg.tau)
-        rows.append({"frame": o.index, **m, **_frame_common(o.frame)})
+        f, g, Ks = M.subsample_frame(o.frame, o.gt, K, cfg.stride)
+        if f.problem:
+            warnings.append({"frame": o.index, "kind": "no_valid_pred", "count": 1,
+                             "message": f"pred frame {o.index}: {f.problem}; frame excluded"})
+            continue
+        m = M.pointcloud_frame_metrics(f, g, Ks, cfg.tau)
+        rows.append({"frame": o.index, **m, **_frame_common(f)})
     return {"mode": "depth", **_summary(rows, M.POINTCLOUD_METRICS, str(cfg.pred)), "n_frames": len(rows),
             "n_frames_total": len(gt), "n_frames_excluded": len(gt) - len(rows), "per_frame": rows,
             "warnings": warnings, "settings": {**asdict(cfg), "K": K.tolist()}}

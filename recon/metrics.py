@@ -304,13 +304,33 @@ def cloud_metrics(pred_points: np.ndarray, gt_points: np.ndarray, tau: float = 1
     g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
     if len(p) == 0 or len(g) == 0:
         raise ValueError(f"cloud_metrics: empty cloud (pred {len(p)}, gt {len(g)} points)")
-    d_pg = cKDTree(g).query(p, k=1)[0]
-    d_gp = cKDTree(p).query(g, k=1)[0]
+    d_pg = cKDTree(g).query(p, k=1, workers=-1)[0]
+    d_gp = cKDTree(p).query(g, k=1, workers=-1)[0]
     acc, comp = float(d_pg.mean()), float(d_gp.mean())
     prec, rec = float(np.mean(d_pg < tau)), float(np.mean(d_gp < tau))
     f = 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0
     return {"accuracy": acc, "completeness": comp, "chamfer": 0.5 * (acc + comp),
             "fscore": float(f), "precision": prec, "recall": rec}
+
+
+def subsample_frame(frame: DepthFrame, gt: np.ndarray, K: np.ndarray, stride: int) -> tuple[DepthFrame, np.ndarray, np.ndarray]:
+    """Every ``stride``-th pixel in both directions (starting at pixel 0) of a prepared frame and
+    its GT, with the matching intrinsics (pixel u' = u / stride: fx, fy, cx, cy divided by
+    stride, exact for this slicing). Returns ``(frame, gt, K)``; counts are of the kept pixels."""
+    if stride == 1:
+        return frame, np.asarray(gt), np.asarray(K, dtype=np.float64)
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    sl = (slice(None, None, stride), slice(None, None, stride))
+    mask, gt_valid = frame.mask[sl], frame.gt_valid[sl]
+    sub = DepthFrame(pred=frame.pred[sl], mask=mask, gt_valid=gt_valid, scale=frame.scale,
+                     n_gt_valid=int(gt_valid.sum()), n_nonfinite_input=frame.n_nonfinite_input,
+                     n_excluded=int(gt_valid.sum() - mask.sum()), problem=frame.problem)
+    if sub.problem is None and not mask.any():
+        sub.problem = f"no evaluable pixel left at stride {stride}"
+    K2 = np.asarray(K, dtype=np.float64).copy()
+    K2[:2] /= stride
+    return sub, np.asarray(gt)[sl], K2
 
 
 def pointcloud_frame_metrics(frame: DepthFrame, gt: np.ndarray, K: np.ndarray, tau: float = 1.0) -> dict[str, float]:

@@ -212,6 +212,11 @@ def test_eval_pointcloud_depth_mode(tmp_path):
     assert main(["eval-pointcloud", "--pred", str(tmp_path / "same.npy"), "--gt", str(tmp_path / "gt.npy"),
                  "--intrinsics", str(tmp_path / "K.txt"), "--json", str(tmp_path / "o2.json")]) == 0
     assert _json(tmp_path / "o2.json")["settings"]["K"][0][0] == 50.0
+    assert main(["eval-pointcloud", "--pred", str(tmp_path / "same.npy"), "--gt", str(tmp_path / "gt.npy"),
+                 "--stride", "2", "--json", str(tmp_path / "o3.json")]) == 0
+    assert _json(tmp_path / "o3.json")["per_frame"][0]["n_valid"] == (H // 2) * (W // 2)
+    assert main(["eval-pointcloud", "--pred", str(tmp_path / "same.npy"), "--gt", str(tmp_path / "gt.npy"),
+                 "--stride", "0"]) == 2
 
 
 def test_eval_pointcloud_mesh_mode(tmp_path):

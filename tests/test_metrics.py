@@ -263,3 +263,18 @@ def test_paired_tests():
     b = a.copy()
     b[:20] += 0.5
     assert 0 <= paired_tests(a, b)["wilcoxon_p"] < 0.05
+
+
+def test_subsample_frame_keeps_geometry():
+    from recon.geometry import backproject_np
+
+    rng = np.random.default_rng(8)
+    H, W = 24, 32
+    gt = rng.uniform(20, 60, (H, W))
+    K = np.array([[0.82 * W, 0, 0.5 * W], [0, 1.02 * H, 0.5 * H], [0, 0, 1]])
+    f = M.prepare_depth_frame(gt * 2, gt)
+    sub, g2, K2 = M.subsample_frame(f, gt, K, 3)
+    # the points of the kept pixels are exactly the full-resolution points at those pixels
+    np.testing.assert_allclose(backproject_np(g2, K2), backproject_np(gt, K)[::3, ::3], atol=1e-9)
+    assert sub.n_valid == f.mask[::3, ::3].sum()
+    assert M.pointcloud_frame_metrics(sub, g2, K2)["accuracy"] == pytest.approx(0, abs=1e-9)

@@ -36,6 +36,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-median-scaling", action="store_true", help="use absolute predicted depths")
     parser.add_argument("--disp", action="store_true", help="prediction is sigmoid disparity")
     parser.add_argument("--intrinsics", metavar="FILE", help="K at the GT resolution (default: sequence K, else SCARED normalised K)")
+    parser.add_argument("--stride", type=int, default=1,
+                        help="depth mode: keep every STRIDE-th pixel of both clouds (K adjusted); 2-4 speeds up full-resolution "
+                             "SCARED frames 4-16x; accuracy is biased up by the sparser GT cloud (about the GT pixel spacing) (default 1)")
     parser.add_argument("--samples", type=int, default=200000, help="mesh mode: surface samples per mesh (default 200000)")
     parser.add_argument("--seed", type=int, default=0, help="mesh mode: sampling seed (default 0)")
     parser.add_argument("--crop-to-pred-bbox", action="store_true", help="mesh mode: ignore GT outside the prediction's bounding box")
@@ -51,7 +54,7 @@ def run(args) -> int:
     cfg = PointCloudEvalConfig(pred=args.pred, gt=args.gt, tau=args.tau, min_depth=args.min_depth,
                                max_depth=args.max_depth, median_scaling=not args.no_median_scaling, disp=args.disp,
                                intrinsics=args.intrinsics, samples=args.samples, seed=args.seed,
-                               crop_to_pred_bbox=args.crop_to_pred_bbox, data_root=args.data_root)
+                               crop_to_pred_bbox=args.crop_to_pred_bbox, stride=args.stride, data_root=args.data_root)
     r = evaluate_pointcloud(cfg)
     if args.json:
         write_json_atomic(args.json, r)
