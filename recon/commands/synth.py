@@ -1,13 +1,54 @@
-"""`recon synth` (not implemented yet)."""
+"""`recon synth`: write a synthetic endoscopy sequence with exact ground truth."""
 
-HELP = "(not implemented yet)"
+HELP = "generate a synthetic endoscopy sequence with exact GT depth, poses and mesh"
+DESCRIPTION = (
+    "Render a synthetic endoscopy sequence (Open3D ray casting) with exact ground truth and write it "
+    "in the SCARED layout: RGB frames, per-pixel XYZ (mm) TIFFs, per-frame camera-pose JSON, "
+    "endoscope_calibration.yaml, gt_mesh.ply (mm, first camera's frame) and sequence.json. "
+    "Intrinsics: fx = 0.82 W, fy = 1.02 H, principal point at the centre. Deterministic per --seed."
+)
+
+SCENES = ("abdomen", "colon")
+LIGHTINGS = ("constant", "endoscope", "severe")
+LAYOUTS = ("scared", "scared-download")
 
 
 def add_arguments(parser) -> None:
-    pass
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder (must not exist or be empty unless --overwrite)")
+    parser.add_argument("--scene", default="abdomen", metavar="NAME",
+                        help="abdomen: tissue surface with folds seen from 40-110 mm; "
+                             "colon: tube with haustral folds traversed from inside")
+    parser.add_argument("--lighting", default="endoscope", metavar="NAME",
+                        help="constant: albedo only, brightness constancy holds exactly; endoscope: light at the "
+                             "camera with inverse-square falloff, Lambert + specular, vignetting; severe: plus "
+                             "auto-exposure changes, stronger speculars and interreflection-like ambient light")
+    parser.add_argument("--frames", type=int, default=60, help="number of frames")
+    parser.add_argument("--size", default="320x256", metavar="WxH", help="image size in pixels (even, 32-4096)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of scene, texture, trajectory and noise")
+    parser.add_argument("--layout", default="scared", metavar="NAME",
+                        help="scared: extracted PNG/TIFF/JSON tree (image_02/data/...); scared-download: "
+                             "data/rgb.mp4 (left over right view) with frame_data.tar.gz and scene_points.tar.gz")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out folder")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
 
 
 def run(args) -> int:
-    from recon.errors import ReconError
+    import json
+    import time
 
-    raise ReconError("`recon synth` is not implemented yet")
+    from recon.synth import SynthConfig, generate, parse_size
+
+    width, height = parse_size(args.size)
+    cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
+                      seed=args.seed, layout=args.layout).validate()
+    start = time.perf_counter()
+    out = generate(cfg, args.out, progress=args.progress, overwrite=args.overwrite)
+    meta = json.loads((out / "sequence.json").read_text())
+    d, tr, rot = meta["depth_mm"], meta["translation_mm_per_frame"], meta["rotation_deg_per_frame"]
+    print(f"wrote {out} ({cfg.layout} layout) in {time.perf_counter() - start:.1f} s: {cfg.frames} frames "
+          f"{width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}")
+    print(f"  depth {d['min']:.1f}-{d['max']:.1f} mm (median {d['median_of_frame_medians']:.1f}), "
+          f"valid pixels >= {100 * meta['valid_fraction_min']:.1f}%; motion per frame "
+          f"{tr['median']:.2f} mm (max {tr['max']:.2f}), {rot['median']:.2f} deg (max {rot['max']:.2f})")
+    return 0
