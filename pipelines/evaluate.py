@@ -493,7 +493,7 @@ def evaluate_pose(cfg: PoseEvalConfig) -> dict:
         raise ReconError(f"{cfg.gt}: {len(gt)} poses; need at least {max(cfg.snippet, 3)} for this evaluation")
     sn = M.ate_snippets(pred, gt, cfg.snippet)
     aligned, s = M.align_sim3(pred, gt)
-    ate = float(np.sqrt(np.mean(np.sum((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))))
+    ate = M.ate_sim3(pred, gt)
     rpe = M.rpe(pred, gt, scale=s)
     plot = None
     if cfg.plot:
