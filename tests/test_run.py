@@ -1,0 +1,277 @@
+"""`recon run` end to end on a tiny synthetic sequence (96x64, 10 frames).
+
+Geometry is checked independently of the pipeline: exact point-to-mesh distances with trimesh,
+the GT poses from the sequence files, colours re-projected into the images by hand.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recon.cli import main
+
+W, H, N = 96, 64, 10
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    from recon.synth import SynthConfig, generate
+
+    root = tmp_path_factory.mktemp("data")
+    generate(SynthConfig(frames=N, width=W, height=H, seed=3), root / "synthetic" / "tiny", progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def oracle_out(data_root, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("oracle")
+    code = main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
+                 "--depth-source", "gt", "--pose-source", "gt", "--voxel-size", "1", "--no-progress"])
+    assert code == 0
+    return out
+
+
+def _seq(data_root):
+    from recon.data import open_sequence
+
+    return open_sequence("synthetic/tiny", data_root)
+
+
+def _tiny_checkpoint(path: Path, use_flow: bool = True, poison: str | None = None) -> Path:
+    import torch
+
+    from nets import NetConfig, Networks
+    from recon.checkpoints import save_checkpoint
+
+    torch.manual_seed(0)
+    nets = Networks(NetConfig(width=0.25, use_af=use_flow, use_of=use_flow))
+    if poison is not None:  # a broken model: NaN weights in one network
+        with torch.no_grad():
+            for p in getattr(nets, poison).parameters():
+                p.fill_(float("nan"))
+    return save_checkpoint(path, nets, {"data": {"width": W, "height": H}})
+
+
+def _gt_points(seq) -> np.ndarray:
+    """GT surface seen by the cameras: every frame's GT depth back-projected with its GT pose (by hand)."""
+    pts = []
+    for i in range(len(seq)):
+        f = seq.frame(i)
+        K = f.intrinsics.K
+        v, u = np.nonzero(f.depth > 0)
+        z = f.depth[v, u]
+        cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+        pts.append(cam[::5] @ f.T_world_cam[:3, :3].T + f.T_world_cam[:3, 3])
+    return np.concatenate(pts)
+
+
+@pytest.mark.slow
+def test_oracle_mesh_matches_gt_mesh(data_root, oracle_out):
+    import trimesh
+
+    seq = _seq(data_root)
+    pred = trimesh.load(oracle_out / "mesh.ply", process=False)
+    gt = trimesh.load(seq.gt_mesh_path, process=False)
+    rng = np.random.default_rng(0)
+    samples, _ = trimesh.sample.sample_surface(pred, 4000, seed=0)
+    _, d_acc, _ = trimesh.proximity.closest_point(gt, samples)  # mesh -> GT, exact
+    G = _gt_points(seq)
+    G = G[rng.choice(len(G), size=min(4000, len(G)), replace=False)]
+    _, d_comp, _ = trimesh.proximity.closest_point(pred, G)  # seen GT -> mesh, exact
+    assert d_acc.mean() < 0.5, d_acc.mean()
+    assert d_comp.mean() < 0.5, d_comp.mean()
+
+
+def test_outputs_load_with_expected_counts_and_colours(data_root, oracle_out):
+    import json
+
+    import open3d as o3d
+    import trimesh
+
+    summary = json.loads((oracle_out / "summary.json").read_text())
+    assert summary["frames"] == N and summary["keyframes"] == N
+    tm = trimesh.load(oracle_out / "mesh.ply", process=False)
+    om = o3d.io.read_triangle_mesh(str(oracle_out / "mesh.ply"))
+    assert len(tm.vertices) == len(om.vertices) == summary["mesh"]["vertices"] > 100
+    assert len(tm.faces) == len(om.triangles) == summary["mesh"]["faces"]
+    np.testing.assert_allclose(np.asarray(om.vertex_colors) * 255, tm.visual.vertex_colors[:, :3], atol=0.51)
+    # Colours come from the images: project the vertices into frame 0 and compare by hand.
+    f = _seq(data_root).frame(0)
+    K, T = f.intrinsics.K, f.T_world_cam
+    cam = (tm.vertices - T[:3, 3]) @ T[:3, :3]
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    u, v = np.rint(uv).astype(int).T
+    inside = (u >= 2) & (u < W - 2) & (v >= 2) & (v < H - 2) & (cam[:, 2] > 0)
+    inside[inside] &= np.abs(cam[inside, 2] - f.depth[v[inside], u[inside]]) < 1.0  # visible in frame 0
+    assert inside.sum() > 100
+    fused = tm.visual.vertex_colors[inside, :3] / 255.0
+    err = np.abs(fused - f.image[v[inside], u[inside]])
+    # Fused colours average frames under moving endoscope light: close to frame 0's pixels, and far
+    # closer than the same colours matched to the wrong pixels.
+    wrong = np.abs(fused - f.image[v[inside][::-1], u[inside][::-1]])
+    assert np.median(err) < 0.08 and np.median(err) < 0.5 * np.median(wrong)
+
+    tp = trimesh.load(oracle_out / "points.ply", process=False)
+    op = o3d.io.read_point_cloud(str(oracle_out / "points.ply"))
+    assert len(tp.vertices) == len(op.points) == summary["points"] > 100
+    np.testing.assert_allclose(np.asarray(op.colors) * 255, tp.colors[:, :3], atol=0.51)
+
+
+def test_trajectory_and_depth_outputs(data_root, oracle_out):
+    import cv2
+
+    from recon.trajectory import read_tum
+
+    seq = _seq(data_root)
+    lines = (oracle_out / "trajectory.txt").read_text().splitlines()
+    assert len(lines) == N and all(len(line.split(" ")) == 8 for line in lines)
+    _, T = read_tum(oracle_out / "trajectory.txt")
+    gt = np.stack([seq.frame(i).T_world_cam for i in range(N)])
+    np.testing.assert_allclose(T, gt, atol=1e-4)
+
+    pngs = sorted((oracle_out / "depth").glob("*.png"))
+    assert [p.name for p in pngs] == [f"{i:06d}.png" for i in range(N)]
+    d3 = cv2.imread(str(pngs[3]), cv2.IMREAD_UNCHANGED)
+    assert d3.dtype == np.uint16
+    np.testing.assert_allclose(d3 / 100.0, seq.frame(3).depth, atol=0.0051)  # units of 0.01 mm
+    with np.load(oracle_out / "depth.npz") as z:
+        assert z["depth"].shape == (N, H, W) and z["depth"].dtype == np.float32
+        np.testing.assert_allclose(z["depth"][3], seq.frame(3).depth, atol=1e-5)
+        np.testing.assert_array_equal(z["frames"], np.arange(N))
+
+
+def test_recording_has_the_entities(oracle_out):
+    from rerun.chunk import RrdReader
+
+    schema = RrdReader(str(oracle_out / "recording.rrd")).store().schema()
+    paths = set(schema.entity_paths())
+    for p in ("/world/trajectory", "/world/camera", "/world/camera/image", "/world/camera/depth", "/world/mesh"):
+        assert p in paths, paths
+    assert any(p.startswith("/world/points/") for p in paths)
+    kinds = set(schema.archetypes())
+    for a in ("LineStrips3D", "Transform3D", "Pinhole", "Image", "DepthImage", "Points3D", "Mesh3D"):
+        assert f"rerun.archetypes.{a}" in kinds, kinds
+
+
+@pytest.mark.slow
+def test_killed_run_leaves_no_partial_mesh(data_root, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "recon", "run", "--sequence", "synthetic/tiny", "--data-root", str(data_root),
+           "--out", str(out), "--depth-source", "gt", "--pose-source", "gt", "--batch-size", "1", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            if list(out.glob(".recon-partial-*/depth/000000.png")):  # first frames written: kill now
+                break
+            time.sleep(0.005)
+        assert proc.poll() is None, "the run finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    visible = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+    assert visible == []
+    assert not list(out.rglob("mesh.ply"))
+
+
+def test_failure_midway_cleans_up(data_root, tmp_path, monkeypatch):
+    import recon.pointcloud
+
+    real = recon.pointcloud.write_ply
+
+    def failing(path, *a, **k):
+        if Path(path).name == "points.ply":  # mesh.ply is already staged by now
+            raise KeyboardInterrupt
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(recon.pointcloud, "write_ply", failing)
+    out = tmp_path / "interrupted"
+    code = main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
+                 "--depth-source", "gt", "--pose-source", "gt", "--no-progress", "--no-eval", "--frames", "3"])
+    assert code == 130
+    assert list(out.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_network_mode_end_to_end(data_root, tmp_path):
+    import json
+
+    from rerun.chunk import RrdReader
+
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.ckpt")
+    out = tmp_path / "net"
+    code = main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
+                 "--weights", str(ckpt), "--no-progress", "--stride", "2", "--precision", "fp32"])
+    assert code == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["depth_source"] == s["pose_source"] == "net" and s["keyframes"] == N // 2
+    assert s["scale"]["mode"] == "per-frame-gt" and len(s["scale"]["per_frame"]) == N
+    assert set(s["evaluation"]["depth"]) >= {"abs_rel", "rmse", "a1"} and "ate_sim3_mm" in s["evaluation"]["pose"]
+    assert "accuracy_mm" in s["evaluation"]["mesh"]
+    with np.load(out / "depth.npz") as z:
+        depth = z["depth"]
+    # Per-frame median scaling: each frame's median over GT-valid pixels equals the GT median.
+    seq = _seq(data_root)
+    gt = seq.frame(4).depth
+    valid = (gt > 1e-3) & (gt < 150)
+    assert np.median(depth[4][valid]) == pytest.approx(np.median(gt[valid]), rel=1e-3)
+    paths = set(RrdReader(str(out / "recording.rrd")).store().schema().entity_paths())
+    assert {"/flow/appearance", "/flow/optical", "/flow/visibility", "/flow/refined"} <= paths
+
+
+def test_broken_model_nan_is_named(data_root, tmp_path, capsys):
+    for net, what in (("depth", "depth"), ("pose", "pose")):
+        ckpt = _tiny_checkpoint(tmp_path / f"nan_{net}.ckpt", use_flow=False, poison=net)
+        out = tmp_path / f"nan_{net}"
+        code = main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
+                     "--weights", str(ckpt), "--no-progress", "--no-recording", "--precision", "fp32"])
+        err = capsys.readouterr().err
+        assert code == 2
+        assert f"frame {0 if net == 'depth' else 1}: the network produced NaN/inf {what}" in err
+        assert not (out / "mesh.ply").exists()
+
+
+def test_bad_inputs_exit_2(data_root, tmp_path, capsys):
+    base = ["run", "--data-root", str(data_root), "--no-progress", "--no-recording", "--no-eval"]
+    cases = [
+        (["--sequence", "synthetic/nope"], "not found"),
+        (["--sequence", "synthetic/tiny", "--weights", str(tmp_path / "missing.ckpt")], "weights not found"),
+        (["--sequence", "synthetic/tiny", "--depth-source", "gt", "--pose-source", "gt", "--max-depth", "1"],
+         "nothing was integrated"),
+        (["--sequence", "synthetic/tiny", "--depth-source", "gt", "--pose-source", "gt", "--block-count", "2"],
+         "--block-count"),
+    ]
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    cases.append((["--sequence", "synthetic/tiny", "--weights", str(bad)], str(bad)))
+    for extra, msg in cases:
+        code = main(base + extra + ["--out", str(tmp_path / "o"), "--frames", "3"])
+        err = capsys.readouterr().err
+        assert code == 2, (extra, err)
+        assert msg in err and "Traceback" not in err, (extra, err)
+    assert not (tmp_path / "o" / "mesh.ply").exists()
+
+
+def test_default_falls_back_to_oracle_without_demo_weights(data_root, tmp_path, monkeypatch, capsys):
+    import pipelines.reconstruct as rc
+
+    monkeypatch.setattr(rc, "DEMO_WEIGHTS", tmp_path / "absent.ckpt")
+    s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "d"),
+                                    progress=False, recording=False, evaluate=False, max_frames=3))
+    assert "NOTICE" in capsys.readouterr().out
+    assert s["depth_source"] == s["pose_source"] == "gt"
+    monkeypatch.setattr(rc, "DEMO_WEIGHTS", _tiny_checkpoint(tmp_path / "demo.ckpt", use_flow=False))
+    s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "e"),
+                                    progress=False, recording=False, evaluate=False, max_frames=3, precision="fp32"))
+    assert s["depth_source"] == s["pose_source"] == "net" and s["weights"] == str(rc.DEMO_WEIGHTS)
