@@ -6,7 +6,8 @@
   ``pose_encoder.pth``, ``pose.pth`` and optionally ``transform_encoder.pth``/``transform.pth``
   (AFNet) and ``position_encoder.pth``/``position.pth`` (OFNet). The key mapping between them
   and the project's module names is in ONE place: ``reference_key`` with the adapter pair
-  ``reference_to_project`` / ``project_to_reference``.
+  ``reference_to_project`` / ``project_to_reference`` (which also swap the OFNet heads' output
+  channels: the reference's flow is (dv, du), the project's (du, dv)).
 
 Every file is read with ``torch.load(..., weights_only=True)`` (``safe_load``): a pickle that
 would run code is refused. Loading is strict: missing, unexpected or mis-shaped tensors raise
@@ -60,10 +61,16 @@ def safe_load(path: str | Path) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        lines = [ln.strip() for ln in str(exc).splitlines()]
+        refused = [ln for ln in lines if "Unsupported global" in ln or "GLOBAL" in ln]
+        if not refused:  # not a pickle of anything: garbage or truncated
+            detail = next((ln for ln in lines if ln.startswith("Unsupported")), "")
+            raise ReconError(f"{path}: not a readable PyTorch checkpoint ({detail[:100] or 'unpickling failed'}); "
+                             f"the file may be truncated or not a .pth file") from None
+        what = refused[0].split("GLOBAL", 1)[-1].split(" was not", 1)[0].strip()
         raise ReconError(
-            f"{path}: refused to load: the file holds Python objects beyond tensors and plain data, which could "
-            f"run code ({first[:160]}); only use checkpoints from a source you trust, re-saved as plain state dicts"
+            f"{path}: refused to load: the file asks to call Python code ({what}) while unpickling, which "
+            f"weights_only loading forbids; only use checkpoints from a source you trust, re-saved as plain state dicts"
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError, KeyError) as exc:
         raise ReconError(f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {str(exc)[:120]}); "
@@ -89,6 +96,15 @@ def reference_key(net: str, key: str) -> tuple[str, str]:
     if m and kind == "pose":
         return dec_file, f"net.{_POSE_LAYERS.index(m.group(1))}.{m.group(2)}"
     raise KeyError(f"no reference name for {net}.{key}")
+
+
+def _swap_flow_channels(net: str, key: str, value: torch.Tensor) -> torch.Tensor:
+    """The reference OFNet's heads output (dv, du) (its warper indexes (row, col)); the project's
+    flows are (du, dv) (``geometry.warp_by_flow``). Swapping the heads' two output channels
+    converts exactly, in either direction (the heads are linear)."""
+    if net == "of" and key.startswith("decoder.heads."):
+        return value[[1, 0]]
+    return value
 
 
 def _optional_buffer(key: str) -> bool:
@@ -125,7 +141,7 @@ def reference_to_project(files: dict[str, dict], networks) -> dict[str, dict[str
                 shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
                 problems.append(f"{fname}: {ref} has shape {shape}, the network needs {tuple(target.shape)}")
                 continue
-            state[key] = value
+            state[key] = _swap_flow_channels(net, key, value)
         out[net] = state
     for fname, refs in used.items():
         extra = [k for k, v in files.get(fname, {}).items()
@@ -146,7 +162,7 @@ def project_to_reference(states: dict[str, dict[str, torch.Tensor]], height: int
             continue
         for key, value in state.items():
             fname, ref = reference_key(net, key)
-            files.setdefault(fname, {})[ref] = value
+            files.setdefault(fname, {})[ref] = _swap_flow_channels(net, key, value)
     if "encoder.pth" in files:
         files["encoder.pth"].update(height=int(height), width=int(width), use_stereo=False)
     return files
