@@ -75,7 +75,7 @@ def list_images(path: str | Path) -> list[Path]:
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'320x256' -> (320, 256), checked to be positive multiples of 32."""
+    """'320x256' -> (320, 256), checked to be multiples of 32, at least 64."""
     m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
     if not m:
         raise ReconError(f"--size {text}: expected WIDTHxHEIGHT, e.g. 320x256")
@@ -84,8 +84,9 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def check_size(size: tuple[int, int]) -> tuple[int, int]:
     w, h = int(size[0]), int(size[1])
-    if w <= 0 or h <= 0 or w % 32 or h % 32:
-        raise ReconError(f"--size {w}x{h}: width and height must be positive multiples of 32 (e.g. 320x256)")
+    # at 1/32 the features must be >= 2 pixels for the decoder's reflection padding
+    if w < 64 or h < 64 or w % 32 or h % 32:
+        raise ReconError(f"--size {w}x{h}: width and height must be multiples of 32 and at least 64 (e.g. 320x256)")
     return w, h
 
 
