@@ -81,7 +81,7 @@ class RunConfig:
     spawn: bool = False  # also stream to a spawned rerun viewer
     appearance: bool = True  # log AFNet/OFNet outputs on keyframes when the weights have them
     evaluate: bool = True  # depth / pose / mesh metrics against GT when present
-    eval_samples: int = 100000  # surface samples per mesh for the mesh metrics
+    eval_samples: int = 20000  # mesh-metric query samples (the KD-tree side gets 10x)
     progress: bool = True
     verbose: bool = True
 
@@ -589,14 +589,20 @@ def _evaluate(cfg: RunConfig, seq, mesh, depth_rows: list[dict], T_world: np.nda
         near = np.all((gt.triangles_center >= lo) & (gt.triangles_center <= hi), axis=1)
         if near.any():
             gt = gt.submesh([np.flatnonzero(near)], append=True)
-        m_acc = metrics.mesh_metrics(pred, gt, tau=1.0, n_samples=cfg.eval_samples)
-        res = {"accuracy_mm": m_acc["accuracy"], "precision_1mm": m_acc["precision"]}
+        # One-directional nearest-neighbour means (the definitions of metrics.cloud_metrics'
+        # accuracy / completeness): the dense side is the KD-tree, the sparse side the queries.
+        from scipy.spatial import cKDTree
+
+        n = int(cfg.eval_samples)
+        d_acc = cKDTree(metrics.sample_mesh(gt, 10 * n, seed=1)).query(metrics.sample_mesh(pred, n, seed=0))[0]
+        res = {"accuracy_mm": float(d_acc.mean()), "precision_1mm": float(np.mean(d_acc < 1.0))}
         if seen_acc is not None:
             seen = seen_acc.cloud()
             if len(seen):
-                m_comp = metrics.mesh_metrics(pred, gt_points=seen.points, tau=1.0, n_samples=cfg.eval_samples)
-                res.update({"completeness_mm": m_comp["completeness"], "recall_1mm": m_comp["recall"],
-                            "completeness_reference": "GT depth of the keyframes, back-projected with GT poses"})
+                d_comp = cKDTree(metrics.sample_mesh(pred, 10 * n, seed=2)).query(seen.points)[0]
+                res.update({"completeness_mm": float(d_comp.mean()), "recall_1mm": float(np.mean(d_comp < 1.0)),
+                            "completeness_reference": "GT depth of the keyframes (1 voxel apart), back-projected "
+                                                      "with GT poses"})
         res["frame"] = ("GT world (first camera)" if pose_source == "gt"
                         else "estimated trajectory, anchored at frame 0, not aligned to GT")
         out["mesh"] = res
