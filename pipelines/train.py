@@ -302,6 +302,14 @@ def _full_state(state: TrainState, optimizers: dict, schedulers: dict, scaler) -
     return extra
 
 
+def load_network_states(path: str | Path) -> dict[str, torch.Tensor]:
+    """A project checkpoint's weights as one flat dict ``{"<network>.<key>": tensor}``."""
+    from recon.checkpoints import safe_load
+
+    ckpt = safe_load(path)
+    return {f"{net}.{k}": v for net, state in ckpt["networks"].items() for k, v in state.items()}
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drop records written after the checkpoint being resumed (they will be redone)."""
     if not path.is_file():

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Regenerate the shipped demo model recon/assets/demo.ckpt (see configs/demo.yaml):
+# synthesise the training/validation sequences, train the AF stage-wise recipe, keep the networks.
+#   scripts/make_demo_model.sh [RUN_DIR]        (default runs/demo; needs ./data writable or $RECON_DATA)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RECON=${RECON:-.venv/bin/recon}
+PY=${PY:-.venv/bin/python}
+ROOT=${RECON_DATA:-data}
+RUN=${1:-runs/demo}
+synth() {  # name lighting seed
+  local out="$ROOT/synthetic/$1"
+  if [ ! -f "$out/sequence.json" ]; then
+    "$RECON" synth --out "$out" --lighting "$2" --seed "$3" --frames 60 --size 160x128 --no-progress
+  fi
+}
+synth demo-train-endoscope-11 endoscope 11
+synth demo-train-severe-12 severe 12
+synth demo-train-endoscope-13 endoscope 13
+synth demo-val-endoscope-101 endoscope 101
+synth demo-val-severe-102 severe 102
+"$RECON" train --config configs/demo.yaml --out "$RUN" --no-progress
+"$PY" - "$RUN" <<'PYEOF'
+import sys
+from pathlib import Path
+from recon.checkpoints import load_networks, safe_load, save_checkpoint
+run = Path(sys.argv[1])
+networks, info = load_networks(run / "final.ckpt")
+save_checkpoint("recon/assets/demo.ckpt", networks, info["config"])  # networks + config, no optimiser state
+print("wrote recon/assets/demo.ckpt")
+PYEOF

@@ -1,0 +1,330 @@
+"""Training: stage freezing, ablation switches, resume, NaN stop, DDP, CLI errors.
+
+Tiny sizes throughout (64x64 frames, width 0.25 networks, 1 thread) so the file stays fast on a
+shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines import train as T
+from pipelines.model import TrainModel, match_mean_std
+from pipelines.train_config import load_train_config
+from recon.errors import ReconError
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory) -> Path:
+    from recon.synth import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("synth") / "seq"
+    generate(SynthConfig(frames=10, width=64, height=64, seed=3, lighting="endoscope"), out, progress=False)
+    return out
+
+
+def tiny(seq_dir: Path, *extra: str) -> list[str]:
+    return [f"data.train=[{seq_dir}]", "data.width=64", "data.height=64", "data.batch_size=2",
+            "data.num_workers=0", "nets.width=0.25", "init.imagenet=none", "device.device=cpu",
+            "device.precision=fp32", "device.channels_last=false", "device.threads=1", "log.progress=false",
+            "log.every_steps=1", *extra]
+
+
+def params(module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.named_parameters()}
+
+
+def changed(before: dict, module) -> bool:
+    return any(not torch.equal(before[k], v.detach()) for k, v in module.named_parameters())
+
+
+# --------------------------------------------------------------------------- stages freeze what they should
+def test_stage2_keeps_ofnet_fixed_and_gradient_free(seq_dir):
+    cfg = load_train_config(CONFIGS / "stage2.yaml", tiny(seq_dir, "stages.0.max_steps=2"))
+    init = T._init_networks(cfg, T.Dist())  # the same seeded initialisation train() starts from
+    before = {n: params(m) for n, m in init.present().items()}
+    res = T.train(cfg, None)
+    nets = res.networks
+    assert not changed(before["of"], nets.of)
+    assert all(p.grad is None for p in nets.of.parameters())
+    for name in ("depth", "pose", "af"):
+        assert changed(before[name], getattr(nets, name)), name
+    # frozen BatchNorm statistics too (eval mode during the stage)
+    assert all(torch.equal(a, b) for a, b in zip(init.of.buffers(), nets.of.buffers()))
+
+
+def test_stage1_changes_only_ofnet(seq_dir):
+    cfg = load_train_config(CONFIGS / "af_stagewise.yaml", tiny(seq_dir, "stages=[{name: s1, objective: flow, train: [of], epochs: 1, max_steps: 2}]"))
+    init = T._init_networks(cfg, T.Dist())
+    before = {n: params(m) for n, m in init.present().items()}
+    nets = T.train(cfg, None).networks
+    assert changed(before["of"], nets.of)
+    for name in ("depth", "pose"):
+        assert not changed(before[name], getattr(nets, name)), name
+        assert all(p.grad is None for p in getattr(nets, name).parameters())
+
+
+# --------------------------------------------------------------------------- ablation switches
+def _tiny_batch(seq_dir):
+    cfg = load_train_config(None, tiny(seq_dir))
+    ds = T.build_train_dataset(cfg)
+    return T._collate([ds[(0, 0)], ds[(0, 3)]])
+
+
+# config -> (loss terms, networks whose parameters get gradients) in its last stage, from the
+# paper's Table 5 / 6 / 7 rows (written by hand, not read from the code).
+EXPECTED = {
+    "baseline.yaml": ({"data", "es"}, {"depth", "pose"}),
+    "am_only.yaml": ({"data", "es"}, {"depth", "pose", "af"}),
+    "am_cm.yaml": ({"data", "es"}, {"depth", "pose", "af"}),
+    "am_cm_rs.yaml": ({"data", "es", "rs"}, {"depth", "pose", "af"}),
+    "am_cm_ax.yaml": ({"data", "es", "ax"}, {"depth", "pose", "af"}),
+    "full.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af"}),
+    "af_stagewise.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af"}),
+    "no_es.yaml": ({"data", "rs", "ax"}, {"depth", "pose", "af"}),
+    "no_visibility.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af"}),
+    "d3vo_affine.yaml": ({"data", "es"}, {"depth", "pose", "affine"}),
+    "endosfm_affine.yaml": ({"data", "es"}, {"depth", "pose"}),
+    "d3vo_cm_ax.yaml": ({"data", "es", "ax"}, {"depth", "pose", "affine"}),
+    "endosfm_cm.yaml": ({"data", "es"}, {"depth", "pose"}),
+    "d3vo_af_cascade.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "affine"}),
+    "endosfm_af_cascade.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af"}),
+    "joint.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "of"}),
+    "alternating.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "of"}),
+    "stage1.yaml": ({"flow_data", "flow_smooth"}, {"of"}),
+}
+# networks each config builds at all (what the checkpoint holds)
+BUILT = {"baseline.yaml": {"depth", "pose"}, "am_only.yaml": {"depth", "pose", "af"},
+         "d3vo_affine.yaml": {"depth", "pose", "affine"}, "endosfm_affine.yaml": {"depth", "pose"},
+         "d3vo_cm_ax.yaml": {"depth", "pose", "of", "affine"}, "endosfm_cm.yaml": {"depth", "pose", "of"},
+         "d3vo_af_cascade.yaml": {"depth", "pose", "af", "of", "affine"}, "stage1.yaml": {"depth", "pose", "of"}}
+
+
+def test_every_preset_switches_terms_and_trained_networks(seq_dir):
+    batch = _tiny_batch(seq_dir)
+    for name, (terms, trained) in EXPECTED.items():
+        cfg = load_train_config(CONFIGS / name, tiny(seq_dir))
+        nets = T._init_networks(cfg, T.Dist())
+        assert set(nets.present()) == BUILT.get(name, {"depth", "pose", "af", "of"}), name
+        stage = cfg.stages[-1]
+        T._set_trainable(nets, set(stage.train))
+        model = TrainModel(nets, cfg.method, cfg.losses, cfg.flow_smoothness)
+        out = model(batch, objective=stage.objective, trainable=tuple(stage.train))
+        assert set(out["losses"]) == terms | {"total"}, name
+        out["losses"]["total"].backward()
+        with_grad = {n for n, m in nets.present().items() if any(p.grad is not None for p in m.parameters())}
+        assert with_grad == trained, name
+
+
+def test_switches_change_the_data_term_as_defined(seq_dir):
+    """Brightness switches act on the data term: endosfm's data term equals Phi of mean/std
+    matched warps, and V masks: with V off the data term is the plain mean."""
+    batch = _tiny_batch(seq_dir)
+    base = load_train_config(CONFIGS / "baseline.yaml", tiny(seq_dir))
+    endo = load_train_config(CONFIGS / "endosfm_affine.yaml", tiny(seq_dir))
+    nets = T._init_networks(base, T.Dist()).eval()
+    with torch.no_grad():
+        a = TrainModel(nets, base.method, base.losses)(batch, trainable=("depth", "pose"), with_images=True)
+        b = TrainModel(nets, endo.method, endo.losses)(batch, trainable=("depth", "pose"), with_images=True)
+    assert not torch.allclose(a["losses"]["data"], b["losses"]["data"])
+    # the endosfm warp is the baseline warp, matched to the target's statistics
+    expect = match_mean_std(a["images"]["warped"], batch.target)
+    assert torch.allclose(b["images"]["warped"], expect, atol=1e-5)
+    mu, sd = expect.mean(dim=(2, 3)), expect.std(dim=(2, 3))
+    assert torch.allclose(mu, batch.target.mean(dim=(2, 3)), atol=1e-4)
+    assert torch.allclose(sd, batch.target.std(dim=(2, 3)), atol=1e-3)
+
+
+def test_inconsistent_switches_are_rejected():
+    with pytest.raises(ReconError, match="use_visibility needs method.use_cm"):
+        load_train_config(CONFIGS / "af_stagewise.yaml", ["method.use_cm=false"])
+    with pytest.raises(ReconError, match="never uses it"):
+        load_train_config(CONFIGS / "baseline.yaml", ["stages.0.train=[depth,pose,af]"])
+    with pytest.raises(ReconError, match="unknown config key 'method.use_foo'"):
+        load_train_config(CONFIGS / "af_stagewise.yaml", ["method.use_foo=true"])
+    cfg = load_train_config(CONFIGS / "af_stagewise.yaml", ["stages.1.epochs=3", "data.batch_size=5"])
+    assert (cfg.stages[1].epochs, cfg.stages[0].epochs, cfg.data.batch_size) == (3, 20, 5)
+
+
+# --------------------------------------------------------------------------- learning
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(a.ravel(), b.ravel()).statistic)
+
+
+def test_short_run_lowers_photometric_loss_and_depth_follows_gt(seq_dir, tmp_path):
+    cfg = load_train_config(CONFIGS / "baseline.yaml", tiny(
+        seq_dir, "stages.0.max_steps=60", "optim.lr=1e-3", "data.augment=false", "method.use_es=false"))
+    res = T.train(cfg, tmp_path / "run")
+    recs = [json.loads(x) for x in (tmp_path / "run" / T.METRICS).read_text().splitlines()]
+    data = [r["terms"]["data"] for r in recs if "terms" in r]
+    assert len(data) == 60
+    assert np.mean(data[-10:]) < 0.9 * np.mean(data[:10])
+    from recon import geometry
+    from recon.data import open_sequence
+
+    seq = open_sequence(str(seq_dir))
+    rhos = []
+    for i in (2, 5, 8):
+        fr = seq.frame(i, size=(64, 64), with_depth=True)
+        img = torch.from_numpy(np.ascontiguousarray(fr.image)).permute(2, 0, 1)[None]
+        with torch.no_grad():
+            depth = geometry.disp_to_depth(res.networks.depth(img).disp[0])[1][0, 0].numpy()
+        valid = fr.depth > 0
+        rhos.append(_spearman(depth[valid] * np.median(fr.depth[valid]) / np.median(depth[valid]), fr.depth[valid]))
+    assert np.mean(rhos) > 0.5, rhos
+
+
+# --------------------------------------------------------------------------- resume / robustness
+def _losses(run: Path) -> dict[int, float]:
+    return {r["step"]: r["loss"] for r in map(json.loads, (run / T.METRICS).read_text().splitlines()) if "loss" in r}
+
+
+def test_kill_and_resume_matches_uninterrupted_run(seq_dir, tmp_path):
+    ov = tiny(seq_dir, "stages.0.max_steps=2", "stages.1.max_steps=2", "checkpoint.every_steps=1")
+    cfg = load_train_config(CONFIGS / "af_stagewise.yaml", ov)
+    T.train(cfg, tmp_path / "full")
+    stopped = T.train(cfg, tmp_path / "cut", stop_after=3)  # killed after step 3 (stage 2, step 1)
+    assert stopped.stopped_early and stopped.global_step == 3
+    cfg2, run, resuming = T.prepare_run(None, [], None, tmp_path / "cut")
+    assert resuming
+    T.train(cfg2, run, resume=True)
+    full, cut = _losses(tmp_path / "full"), _losses(tmp_path / "cut")
+    assert sorted(cut) == [1, 2, 3, 4]
+    assert cut[4] == pytest.approx(full[4], rel=1e-6, abs=1e-7)
+    assert cut[3] == pytest.approx(full[3], rel=1e-6, abs=1e-7)
+    a = T.load_network_states(tmp_path / "full" / T.FINAL)
+    b = T.load_network_states(tmp_path / "cut" / T.FINAL)
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6), k
+
+
+def test_interrupted_checkpoint_write_keeps_latest_valid(seq_dir, tmp_path, monkeypatch):
+    import recon.checkpoints as C
+
+    cfg = load_train_config(CONFIGS / "stage1.yaml", tiny(seq_dir, "stages.0.max_steps=3", "checkpoint.every_steps=1"))
+    real_save = torch.save
+    calls = {"n": 0}
+
+    def flaky_save(obj, f, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the second checkpoint dies half-way through writing
+            Path(f).write_bytes(b"PK\x03\x04 truncated")
+            raise KeyboardInterrupt("killed while saving")
+        return real_save(obj, f, *a, **k)
+
+    monkeypatch.setattr(C.torch, "save", flaky_save)
+    with pytest.raises(KeyboardInterrupt):
+        T.train(cfg, tmp_path / "run")
+    monkeypatch.setattr(C.torch, "save", real_save)
+    ckpt = C.safe_load(tmp_path / "run" / T.LATEST)
+    assert ckpt["train_state"]["global_step"] == 1
+    assert not [p for p in (tmp_path / "run").iterdir() if p.name.startswith(".")]  # no temp files left
+    cfg2, run, _ = T.prepare_run(None, [], None, tmp_path / "run")
+    res = T.train(cfg2, run, resume=True)
+    assert res.global_step == 3
+
+
+def test_nan_loss_stops_with_step_and_checkpoint(seq_dir, tmp_path, monkeypatch):
+    cfg = load_train_config(CONFIGS / "stage1.yaml", tiny(seq_dir, "stages.0.max_steps=4", "checkpoint.every_steps=1"))
+    real = TrainModel.forward
+    count = {"n": 0}
+
+    def poisoned(self, *a, **k):
+        out = real(self, *a, **k)
+        count["n"] += 1
+        if count["n"] == 3:
+            out["losses"]["total"] = out["losses"]["total"] * float("nan")
+        return out
+
+    monkeypatch.setattr(TrainModel, "forward", poisoned)
+    with pytest.raises(ReconError, match=r"step 3 .*loss is nan; last good checkpoint: .*latest\.ckpt"):
+        T.train(cfg, tmp_path / "run")
+    from recon.checkpoints import safe_load
+
+    assert safe_load(tmp_path / "run" / T.LATEST)["train_state"]["global_step"] == 2
+
+
+# --------------------------------------------------------------------------- data order and DDP
+def test_epoch_batches_are_seeded_and_split_across_ranks():
+    one = T.EpochBatches(10, 2, seed=5, d=T.Dist())
+    one.set_position(1, 3, 0)
+    again = T.EpochBatches(10, 2, seed=5, d=T.Dist())
+    again.set_position(1, 3, 0)
+    assert list(one) == list(again)
+    other = T.EpochBatches(10, 2, seed=5, d=T.Dist())
+    other.set_position(1, 4, 0)
+    assert [i for b in one for _, i in b] != [i for b in other for _, i in b]
+    r0 = T.EpochBatches(10, 2, seed=5, d=T.Dist(0, 2))
+    r1 = T.EpochBatches(10, 2, seed=5, d=T.Dist(1, 2))
+    for s in (r0, r1):
+        s.set_position(1, 3, 0)
+    i0, i1 = r0.indices(), r1.indices()
+    assert set(i0).isdisjoint(i1) and sorted(i0 + i1) == list(range(10))
+    started = T.EpochBatches(10, 2, seed=5, d=T.Dist())
+    started.set_position(1, 3, 2)
+    assert list(started) == list(one)[2:]
+
+
+def _ddp_worker(rank: int, world: int, port: int, overrides: list[str], out_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    from pipelines import train as TT
+    from pipelines.train_config import load_train_config as load
+
+    cfg = load(CONFIGS / "af_stagewise.yaml", overrides)
+    res = TT.train(cfg, Path(out_dir) / "run" if rank == 0 else None)
+    h = hashlib.sha256()
+    for k, v in sorted(res.networks.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().numpy().tobytes())
+    (Path(out_dir) / f"rank{rank}.sha").write_text(h.hexdigest())
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
+
+
+def test_ddp_two_gloo_processes_end_with_identical_weights(seq_dir, tmp_path):
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ov = tiny(seq_dir, "stages.0.max_steps=1", "stages.1.max_steps=2", "data.batch_size=1")
+    mp.spawn(_ddp_worker, args=(2, port, ov, str(tmp_path)), nprocs=2, join=True)
+    h0, h1 = (tmp_path / "rank0.sha").read_text(), (tmp_path / "rank1.sha").read_text()
+    assert h0 == h1
+    assert (tmp_path / "run" / T.FINAL).is_file()
+    # the ranks trained (weights differ from the initialisation)
+    cfg = load_train_config(CONFIGS / "af_stagewise.yaml", ov)
+    init = T._init_networks(cfg, T.Dist())
+    final = T.load_network_states(tmp_path / "run" / T.FINAL)
+    assert not torch.equal(final["depth.decoder.heads.0.weight"], init.depth.decoder.heads[0].weight)
+
+
+# --------------------------------------------------------------------------- CLI
+def test_cli_errors_exit_2(tmp_path, capsys):
+    from recon.cli import main
+
+    assert main(["train"]) == 2
+    assert "give --config" in capsys.readouterr().err
+    assert main(["train", "--config", str(CONFIGS / "af_stagewise.yaml"), "optim.nope=1"]) == 2
+    assert "unknown config key 'optim.nope'" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path)]) == 2
+    assert "not a resumable run" in capsys.readouterr().err
+    assert main(["train", "--config", str(CONFIGS / "af_stagewise.yaml"), "init.imagenet=none",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "data.train is empty" in capsys.readouterr().err
