@@ -89,7 +89,8 @@ class RunConfig:
 @dataclass
 class _Timer:
     seconds: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in
-                                      ("read", "depth", "pose", "fusion", "writing", "recording", "evaluation")})
+                                      ("setup", "read", "depth", "pose", "fusion", "writing", "recording",
+                                       "evaluation")})
 
     def add(self, stage: str, t0: float) -> float:
         now = time.perf_counter()
@@ -357,6 +358,9 @@ def reconstruct(cfg: RunConfig) -> dict:
         prev_image = None  # (3, H, W) tensor of the previous frame, carried across chunks
         prev_factor = None
         png_params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+        import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
+
+        timer.add("setup", t_start)
         bar = tqdm(total=n_frames, desc=f"recon run {seq.name}", unit="frame", disable=not cfg.progress,
                    file=sys.stderr)
         raw_f = open(raw_depth_path, "wb")
@@ -533,6 +537,7 @@ def reconstruct(cfg: RunConfig) -> dict:
             "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},
             "total_s": round(elapsed, 4),
             "frames_per_s": round(n_frames / elapsed, 3),
+            "frames_per_s_after_setup": round(n_frames / max(elapsed - timer.seconds["setup"], 1e-9), 3),
             "evaluation": evaluation,
             "settings": to_dict(cfg),
         }
