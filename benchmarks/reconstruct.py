@@ -95,7 +95,11 @@ def main() -> int:
     size = (320, 256)
     n_max = max(args.lengths)
     root = resolve_data_root(args.data_root)
-    seq_dir = root / "synthetic" / f"bench-{size[0]}x{size[1]}-{n_max}"
+    # Reuse any generated benchmark sequence that is long enough (generating 1,000 frames takes minutes).
+    existing = sorted((p for p in (root / "synthetic").glob(f"bench-{size[0]}x{size[1]}-*")
+                       if (p / "sequence.json").is_file() and p.name.rsplit("-", 1)[-1].isdigit()
+                       and int(p.name.rsplit("-", 1)[-1]) >= n_max), key=lambda p: int(p.name.rsplit("-", 1)[-1]))
+    seq_dir = existing[0] if existing else root / "synthetic" / f"bench-{size[0]}x{size[1]}-{n_max}"
     if not (seq_dir / "sequence.json").is_file():
         print(f"generating {seq_dir} ({n_max} frames, once) ...", flush=True)
         generate(SynthConfig(frames=n_max, width=size[0], height=size[1], seed=0), seq_dir, progress=True)
