@@ -110,10 +110,11 @@ class AppearanceFlowNet(nn.Module):
 
 
 class OpticalFlowNet(nn.Module):
-    """OFNet. forward(source, target: (B, 3, H, W)) -> FlowOutput, 2 channels, pixels at each scale.
+    """OFNet. forward(source, target: (B, 3, H, W)) -> FlowOutput, 2 channels (du, dv), pixels.
 
-    The flow at target pixel p points to where p is found in the source (backward warping of
-    the source into the target view). Heads are plain zero-padded 3x3 convs initialised with
+    The flow at target pixel p points to where p is found in the source, so
+    ``recon.geometry.warp_by_flow(source, flow)`` registers the source onto the target (how
+    the scales are used in training: see ``recon.losses``). Heads are plain zero-padded 3x3 convs initialised with
     N(0, 1e-5) weights and zero bias, so training starts from (almost) zero flow.
     """
 
