@@ -53,23 +53,25 @@ class SolidTexture:
     # ------------------------------------------------------------------ noise primitives
     def noise(self, p: np.ndarray) -> np.ndarray:
         """Smooth value noise in about [-1, 1]. p: (N, 3) float32 in lattice units. Returns (N,)."""
-        pf = np.floor(p)
-        f = p - pf
+        q = np.ascontiguousarray(p.T)  # (3, N): contiguous per-axis rows make the gathers fast
+        pf = np.floor(q)
+        f = q - pf
         w = f * f * (3.0 - 2.0 * f)
-        i = pf.astype(np.int32) & (_TABLE - 1)
+        i = pf.astype(np.int32)
+        i &= _TABLE - 1
         perm, pv = self._perm, self._perm_values
-        x0, y0, z0 = i[:, 0], i[:, 1], i[:, 2]
-        hx0, hx1 = perm[x0], perm[x0 + 1]
-        h00, h01 = perm[hx0 + y0], perm[hx0 + y0 + 1]
-        h10, h11 = perm[hx1 + y0], perm[hx1 + y0 + 1]
-        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+        x0, y0, z0 = i[0], i[1], i[2]
+        hx0, hx1 = perm.take(x0), perm.take(x0 + 1)
+        h00, h10 = perm.take(hx0 + y0), perm.take(hx1 + y0)
+        h01, h11 = perm.take(hx0 + y0 + 1), perm.take(hx1 + y0 + 1)
+        wx, wy, wz = w[0], w[1], w[2]
 
         def lerp(a, b, t):
             return a + (b - a) * t
 
         def corner(h):  # values at z0 and z0 + 1, blended by wz
             hz = h + z0
-            return lerp(pv[hz], pv[hz + 1], wz)
+            return lerp(pv.take(hz), pv.take(hz + 1), wz)
 
         return lerp(lerp(corner(h00), corner(h10), wx), lerp(corner(h01), corner(h11), wx), wy)
 
