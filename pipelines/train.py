@@ -119,6 +119,17 @@ def init_distributed(cfg: TrainConfig, device_type: str) -> Dist:
     return Dist(rank=rank, world=world, local_rank=local)
 
 
+def _broadcast_buffers(networks, d: Dist) -> None:
+    """Give every rank rank 0's buffers (BatchNorm statistics): DDP syncs them at the start of
+    each forward, so after the last one the ranks' local updates differ."""
+    if not d.active:
+        return
+    import torch.distributed as dist
+
+    for buf in networks.buffers():
+        dist.broadcast(buf.data, src=0)
+
+
 def _all_reduce_mean(value: torch.Tensor, d: Dist) -> torch.Tensor:
     if not d.active:
         return value
@@ -659,6 +670,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
             if bar is not None:
                 bar.close()
             del step_model  # a DDP wrapper's hooks go with it; the next stage wraps its own networks
+            _broadcast_buffers(networks, d)
             state = TrainState(stage=k + 1, epoch=0, batch=0, stage_step=0, global_step=state.global_step)
             ckpt = None
             if writes:

@@ -1,0 +1,117 @@
+"""Stage-2 training speed and peak memory on CPU: fp32 vs the fast path (bf16 autocast + channels_last).
+
+    .venv/bin/python benchmarks/train_speed.py [--steps 3] [--warmup 1] [--batch 4] [--size 320x256]
+
+Full-width ResNet-18 networks (DepthNet, PoseNet, AFNet trained; OFNet frozen, run without
+gradients), the af_stagewise stage-2 objective, random images (speed does not depend on the
+content). Each variant runs in its own subprocess so its peak RSS is its own. Writes
+``benchmarks/results/train_speed.json`` with the command, machine info, per-step times, median
+samples/s, peak RSS, and the reference implementation's figure from the issue (8.2 s per batch-4
+stage-2 step here = 0.49 samples/s) for comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REFERENCE_SAMPLES_PER_S = 0.49  # the reference's stage-two step on this machine (issue 5)
+
+
+def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: int, threads: int | None) -> dict:
+    import torch
+
+    from nets import Networks
+    from pipelines.model import TrainModel
+    from pipelines.train import _set_trainable
+    from pipelines.train_config import load_train_config
+    from recon.data.batch import Batch
+    from recon.geometry import intrinsics_pyramid
+
+    if threads:
+        torch.set_num_threads(threads)
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_train_config(root / "configs" / "af_stagewise.yaml", ["init.imagenet=none"])
+    torch.manual_seed(0)
+    nets = Networks(cfg.nets)
+    trainable = {"depth", "pose", "af"}
+    _set_trainable(nets, trainable)
+    fast = variant == "fast"
+    if fast:
+        nets.to(memory_format=torch.channels_last)
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if fast else None
+    model = TrainModel(nets, cfg.method, cfg.losses, autocast=autocast, channels_last=fast)
+    params = [p for n in trainable for p in getattr(nets, n).parameters()]
+    opt = torch.optim.Adam(params, lr=1e-4, betas=(0.9, 0.99))
+    g = torch.Generator().manual_seed(0)
+    imgs = {o: torch.rand(batch, 3, height, width, generator=g) for o in (0, -1, 1)}
+    K = torch.tensor([[0.82 * width, 0, 0.5 * width], [0, 1.02 * height, 0.5 * height], [0, 0, 1.0]])
+    Ks = torch.stack(intrinsics_pyramid(K, 4))[None].repeat(batch, 1, 1, 1)
+    b = Batch(images=imgs, images_aug=imgs, K=Ks)
+    times = []
+    for i in range(warmup + steps):
+        t = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss = model(b, objective="full", trainable=tuple(sorted(trainable)))["losses"]["total"]
+        loss.backward()
+        opt.step()
+        dt = time.perf_counter() - t
+        if i >= warmup:
+            times.append(dt)
+    med = statistics.median(times)
+    return {"variant": variant, "step_s": times, "median_step_s": med, "samples_per_s": batch / med,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "threads": torch.get_num_threads(), "loss": float(loss)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--size", default="320x256")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--variant", choices=["fp32", "fast"], default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "train_speed.json"))
+    a = ap.parse_args()
+    w, h = (int(x) for x in a.size.lower().split("x"))
+    if a.variant:  # child process
+        print(json.dumps(one(a.variant, a.steps, a.warmup, a.batch, w, h, a.threads)))
+        return
+    results = {}
+    for variant in ("fp32", "fast"):
+        cmd = [sys.executable, __file__, "--variant", variant, "--steps", str(a.steps), "--warmup", str(a.warmup),
+               "--batch", str(a.batch), "--size", a.size] + (["--threads", str(a.threads)] if a.threads else [])
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+        results[variant] = json.loads(out)
+        print(variant, json.dumps({k: v for k, v in results[variant].items() if k != "step_s"}), flush=True)
+    import torch
+
+    doc = {
+        "benchmark": "stage-2 training step (DepthNet+PoseNet+AFNet trained, OFNet frozen), CPU",
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+                    "torch": torch.__version__,
+                    "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None},
+        "batch": a.batch, "size": [w, h], "networks": "ResNet-18, width 1.0",
+        "results": results,
+        "speedup_fast_vs_fp32": results["fp32"]["median_step_s"] / results["fast"]["median_step_s"],
+        "reference": {"samples_per_s": REFERENCE_SAMPLES_PER_S, "source": "issue 5: reference stage-two step ~8.2 s at batch 4 here"},
+        "speedup_fast_vs_reference": results["fast"]["samples_per_s"] / REFERENCE_SAMPLES_PER_S,
+    }
+    from recon.io import write_json_atomic
+
+    write_json_atomic(a.out, doc)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
