@@ -250,7 +250,8 @@ def reconstruct(cfg: RunConfig) -> dict:
     from recon.fusion import TSDFVolume, default_voxel_size
     from recon.geometry import disp_to_depth, invert_transform_np
     from recon.io import write_json_atomic
-    from recon.pointcloud import VoxelCloudAccumulator, depth_to_world_points, voxel_downsample, write_ply
+    from recon.pointcloud import (VoxelCloudAccumulator, depth_to_world_points, pixel_step, voxel_downsample,
+                                  write_ply)
     from recon.trajectory import write_tum
 
     t_start = time.perf_counter()
@@ -460,17 +461,19 @@ def reconstruct(cfg: RunConfig) -> dict:
                     if voxel is None:
                         voxel = default_voxel_size(float(np.median(valid)) if valid.size else float("nan"))
                     tsdf = TSDFVolume(voxel, cfg.truncation, cfg.block_count, cfg.max_depth, cfg.device)
+                    # Back-project every step-th pixel: the clouds are one point per voxel anyway.
+                    step = pixel_step(cfg.points_voxel or voxel, float(np.median(valid)), float(max(K[0, 0], K[1, 1])))
                     cloud_acc = VoxelCloudAccumulator(cfg.points_voxel or voxel)
                     if cfg.evaluate and seq.has_depth and seq.has_poses:
                         seen_acc = VoxelCloudAccumulator(voxel)
                 d_fuse = np.where(np.isfinite(d) & (d <= cfg.max_depth), d, 0.0).astype(np.float32)
                 if tsdf.integrate(d_fuse, f.image, K, T_world[i]):
                     keyframes.append(i)
-                cloud = depth_to_world_points(d_fuse, f.image, K, T_world[i], cfg.max_depth)
+                cloud = depth_to_world_points(d_fuse, f.image, K, T_world[i], cfg.max_depth, step=step)
                 cloud_acc.add(cloud)
                 t0 = timer.add("fusion", t0)
                 if seen_acc is not None and f.depth is not None and f.T_world_cam is not None:
-                    seen_acc.add(depth_to_world_points(f.depth, f.image, K, f.T_world_cam, cfg.max_depth))
+                    seen_acc.add(depth_to_world_points(f.depth, f.image, K, f.T_world_cam, cfg.max_depth, step=step))
                     t0 = timer.add("evaluation", t0)
                 if rec is not None:
                     viz.set_frame(rec, i)
@@ -533,6 +536,7 @@ def reconstruct(cfg: RunConfig) -> dict:
                        "min_weight": cfg.min_weight if cfg.min_weight is not None else float(min(3, tsdf.frames))},
             "mesh": {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))},
             "points": int(len(fused)),
+            "points_pixel_step": step,
             "depth_png_unit_mm": DEPTH_PNG_UNIT_MM,
             "timings_s": {k: round(v, 4) for k, v in timer.seconds.items()},
             "total_s": round(elapsed, 4),

@@ -33,20 +33,31 @@ class PointCloud:
 
 
 def depth_to_world_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                          max_depth: float = 150.0, min_depth: float = 1e-3) -> PointCloud:
+                          max_depth: float = 150.0, min_depth: float = 1e-3, step: int = 1) -> PointCloud:
     """Back-project one frame into coloured world points.
 
     depth: (H, W) mm (0 / NaN = unknown); image: (H, W, 3) float RGB [0, 1]; K: (3, 3) at that
     resolution; T_world_cam: (4, 4) camera-to-world, mm. Pixels outside (min_depth, max_depth]
-    are dropped. Returns a PointCloud in the world frame.
+    are dropped. ``step``: use every step-th pixel in u and v (pixel u' = u / step, so the
+    intrinsics divide by step exactly; see ``pixel_step``). Returns a PointCloud in the world frame.
     """
     depth = np.asarray(depth)
     if depth.ndim != 2 or image.shape[:2] != depth.shape:
         raise ValueError(f"depth (H,W) and image (H,W,3) must match, got {depth.shape} and {image.shape}")
+    if step > 1:
+        depth, image = depth[::step, ::step], image[::step, ::step]
+        K = np.asarray(K, np.float64).copy()
+        K[:2, :3] /= step
     valid = np.isfinite(depth) & (depth > min_depth) & (depth <= max_depth)
     points_cam = backproject_np(np.where(valid, depth, 0.0), K)[valid]  # (M, 3)
     points_world = transform_points_np(T_world_cam, points_cam)
     return PointCloud(points_world.astype(np.float32), np.asarray(image, np.float32)[valid])
+
+
+def pixel_step(voxel_size: float, depth: float, focal: float) -> int:
+    """Largest pixel step whose footprint at ``depth`` (depth / focal * step, mm) stays within one
+    voxel, so subsampling the pixels still puts a point in every voxel the full frame would."""
+    return max(1, int(voxel_size / max(depth / focal, 1e-9)))
 
 
 def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:

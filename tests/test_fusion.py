@@ -143,3 +143,19 @@ def test_ply_loads_in_trimesh_and_open3d(tmp_path):
     op = o3d.io.read_point_cloud(str(tmp_path / "points.ply"))
     assert len(op.points) == len(cloud)
     np.testing.assert_allclose(np.asarray(op.colors), np.rint(cloud.colors * 255) / 255, atol=1e-6)
+
+
+def test_backprojection_pixel_step_is_the_even_pixel_subset():
+    from recon.pointcloud import pixel_step
+
+    T = _pose(1, 2, 5)
+    depth = _plane_depth(T)
+    img = np.random.default_rng(2).random((H, W, 3)).astype(np.float32)
+    full = depth_to_world_points(depth, img, K, T)
+    sub = depth_to_world_points(depth, img, K, T, step=2)
+    keep = np.zeros((H, W), bool)
+    keep[::2, ::2] = True
+    np.testing.assert_allclose(sub.points, full.points[keep.ravel()], atol=1e-4)
+    np.testing.assert_array_equal(sub.colors, full.colors[keep.ravel()])
+    assert pixel_step(1.0, 80.0, 262.4) == 3  # footprint 0.305 mm per pixel
+    assert pixel_step(1.0, 80.0, 50.0) == 1
