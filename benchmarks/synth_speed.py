@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recon.synth import SynthConfig, generate, parse_size, render_sequence  # noqa: E402
+from recon.synth import SynthConfig, SyntheticScene, generate, parse_size  # noqa: E402
 
 
 def machine() -> dict:
@@ -44,8 +44,7 @@ def render_rate(cfg: SynthConfig, repeats: int) -> dict:
     rates, cpu_ms, setups, cast_only, cast_cpu_ms = [], [], [], [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        frames = render_sequence(cfg)
-        _, poses = next(frames)
+        frames = SyntheticScene(cfg).frames()
         next(frames)  # frame 0 includes building the renderer (texture at vertices, BVH)
         setups.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -54,11 +53,11 @@ def render_rate(cfg: SynthConfig, repeats: int) -> dict:
         rates.append((cfg.frames - 1) / (time.perf_counter() - t0))
         cpu_ms.append((time.process_time() - c0) / (cfg.frames - 1) * 1000)
     # baseline: bare ray casting of the same rays, same scene
-    from recon.synth import build_world, to_first_camera
     from recon.synth.render import Renderer
     from recon.synth.texture import PALETTES, SolidTexture
 
-    mesh, poses = to_first_camera(*build_world(cfg))
+    scene = SyntheticScene(cfg)
+    mesh, poses = scene.mesh, scene.poses
     r = Renderer(mesh, SolidTexture(cfg.seed, PALETTES[cfg.scene]), cfg.K, cfg.width, cfg.height)
     rays = []
     for T in poses:
@@ -86,9 +85,8 @@ def write_costs(cfg: SynthConfig, repeats: int) -> dict:
 
     from recon.synth.writer import _tiff_bytes
 
-    frames = render_sequence(SynthConfig(**{**cfg.__dict__, "frames": 10}))
-    next(frames)
-    out = [(left, hit.points) for _, left, _, hit, _ in frames]
+    frames = SyntheticScene(SynthConfig(**{**cfg.__dict__, "frames": 10})).frames()
+    out = [(fr.left, fr.hit.points) for fr in frames]
     png, tiff = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(repeats):

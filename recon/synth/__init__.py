@@ -19,7 +19,7 @@ import shutil
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Iterator, Literal, get_args
 
 import numpy as np
 
@@ -150,48 +150,65 @@ def _stats(values: np.ndarray) -> dict:
 
 
 # --------------------------------------------------------------------------- generation
-def render_sequence(cfg: SynthConfig, progress: bool = False, right_view: bool = False):
-    """Yield ``(index, left uint8 (H,W,3), right uint8 or None, Hit, T_first_cam (4,4))`` per frame.
+@dataclass
+class RenderedFrame:
+    """One rendered frame. left/right: (H, W, 3) uint8 RGB (right only when asked for);
+    hit: the left view's ray cast (depth, camera-frame points, valid mask);
+    T_first_cam: (4, 4) camera-to-first-camera, mm."""
 
-    Also usable without writing anything (the speed benchmark). The first element yielded
-    before the frames is ``(mesh, poses)`` in the first camera's frame.
+    index: int
+    left: np.ndarray
+    right: np.ndarray | None
+    hit: object
+    T_first_cam: np.ndarray
+
+
+class SyntheticScene:
+    """A config's mesh and trajectory, both in the first camera's frame, and their rendering.
+
+    ``mesh``: ``recon.synth.scene.Mesh`` (float32-exact vertices, mm); ``poses``: (N, 4, 4)
+    T_first_cam. ``frames()`` renders them one by one without writing anything.
     """
-    from recon.synth.render import LIGHTINGS, Renderer, exposure_for, median_level, sensor, tone_map
-    from recon.synth.texture import PALETTES, SolidTexture
 
-    cfg.validate()
-    mesh, poses = to_first_camera(*build_world(cfg))
-    yield mesh, poses
-    texture = SolidTexture(cfg.seed, PALETTES[cfg.scene])
-    renderer = Renderer(mesh, texture, cfg.K, cfg.width, cfg.height)
-    lighting = LIGHTINGS[cfg.lighting]
-    ref = SCENE_DEFAULTS[cfg.scene]["ref_distance"]
-    T_cam_right = np.eye(4)
-    T_cam_right[0, 3] = STEREO_BASELINE_MM
-    exposure = None  # fixed from frame 0 unless auto-exposure; None under constant lighting
-    ae_rng = np.random.default_rng([int(cfg.seed), 0xAE])
-    from tqdm import tqdm
+    def __init__(self, cfg: SynthConfig):
+        self.cfg = cfg.validate()
+        self.mesh, self.poses = to_first_camera(*build_world(cfg))
 
-    for i in tqdm(range(cfg.frames), desc="recon synth", unit="frame", disable=not progress):
-        hit = renderer.cast(poses[i])
-        rad = renderer.radiance(hit, lighting, ref)
-        if lighting.falloff:
-            level = median_level(rad, hit.valid)
-            if exposure is None:
-                exposure = exposure_for(level)
-            elif lighting.auto_exposure:
-                # auto-exposure: reacts to the previous frame with lag, plus jitter
-                exposure *= (target / exposure) ** 0.5 * float(np.exp(0.07 * ae_rng.standard_normal()))
-            target = exposure_for(level)
-        noise_rng = np.random.default_rng([int(cfg.seed), i, 0, 0x5E])
-        left = sensor(tone_map(rad, exposure), lighting, noise_rng, hit.valid)
-        right = None
-        if right_view:
-            hit_r = renderer.cast(poses[i] @ T_cam_right)
-            rad_r = renderer.radiance(hit_r, lighting, ref)
-            right = sensor(tone_map(rad_r, exposure), lighting,
-                           np.random.default_rng([int(cfg.seed), i, 1, 0x5E]), hit_r.valid)
-        yield i, left, right, hit, poses[i]
+    def frames(self, progress: bool = False, right_view: bool = False) -> Iterator[RenderedFrame]:
+        from tqdm import tqdm
+
+        from recon.synth.render import (AE_JITTER, AE_RATE, LIGHTINGS, Renderer, exposure_for, median_level,
+                                        sensor, tone_map)
+        from recon.synth.texture import PALETTES, SolidTexture
+
+        cfg = self.cfg
+        renderer = Renderer(self.mesh, SolidTexture(cfg.seed, PALETTES[cfg.scene]), cfg.K, cfg.width, cfg.height)
+        lighting = LIGHTINGS[cfg.lighting]
+        ref = SCENE_DEFAULTS[cfg.scene]["ref_distance"]
+        T_cam_right = np.eye(4)
+        T_cam_right[0, 3] = STEREO_BASELINE_MM
+        exposure = None  # None under constant lighting; else set from frame 0
+        target = None
+        ae_rng = np.random.default_rng([int(cfg.seed), 0xAE])
+        for i in tqdm(range(cfg.frames), desc="recon synth", unit="frame", disable=not progress):
+            hit = renderer.cast(self.poses[i])
+            rad = renderer.radiance(hit, lighting, ref)
+            if lighting.falloff:
+                ideal = exposure_for(median_level(rad, hit.valid))
+                if exposure is None:
+                    exposure = ideal
+                elif lighting.auto_exposure:
+                    # auto-exposure: corrects part of the previous frame's error (lag), plus jitter
+                    exposure *= (target / exposure) ** AE_RATE * float(np.exp(AE_JITTER * ae_rng.standard_normal()))
+                target = ideal
+            left = sensor(tone_map(rad, exposure), lighting, np.random.default_rng([int(cfg.seed), i, 0, 0x5E]),
+                          hit.valid)
+            right = None
+            if right_view:  # the same sensor settings, its own noise
+                hit_r = renderer.cast(self.poses[i] @ T_cam_right)
+                right = sensor(tone_map(renderer.radiance(hit_r, lighting, ref), exposure), lighting,
+                               np.random.default_rng([int(cfg.seed), i, 1, 0x5E]), hit_r.valid)
+            yield RenderedFrame(i, left, right, hit, self.poses[i])
 
 
 def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False) -> Path:
@@ -213,13 +230,14 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
     try:
         K = cfg.K
         writer_cls = WRITERS[cfg.layout]
-        frames = render_sequence(cfg, progress=progress, right_view=writer_cls.needs_right_view)
-        mesh, poses = next(frames)
+        synthetic = SyntheticScene(cfg)
+        mesh, poses = synthetic.mesh, synthetic.poses
         writer = writer_cls(tmp, K, STEREO_BASELINE_MM, cfg.width, cfg.height)
         depth_min, depth_max, depth_medians, valid_fraction = np.inf, 0.0, [], []
         try:
-            for i, left, right, hit, T_first_cam in frames:
-                writer.write(i, left, right, hit.points, invert_transform_np(T_first_cam))
+            for fr in synthetic.frames(progress=progress, right_view=writer_cls.needs_right_view):
+                hit = fr.hit
+                writer.write(fr.index, fr.left, fr.right, hit.points, invert_transform_np(fr.T_first_cam))
                 d = hit.depth[hit.valid]
                 if d.size:
                     depth_min, depth_max = min(depth_min, float(d.min())), max(depth_max, float(d.max()))
