@@ -289,3 +289,36 @@ def test_existing_output_needs_overwrite(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
     assert not (out / "keep.txt").exists() and len(list((out / "image_02/data").glob("*.png"))) == 2
     assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no temporary folders left behind
+
+
+# ----------------------------------------------------------------------------- closed form + misses
+def test_renderer_tilted_plane_closed_form_and_misses():
+    from recon.synth.render import LIGHTINGS, Renderer, sensor, tone_map
+    from recon.synth.scene import Mesh
+    from recon.synth.texture import PALETTES, SolidTexture
+
+    # plane z = 40 + 0.5 x, only for x >= 0 (the left part of the image sees nothing)
+    xs = np.linspace(0.0, 200.0, 41)
+    ys = np.linspace(-200.0, 200.0, 81)
+    X, Y = np.meshgrid(xs, ys)
+    verts = np.stack([X, Y, 40 + 0.5 * X], -1).reshape(-1, 3)
+    idx = np.arange(verts.shape[0]).reshape(X.shape)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    K = _K(64, 48)
+    r = Renderer(Mesh(verts, faces), SolidTexture(0, PALETTES["abdomen"]), K, 64, 48)
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 5.0]  # camera 5 mm along +z: the plane is at z_cam = 35 + 0.5 x
+    hit = r.cast(T)
+    u, v = np.meshgrid(np.arange(64), np.arange(48))
+    xn = (u - K[0, 2]) / K[0, 0]  # x = xn * z on the pixel's ray
+    # z_cam = 35 + 0.5 xn z  ->  z = 35 / (1 - 0.5 xn), hit where x = xn z >= 0
+    expected = 35.0 / (1.0 - 0.5 * xn)
+    hits = xn > 1e-3
+    misses = xn < -1e-3
+    assert hit.valid[hits].all() and not hit.valid[misses].any()
+    np.testing.assert_allclose(hit.depth[hits], expected[hits], atol=1e-4)
+    assert (hit.depth[misses] == 0).all() and (hit.points[misses] == 0).all()
+    img = sensor(tone_map(r.radiance(hit, LIGHTINGS["endoscope"], 70.0), 1.0), LIGHTINGS["endoscope"],
+                 np.random.default_rng(0), hit.valid)
+    assert (img[misses] == 0).all() and img[hits].mean() > 10
