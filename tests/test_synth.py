@@ -322,3 +322,10 @@ def test_renderer_tilted_plane_closed_form_and_misses():
     img = sensor(tone_map(r.radiance(hit, LIGHTINGS["endoscope"], 70.0), 1.0), LIGHTINGS["endoscope"],
                  np.random.default_rng(0), hit.valid)
     assert (img[misses] == 0).all() and img[hits].mean() > 10
+
+
+def test_cli_names_match_library():
+    import recon.commands.synth as cmd
+    import recon.synth as synth
+
+    assert (cmd.SCENES, cmd.LIGHTINGS, cmd.LAYOUTS) == (synth.SCENES, synth.LIGHTING_NAMES, synth.LAYOUTS)

@@ -8,6 +8,7 @@ DESCRIPTION = (
     "Intrinsics: fx = 0.82 W, fy = 1.02 H, principal point at the centre. Deterministic per --seed."
 )
 
+# the valid names (validated, with a one-line error, by recon.synth.SynthConfig.validate)
 SCENES = ("abdomen", "colon")
 LIGHTINGS = ("constant", "endoscope", "severe")
 LAYOUTS = ("scared", "scared-download")
@@ -16,21 +17,21 @@ LAYOUTS = ("scared", "scared-download")
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output folder (must not exist or be empty unless --overwrite)")
-    parser.add_argument("--scene", default="abdomen", metavar="NAME",
+    parser.add_argument("--scene", default="abdomen", metavar="{" + ",".join(SCENES) + "}",
                         help="abdomen: tissue surface with folds seen from 40-110 mm; "
                              "colon: tube with haustral folds traversed from inside")
-    parser.add_argument("--lighting", default="endoscope", metavar="NAME",
+    parser.add_argument("--lighting", default="endoscope", metavar="{" + ",".join(LIGHTINGS) + "}",
                         help="constant: albedo only, brightness constancy holds exactly; endoscope: light at the "
                              "camera with inverse-square falloff, Lambert + specular, vignetting; severe: plus "
                              "auto-exposure changes, stronger speculars and interreflection-like ambient light")
     parser.add_argument("--frames", type=int, default=60, help="number of frames")
     parser.add_argument("--size", default="320x256", metavar="WxH", help="image size in pixels (even, 32-4096)")
     parser.add_argument("--seed", type=int, default=0, help="seed of scene, texture, trajectory and noise")
-    parser.add_argument("--layout", default="scared", metavar="NAME",
+    parser.add_argument("--layout", default="scared", metavar="{" + ",".join(LAYOUTS) + "}",
                         help="scared: extracted PNG/TIFF/JSON tree (image_02/data/...); scared-download: "
                              "data/rgb.mp4 (left over right view) with frame_data.tar.gz and scene_points.tar.gz")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out folder")
-    parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args) -> int:
@@ -43,7 +44,7 @@ def run(args) -> int:
     cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
                       seed=args.seed, layout=args.layout).validate()
     start = time.perf_counter()
-    out = generate(cfg, args.out, progress=args.progress, overwrite=args.overwrite)
+    out = generate(cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite)
     meta = json.loads((out / "sequence.json").read_text())
     d, tr, rot = meta["depth_mm"], meta["translation_mm_per_frame"], meta["rotation_deg_per_frame"]
     print(f"wrote {out} ({cfg.layout} layout) in {time.perf_counter() - start:.1f} s: {cfg.frames} frames "
