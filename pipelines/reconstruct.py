@@ -254,8 +254,6 @@ def reconstruct(cfg: RunConfig) -> dict:
                                   write_ply)
     from recon.trajectory import write_tum
 
-    t_start = time.perf_counter()
-    timer = _Timer()
     if cfg.stride < 1:
         raise ReconError(f"--stride {cfg.stride}: must be >= 1")
     if cfg.batch_size < 1:
@@ -265,9 +263,11 @@ def reconstruct(cfg: RunConfig) -> dict:
     if cfg.scale is not None and not (np.isfinite(cfg.scale) and cfg.scale > 0):
         raise ReconError(f"--scale {cfg.scale}: must be a positive number")
 
-    # ---- sequence (the default generates the synthetic demo on first use)
+    # ---- sequence (the default generates the synthetic demo on first use; not timed)
     if cfg.sequence == DEMO_SEQUENCE:
         ensure_demo_sequence(cfg.data_root, cfg.verbose)
+    t_start = time.perf_counter()
+    timer = _Timer()
     seq = open_sequence(cfg.sequence, cfg.data_root)
     n_frames = len(seq) if cfg.max_frames is None else min(len(seq), int(cfg.max_frames))
     if n_frames < 1:
