@@ -101,7 +101,7 @@ class Setting:
 SETTINGS: dict[str, Setting] = {
     # Sized on this 2-core CPU shared with other jobs (1 thread): at 128x96, width 0.25, batch 4 a
     # baseline step took ~0.6 s and a full-model step ~1.6 s; 18 runs take ~70 min.
-    "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=200, flow_steps=80, epochs=1000, lr=2e-4, lr_step_epochs=1000,
+    "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=200, flow_steps=80, epochs=1000, lr=1e-4, lr_step_epochs=1000,
                    train_seeds=[0, 1], test_seeds=[100], train_frames=40, test_frames=30),
     # The paper's settings (320x256, width 1.0, batch 12, 20 + 20 epochs, lr 1e-4 x 0.1 after 10).
     "paper": Setting("paper", 320, 256, 1.0, 12, steps=None, flow_steps=None, epochs=20, lr=1e-4, lr_step_epochs=10,
@@ -266,7 +266,7 @@ def write_sample(networks, pred, images, k: int, path: Path) -> None:
     """One held-out frame: target | disparity | appearance flow |C| | visibility V, as one PNG.
 
     AF/V come from ``Predictor.appearance`` when the run has AFNet and OFNet; with AFNet alone
-    (AM only) AFNet is run on the raw pair (as that variant trains it) and V is all ones; without
+    (AM only) AFNet is run on the raw pair (as that variant trains it) and there is no V; without
     AFNet the panels say "n/a".
     """
     import cv2
@@ -287,18 +287,51 @@ def write_sample(networks, pred, images, k: int, path: Path) -> None:
     elif getattr(networks, "af", None) is not None:
         with torch.inference_mode():  # adapter: Predictor.appearance needs OFNet
             af = networks.af.float()(src.float(), tgt.float()).flow[0][0].numpy()
-        vis = np.ones((h, w), np.float32)
+        vis = None  # no OFNet: no visibility mask (the variant trains unmasked)
     rgb = cv2.cvtColor((tgt[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
     panels = [_labelled(rgb, "target"), _labelled(_colorize(disp), "disparity")]
     if af is not None:
         mag = np.abs(af).mean(0)
         panels.append(_labelled(_colorize(mag, 0.0, max(float(mag.max()), 1e-6)), f"|C| (max {mag.max():.3f})"))
-        panels.append(_labelled(cv2.cvtColor((vis * 255).astype(np.uint8), cv2.COLOR_GRAY2BGR), "visibility V"))
+        panels.append(_labelled(na, "V: n/a (no OFNet)") if vis is None else
+                      _labelled(cv2.cvtColor((vis * 255).astype(np.uint8), cv2.COLOR_GRAY2BGR), "visibility V"))
     else:
         panels += [_labelled(na, "|C|: n/a (no AFNet)"), _labelled(na, "V: n/a (no OFNet)")]
     sheet = np.concatenate(panels, 1)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, lambda p: cv2.imwrite(str(p), sheet))
+
+
+def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict | None:
+    """Table 2 metrics of a constant depth map (median-scaled per frame: no network at all) on the
+    held-out frames -- the floor a trained DepthNet has to beat. Cached in ``<out>/reference``."""
+    import numpy as np
+
+    from recon import metrics as M
+    from recon.data import open_sequence
+    from recon.io import write_json_atomic
+    from recon.stats import summarize
+
+    cache = out / "reference" / f"{lighting}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    _, test = sequences(setting, lighting)
+    if not all((out / "data" / "synthetic" / n / "sequence.json").is_file() for n in test):
+        return None
+    rows = []
+    for name in test:
+        seq = open_sequence(f"synthetic/{name}", out / "data")
+        for i in range(len(seq)):
+            gt = seq.frame(i, size=(setting.width, setting.height)).depth
+            try:
+                rows.append(M.depth_metrics(np.ones_like(gt), gt, 1e-3, MAX_DEPTH_MM, median_scaling=True))
+            except ValueError:
+                continue
+    if not rows:
+        return None
+    ref = {"depth": {k: summarize([r[k] for r in rows]) for k in M.DEPTH_METRICS}, "n_frames": len(rows)}
+    write_json_atomic(cache, ref)
+    return ref
 
 
 # --------------------------------------------------------------------------- one run, cached
@@ -384,7 +417,7 @@ def claim_verdict(tables: dict[str, dict]) -> dict:
     return verdict
 
 
-def build_tables(out: Path, lightings, variants) -> dict:
+def build_tables(out: Path, lightings, variants, setting: Setting) -> dict:
     """Everything the report needs, from the cached eval.json files only."""
     tables, missing = {}, []
     for lighting in lightings:
@@ -395,7 +428,8 @@ def build_tables(out: Path, lightings, variants) -> dict:
                 runs[v] = json.loads(cache.read_text())
             else:
                 missing.append(f"{lighting}/{v}")
-        tables[lighting] = {"runs": runs, "compare": compare_to_baseline(runs)}
+        tables[lighting] = {"runs": runs, "compare": compare_to_baseline(runs),
+                            "reference": constant_depth_reference(out, lighting, setting)}
     return {"tables": tables, "missing": missing, "verdict": claim_verdict(tables)}
 
 
@@ -497,6 +531,12 @@ def render_report(result: dict, meta: dict, img_links: dict[str, str]) -> str:
             pw = _p(c["wilcoxon_p"]) if c else "--"
             lines.append(f"| {row_id} | {label} | {_fmt(d['abs_rel'])} | {_fmt(d['sq_rel'])} | {_fmt(d['rmse'], 2)} | "
                          f"{_fmt(d['rmse_log'])} | {_fmt(d['a1'])} | {_fmt(p['ate'], 2)} | {delta} | {pt} | {pw} |")
+        ref = tab.get("reference")
+        if ref:
+            d = ref["depth"]
+            lines.append(f"| -- | *constant depth, median-scaled (no network)* | {_fmt(d['abs_rel'])} | "
+                         f"{_fmt(d['sq_rel'])} | {_fmt(d['rmse'], 2)} | {_fmt(d['rmse_log'])} | {_fmt(d['a1'])} | "
+                         f"-- | | | |")
         if runs:
             any_run = next(iter(runs.values()))
             lines += ["", f"{any_run['n_frames']} held-out frames, {any_run['n_snippets']} snippets per variant."]
@@ -520,6 +560,19 @@ def closing_notes(result: dict, setting: Setting) -> str:
                      f"from scratch for a few hundred steps, so absolute errors are high and differences between "
                      f"variants are partly training noise (one seed per variant). The `paper` setting runs the same "
                      f"code at the paper's sizes on a GPU.")
+    for lighting, tab in result["tables"].items():
+        ref, runs = tab.get("reference"), tab["runs"]
+        if not ref or not runs:
+            continue
+        floor = ref["depth"]["abs_rel"]["mean"]
+        below = [v for v, r in runs.items() if r["depth"]["abs_rel"]["mean"] < floor]
+        if not below:
+            parts.append(f"Under `{lighting}` no variant beats a median-scaled constant depth map (Abs Rel "
+                         f"{floor:.3f}): at this budget the DepthNets have not learned usable structure yet, so the "
+                         f"comparison says little about the method.")
+        else:
+            parts.append(f"Under `{lighting}` {len(below)} of {len(runs)} variants beat a median-scaled constant depth "
+                         f"map (Abs Rel {floor:.3f}): {', '.join(below)}.")
     sv = v.get("severe")
     if sv is not None and not sv["holds"]:
         parts.append(f"The severe-lighting target is missed with the measured change of {sv['rel_change']:+.1%} "
@@ -647,7 +700,7 @@ def _main(args, argv: list[str]) -> int:
             train_specs, test_specs = specs[lighting]
             ensure_run(out, lighting, variant, setting, train_specs, test_specs, args.device, threads,
                        progress=not args.no_progress)
-    result = build_tables(out, lightings, variants)
+    result = build_tables(out, lightings, variants, setting)
     runs = [r for t in result["tables"].values() for r in t["runs"].values()]
     cmd_base = "python benchmarks/ablation.py " + ("--smoke" if setting.name == "smoke" else f"--setting {setting.name}")
     sel = ""
@@ -672,6 +725,7 @@ def _main(args, argv: list[str]) -> int:
 
     summary = {"meta": meta, "missing": result["missing"], "verdict": result["verdict"], "tables": {
         lt: {"compare": t["compare"],
+             "reference": t["reference"],
              "runs": {v: {k: r[k] for k in ("depth", "pose", "n_frames", "n_snippets", "train_seconds", "train_steps",
                                             "eval_seconds", "train_invocations")}
                       for v, r in t["runs"].items()}}
