@@ -25,7 +25,7 @@ optim:
   lr_step_epochs: 6
 stages:
   - {name: stage1, objective: flow, train: [of], epochs: 5}
-  - {name: stage2, objective: full, train: [depth, pose, af], epochs: 8}
+  - {name: stage2, objective: full, train: [depth, pose, af], epochs: 12}
 checkpoint:
   every_steps: 50
 log:

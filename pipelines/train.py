@@ -581,6 +581,11 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
             stage = cfg.stages[k]
             trainable = set(stage.train)
             _set_trainable(networks, trainable)
+            if (d.main and stage.objective == "full" and cfg.method.use_cm and "of" not in trainable
+                    and not any("of" in s.train for s in cfg.stages[:k]) and not cfg.init.weights):
+                warnings.warn(f"stage '{stage.name}' uses a frozen OFNet that no earlier stage trained and "
+                              f"init.weights does not provide; set init.weights=<stage-1 run>/final.ckpt",
+                              stacklevel=2)
             optimizers, schedulers = _make_optimizers(cfg, stage, networks)
             if ckpt is not None and state.stage == k and ckpt.get("optimizers"):
                 for key, o in optimizers.items():

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Depth accuracy of the shipped demo model (recon/assets/demo.ckpt) on the held-out synthetic
+# sequences made by scripts/make_demo_model.sh (seeds 101, 102; not used for training), with
+# Table 2's metrics and per-frame median scaling, next to a flat (constant-depth) prediction as a
+# floor: synthetic depth varies little within a frame, so median scaling alone scores well.
+#   scripts/eval_demo_model.sh [OUT_DIR]     (default runs/demo-eval)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RECON=${RECON:-.venv/bin/recon}
+PY=${PY:-.venv/bin/python}
+ROOT=${RECON_DATA:-data}
+OUT=${1:-runs/demo-eval}
+mkdir -p "$OUT"
+for name in demo-val-endoscope-101 demo-val-severe-102; do
+  "$RECON" predict --weights recon/assets/demo.ckpt --input "$ROOT/synthetic/$name/image_02/data" \
+    --out "$OUT/$name" --size 160x128
+  "$PY" -c "import numpy as np, sys; d = np.load(sys.argv[1]); np.save(sys.argv[2], np.ones_like(d))" \
+    "$OUT/$name/depth.npy" "$OUT/$name-flat.npy"
+  "$RECON" eval-depth --pred "$OUT/$name/depth.npy" --gt "$ROOT/synthetic/$name" --compare "$OUT/$name-flat.npy" \
+    --json "$OUT/$name.json"
+done
