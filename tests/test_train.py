@@ -54,7 +54,8 @@ def test_stage2_keeps_ofnet_fixed_and_gradient_free(seq_dir):
     cfg = load_train_config(CONFIGS / "stage2.yaml", tiny(seq_dir, "stages.0.max_steps=2"))
     init = T._init_networks(cfg, T.Dist())  # the same seeded initialisation train() starts from
     before = {n: params(m) for n, m in init.present().items()}
-    res = T.train(cfg, None)
+    with pytest.warns(UserWarning, match="frozen OFNet that no earlier stage trained"):
+        res = T.train(cfg, None)
     nets = res.networks
     assert not changed(before["of"], nets.of)
     assert all(p.grad is None for p in nets.of.parameters())
