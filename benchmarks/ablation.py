@@ -510,7 +510,8 @@ def render_report(result: dict, meta: dict, img_links: dict[str, str]) -> str:
               f"GPU: {meta['machine']['gpu'] or 'none'}; torch {meta['machine']['torch']}, "
               f"{meta['threads'] or 'default'} torch thread(s).",
               f"- Wall time: {meta['train_seconds'] / 60:.1f} min training + {meta['eval_seconds'] / 60:.1f} min "
-              f"evaluation summed over the cached runs (this invocation: {meta['wall_seconds'] / 60:.1f} min).", "",
+              f"evaluation summed over the cached runs; {meta['span_seconds'] / 60:.1f} min from the first run's start to "
+              f"the last evaluation (data generation included; longer if spread over sittings).", "",
               "Commands:", "", "```", meta["run_command"], meta["report_command"], "```", ""]
     for lighting, tab in result["tables"].items():
         runs, cmp = tab["runs"], tab["compare"]
@@ -559,7 +560,7 @@ def closing_notes(result: dict, setting: Setting) -> str:
                      f"budget (320x256, width 1.0, batch 12, 20 + 20 epochs): the networks are small and trained "
                      f"from scratch for a few hundred steps, so absolute errors are high and differences between "
                      f"variants are partly training noise (one seed per variant). The `paper` setting runs the same "
-                     f"code at the paper's sizes on a GPU.")
+                     f"code at the paper's sizes on a GPU; its numbers are not part of this report.")
     for lighting, tab in result["tables"].items():
         ref, runs = tab.get("reference"), tab["runs"]
         if not ref or not runs:
@@ -627,6 +628,18 @@ def run_order(lightings: list[str], variants: list[str]) -> list[tuple[str, str]
     key = [v for v in ("baseline", "full") if v in variants]
     first = [(lt, v) for lt in lightings for v in key]
     return first + [(lt, v) for lt in lightings for v in variants if v not in key]
+
+
+def _copy_png(src: Path, dst: Path, max_width: int = 1100) -> None:
+    """Copy a sample sheet for the docs, halved while wider than ``max_width`` (keeps the repo small)."""
+    import cv2
+
+    from recon.io import write_atomic
+
+    img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+    while img.shape[1] > max_width:
+        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    write_atomic(dst, lambda p: cv2.imwrite(str(p), img))
 
 
 def resolve_setting(args) -> Setting:
@@ -720,6 +733,10 @@ def _main(args, argv: list[str]) -> int:
         "eval_seconds": sum(r.get("eval_seconds") or 0.0 for r in runs),
     }
     meta["wall_seconds"] = time.time() - t_start
+    evals = [run_dir_of(out, lt, v) / "eval.json" for lt in lightings for v in variants]
+    stamps = [p.stat().st_mtime for p in evals if p.is_file()]
+    # first settings.json write to the last eval.json: the wall time of the sittings (incl. data generation)
+    meta["span_seconds"] = (max(stamps) - (out / "settings.json").stat().st_mtime) if stamps else 0.0
     meta["notes"] = closing_notes(result, setting)
     from recon.io import write_json_atomic, write_text_atomic
 
@@ -742,10 +759,7 @@ def _main(args, argv: list[str]) -> int:
             if src.is_file():
                 img_dir.mkdir(parents=True, exist_ok=True)
                 dst = img_dir / f"ablation_{pick}_{v}.png"
-                data = src.read_bytes()
-                from recon.io import write_atomic
-
-                write_atomic(dst, lambda p, data=data: p.write_bytes(data))
+                _copy_png(src, dst)
                 links[f"{pick} / {VARIANTS[v][2]}"] = os.path.relpath(dst, report.parent)
         write_text_atomic(report, render_report(result, meta, links))
         print(f"report: {report}", file=sys.stderr)
