@@ -12,8 +12,10 @@ the stage (objective + trained networks). Per source frame ``o`` (offsets from t
 * appearance (``use_af``): AFNet on [registered source, target] (raw frames) gives C at 4 scales,
   upsampled; refined target = ``calibrate_brightness(target, C_s, V)``.
 * structure/motion: DepthNet on the target (4 scales, upsampled to full resolution), PoseNet per
-  source in the Monodepth2 order: offset < 0 feeds [I_o, I_0] and inverts, offset > 0 feeds
-  [I_0, I_o]; the matrix T_src_tgt maps target points into the source view.
+  source on [source, target] for every offset, no inversion (AF-SfMLearner's order, unlike
+  Monodepth2's temporal order + invert): its matrix is T_src_tgt, mapping target points into
+  the source view. Released AF-SfMLearner weights, ``recon predict`` and ``Predictor`` share
+  this convention, so a model trained here and a released one are interchangeable.
 * terms per scale: D(warped source, refined target; V), L_ax(registered source, refined; V),
   L_rs(C_s; target - registered_s; V), L_es(disp_s, target_s) / 2^s, combined by
   ``recon.losses.combine_scales`` (mean over sources and scales, weighted).
@@ -234,13 +236,9 @@ class TrainModel(nn.Module):
                     af_up[s] = L.upsample_to(C[s], size)
                     refined[s] = L.calibrate_brightness(tgt, af_up[s], V)
 
-            # motion module (Monodepth2 order; see module docstring)
-            if o < 0:
-                pose = self._net("pose", "pose" in grad, src_aug, tgt_aug)
-                T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=True)
-            else:
-                pose = self._net("pose", "pose" in grad, tgt_aug, src_aug)
-                T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
+            # motion module: [source, target] -> T_src_tgt (see module docstring)
+            pose = self._net("pose", "pose" in grad, src_aug, tgt_aug)
+            T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
 
             for s in range(NUM_SCALES):
                 pix, _ = geometry.rigid_flow_pixels(depth_full[s], T_src_tgt, K, grid)

@@ -174,7 +174,7 @@ class Predictor:
     @torch.inference_mode()
     def relative_poses(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """source, target: (N, 3, H, W) -> T_src_tgt (N, 4, 4) float64 (maps target-camera points
-        into the source camera; Monodepth2 convention, not inverted)."""
+        into the source camera: the convention AF-SfMLearner trains with, not inverted)."""
         self._check(source, "source")
         self._check(target, "target")
         net = self._net("pose")

@@ -349,3 +349,52 @@ def test_cli_errors_exit_2(tmp_path, capsys):
     assert main(["train", "--config", str(CONFIGS / "af_stagewise.yaml"), "init.imagenet=none",
                  "--out", str(tmp_path / "r")]) == 2
     assert "data.train is empty" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- pose convention
+def test_pose_convention_source_target_gives_T_src_tgt(tmp_path):
+    """With GT depth and a PoseNet that answers GT motion in the documented convention
+    (input [source, target] -> T_src_tgt, as AF-SfMLearner and ``Predictor`` use), the data
+    term under constant lighting is far lower than when it answers the inverse motion."""
+    from nets.outputs import DepthOutput, PoseOutput
+    from recon import geometry
+    from recon.data import open_sequence
+    from recon.data.batch import Sample, collate
+    from recon.synth import SynthConfig, generate
+
+    seq = open_sequence(str(generate(SynthConfig(frames=3, width=64, height=64, seed=5, lighting="constant"),
+                                     tmp_path / "c", progress=False)))
+    frames = [seq.frame(i) for i in range(3)]
+    img = {o: torch.from_numpy(frames[1 + o].image).permute(2, 0, 1) for o in (0, -1, 1)}
+    K = torch.stack(geometry.intrinsics_pyramid(torch.from_numpy(frames[1].intrinsics.K).float(), 4))
+    batch = collate([Sample(images=img, images_aug=img, K=K)])
+    T_w = {o: torch.from_numpy(frames[1 + o].T_world_cam) for o in (0, -1, 1)}
+    T_src_tgt = {o: torch.linalg.inv(T_w[o]) @ T_w[0] for o in (-1, 1)}  # target points -> source camera
+    gt_disp = geometry.depth_to_disp(torch.from_numpy(frames[1].depth)[None, None].float())
+
+    class GTDepth(torch.nn.Module):
+        def forward(self, image):
+            return DepthOutput([geometry.resize(gt_disp, (64 // 2**s, 64 // 2**s), "nearest") for s in range(4)])
+
+    class GTPose(torch.nn.Module):
+        def __init__(self, inverse: bool):
+            super().__init__()
+            self.inverse = inverse
+
+        def forward(self, first, second):
+            assert torch.equal(second, batch.images[0]), "PoseNet must see the target second"
+            o = next(o for o in (-1, 1) if torch.equal(first, batch.images[o]))
+            T = torch.linalg.inv(T_src_tgt[o]) if self.inverse else T_src_tgt[o]
+            aa = geometry.matrix_to_axis_angle(T[None, :3, :3])
+            return PoseOutput(aa.float(), T[None, :3, 3].float())
+
+    cfg = load_train_config(CONFIGS / "baseline.yaml", ["nets.width=0.25", "init.imagenet=none"])
+    terms = {}
+    for inverse in (False, True):
+        nets = T._init_networks(cfg, T.Dist())
+        nets.depth, nets.pose = GTDepth(), GTPose(inverse)
+        with torch.no_grad():
+            terms[inverse] = TrainModel(nets, cfg.method, cfg.losses)(batch, trainable=("depth", "pose"))["losses"]["data"].item()
+    # GT warps leave resampling blur + sensor noise (SSIM is sensitive to it at 64x64: ~0.13);
+    # the inverse motion warps every pixel the wrong way (~0.30, as bad as no warp at all).
+    assert terms[False] < 0.5 * terms[True], terms
