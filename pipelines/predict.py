@@ -47,6 +47,8 @@ class PredictConfig:
     png: bool = False
     """Also write colour-mapped disparity PNGs."""
     pose_scale: float | None = None
+    monodepth2: bool = False
+    """Weights are Monodepth2's: inputs normalised inside the encoders, pose scale 0.01 by default."""
     """PoseNet output scale; None: the checkpoint's (0.001 for reference folders; 0.01 for Monodepth2 weights)."""
     progress: bool = True
     """Show a progress bar."""
@@ -120,7 +122,10 @@ def predict(cfg: PredictConfig) -> dict:
 
     files = list_images(cfg.input)
     device = resolve_device(cfg.device)
-    networks, info = load_networks(cfg.weights, "cpu", pose_scale=cfg.pose_scale)
+    overrides = {"pose_scale": cfg.pose_scale}
+    if cfg.monodepth2:
+        overrides = {"normalize_input": True, "pose_scale": 0.01 if cfg.pose_scale is None else cfg.pose_scale}
+    networks, info = load_networks(cfg.weights, "cpu", **overrides)
     size = check_size(cfg.size or info.get("size") or DEFAULT_SIZE)
     predictor = Predictor(networks, device=device, precision=cfg.precision, batch_size=cfg.batch_size)
     out = Path(cfg.out)

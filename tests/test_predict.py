@@ -113,3 +113,20 @@ def test_appearance_outputs():
     assert out.refined.min() >= 0 and out.refined.max() <= 1
     # refined = clamp(target + C * V)
     torch.testing.assert_close(out.refined, (y + out.af * out.visibility).clamp(0, 1))
+
+
+def test_predict_monodepth2_flag_normalises_inputs_and_scales_poses(setup, tmp_path):
+    """--monodepth2: the encoders see (x - 0.45) / 0.225 (Monodepth2's own preprocessing) and
+    the pose translation is 10x the AF-SfMLearner scaling (0.01 vs 0.001)."""
+    root, nets, weights, frames = setup
+    out = tmp_path / "m2"
+    rc = main(["predict", "--weights", str(weights), "--input", str(frames), "--out", str(out), "--size", "96x64",
+               "--precision", "fp32", "--monodepth2", "--no-progress"])
+    assert rc == 0
+    disp, poses = np.load(out / "disp.npy"), np.load(out / "poses.npy")
+    f = [_load_rgb(frames / n, (96, 64)) for n in ("1.png", "2.png", "10.png")]
+    norm = [(x - 0.45) / 0.225 for x in f]
+    with torch.no_grad():
+        np.testing.assert_allclose(disp[0], nets.depth(norm[0]).disp[0][0, 0].numpy(), atol=1e-5)
+        p = nets.pose(norm[1], norm[0])  # pose decoder scale 0.001 in `nets`
+    np.testing.assert_allclose(poses[0][:3, 3], 10 * p.translation[0].double().numpy(), rtol=1e-4, atol=1e-9)

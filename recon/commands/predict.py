@@ -33,6 +33,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--pose-scale", type=float, default=None,
                         help="PoseNet output scale: 0.001 for AF-SfMLearner weights (used for reference folders "
                              "when not given; a recon checkpoint keeps its own), 0.01 for Monodepth2 weights")
+    parser.add_argument("--monodepth2", action="store_true",
+                        help="weights are Monodepth2's own: normalise inputs with (x - 0.45) / 0.225 inside the "
+                             "encoders as Monodepth2 does, and use pose scale 0.01 unless --pose-scale is given")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
 
 
@@ -43,7 +46,7 @@ def run(args) -> int:
         weights=args.weights, input=args.input, out=args.out,
         size=parse_size(args.size) if args.size else None,
         device=args.device, precision=args.precision, batch_size=args.batch_size,
-        png=args.png, pose_scale=args.pose_scale, progress=args.progress,
+        png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
     )
     summary = predict(cfg)
     print(f"recon predict: {summary['num_frames']} frames, {summary['num_poses']} poses "
