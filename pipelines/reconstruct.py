@@ -80,6 +80,7 @@ class RunConfig:
     recording: bool = True  # write recording.rrd
     spawn: bool = False  # also stream to a spawned rerun viewer
     appearance: bool = True  # log AFNet/OFNet outputs on keyframes when the weights have them
+    appearance_every: int = 10  # ... on every N-th keyframe: three extra network passes each, for viewing only
     evaluate: bool = True  # depth / pose / mesh metrics against GT when present
     eval_samples: int = 20000  # mesh-metric query samples (the KD-tree side gets 10x)
     progress: bool = True
@@ -481,7 +482,9 @@ def reconstruct(cfg: RunConfig) -> dict:
                     viz.log_trajectory(rec, T_world[: i + 1, :3, 3])
                     small = voxel_downsample(cloud, 2.0 * voxel)
                     viz.log_points(rec, f"kf_{i:06d}", small.points, small.colors, radius=0.5 * voxel)
-                    if cfg.appearance and has_flow_nets and i > 0:
+                    k = len(keyframes) - 1  # this keyframe's number: log the 2nd, then every N-th
+                    if cfg.appearance and has_flow_nets and i > 0 and k >= 1 and \
+                            (k - 1) % max(cfg.appearance_every, 1) == 0:
                         src_img = images[j - 1] if j > 0 else chunk_prev
                         app = predictor.appearance(src_img[None], images[j][None])
                         viz.log_appearance(rec, _to_hwc(app.af), _to_hwc(app.of), _to_hwc(app.visibility),

@@ -60,6 +60,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--spawn", action="store_true", help="also stream the recording to a spawned rerun viewer")
     parser.add_argument("--no-appearance", dest="appearance", action="store_false",
                         help="do not log AFNet/OFNet outputs to the recording")
+    parser.add_argument("--appearance-every", type=int, default=10,
+                        help="log AFNet/OFNet outputs (appearance flow, optical flow, visibility, refined frame) "
+                             "on every N-th keyframe; each costs three extra network passes")
     parser.add_argument("--no-eval", dest="evaluate", action="store_false",
                         help="skip the metrics against GT")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
@@ -75,7 +78,7 @@ def run(args) -> int:
         depth_on_keyframes_only=args.depth_on_keyframes_only, voxel_size=args.voxel_size,
         truncation=args.truncation, block_count=args.block_count, min_weight=args.min_weight,
         batch_size=args.batch_size, size=args.size, max_frames=args.frames, recording=args.recording,
-        spawn=args.spawn, appearance=args.appearance, evaluate=args.evaluate, progress=args.progress,
+        spawn=args.spawn, appearance=args.appearance, appearance_every=args.appearance_every, evaluate=args.evaluate, progress=args.progress,
     )
     summary = reconstruct(cfg)
     outs = summary["outputs"]
