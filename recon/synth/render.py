@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recon.geometry import backproject_np
+
 from recon.synth.scene import Mesh, vertex_normals
 from recon.synth.texture import SolidTexture
 
@@ -88,9 +90,8 @@ class Renderer:
         # per-vertex attributes interpolated at the hits: smooth-shading normal + texture fields
         self.vertex_attr = np.concatenate(
             [vertex_normals(mesh).astype(np.float32), texture.fields(v32)], axis=1)
-        u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
-        pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
-        d = rows_times(pix, np.linalg.inv(self.K).T)
+        # camera-frame rays through pixel centres: the project's back-projection at unit depth
+        d = backproject_np(np.ones((self.height, self.width)), self.K).reshape(-1, 3)
         self.dirs_cam32 = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)  # (HW, 3) unit
         # vignetting of the light guide + lens, cos^4 of the off-axis angle
         self.vignetting = self.dirs_cam32[:, 2] ** 4
