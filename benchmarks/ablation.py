@@ -100,7 +100,7 @@ class Setting:
 
 SETTINGS: dict[str, Setting] = {
     # Sized on this 2-core CPU shared with other jobs (1 thread): at 128x96, width 0.25, batch 4 a
-    # baseline step took ~0.6 s and a full-model step ~1.6 s; 18 runs take ~70 min.
+    # baseline step took ~0.6 s and a full-model step ~1.2 s; the 18 runs took 52 min here.
     "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=200, flow_steps=80, epochs=1000, lr=1e-4, lr_step_epochs=1000,
                    train_seeds=[0, 1], test_seeds=[100], train_frames=40, test_frames=30),
     # The paper's settings (320x256, width 1.0, batch 12, 20 + 20 epochs, lr 1e-4 x 0.1 after 10).
