@@ -18,10 +18,14 @@ data:
 nets:
   num_layers: 18
   width: 0.25
+  # Synthetic motion is ~1 deg and ~2 mm per frame: with AF-SfMLearner's 0.001
+  # output scale PoseNet would need raw outputs of ~17 for the rotation alone; Monodepth2's 0.01
+  # keeps them O(1). Saved in the checkpoint, so `recon predict`/`run` use it automatically.
+  pose_scale: 0.01
 init:
   imagenet: none
 optim:
-  lr: 3.0e-4
+  lr: 1.0e-4
   lr_step_epochs: 6
 stages:
   - {name: stage1, objective: flow, train: [of], epochs: 5}
