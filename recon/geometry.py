@@ -183,9 +183,12 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
-    """Rotation angle (radians) of R: (B, 3, 3). Returns (B,)."""
-    cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]) - 1) / 2
-    return torch.arccos(cos.clamp(-1.0, 1.0))
+    """Rotation angle (radians, in [0, pi]) of R: (B, 3, 3). Returns (B,).
+
+    atan2(|axis part| , trace - 1): accurate near 0 and pi, where arccos((tr - 1) / 2) is not.
+    """
+    axis = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return torch.atan2(torch.linalg.norm(axis, dim=-1), R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1)
 
 
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:

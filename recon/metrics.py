@@ -180,12 +180,10 @@ def umeyama_alignment(src: np.ndarray, dst: np.ndarray, with_scale: bool = True)
 
 
 def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Angle of rotation matrices (..., 3, 3) in degrees, robust near 0 and 180 (atan2 form)."""
-    R = np.asarray(R, dtype=np.float64)
-    s = np.linalg.norm(np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                                 R[..., 1, 0] - R[..., 0, 1]], -1), axis=-1)
-    c = np.trace(R, axis1=-2, axis2=-1) - 1.0
-    return np.degrees(np.arctan2(s, c))
+    """Angle of rotation matrices (..., 3, 3) in degrees (``geometry.rotation_angle``)."""
+    from recon.geometry import rotation_angle_np
+
+    return np.degrees(rotation_angle_np(R))
 
 
 def _check_poses(pred: np.ndarray, gt: np.ndarray, min_len: int) -> tuple[np.ndarray, np.ndarray]:

@@ -116,3 +116,11 @@ def test_tum_round_trip_and_format(tmp_path):
     ts, T2 = read_tum(p)
     np.testing.assert_allclose(ts, np.arange(5))
     np.testing.assert_allclose(T2, T, atol=1e-7)
+
+
+def test_rotation_angle_is_accurate_near_zero_and_pi():
+    angles = np.array([1e-7, 1e-4, 0.3, 2.0, np.pi - 1e-6])
+    axes = Rotation.random(len(angles), random_state=4).as_rotvec()
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R = Rotation.from_rotvec(axes * angles[:, None]).as_matrix()
+    np.testing.assert_allclose(g.rotation_angle_np(R), angles, rtol=1e-6, atol=1e-12)
