@@ -187,6 +187,8 @@ class TrainModel(nn.Module):
 
         disp = self._net("depth", "depth" in grad, tgt_aug).disp
         depth_full = [geometry.disp_to_depth(L.upsample_to(d, size))[1] for d in disp]
+        # target-camera points per scale: shared by every source frame
+        points = [geometry.backproject(d, K, grid) for d in depth_full]
 
         per_scale: list[dict[str, list[torch.Tensor]]] = [{} for _ in range(NUM_SCALES)]
 
@@ -229,9 +231,10 @@ class TrainModel(nn.Module):
             # appearance module
             refined = [tgt] * NUM_SCALES
             af_up = [None] * NUM_SCALES
+            reg_aligned = align(reg_for_loss)
             if m.use_af:
                 # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
-                C = self._net("af", "af" in grad, align(reg_for_loss), tgt).flow
+                C = self._net("af", "af" in grad, reg_aligned, tgt).flow
                 for s in range(NUM_SCALES):
                     af_up[s] = L.upsample_to(C[s], size)
                     refined[s] = L.calibrate_brightness(tgt, af_up[s], V)
@@ -241,11 +244,11 @@ class TrainModel(nn.Module):
             T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
 
             for s in range(NUM_SCALES):
-                pix, _ = geometry.rigid_flow_pixels(depth_full[s], T_src_tgt, K, grid)
+                pix, _ = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
                 warped = align(geometry.sample(src, pix, padding_mode="border"))
                 add(s, "data", L.data_term(warped, refined[s], V, w.ssim_alpha))
                 if m.use_ax:
-                    add(s, "ax", L.auxiliary_term(align(reg_for_loss), refined[s], V))
+                    add(s, "ax", L.auxiliary_term(reg_aligned, refined[s], V))
                 if m.use_af and m.use_rs:
                     add(s, "rs", L.appearance_flow_smoothness(af_up[s], tgt, registered[s], V))
                 if with_images and i == 0 and s == 0:
