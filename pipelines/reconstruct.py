@@ -319,9 +319,9 @@ def reconstruct(cfg: RunConfig) -> dict:
     predictor, net_info, has_flow_nets = None, {}, False
     if uses_net:
         from recon.checkpoints import load_networks
-        from recon.inference import Predictor
+        from recon.inference import Predictor, resolve_device
 
-        torch_device = "cuda" if cfg.device == "cuda" else ("cuda" if cfg.device == "auto" and torch.cuda.is_available() else "cpu")
+        torch_device = resolve_device(cfg.device)  # "cuda" without a GPU -> a one-line error
         networks, net_info = load_networks(weights, device=torch_device)
         predictor = Predictor(networks, device=torch_device, precision=cfg.precision, batch_size=cfg.batch_size)
         has_flow_nets = getattr(networks, "af", None) is not None and getattr(networks, "of", None) is not None
