@@ -47,6 +47,7 @@ from pipelines.model import TrainModel
 from pipelines.train_config import TrainConfig, load_train_config
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
+from recon.inference import cpu_has_bf16
 
 LATEST = "latest.ckpt"
 FINAL = "final.ckpt"
@@ -141,16 +142,6 @@ def _all_reduce_mean(value: torch.Tensor, d: Dist) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------- devices
-def _cpu_supports_bf16() -> bool:
-    """AMX or AVX512-BF16 (Linux flags); elsewhere trust torch's AVX512 capability."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-        return "amx_bf16" in flags or "avx512_bf16" in flags
-    except OSError:
-        cap = getattr(torch.backends.cpu, "get_cpu_capability", lambda: "")()
-        return "AVX512" in str(cap)
-
-
 def select_device(kind: str, d: Dist) -> torch.device:
     """``auto``: CUDA (``cuda:LOCAL_RANK`` under torchrun), else MPS, else CPU."""
     if kind == "auto":
@@ -179,7 +170,7 @@ def select_precision(precision: str, device: torch.device) -> torch.dtype | None
     if precision == "auto":
         if device.type == "cuda":
             return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-        if device.type == "cpu" and _cpu_supports_bf16():
+        if device.type == "cpu" and cpu_has_bf16():
             return torch.bfloat16
         return None
     dtype = torch.bfloat16 if precision == "bf16" else torch.float16
