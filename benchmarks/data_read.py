@@ -56,7 +56,9 @@ def main() -> None:
     from recon.io import write_json_atomic
     from recon.synth import SynthConfig, generate
 
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    from recon.config import parse_size
+
+    w, h = parse_size(args.size)
     with tempfile.TemporaryDirectory() as tmp:
         ex = generate(SynthConfig(width=w, height=h, frames=args.frames), Path(tmp) / "ex", progress=False)
         dl = generate(SynthConfig(width=w, height=h, frames=args.frames, layout="scared-download"),

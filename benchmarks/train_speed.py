@@ -82,7 +82,9 @@ def main() -> None:
     ap.add_argument("--variant", choices=["fp32", "fast"], default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "train_speed.json"))
     a = ap.parse_args()
-    w, h = (int(x) for x in a.size.lower().split("x"))
+    from recon.config import parse_size
+
+    w, h = parse_size(a.size)
     if a.variant:  # child process
         print(json.dumps(one(a.variant, a.steps, a.warmup, a.batch, w, h, a.threads)))
         return

@@ -78,10 +78,9 @@ def list_images(path: str | Path) -> list[Path]:
 
 def parse_size(text: str) -> tuple[int, int]:
     """'320x256' -> (320, 256), checked to be multiples of 32, at least 64."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m:
-        raise ReconError(f"--size {text}: expected WIDTHxHEIGHT, e.g. 320x256")
-    return check_size((int(m.group(1)), int(m.group(2))))
+    from recon.config import parse_size as parse_wxh
+
+    return check_size(parse_wxh(text))
 
 
 def check_size(size: tuple[int, int]) -> tuple[int, int]:

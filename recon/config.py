@@ -178,3 +178,16 @@ def save_config(cfg: Any, path: str | Path) -> Path:
     from recon.io import write_text_atomic
 
     return write_text_atomic(path, dump_yaml(cfg))
+
+
+def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+    """``"320x256"`` -> ``(320, 256)`` (width, height as integers). ReconError otherwise.
+
+    The one parser of WIDTHxHEIGHT strings; callers add their own range checks.
+    """
+    import re
+
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
+    if not m:
+        raise ReconError(f"{option} {text!r}: expected WIDTHxHEIGHT, e.g. {option} 320x256")
+    return int(m.group(1)), int(m.group(2))

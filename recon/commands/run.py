@@ -14,11 +14,13 @@ DESCRIPTION = (
 def _size(text: str):
     import argparse
 
+    from recon.config import parse_size
+    from recon.errors import ReconError
+
     try:
-        w, h = text.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected WxH, e.g. 320x256") from None
+        return parse_size(text)
+    except ReconError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_arguments(parser) -> None:

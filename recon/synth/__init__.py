@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass
@@ -74,10 +73,9 @@ class SynthConfig:
 
 def parse_size(text: str) -> tuple[int, int]:
     """``"320x256"`` -> ``(320, 256)``; ReconError for anything else or an invalid size."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
-    if not m:
-        raise ReconError(f"--size {text!r}: expected WIDTHxHEIGHT, e.g. --size 320x256")
-    w, h = int(m.group(1)), int(m.group(2))
+    from recon.config import parse_size as parse_wxh
+
+    w, h = parse_wxh(text)
     SynthConfig(width=w, height=h).validate()
     return w, h
 
