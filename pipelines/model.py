@@ -91,6 +91,18 @@ def flow_smoothness(flow: torch.Tensor, image: torch.Tensor, scale: int = 0) -> 
     return ((dx(flow) * torch.exp(-dx(image))).mean() + (dy(flow) * torch.exp(-dy(image))).mean()) / 2**scale
 
 
+def in_view_mask(pix: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """1 where a warped pixel lands inside the source image and in front of its camera.
+
+    pix: (B, H, W, 2) source pixels (u, v); z: (B, 1, H, W) source-camera depth. Returns
+    (B, 1, H, W) float, no gradient (a mask, not a loss term).
+    """
+    H, W = pix.shape[1:3]
+    u, v = pix[..., 0], pix[..., 1]
+    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (z[:, 0] > 0)
+    return inside.unsqueeze(1).to(pix.dtype).detach()
+
+
 def downsample(image: torch.Tensor, scale: int) -> torch.Tensor:
     """(B, C, H, W) -> (B, C, H/2^s, W/2^s) by area averaging (an anti-aliased resize)."""
     return image if scale == 0 else F.avg_pool2d(image, 2**scale)
@@ -244,9 +256,10 @@ class TrainModel(nn.Module):
             T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
 
             for s in range(NUM_SCALES):
-                pix, _ = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
+                pix, z = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
                 warped = align(geometry.sample(src, pix, padding_mode="border"))
-                add(s, "data", L.data_term(warped, refined[s], V, w.ssim_alpha))
+                V_data = V * in_view_mask(pix, z) if m.use_in_view_mask else V
+                add(s, "data", L.data_term(warped, refined[s], V_data, w.ssim_alpha))
                 if m.use_ax:
                     add(s, "ax", L.auxiliary_term(reg_aligned, refined[s], V))
                 if m.use_af and m.use_rs:

@@ -80,6 +80,10 @@ class MethodConfig:
     """Correspondence module (OFNet registration of the source + visibility mask)."""
     use_visibility: bool = True
     """Mask the data term by V (needs ``use_cm``)."""
+    use_in_view_mask: bool = False
+    """Also drop target pixels whose rigid warp lands outside the source image or behind its
+    camera from the data term (not in the reference, whose border padding lets them pull the
+    depth at the image edges; off in the paper presets)."""
     use_rs: bool = True
     """Residual-based smoothness loss L_rs on the appearance flow (needs ``use_af``)."""
     use_ax: bool = True

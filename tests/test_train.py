@@ -398,3 +398,23 @@ def test_pose_convention_source_target_gives_T_src_tgt(tmp_path):
     # GT warps leave resampling blur + sensor noise (SSIM is sensitive to it at 64x64: ~0.13);
     # the inverse motion warps every pixel the wrong way (~0.30, as bad as no warp at all).
     assert terms[False] < 0.5 * terms[True], terms
+
+
+def test_in_view_mask_drops_pixels_warped_out_of_the_source():
+    """Closed form: a fronto-parallel plane at depth 100 seen by a source camera 10 units to the
+    right (x_src = x_tgt - 10) moves every pixel left by fx * 10 / 100 = 5 px, so the 5 leftmost
+    columns land outside the source; identity motion keeps every pixel; behind the camera is out."""
+    from pipelines.model import in_view_mask
+    from recon import geometry
+
+    K = torch.tensor([[[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]]])
+    depth = torch.full((1, 1, 24, 32), 100.0)
+    pts = geometry.backproject(depth, K)
+    T = torch.eye(4)[None].clone()
+    assert in_view_mask(*geometry.project(geometry.transform_points(T, pts), K)).all()
+    T[0, 0, 3] = -10.0
+    mask = in_view_mask(*geometry.project(geometry.transform_points(T, pts), K))[0, 0]
+    assert mask[:, :5].sum() == 0 and mask[:, 5:].all()
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = -200.0  # the plane ends up behind the source camera
+    assert in_view_mask(*geometry.project(geometry.transform_points(T, pts), K)).sum() == 0
