@@ -495,30 +495,25 @@ def table_lines(result: dict, variants: list[str]) -> list[str]:
 
 def verdict_lines(result: dict) -> list[str]:
     """One bullet per lighting set: the target, held or not, and the measured numbers."""
-    v = result["verdict"]
+    targets = [  # (lighting, label when measured, label when missing)
+        ("severe", f"**severe** (target: full model's Abs Rel >= {CLAIM_REDUCTION:.0%} below the baseline's, "
+                   f"paired t-test p < {ALPHA})",
+         "**severe** (the claim): not measured yet (the baseline or the full run is missing)."),
+        ("endoscope", "**endoscope** (target: full model significantly better than the baseline)",
+         "**endoscope**: not measured yet."),
+        ("constant", "**constant** (control; target: full model not significantly worse than the baseline)",
+         "**constant** (the control): not measured yet."),
+    ]
     lines: list[str] = []
-    sv = v.get("severe")
-    if sv is None:
-        lines.append("- **severe** (the claim): not measured yet (the baseline or the full run is missing).")
-    else:
-        lines.append(f"- **severe** (target: full model's Abs Rel >= {CLAIM_REDUCTION:.0%} below the baseline's, "
-                     f"paired t-test p < {ALPHA}): **{'holds' if sv['holds'] else 'does not hold'}** -- "
-                     f"measured change {sv['rel_change']:+.1%}, t-test p = {_p(sv['t_test_p'])}, "
-                     f"Wilcoxon p = {_p(sv['wilcoxon_p'])}.")
-    ev = v.get("endoscope")
-    if ev is None:
-        lines.append("- **endoscope**: not measured yet.")
-    else:
-        lines.append(f"- **endoscope** (target: full model significantly better than the baseline): "
-                     f"**{'holds' if ev['holds'] else 'does not hold'}** -- change {ev['rel_change']:+.1%}, "
-                     f"t-test p = {_p(ev['t_test_p'])}, Wilcoxon p = {_p(ev['wilcoxon_p'])}.")
-    cv = v.get("constant")
-    if cv is None:
-        lines.append("- **constant** (the control): not measured yet.")
-    else:
-        lines.append(f"- **constant** (control; target: full model not significantly worse than the baseline): "
-                     f"**{'holds' if cv['holds'] else 'does not hold'}** -- change {cv['rel_change']:+.1%}, "
-                     f"t-test p = {_p(cv['t_test_p'])}, Wilcoxon p = {_p(cv['wilcoxon_p'])}.")
+    for lighting, label, missing in targets:
+        r = result["verdict"].get(lighting)
+        if r is None:
+            lines.append(f"- {missing}")
+            continue
+        change = "measured change" if lighting == "severe" else "change"
+        lines.append(f"- {label}: **{'holds' if r['holds'] else 'does not hold'}** -- "
+                     f"{change} {r['rel_change']:+.1%}, t-test p = {_p(r['t_test_p'])}, "
+                     f"Wilcoxon p = {_p(r['wilcoxon_p'])}.")
     return lines
 
 
