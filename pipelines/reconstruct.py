@@ -249,7 +249,7 @@ def reconstruct(cfg: RunConfig) -> dict:
     from recon.config import to_dict
     from recon.data import open_sequence
     from recon.fusion import TSDFVolume, default_voxel_size
-    from recon.geometry import disp_to_depth, invert_transform_np
+    from recon.geometry import invert_transform_np
     from recon.io import write_json_atomic
     from recon.pointcloud import (VoxelCloudAccumulator, depth_to_world_points, pixel_step, voxel_downsample,
                                   write_ply)
@@ -379,8 +379,7 @@ def reconstruct(cfg: RunConfig) -> dict:
             if need_net_depth:
                 sel = [j for j in range(len(idx)) if is_key[j] or not cfg.depth_on_keyframes_only]
                 if sel:
-                    disp = predictor.disparity(images[sel])
-                    depth_b = disp_to_depth(disp.float())[1][:, 0].cpu().numpy()
+                    depth_b = predictor.depth(images[sel])[:, 0].cpu().numpy()
                     _check_finite(depth_b, "depth", [idx[j] for j in sel], seq.name)
                     for k, j in enumerate(sel):
                         net_depth[j] = depth_b[k]
