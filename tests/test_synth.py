@@ -109,9 +109,12 @@ def test_constant_lighting_colours_reproject(seqs, scene):
         d = _flat_colour_diffs(images, zyx, poses, i, j)
         assert d.size > 200 * 3
         # sensor noise ~1.1 levels per image at mid grey + quantisation: the difference of two
-        # observations has sigma ~1.6, median |.| ~1.1. Measured: colon 0.9-1.0, abdomen 1.6-1.8
-        # (sub-pixel vessels/grain at 96x80 still leak through the bilinear sampling).
-        assert np.median(d) <= 2.0, (i, j, np.median(d))
+        # observations has sigma ~1.6, median |.| ~1.1. Measured: 0.93-1.13 (generator v1, which
+        # point-sampled the texture, gave 1.6-1.8 on the abdomen: sub-pixel vessels aliased)
+        assert np.median(d) <= 1.4, (i, j, np.median(d))
+        # anti-aliased texture: textured pixels reproject too, not only flat ones (measured 0.99-1.24)
+        everywhere = _flat_colour_diffs(images, zyx, poses, i, j, flat_dn=255.0)
+        assert np.median(everywhere) <= 1.5, (i, j, np.median(everywhere))
         assert np.percentile(d, 95) <= 8.0, (i, j, np.percentile(d, 95))
 
 
@@ -172,7 +175,7 @@ def test_metadata_calibration_and_motion(seqs):
 
     seq = seqs["abdomen", "endoscope"]
     meta = json.loads((seq / "sequence.json").read_text())
-    for key, value in {"generator": "recon.synth", "version": 1, "scene": "abdomen", "lighting": "endoscope",
+    for key, value in {"generator": "recon.synth", "version": 2, "scene": "abdomen", "lighting": "endoscope",
                        "seed": SEED, "frames": N, "width": W, "height": H, "layout": "scared"}.items():
         assert meta[key] == value, key
     np.testing.assert_allclose(meta["K"], _K())
@@ -329,3 +332,44 @@ def test_cli_names_match_library():
     import recon.synth as synth
 
     assert (cmd.SCENES, cmd.LIGHTINGS, cmd.LAYOUTS) == (synth.SCENES, synth.LIGHTING_NAMES, synth.LAYOUTS)
+
+
+# ----------------------------------------------------------------------------- anti-aliasing
+def test_antialiased_albedo_matches_supersampled_pixels():
+    """The footprint-filtered albedo approximates a pixel that integrates the point-sampled
+    texture (dense Monte Carlo over a Gaussian pixel filter, sigma = footprint / 2), much
+    better than point sampling does: aliasing is what made synthetic frames hard to register."""
+    from recon.synth.texture import PALETTES, SolidTexture
+
+    tex = SolidTexture(3, PALETTES["abdomen"])
+    rng = np.random.default_rng(0)
+    n, m, footprint = 300, 400, 0.6  # 0.6 mm: a 160x128 pixel at ~75 mm
+    centres = np.zeros((n, 3), np.float32)
+    centres[:, :2] = rng.uniform(0, 200, (n, 2))  # on the plane z = 0 (normal +z)
+    offsets = np.zeros((m, 3), np.float32)
+    offsets[:, :2] = rng.normal(0, footprint / 2, (m, 2))
+    samples = (centres[:, None, :] + offsets[None]).reshape(-1, 3)
+    integrated = tex.albedo(samples).reshape(n, m, 3).mean(axis=1)
+    normals = np.tile(np.float32([0, 0, 1]), (n, 1))
+    filtered = tex.albedo_from_fields(tex.fields_with_gradients(centres, normals), centres,
+                                      np.full(n, footprint, np.float32))
+    point = tex.albedo(centres)
+    err_filtered = np.abs(filtered - integrated).mean()
+    err_point = np.abs(point - integrated).mean()
+    assert err_filtered < 0.5 * err_point, (err_filtered, err_point)
+    # and with a vanishing footprint the filtered texture is the point-sampled one
+    tiny = tex.albedo_from_fields(tex.fields_with_gradients(centres, normals), centres, np.full(n, 1e-6, np.float32))
+    np.testing.assert_allclose(tiny, point, atol=1e-5)
+
+
+def test_optical_blur_is_a_normalised_gaussian():
+    from recon.synth.render import optical_blur
+
+    img = np.zeros((31, 31, 3), np.float32)
+    img[15, 15] = 1.0
+    out = optical_blur(img, 0.7)
+    assert abs(out[..., 0].sum() - 1.0) < 1e-4  # energy kept
+    yy, xx = np.mgrid[:31, :31] - 15
+    var = (out[..., 0] * (xx**2)).sum()
+    assert abs(var - 0.49) < 0.05  # sigma^2 of the PSF
+    assert optical_blur(img, 0.0) is img

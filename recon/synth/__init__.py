@@ -30,7 +30,7 @@ Layout = Literal["scared", "scared-download"]
 SCENES: tuple[str, ...] = get_args(Scene)
 LIGHTING_NAMES: tuple[str, ...] = get_args(LightingName)
 LAYOUTS: tuple[str, ...] = get_args(Layout)
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: anti-aliased texture and a lens blur
 STEREO_BASELINE_MM = 4.0  # right camera of the download layout: left camera moved +4 mm along x
 MIN_SIZE, MAX_SIZE = 32, 4096
 
@@ -176,7 +176,7 @@ class SyntheticScene:
         from tqdm import tqdm
 
         from recon.synth.render import (AE_JITTER, AE_RATE, LIGHTINGS, Renderer, exposure_for, median_level,
-                                        sensor, tone_map)
+                                        optical_blur, sensor, tone_map)
         from recon.synth.texture import PALETTES, SolidTexture
 
         cfg = self.cfg
@@ -190,7 +190,7 @@ class SyntheticScene:
         ae_rng = np.random.default_rng([int(cfg.seed), 0xAE])
         for i in tqdm(range(cfg.frames), desc="recon synth", unit="frame", disable=not progress):
             hit = renderer.cast(self.poses[i])
-            rad = renderer.radiance(hit, lighting, ref)
+            rad = optical_blur(renderer.radiance(hit, lighting, ref))
             if lighting.falloff:
                 ideal = exposure_for(median_level(rad, hit.valid))
                 if exposure is None:
@@ -204,7 +204,7 @@ class SyntheticScene:
             right = None
             if right_view:  # the same sensor settings, its own noise
                 hit_r = renderer.cast(self.poses[i] @ T_cam_right)
-                right = sensor(tone_map(renderer.radiance(hit_r, lighting, ref), exposure), lighting,
+                right = sensor(tone_map(optical_blur(renderer.radiance(hit_r, lighting, ref)), exposure), lighting,
                                np.random.default_rng([int(cfg.seed), i, 1, 0x5E]), hit_r.valid)
             yield RenderedFrame(i, left, right, hit, self.poses[i])
 

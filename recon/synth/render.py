@@ -4,6 +4,10 @@ Depth is the Z coordinate in the camera frame of the first hit of each pixel's r
 ``Z = t_hit * d_z`` for the pixel's unit-norm camera-frame ray ``d = K^-1 [u, v, 1] / |.|``
 (``t_hit`` is the distance along the unit ray), exact up to float32 rounding (~1e-5 mm).
 
+The texture is anti-aliased for each pixel's footprint on the surface (a camera integrates
+over the pixel; see ``SolidTexture.albedo_from_fields``) and the radiance blurred by the lens's
+point-spread function (``optical_blur``) before the sensor.
+
 Lighting models (all then get sensor noise and 8-bit quantisation):
 
 * ``constant``: the image is the albedo (times a fixed gain): brightness constancy is exact.
@@ -49,6 +53,9 @@ CONSTANT_GAIN = 0.92  # image = gain * albedo under ``constant``
 TARGET_LEVEL = 0.36  # the exposure maps the median radiance of a frame to this grey level
 AE_RATE = 0.5  # fraction of the log-exposure error the auto-exposure corrects per frame
 AE_JITTER = 0.07  # std of the per-frame log-exposure jitter under ``severe``
+# Endoscope optics and demosaicing are not pixel-sharp; a point-sampled image with no blur also
+# makes the photometric loss a narrow, many-minima function of motion (see optical_blur).
+PSF_SIGMA_PX = 0.7
 
 
 def rows_times(x: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -88,8 +95,10 @@ class Renderer:
         self.scene.add_triangles(o3d.core.Tensor(v32), o3d.core.Tensor(self.faces32.astype(np.uint32)))
         self.texture = texture
         # per-vertex attributes interpolated at the hits: smooth-shading normal + texture fields
-        self.vertex_attr = np.concatenate(
-            [vertex_normals(mesh).astype(np.float32), texture.fields(v32)], axis=1)
+        normals = vertex_normals(mesh).astype(np.float32)
+        self.vertex_attr = np.concatenate([normals, texture.fields_with_gradients(v32, normals)], axis=1)
+        # footprint of a pixel at unit distance along its ray (mm per mm), for anti-aliasing
+        self._pixel_angle = np.float32(1.0 / np.sqrt(self.K[0, 0] * self.K[1, 1]))
         # camera-frame rays through pixel centres: the project's back-projection at unit depth
         d = backproject_np(np.ones((self.height, self.width)), self.K).reshape(-1, 3)
         self.dirs_cam32 = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)  # (HW, 3) unit
@@ -128,10 +137,16 @@ class Renderer:
         return Hit(depth=points[:, 2].reshape(H, W).copy(), points=points.reshape(H, W, 3), valid=valid.reshape(H, W),
                    world=world, cos_in=cos, dist=t, fields=attr[:, 3:])
 
+    def footprint(self, hit: Hit) -> np.ndarray:
+        """Size (mm) of each pixel on the surface, (H*W,) float32: the distance times the pixel's
+        angular size, stretched by 1/sqrt(cos) for slanted surfaces (the geometric mean of the
+        footprint's two axes, which are 1 and 1/cos pixel sizes)."""
+        return hit.dist * self._pixel_angle / np.sqrt(np.maximum(hit.cos_in, np.float32(0.1)))
+
     def radiance(self, hit: Hit, lighting: Lighting, ref_distance: float) -> np.ndarray:
         """Linear radiance (H, W, 3) float32 of a cast frame (0 where no hit)."""
         H, W = self.height, self.width
-        albedo = self.texture.albedo_from_fields(hit.fields, hit.world)
+        albedo = self.texture.albedo_from_fields(hit.fields, hit.world, self.footprint(hit))
         valid = hit.valid.reshape(-1, 1)
         if not lighting.falloff:
             return np.where(valid, albedo, np.float32(0)).reshape(H, W, 3)
@@ -151,6 +166,16 @@ class Renderer:
             amb = np.float32(lighting.ambient) * albedo * low
             out = out + np.where(valid, amb, np.float32(0)).reshape(H, W, 3)
         return out
+
+
+def optical_blur(radiance: np.ndarray, sigma_px: float = PSF_SIGMA_PX) -> np.ndarray:
+    """The lens's point-spread function: a Gaussian blur of the linear radiance (H, W, 3) float32,
+    sigma in pixels (replicated borders)."""
+    import cv2
+
+    if sigma_px <= 0:
+        return radiance
+    return cv2.GaussianBlur(radiance, (0, 0), float(sigma_px), borderType=cv2.BORDER_REPLICATE)
 
 
 def median_level(radiance: np.ndarray, valid: np.ndarray) -> float:

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 _TABLE = 256
+GRAIN_MM = 0.7  # lattice spacing of the fine grain
+GRAIN_AMPLITUDE = 0.06  # relative brightness modulation of the grain
 
 
 @dataclass(frozen=True)
@@ -102,22 +104,66 @@ class SolidTexture:
         small = self.noise((p - warp) * np.float32(1 / 4.0) + self._offsets[2])
         return np.stack([mottle, big, small], axis=1).astype(np.float32)
 
-    def albedo_from_fields(self, fields: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """Albedo from ``fields`` (N, 3) at surface ``points`` (N, 3) mm: (N, 3) float32 RGB in [0, 1]."""
+    def fields_with_gradients(self, points: np.ndarray, normals: np.ndarray | None = None,
+                              h: float = 0.05) -> np.ndarray:
+        """``fields`` plus the gradient magnitudes (per mm) of the two vessel fields: (N, 5) float32.
+
+        Central differences with step ``h`` mm; with unit surface ``normals`` (N, 3) only the
+        gradient along the surface counts. The renderer evaluates this once per mesh vertex; the
+        gradients turn a pixel's footprint (mm) into a footprint in field units, which is what
+        the vessel lines are anti-aliased with (``albedo_from_fields``).
+        """
+        p = np.asarray(points, np.float32)
+        grad = np.zeros((len(p), 2, 3), np.float32)
+        for axis in range(3):
+            step = np.zeros(3, np.float32)
+            step[axis] = h
+            grad[:, :, axis] = (self.fields(p + step)[:, 1:3] - self.fields(p - step)[:, 1:3]) / np.float32(2 * h)
+        if normals is not None:
+            n = np.asarray(normals, np.float32)[:, None, :]
+            grad -= (grad * n).sum(-1, keepdims=True) * n
+        return np.concatenate([self.fields(p), np.linalg.norm(grad, axis=-1)], axis=1).astype(np.float32)
+
+    def albedo_from_fields(self, fields: np.ndarray, points: np.ndarray,
+                           footprint: np.ndarray | None = None) -> np.ndarray:
+        """Albedo from ``fields`` (N, 3) at surface ``points`` (N, 3) mm: (N, 3) float32 RGB in [0, 1].
+
+        With ``footprint`` (N,) mm, the size of the pixel on the surface, and ``fields`` from
+        ``fields_with_gradients`` (N, 5), the sharp parts are pre-filtered with a Gaussian
+        pixel filter of sigma = footprint / 2 (analytic anti-aliasing): a camera integrates over
+        the pixel, and point-sampled sub-pixel vessels and grain alias into noise that does not
+        move with the surface, which breaks the photometric correspondence that self-supervised
+        training relies on. Without ``footprint`` the texture is point-sampled (the ideal image).
+        """
         pal = self._palette
         m, big, small = fields[:, 0:1], fields[:, 1:2], fields[:, 2:3]
         # mottling: large soft patches, lighter and darker than the base colour
         col = pal["base"] + np.maximum(m, 0) * (2.0 * (pal["light"] - pal["base"])) \
             + np.maximum(-m, 0) * (2.0 * (pal["dark"] - pal["base"]))
-        # vessels: zero crossings of the domain-warped noise fields are connected curvy lines
-        big_w = np.clip(1.0 - np.abs(big) * np.float32(1 / 0.045), 0.0, 1.0)
-        small_w = np.clip(1.0 - np.abs(small) * np.float32(1 / 0.06), 0.0, 1.0) * np.float32(0.7)
+        # vessels: zero crossings of the domain-warped noise fields are connected curvy lines with
+        # a triangular profile of half-width w (field units); filtering widens the triangle
+        # (variances add: w_eff^2 = w^2 + 6 sigma^2) and lowers its peak so its area is kept
+        w_big, w_small = np.float32(0.045), np.float32(0.06)
+        peak_big = peak_small = np.float32(1.0)
+        if footprint is not None:
+            sigma = np.float32(0.5) * np.asarray(footprint, np.float32)[:, None]
+            we_big = np.sqrt(w_big**2 + 6 * (sigma * fields[:, 3:4]) ** 2)
+            we_small = np.sqrt(w_small**2 + 6 * (sigma * fields[:, 4:5]) ** 2)
+            peak_big, peak_small, w_big, w_small = w_big / we_big, w_small / we_small, we_big, we_small
+        big_w = np.clip(1.0 - np.abs(big) / w_big, 0.0, 1.0) * peak_big
+        small_w = np.clip(1.0 - np.abs(small) / w_small, 0.0, 1.0) * (np.float32(0.7) * peak_small)
         col = col + big_w * (pal["artery"] - col)
         col = col + small_w * (pal["vein"] - col)
-        # fine grain (0.7 mm), so that every small patch has photometric texture
+        # fine grain (0.7 mm lattice), so that every small patch has photometric texture. A
+        # Gaussian of sigma attenuates a wavelength lambda by exp(-2 pi^2 sigma^2 / lambda^2);
+        # value noise's dominant wavelength is two lattice cells (independent lattice values)
         p = np.asarray(points, np.float32) / np.float32(self._scale)
-        grain = self.noise(p * np.float32(1 / 0.7) + self._offsets[3])
-        col = col * (1.0 + np.float32(0.06) * grain)[:, None]
+        grain = self.noise(p * np.float32(1 / GRAIN_MM) + self._offsets[3])
+        amp = np.float32(GRAIN_AMPLITUDE)
+        if footprint is not None:
+            s = np.float32(0.5) * np.asarray(footprint, np.float32) / np.float32(self._scale * 2 * GRAIN_MM)
+            amp = amp * np.exp(np.float32(-2 * np.pi**2) * s * s)
+        col = col * (1.0 + amp * grain)[:, None]
         return np.clip(col, 0.0, 1.0).astype(np.float32)
 
     def albedo(self, points: np.ndarray) -> np.ndarray:
