@@ -201,7 +201,14 @@ class _Scaler:
         self._estimate: list[float] = []
         self.last: float | None = fixed if mode in ("fixed", "none") else None
 
+    @property
+    def needs_ratio(self) -> bool:
+        """Whether the next frame's factor depends on its median ratio."""
+        return self.mode == "per-frame-gt" or (self.mode == "estimated" and len(self._estimate) < SCALE_ESTIMATE_FRAMES)
+
     def ratio(self, pred: np.ndarray, gt: np.ndarray | None) -> float | None:
+        """``median(gt) / median(pred)`` over the pixels the depth metrics evaluate (GT in
+        (1e-3, max_depth), pred finite and positive); None without GT or without such a pixel."""
         from recon.metrics import median_scale
 
         if gt is None:
@@ -211,16 +218,14 @@ class _Scaler:
             return None
         return median_scale(pred, gt, mask)
 
-    def frame_factor(self, i: int, pred: np.ndarray, gt: np.ndarray | None) -> float:
+    def frame_factor(self, i: int, ratio: float | None) -> float:
+        """Factor of frame i, given its median ratio (``ratio``; None when unknown or not needed)."""
         if self.mode == "per-frame-gt":
-            r = self.ratio(pred, gt)
-            f = r if r is not None else (self.last if self.last is not None else 1.0)
+            f = ratio if ratio is not None else (self.last if self.last is not None else 1.0)
         elif self.mode == "estimated":
-            if len(self._estimate) < SCALE_ESTIMATE_FRAMES:
-                r = self.ratio(pred, gt)
-                if r is not None:
-                    self._estimate.append(r)
-                    self.factor = float(np.median(self._estimate))
+            if len(self._estimate) < SCALE_ESTIMATE_FRAMES and ratio is not None:
+                self._estimate.append(ratio)
+                self.factor = float(np.median(self._estimate))
             f = self.factor
         else:
             f = self.factor
@@ -249,7 +254,7 @@ def reconstruct(cfg: RunConfig) -> dict:
     from recon.config import to_dict
     from recon.data import open_sequence
     from recon.fusion import TSDFVolume, default_voxel_size
-    from recon.geometry import invert_transform_np
+    from recon.geometry import chain_relative_poses_np
     from recon.io import write_json_atomic
     from recon.pointcloud import (VoxelCloudAccumulator, depth_to_world_points, pixel_step, voxel_downsample,
                                   write_ply)
@@ -388,9 +393,12 @@ def reconstruct(cfg: RunConfig) -> dict:
             # scale factors and final depth per frame
             depths: dict[int, np.ndarray] = {}
             factors: dict[int, float] = {}
+            ratios: dict[int, float | None] = {}  # each frame's median ratio, for the scaler and the metrics
             for j, f in enumerate(frames):
                 if j in net_depth:
-                    factors[j] = scaler.frame_factor(idx[j], net_depth[j], f.depth)
+                    if f.depth is not None and (scaler.needs_ratio or cfg.evaluate):
+                        ratios[j] = scaler.ratio(net_depth[j], f.depth)
+                    factors[j] = scaler.frame_factor(idx[j], ratios.get(j))
                 if depth_source == "gt":
                     depths[j] = f.depth.astype(np.float32)
                 elif j in net_depth:
@@ -417,17 +425,18 @@ def reconstruct(cfg: RunConfig) -> dict:
                 if first == 1:
                     T_world[0] = np.eye(4)
                 if len(src):
+                    # Pairs (source = i, target = i-1): T_src_tgt[k] maps camera i-1 into camera i,
+                    # the T_next_prev that chain_relative_poses takes.
                     T_src_tgt = predictor.relative_poses(src, tgt).cpu().numpy().astype(np.float64)
                     _check_finite(T_src_tgt, "pose", idx[first:], seq.name)
                     for k, j in enumerate(range(first, len(idx))):
-                        i = idx[j]
                         # Translation scale: the factor of the pair's target frame i-1.
                         f_t = carry[j - 1] if j >= 1 else prev_factor
                         if f_t is None:
                             f_t = next((c for c in carry if c is not None), None) or scaler.factor
-                        T = T_src_tgt[k].copy()
-                        T[:3, 3] *= f_t
-                        T_world[i] = T_world[i - 1] @ invert_transform_np(T)
+                        T_src_tgt[k, :3, 3] *= f_t
+                    i0 = idx[first] - 1  # the last frame with a pose: the chain starts there
+                    T_world[i0 : idx[-1] + 1] = chain_relative_poses_np(T_src_tgt, T_world[i0])
             prev_image = images[-1]
             prev_factor = carry[-1]
             t0 = timer.add("pose", t0)
@@ -445,12 +454,13 @@ def reconstruct(cfg: RunConfig) -> dict:
                 if cfg.evaluate and j in net_depth and f.depth is not None:
                     from recon.metrics import depth_metrics
 
-                    try:
-                        row = depth_metrics(net_depth[j], f.depth, max_depth=cfg.max_depth, median_scaling=True)
+                    r = ratios.get(j)
+                    if r is not None:  # None: no evaluable GT pixel in this frame
+                        # Median scaling with the ratio computed above (same pixels as the metrics').
+                        row = depth_metrics(net_depth[j] * r, f.depth, max_depth=cfg.max_depth,
+                                            median_scaling=False)
                         row["frame"] = i
                         depth_rows.append(row)
-                    except ValueError:
-                        pass  # no evaluable GT pixel in this frame
                     t0 = timer.add("evaluation", t0)
                 if not is_key[j] or d is None:
                     continue

@@ -333,6 +333,8 @@ def rotation_angle_np(R: np.ndarray) -> np.ndarray:
     return rotation_angle(_t(R)).numpy()
 
 
-def chain_relative_poses_np(T_next_prev: np.ndarray) -> np.ndarray:
-    """T_next_prev: (N-1, 4, 4). Returns T_world_cam: (N, 4, 4), camera 0 at the origin."""
-    return chain_relative_poses(_t(np.asarray(T_next_prev).reshape(-1, 4, 4))).numpy()
+def chain_relative_poses_np(T_next_prev: np.ndarray, T_world_first: np.ndarray | None = None) -> np.ndarray:
+    """T_next_prev: (N-1, 4, 4). Returns T_world_cam: (N, 4, 4), camera 0 at ``T_world_first``
+    ((4, 4); the origin by default)."""
+    first = None if T_world_first is None else _t(T_world_first)
+    return chain_relative_poses(_t(np.asarray(T_next_prev).reshape(-1, 4, 4)), first).numpy()

@@ -124,3 +124,17 @@ def test_rotation_angle_is_accurate_near_zero_and_pi():
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     R = Rotation.from_rotvec(axes * angles[:, None]).as_matrix()
     np.testing.assert_allclose(g.rotation_angle_np(R), angles, rtol=1e-6, atol=1e-12)
+
+
+def test_chain_relative_poses_starts_at_the_given_pose():
+    # Camera 0 sits at x = 1; the motion maps camera-0 points to p - (0, 0, 2), i.e. camera 1 is
+    # 2 units further along camera 0's z axis: camera 1 at (1, 0, 2), same orientation.
+    first = np.eye(4)
+    first[0, 3] = 1.0
+    rel = np.eye(4)[None].copy()
+    rel[0, 2, 3] = -2.0
+    out = g.chain_relative_poses_np(rel, first)
+    assert out.shape == (2, 4, 4)
+    np.testing.assert_allclose(out[0], first)
+    np.testing.assert_allclose(out[1][:3, 3], [1.0, 0.0, 2.0])
+    np.testing.assert_allclose(out[1][:3, :3], np.eye(3))
