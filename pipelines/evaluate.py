@@ -328,45 +328,6 @@ def _compare(rows_a: list[dict], rows_b: list[dict], keys, label: str) -> dict:
 
 
 # --------------------------------------------------------------------------- point clouds
-def _read_K_file(path: Path, width: int, height: int) -> np.ndarray:
-    """K (3, 3) from a .txt (3x3/4x4), .json ({"K"} or fx/fy/cx/cy, optional width/height) or
-    OpenCV .yaml (M1/K1) file; JSON sizes are rescaled to ``width x height``."""
-    import json
-
-    from recon.data.types import Intrinsics
-
-    if not path.is_file():
-        raise ReconError(f"{path}: intrinsics file not found")
-    try:
-        if path.suffix == ".json":
-            d = json.loads(path.read_text())
-            if "K" in d:
-                K = np.asarray(d["K"], dtype=np.float64)[:3, :3]
-            else:
-                K = Intrinsics(d["fx"], d["fy"], d["cx"], d["cy"], width, height).K
-            if "width" in d and "height" in d:
-                K = Intrinsics.from_K(K, int(d["width"]), int(d["height"])).scaled(width, height).K
-        elif path.suffix in (".yaml", ".yml", ".xml"):
-            import cv2
-
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-            node = fs.getNode("M1") if not fs.getNode("M1").empty() else fs.getNode("K1")
-            K = node.mat() if not node.empty() else None
-            fs.release()
-            if K is None:
-                raise ValueError("no M1/K1 node")
-        else:
-            K = np.loadtxt(path, dtype=np.float64)[:3, :3]
-    except ReconError:
-        raise
-    except Exception as exc:
-        raise ReconError(f"{path}: cannot read intrinsics ({exc}); give a 3x3 matrix in .txt, .json or OpenCV .yaml") from None
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ReconError(f"{path}: intrinsics must be a 3x3 matrix with positive focal lengths")
-    return K
-
-
 def _is_mesh(path: str) -> bool:
     return Path(path).suffix.lower() in MESH_SUFFIXES
 
@@ -400,7 +361,9 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
     pred = load_pred_depth(cfg.pred, cfg.disp)
     H, W = np.asarray(gt.frames[0]).shape
     if cfg.intrinsics:
-        K = _read_K_file(Path(cfg.intrinsics), W, H)
+        from recon.data.folder import read_intrinsics_file
+
+        K = read_intrinsics_file(Path(cfg.intrinsics), W, H).K
     elif gt.K is not None:
         K = gt.K
     else:

@@ -195,6 +195,31 @@ def test_plain_folder_natural_order_and_json_intrinsics(tmp_path):
     assert not seq.has_depth and seq.frame(0).T_world_cam is None
 
 
+def test_read_intrinsics_file_by_suffix(tmp_path):
+    from recon.data.folder import read_intrinsics_file
+
+    # JSON {"K"} for 200x100, read at 100x50: every entry of rows 0 and 1 halves.
+    (tmp_path / "k.json").write_text(json.dumps({"K": [[80, 0, 100], [0, 60, 50], [0, 0, 1]],
+                                                 "width": 200, "height": 100}))
+    np.testing.assert_allclose(read_intrinsics_file(tmp_path / "k.json", 100, 50).K,
+                               [[40, 0, 50], [0, 30, 25], [0, 0, 1]])
+    # 4x4 text matrix: its upper-left 3x3, for the size asked.
+    np.savetxt(tmp_path / "k.txt", [[50, 0, 32, 0], [0, 51, 24, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    np.testing.assert_allclose(read_intrinsics_file(tmp_path / "k.txt", 64, 48).K,
+                               [[50, 0, 32], [0, 51, 24], [0, 0, 1]])
+    # OpenCV calibration with M1 whose principal point is at the frames' centre: no rescaling.
+    fs = cv2.FileStorage(str(tmp_path / "calib.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("M1", np.array([[70.0, 0, 32], [0, 71, 24], [0, 0, 1]]))
+    fs.release()
+    np.testing.assert_allclose(read_intrinsics_file(tmp_path / "calib.yaml", 64, 48).K,
+                               [[70, 0, 32], [0, 71, 24], [0, 0, 1]])
+    with pytest.raises(ReconError, match="missing.txt: intrinsics file not found"):
+        read_intrinsics_file(tmp_path / "missing.txt", 64, 48)
+    (tmp_path / "bad.json").write_text('{"K": [[0, 0, 1], [0, 1, 1], [0, 0, 1]]}')
+    with pytest.raises(ReconError, match="bad.json: malformed intrinsics"):
+        read_intrinsics_file(tmp_path / "bad.json", 64, 48)
+
+
 def test_info_prints_summary(tmp_path, capsys):
     kf = write_scared(tmp_path / "kf")
     code, out, _ = run_info(capsys, "--sequence", kf, "--json", "--check")

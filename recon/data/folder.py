@@ -2,8 +2,8 @@
 
 Intrinsics files, in order of preference:
 
-* ``intrinsics.json``: ``{"fx", "fy", "cx", "cy"}`` and optionally ``"width"``, ``"height"`` (the
-  resolution the values are for; they are rescaled to the frames read);
+* ``intrinsics.json``: ``{"fx", "fy", "cx", "cy"}`` (or ``{"K": 3x3}``) and optionally ``"width"``,
+  ``"height"`` (the resolution the values are for; they are rescaled to the frames read);
 * ``intrinsics.txt`` or ``K.txt``: a 3x3 matrix (whitespace separated, 9 numbers; a 3x4 or 4x4
   matrix is accepted and its upper-left 3x3 used), for the resolution of the frames.
 """
@@ -62,16 +62,41 @@ def check_K(K: np.ndarray, source) -> np.ndarray:
 
 
 def read_intrinsics_json(path: Path, width: int, height: int) -> Intrinsics:
-    """``intrinsics.json`` -> Intrinsics at ``width x height`` (rescaled if the file names its size)."""
+    """``intrinsics.json`` -> Intrinsics at ``width x height`` (rescaled if the file names its size).
+
+    Holds ``fx, fy, cx, cy`` or ``K`` (3x3; a 3x4/4x4 matrix's upper-left 3x3 is used).
+    """
     try:
         d = json.loads(path.read_text())
-        fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+        if "K" in d:
+            K = np.asarray(d["K"], dtype=np.float64)
+            fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        else:
+            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
         w0, h0 = int(d.get("width", width)), int(d.get("height", height))
-    except (ValueError, KeyError, TypeError, AttributeError):
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError):
         raise ReconError(f'{path}: malformed intrinsics file; expected {{"fx": .., "fy": .., "cx": .., "cy": ..}} '
-                         '(optionally "width", "height")') from None
+                         'or {"K": 3x3} (optionally "width", "height")') from None
     check_K(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), path)
-    return Intrinsics(fx, fy, cx, cy, w0, h0).scaled(width, height)
+    return Intrinsics(float(fx), float(fy), float(cx), float(cy), w0, h0).scaled(width, height)
+
+
+def read_intrinsics_file(path: Path, width: int, height: int) -> Intrinsics:
+    """Intrinsics at ``width x height`` from one file, by its suffix: ``.json`` (see
+    ``read_intrinsics_json``), OpenCV ``.yaml``/``.yml``/``.xml`` calibration (``M1``/``K1``, as
+    ``recon.data.scared.read_calibration``), else a text matrix (``read_matrix_file``, taken to be
+    for ``width x height``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReconError(f"{path}: intrinsics file not found; check the path")
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        return read_intrinsics_json(path, width, height)
+    if suffix in (".yaml", ".yml", ".xml"):
+        from recon.data.scared import read_calibration  # local: scared imports this module
+
+        return read_calibration(path, "l", width, height)
+    return Intrinsics.from_K(read_matrix_file(path), width, height)
 
 
 def find_intrinsics(folder: Path, width: int, height: int, names=INTRINSICS_FILES) -> Intrinsics | None:
@@ -79,9 +104,7 @@ def find_intrinsics(folder: Path, width: int, height: int, names=INTRINSICS_FILE
     for name in names:
         p = folder / name
         if p.is_file():
-            if p.suffix == ".json":
-                return read_intrinsics_json(p, width, height)
-            return Intrinsics.from_K(read_matrix_file(p), width, height)
+            return read_intrinsics_file(p, width, height)
     return None
 
 
