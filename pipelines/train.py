@@ -47,7 +47,7 @@ from pipelines.model import TrainModel
 from pipelines.train_config import TrainConfig, load_train_config
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
-from recon.inference import cpu_has_bf16
+from recon.inference import PRECISION_DTYPES, resolve_precision
 
 LATEST = "latest.ckpt"
 FINAL = "final.ckpt"
@@ -164,19 +164,17 @@ def select_device(kind: str, d: Dist) -> torch.device:
 
 
 def select_precision(precision: str, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for the networks, or None for fp32."""
-    if precision == "fp32":
-        return None
-    if precision == "auto":
-        if device.type == "cuda":
-            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-        if device.type == "cpu" and cpu_has_bf16():
-            return torch.bfloat16
-        return None
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-    if device.type == "cpu" and dtype == torch.float16:
-        raise ReconError("device.precision=fp16 is not supported for training on CPU; use bf16 or fp32")
-    return dtype
+    """Autocast dtype for the networks, or None for fp32.
+
+    The inference rule (``recon.inference.resolve_precision``) on CPU and CUDA; on MPS, which
+    that rule does not know, ``auto`` stays fp32 and explicit choices are used as given. (fp16
+    on CUDA also needs a GradScaler: ``train`` enables one for it.)
+    """
+    if device.type == "mps":
+        name = "fp32" if precision == "auto" else precision
+    else:
+        name = resolve_precision(precision, device, option="device.precision")
+    return None if name == "fp32" else PRECISION_DTYPES[name]
 
 
 # --------------------------------------------------------------------------- data

@@ -22,7 +22,7 @@ from recon import geometry
 from recon.errors import ReconError
 
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
-_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+PRECISION_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def cpu_has_bf16() -> bool:
@@ -50,17 +50,18 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return dev
 
 
-def resolve_precision(precision: str, device: torch.device) -> str:
+def resolve_precision(precision: str, device: torch.device, option: str = "--precision") -> str:
     """"auto" -> bf16 on CUDA GPUs that support it (else fp16) and on CPUs with native bf16,
-    else fp32. Explicit choices are checked against the device."""
-    if precision not in ("auto", *_DTYPES):
-        raise ReconError(f"--precision {precision}: unknown; use auto, fp32, bf16 or fp16")
+    else fp32. Explicit choices are checked against the device; ``option`` names the setting
+    in error messages (``--precision`` for the CLI, ``device.precision`` for training)."""
+    if precision not in ("auto", *PRECISION_DTYPES):
+        raise ReconError(f"{option} {precision}: unknown; use auto, fp32, bf16 or fp16")
     if device.type == "cuda":
         if precision == "auto":
             return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
         return precision
     if precision == "fp16":
-        raise ReconError("--precision fp16: half precision is for CUDA GPUs; on CPU use bf16 or fp32")
+        raise ReconError(f"{option} fp16: half precision is for CUDA GPUs; on CPU use bf16 or fp32")
     if precision == "auto":
         return "bf16" if cpu_has_bf16() else "fp32"
     return precision
@@ -124,7 +125,7 @@ class Predictor:
         self.networks = networks.eval()
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
-        self.dtype = _DTYPES[self.precision]
+        self.dtype = PRECISION_DTYPES[self.precision]
         self.batch_size = batch_size
         self._nets: dict[str, nn.Module] = {}
 

@@ -278,6 +278,20 @@ def test_nan_loss_stops_with_step_and_checkpoint(seq_dir, tmp_path, monkeypatch)
     assert safe_load(tmp_path / "run" / T.LATEST)["train_state"]["global_step"] == 2
 
 
+def test_select_precision_follows_the_inference_rule(monkeypatch):
+    import recon.inference as inf
+
+    cpu = torch.device("cpu")
+    assert T.select_precision("fp32", cpu) is None and T.select_precision("bf16", cpu) == torch.bfloat16
+    for native, expect in ((True, torch.bfloat16), (False, None)):
+        monkeypatch.setattr(inf, "cpu_has_bf16", lambda native=native: native)
+        assert T.select_precision("auto", cpu) == expect
+    with pytest.raises(ReconError, match="device.precision fp16: half precision is for CUDA"):
+        T.select_precision("fp16", cpu)
+    mps = torch.device("mps")  # only .type is read: no MPS hardware needed
+    assert T.select_precision("auto", mps) is None and T.select_precision("fp16", mps) == torch.float16
+
+
 # --------------------------------------------------------------------------- data order and DDP
 def test_epoch_batches_are_seeded_and_split_across_ranks():
     one = T.EpochBatches(10, 2, seed=5, d=T.Dist())
