@@ -1,5 +1,6 @@
 # AF-SfMLearner's default recipe (paper Sec. 4.2; Table 7 ID 5): stage-wise training.
-#   stage 1: OFNet alone, self-supervised by the photometric term (no appearance flow) + flow smoothness
+#   stage 1: OFNet alone: per-pixel minimum over sources of the photometric error of the OF-registered
+#            source (no appearance flow, no V) + flow smoothness (losses.lambda_of), as the reference
 #   stage 2: OFNet frozen; DepthNet + PoseNet + AFNet jointly, with every term of Table 5 ID 6
 # Adam (0.9, 0.99), lr 1e-4 x 0.1 after 10 epochs, batch 12, 320x256, ImageNet encoders when available.
 #
@@ -33,9 +34,9 @@ losses:
   lambda_rs: 0.01
   lambda_ax: 0.01
   lambda_es: 0.0001
+  lambda_of: 0.001
   ssim_alpha: 0.85
   visibility_threshold: 0.95
-flow_smoothness: 0.01
 optim:
   lr: 1.0e-4
   betas: [0.9, 0.99]

@@ -20,15 +20,17 @@ the stage (objective + trained networks). Per source frame ``o`` (offsets from t
   L_rs(C_s; target - registered_s; V), L_es(disp_s, target_s) / 2^s, combined by
   ``recon.losses.combine_scales`` (mean over sources and scales, weighted).
 
-The ``flow`` objective (stage 1, OFNet alone): per scale the photometric error Phi between the
-source registered by the upsampled flow of that scale and the raw target, masked by V (no
-appearance flow), plus ``flow_smoothness``: edge-aware first-order smoothness of the flow at
-its own scale (target resized to it), divided by 2^s, weighted by ``flow_smoothness_weight``.
+The ``flow`` objective (stage 1, OFNet alone), as the reference's stage one: per scale
+``registration``, the per-pixel minimum over sources of Phi between the source registered by the
+upsampled flow of that scale and the raw target (``recon.losses.registration_term``; no V, no
+appearance flow), and ``of_smooth``, the plain first-order smoothness of each source's flow at
+its own scale, divided by 2^s (``recon.losses.flow_smoothness``), averaged over sources and
+weighted by ``LossWeights.lambda_of``.
 
 Work the loss never uses is skipped: networks that are frozen and fed by no trained network run
 under ``torch.no_grad``; the backward flow and V are computed at scale 0 only (V of scale 0 is
 used for every scale, as in the reference); the registered source at scales 1-3 only when L_rs
-needs it; no depth/pose/AF at all in the flow objective.
+needs it; no depth/pose/AF and no V at all in the flow objective.
 
 Networks run under autocast (``precision``) and channels_last when asked; geometry, warping and
 losses always run in float32.
@@ -74,23 +76,6 @@ def match_mean_std(image: torch.Tensor, reference: torch.Tensor, eps: float = 1e
     return (image - mu_i) / (sd_i + eps) * sd_r + mu_r
 
 
-def flow_smoothness(flow: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
-    """Edge-aware first-order smoothness of an optical flow -> scalar.
-
-    flow: (B, 2, h, w) pixels; image: (B, 3, h, w), the target at that resolution. Forward
-    differences averaged over channels, weighted by exp(-|image gradient|), x and y means added,
-    divided by 2^scale. (Unlike L_es the flow is not mean-normalised: zero is a valid flow.)
-    """
-    def dx(x):
-        return (x[..., :, :-1] - x[..., :, 1:]).abs().mean(1, keepdim=True)
-
-    def dy(x):
-        return (x[..., :-1, :] - x[..., 1:, :]).abs().mean(1, keepdim=True)
-
-    image = image.detach()
-    return ((dx(flow) * torch.exp(-dx(image))).mean() + (dy(flow) * torch.exp(-dy(image))).mean()) / 2**scale
-
-
 def in_view_mask(pix: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     """1 where a warped pixel lands inside the source image and in front of its camera.
 
@@ -111,19 +96,17 @@ def downsample(image: torch.Tensor, scale: int) -> torch.Tensor:
 class TrainModel(nn.Module):
     """Wraps ``nets.Networks`` so one forward computes the losses (and DDP can wrap it).
 
-    method: ``MethodConfig``; weights: ``recon.losses.LossWeights``; flow_smoothness_weight:
-    weight of the flow objective's smoothness term. ``autocast``: a zero-argument callable
-    returning the autocast context for the networks (None = plain fp32). ``channels_last``:
-    feed the networks NHWC tensors.
+    method: ``MethodConfig``; weights: ``recon.losses.LossWeights`` (both objectives).
+    ``autocast``: a zero-argument callable returning the autocast context for the networks
+    (None = plain fp32). ``channels_last``: feed the networks NHWC tensors.
     """
 
-    def __init__(self, networks: nn.Module, method, weights: L.LossWeights, flow_smoothness_weight: float = 0.01,
-                 autocast=None, channels_last: bool = False):
+    def __init__(self, networks: nn.Module, method, weights: L.LossWeights, autocast=None,
+                 channels_last: bool = False):
         super().__init__()
         self.networks = networks
         self.method = method
         self.weights = weights
-        self.flow_smoothness_weight = float(flow_smoothness_weight)
         self._autocast = autocast
         self.channels_last = channels_last
 
@@ -168,25 +151,23 @@ class TrainModel(nn.Module):
 
     # ------------------------------------------------------------------ stage 1
     def _flow_objective(self, batch: Batch, trainable: set[str], with_images: bool) -> StepOutput:
-        m, w = self.method, self.weights
+        w = self.weights
         tgt, tgt_aug = batch.images[0], batch.images_aug[0]
         size = batch.size
         grad = "of" in trainable
-        per_scale = [{"flow_data": [], "flow_smooth": []} for _ in range(NUM_SCALES)]
+        registered: list[list[torch.Tensor]] = [[] for _ in range(NUM_SCALES)]  # per scale, per source
+        smooth: list[list[torch.Tensor]] = [[] for _ in range(NUM_SCALES)]
         images = {}
-        targets_s = [downsample(tgt, s) for s in range(NUM_SCALES)]
         for i, o in enumerate(batch.source_offsets):
-            src, src_aug = batch.images[o], batch.images_aug[o]
-            flow = self._net("of", grad, src_aug, tgt_aug).flow
-            V = self._visibility(src_aug, tgt_aug, size) if m.use_visibility else torch.ones_like(tgt[:, :1])
+            flow = self._net("of", grad, batch.images_aug[o], tgt_aug).flow
             for s in range(NUM_SCALES):
-                registered = geometry.warp_by_flow(src, L.upsample_to(flow[s], size))
-                per_scale[s]["flow_data"].append(L.data_term(registered, tgt, V, w.ssim_alpha))
-                per_scale[s]["flow_smooth"].append(flow_smoothness(flow[s], targets_s[s], s))
-                if with_images and i == 0 and s == 0:
-                    images = {"flow": L.upsample_to(flow[0], size), "visibility": V, "registered": registered}
-        losses = L.combine_scales(per_scale, w, {"flow_data": 1.0, "flow_smooth": self.flow_smoothness_weight})
-        return StepOutput(losses, {k: v.detach() for k, v in images.items()})
+                registered[s].append(geometry.warp_by_flow(batch.images[o], L.upsample_to(flow[s], size)))
+                smooth[s].append(L.flow_smoothness(flow[s], s))  # at the flow's own scale
+            if with_images and i == 0:
+                images = {"flow": L.upsample_to(flow[0], size), "registered": registered[0][0]}
+        per_scale = [{"registration": L.registration_term(registered[s], tgt, w.ssim_alpha), "of_smooth": smooth[s]}
+                     for s in range(NUM_SCALES)]
+        return StepOutput(L.combine_scales(per_scale, w), {k: v.detach() for k, v in images.items()})
 
     # ------------------------------------------------------------------ stage 2 / end-to-end
     def _full_objective(self, batch: Batch, trainable: set[str], with_images: bool) -> StepOutput:

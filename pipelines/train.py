@@ -553,7 +553,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
         loader_kw.update(persistent_workers=True, prefetch_factor=2)
     loader = torch.utils.data.DataLoader(dataset, **loader_kw)
 
-    model = TrainModel(networks, cfg.method, cfg.losses, cfg.flow_smoothness, autocast=autocast,
+    model = TrainModel(networks, cfg.method, cfg.losses, autocast=autocast,
                        channels_last=cfg.device.channels_last)
     scaler = torch.amp.GradScaler(device.type, enabled=(dtype == torch.float16 and device.type == "cuda"))
     result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None, global_step=state.global_step)

@@ -101,7 +101,8 @@ class StageConfig:
     name: str = "stage2"
     """Used in checkpoint file names and logs."""
     objective: Literal["flow", "full"] = "full"
-    """``flow``: OFNet alone (photometric of the OF-registered source + flow smoothness, no AF);
+    """``flow``: OFNet alone, the reference's stage one (per-pixel minimum over sources of Phi of
+    the OF-registered source + flow smoothness weighted by ``losses.lambda_of``; no AF, no V);
     ``full``: the depth/pose objective of ``method``."""
     train: list[str] = field(default_factory=lambda: ["depth", "pose", "af"])
     """Networks updated in this stage (of depth, pose, af, of, affine); the others are frozen:
@@ -201,8 +202,6 @@ class TrainConfig:
     """Architecture; its ``use_af`` / ``use_of`` / ``use_affine`` are derived from ``method`` and ``stages``."""
     method: MethodConfig = field(default_factory=MethodConfig)
     losses: LossWeights = field(default_factory=LossWeights)
-    flow_smoothness: float = 0.01
-    """Weight of the flow objective's (stage 1) edge-aware smoothness of the optical flow."""
     optim: OptimConfig = field(default_factory=OptimConfig)
     stages: list[StageConfig] = field(default_factory=lambda: [
         StageConfig(name="stage1", objective="flow", train=["of"]),
@@ -238,6 +237,9 @@ def load_train_config(path: str | Path | None = None, overrides: list[str] | Non
     """Defaults, then the YAML file (which may extend another with ``base:``), then overrides."""
     data = load_yaml(path) if path else {}
     _apply_indexed_overrides(data, list(overrides or []))
+    if "flow_smoothness" in data:  # configs (and run folders) written before the stage-one fix
+        raise ReconError("config: 'flow_smoothness' is gone (stage one now uses the reference's plain flow "
+                         "smoothness); delete it, or set losses.lambda_of (default 0.001) instead")
     return resolve(from_dict(TrainConfig, data))
 
 

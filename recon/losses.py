@@ -35,8 +35,10 @@ reference upsamples flows bilinearly *without* rescaling their values (so its OF
 full-resolution pixel flow at every scale); ``upsample_to`` does the same, ``upsample_flow``
 is there for flows that really are in pixels of their own scale.
 
-Stage one (OFNet alone) uses ``registration_term`` (per-pixel minimum of Phi over the sources,
-the reference's only minimum reprojection) + ``flow_smoothness``. Monodepth2's auto-masking is
+Stage one (OFNet alone; ``pipelines.model``'s ``flow`` objective) is the reference's
+(``trainer_stage_one.py``): per scale ``registration_term`` (per-pixel minimum of Phi over the
+sources, no V; the reference's only minimum reprojection) + ``lambda_of`` x ``flow_smoothness``
+averaged over the sources. Monodepth2's auto-masking is
 not part of AF-SfMLearner's loss and is absent. All resampling goes through ``recon.geometry``
 (align_corners=True; the reference used PyTorch's align_corners=False default when upsampling,
 which its README blames for degraded trajectories).
@@ -292,10 +294,15 @@ def registration_term(registered_sources: Sequence[torch.Tensor], target: torch.
     """Stage-one photometric term for OFNet alone -> scalar.
 
     registered_sources: each (B, 3, H, W), one source frame warped by its forward optical flow;
-    target: (B, 3, H, W). Returns mean over pixels of min over sources of Phi. The paper says
-    stage one uses "the data fidelity loss without the AF term"; the reference's stage one uses
-    this per-pixel minimum over the sources (no V), and so do we.
+    target: (B, 3, H, W), the raw (unaugmented) target at full resolution. Returns mean over
+    pixels of min over sources of Phi. The paper says stage one uses "the data fidelity loss
+    without the AF term"; the reference's stage one uses this per-pixel minimum over the sources
+    (no V), and so do we.
     """
+    if not registered_sources:
+        raise ValueError("registration_term needs at least one registered source")
+    for i, r in enumerate(registered_sources):
+        _same_size(**{f"registered_sources[{i}]": r, "target": target})
     errors = torch.cat([photometric_error(r, target, alpha) for r in registered_sources], dim=1)
     return errors.min(dim=1).values.mean()
 
@@ -305,7 +312,7 @@ def flow_smoothness(flow: torch.Tensor, scale: int = 0) -> torch.Tensor:
 
     flow: (B, 2, h, w) at its own scale (not upsampled, as in the reference). Returns
     (mean |d_x flow| + mean |d_y flow|) / 2^scale, means over batch, channels and pixels; no
-    edge weighting (the reference's registration smoothness).
+    edge weighting (the reference's registration smoothness, weighted by ``lambda_of``).
     """
     _check_image("flow", flow, 2)
     return (_dx(flow).mean() + _dy(flow).mean()) / 2**scale

@@ -103,7 +103,7 @@ EXPECTED = {
     "endosfm_af_cascade.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af"}),
     "joint.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "of"}),
     "alternating.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "of"}),
-    "stage1.yaml": ({"flow_data", "flow_smooth"}, {"of"}),
+    "stage1.yaml": ({"registration", "of_smooth"}, {"of"}),
 }
 # networks each config builds at all (what the checkpoint holds)
 BUILT = {"baseline.yaml": {"depth", "pose"}, "am_only.yaml": {"depth", "pose", "af"},
@@ -120,12 +120,57 @@ def test_every_preset_switches_terms_and_trained_networks(seq_dir):
         assert set(nets.present()) == BUILT.get(name, {"depth", "pose", "af", "of"}), name
         stage = cfg.stages[-1]
         T._set_trainable(nets, set(stage.train))
-        model = TrainModel(nets, cfg.method, cfg.losses, cfg.flow_smoothness)
+        model = TrainModel(nets, cfg.method, cfg.losses)
         out = model(batch, objective=stage.objective, trainable=tuple(stage.train))
         assert set(out["losses"]) == terms | {"total"}, name
         out["losses"]["total"].backward()
         with_grad = {n for n, m in nets.present().items() if any(p.grad is not None for p in m.parameters())}
         assert with_grad == trained, name
+
+
+def test_flow_objective_is_the_reference_stage_one_hand_computed():
+    """Stage one = mean over scales of [min over sources of Phi(registered, target)] + lambda_of x
+    plain flow smoothness averaged over sources (AF-SfMLearner's trainer_stage_one.py)."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from nets.outputs import FlowOutput
+    from recon.data.batch import Batch
+    from recon.losses import LossWeights
+
+    def img(cols):  # (1, 3, 2, 3): every channel and both rows equal to ``cols``
+        return torch.tensor(cols).view(1, 1, 1, 3).expand(1, 3, 2, 3).contiguous()
+
+    tgt, src_a, src_b = img([0.0, 0.0, 0.0]), img([0.2, 0.4, 0.6]), img([0.5, 0.1, 0.3])
+    flow_a = torch.zeros(1, 2, 2, 3)
+    flow_a[:, 0] = 1.0  # du = 1: registered a = a sampled one column right (border) = [.4, .6, .6]
+    flow_b = torch.zeros(1, 2, 2, 3)
+    flow_b[0, 1, 0, 1] = 1.0  # dv step: rows are equal, so registered b = b, but not smooth
+
+    class FixedOF(torch.nn.Module):  # the same flow at every scale, chosen by the source image
+        def forward(self, src, tgt):
+            f = flow_a if torch.equal(src, src_a) else flow_b
+            return FlowOutput([f] * 4)
+
+    batch = Batch(images={0: tgt, -1: src_a, 1: src_b}, images_aug={0: tgt, -1: src_a, 1: src_b},
+                  K=torch.eye(3).view(1, 1, 3, 3))
+    weights = dataclasses.replace(LossWeights(), ssim_alpha=0.0, lambda_of=1.0)  # Phi = L1
+    method = SimpleNamespace(use_visibility=True)  # stage one ignores V whatever the switch says
+    out = TrainModel(SimpleNamespace(of=FixedOF()), method, weights)(batch, objective="flow", trainable=("of",))
+    # L1 per pixel: a [.4, .6, .6], b [.5, .1, .3] -> min [.4, .1, .3]
+    assert out["losses"]["registration"].item() == pytest.approx(0.8 / 3, rel=1e-6)
+    # flow b: |dx| (channel mean) [.5, .5 | 0, 0] -> 1/4; |dy| [0, .5, 0] -> 1/6; flow a: 0.
+    # mean over sources / 2^s, then over the 4 scales
+    smooth = (1 / 4 + 1 / 6) / 2 * (1 + 1 / 2 + 1 / 4 + 1 / 8) / 4
+    assert out["losses"]["of_smooth"].item() == pytest.approx(smooth, rel=1e-6)
+    assert out["losses"]["total"].item() == pytest.approx(0.8 / 3 + smooth, rel=1e-6)
+
+
+def test_stage_one_weight_is_the_reference_default_and_old_key_is_rejected(tmp_path):
+    assert load_train_config(CONFIGS / "af_stagewise.yaml").losses.lambda_of == 1e-3  # position_smoothness
+    (tmp_path / "old.yaml").write_text("flow_smoothness: 0.01\n")
+    with pytest.raises(ReconError, match="flow_smoothness.*losses.lambda_of"):
+        load_train_config(tmp_path / "old.yaml")
 
 
 def test_switches_change_the_data_term_as_defined(seq_dir):
