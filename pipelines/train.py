@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from pipelines.model import TrainModel
-from pipelines.train_config import TrainConfig, load_train_config
+from pipelines.train_config import TrainConfig, load_train_config, stage_method
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
 from recon.inference import PRECISION_DTYPES, resolve_precision
@@ -570,7 +570,8 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
             stage = cfg.stages[k]
             trainable = set(stage.train)
             _set_trainable(networks, trainable)
-            if (d.main and stage.objective == "full" and cfg.method.use_cm and "of" not in trainable
+            model.method = stage_method(cfg, stage)
+            if (d.main and stage.objective == "full" and model.method.use_cm and "of" not in trainable
                     and not any("of" in s.train for s in cfg.stages[:k]) and not cfg.init.weights):
                 warnings.warn(f"stage '{stage.name}' uses a frozen OFNet that no earlier stage trained and "
                               f"init.weights does not provide; set init.weights=<stage-1 run>/final.ckpt",

@@ -33,10 +33,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from nets import NetConfig
-from recon.config import apply_overrides, from_dict, load_yaml
+from recon.config import apply_overrides, from_dict, load_yaml, to_dict
 from recon.errors import ReconError
 from recon.losses import LossWeights
 
@@ -114,6 +114,10 @@ class StageConfig:
     """Epochs of this stage."""
     max_steps: int | None = None
     """Stop the stage after this many optimiser iterations (small runs, tests); None = all epochs."""
+    method: dict[str, Any] = field(default_factory=dict)
+    """``method`` switches changed for this stage only, e.g. a baseline warm-up of DepthNet and
+    PoseNet before the AF stages: ``{use_af: false, use_cm: false, use_visibility: false,
+    use_rs: false, use_ax: false}``. Empty = the run's ``method``."""
 
 
 @dataclass
@@ -243,11 +247,18 @@ def load_train_config(path: str | Path | None = None, overrides: list[str] | Non
     return resolve(from_dict(TrainConfig, data))
 
 
+def stage_method(cfg: TrainConfig, stage: StageConfig) -> MethodConfig:
+    """The method switches in force during ``stage``: ``cfg.method`` updated by ``stage.method``."""
+    if not stage.method:
+        return cfg.method
+    return from_dict(MethodConfig, {**to_dict(cfg.method), **stage.method}, prefix=f"stages[{stage.name}].method.")
+
+
 def needs_networks(cfg: TrainConfig) -> set[str]:
     """The networks a run builds: those its stages train or its objectives use."""
-    m = cfg.method
     names: set[str] = set()
     for st in cfg.stages:
+        m = stage_method(cfg, st)
         if st.objective == "flow":
             names.add("of")
         else:
@@ -262,26 +273,29 @@ def needs_networks(cfg: TrainConfig) -> set[str]:
     return names
 
 
-def resolve(cfg: TrainConfig) -> TrainConfig:
-    """Check the switches against each other and derive the network set; returns a new config."""
-    m = cfg.method
-    if not cfg.stages:
-        raise ReconError("config: 'stages' is empty; give at least one stage (see configs/af_stagewise.yaml)")
+def _check_method(m: MethodConfig, where: str = "") -> None:
+    """ReconError for switches that contradict each other (``where`` names the stage)."""
     if m.use_visibility and not m.use_cm:
         raise ReconError("config: method.use_visibility needs method.use_cm (V comes from OFNet's backward flow); "
-                         "set method.use_visibility=false")
+                         f"set method.use_visibility=false{where}")
     if m.use_ax and not m.use_cm:
         raise ReconError("config: method.use_ax needs method.use_cm (L_ax compares the OF-registered source); "
-                         "set method.use_ax=false")
+                         f"set method.use_ax=false{where}")
     if m.use_rs and not m.use_af:
         raise ReconError("config: method.use_rs needs method.use_af (L_rs smooths the appearance flow); "
-                         "set method.use_rs=false")
+                         f"set method.use_rs=false{where}")
     if m.use_ax and not (m.use_af or m.brightness != "none"):
-        raise ReconError("config: method.use_ax needs a brightness model (use_af or brightness); set method.use_ax=false")
+        raise ReconError(f"config: method.use_ax needs a brightness model (use_af or brightness); set method.use_ax=false{where}")
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+    """Check the switches against each other and derive the network set; returns a new config."""
+    if not cfg.stages:
+        raise ReconError("config: 'stages' is empty; give at least one stage (see configs/af_stagewise.yaml)")
     if 0 not in cfg.data.frame_offsets or cfg.data.frame_offsets[0] != 0 or len(cfg.data.frame_offsets) < 2:
         raise ReconError(f"config: data.frame_offsets must start with 0 and name a source, got {cfg.data.frame_offsets}")
-    used_by_full = {"depth", "pose"} | ({"af"} if m.use_af else set()) | ({"of"} if m.use_cm else set()) \
-        | ({"affine"} if m.brightness == "d3vo" else set())
+    for st in cfg.stages:
+        _check_method(stage_method(cfg, st), "" if not st.method else f" (in stage '{st.name}')")
     for st in cfg.stages:
         bad = [n for n in st.train if n not in NETWORK_NAMES]
         if bad:
@@ -289,6 +303,9 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
                              f"choose from {', '.join(NETWORK_NAMES)}")
         if not st.train:
             raise ReconError(f"config: stage '{st.name}' trains no network; list some in stages[].train")
+        m = stage_method(cfg, st)
+        used_by_full = {"depth", "pose"} | ({"af"} if m.use_af else set()) | ({"of"} if m.use_cm else set()) \
+            | ({"affine"} if m.brightness == "d3vo" else set())
         used = {"of"} if st.objective == "flow" else used_by_full
         unused = [n for n in st.train if n not in used]
         if unused:

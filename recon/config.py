@@ -60,6 +60,10 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         inner = args[0] if args else Any
         out = [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
         return tuple(out) if origin is tuple else out
+    if origin is dict:  # free-form mapping, checked by whoever consumes it
+        if not isinstance(value, dict):
+            raise ReconError(f"config key '{key}' must be a mapping, got {value!r}")
+        return dict(value)
     if tp is Any:
         return value
     if tp is bool:

@@ -76,6 +76,32 @@ def test_stage1_changes_only_ofnet(seq_dir):
         assert all(p.grad is None for p in getattr(nets, name).parameters())
 
 
+BASELINE_SWITCHES = "{use_af: false, use_cm: false, use_visibility: false, use_rs: false, use_ax: false}"
+
+
+def test_stage_method_override_runs_a_baseline_warm_up(seq_dir):
+    """A stage with its own method switches (the demo's warm-up): only the data term and L_es are
+    computed, AFNet and OFNet are neither run nor changed; the next stage is back to the full method."""
+    stages = ("stages=[{name: warmup, objective: full, train: [depth, pose], epochs: 1, max_steps: 2, method: "
+              + BASELINE_SWITCHES + "}, {name: s2, objective: full, train: [depth, pose, af], epochs: 1, max_steps: 1}]")
+    cfg = load_train_config(CONFIGS / "af_stagewise.yaml", tiny(seq_dir, stages, "init.weights=null"))
+    assert cfg.method.use_af and not T.stage_method(cfg, cfg.stages[0]).use_af
+    assert T.stage_method(cfg, cfg.stages[1]) == cfg.method
+    init = T._init_networks(cfg, T.Dist())
+    before = {n: params(m) for n, m in init.present().items()}
+    res = T.train(cfg, None, stop_after=2)  # the end of the warm-up
+    assert set(res.last_losses) == {"data", "es", "total"}
+    assert not changed(before["af"], res.networks.af) and not changed(before["of"], res.networks.of)
+    assert all(p.grad is None for p in res.networks.af.parameters())
+    assert changed(before["depth"], res.networks.depth) and changed(before["pose"], res.networks.pose)
+    with pytest.raises(ReconError, match="unknown config key 'stages\\[w\\].method.use_foo'"):
+        load_train_config(CONFIGS / "af_stagewise.yaml",
+                          ["stages=[{name: w, objective: full, train: [depth, pose], method: {use_foo: true}}]"])
+    with pytest.raises(ReconError, match="in stage 'w'"):
+        load_train_config(CONFIGS / "af_stagewise.yaml",
+                          ["stages=[{name: w, objective: full, train: [depth, pose], method: {use_cm: false}}]"])
+
+
 # --------------------------------------------------------------------------- ablation switches
 def _tiny_batch(seq_dir):
     cfg = load_train_config(None, tiny(seq_dir))
