@@ -4,11 +4,20 @@
 #   scripts/make_demo_model.sh
 # which synthesises the sequences under data/synthetic/ and runs
 #   recon train --config configs/demo.yaml --out runs/demo
+#
+# Differences from the paper's recipe, all forced by training from scratch on a 2-core CPU in
+# about half an hour (the paper starts from ImageNet encoders and trains 20 + 20 epochs):
+# * a warm-up stage trains DepthNet + PoseNet with the baseline objective first. From scratch,
+#   OFNet learns almost no flow in a few hundred CPU steps; with an unregistered source AFNet
+#   can then "calibrate" the target into the unwarped source and hide the motion, and depth and
+#   pose never start to learn. Warmed-up networks already explain the motion geometrically.
+# * lr 5e-4 (x0.1 after 3 epochs of each stage) instead of 1e-4 x0.1 after 10 epochs.
 base: af_stagewise.yaml
 name: demo
 seed: 0
 data:
-  train: [synthetic/demo-train-endoscope-11, synthetic/demo-train-severe-12, synthetic/demo-train-endoscope-13]
+  train: [synthetic/demo-train-endoscope-11, synthetic/demo-train-severe-12, synthetic/demo-train-endoscope-13,
+          synthetic/demo-train-severe-14, synthetic/demo-train-endoscope-15, synthetic/demo-train-severe-16]
   val: [synthetic/demo-val-endoscope-101]
   width: 160
   height: 128
@@ -25,16 +34,21 @@ nets:
 init:
   imagenet: none
 optim:
-  lr: 1.0e-4
-  lr_step_epochs: 6
+  lr: 5.0e-4
+  lr_step_epochs: 3
 stages:
-  - {name: stage1, objective: flow, train: [of], epochs: 5}
-  - {name: stage2, objective: full, train: [depth, pose, af], epochs: 12}
+  - name: warmup
+    objective: full
+    train: [depth, pose]
+    epochs: 6
+    method: {use_af: false, use_cm: false, use_visibility: false, use_rs: false, use_ax: false}
+  - {name: stage1, objective: flow, train: [of], epochs: 1}
+  - {name: stage2, objective: full, train: [depth, pose, af], epochs: 4}
 checkpoint:
   every_steps: 50
 log:
   every_steps: 10
-  samples_every_steps: 100
+  samples_every_steps: 200
 device:
   device: cpu
   precision: fp32

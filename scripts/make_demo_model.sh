@@ -10,13 +10,26 @@ ROOT=${RECON_DATA:-data}
 RUN=${1:-runs/demo}
 synth() {  # name lighting seed
   local out="$ROOT/synthetic/$1"
-  if [ ! -f "$out/sequence.json" ]; then
-    "$RECON" synth --out "$out" --lighting "$2" --seed "$3" --frames 60 --size 160x128 --no-progress
+  # regenerate when missing or made by another generator version / frame count
+  if ! "$PY" - "$out/sequence.json" <<'PYEOF'
+import json, sys
+from recon.synth import GENERATOR_VERSION
+try:
+    meta = json.load(open(sys.argv[1]))
+except OSError:
+    sys.exit(1)
+sys.exit(0 if (meta.get("version"), meta.get("frames")) == (GENERATOR_VERSION, 100) else 1)
+PYEOF
+  then
+    "$RECON" synth --out "$out" --lighting "$2" --seed "$3" --frames 100 --size 160x128 --no-progress --overwrite
   fi
 }
 synth demo-train-endoscope-11 endoscope 11
 synth demo-train-severe-12 severe 12
 synth demo-train-endoscope-13 endoscope 13
+synth demo-train-severe-14 severe 14
+synth demo-train-endoscope-15 endoscope 15
+synth demo-train-severe-16 severe 16
 synth demo-val-endoscope-101 endoscope 101
 synth demo-val-severe-102 severe 102
 "$RECON" train --config configs/demo.yaml --out "$RUN" --no-progress
