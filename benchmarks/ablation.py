@@ -89,27 +89,34 @@ class Setting:
     seed: int = 0  # training seed (init, data order, augmentation)
     checkpoint_every: int = 50  # latest.ckpt every this many steps (resumable)
     num_workers: int = 0  # DataLoader workers (0 on the 2-core CPU)
+    # Steps of a shared warm-up per lighting set: the baseline preset trains DepthNet + PoseNet
+    # once, and every variant (the baseline too) starts its DepthNet + PoseNet from it (0 = none).
+    # The CPU stand-in for the paper's ImageNet start: from scratch, a few hundred CPU steps leave
+    # OFNet without flow, and AFNet then hides the motion instead of calibrating brightness.
+    warmup_steps: int = 0
 
     def budget(self) -> str:
         steps = f"{self.steps} steps" if self.steps else f"{self.epochs} epochs"
         flow = f"{self.flow_steps} steps" if self.flow_steps else f"{self.epochs} epochs"
+        warm = (f"; every variant starts from a shared {self.warmup_steps}-step baseline warm-up of DepthNet + PoseNet"
+                if self.warmup_steps else "")
         return (f"{self.width}x{self.height}, network width {self.net_width}, batch {self.batch_size}, "
                 f"lr {self.lr:g}, depth/pose stage {steps}, OFNet stage (stage 1, where used) {flow}, "
-                f"seed {self.seed}")
+                f"seed {self.seed}{warm}")
 
 
 SETTINGS: dict[str, Setting] = {
-    # Sized on this 2-core CPU shared with other jobs (1 thread): at 128x96, width 0.25, batch 4 a
-    # baseline step took ~0.6 s and a full-model step ~1.2 s; the 18 runs took 52 min here.
-    "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=200, flow_steps=80, epochs=1000, lr=1e-4, lr_step_epochs=1000,
-                   train_seeds=[0, 1], test_seeds=[100], train_frames=40, test_frames=30),
+    # Sized on this 2-core CPU (1 thread; see docs/RESULTS.md for the measured wall time).
+    "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=300, flow_steps=100, epochs=1000, lr=5e-4, lr_step_epochs=1000,
+                   train_seeds=[0, 1], test_seeds=[100], train_frames=60, test_frames=30, warmup_steps=500),
     # The paper's settings (320x256, width 1.0, batch 12, 20 + 20 epochs, lr 1e-4 x 0.1 after 10).
     "paper": Setting("paper", 320, 256, 1.0, 12, steps=None, flow_steps=None, epochs=20, lr=1e-4, lr_step_epochs=10,
                      train_seeds=[0, 1, 2, 3], test_seeds=[100, 101], train_frames=200, test_frames=100,
                      checkpoint_every=500, num_workers=4),
     # Test-suite size: seconds end to end.
     "smoke": Setting("smoke", 64, 64, 0.125, 2, steps=2, flow_steps=2, epochs=1000, lr=1e-4, lr_step_epochs=1000,
-                     train_seeds=[0], test_seeds=[100], train_frames=6, test_frames=6, checkpoint_every=1),
+                     train_seeds=[0], test_seeds=[100], train_frames=6, test_frames=6, checkpoint_every=1,
+                     warmup_steps=1),
 }
 
 
@@ -143,8 +150,9 @@ def ensure_data(setting: Setting, lighting: str, data_root: Path) -> tuple[list[
 
 # --------------------------------------------------------------------------- training
 def train_overrides(setting: Setting, preset_cfg, train_specs: list[str], data_root: Path,
-                    device: str, threads: int | None) -> list[str]:
-    """Config overrides that put a preset on the shared budget (``preset_cfg``: the loaded preset)."""
+                    device: str, threads: int | None, warm_start: Path | None = None) -> list[str]:
+    """Config overrides that put a preset on the shared budget (``preset_cfg``: the loaded preset);
+    ``warm_start``: a checkpoint whose DepthNet + PoseNet every run starts from."""
     ov = [f"data.train=[{','.join(train_specs)}]", f"data.data_root={data_root}", "data.val=[]",
           f"data.width={setting.width}", f"data.height={setting.height}", f"data.batch_size={setting.batch_size}",
           f"data.num_workers={setting.num_workers}", f"nets.width={setting.net_width}", f"seed={setting.seed}",
@@ -153,6 +161,8 @@ def train_overrides(setting: Setting, preset_cfg, train_specs: list[str], data_r
           "log.samples_every_steps=0", f"device.device={device}"]
     if threads:
         ov.append(f"device.threads={threads}")
+    if warm_start is not None:
+        ov += [f"init.weights={warm_start}", "init.networks=[depth,pose]"]
     for i, st in enumerate(preset_cfg.stages):
         steps = setting.flow_steps if st.objective == "flow" else setting.steps
         ov.append(f"stages.{i}.epochs={setting.epochs}")
@@ -162,8 +172,10 @@ def train_overrides(setting: Setting, preset_cfg, train_specs: list[str], data_r
 
 
 def run_training(variant: str, setting: Setting, train_specs: list[str], data_root: Path, run_dir: Path,
-                 device: str, threads: int | None, progress: bool) -> dict:
-    """Train (or resume) one variant in ``run_dir/train``; returns {"seconds", "steps", "resumed"}."""
+                 device: str, threads: int | None, progress: bool, warm_start: Path | None = None,
+                 steps: int | None = None) -> dict:
+    """Train (or resume) one variant in ``run_dir/train``; returns {"seconds", "steps", "resumed"}.
+    ``steps`` replaces the setting's depth/pose budget (the warm-up's)."""
     from pipelines.train import FINAL, LATEST, train
     from pipelines.train_config import load_train_config
 
@@ -171,8 +183,10 @@ def run_training(variant: str, setting: Setting, train_specs: list[str], data_ro
     if not preset.is_file():
         raise ReconError(f"{preset}: preset of variant '{variant}' not found; the ablation needs the training "
                          f"presets in configs/")
+    if steps is not None:
+        setting = dataclasses.replace(setting, steps=steps)
     cfg = load_train_config(preset, train_overrides(setting, load_train_config(preset), train_specs, data_root,
-                                                    device, threads))
+                                                    device, threads, warm_start))
     tdir = run_dir / "train"
     resume = (tdir / LATEST).is_file()
     t0 = time.time()
@@ -339,6 +353,20 @@ def run_dir_of(out: Path, lighting: str, variant: str) -> Path:
     return out / "runs" / lighting / variant
 
 
+def ensure_warmup(out: Path, lighting: str, setting: Setting, train_specs, device: str, threads: int | None,
+                  progress: bool) -> Path | None:
+    """The shared warm-up checkpoint of a lighting set (trained or resumed first), or None."""
+    if not setting.warmup_steps:
+        return None
+    rd = out / "runs" / lighting / "_warmup"
+    final = rd / "train" / "final.ckpt"
+    if not final.is_file():
+        rd.mkdir(parents=True, exist_ok=True)
+        run_training("baseline", setting, train_specs, out / "data", rd, device, threads, progress,
+                     steps=setting.warmup_steps)
+    return final
+
+
 def ensure_run(out: Path, lighting: str, variant: str, setting: Setting, train_specs, test_specs, device: str,
                threads: int | None, progress: bool) -> dict:
     """The cached ``eval.json`` of a run, training/resuming and evaluating it first if needed."""
@@ -355,7 +383,8 @@ def ensure_run(out: Path, lighting: str, variant: str, setting: Setting, train_s
     if not final.is_file():
         state["train_invocations"] += 1
         write_json_atomic(state_path, state)
-        info = run_training(variant, setting, train_specs, out / "data", rd, device, threads, progress)
+        warm = ensure_warmup(out, lighting, setting, train_specs, device, threads, progress)
+        info = run_training(variant, setting, train_specs, out / "data", rd, device, threads, progress, warm)
         state.setdefault("train_seconds", 0.0)
         state["train_seconds"] += info["seconds"]
         state.update(steps=info["steps"], last_losses=info["last_losses"])

@@ -52,6 +52,17 @@ def test_end_to_end_writes_cache_and_report(smoke):
         assert f"({link})" in report and (out / link).is_file()
 
 
+def test_variants_start_from_the_shared_warm_up(smoke):
+    """Every variant's DepthNet + PoseNet start from the lighting set's one warm-up run."""
+    import yaml
+
+    warm = smoke["out"] / "work" / "runs" / "severe" / "_warmup" / "train" / "final.ckpt"
+    assert warm.is_file()
+    for v, d in smoke["runs"].items():
+        cfg = yaml.safe_load((d / "train" / "config.yaml").read_text())
+        assert Path(cfg["init"]["weights"]) == warm and cfg["init"]["networks"] == ["depth", "pose"], v
+
+
 def test_rerun_reuses_cache(smoke):
     assert smoke["second"].returncode == 0, smoke["second"].stderr[-3000:]
     for v, d in smoke["runs"].items():
