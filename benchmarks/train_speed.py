@@ -1,4 +1,6 @@
-"""Stage-2 training speed and peak memory on CPU: fp32 vs the fast path (bf16 autocast + channels_last).
+"""Stage-2 training speed and peak memory on CPU: fp32 vs the fast path (bf16 autocast +
+channels_last + the compiled photometric loss, ``device.compile_losses``), and the fast path
+without the compiled loss (``fast_eager``) to show what each part buys.
 
     .venv/bin/python benchmarks/train_speed.py [--steps 3] [--warmup 1] [--batch 4] [--size 320x256]
 
@@ -24,6 +26,7 @@ import time
 from pathlib import Path
 
 REFERENCE_SAMPLES_PER_S = 0.49  # the reference's stage-two step on this machine (issue 5)
+VARIANTS = ("fp32", "fast_eager", "fast")
 
 
 def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: int, threads: int | None) -> dict:
@@ -44,7 +47,11 @@ def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: i
     nets = Networks(cfg.nets)
     trainable = {"depth", "pose", "af"}
     _set_trainable(nets, trainable)
-    fast = variant == "fast"
+    fast = variant in ("fast", "fast_eager")
+    if variant == "fast":
+        from recon import losses as L
+
+        L.use_compiled_losses(True)  # compiles in the warm-up step
     if fast:
         nets.to(memory_format=torch.channels_last)
     autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if fast else None
@@ -79,7 +86,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--size", default="320x256")
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--variant", choices=["fp32", "fast"], default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--variant", choices=list(VARIANTS), default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "train_speed.json"))
     a = ap.parse_args()
     from recon.config import parse_size
@@ -89,7 +96,7 @@ def main() -> None:
         print(json.dumps(one(a.variant, a.steps, a.warmup, a.batch, w, h, a.threads)))
         return
     results = {}
-    for variant in ("fp32", "fast"):
+    for variant in VARIANTS:
         cmd = [sys.executable, __file__, "--variant", variant, "--steps", str(a.steps), "--warmup", str(a.warmup),
                "--batch", str(a.batch), "--size", a.size] + (["--threads", str(a.threads)] if a.threads else [])
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
@@ -105,7 +112,10 @@ def main() -> None:
                     "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None},
         "batch": a.batch, "size": [w, h], "networks": "ResNet-18, width 1.0",
         "results": results,
+        "variants": {"fp32": "fp32, NCHW, eager loss", "fast_eager": "bf16 autocast + channels_last, eager loss",
+                     "fast": "bf16 autocast + channels_last + torch.compile'd Phi (device.compile_losses)"},
         "speedup_fast_vs_fp32": results["fp32"]["median_step_s"] / results["fast"]["median_step_s"],
+        "speedup_fast_eager_vs_fp32": results["fp32"]["median_step_s"] / results["fast_eager"]["median_step_s"],
         "reference": {"samples_per_s": REFERENCE_SAMPLES_PER_S, "source": "issue 5: reference stage-two step ~8.2 s at batch 4 here"},
         "speedup_fast_vs_reference": results["fast"]["samples_per_s"] / REFERENCE_SAMPLES_PER_S,
     }

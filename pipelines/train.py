@@ -45,6 +45,7 @@ import torch
 
 from pipelines.model import TrainModel
 from pipelines.train_config import TrainConfig, load_train_config, stage_method
+from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
 from recon.inference import PRECISION_DTYPES, resolve_precision
@@ -507,6 +508,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
     if cfg.device.threads and device.type == "cpu":
         torch.set_num_threads(cfg.device.threads)
     dtype = select_precision(cfg.device.precision, device)
+    L.use_compiled_losses(cfg.device.compile_losses)
 
     def autocast():
         if dtype is None:
@@ -683,6 +685,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
             metrics_file.close()
         networks.eval()
         result.networks = networks
+        L.use_compiled_losses(False)
 
 
 def _finish(result: TrainResult, state: TrainState, last_val, t_start: float) -> TrainResult:

@@ -181,6 +181,10 @@ class DeviceConfig:
     """NHWC memory format for the convolutions (faster with autocast on CPU and GPU)."""
     threads: int | None = None
     """torch intra-op threads on CPU (None = torch's default)."""
+    compile_losses: bool = False
+    """``torch.compile`` the photometric loss Phi (SSIM + L1): same values, ~3x faster loss on CPU
+    (needs a C++ compiler; the first step compiles for about a minute; falls back to eager
+    with a warning where compilation fails)."""
 
 
 @dataclass

@@ -145,6 +145,10 @@ def ssim_loss(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """
     _check_image("x", x)
     _same_size(x=x, y=y)
+    return _ssim(x, y)
+
+
+def _ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
@@ -156,16 +160,57 @@ def ssim_loss(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return ((1 - num / den) / 2).clamp(0, 1)
 
 
+def _phi(pred: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor:
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    return alpha * _ssim(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
+
+
+class _CompiledPhi:
+    """``torch.compile`` of Phi (SSIM + L1), falling back to eager, with one warning, where
+    compilation is impossible (no C++ compiler, an unsupported platform)."""
+
+    def __init__(self):
+        self._fn = torch.compile(_phi, dynamic=False)
+
+    def __call__(self, pred, target, alpha):
+        global _phi_impl
+        try:
+            return self._fn(pred, target, alpha)
+        except Exception as e:  # torch._dynamo / inductor failures have many types
+            import warnings
+
+            warnings.warn(f"torch.compile of the photometric loss failed ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:120] if str(e) else ''}); using the eager loss "
+                          f"(set device.compile_losses=false to skip the attempt)", stacklevel=2)
+            _phi_impl = _phi
+            return _phi(pred, target, alpha)
+
+
+_phi_impl = _phi
+
+
+def use_compiled_losses(enabled: bool) -> None:
+    """Run Phi (every photometric term: D, stage one, the oracle checks) through ``torch.compile``.
+
+    The SSIM's pooling and ~20 elementwise passes over full-resolution maps, forward and
+    backward, are most of a CPU training step; fused by inductor they run ~3x faster (measured:
+    ``benchmarks/train_speed.py``), with identical values. The first call compiles (about a
+    minute on a small CPU). Process-wide; ``pipelines.train`` switches it per run.
+    """
+    global _phi_impl
+    _phi_impl = _CompiledPhi() if enabled else _phi
+
+
 def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
     """Phi (paper Eq. 3): alpha * SSIM-loss + (1 - alpha) * |pred - target|, averaged over channels.
 
     pred, target: (B, C, H, W) in [0, 1]. Returns (B, 1, H, W).
     """
     _same_size(pred=pred, target=target)
-    l1 = (pred - target).abs().mean(1, keepdim=True)
     if alpha == 0:
-        return l1
-    return alpha * ssim_loss(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
+        return (pred - target).abs().mean(1, keepdim=True)
+    _check_image("pred", pred)
+    return _phi_impl(pred, target, float(alpha))
 
 
 # --------------------------------------------------------------------------- visibility

@@ -1,6 +1,7 @@
 """Loss terms against hand computations, a naive SSIM loop, scikit-image, and gradient routing."""
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -284,3 +285,39 @@ def test_gradients_smoothness_terms_reach_only_their_map():
     image = target.clone().requires_grad_()
     L.edge_aware_smoothness(disp, image, 1).backward()
     assert disp.grad.abs().sum().item() > 0 and image.grad is None
+
+
+# --------------------------------------------------------------------------- compiled Phi
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None, reason="no C++ compiler for inductor")
+def test_compiled_photometric_error_equals_eager():
+    torch.manual_seed(0)
+    pred = torch.rand(2, 3, 12, 16, requires_grad=True)
+    target = torch.rand(2, 3, 12, 16)
+    eager = L.photometric_error(pred, target)
+    (g_eager,) = torch.autograd.grad(eager.sum(), pred)
+    try:
+        L.use_compiled_losses(True)
+        compiled = L.photometric_error(pred, target)
+        (g_compiled,) = torch.autograd.grad(compiled.sum(), pred)
+        assert L._phi_impl is not L._phi  # still compiled: no silent fallback
+    finally:
+        L.use_compiled_losses(False)
+    torch.testing.assert_close(compiled, eager, atol=1e-6, rtol=0)
+    torch.testing.assert_close(g_compiled, g_eager, atol=1e-6, rtol=0)
+
+
+def test_compile_failure_falls_back_to_eager_with_a_warning(monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("no compiler here")
+
+    pred, target = torch.rand(1, 3, 6, 8), torch.rand(1, 3, 6, 8)
+    try:
+        L.use_compiled_losses(True)
+        monkeypatch.setattr(L._phi_impl, "_fn", broken)
+        with pytest.warns(UserWarning, match="torch.compile of the photometric loss failed"):
+            out = L.photometric_error(pred, target)
+        assert L._phi_impl is L._phi  # later calls go straight to eager
+    finally:
+        L.use_compiled_losses(False)
+    hand = 0.85 * L.ssim_loss(pred, target).mean(1, keepdim=True) + 0.15 * (pred - target).abs().mean(1, keepdim=True)
+    torch.testing.assert_close(out, hand)
