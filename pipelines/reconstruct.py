@@ -106,16 +106,24 @@ def _say(cfg: RunConfig, msg: str) -> None:
 
 
 def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True) -> Path:
-    """The demo's synthetic sequence folder, generated first if missing."""
+    """The demo's synthetic sequence folder, generated first if missing or made by another
+    version of the generator (the demo model is trained on the current one)."""
+    import json
+
     from recon.data import resolve_data_root
+    from recon.synth import GENERATOR_VERSION, SynthConfig, generate
 
     folder = resolve_data_root(data_root) / "synthetic" / "demo"
-    if not (folder / "sequence.json").is_file():
-        from recon.synth import SynthConfig, generate
-
+    meta = folder / "sequence.json"
+    try:
+        current = json.loads(meta.read_text()).get("version") == GENERATOR_VERSION
+    except (OSError, ValueError):
+        current = False
+    if not current:
         if verbose:
-            print(f"Generating the synthetic demo sequence in {folder} (first run only) ...", flush=True)
-        generate(SynthConfig(), folder, progress=verbose)
+            why = "first run only" if not meta.is_file() else "made by an older generator"
+            print(f"Generating the synthetic demo sequence in {folder} ({why}) ...", flush=True)
+        generate(SynthConfig(), folder, progress=verbose, overwrite=True)
     return folder
 
 

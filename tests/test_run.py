@@ -275,3 +275,22 @@ def test_default_falls_back_to_oracle_without_demo_weights(data_root, tmp_path, 
     s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "e"),
                                     progress=False, recording=False, evaluate=False, max_frames=3, precision="fp32"))
     assert s["depth_source"] == s["pose_source"] == "net" and s["weights"] == str(rc.DEMO_WEIGHTS)
+
+
+def test_demo_sequence_is_regenerated_when_made_by_an_older_generator(tmp_path, monkeypatch):
+    import json
+
+    import pipelines.reconstruct as R
+    import recon.synth as synth
+
+    calls = []
+    monkeypatch.setattr(synth, "generate", lambda cfg, folder, progress=True, overwrite=False: calls.append(overwrite))
+    folder = tmp_path / "synthetic" / "demo"
+    folder.mkdir(parents=True)
+    (folder / "sequence.json").write_text(json.dumps({"version": synth.GENERATOR_VERSION}))
+    assert R.ensure_demo_sequence(str(tmp_path), verbose=False) == folder and calls == []  # current: kept
+    (folder / "sequence.json").write_text(json.dumps({"version": synth.GENERATOR_VERSION - 1}))
+    R.ensure_demo_sequence(str(tmp_path), verbose=False)
+    (folder / "sequence.json").unlink()
+    R.ensure_demo_sequence(str(tmp_path), verbose=False)
+    assert calls == [True, True]  # older version and missing: regenerated in place
