@@ -94,6 +94,7 @@ class Setting:
     # The CPU stand-in for the paper's ImageNet start: from scratch, a few hundred CPU steps leave
     # OFNet without flow, and AFNet then hides the motion instead of calibrating brightness.
     warmup_steps: int = 0
+    compile_losses: bool = False  # device.compile_losses (same values, ~1.5x faster CPU steps)
 
     def budget(self) -> str:
         steps = f"{self.steps} steps" if self.steps else f"{self.epochs} epochs"
@@ -107,8 +108,9 @@ class Setting:
 
 SETTINGS: dict[str, Setting] = {
     # Sized on this 2-core CPU (1 thread; see docs/RESULTS.md for the measured wall time).
-    "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=300, flow_steps=100, epochs=1000, lr=5e-4, lr_step_epochs=1000,
-                   train_seeds=[0, 1], test_seeds=[100], train_frames=60, test_frames=30, warmup_steps=500),
+    "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=400, flow_steps=100, epochs=1000, lr=5e-4, lr_step_epochs=1000,
+                   train_seeds=[0, 1], test_seeds=[100], train_frames=60, test_frames=30, warmup_steps=1000,
+                   compile_losses=True),
     # The paper's settings (320x256, width 1.0, batch 12, 20 + 20 epochs, lr 1e-4 x 0.1 after 10).
     "paper": Setting("paper", 320, 256, 1.0, 12, steps=None, flow_steps=None, epochs=20, lr=1e-4, lr_step_epochs=10,
                      train_seeds=[0, 1, 2, 3], test_seeds=[100, 101], train_frames=200, test_frames=100,
@@ -163,6 +165,8 @@ def train_overrides(setting: Setting, preset_cfg, train_specs: list[str], data_r
         ov.append(f"device.threads={threads}")
     if warm_start is not None:
         ov += [f"init.weights={warm_start}", "init.networks=[depth,pose]"]
+    if setting.compile_losses:
+        ov.append("device.compile_losses=true")
     for i, st in enumerate(preset_cfg.stages):
         steps = setting.flow_steps if st.objective == "flow" else setting.steps
         ov.append(f"stages.{i}.epochs={setting.epochs}")

@@ -11,7 +11,8 @@
 #   OFNet learns almost no flow in a few hundred CPU steps; with an unregistered source AFNet
 #   can then "calibrate" the target into the unwarped source and hide the motion, and depth and
 #   pose never start to learn. Warmed-up networks already explain the motion geometrically.
-# * lr 5e-4 (x0.1 after 3 epochs of each stage) instead of 1e-4 x0.1 after 10 epochs.
+# * lr 5e-4 (x0.1 after 15 epochs of a stage) instead of 1e-4 x0.1 after 10 epochs; a long
+#   warm-up (20 epochs, ~2,900 steps) and short AF stages (1 + 4 epochs).
 base: af_stagewise.yaml
 name: demo
 seed: 0
@@ -35,12 +36,12 @@ init:
   imagenet: none
 optim:
   lr: 5.0e-4
-  lr_step_epochs: 3
+  lr_step_epochs: 15
 stages:
   - name: warmup
     objective: full
     train: [depth, pose]
-    epochs: 6
+    epochs: 20
     method: {use_af: false, use_cm: false, use_visibility: false, use_rs: false, use_ax: false}
   - {name: stage1, objective: flow, train: [of], epochs: 1}
   - {name: stage2, objective: full, train: [depth, pose, af], epochs: 4}
@@ -54,3 +55,4 @@ device:
   precision: fp32
   channels_last: false
   threads: 1
+  compile_losses: true  # ~1.5x faster steps here (bf16 buys little at width 0.25)
