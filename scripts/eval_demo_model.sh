@@ -2,7 +2,7 @@
 # Depth accuracy of the shipped demo model (recon/assets/demo.ckpt) on the held-out synthetic
 # sequences made by scripts/make_demo_model.sh (seeds 101, 102; not used for training), with
 # Table 2's metrics and per-frame median scaling, next to a flat (constant-depth) prediction as a
-# floor: synthetic depth varies little within a frame, so median scaling alone scores well.
+# floor: median scaling alone already scores well where depth varies little within a frame.
 #   scripts/eval_demo_model.sh [OUT_DIR]     (default runs/demo-eval)
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -250,9 +250,6 @@ DEMO = Path(__file__).resolve().parents[1] / "recon" / "assets" / "demo.ckpt"
 
 
 @pytest.mark.skipif(not DEMO.is_file(), reason="no shipped demo model")
-@pytest.mark.xfail(reason="the shipped CPU demo model (~730 iterations from scratch, width 0.25) has not learned "
-                          "depth structure yet (Spearman ~0 on held-out frames); passes once a longer-trained "
-                          "model is shipped", strict=False)
 def test_trained_demo_depth_follows_gt_on_held_out_sequence(tmp_path):
     """The depth half of the learning check, on the model `recon train` produced on CPU
     (configs/demo.yaml): a tiny from-scratch run of a few dozen steps has not left the
