@@ -95,13 +95,19 @@ class Setting:
     # OFNet without flow, and AFNet then hides the motion instead of calibrating brightness.
     warmup_steps: int = 0
     compile_losses: bool = False  # device.compile_losses (same values, ~1.5x faster CPU steps)
+    # PoseNet output scale (nets.pose_scale; the paper's 0.001 = None). From scratch with 0.001 the
+    # translation outputs need to be large for the synthetic ~2 mm/frame motion, and training
+    # shrinks the depth instead until the disparity sigmoid saturates (measured: a dead DepthNet
+    # under constant lighting, disparity 1.0 everywhere); 0.01 (Monodepth2's) keeps both O(1).
+    pose_scale: float | None = None
 
     def budget(self) -> str:
         steps = f"{self.steps} steps" if self.steps else f"{self.epochs} epochs"
         flow = f"{self.flow_steps} steps" if self.flow_steps else f"{self.epochs} epochs"
         warm = (f"; every variant starts from a shared {self.warmup_steps}-step baseline warm-up of DepthNet + PoseNet"
                 if self.warmup_steps else "")
-        return (f"{self.width}x{self.height}, network width {self.net_width}, batch {self.batch_size}, "
+        scale = f", PoseNet output scale {self.pose_scale:g}" if self.pose_scale is not None else ""
+        return (f"{self.width}x{self.height}, network width {self.net_width}{scale}, batch {self.batch_size}, "
                 f"lr {self.lr:g}, depth/pose stage {steps}, OFNet stage (stage 1, where used) {flow}, "
                 f"seed {self.seed}{warm}")
 
@@ -110,7 +116,7 @@ SETTINGS: dict[str, Setting] = {
     # Sized on this 2-core CPU (1 thread; see docs/RESULTS.md for the measured wall time).
     "cpu": Setting("cpu", 128, 96, 0.25, 4, steps=400, flow_steps=100, epochs=1000, lr=5e-4, lr_step_epochs=1000,
                    train_seeds=[0, 1], test_seeds=[100], train_frames=60, test_frames=30, warmup_steps=1000,
-                   compile_losses=True),
+                   compile_losses=True, pose_scale=0.01),
     # The paper's settings (320x256, width 1.0, batch 12, 20 + 20 epochs, lr 1e-4 x 0.1 after 10).
     "paper": Setting("paper", 320, 256, 1.0, 12, steps=None, flow_steps=None, epochs=20, lr=1e-4, lr_step_epochs=10,
                      train_seeds=[0, 1, 2, 3], test_seeds=[100, 101], train_frames=200, test_frames=100,
@@ -167,6 +173,8 @@ def train_overrides(setting: Setting, preset_cfg, train_specs: list[str], data_r
         ov += [f"init.weights={warm_start}", "init.networks=[depth,pose]"]
     if setting.compile_losses:
         ov.append("device.compile_losses=true")
+    if setting.pose_scale is not None:
+        ov.append(f"nets.pose_scale={setting.pose_scale}")
     for i, st in enumerate(preset_cfg.stages):
         steps = setting.flow_steps if st.objective == "flow" else setting.steps
         ov.append(f"stages.{i}.epochs={setting.epochs}")
