@@ -614,9 +614,9 @@ def closing_notes(result: dict, setting: Setting) -> str:
     parts = []
     if setting.name != "paper":
         parts.append(f"This is the reduced `{setting.name}` setting ({setting.budget()}), far below the paper's "
-                     f"budget (320x256, width 1.0, batch 12, 20 + 20 epochs): the networks are small and trained "
-                     f"from scratch for a few hundred steps, so absolute errors are high and differences between "
-                     f"variants are partly training noise (one seed per variant). The `paper` setting runs the same "
+                     f"budget (320x256, width 1.0, batch 12, 20 + 20 epochs, ImageNet encoders): the networks are "
+                     f"small and trained from scratch for about a thousand steps, so absolute errors are high and "
+                     f"differences between variants are partly training noise (one seed per variant). The `paper` setting runs the same "
                      f"code at the paper's sizes on a GPU; its numbers are not part of this report.")
     for lighting, tab in result["tables"].items():
         ref, runs = tab.get("reference"), tab["runs"]
@@ -626,9 +626,11 @@ def closing_notes(result: dict, setting: Setting) -> str:
         # "beats" = the variant's whole CI95 lies below the floor's mean (not just a lower mean)
         below = [v for v, r in runs.items() if r["depth"]["abs_rel"]["ci95"][1] < floor]
         if not below:
+            why = (" Under constant lighting an image is the albedo alone, with no shading cue to depth, which a "
+                   "small from-scratch DepthNet does not get past at this budget." if lighting == "constant" else "")
             parts.append(f"Under `{lighting}` no variant clearly beats (CI95 below) a median-scaled constant depth map (Abs Rel "
                          f"{floor:.3f}): at this budget the DepthNets have not learned usable structure yet, so the "
-                         f"comparison says little about the method.")
+                         f"comparison says little about the method.{why}")
         else:
             parts.append(f"Under `{lighting}` {len(below)} of {len(runs)} variants clearly beat (CI95 below) a median-scaled constant depth "
                          f"map (Abs Rel {floor:.3f}): {', '.join(below)}.")
@@ -636,7 +638,8 @@ def closing_notes(result: dict, setting: Setting) -> str:
     if sv is not None and not sv["holds"]:
         parts.append(f"The severe-lighting target is missed with the measured change of {sv['rel_change']:+.1%} "
                      f"(t-test p = {_p(sv['t_test_p'])}). Likely limits: the tiny budget (AFNet and OFNet have to "
-                     f"learn from scratch in the same steps the baseline spends on depth alone), the reduced width "
+                     f"learn from scratch in the same steps the baseline spends on depth alone; OFNet learns almost "
+                     f"no flow in its stage-one steps, so registration and V are poor), the reduced width "
                      f"and resolution, and the held-out set size (frames of a sequence are correlated, so the "
                      f"p-values are optimistic).")
     elif sv is not None:
