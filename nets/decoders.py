@@ -21,16 +21,52 @@ DECODER_CHANNELS = (16, 32, 64, 128, 256)  # per level 0..4 (level l at stride 2
 NUM_SCALES = 4
 
 
+def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    """``F.pad(torch.cat(parts, 1), (1, 1, 1, 1), mode="reflect")`` as copies into one buffer.
+
+    parts: (B, C_i, H, W) tensors, H, W >= 2. Returns (B, sum C_i, H + 2, W + 2) in the memory
+    format of ``parts[0]``. Same values and gradients; on channels_last CPU tensors aten's
+    reflection_pad2d and cat were a third of a decoder's time (~5x slower than these copies).
+    """
+    x0 = parts[0]
+    B, _, H, W = x0.shape
+    fmt = torch.channels_last if x0.is_contiguous(memory_format=torch.channels_last) and x0.dim() == 4 \
+        and not x0.is_contiguous() else torch.contiguous_format
+    out = torch.empty((B, sum(p.shape[1] for p in parts), H + 2, W + 2), dtype=x0.dtype, device=x0.device,
+                      memory_format=fmt)
+    c = 0
+    for p in parts:
+        out[:, c:c + p.shape[1], 1:-1, 1:-1] = p
+        c += p.shape[1]
+    out[:, :, 0, 1:-1] = out[:, :, 2, 1:-1]  # reflection: row -1 mirrors row 1
+    out[:, :, -1, 1:-1] = out[:, :, -3, 1:-1]
+    out[:, :, :, 0] = out[:, :, :, 2]
+    out[:, :, :, -1] = out[:, :, :, -3]
+    return out
+
+
 class ConvBlock(nn.Module):
-    """3x3 convolution (reflection padding) + ELU."""
+    """3x3 convolution (reflection padding) + ELU; ``forward`` takes the channel-concatenated
+    inputs as a list (the decoder's upsampled features and skip connection)."""
 
     def __init__(self, in_ch: int, out_ch: int):
         super().__init__()
-        self.conv = nn.Conv2d(in_ch, out_ch, 3, padding=1, padding_mode="reflect")
+        self.conv = nn.Conv2d(in_ch, out_ch, 3, padding=0)  # padded by reflect_pad_cat
         self.nonlin = nn.ELU(inplace=True)
 
+    def forward(self, x: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
+        return self.nonlin(self.conv(reflect_pad_cat(x if isinstance(x, list) else [x])))
+
+
+class Head(nn.Conv2d):
+    """3x3 output convolution with reflection (``reflect_pad_cat``) or zero padding."""
+
+    def __init__(self, in_ch: int, out_ch: int, padding: Literal["reflect", "zeros"]):
+        super().__init__(in_ch, out_ch, 3, padding=0 if padding == "reflect" else 1)
+        self.reflect = padding == "reflect"
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.nonlin(self.conv(x))
+        return super().forward(reflect_pad_cat([x]) if self.reflect else x)
 
 
 class PyramidDecoder(nn.Module):
@@ -58,9 +94,7 @@ class PyramidDecoder(nn.Module):
             self.upconv.append(ConvBlock(in_up, ch[level]))
             in_i = ch[level] + (num_ch_enc[level - 1] if level > 0 else 0)
             self.iconv.append(ConvBlock(in_i, ch[level]))
-        self.heads = nn.ModuleList(
-            nn.Conv2d(ch[s], out_channels, 3, padding=1, padding_mode=head_padding) for s in range(NUM_SCALES)
-        )
+        self.heads = nn.ModuleList(Head(ch[s], out_channels, head_padding) for s in range(NUM_SCALES))
 
     def forward(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
         outputs: list[torch.Tensor | None] = [None] * NUM_SCALES
@@ -68,9 +102,7 @@ class PyramidDecoder(nn.Module):
         for level in range(4, -1, -1):
             x = self.upconv[level](x)
             x = F.interpolate(x, scale_factor=2.0, mode="nearest")
-            if level > 0:
-                x = torch.cat([x, features[level - 1]], dim=1)
-            x = self.iconv[level](x)
+            x = self.iconv[level]([x, features[level - 1]] if level > 0 else [x])
             if level < NUM_SCALES:
                 y = self.heads[level](x)
                 if self.activation == "sigmoid":
