@@ -27,7 +27,12 @@ def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
     parts: (B, C_i, H, W) tensors, H, W >= 2. Returns (B, sum C_i, H + 2, W + 2) in the memory
     format of ``parts[0]``. Same values and gradients; on channels_last CPU tensors aten's
     reflection_pad2d and cat were a third of a decoder's time (~5x slower than these copies).
+    Under autograd the copies' backward (a full-buffer clone per in-place copy) is the slower
+    one, so there torch's own cat + pad run instead (measured: stage-2 training step 1.13-1.23 vs
+    0.93-0.98 samples/s with the copies).
     """
+    if torch.is_grad_enabled() and any(p.requires_grad for p in parts):
+        return F.pad(torch.cat(parts, 1) if len(parts) > 1 else parts[0], (1, 1, 1, 1), mode="reflect")
     x0 = parts[0]
     B, _, H, W = x0.shape
     fmt = torch.channels_last if x0.is_contiguous(memory_format=torch.channels_last) and x0.dim() == 4 \

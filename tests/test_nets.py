@@ -124,8 +124,9 @@ def test_networks_optional_members():
 
 @pytest.mark.parametrize("fmt", [torch.contiguous_format, torch.channels_last])
 def test_reflect_pad_cat_is_pad_of_cat(fmt):
-    """The decoder's fused padding equals torch's reflection pad of the concatenation, values and
-    gradients, in both memory formats (and keeps the input's format)."""
+    """The decoder's fused padding (the copy path, used without autograd) equals torch's
+    reflection pad of the concatenation and keeps the input's memory format; with autograd the
+    values and gradients are torch's own."""
     import torch.nn.functional as F
 
     from nets.decoders import reflect_pad_cat
@@ -134,10 +135,11 @@ def test_reflect_pad_cat_is_pad_of_cat(fmt):
     a = torch.rand(2, 3, 5, 7, generator=g).contiguous(memory_format=fmt).requires_grad_()
     b = torch.rand(2, 4, 5, 7, generator=g).contiguous(memory_format=fmt).requires_grad_()
     ref = F.pad(torch.cat([a, b], 1), (1, 1, 1, 1), mode="reflect")
+    with torch.no_grad():
+        fused = reflect_pad_cat([a, b])
+    assert torch.equal(fused, ref) and fused.is_contiguous(memory_format=fmt)
+    assert fused[0, 0, 0, 0] == a[0, 0, 1, 1]  # a hand-checked corner: (0, 0) mirrors (1, 1)
     out = reflect_pad_cat([a, b])
-    assert torch.equal(out, ref) and out.is_contiguous(memory_format=fmt)
     w = torch.rand(ref.shape, generator=g)
     for x, y in zip(torch.autograd.grad((ref * w).sum(), [a, b]), torch.autograd.grad((out * w).sum(), [a, b])):
         torch.testing.assert_close(x, y)
-    # a hand-checked corner: padded (0, 0) mirrors input (1, 1)
-    assert out[0, 0, 0, 0] == a[0, 0, 1, 1]
