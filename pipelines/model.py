@@ -25,7 +25,9 @@ The ``flow`` objective (stage 1, OFNet alone), as the reference's stage one: per
 upsampled flow of that scale and the raw target (``recon.losses.registration_term``; no V, no
 appearance flow), and ``of_smooth``, the plain first-order smoothness of each source's flow at
 its own scale, divided by 2^s (``recon.losses.flow_smoothness``), averaged over sources and
-weighted by ``LossWeights.lambda_of``.
+weighted by ``LossWeights.lambda_of``. Training AFNet in that stage too is the paper's OFNet-dagger
+(Table 7 ID 4): AFNet on [registered source (scale 0), target] calibrates the target per source,
+``registration`` compares against those targets, and L_rs (without V) regularises AFNet.
 
 Work the loss never uses is skipped: networks that are frozen and fed by no trained network run
 under ``torch.no_grad``; the backward flow and V are computed at scale 0 only (V of scale 0 is
@@ -155,18 +157,34 @@ class TrainModel(nn.Module):
         tgt, tgt_aug = batch.images[0], batch.images_aug[0]
         size = batch.size
         grad = "of" in trainable
+        # OFNet-dagger (Table 7 ID 4): AFNet trained with OFNet, registration against calibrated targets
+        dagger = "af" in trainable
         registered: list[list[torch.Tensor]] = [[] for _ in range(NUM_SCALES)]  # per scale, per source
+        targets: list[list[torch.Tensor]] = [[] for _ in range(NUM_SCALES)]
         smooth: list[list[torch.Tensor]] = [[] for _ in range(NUM_SCALES)]
+        rs: list[list[torch.Tensor]] = [[] for _ in range(NUM_SCALES)]
         images = {}
+        ones = torch.ones_like(tgt[:, :1])  # no V in stage one
         for i, o in enumerate(batch.source_offsets):
             flow = self._net("of", grad, batch.images_aug[o], tgt_aug).flow
             for s in range(NUM_SCALES):
                 registered[s].append(geometry.warp_by_flow(batch.images[o], L.upsample_to(flow[s], size)))
                 smooth[s].append(L.flow_smoothness(flow[s], s))  # at the flow's own scale
+            if dagger:
+                C = self._net("af", True, registered[0][-1], tgt).flow
+                for s in range(NUM_SCALES):
+                    af = L.upsample_to(C[s], size)
+                    targets[s].append(L.calibrate_brightness(tgt, af, ones))
+                    rs[s].append(L.appearance_flow_smoothness(af, tgt, registered[s][-1], ones))
             if with_images and i == 0:
                 images = {"flow": L.upsample_to(flow[0], size), "registered": registered[0][0]}
-        per_scale = [{"registration": L.registration_term(registered[s], tgt, w.ssim_alpha), "of_smooth": smooth[s]}
-                     for s in range(NUM_SCALES)]
+        per_scale = []
+        for s in range(NUM_SCALES):
+            terms = {"registration": L.registration_term(registered[s], targets[s] if dagger else tgt, w.ssim_alpha),
+                     "of_smooth": smooth[s]}
+            if dagger:
+                terms["rs"] = rs[s]
+            per_scale.append(terms)
         return StepOutput(L.combine_scales(per_scale, w), {k: v.detach() for k, v in images.items()})
 
     # ------------------------------------------------------------------ stage 2 / end-to-end

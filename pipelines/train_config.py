@@ -102,8 +102,9 @@ class StageConfig:
     """Used in checkpoint file names and logs."""
     objective: Literal["flow", "full"] = "full"
     """``flow``: OFNet alone, the reference's stage one (per-pixel minimum over sources of Phi of
-    the OF-registered source + flow smoothness weighted by ``losses.lambda_of``; no AF, no V);
-    ``full``: the depth/pose objective of ``method``."""
+    the OF-registered source + flow smoothness weighted by ``losses.lambda_of``; no AF, no V), or
+    with ``af`` in ``train`` the paper's OFNet-dagger (Table 7 ID 4: the registration compared with
+    AFNet-calibrated targets, plus L_rs); ``full``: the depth/pose objective of ``method``."""
     train: list[str] = field(default_factory=lambda: ["depth", "pose", "af"])
     """Networks updated in this stage (of depth, pose, af, of, affine); the others are frozen:
     eval mode, no gradients, run under ``torch.no_grad``."""
@@ -310,7 +311,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         m = stage_method(cfg, st)
         used_by_full = {"depth", "pose"} | ({"af"} if m.use_af else set()) | ({"of"} if m.use_cm else set()) \
             | ({"affine"} if m.brightness == "d3vo" else set())
-        used = {"of"} if st.objective == "flow" else used_by_full
+        used = ({"of"} | ({"af"} if m.use_af else set())) if st.objective == "flow" else used_by_full
         unused = [n for n in st.train if n not in used]
         if unused:
             raise ReconError(f"config: stage '{st.name}' trains '{unused[0]}' but its objective "

@@ -334,21 +334,24 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, scale: int = 
 
 
 # --------------------------------------------------------------------------- stage one (OFNet)
-def registration_term(registered_sources: Sequence[torch.Tensor], target: torch.Tensor,
+def registration_term(registered_sources: Sequence[torch.Tensor], target: torch.Tensor | Sequence[torch.Tensor],
                       alpha: float = 0.85) -> torch.Tensor:
     """Stage-one photometric term for OFNet alone -> scalar.
 
     registered_sources: each (B, 3, H, W), one source frame warped by its forward optical flow;
-    target: (B, 3, H, W), the raw (unaugmented) target at full resolution. Returns mean over
-    pixels of min over sources of Phi. The paper says stage one uses "the data fidelity loss
-    without the AF term"; the reference's stage one uses this per-pixel minimum over the sources
-    (no V), and so do we.
+    target: (B, 3, H, W), the raw (unaugmented) target at full resolution, or one target per
+    source (OFNet-dagger's brightness-calibrated targets). Returns mean over pixels of min over
+    sources of Phi. The paper says stage one uses "the data fidelity loss without the AF term";
+    the reference's stage one uses this per-pixel minimum over the sources (no V), and so do we.
     """
     if not registered_sources:
         raise ValueError("registration_term needs at least one registered source")
-    for i, r in enumerate(registered_sources):
-        _same_size(**{f"registered_sources[{i}]": r, "target": target})
-    errors = torch.cat([photometric_error(r, target, alpha) for r in registered_sources], dim=1)
+    targets = [target] * len(registered_sources) if isinstance(target, torch.Tensor) else list(target)
+    if len(targets) != len(registered_sources):
+        raise ValueError(f"registration_term: {len(targets)} targets for {len(registered_sources)} sources")
+    for i, (r, t) in enumerate(zip(registered_sources, targets)):
+        _same_size(**{f"registered_sources[{i}]": r, f"target[{i}]": t})
+    errors = torch.cat([photometric_error(r, t, alpha) for r, t in zip(registered_sources, targets)], dim=1)
     return errors.min(dim=1).values.mean()
 
 

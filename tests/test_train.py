@@ -130,6 +130,7 @@ EXPECTED = {
     "joint.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "of"}),
     "alternating.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af", "of"}),
     "stage1.yaml": ({"registration", "of_smooth"}, {"of"}),
+    "stagewise_of_dagger.yaml": ({"data", "es", "rs", "ax"}, {"depth", "pose", "af"}),
 }
 # networks each config builds at all (what the checkpoint holds)
 BUILT = {"baseline.yaml": {"depth", "pose"}, "am_only.yaml": {"depth", "pose", "af"},
@@ -152,6 +153,31 @@ def test_every_preset_switches_terms_and_trained_networks(seq_dir):
         out["losses"]["total"].backward()
         with_grad = {n for n, m in nets.present().items() if any(p.grad is not None for p in m.parameters())}
         assert with_grad == trained, name
+
+
+def test_of_dagger_stage_one_trains_of_and_af_against_calibrated_targets(seq_dir):
+    """Table 7 ID 4's stage one: OFNet and AFNet get gradients (nothing else), L_rs joins the
+    terms, and with an AFNet whose output is exactly 0 (zeroed heads: tanh(0) = 0) the calibrated
+    targets are the raw target, so the registration term equals the plain stage one's."""
+    batch = _tiny_batch(seq_dir)
+    cfg = load_train_config(CONFIGS / "stagewise_of_dagger.yaml", tiny(seq_dir))
+    stage = cfg.stages[0]
+    assert (stage.objective, set(stage.train)) == ("flow", {"of", "af"})
+    nets = T._init_networks(cfg, T.Dist())
+    T._set_trainable(nets, set(stage.train))
+    model = TrainModel(nets, cfg.method, cfg.losses)
+    out = model(batch, objective="flow", trainable=("af", "of"))
+    assert set(out["losses"]) == {"registration", "of_smooth", "rs", "total"}
+    out["losses"]["total"].backward()
+    assert {n for n, m in nets.present().items() if any(p.grad is not None for p in m.parameters())} == {"of", "af"}
+    with torch.no_grad():
+        for head in nets.af.decoder.heads:
+            head.weight.zero_()
+            head.bias.zero_()
+        dagger = model(batch, objective="flow", trainable=("af", "of"))["losses"]
+        plain = model(batch, objective="flow", trainable=("of",))["losses"]
+    torch.testing.assert_close(dagger["registration"], plain["registration"])
+    assert float(dagger["rs"]) == 0.0
 
 
 def test_flow_objective_is_the_reference_stage_one_hand_computed():
