@@ -25,7 +25,7 @@ def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
     """``F.pad(torch.cat(parts, 1), (1, 1, 1, 1), mode="reflect")`` as copies into one buffer.
 
     parts: (B, C_i, H, W) tensors, H, W >= 2. Returns (B, sum C_i, H + 2, W + 2) in the memory
-    format of ``parts[0]``. Same values and gradients; on channels_last CPU tensors aten's
+    format of ``parts[0]``. Same values; on channels_last CPU tensors aten's
     reflection_pad2d and cat were a third of a decoder's time (~5x slower than these copies).
     Under autograd the copies' backward (a full-buffer clone per in-place copy) is the slower
     one, so there torch's own cat + pad run instead (measured: stage-2 training step 1.13-1.23 vs
@@ -35,8 +35,8 @@ def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
         return F.pad(torch.cat(parts, 1) if len(parts) > 1 else parts[0], (1, 1, 1, 1), mode="reflect")
     x0 = parts[0]
     B, _, H, W = x0.shape
-    fmt = torch.channels_last if x0.is_contiguous(memory_format=torch.channels_last) and x0.dim() == 4 \
-        and not x0.is_contiguous() else torch.contiguous_format
+    nhwc = x0.is_contiguous(memory_format=torch.channels_last) and not x0.is_contiguous()
+    fmt = torch.channels_last if nhwc else torch.contiguous_format
     out = torch.empty((B, sum(p.shape[1] for p in parts), H + 2, W + 2), dtype=x0.dtype, device=x0.device,
                       memory_format=fmt)
     c = 0

@@ -108,20 +108,13 @@ def _say(cfg: RunConfig, msg: str) -> None:
 def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True) -> Path:
     """The demo's synthetic sequence folder, generated first if missing or made by another
     version of the generator (the demo model is trained on the current one)."""
-    import json
-
     from recon.data import resolve_data_root
-    from recon.synth import GENERATOR_VERSION, SynthConfig, generate
+    from recon.synth import SynthConfig, generate, sequence_is_current
 
     folder = resolve_data_root(data_root) / "synthetic" / "demo"
-    meta = folder / "sequence.json"
-    try:
-        current = json.loads(meta.read_text()).get("version") == GENERATOR_VERSION
-    except (OSError, ValueError):
-        current = False
-    if not current:
+    if not sequence_is_current(folder):
         if verbose:
-            why = "first run only" if not meta.is_file() else "made by an older generator"
+            why = "made by an older generator" if (folder / "sequence.json").is_file() else "first run only"
             print(f"Generating the synthetic demo sequence in {folder} ({why}) ...", flush=True)
         generate(SynthConfig(), folder, progress=verbose, overwrite=True)
     return folder

@@ -11,15 +11,7 @@ RUN=${1:-runs/demo}
 synth() {  # name lighting seed
   local out="$ROOT/synthetic/$1"
   # regenerate when missing or made by another generator version / frame count
-  if ! "$PY" - "$out/sequence.json" <<'PYEOF'
-import json, sys
-from recon.synth import GENERATOR_VERSION
-try:
-    meta = json.load(open(sys.argv[1]))
-except OSError:
-    sys.exit(1)
-sys.exit(0 if (meta.get("version"), meta.get("frames")) == (GENERATOR_VERSION, 100) else 1)
-PYEOF
+  if ! "$PY" -c "import sys; from recon.synth import sequence_is_current as c; sys.exit(0 if c(sys.argv[1], 100) else 1)" "$out"
   then
     "$RECON" synth --out "$out" --lighting "$2" --seed "$3" --frames 100 --size 160x128 --no-progress --overwrite
   fi

@@ -373,3 +373,16 @@ def test_optical_blur_is_a_normalised_gaussian():
     var = (out[..., 0] * (xx**2)).sum()
     assert abs(var - 0.49) < 0.05  # sigma^2 of the PSF
     assert optical_blur(img, 0.0) is img
+
+
+def test_sequence_is_current_checks_version_and_frames(tmp_path):
+    from recon.synth import GENERATOR_VERSION, sequence_is_current
+
+    assert not sequence_is_current(tmp_path / "missing")
+    (tmp_path / "sequence.json").write_text("{not json")
+    assert not sequence_is_current(tmp_path)
+    (tmp_path / "sequence.json").write_text(json.dumps({"version": GENERATOR_VERSION, "frames": 100}))
+    assert sequence_is_current(tmp_path) and sequence_is_current(tmp_path, 100)
+    assert not sequence_is_current(tmp_path, 60)
+    (tmp_path / "sequence.json").write_text(json.dumps({"version": GENERATOR_VERSION - 1, "frames": 100}))
+    assert not sequence_is_current(tmp_path, 100)

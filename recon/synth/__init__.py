@@ -71,6 +71,16 @@ class SynthConfig:
         return Intrinsics.scared_normalised(self.width, self.height).K
 
 
+def sequence_is_current(folder: str | os.PathLike, frames: int | None = None) -> bool:
+    """True when ``folder`` holds a sequence written by this generator version (and, if given,
+    with ``frames`` frames); False when it is missing, unreadable or made by another version."""
+    try:
+        meta = json.loads((Path(folder) / "sequence.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("version") == GENERATOR_VERSION and (frames is None or meta.get("frames") == frames)
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"320x256"`` -> ``(320, 256)``; ReconError for anything else or an invalid size."""
     from recon.config import parse_size as parse_wxh

@@ -145,8 +145,8 @@ class SolidTexture:
         # (variances add: w_eff^2 = w^2 + 6 sigma^2) and lowers its peak so its area is kept
         w_big, w_small = np.float32(0.045), np.float32(0.06)
         peak_big = peak_small = np.float32(1.0)
-        if footprint is not None:
-            sigma = np.float32(0.5) * np.asarray(footprint, np.float32)[:, None]
+        sigma = None if footprint is None else np.float32(0.5) * np.asarray(footprint, np.float32)[:, None]  # mm
+        if sigma is not None:
             we_big = np.sqrt(w_big**2 + 6 * (sigma * fields[:, 3:4]) ** 2)
             we_small = np.sqrt(w_small**2 + 6 * (sigma * fields[:, 4:5]) ** 2)
             peak_big, peak_small, w_big, w_small = w_big / we_big, w_small / we_small, we_big, we_small
@@ -160,8 +160,8 @@ class SolidTexture:
         p = np.asarray(points, np.float32) / np.float32(self._scale)
         grain = self.noise(p * np.float32(1 / GRAIN_MM) + self._offsets[3])
         amp = np.float32(GRAIN_AMPLITUDE)
-        if footprint is not None:
-            s = np.float32(0.5) * np.asarray(footprint, np.float32) / np.float32(self._scale * 2 * GRAIN_MM)
+        if sigma is not None:
+            s = sigma[:, 0] / np.float32(self._scale * 2 * GRAIN_MM)
             amp = amp * np.exp(np.float32(-2 * np.pi**2) * s * s)
         col = col * (1.0 + amp * grain)[:, None]
         return np.clip(col, 0.0, 1.0).astype(np.float32)
