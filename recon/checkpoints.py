@@ -323,6 +323,58 @@ def load_networks(weights: str | Path, device: str | torch.device = "cpu", **ove
     return networks.to(device).eval(), info
 
 
+DEFAULT_INPUT_SIZE = (320, 256)  # (W, H) the paper trains and evaluates at
+
+
+@dataclasses.dataclass
+class LoadedWeights:
+    """What ``load_weights`` returns: the networks and everything known about how they were made.
+
+    input_size: (W, H) the networks were trained at — the one size rule of ``predict``, ``run``
+    and ``recon.predict_depth``: a reference folder's ``encoder.pth`` ``width``/``height``, else a
+    recon checkpoint's training config ``data.width``/``data.height``, else the paper's 320x256.
+    """
+
+    networks: Any  # nets.Networks, eval mode
+    source: str  # "reference" (a released weights folder) | "project" (a recon checkpoint)
+    path: Path
+    input_size: tuple[int, int]
+    input_size_source: str  # where input_size came from (for messages and summaries)
+    net_config: dict
+    train_config: dict | None = None  # a recon checkpoint's training config
+    extra: dict = dataclasses.field(default_factory=dict)  # step, epoch, ... of a recon checkpoint
+
+    @property
+    def has_flow_nets(self) -> bool:
+        """Whether AFNet and OFNet are present (the appearance outputs can be computed)."""
+        return getattr(self.networks, "af", None) is not None and getattr(self.networks, "of", None) is not None
+
+    def sha256(self) -> str:
+        from recon.provenance import sha256_weights
+
+        return sha256_weights(self.path)
+
+
+def _input_size(info: dict) -> tuple[tuple[int, int], str]:
+    if info.get("size"):
+        return (int(info["size"][0]), int(info["size"][1])), "encoder.pth width/height"
+    data = (info.get("config") or {}).get("data") or {}
+    if isinstance(data, dict) and data.get("width") and data.get("height"):
+        return (int(data["width"]), int(data["height"])), "the checkpoint's training config (data.width/height)"
+    return DEFAULT_INPUT_SIZE, "the paper's default (the weights do not say)"
+
+
+def load_weights(weights: str | Path, device: str | torch.device = "cpu", **overrides) -> LoadedWeights:
+    """Load a reference weights folder or a recon checkpoint into a typed ``LoadedWeights``
+    (see ``load_networks`` for ``overrides`` and the errors)."""
+    networks, info = load_networks(weights, device, **overrides)
+    size, why = _input_size(info)
+    extra = {k: v for k, v in info.items() if k not in ("source", "path", "net_config", "config", "size")}
+    return LoadedWeights(networks=networks, source=info["source"], path=Path(weights), input_size=size,
+                         input_size_source=why, net_config=info["net_config"], train_config=info.get("config"),
+                         extra=extra)
+
+
 # --------------------------------------------------------------------------- ImageNet init
 def imagenet_state_for_encoder(state: dict[str, torch.Tensor], num_input_images: int = 1) -> dict[str, torch.Tensor]:
     """torchvision ImageNet ResNet state dict -> encoder state dict (no ``fc``); for stacked

@@ -1,0 +1,85 @@
+"""Provenance stamped into every result file: recon's version, the git commit, the date, the
+checkpoint's SHA-256. No absolute machine paths: paths are given relative to a base folder.
+
+    from recon.provenance import provenance
+    summary["provenance"] = provenance(weights="recon/assets/demo.ckpt")
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import functools
+import hashlib
+import os
+import subprocess
+from pathlib import Path
+
+_REPO = Path(__file__).resolve().parent.parent
+
+
+def version() -> str:
+    from recon import __version__
+
+    return __version__
+
+
+@functools.lru_cache(maxsize=1)
+def git_commit() -> str | None:
+    """Commit of the source tree recon runs from (``+dirty`` with local changes), or None when
+    it is not a git checkout (an installed wheel) or git is missing."""
+    if not (_REPO / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(_REPO), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(_REPO), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (head + ("+dirty" if dirty else "")) if head else None
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def sha256_weights(path: str | os.PathLike) -> str:
+    """SHA-256 of a checkpoint file, or of a weights folder (its ``*.pth`` files, by sorted name)."""
+    p = Path(path)
+    if p.is_file():
+        return sha256_file(p)
+    h = hashlib.sha256()
+    for f in sorted(p.glob("*.pth")):
+        h.update(f.name.encode() + b"\0" + bytes.fromhex(sha256_file(f)))
+    return h.hexdigest()
+
+
+def display_path(path: str | os.PathLike | None, base: str | os.PathLike | None = None) -> str | None:
+    """``path`` relative to ``base`` (default: the working directory), else relative to the recon
+    source tree, else just its name: result files never carry absolute machine paths."""
+    if path is None:
+        return None
+    p = Path(path).expanduser()
+    if not p.is_absolute():
+        return p.as_posix()
+    for b in ([Path(base)] if base is not None else []) + [Path.cwd(), _REPO]:
+        try:
+            return p.resolve().relative_to(Path(b).resolve()).as_posix()
+        except ValueError:
+            continue
+    return p.name
+
+
+def provenance(weights: str | os.PathLike | None = None, weights_sha256: str | None = None) -> dict:
+    """The provenance block of a result file."""
+    out = {"recon_version": version(), "git_commit": git_commit(),
+           "date": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()}
+    if weights is not None:
+        out["weights"] = display_path(weights)
+        out["weights_sha256"] = weights_sha256 or sha256_weights(weights)
+    return out
