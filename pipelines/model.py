@@ -29,6 +29,14 @@ weighted by ``LossWeights.lambda_of``. Training AFNet in that stage too is the p
 (Table 7 ID 4): AFNet on [registered source (scale 0), target] calibrates the target per source,
 ``registration`` compares against those targets, and L_rs (without V) regularises AFNet.
 
+The ``flow_refined`` objective is the OF step of the alternating schedule (Table 7 ID 3), as the
+reference's end-to-end trainer (``compute_losses_0``): per scale s and source, ``of_data`` =
+``data_term(registered_s, refined_s.detach(), V)`` (Phi masked by V, the refined target of AFNet
+on [registered source (scale 0), target] a fixed goal) and ``of_es`` =
+``recon.losses.edge_aware_flow_smoothness(flow_s, target_s, s)``, averaged over sources and
+scales, total = of_data + ``lambda_of`` x of_es. Only OFNet gets gradients; depth and pose do
+not run.
+
 Work the loss never uses is skipped: networks that are frozen and fed by no trained network run
 under ``torch.no_grad``; the backward flow and V are computed at scale 0 only (V of scale 0 is
 used for every scale, as in the reference); the registered source at scales 1-3 only when L_rs
@@ -134,11 +142,15 @@ class TrainModel(nn.Module):
 
     def forward(self, batch: Batch, objective: str = "full", trainable: tuple[str, ...] = ("depth", "pose", "af"),
                 with_images: bool = False) -> dict:
-        """batch: ``Batch`` on the model's device. Returns ``StepOutput`` fields as a dict
-        (``losses``, ``images``) so DDP can traverse it."""
+        """batch: ``Batch`` on the model's device; objective: ``flow`` (stage one), ``full``
+        (depth/pose objective of ``method``) or ``flow_refined`` (the alternating schedule's OF
+        step; see the module docstring). Returns ``StepOutput`` fields as a dict (``losses``,
+        ``images``) so DDP can traverse it."""
         trainable = set(trainable)
         if objective == "flow":
             out = self._flow_objective(batch, trainable, with_images)
+        elif objective == "flow_refined":
+            out = self._flow_refined_objective(batch, trainable)
         elif objective == "full":
             out = self._full_objective(batch, trainable, with_images)
         else:
@@ -187,6 +199,68 @@ class TrainModel(nn.Module):
             per_scale.append(terms)
         return StepOutput(L.combine_scales(per_scale, w), {k: v.detach() for k, v in images.items()})
 
+    # ------------------------------------------------------------------ shared pieces
+    def _register(self, src, src_aug, tgt_aug, size, grad: bool, scales: int, use_visibility: bool):
+        """Correspondence module for one source frame.
+
+        src: (B,3,H,W) raw source; src_aug, tgt_aug: the augmented network inputs; size: (H, W).
+        Returns (flow, registered, V): OFNet's forward flow per scale (B,2,H/2^s,W/2^s) at its own
+        resolution; the source warped by the upsampled flow of scales 0..scales-1 (the raw source
+        for the others, which the caller leaves unused); V (B,1,H,W) from the backward flow, or
+        ones without ``use_visibility``.
+        """
+        flow = self._net("of", grad, src_aug, tgt_aug).flow
+        registered = [src] * NUM_SCALES
+        for s in range(scales):
+            registered[s] = geometry.warp_by_flow(src, L.upsample_to(flow[s], size))
+        V = self._visibility(src_aug, tgt_aug, size) if use_visibility else torch.ones_like(src[:, :1])
+        return flow, registered, V
+
+    def _aligner(self, src_aug, tgt_aug, tgt, grad: bool):
+        """The brightness transformer of ``method.brightness`` for one source: image -> image."""
+        if self.method.brightness == "d3vo":
+            return self._net("affine", grad, src_aug, tgt_aug).apply
+        if self.method.brightness == "endosfm":
+            return lambda img: match_mean_std(img, tgt)
+        return lambda img: img
+
+    def _appearance(self, af_input, tgt, V, grad: bool, size):
+        """Appearance module: AFNet on [af_input, target] -> (C upsampled per scale (B,3,H,W),
+        refined target per scale ``calibrate_brightness(tgt, C_s, V)`` (B,3,H,W))."""
+        C = self._net("af", grad, af_input, tgt).flow
+        af_up = [L.upsample_to(c, size) for c in C]
+        return af_up, [L.calibrate_brightness(tgt, a, V) for a in af_up]
+
+    # ------------------------------------------------------------------ end-to-end OF step
+    def _flow_refined_objective(self, batch: Batch, trainable: set[str]) -> StepOutput:
+        """The OF step of the alternating schedule (the reference end-to-end trainer's
+        ``compute_losses_0``), per scale s and source:
+
+            of_data = Sum(V * Phi(reg_s, refined_s.detach())) / Sum(V)
+            of_es   = edge_aware_flow_smoothness(flow_s, target_s, s)        (already / 2^s)
+
+        averaged over sources and scales; total = of_data + lambda_of * of_es. AFNet (and the
+        affine net) run without gradients on the frozen side; depth and pose are not run. With a
+        brightness transformer the registered source is aligned before AFNet and before Phi (the
+        cascade, as in the full objective; the reference has none).
+        """
+        m, w = self.method, self.weights
+        tgt, tgt_aug = batch.images[0], batch.images_aug[0]
+        size = batch.size
+        per_scale: list[dict[str, list[torch.Tensor]]] = [{"of_data": [], "of_es": []} for _ in range(NUM_SCALES)]
+        for o in batch.source_offsets:
+            flow, registered, V = self._register(batch.images[o], batch.images_aug[o], tgt_aug, size,
+                                                 "of" in trainable, NUM_SCALES, m.use_visibility)
+            align = self._aligner(batch.images_aug[o], tgt_aug, tgt, "affine" in trainable)
+            refined = [tgt] * NUM_SCALES
+            if m.use_af:
+                refined = self._appearance(align(registered[0]), tgt, V, "af" in trainable, size)[1]
+            for s in range(NUM_SCALES):
+                # the refined target is a fixed goal here: only the registration moves
+                per_scale[s]["of_data"].append(L.data_term(align(registered[s]), refined[s].detach(), V, w.ssim_alpha))
+                per_scale[s]["of_es"].append(L.edge_aware_flow_smoothness(flow[s], downsample(tgt, s), s))
+        return StepOutput(L.combine_scales(per_scale, w, extra_weights={"of_data": 1.0, "of_es": w.lambda_of}))
+
     # ------------------------------------------------------------------ stage 2 / end-to-end
     def _full_objective(self, batch: Batch, trainable: set[str], with_images: bool) -> StepOutput:
         m, w = self.method, self.weights
@@ -202,78 +276,66 @@ class TrainModel(nn.Module):
         points = [geometry.backproject(d, K, grid) for d in depth_full]
 
         per_scale: list[dict[str, list[torch.Tensor]]] = [{} for _ in range(NUM_SCALES)]
-
-        def add(s: int, name: str, value: torch.Tensor) -> None:
-            per_scale[s].setdefault(name, []).append(value)
-
         images: dict[str, torch.Tensor] = {}
         for i, o in enumerate(batch.source_offsets):
-            src, src_aug = batch.images[o], batch.images_aug[o]
-
-            # correspondence module: registration and visibility
-            registered = [src] * NUM_SCALES
-            V = torch.ones_like(tgt[:, :1])
-            flow0 = None
-            if m.use_cm:
-                flow = self._net("of", "of" in grad, src_aug, tgt_aug).flow
-                scales = range(NUM_SCALES) if (m.use_af and m.use_rs) else range(1)
-                for s in scales:
-                    up = L.upsample_to(flow[s], size)
-                    registered[s] = geometry.warp_by_flow(src, up)
-                    if s == 0:
-                        flow0 = up
-                if m.use_visibility:
-                    V = self._visibility(src_aug, tgt_aug, size)
-            reg0 = registered[0]
-            # the reference passes the registration detached unless OFNet is being trained (OFNet-dagger)
-            reg_for_loss = reg0 if "of" in trainable else reg0.detach()
-
-            # brightness transformer (affine)
-            if m.brightness == "d3vo":
-                affine = self._net("affine", "affine" in grad, src_aug, tgt_aug)
-                align = affine.apply
-            elif m.brightness == "endosfm":
-                def align(img):
-                    return match_mean_std(img, tgt)
-            else:
-                def align(img):
-                    return img
-
-            # appearance module
-            refined = [tgt] * NUM_SCALES
-            af_up = [None] * NUM_SCALES
-            reg_aligned = align(reg_for_loss)
-            if m.use_af:
-                # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
-                C = self._net("af", "af" in grad, reg_aligned, tgt).flow
-                for s in range(NUM_SCALES):
-                    af_up[s] = L.upsample_to(C[s], size)
-                    refined[s] = L.calibrate_brightness(tgt, af_up[s], V)
-
-            # motion module: [source, target] -> T_src_tgt (see module docstring)
-            pose = self._net("pose", "pose" in grad, src_aug, tgt_aug)
-            T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
-
-            for s in range(NUM_SCALES):
-                pix, z = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
-                warped = align(geometry.sample(src, pix, padding_mode="border"))
-                V_data = V * in_view_mask(pix, z) if m.use_in_view_mask else V
-                add(s, "data", L.data_term(warped, refined[s], V_data, w.ssim_alpha))
-                if m.use_ax:
-                    add(s, "ax", L.auxiliary_term(reg_aligned, refined[s], V))
-                if m.use_af and m.use_rs:
-                    add(s, "rs", L.appearance_flow_smoothness(af_up[s], tgt, registered[s], V))
-                if with_images and i == 0 and s == 0:
-                    images = {"warped": warped, "refined": refined[0], "visibility": V, "registered": reg0}
-                    if af_up[0] is not None:
-                        images["af"] = af_up[0]
-                    if flow0 is not None:
-                        images["flow"] = flow0
-
+            terms, maps = self._source_terms(batch, o, points, K, grad, trainable, with_images and i == 0)
+            for s, named in enumerate(terms):
+                for name, value in named.items():
+                    per_scale[s].setdefault(name, []).append(value)
+            images = images or maps
         if m.use_es:
             for s in range(NUM_SCALES):
-                add(s, "es", L.edge_aware_smoothness(disp[s], downsample(tgt, s), s))
+                per_scale[s].setdefault("es", []).append(L.edge_aware_smoothness(disp[s], downsample(tgt, s), s))
         losses = L.combine_scales(per_scale, w)
         if with_images:
             images.update(disp=L.upsample_to(disp[0], size), depth=depth_full[0])
         return StepOutput(losses, {k: v.detach() for k, v in images.items()})
+
+    def _source_terms(self, batch: Batch, o: int, points, K, grad: set[str], trainable: set[str],
+                      with_images: bool) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+        """The full objective's terms of source ``o``: per scale {data, ax, rs} (as switched on),
+        and the sample maps of scale 0 when ``with_images``. points: per scale (B,3,H*W) or as
+        ``geometry.backproject`` returns them; K: (B,3,3)."""
+        m, w = self.method, self.weights
+        tgt, tgt_aug = batch.images[0], batch.images_aug[0]
+        src, src_aug = batch.images[o], batch.images_aug[o]
+        size = batch.size
+
+        # correspondence module: registration (all scales only where L_rs needs them) and V
+        registered, V = [src] * NUM_SCALES, torch.ones_like(tgt[:, :1])
+        flow = None
+        if m.use_cm:
+            n = NUM_SCALES if (m.use_af and m.use_rs) else 1
+            flow, registered, V = self._register(src, src_aug, tgt_aug, size, "of" in grad, n, m.use_visibility)
+        # the reference passes the registration detached unless OFNet is being trained (OFNet-dagger)
+        reg_for_loss = registered[0] if "of" in trainable else registered[0].detach()
+
+        align = self._aligner(src_aug, tgt_aug, tgt, "affine" in grad)
+        refined, af_up = [tgt] * NUM_SCALES, [None] * NUM_SCALES
+        reg_aligned = align(reg_for_loss)
+        if m.use_af:
+            # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
+            af_up, refined = self._appearance(reg_aligned, tgt, V, "af" in grad, size)
+
+        # motion module: [source, target] -> T_src_tgt (see module docstring)
+        pose = self._net("pose", "pose" in grad, src_aug, tgt_aug)
+        T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
+
+        terms: list[dict[str, torch.Tensor]] = [{} for _ in range(NUM_SCALES)]
+        images: dict[str, torch.Tensor] = {}
+        for s in range(NUM_SCALES):
+            pix, z = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
+            warped = align(geometry.sample(src, pix, padding_mode="border"))
+            V_data = V * in_view_mask(pix, z) if m.use_in_view_mask else V
+            terms[s]["data"] = L.data_term(warped, refined[s], V_data, w.ssim_alpha)
+            if m.use_ax:
+                terms[s]["ax"] = L.auxiliary_term(reg_aligned, refined[s], V)
+            if m.use_af and m.use_rs:
+                terms[s]["rs"] = L.appearance_flow_smoothness(af_up[s], tgt, registered[s], V)
+            if with_images and s == 0:
+                images = {"warped": warped, "refined": refined[0], "visibility": V, "registered": registered[0]}
+                if af_up[0] is not None:
+                    images["af"] = af_up[0]
+                if flow is not None:
+                    images["flow"] = L.upsample_to(flow[0], size)
+        return terms, images

@@ -366,6 +366,22 @@ def flow_smoothness(flow: torch.Tensor, scale: int = 0) -> torch.Tensor:
     return (_dx(flow).mean() + _dy(flow).mean()) / 2**scale
 
 
+def edge_aware_flow_smoothness(flow: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
+    """Edge-aware smoothness of an optical flow, divided by 2^scale -> scalar: the OF step of the
+    reference's end-to-end trainer (its ``get_smooth_loss`` on the flow, weighted by ``lambda_of``).
+
+    flow: (B, 2, h, w) at its own scale; image: (B, 3, h, w), the target at the same resolution.
+    Returns (mean(|d_x flow| e^{-g_x(I)}) + mean(|d_y flow| e^{-g_y(I)})) / 2^scale, forward
+    differences, |d flow| averaged over channels, g = channel-mean |forward difference| of the
+    image. Unlike ``edge_aware_smoothness`` the flow is not divided by its mean (a flow's mean may
+    be 0). Gradients reach ``flow`` only.
+    """
+    _check_image("flow", flow, 2)
+    _same_size(flow=flow, image=image)
+    image = image.detach()
+    return ((_dx(flow) * torch.exp(-_dx(image))).mean() + (_dy(flow) * torch.exp(-_dy(image))).mean()) / 2**scale
+
+
 # --------------------------------------------------------------------------- combination
 def combine_scales(per_scale: Sequence[Mapping[str, torch.Tensor | Sequence[torch.Tensor]]],
                    weights: LossWeights | None = None,
