@@ -108,6 +108,49 @@ def read_calibration(path: Path, side: str, width: int, height: int) -> Intrinsi
     return Intrinsics.from_K(K, w0, h0).scaled(width, height)
 
 
+def _read_matrices(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray | None]:
+    """The named matrix nodes of an OpenCV FileStorage file (None where a node is missing)."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        ok = fs.isOpened()
+    except Exception:  # cv2.error, or SystemError from the OpenCV 5 bindings on parse errors
+        ok = False
+    if not ok:
+        raise ReconError(f"{path}: malformed calibration file (not an OpenCV FileStorage YAML); "
+                         "restore it from the SCARED download or delete it to use the normalised intrinsics")
+    try:
+        return {n: (None if fs.getNode(n).empty() else fs.getNode(n).mat()) for n in names}
+    finally:
+        fs.release()
+
+
+def read_stereo_rig(path: Path, width: int, height: int):
+    """``recon.stereo.StereoRig`` at ``width x height`` from a calibration with M1/K1, M2/K2, R, T
+    (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. The K's are
+    rescaled like ``read_calibration``'s; T stays in mm."""
+    from recon.stereo import StereoRig  # local: recon.stereo is only needed for stereo scale
+
+    m = _read_matrices(path, ("M2", "K2", "R", "T", "D1", "D2"))
+    if (m["M2"] is None and m["K2"] is None) or m["R"] is None or m["T"] is None:
+        return None
+    left = read_calibration(path, "l", width, height)
+    right = read_calibration(path, "r", width, height)
+    return StereoRig(left.K, m["D1"], right.K, m["D2"], m["R"], m["T"], int(width), int(height),
+                     source=str(path))
+
+
+def _scared_stereo_rig(seq):
+    """The rig of a left-side SCARED sequence from its calibration file (read once), or None."""
+    if seq.side != "l":
+        return None
+    if "_stereo_rig" not in seq.__dict__:
+        calib = seq.root / CALIBRATION_FILE
+        seq._stereo_rig = read_stereo_rig(calib, *seq._size) if calib.is_file() else None
+    return seq._stereo_rig
+
+
 def _frame_data_K(data: dict, side: str, source, width: int, height: int) -> Intrinsics | None:
     calib = data.get("camera-calibration")
     if not isinstance(calib, dict) or _FRAME_DATA_K[side] not in calib:
@@ -272,6 +315,28 @@ class ScaredSequence(ImageFileSequence):
             raise ReconError(f"{p}: GT pose file missing for {self.files[i].name}; restore it from the "
                              "SCARED download")
         return pose_from_frame_data(_parse_json(p.read_text(), p), p)
+
+    def _right_dir(self) -> Path | None:
+        d = self.root / _SIDES["r"] / "data"
+        return d if self.side == "l" and d.is_dir() else None
+
+    def stereo_rig(self):
+        """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) when ``image_03/data``
+        holds the right frames (left side only); else None."""
+        return _scared_stereo_rig(self) if self._right_dir() is not None else None
+
+    def _load_right_image(self, i: int) -> np.ndarray | None:
+        """``image_03/data/<the left frame's file name>``, raw; None without image_03."""
+        from recon.data.images import check_frame_size, read_rgb
+
+        d = self._right_dir()
+        if d is None:
+            return None
+        p = d / self.files[i].name
+        if not p.is_file():
+            raise ReconError(f"{p}: right frame missing for {self.files[i].name}; restore image_03 from the "
+                             "SCARED data or remove the image_03 folder")
+        return check_frame_size(read_rgb(p), p, self._size, self.files[0])
 
     def summary(self) -> dict:
         d = super().summary()
@@ -503,6 +568,17 @@ class ScaredDownloadSequence(Sequence):
         h = self._size[1]
         view = stacked[:h] if self.side == "l" else stacked[h:2 * h]
         return np.ascontiguousarray(view[..., ::-1], dtype=np.float32) / 255.0
+
+    def stereo_rig(self):
+        """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) for side ``l``; else None."""
+        return _scared_stereo_rig(self)
+
+    def _load_right_image(self, i: int) -> np.ndarray | None:
+        """The bottom half of video frame i (raw right view) for side ``l``; else None."""
+        if self.side != "l":
+            return None
+        h = self._size[1]
+        return np.ascontiguousarray(self._video.read(i)[h:2 * h, :, ::-1], dtype=np.float32) / 255.0
 
     def _load_depth(self, i: int) -> np.ndarray | None:
         import cv2

@@ -112,6 +112,16 @@ class Sequence(abc.ABC):
         """(4, 4) camera-to-world in mm, or None without GT."""
         return None
 
+    def stereo_rig(self) -> "StereoRig | None":  # noqa: F821 (recon.stereo is imported only where needed)
+        """The calibrated stereo rig (``recon.stereo.StereoRig``) at the native resolution, when
+        the sequence has both a right view and its calibration; else None."""
+        return None
+
+    def _load_right_image(self, i: int) -> np.ndarray | None:
+        """Right view of frame i: (H, W, 3) float32 RGB in [0, 1], native resolution, raw
+        (distorted, unrectified); None without a right view."""
+        return None
+
     @property
     def has_depth(self) -> bool:
         return False
