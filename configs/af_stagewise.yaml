@@ -2,7 +2,9 @@
 #   stage 1: OFNet alone: per-pixel minimum over sources of the photometric error of the OF-registered
 #            source (no appearance flow, no V) + flow smoothness (losses.lambda_of), as the reference
 #   stage 2: OFNet frozen; DepthNet + PoseNet + AFNet jointly, with every term of Table 5 ID 6
-# Adam (0.9, 0.99), lr 1e-4 x 0.1 after 10 epochs, batch 12, 320x256, ImageNet encoders when available.
+# Adam (0.9, 0.99) as the paper states (the reference's trainers use Adam's defaults (0.9, 0.999):
+# optim.betas=[0.9,0.999]), lr 1e-4 x 0.1 after 10 epochs, batch 12, 320x256, ImageNet encoders
+# when available. Frozen networks are in eval mode without gradients (pipelines/train_config.py).
 #
 #   recon train --config configs/af_stagewise.yaml data.train=[splits/train_files.txt] --out runs/af
 #
@@ -39,6 +41,7 @@ losses:
   visibility_threshold: 0.95
 optim:
   lr: 1.0e-4
+  network_lr: {}  # per-network initial lr, e.g. {of: 1.0e-4}
   betas: [0.9, 0.99]
   lr_step_epochs: 10
   lr_gamma: 0.1

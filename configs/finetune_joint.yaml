@@ -1,4 +1,6 @@
-# Table 7 ID 6: stage-wise, then a third stage fine-tuning everything jointly for 12 epochs.
+# Table 7 ID 6: stage-wise, then a third stage fine-tuning everything jointly for 12 epochs (one
+# step of the full objective for all four networks, as configs/joint.yaml). Optimiser: the
+# paper's, from af_stagewise.yaml.
 base: af_stagewise.yaml
 name: finetune_joint
 stages:

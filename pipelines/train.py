@@ -22,8 +22,14 @@ position within the epoch, which the checkpoint stores.
 Distributed: launched by ``torchrun`` (WORLD_SIZE > 1) the loop initialises the process group
 (nccl on CUDA, gloo otherwise), wraps the model in DistributedDataParallel, and each rank takes
 every WORLD_SIZE-th index of the epoch's permutation. ``find_unused_parameters`` is turned on only
-for stages where a trained network has outputs the loss does not use (OFNet trained inside the
-full objective: its coarse heads feed only detached terms).
+for stages where a step leaves trained parameters without gradient (OFNet trained inside the
+full objective: its coarse heads feed only detached terms; alternating stages, whose steps
+freeze part of the stage's networks).
+
+Steps: each iteration runs the optimiser steps of ``pipelines.train_config.stage_steps`` (one for
+stage-wise and joint stages, OFNet then the others for alternating ones). Before each step's
+forward pass ``_set_trainable`` puts the networks it updates in train mode with gradients and
+every other network in eval mode without gradients: one mechanism for every schedule.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ import numpy as np
 import torch
 
 from pipelines.model import TrainModel
-from pipelines.train_config import TrainConfig, load_train_config, stage_method
+from pipelines.train_config import TrainConfig, load_train_config, stage_method, stage_steps
 from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
@@ -330,28 +336,53 @@ def _truncate_metrics(path: Path, step: int) -> None:
 # --------------------------------------------------------------------------- stages
 def _set_trainable(networks, trainable: set[str]) -> None:
     """Trained networks: train mode, gradients; the others: eval mode (BatchNorm statistics
-    frozen too), no gradients."""
+    frozen too), no gradients. Called per stage (before a DDP wrapper sees the parameters) and
+    before every optimiser step (``_iterate``). Frozen networks also drop gradients left from an
+    earlier step or stage, so no stale gradient survives into a step that does not update them."""
     for name, module in networks.present().items():
         on = name in trainable
         module.train(on)
         for p in module.parameters():
             p.requires_grad_(on)
+            if not on:
+                p.grad = None
 
 
-def _optimizer_groups(stage, networks) -> dict[str, list[str]]:
-    if stage.update == "alternating":
-        return {"of": ["of"], "dpa": [n for n in stage.train if n != "of"]}
-    return {"main": list(stage.train)}
+def _param_groups(cfg: TrainConfig, networks, names: tuple[str, ...]) -> list[dict]:
+    """Adam parameter groups for the networks ``names``: one group per distinct initial learning
+    rate (``optim.lr``, or ``optim.network_lr[name]``), in the order of ``names``; a single group
+    when all share one rate (so optimiser states saved before ``network_lr`` existed still load)."""
+    groups: dict[float, list] = {}
+    for name in names:
+        lr = cfg.optim.network_lr.get(name, cfg.optim.lr)
+        groups.setdefault(lr, []).extend(getattr(networks, name).parameters())
+    return [{"params": params, "lr": lr} for lr, params in groups.items()]
 
 
 def _make_optimizers(cfg: TrainConfig, stage, networks):
+    """One Adam + StepLR per step of ``stage`` (``stage_steps``), keyed by the step's key."""
     optimizers, schedulers = {}, {}
-    for key, names in _optimizer_groups(stage, networks).items():
-        params = [p for n in names for p in getattr(networks, n).parameters()]
-        opt = torch.optim.Adam(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay)
-        optimizers[key] = opt
-        schedulers[key] = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.lr_step_epochs, gamma=cfg.optim.lr_gamma)
+    for step in stage_steps(stage):
+        opt = torch.optim.Adam(_param_groups(cfg, networks, step.train), lr=cfg.optim.lr,
+                               betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay)
+        optimizers[step.key] = opt
+        schedulers[step.key] = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.lr_step_epochs,
+                                                               gamma=cfg.optim.lr_gamma)
     return optimizers, schedulers
+
+
+def _load_optimizers(ckpt: dict, optimizers: dict, schedulers: dict, scaler) -> None:
+    """Optimiser, scheduler and scaler states of the checkpoint being resumed."""
+    for key, o in optimizers.items():
+        try:
+            o.load_state_dict(ckpt["optimizers"][key])
+        except (KeyError, ValueError) as exc:
+            raise ReconError(f"resume: the checkpoint's optimiser state '{key}' does not fit this stage's "
+                             f"networks ({exc}); resume without changing stages or optim.network_lr") from None
+    for key, s in schedulers.items():
+        s.load_state_dict(ckpt["schedulers"][key])
+    if "scaler" in ckpt and scaler.is_enabled():
+        scaler.load_state_dict(ckpt["scaler"])
 
 
 def _init_networks(cfg: TrainConfig, d: Dist):
@@ -580,19 +611,8 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
                               stacklevel=2)
             optimizers, schedulers = _make_optimizers(cfg, stage, networks)
             if ckpt is not None and state.stage == k and ckpt.get("optimizers"):
-                for key, o in optimizers.items():
-                    o.load_state_dict(ckpt["optimizers"][key])
-                for key, s in schedulers.items():
-                    s.load_state_dict(ckpt["schedulers"][key])
-                if "scaler" in ckpt and scaler.is_enabled():
-                    scaler.load_state_dict(ckpt["scaler"])
-            step_model = model
-            if d.active:
-                from torch.nn.parallel import DistributedDataParallel as DDP
-
-                find_unused = cfg.ddp.find_unused_parameters or (stage.objective == "full" and "of" in trainable)
-                step_model = DDP(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                 find_unused_parameters=find_unused)
+                _load_optimizers(ckpt, optimizers, schedulers, scaler)
+            step_model = _wrap_ddp(model, cfg, stage, device, d)
             per_epoch = sampler.batches_per_epoch()
             total = per_epoch * stage.epochs
             if stage.max_steps is not None:
@@ -610,7 +630,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
                 for batch in loader:
                     batch = batch.to(device, non_blocking=True)
                     want_images = writes and _due(cfg.log.samples_every_steps, state.global_step + 1)
-                    losses, images, value = _iterate(step_model, batch, stage, trainable, optimizers, scaler,
+                    losses, images, value = _iterate(step_model, networks, batch, stage, optimizers, scaler,
                                                      cfg, want_images, d)
                     state.batch += 1
                     state.stage_step += 1
@@ -708,29 +728,54 @@ def _validate_and_log(networks, cfg, device, autocast, trainable, d: Dist, log, 
     return val
 
 
-def _iterate(step_model, batch, stage, trainable: set[str], optimizers: dict, scaler, cfg: TrainConfig,
+def _wrap_ddp(model, cfg: TrainConfig, stage, device: torch.device, d: Dist):
+    """``model`` itself, or under torchrun a DistributedDataParallel wrapper for this stage (built
+    after ``_set_trainable`` of the whole stage, so it knows every parameter any step trains)."""
+    if not d.active:
+        return model
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    # parameters left without gradient: OFNet's coarse heads in a full objective, and in an
+    # alternating stage the networks each step freezes
+    find_unused = (cfg.ddp.find_unused_parameters or len(stage_steps(stage)) > 1
+                   or (stage.objective == "full" and "of" in stage.train))
+    return DDP(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=find_unused)
+
+
+def _iterate(step_model, networks, batch, stage, optimizers: dict, scaler, cfg: TrainConfig,
              want_images: bool, d: Dist):
-    """One training iteration: joint = one update of every trained network; alternating = an
-    OFNet update with the others fixed, then the others with OFNet fixed (Table 7 "A")."""
-    phases = ["of", "dpa"] if stage.update == "alternating" else ["main"]
-    losses = images = None
+    """One training iteration: the steps of ``stage_steps(stage)`` in order (joint: one update of
+    every trained network; alternating: OFNet with its own objective, then the others). Each
+    step sets its train/eval modes and gradients (``_set_trainable``) before its forward pass.
+
+    Returns (losses, images, value): the last step's losses, plus those of earlier steps under
+    ``<step key>_step/<term>``; its sample maps; the last total (NaN as soon as a step's is)."""
+    steps = stage_steps(stage)
+    losses: dict = {}
+    images = None
     value = float("nan")
-    for phase in phases:
+    for i, step in enumerate(steps):
+        _set_trainable(networks, set(step.train))
         for o in optimizers.values():
             o.zero_grad(set_to_none=True)
-        out = step_model(batch, objective=stage.objective, trainable=tuple(sorted(trainable)),
-                         with_images=want_images and phase == phases[-1])
-        losses, images = out["losses"], out["images"]
+        last = i == len(steps) - 1
+        out = step_model(batch, objective=step.objective, trainable=step.train, with_images=want_images and last)
+        step_losses, images = out["losses"], out["images"]
         # the mean over ranks, so every rank sees a NaN and stops together (no rank left waiting)
-        value = float(_all_reduce_mean(losses["total"].detach(), d))
+        value = float(_all_reduce_mean(step_losses["total"].detach(), d))
+        losses.update(step_losses if last else {f"{step.key}_step/{n}": v for n, v in step_losses.items()})
         if not math.isfinite(value):
             return losses, images, value  # the caller stops with a message; no update from a NaN
-        scaler.scale(losses["total"]).backward()
-        opt = optimizers[phase]
-        if cfg.optim.grad_clip:
-            scaler.unscale_(opt)
-            params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
-            torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
-        scaler.step(opt)
-        scaler.update()
+        _backward_and_step(step_losses["total"], optimizers[step.key], scaler, cfg)
     return losses, images, value
+
+
+def _backward_and_step(total: torch.Tensor, opt, scaler, cfg: TrainConfig) -> None:
+    """Back-propagate ``total`` and step ``opt`` (gradient clipping per ``optim.grad_clip``)."""
+    scaler.scale(total).backward()
+    if cfg.optim.grad_clip:
+        scaler.unscale_(opt)
+        params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+        torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
+    scaler.step(opt)
+    scaler.update()

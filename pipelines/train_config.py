@@ -26,6 +26,32 @@ Switches (``method``) and the Table 5 / 6 rows they reproduce:
                       With ``use_af`` on, the affine step pre-aligns the registered
                       source before AFNet (the cascades, Table 6 IDs 7, 8).
 ====================  ===========================================================
+
+Schedules (Table 7) and their optimiser *steps* (``stage_steps``). Every iteration runs a stage's
+steps in order; in each step the networks it updates are in train mode and get gradients, every
+other network is in eval mode (BatchNorm uses and keeps its running statistics), has
+``requires_grad`` off and runs under ``torch.no_grad``. "Frozen" means exactly that, everywhere.
+
+==========================  ==============================================================
+stage-wise (ID 5, default)  stage 1: one step, ``flow`` objective, OFNet; stage 2: one step,
+                            ``full``, DepthNet + PoseNet + AFNet (OFNet frozen)
+OFNet-dagger (ID 4)         as stage-wise, stage 1 training OFNet and AFNet
+joint (ID 2)                one step, ``full`` objective, all four networks together: OFNet
+                            learns only through AFNet's input and L_ax (its coarse heads get
+                            no gradient)
+alternating (ID 3)          two steps, as the reference's end-to-end trainer: (1) OFNet alone
+                            with the ``flow_refined`` objective (its ``compute_losses_0``: per
+                            scale Phi between the OF-registered source and the *detached*
+                            refined target, masked by V, + ``lambda_of`` x edge-aware flow
+                            smoothness / 2^s), DepthNet, PoseNet, AFNet frozen; (2) DepthNet +
+                            PoseNet + AFNet with the ``full`` objective, OFNet frozen
+fine-tune (IDs 6, 7)        stage-wise, then a third stage ``joint`` or ``alternating`` as above
+==========================  ==============================================================
+
+Optimiser: Adam + StepLR per step (``optim``). The paper states betas (0.9, 0.99), the default
+here and in ``af_stagewise.yaml``; the reference's trainers use Adam's defaults (0.9, 0.999), and
+its end-to-end trainer a fixed OFNet learning rate of 1e-4 (``optim.network_lr: {of: 1.0e-4}``),
+which ``alternating.yaml`` follows.
 """
 
 from __future__ import annotations
@@ -107,10 +133,13 @@ class StageConfig:
     AFNet-calibrated targets, plus L_rs); ``full``: the depth/pose objective of ``method``."""
     train: list[str] = field(default_factory=lambda: ["depth", "pose", "af"])
     """Networks updated in this stage (of depth, pose, af, of, affine); the others are frozen:
-    eval mode, no gradients, run under ``torch.no_grad``."""
+    eval mode, no gradients, run under ``torch.no_grad``. With ``update: alternating`` each step
+    freezes the networks it does not update in the same way."""
     update: Literal["joint", "alternating"] = "joint"
-    """``alternating`` (Table 7 ID 3): each iteration first updates OFNet with the others fixed,
-    then the others with OFNet fixed; ``joint``: all of ``train`` in one step."""
+    """``joint``: all of ``train`` in one step of ``objective``. ``alternating`` (Table 7 ID 3; needs
+    ``objective: full`` and ``of`` in ``train``): each iteration first updates OFNet alone with the
+    reference end-to-end trainer's OF objective (``flow_refined``), the others frozen, then the
+    rest of ``train`` with the full objective, OFNet frozen (see the module docstring)."""
     epochs: int = 20
     """Epochs of this stage."""
     max_steps: int | None = None
@@ -123,10 +152,18 @@ class StageConfig:
 
 @dataclass
 class OptimConfig:
-    """Adam + StepLR, fresh for every stage (as the reference trains its stages)."""
+    """Adam + StepLR, fresh for every stage (as the reference trains its stages); one optimiser
+    per step of an alternating stage."""
 
     lr: float = 1e-4
+    """Initial learning rate of every network not in ``network_lr``."""
+    network_lr: dict[str, float] = field(default_factory=dict)
+    """Initial learning rates of single networks, overriding ``lr``, e.g. ``{of: 1.0e-4}`` (the
+    reference end-to-end trainer's fixed OFNet rate, whatever its ``--learning_rate``); decayed
+    by the same StepLR schedule. Empty = ``lr`` for all (the paper)."""
     betas: list[float] = field(default_factory=lambda: [0.9, 0.99])
+    """Adam's (beta1, beta2): the paper's (0.9, 0.99) by default; the reference's trainers use
+    Adam's defaults (0.9, 0.999)."""
     weight_decay: float = 0.0
     lr_step_epochs: int = 10
     """Multiply the learning rate by ``lr_gamma`` every this many epochs."""
@@ -195,8 +232,9 @@ class DDPConfig:
     backend: Literal["auto", "nccl", "gloo"] = "auto"
     """``auto``: nccl with CUDA, gloo otherwise."""
     find_unused_parameters: bool = False
-    """Only needed for a custom network whose parameters the loss may skip; every shipped
-    stage uses all parameters of the networks it trains."""
+    """Force DDP's search for parameters without gradient. It is on anyway where a stage's
+    steps leave some of its parameters without one: ``joint`` / ``full`` stages training OFNet
+    (its coarse heads) and every alternating stage (each step freezes part of the networks)."""
 
 
 @dataclass
@@ -259,6 +297,29 @@ def stage_method(cfg: TrainConfig, stage: StageConfig) -> MethodConfig:
     return from_dict(MethodConfig, {**to_dict(cfg.method), **stage.method}, prefix=f"stages[{stage.name}].method.")
 
 
+@dataclass(frozen=True)
+class Step:
+    """One optimiser step of a training iteration.
+
+    key: the optimiser's name (``main``, or ``of`` / ``dpa`` in an alternating stage; checkpoints
+    store optimiser states under it). objective: the ``TrainModel`` objective (``flow``,
+    ``full``, ``flow_refined``). train: the networks this step updates -- train mode and
+    gradients; every other network is frozen for the step (eval mode, no gradients).
+    """
+
+    key: str
+    objective: str
+    train: tuple[str, ...]
+
+
+def stage_steps(stage: StageConfig) -> list[Step]:
+    """The steps of one iteration of ``stage``, in order (the schedules of the module docstring)."""
+    if stage.update == "alternating":
+        rest = tuple(n for n in stage.train if n != "of")
+        return [Step("of", "flow_refined", ("of",)), Step("dpa", stage.objective, rest)]
+    return [Step("main", stage.objective, tuple(stage.train))]
+
+
 def needs_networks(cfg: TrainConfig) -> set[str]:
     """The networks a run builds: those its stages train or its objectives use."""
     names: set[str] = set()
@@ -318,11 +379,32 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
                              f"'{st.objective}' with these method switches never uses it; drop it from train")
         if st.update == "alternating" and not ("of" in st.train and len(st.train) > 1):
             raise ReconError(f"config: stage '{st.name}': update=alternating needs 'of' and another network in train")
+        if st.update == "alternating" and st.objective != "full":
+            raise ReconError(f"config: stage '{st.name}': update=alternating alternates OFNet with the full "
+                             f"objective's networks; set objective=full or update=joint")
         if st.epochs < 1:
             raise ReconError(f"config: stage '{st.name}': epochs must be >= 1, got {st.epochs}")
     names = needs_networks(cfg)
     nets = _derive_net_config(cfg.nets, names)
-    return dataclasses.replace(cfg, nets=nets)
+    return dataclasses.replace(cfg, nets=nets, optim=_check_optim(cfg.optim))
+
+
+def _check_optim(o: OptimConfig) -> OptimConfig:
+    """ReconError for unusable optimiser settings; ``network_lr`` values as floats."""
+    if len(o.betas) != 2 or not all(0.0 <= b < 1.0 for b in o.betas):
+        raise ReconError(f"config: optim.betas must be two numbers in [0, 1), e.g. [0.9, 0.999]; got {o.betas}")
+    lrs = {}
+    for name, value in o.network_lr.items():
+        if name not in NETWORK_NAMES:
+            raise ReconError(f"config: optim.network_lr names unknown network '{name}'; "
+                             f"choose from {', '.join(NETWORK_NAMES)}")
+        try:
+            lrs[name] = float(value)
+        except (TypeError, ValueError):
+            lrs[name] = float("nan")
+        if not lrs[name] > 0:
+            raise ReconError(f"config: optim.network_lr.{name} must be a positive number, got {value!r}")
+    return dataclasses.replace(o, network_lr=lrs)
 
 
 def _derive_net_config(nets: NetConfig, names: set[str]) -> NetConfig:
