@@ -6,10 +6,9 @@ Tiny sizes throughout (64x64 frames, width 0.25 networks, 1 thread).
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from types import SimpleNamespace
-
-import math
 
 import pytest
 import torch
