@@ -6,7 +6,12 @@ Specs (see ``data/README.md`` for the layouts under the data root):
   downloaded); ``scared/<relative path>`` is also accepted;
 * ``hamlyn/<name>`` -> ``<root>/hamlyn/<name>``;
 * ``synthetic/<name>`` -> ``<root>/synthetic/<name>`` (a ``recon synth`` output folder);
-* any existing folder path: its layout is detected (``detect_layout``).
+* any existing folder path: its layout is detected (``detect_layout``);
+* a video file (``.mp4``, ``.avi``, ``.mov``, ``.mkv``; ``recon.data.video``) or one image file.
+
+``open_sequence(spec, intrinsics=...)`` replaces a sequence's own calibration, for every layout
+(formats: ``recon.data.intrinsics``); frames are undistorted when distortion coefficients are
+known, unless ``undistort=False``.
 
 The data root is ``--data-root``, else ``$RECON_DATA``, else ``./data``.
 
@@ -79,18 +84,32 @@ def resolve_scared_folder(scared_root: Path, folder: str) -> Path:
     raise ReconError(f"{p}: sequence folder not found; check the split file and --data-root")
 
 
+def _is_video(path: Path) -> bool:
+    from recon.data.video import VIDEO_SUFFIXES
+
+    return path.suffix.lower() in VIDEO_SUFFIXES
+
+
+def _is_image(path: Path) -> bool:
+    from recon.data.folder import IMAGE_SUFFIXES
+
+    return path.suffix.lower() in IMAGE_SUFFIXES
+
+
 def _resolve_spec(spec: str, data_root) -> Path:
+    """The folder or file (video, image) a spec names."""
     p = Path(spec).expanduser()
-    if p.is_dir():
+    if p.is_dir() or (p.is_file() and (_is_video(p) or _is_image(p))):
         return p
     prefix, _, rest = spec.partition("/")
     if prefix not in SPEC_PREFIXES or not rest:
         if p.exists():
-            raise ReconError(f"{spec}: not a folder; pass a sequence folder or a spec like scared/d1k1")
+            raise ReconError(f"{spec}: not a folder, video (.mp4, .avi, .mov, .mkv) or image; pass a sequence "
+                             "folder, a video file or a spec like scared/d1k1")
         raise ReconError(
-            f"{spec}: neither an existing folder nor a known spec "
+            f"{spec}: neither an existing folder or video nor a known spec "
             f"(prefixes: {', '.join(p + '/' for p in SPEC_PREFIXES)}); e.g. scared/d1k1, hamlyn/rectified01, "
-            "synthetic/NAME or a folder path")
+            "synthetic/NAME, a folder or a video path")
     root = resolve_data_root(data_root)
     _require_root(root)
     if prefix == "scared":
@@ -98,21 +117,35 @@ def _resolve_spec(spec: str, data_root) -> Path:
         if m:
             return scared_keyframe_dir(root / "scared", int(m.group(1)), int(m.group(2)))
         return resolve_scared_folder(root / "scared", rest)
-    folder = root / prefix / rest
-    if not folder.is_dir():
-        raise ReconError(f"{folder}: sequence {spec!r} not found under the data root; check the name "
+    target = root / prefix / rest
+    if target.is_file() and _is_video(target):
+        return target
+    if not target.is_dir():
+        raise ReconError(f"{target}: sequence {spec!r} not found under the data root; check the name "
                          "and --data-root (layout: data/README.md)")
-    return folder
+    return target
+
+
+def _single_video(folder: Path) -> Path | None:
+    """The one video file of a folder that holds no images (e.g. ``recon synth --format video``)."""
+    videos = [p for p in folder.iterdir() if p.is_file() and _is_video(p) and not p.name.startswith(".")]
+    return videos[0] if len(videos) == 1 else None
 
 
 def detect_layout(folder: str | os.PathLike) -> str:
-    """Name of the layout of ``folder``: ``scared``, ``scared-download``, ``hamlyn`` or ``folder``.
+    """Name of the layout of ``folder``: ``scared``, ``scared-download``, ``hamlyn``, ``folder``,
+    ``video`` (a video file, or a folder whose only frames are one video file) or ``image``.
 
-    Raises ReconError for a folder that holds no recognised layout and no images.
+    Raises ReconError for a path that holds no recognised layout and no images.
     """
     from recon.data.folder import list_images
 
     folder = Path(folder)
+    if folder.is_file():
+        if _is_video(folder):
+            return "video"
+        if _is_image(folder):
+            return "image"
     if not folder.is_dir():
         raise ReconError(f"{folder}: folder not found; check the path")
     if (folder / "image_02").is_dir() or (folder / "image_03").is_dir() or folder.name in ("image_02", "image_03") \
@@ -124,42 +157,73 @@ def detect_layout(folder: str | os.PathLike) -> str:
         return "hamlyn"
     if list_images(folder):
         return "folder"
+    if _single_video(folder) is not None:
+        return "video"
     raise ReconError(
-        f"{folder}: empty folder (no frames and no known layout); expected images (*.png, *.jpg) with "
-        "an intrinsics file, or a SCARED/Hamlyn sequence (see data/README.md)")
+        f"{folder}: empty folder (no images, no video and no known layout); expected images (*.png, *.jpg) "
+        "with an intrinsics file, a video file, or a SCARED/Hamlyn sequence (see data/README.md)")
 
 
-def open_folder(folder: str | os.PathLike, side: str = "l"):
-    """Open the sequence in ``folder`` with the loader for its detected layout."""
+def _override_intrinsics(seq, intrinsics) -> None:
+    """Replace the calibration a sequence read itself by ``intrinsics`` (spec or Intrinsics)."""
+    from recon.data.intrinsics import resolve_intrinsics
+
+    w, h = seq.calibration.size
+    seq.intrinsics, seq.intrinsics_source = resolve_intrinsics(intrinsics, Path("."), (), w, h, None)
+
+
+def open_folder(folder: str | os.PathLike, side: str = "l", intrinsics=None, undistort: bool = True,
+                require_intrinsics: bool = True):
+    """Open the sequence in ``folder`` (or the video / image file) with the loader for its layout.
+
+    intrinsics: a spec (file or ``fx,fy,cx,cy``) or ``Intrinsics`` replacing the sequence's own;
+    undistort: undistort frames when distortion coefficients are known; require_intrinsics=False
+    lets a plain folder or video without intrinsics open (``calibration`` None).
+    """
     folder = Path(folder)
     layout = detect_layout(folder)
-    if layout == "scared":
-        from recon.data.scared import ScaredSequence
+    if layout == "video":
+        from recon.data.video import VideoSequence
 
-        return ScaredSequence(folder, side=side)
-    if layout == "scared-download":
-        from recon.data.scared import ScaredDownloadSequence
+        video = folder if folder.is_file() else _single_video(folder)
+        return VideoSequence(video, intrinsics=intrinsics, undistort=undistort, require_intrinsics=require_intrinsics)
+    if layout in ("folder", "image"):
+        from recon.data.folder import FolderSequence
 
-        return ScaredDownloadSequence(folder, side=side)
+        return FolderSequence(folder, intrinsics=intrinsics, undistort=undistort,
+                              require_intrinsics=require_intrinsics)
     if layout == "hamlyn":
         from recon.data.hamlyn import HamlynSequence
 
-        return HamlynSequence(folder)
-    from recon.data.folder import FolderSequence
+        return HamlynSequence(folder, intrinsics=intrinsics, undistort=undistort)
+    if layout == "scared":
+        from recon.data.scared import ScaredSequence as loader
+    else:
+        from recon.data.scared import ScaredDownloadSequence as loader
+    seq = loader(folder, side=side)
+    seq.undistort = undistort
+    if intrinsics is not None:
+        _override_intrinsics(seq, intrinsics)
+    return seq
 
-    return FolderSequence(folder)
 
+def open_sequence(spec: str, data_root: str | os.PathLike | None = None, intrinsics=None, undistort: bool = True,
+                  require_intrinsics: bool = True):
+    """Open a sequence from a spec (``scared/d1k1``, ``hamlyn/NAME``, ``synthetic/NAME``), a folder
+    or a video file.
 
-def open_sequence(spec: str, data_root: str | os.PathLike | None = None):
-    """Open a sequence from a spec (``scared/d1k1``, ``hamlyn/NAME``, ``synthetic/NAME``) or a folder.
-
+    intrinsics: ``--intrinsics`` (a file, ``fx,fy,cx,cy``, or an ``Intrinsics``), replacing the
+    sequence's own calibration for every layout; undistort: undistort frames when distortion
+    coefficients are known (``Sequence.frame``); require_intrinsics=False opens plain folders and
+    videos that have none (``calibration`` None; for ``recon predict``).
     Returns a ``recon.data.types.Sequence``; frames are read lazily. Bad input raises
     ReconError with a one-line message naming the file and the fix.
     """
     spec = str(spec)
     if not spec.strip():
-        raise ReconError("empty sequence spec; pass e.g. --sequence scared/d1k1 or a folder path")
-    return open_folder(_resolve_spec(spec, data_root))
+        raise ReconError("empty sequence spec; pass e.g. --sequence scared/d1k1, a folder or a video path")
+    return open_folder(_resolve_spec(spec, data_root), intrinsics=intrinsics, undistort=undistort,
+                       require_intrinsics=require_intrinsics)
 
 
 __all__ = ["resolve_data_root", "open_sequence", "open_folder", "detect_layout", "scared_keyframe_dir",

@@ -1,27 +1,32 @@
-"""Plain image folders (``*.png`` / ``*.jpg`` frames + an intrinsics file) and shared helpers.
+"""Plain image folders (``*.png`` / ``*.jpg`` / ``*.bmp`` frames + an intrinsics file) and shared helpers.
 
-Intrinsics files, in order of preference:
-
-* ``intrinsics.json``: ``{"fx", "fy", "cx", "cy"}`` (or ``{"K": 3x3}``) and optionally ``"width"``,
-  ``"height"`` (the resolution the values are for; they are rescaled to the frames read);
-* ``intrinsics.txt`` or ``K.txt``: a 3x3 matrix (whitespace separated, 9 numbers; a 3x4 or 4x4
-  matrix is accepted and its upper-left 3x3 used), for the resolution of the frames.
+Intrinsics of a folder, in order of preference: the ``intrinsics`` argument (``--intrinsics``),
+else ``intrinsics.json``, ``intrinsics.txt``, ``K.txt``, ``intrinsics.yaml``, ``intrinsics.yml``,
+``intrinsics.xml`` in the folder (formats: ``recon.data.intrinsics``; a file that states no
+resolution is taken to be for the frames read).
 """
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 import numpy as np
 
 from recon.data.images import check_frame_size, read_rgb
+from recon.data.intrinsics import (check_K, find_intrinsics_file, read_intrinsics_file, read_json,
+                                   read_matrix_file, resolve_intrinsics)
 from recon.data.types import Intrinsics, Sequence
 from recon.errors import ReconError
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-INTRINSICS_FILES = ("intrinsics.json", "intrinsics.txt", "K.txt")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+INTRINSICS_FILES = ("intrinsics.json", "intrinsics.txt", "K.txt", "intrinsics.yaml", "intrinsics.yml",
+                    "intrinsics.xml")
+
+# older names of the parsers, now in recon.data.intrinsics
+read_intrinsics_json = read_json
+__all__ = ["check_K", "read_intrinsics_file", "read_intrinsics_json", "read_matrix_file", "list_images",
+           "natural_key", "find_intrinsics", "ImageFileSequence", "FolderSequence", "IMAGE_SUFFIXES"]
 
 
 def natural_key(path: Path) -> list:
@@ -38,74 +43,10 @@ def list_images(folder: Path) -> list[Path]:
     return sorted(files, key=natural_key)
 
 
-def read_matrix_file(path: Path) -> np.ndarray:
-    """A 3x3 camera matrix from a text file holding 9 (3x3), 12 (3x4) or 16 (4x4) numbers."""
-    try:
-        values = np.array([float(v) for v in path.read_text().replace(",", " ").split()], dtype=np.float64)
-    except (ValueError, UnicodeDecodeError):
-        raise ReconError(f"{path}: malformed intrinsics file (non-numeric entries); write the 3x3 K as "
-                         "9 whitespace-separated numbers") from None
-    shapes = {9: (3, 3), 12: (3, 4), 16: (4, 4)}
-    if values.size not in shapes:
-        raise ReconError(f"{path}: malformed intrinsics file ({values.size} numbers); write the 3x3 K as "
-                         "9 whitespace-separated numbers (3x4/4x4 also accepted)")
-    K = values.reshape(shapes[values.size])[:3, :3]
-    return check_K(K, path)
-
-
-def check_K(K: np.ndarray, source) -> np.ndarray:
-    """Raise ReconError unless K is a finite pinhole matrix with positive focal lengths."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ReconError(f"{source}: malformed intrinsics (need a finite 3x3 K with fx, fy > 0); fix the file")
-    return K
-
-
-def read_intrinsics_json(path: Path, width: int, height: int) -> Intrinsics:
-    """``intrinsics.json`` -> Intrinsics at ``width x height`` (rescaled if the file names its size).
-
-    Holds ``fx, fy, cx, cy`` or ``K`` (3x3; a 3x4/4x4 matrix's upper-left 3x3 is used).
-    """
-    try:
-        d = json.loads(path.read_text())
-        if "K" in d:
-            K = np.asarray(d["K"], dtype=np.float64)
-            fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        else:
-            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
-        w0, h0 = int(d.get("width", width)), int(d.get("height", height))
-    except (ValueError, KeyError, TypeError, AttributeError, IndexError):
-        raise ReconError(f'{path}: malformed intrinsics file; expected {{"fx": .., "fy": .., "cx": .., "cy": ..}} '
-                         'or {"K": 3x3} (optionally "width", "height")') from None
-    check_K(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), path)
-    return Intrinsics(float(fx), float(fy), float(cx), float(cy), w0, h0).scaled(width, height)
-
-
-def read_intrinsics_file(path: Path, width: int, height: int) -> Intrinsics:
-    """Intrinsics at ``width x height`` from one file, by its suffix: ``.json`` (see
-    ``read_intrinsics_json``), OpenCV ``.yaml``/``.yml``/``.xml`` calibration (``M1``/``K1``, as
-    ``recon.data.scared.read_calibration``), else a text matrix (``read_matrix_file``, taken to be
-    for ``width x height``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ReconError(f"{path}: intrinsics file not found; check the path")
-    suffix = path.suffix.lower()
-    if suffix == ".json":
-        return read_intrinsics_json(path, width, height)
-    if suffix in (".yaml", ".yml", ".xml"):
-        from recon.data.scared import read_calibration  # local: scared imports this module
-
-        return read_calibration(path, "l", width, height)
-    return Intrinsics.from_K(read_matrix_file(path), width, height)
-
-
 def find_intrinsics(folder: Path, width: int, height: int, names=INTRINSICS_FILES) -> Intrinsics | None:
     """Intrinsics from the first intrinsics file found in ``folder``, or None when there is none."""
-    for name in names:
-        p = folder / name
-        if p.is_file():
-            return read_intrinsics_file(p, width, height)
-    return None
+    p = find_intrinsics_file(folder, names)
+    return read_intrinsics_file(p, width, height) if p is not None else None
 
 
 class ImageFileSequence(Sequence):
@@ -138,22 +79,31 @@ class ImageFileSequence(Sequence):
 
 
 class FolderSequence(ImageFileSequence):
-    """Plain folder of frames with an intrinsics file; no ground truth."""
+    """Plain folder of frames (or one image file) with an intrinsics file; no ground truth.
+
+    intrinsics: a spec for ``parse_intrinsics`` (file or ``fx,fy,cx,cy``) or an ``Intrinsics``
+    that replaces the folder's own file. require_intrinsics=False opens a folder without any
+    (``calibration`` None), for commands that need no camera model.
+    """
 
     layout = "folder"
 
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, intrinsics: str | Intrinsics | None = None, undistort: bool = True,
+                 require_intrinsics: bool = True):
         folder = Path(folder)
-        if not folder.is_dir():
+        single = folder.is_file()
+        if single and folder.suffix.lower() not in IMAGE_SUFFIXES:
+            raise ReconError(f"{folder}: not an image ({', '.join(IMAGE_SUFFIXES)}); pass an image or a folder of frames")
+        if not single and not folder.is_dir():
             raise ReconError(f"{folder}: folder not found; check the path")
         self.root = folder
-        self.name = folder.name
-        self.files = list_images(folder)
+        self.name = folder.stem if single else folder.name
+        self.undistort = undistort
+        self.files = [folder] if single else list_images(folder)
         self.frame_ids = list(range(len(self.files)))
-        w, h = self._init_frames(f"{folder}: empty folder (no *.png / *.jpg frames); put the frames there")
-        K = find_intrinsics(folder, w, h)
-        if K is None:
-            raise ReconError(
-                f"{folder}: no intrinsics file; add intrinsics.txt (3x3 K, 9 numbers) or intrinsics.json "
-                '({"fx", "fy", "cx", "cy"}) next to the frames')
-        self.intrinsics = K
+        w, h = self._init_frames(f"{folder}: empty folder (no images: *.png / *.jpg / *.bmp frames); put the frames there")
+        where = folder.parent if single else folder
+        self.intrinsics, self.intrinsics_source = resolve_intrinsics(
+            intrinsics, where, INTRINSICS_FILES, w, h, None if not require_intrinsics else
+            f"{where}: no intrinsics file; add intrinsics.txt (3x3 K, 9 numbers) or intrinsics.json "
+            '({"fx", "fy", "cx", "cy"}) next to the frames, or pass --intrinsics')

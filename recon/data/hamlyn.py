@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.data.folder import ImageFileSequence, list_images, read_matrix_file
+from recon.data.folder import ImageFileSequence, list_images
 from recon.data.images import check_depth_values
+from recon.data.intrinsics import resolve_intrinsics
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
 
@@ -23,19 +24,20 @@ MAX_VALID_MM = 300.0
 class HamlynSequence(ImageFileSequence):
     layout = "hamlyn"
 
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, intrinsics: str | Intrinsics | None = None, undistort: bool = True):
+        """intrinsics: a spec (``recon.data.intrinsics.parse_intrinsics``) replacing intrinsics.txt."""
         folder = Path(folder)
-        self.root = folder
+        self.root, self.undistort = folder, undistort
         self.name = folder.name
         self.files = list_images(folder / "color")
         self.frame_ids = list(range(len(self.files)))
         w, h = self._init_frames(f"{folder / 'color'}: empty folder (no *.jpg / *.png frames); "
                                  "copy the rectified colour frames there")
         k_path = folder / "intrinsics.txt"
-        if not k_path.is_file():
-            raise ReconError(f"{k_path}: intrinsics file missing; copy intrinsics.txt (3x3 or 4x4 K) "
-                             "from the rectified Hamlyn release into the sequence folder")
-        self.intrinsics = Intrinsics.from_K(read_matrix_file(k_path), w, h)
+        self.intrinsics, self.intrinsics_source = resolve_intrinsics(
+            intrinsics, folder, ("intrinsics.txt",), w, h,
+            f"{k_path}: intrinsics file missing; copy intrinsics.txt (3x3 or 4x4 K) from the rectified Hamlyn "
+            "release into the sequence folder, or pass --intrinsics")
         depth_dir = folder / "depth"
         self._depth_dir = depth_dir if depth_dir.is_dir() and any(depth_dir.iterdir()) else None
 

@@ -30,7 +30,9 @@ Conventions:
   latter (what released checkpoints were trained with). Calibration values are for the
   resolution named in the file (``width``/``height`` nodes) if present, else for the resolution
   whose centre the principal point is near: the frames read, or SCARED's 1280x1024 views; they
-  are rescaled to the frames read.
+  are rescaled to the frames read. Distortion coefficients (``D1``/``D2``, ``DL``/``DR``) are
+  kept; non-zero ones make ``frame()`` undistort (``recon.data.types.Sequence``). The parsers
+  live in ``recon.data.intrinsics``.
 * Side ``r`` reads ``image_03`` (or the bottom half of the video) with ``M2``/``K2``/``KR``; GT depth
   and poses are those of the left camera, so the right side has none.
 """
@@ -45,16 +47,18 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.data.folder import ImageFileSequence, check_K
+from recon.data.folder import ImageFileSequence
 from recon.data.images import check_depth_values
+from recon.data.intrinsics import SCARED_VIEW_SIZE, assumed_size, check_dist, check_K, read_opencv
 from recon.data.types import Intrinsics, Sequence
+from recon.data.video import VideoFrames, bgr_to_rgb_float
 from recon.errors import ReconError
+from recon.provenance import display_path
 
-SCARED_VIEW_SIZE = (1280, 1024)
 CALIBRATION_FILE = "endoscope_calibration.yaml"
 _SIDES = {"l": "image_02", "r": "image_03"}
-_CALIB_NODES = {"l": ("M1", "K1"), "r": ("M2", "K2")}
 _FRAME_DATA_K = {"l": "KL", "r": "KR"}
+_FRAME_DATA_D = {"l": "DL", "r": "DR"}
 _FRAME_DATA_RE = re.compile(r"frame_data(\d+)\.json$")
 _SCENE_POINTS_RE = re.compile(r"scene_points(\d+)\.tiff?$")
 
@@ -67,45 +71,14 @@ def _check_side(side: str) -> str:
 
 
 def calibration_size(K: np.ndarray, width: int, height: int) -> tuple[int, int]:
-    """Resolution a calibration K without a stated size is for: the frames read if its principal
-    point is near their centre, else SCARED's 1280x1024 views."""
-    near = abs(2 * K[0, 2] / width - 1) < 0.25 and abs(2 * K[1, 2] / height - 1) < 0.25
-    return (width, height) if near else SCARED_VIEW_SIZE
+    """Resolution a calibration K without a stated size is for (``recon.data.intrinsics.assumed_size``)."""
+    return assumed_size(K, width, height, "SCARED calibration")
 
 
 def read_calibration(path: Path, side: str, width: int, height: int) -> Intrinsics:
-    """Intrinsics of ``side`` from an OpenCV FileStorage calibration, at ``width x height``."""
-    import cv2
-
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        ok = fs.isOpened()
-    except Exception:  # cv2.error, or SystemError from the OpenCV 5 bindings on parse errors
-        ok = False
-    if not ok:
-        raise ReconError(f"{path}: malformed calibration file (not an OpenCV FileStorage YAML); "
-                         "restore it from the SCARED download or delete it to use the normalised intrinsics")
-    try:
-        K = None
-        for name in _CALIB_NODES[side]:
-            node = fs.getNode(name)
-            if not node.empty():
-                K = node.mat()
-                break
-        size = None
-        for wn, hn in (("width", "height"), ("image_width", "image_height")):
-            w, h = fs.getNode(wn), fs.getNode(hn)
-            if not w.empty() and not h.empty():
-                size = (int(w.real()), int(h.real()))
-                break
-    finally:
-        fs.release()
-    if K is None:
-        raise ReconError(f"{path}: calibration has no {' or '.join(_CALIB_NODES[side])} matrix; "
-                         "restore it from the SCARED download or delete it to use the normalised intrinsics")
-    K = check_K(np.asarray(K, dtype=np.float64).reshape(3, 3) if np.size(K) == 9 else K, path)
-    w0, h0 = size or calibration_size(K, width, height)
-    return Intrinsics.from_K(K, w0, h0).scaled(width, height)
+    """Intrinsics (with D1/D2 distortion) of ``side`` from an OpenCV FileStorage calibration, at
+    ``width x height``: ``recon.data.intrinsics.read_opencv``."""
+    return read_opencv(path, width, height, side)
 
 
 def _read_matrices(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray | None]:
@@ -160,7 +133,8 @@ def _frame_data_K(data: dict, side: str, source, width: int, height: int) -> Int
     except (ValueError, TypeError):
         raise ReconError(f"{source}: malformed camera-calibration.{_FRAME_DATA_K[side]} (need a 3x3 matrix); "
                          "fix or remove the entry") from None
-    return Intrinsics.from_K(K, *calibration_size(K, width, height)).scaled(width, height)
+    dist = check_dist(calib.get(_FRAME_DATA_D[side]), f"{source}:camera-calibration.{_FRAME_DATA_D[side]}")
+    return Intrinsics.from_K(K, *calibration_size(K, width, height), dist).scaled(width, height)
 
 
 def pose_from_frame_data(data: dict, source) -> np.ndarray:
@@ -215,12 +189,12 @@ def _initial_intrinsics(root: Path, side: str, width: int, height: int, mode: st
     if mode != "normalised":
         calib = root / CALIBRATION_FILE
         if calib.is_file():
-            return read_calibration(calib, side, width, height), str(calib)
+            return read_calibration(calib, side, width, height), display_path(calib)
         if first_frame_data is not None:
             data, source = first_frame_data()
             K = _frame_data_K(data, side, source, width, height) if data is not None else None
             if K is not None:
-                return K, f"{source}:camera-calibration"
+                return K, f"{display_path(source)}:camera-calibration"
         if mode == "calibration":
             raise ReconError(f"{root / CALIBRATION_FILE}: calibration file missing; add it or use "
                              "intrinsics='normalised'")
@@ -346,69 +320,6 @@ class ScaredSequence(ImageFileSequence):
 
 
 # --------------------------------------------------------------------------- download layout
-class VideoFrames:
-    """Sequential reader of a video's frames (BGR uint8), seeking only on non-sequential access.
-
-    Holds one decoded frame; the capture is reopened after unpickling (DataLoader workers).
-    """
-
-    MAX_SKIP = 64  # decode forward through short gaps instead of seeking
-
-    def __init__(self, path: Path):
-        import cv2
-
-        self.path = Path(path)
-        self._cap = None
-        self._next = 0
-        self._last: tuple[int, np.ndarray] | None = None
-        cap = self._open()
-        self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        if self.count <= 0:
-            raise ReconError(f"{self.path}: video reports no frames (corrupt or truncated?); restore the file")
-
-    def _open(self):
-        import cv2
-
-        if self._cap is None:
-            cap = cv2.VideoCapture(str(self.path))
-            if not cap.isOpened():
-                raise ReconError(f"{self.path}: cannot open video (corrupt or unsupported codec?); "
-                                 "restore rgb.mp4 from the SCARED download")
-            self._cap, self._next = cap, 0
-        return self._cap
-
-    def read(self, i: int) -> np.ndarray:
-        """Frame i (0-based) as (2H, W, 3) BGR uint8."""
-        import cv2
-
-        if self._last is not None and self._last[0] == i:
-            return self._last[1]
-        cap = self._open()
-        if i < self._next or i - self._next > self.MAX_SKIP:
-            cap.set(cv2.CAP_PROP_POS_FRAMES, i)
-            self._next = i
-        while self._next < i:
-            if not cap.grab():
-                break
-            self._next += 1
-        ok, frame = cap.read() if self._next == i else (False, None)
-        if not ok or frame is None:
-            self.close()
-            raise ReconError(f"{self.path}: cannot decode frame {i} of {self.count} (truncated video?); "
-                             "restore rgb.mp4 from the SCARED download")
-        self._next = i + 1
-        self._last = (i, frame)
-        return frame
-
-    def close(self) -> None:
-        if self._cap is not None:
-            self._cap.release()
-        self._cap, self._last = None, None
-
-    def __getstate__(self):
-        return {**self.__dict__, "_cap": None, "_last": None, "_next": 0}
-
-
 class TarMembers:
     """Sequential reader of the members of a (gzip) tar archive indexed by a number in their basename.
 
@@ -524,8 +435,8 @@ class ScaredDownloadSequence(Sequence):
         video = data_dir / "rgb.mp4"
         if not video.is_file():
             raise ReconError(f"{video}: video not found; expected the SCARED download layout (see data/README.md)")
-        self._video = VideoFrames(video)
-        stacked = self._video.read(0)
+        self._video = VideoFrames(video, fix="restore rgb.mp4 from the SCARED download")
+        stacked = self._video.verify_ends()
         if stacked.shape[0] % 2:
             raise ReconError(f"{video}: frame height {stacked.shape[0]} is odd, not a left/right stacked video; "
                              "use the SCARED rgb.mp4")
@@ -567,7 +478,7 @@ class ScaredDownloadSequence(Sequence):
         stacked = self._video.read(i)
         h = self._size[1]
         view = stacked[:h] if self.side == "l" else stacked[h:2 * h]
-        return np.ascontiguousarray(view[..., ::-1], dtype=np.float32) / 255.0
+        return bgr_to_rgb_float(view)
 
     def stereo_rig(self):
         """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) for side ``l``; else None."""

@@ -16,7 +16,12 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics of images of ``width x height`` pixels (pixel-centre coordinates)."""
+    """Pinhole intrinsics of images of ``width x height`` pixels (pixel-centre coordinates).
+
+    ``dist``: lens distortion coefficients in OpenCV's order (k1, k2, p1, p2[, k3[, k4, k5, k6
+    [, s1, s2, s3, s4[, tx, ty]]]]), acting on normalised coordinates; None (or all zero) for a
+    pinhole camera.
+    """
 
     fx: float
     fy: float
@@ -24,6 +29,17 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+    dist: tuple[float, ...] | None = None
+
+    @property
+    def has_distortion(self) -> bool:
+        """Whether non-zero distortion coefficients are known."""
+        return self.dist is not None and any(d != 0 for d in self.dist)
+
+    @property
+    def pinhole(self) -> "Intrinsics":
+        """The same K without distortion coefficients (the camera of undistorted frames)."""
+        return replace(self, dist=None)
 
     @property
     def K(self) -> np.ndarray:
@@ -39,19 +55,29 @@ class Intrinsics:
         """Intrinsics of the same camera with the image resized to ``width x height``.
 
         Multiplicative convention (``fx * W'/W``, ``cx * W'/W``), as the normalised SCARED
-        intrinsics; see ``recon.geometry``.
+        intrinsics; see ``recon.geometry``. ``dist`` is kept: it acts on normalised coordinates.
         """
         sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height), self.dist)
 
     def flipped_horizontally(self) -> "Intrinsics":
-        """Intrinsics after mirroring the image left-right: pixel u -> W - 1 - u."""
-        return replace(self, cx=self.width - 1 - self.cx)
+        """Intrinsics after mirroring the image left-right: pixel u -> W - 1 - u.
+
+        Mirroring x -> -x flips the sign of the distortion terms odd in x (p2, s1, s2).
+        """
+        dist = self.dist
+        if dist is not None:
+            dist = tuple(-d if j in (3, 8, 9) else d for j, d in enumerate(dist))
+        return replace(self, cx=self.width - 1 - self.cx, dist=dist)
 
     @classmethod
-    def from_K(cls, K: np.ndarray, width: int, height: int) -> "Intrinsics":
+    def from_K(cls, K: np.ndarray, width: int, height: int, dist=None) -> "Intrinsics":
+        """From a (3, 3) K (skew ignored) and optional distortion coefficients (any array shape)."""
         K = np.asarray(K, dtype=np.float64)
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+        if dist is not None:
+            dist = tuple(float(d) for d in np.asarray(dist, dtype=np.float64).ravel())
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height),
+                   dist or None)
 
     @classmethod
     def scared_normalised(cls, width: int, height: int) -> "Intrinsics":
@@ -59,7 +85,8 @@ class Intrinsics:
         return cls(0.82 * width, 1.02 * height, 0.5 * width, 0.5 * height, int(width), int(height))
 
     def to_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height,
+                "dist": list(self.dist) if self.dist is not None else None}
 
 
 @dataclass
@@ -90,12 +117,53 @@ class Sequence(abc.ABC):
     Subclasses implement ``__len__`` and ``_load_image`` (and, where the data has them,
     ``_load_depth`` / ``_load_pose``). Frames are read on access, so iterating a sequence of
     any length keeps memory flat.
+
+    Camera: subclasses assign ``self.intrinsics = <calibration at the native resolution>``; that
+    value, possibly with distortion coefficients, is kept as ``calibration``. When it has non-zero
+    coefficients and ``undistort`` is on, ``frame()`` undistorts images and GT depth with one remap
+    table per output size (``recon.data.intrinsics.Undistorter``: same K, same size) and
+    ``intrinsics`` reads back the pinhole K (``dist=None``) of the frames ``frame()`` returns.
+    ``_load_image`` / ``_load_depth`` stay raw. ``calibration`` is None only for sequences opened
+    without intrinsics (``require_intrinsics=False``, for ``recon predict``).
     """
 
     name: str
-    intrinsics: Intrinsics  # at the native resolution
+    calibration: Intrinsics | None = None  # as read, at the native resolution, with any distortion
+    undistort: bool = True  # undistort frames when ``calibration`` has distortion coefficients
+    intrinsics_source: str | None = None  # where the calibration came from (file, "inline", ...)
     root: Path | None = None
     gt_mesh_path: Path | None = None
+
+    @property
+    def intrinsics(self) -> Intrinsics | None:
+        """Intrinsics of the frames ``frame()`` returns at the native resolution: the calibration,
+        or its pinhole K (``dist=None``) when frames are undistorted."""
+        return self.calibration.pinhole if self.undistorting else self.calibration
+
+    @intrinsics.setter
+    def intrinsics(self, value: Intrinsics | None) -> None:
+        self.calibration = value
+        self._undistorters = {}
+
+    @property
+    def undistorting(self) -> bool:
+        """Whether ``frame()`` undistorts (distortion coefficients known and ``undistort`` on)."""
+        return bool(self.undistort and self.calibration is not None and self.calibration.has_distortion)
+
+    def _undistorter(self, size: tuple[int, int]):
+        """The cached remap table for frames of ``size = (W, H)``."""
+        from recon.data.intrinsics import Undistorter
+
+        cache = self.__dict__.setdefault("_undistorters", {})
+        key = (self.calibration, tuple(size))
+        if key not in cache:
+            cache.clear()  # one calibration at a time; tables of other sizes are rebuilt on demand
+            cache[key] = Undistorter(self.calibration.scaled(*size))
+        return cache[key]
+
+    def timestamps(self) -> np.ndarray | None:
+        """(N,) float64 time of each frame in seconds from the first, or None when unknown."""
+        return None
 
     @abc.abstractmethod
     def __len__(self) -> int: ...
@@ -131,7 +199,12 @@ class Sequence(abc.ABC):
         return False
 
     def frame(self, i: int, size: tuple[int, int] | None = None, with_depth: bool = True) -> Frame:
-        """Frame ``i``; with ``size = (W, H)`` image and depth are resized and K rescaled."""
+        """Frame ``i``; with ``size = (W, H)`` image and depth are resized and K rescaled.
+
+        Undistortion (see the class docstring) runs after the resize, at the output size: the
+        area filter of a downscale comes first, and the distortion coefficients act on
+        normalised coordinates, so they hold at any size.
+        """
         from recon.data.images import resize_depth, resize_image  # local: keeps import light
 
         n = len(self)
@@ -140,12 +213,16 @@ class Sequence(abc.ABC):
         i = i % n
         image = self._load_image(i)
         depth = self._load_depth(i) if (with_depth and self.has_depth) else None
-        K = self.intrinsics
+        K = self.calibration
         if size is not None and tuple(size) != (image.shape[1], image.shape[0]):
             image = resize_image(image, size)
             if depth is not None:
                 depth = resize_depth(depth, size)
-            K = K.scaled(*size)
+            K = K.scaled(*size) if K is not None else None
+        if self.undistorting:
+            und = self._undistorter((image.shape[1], image.shape[0]))
+            image, K = und.image(image), und.output_intrinsics
+            depth = und.depth(depth) if depth is not None else None
         return Frame(index=i, image=image, intrinsics=K, depth=depth,
                      T_world_cam=self._load_pose(i) if self.has_poses else None)
 
@@ -160,12 +237,21 @@ class Sequence(abc.ABC):
         return np.stack([self._load_pose(i) for i in range(len(self))])
 
     def summary(self) -> dict:
+        """What the sequence holds. ``intrinsics``: those of the frames ``frame()`` returns;
+        ``undistorted``: whether frames are undistorted, ``distortion``: the coefficients known
+        (OpenCV order; None when there are none), applied or not."""
+        from recon.provenance import display_path  # no absolute machine paths in summaries
+
+        cal = self.calibration
         return {
             "name": self.name,
-            "root": str(self.root) if self.root else None,
+            "root": display_path(self.root),
             "frames": len(self),
-            "intrinsics": self.intrinsics.to_dict(),
+            "intrinsics": self.intrinsics.to_dict() if self.intrinsics is not None else None,
+            "intrinsics_source": self.intrinsics_source,
+            "undistorted": self.undistorting,
+            "distortion": list(cal.dist) if cal is not None and cal.has_distortion else None,
             "gt_depth": self.has_depth,
             "gt_poses": self.has_poses,
-            "gt_mesh": str(self.gt_mesh_path) if self.gt_mesh_path else None,
+            "gt_mesh": display_path(self.gt_mesh_path),
         }

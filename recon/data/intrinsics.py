@@ -1,0 +1,345 @@
+"""Camera intrinsics from files or inline specs, one parser per format, and lens undistortion.
+
+``parse_intrinsics(spec, width, height)`` accepts (by the file's suffix):
+
+* ``.json``: ``{"fx", "fy", "cx", "cy"}`` or ``{"K": 3x3}``, optional ``"dist"`` (OpenCV order)
+  and ``"width"``/``"height"`` (the resolution the values are for);
+* ``.yaml`` / ``.yml`` / ``.xml``: an OpenCV FileStorage calibration: ``M1``/``D1`` (SCARED;
+  ``M2``/``D2`` for the right side), ``K1``/``K2``, or the names OpenCV's calibration tools write,
+  ``camera_matrix`` / ``distortion_coefficients`` with ``image_width``/``image_height`` (also as
+  ROS ``camera_info`` maps with ``data``); optional ``width``/``height``;
+* any other file: a text matrix, 9 (3x3), 12 (3x4) or 16 (4x4) numbers, upper-left 3x3 used;
+* inline ``fx,fy,cx,cy`` (optionally followed by 4, 5, 8, 12 or 14 distortion coefficients),
+  for the frames' resolution.
+
+Values stated for another resolution are rescaled to ``width x height`` when the aspect ratios
+agree within 1 % (else a "size mismatch" error). A file (or inline spec) that states no
+resolution is taken to be for the frames, unless its principal point is far from their centre:
+then it is taken to be for SCARED's 1280x1024 views when it is near their centre (SCARED's files
+state no size) and rescaled to the frames, and otherwise refused (the values are for some other,
+unstated resolution). Bad input raises ReconError naming the file and the fix.
+
+Undistortion (``Undistorter``) keeps the calibration's K as the camera of the undistorted frames
+(``cv2.initUndistortRectifyMap`` with ``newCameraMatrix = K``): the numbers the user gave stay
+valid and the image size is unchanged. With barrel distortion (k1 < 0, usual for endoscopes) the
+outermost raw pixels fall outside the undistorted frame; with pincushion distortion the corners
+have no source pixels and become black (GT depth 0 = unknown there).
+``cv2.getOptimalNewCameraMatrix(alpha=0)`` would instead zoom in and change K.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from recon.data.types import Intrinsics
+from recon.errors import ReconError
+
+SCARED_VIEW_SIZE = (1280, 1024)
+ASPECT_TOLERANCE = 0.01  # relative difference of W/H that still counts as the same camera, rescaled
+DIST_LENGTHS = (4, 5, 8, 12, 14)  # OpenCV's distortion models
+_K_NODES = {"l": ("M1", "K1", "camera_matrix", "cameraMatrix", "K"), "r": ("M2", "K2")}
+_D_NODES = {"l": ("D1", "distortion_coefficients", "dist_coeffs", "distCoeffs", "D"), "r": ("D2",)}
+_SIZE_NODES = (("width", "height"), ("image_width", "image_height"))
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_INLINE = re.compile(rf"^\s*{_NUMBER}(?:\s*,\s*{_NUMBER})+\s*$")
+FILE_SUFFIXES = (".json", ".yaml", ".yml", ".xml", ".txt")
+
+
+# --------------------------------------------------------------------------- checks
+def check_K(K: np.ndarray, source) -> np.ndarray:
+    """Raise ReconError unless K is a finite (3, 3) pinhole matrix with positive focal lengths."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise ReconError(f"{source}: malformed intrinsics (need a finite 3x3 K); fix the file")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ReconError(f"{source}: malformed intrinsics (focal length fx={K[0, 0]:g}, fy={K[1, 1]:g}; both "
+                         "must be > 0); fix the file")
+    return K
+
+
+def check_dist(dist, source) -> tuple[float, ...] | None:
+    """Distortion coefficients as a tuple in OpenCV's order, or None for none / all zero."""
+    if dist is None:
+        return None
+    try:
+        d = np.asarray(dist, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise ReconError(f"{source}: malformed distortion coefficients (need numbers); fix the file") from None
+    if d.size == 0:
+        return None
+    if d.size not in DIST_LENGTHS or not np.isfinite(d).all():
+        raise ReconError(f"{source}: malformed distortion coefficients ({d.size} values); need {DIST_LENGTHS} "
+                         "finite numbers in OpenCV order k1, k2, p1, p2[, k3, ...]")
+    return tuple(float(v) for v in d) if d.any() else None
+
+
+def _offcentre(cx: float, cy: float, size: tuple[int, int]) -> float:
+    """How far the principal point is from the centre of ``size``: 0 at the centre, 1 at an edge."""
+    return max(abs(2 * cx / size[0] - 1), abs(2 * cy / size[1] - 1))
+
+
+def assumed_size(K: np.ndarray, width: int, height: int, source) -> tuple[int, int]:
+    """Resolution a K that states none is for (see the module docstring)."""
+    cx, cy = float(K[0, 2]), float(K[1, 2])
+    if _offcentre(cx, cy, (width, height)) < 0.25:
+        return width, height
+    if _offcentre(cx, cy, SCARED_VIEW_SIZE) < 0.25:
+        return SCARED_VIEW_SIZE
+    if _offcentre(cx, cy, (width, height)) < 0.5:
+        return width, height
+    raise ReconError(
+        f"{source}: principal point ({cx:g}, {cy:g}) is far from the centre of the {width}x{height} frames: the "
+        "intrinsics are for another, unstated resolution; state it (JSON width/height, YAML image_width/"
+        "image_height) or give K for the frames")
+
+
+def rescale(intrinsics: Intrinsics, width: int, height: int, source) -> Intrinsics:
+    """``intrinsics`` at ``width x height``; ReconError if the aspect ratio differs by > 1 %."""
+    if intrinsics.size == (width, height):
+        return intrinsics
+    a0, a1 = intrinsics.width / intrinsics.height, width / height
+    if abs(a0 / a1 - 1) > ASPECT_TOLERANCE:
+        raise ReconError(
+            f"{source}: size mismatch: intrinsics are for {intrinsics.width}x{intrinsics.height} (aspect {a0:.3f}) "
+            f"but the frames are {width}x{height} (aspect {a1:.3f}), which cannot be rescaled; give intrinsics "
+            f"for {width}x{height}")
+    return intrinsics.scaled(width, height)
+
+
+def _finish(K, dist, size, width: int, height: int, source) -> Intrinsics:
+    K = check_K(K, source)
+    dist = check_dist(dist, source)
+    if size is None:  # a guess (see assumed_size): scaled like SCARED's own files always were
+        return Intrinsics.from_K(K, *assumed_size(K, width, height, source), dist).scaled(width, height)
+    w0, h0 = size
+    if w0 <= 0 or h0 <= 0:
+        raise ReconError(f"{source}: stated image size {w0}x{h0} must be positive; fix the file")
+    return rescale(Intrinsics.from_K(K, int(w0), int(h0), dist), width, height, source)
+
+
+# --------------------------------------------------------------------------- formats
+def read_matrix_file(path: str | os.PathLike) -> np.ndarray:
+    """A (3, 3) camera matrix from a text file of 9 (3x3), 12 (3x4) or 16 (4x4) numbers."""
+    path = Path(path)
+    try:
+        values = np.array([float(v) for v in path.read_text().replace(",", " ").split()], dtype=np.float64)
+    except (ValueError, UnicodeDecodeError):
+        raise ReconError(f"{path}: malformed intrinsics file (non-numeric entries); write the 3x3 K as "
+                         "9 whitespace-separated numbers") from None
+    shapes = {9: (3, 3), 12: (3, 4), 16: (4, 4)}
+    if values.size not in shapes:
+        raise ReconError(f"{path}: malformed intrinsics file ({values.size} numbers); write the 3x3 K as "
+                         "9 whitespace-separated numbers (3x4/4x4 also accepted)")
+    return check_K(values.reshape(shapes[values.size])[:3, :3], path)
+
+
+def read_json(path: str | os.PathLike, width: int, height: int) -> Intrinsics:
+    """JSON ``{fx, fy, cx, cy}`` or ``{K}``, optional ``dist``, ``width``, ``height``."""
+    path = Path(path)
+    expected = '{"fx": .., "fy": .., "cx": .., "cy": ..} or {"K": 3x3} (optionally "dist", "width", "height")'
+    try:
+        d = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        raise ReconError(f"{path}: malformed intrinsics file (not JSON); expected {expected}") from None
+    if not isinstance(d, dict):
+        raise ReconError(f"{path}: malformed intrinsics file (not a JSON object); expected {expected}")
+    try:
+        if "K" in d:
+            K = np.asarray(d["K"], dtype=np.float64)
+            if K.shape not in ((3, 3), (3, 4), (4, 4)):
+                raise ValueError
+            K = K[:3, :3]
+        else:
+            missing = [k for k in ("fx", "fy", "cx", "cy") if k not in d]
+            if missing:
+                raise ReconError(f"{path}: malformed intrinsics file (missing {', '.join(missing)}); expected {expected}")
+            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+        size = None
+        if "width" in d or "height" in d:
+            size = (int(d["width"]), int(d["height"]))
+    except (ValueError, KeyError, TypeError):
+        raise ReconError(f"{path}: malformed intrinsics file; expected {expected}") from None
+    return _finish(K, d.get("dist"), size, width, height, path)
+
+
+def _node_matrix(node) -> np.ndarray | None:
+    """An OpenCV matrix node, a plain sequence, or a ROS-style ``{rows, cols, data}`` map."""
+    if node.empty():
+        return None
+    if node.isMap():
+        data = node.getNode("data")
+        if data.empty():
+            return node.mat()
+        node = data
+    if node.isSeq():
+        return np.array([node.at(j).real() for j in range(node.size())], dtype=np.float64)
+    return node.mat()
+
+
+def read_opencv(path: str | os.PathLike, width: int, height: int, side: str = "l") -> Intrinsics:
+    """An OpenCV FileStorage calibration (YAML/XML): K, distortion and stated size of ``side``."""
+    import cv2
+
+    path = Path(path)
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        ok = fs.isOpened()
+    except Exception:  # cv2.error, or SystemError from the OpenCV bindings on parse errors
+        ok = False
+    if not ok:
+        raise ReconError(f"{path}: malformed calibration file (not an OpenCV FileStorage YAML/XML); "
+                         "fix or restore it")
+    try:
+        K = next((m for m in (_node_matrix(fs.getNode(n)) for n in _K_NODES[side]) if m is not None), None)
+        dist = next((m for m in (_node_matrix(fs.getNode(n)) for n in _D_NODES[side]) if m is not None), None)
+        size = None
+        for wn, hn in _SIZE_NODES:
+            w, h = fs.getNode(wn), fs.getNode(hn)
+            if not w.empty() and not h.empty():
+                size = (int(w.real()), int(h.real()))
+                break
+    finally:
+        fs.release()
+    if K is None:
+        raise ReconError(f"{path}: calibration has no {' or '.join(_K_NODES[side])} matrix; add the camera matrix "
+                         "or fix the node names")
+    if np.size(K) != 9:
+        raise ReconError(f"{path}: malformed intrinsics ({np.size(K)} values in the camera matrix, need 3x3); fix the file")
+    return _finish(np.asarray(K, np.float64).reshape(3, 3), dist, size, width, height, path)
+
+
+def read_intrinsics_file(path: str | os.PathLike, width: int, height: int, side: str = "l") -> Intrinsics:
+    """Intrinsics at ``width x height`` from one file, by its suffix (see the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReconError(f"{path}: intrinsics file not found; check the path")
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        return read_json(path, width, height)
+    if suffix in (".yaml", ".yml", ".xml"):
+        return read_opencv(path, width, height, side)
+    return _finish(read_matrix_file(path), None, None, width, height, path)
+
+
+def parse_inline(spec: str, width: int, height: int) -> Intrinsics:
+    """``fx,fy,cx,cy[,k1,k2,p1,p2[,k3...]]`` for the frames' resolution."""
+    values = [float(v) for v in spec.split(",")]
+    if len(values) - 4 not in (0,) + DIST_LENGTHS:
+        raise ReconError(f"--intrinsics {spec!r}: need fx,fy,cx,cy (4 numbers, optionally followed by 4, 5, 8, 12 or "
+                         f"14 distortion coefficients), got {len(values)} numbers")
+    fx, fy, cx, cy = values[:4]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    source = f"--intrinsics {spec!r}"
+    return _finish(K, values[4:] or None, None, width, height, source)
+
+
+def parse_intrinsics(spec: str | os.PathLike, width: int, height: int, side: str = "l") -> Intrinsics:
+    """Intrinsics at ``width x height`` from a file path or an inline ``fx,fy,cx,cy`` spec."""
+    text = str(spec).strip()
+    if not text:
+        raise ReconError("--intrinsics is empty; pass a file (K.txt, calibration.yaml, intrinsics.json) or fx,fy,cx,cy")
+    path = Path(text).expanduser()
+    if path.is_file():
+        return read_intrinsics_file(path, width, height, side)
+    if _INLINE.match(text):
+        return parse_inline(text, width, height)
+    raise ReconError(f"{text}: intrinsics file not found (and not an inline fx,fy,cx,cy); check the path")
+
+
+def find_intrinsics_file(folder: Path, names) -> Path | None:
+    """The first of ``names`` that is a file in ``folder``, or None."""
+    for name in names:
+        p = Path(folder) / name
+        if p.is_file():
+            return p
+    return None
+
+
+def resolve_intrinsics(spec, folder: Path, names, width: int, height: int,
+                       missing: str | None) -> tuple[Intrinsics | None, str | None]:
+    """(intrinsics at ``width x height``, where they came from) for a sequence of plain frames.
+
+    ``spec`` (an ``Intrinsics``, a file, or inline ``fx,fy,cx,cy``) wins; else the first of
+    ``names`` found in ``folder``; else ReconError(``missing``), or (None, None) if ``missing`` is None.
+    """
+    from recon.provenance import display_path
+
+    if isinstance(spec, Intrinsics):
+        return rescale(spec, width, height, "the given intrinsics"), "given"
+    if spec is not None:
+        return parse_intrinsics(spec, width, height), display_path(spec) if Path(str(spec)).is_file() else "inline"
+    found = find_intrinsics_file(folder, names)
+    if found is not None:
+        return read_intrinsics_file(found, width, height), display_path(found)
+    if missing is not None:
+        raise ReconError(missing)
+    return None, None
+
+
+def describe(intrinsics: Intrinsics | None) -> str:
+    """One line for messages and summaries: ``fx=.. fy=.. cx=.. cy=.. (WxH)[, dist=(...)]``."""
+    if intrinsics is None:
+        return "unknown"
+    k = intrinsics
+    text = f"fx={k.fx:.6g} fy={k.fy:.6g} cx={k.cx:.6g} cy={k.cy:.6g} ({k.width}x{k.height})"
+    return text + (f", dist=({', '.join(f'{d:.6g}' for d in k.dist)})" if k.has_distortion else "")
+
+
+# --------------------------------------------------------------------------- undistortion
+@dataclass
+class Undistorter:
+    """One remap table for frames of ``intrinsics.size``: raw (distorted) -> pinhole, same K.
+
+    Built once per sequence and output size (``Sequence.frame`` caches them).
+    """
+
+    intrinsics: Intrinsics  # with the distortion coefficients, at the output size
+    _maps: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        import cv2
+
+        if not self.intrinsics.has_distortion:
+            raise ValueError("Undistorter needs non-zero distortion coefficients")
+        K = self.intrinsics.K
+        dist = np.asarray(self.intrinsics.dist, np.float64)
+        # float maps: exact nearest-neighbour lookup for depth (fixed-point maps would floor)
+        self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, self.intrinsics.size, cv2.CV_32FC1)
+
+    @property
+    def output_intrinsics(self) -> Intrinsics:
+        """Pinhole intrinsics of the undistorted frames (``dist=None``)."""
+        return self.intrinsics.pinhole
+
+    def image(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, C) raw frame -> undistorted (H, W, C), bilinear; pixels with no source are 0."""
+        import cv2
+
+        self._check(image)
+        out = cv2.remap(image, *self._maps, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return out.reshape(image.shape)  # cv2 drops a trailing channel axis of size 1
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) GT depth (mm, 0 = unknown) -> undistorted, nearest-neighbour (Z is unchanged by the
+        remap: the pixel moves, the 3D point does not); pixels with no source are 0."""
+        import cv2
+
+        self._check(depth)
+        return cv2.remap(depth, *self._maps, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0)
+
+    def _check(self, array: np.ndarray) -> None:
+        if (array.shape[1], array.shape[0]) != self.intrinsics.size:
+            raise ValueError(f"array of {array.shape[1]}x{array.shape[0]} for an undistortion table of "
+                             f"{self.intrinsics.width}x{self.intrinsics.height}")
+
+    def summary(self) -> dict:
+        return {"method": "cv2.initUndistortRectifyMap, new K = calibration K (same size)",
+                "dist": list(self.intrinsics.dist)}
