@@ -27,6 +27,12 @@ COMMANDS: dict[str, str] = {
 }
 
 
+def _version() -> str:
+    from recon import __version__
+
+    return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="recon",
@@ -34,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(AF-SfMLearner). Run `recon COMMAND --help` for the options of a command.",
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    parser.add_argument("--version", action="version", version=f"recon {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(module_name)
@@ -41,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
             name,
             help=module.HELP,
             description=getattr(module, "DESCRIPTION", module.HELP),
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=getattr(module, "FORMATTER", argparse.ArgumentDefaultsHelpFormatter),
         )
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show full tracebacks on errors")

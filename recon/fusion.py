@@ -42,11 +42,14 @@ class Mesh:
     colors: np.ndarray
 
 
-def default_voxel_size(median_depth: float) -> float:
-    """Voxel edge in mm for a scene at ``median_depth`` mm: clamp(median / 80, 0.25, 4)."""
+def default_voxel_size(median_depth: float, metric: bool = True) -> float:
+    """Voxel edge for a scene at ``median_depth``: median / 80, clamped to [0.25, 4] mm when the
+    units are millimetres (``metric``); unclamped in relative units, where only the ratio means
+    anything."""
     if not np.isfinite(median_depth) or median_depth <= 0:
         raise ReconError(f"median depth {median_depth}: no valid depth to size the TSDF voxels; pass --voxel-size")
-    return float(np.clip(median_depth / 80.0, 0.25, 4.0))
+    voxel = median_depth / 80.0
+    return float(np.clip(voxel, 0.25, 4.0)) if metric else float(voxel)
 
 
 def open3d_device(device: str):

@@ -134,11 +134,15 @@ def colors_to_uint8(colors: np.ndarray) -> np.ndarray:
 
 
 def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None = None,
-              faces: np.ndarray | None = None) -> Path:
+              faces: np.ndarray | None = None, units: str = "mm", comments: tuple[str, ...] = ()) -> Path:
     """Write a binary PLY atomically.
 
-    vertices: (V, 3) mm; colors: (V, 3) float [0, 1] or uint8; faces: (F, 3) vertex indices.
+    vertices: (V, 3) in ``units`` (stated in the header: ``comment recon (units: ...)``); colors:
+    (V, 3) float [0, 1] or uint8; faces: (F, 3) vertex indices; comments: extra header lines.
     """
+    for c in (units, *comments):
+        if "\n" in c or "\r" in c:
+            raise ValueError(f"PLY comment {c!r}: must be one line")
     vertices = np.ascontiguousarray(vertices, dtype="<f4").reshape(-1, 3)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if colors is not None:
@@ -149,8 +153,8 @@ def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None 
     rec["x"], rec["y"], rec["z"] = vertices.T
     if colors is not None:
         rec["red"], rec["green"], rec["blue"] = colors.reshape(-1, 3).T
-    header = ["ply", "format binary_little_endian 1.0", "comment recon (units: mm)",
-              f"element vertex {len(vertices)}", "property float x", "property float y", "property float z"]
+    header = ["ply", "format binary_little_endian 1.0", f"comment recon (units: {units})",
+              *(f"comment {c}" for c in comments), f"element vertex {len(vertices)}", "property float x", "property float y", "property float z"]
     if colors is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     face_rec = None

@@ -1,14 +1,15 @@
 """The rerun bridge: the only module of recon that imports rerun.
 
 Entity layout of a reconstruction recording (world = the first camera's frame, OpenCV axes
-RDF, millimetres), on the ``frame`` timeline:
+RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline:
 
 * ``world/trajectory``             LineStrips3D, camera centres so far
 * ``world/camera``                 Transform3D (camera-to-world) + Pinhole (K, RDF)
-* ``world/camera/image``           Image, the current frame
-* ``world/camera/depth``           DepthImage in mm (``meter = 1000``)
+* ``world/camera/image``           EncodedImage (JPEG), the current frame
+* ``world/camera/depth``           DepthImage, uint16 steps of the run's depth unit (``meter`` set to match)
 * ``world/points/kf_NNNNNN``       Points3D, each keyframe's downsampled cloud (so the cloud grows)
 * ``world/mesh``                   Mesh3D, the final TSDF surface with vertex colours
+* ``metrics/scale_factor``         Scalars, the depth scale factor of each keyframe
 * ``flow/appearance``, ``flow/optical``, ``flow/visibility``, ``flow/refined``: AFNet/OFNet outputs
 """
 
@@ -53,17 +54,31 @@ def _rgb8(image: np.ndarray) -> np.ndarray:
 
 
 def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int],
-               image: np.ndarray | None = None, depth: np.ndarray | None = None) -> None:
-    """Camera pose (4, 4) camera-to-world mm, K (3, 3), size (W, H); image (H, W, 3) [0, 1]; depth (H, W) mm."""
+               image: np.ndarray | None = None, depth: np.ndarray | None = None, jpeg_quality: int | None = None,
+               depth_unit: float = 1.0, units_per_metre: float = 1000.0) -> None:
+    """Camera pose (4, 4) camera-to-world, K (3, 3), size (W, H); image (H, W, 3) [0, 1]; depth (H, W).
+
+    jpeg_quality: store the image JPEG-encoded (None: raw RGB). depth is stored as uint16 in
+    steps of ``depth_unit`` (the run's depth PNG unit) with rerun's ``meter`` set so the viewer
+    shows lengths in the run's units (``units_per_metre``: 1000 for mm).
+    """
     T = np.asarray(T_world_cam, np.float64)
     rec.log("world/camera", rr.Transform3D(translation=T[:3, 3],
                                            quaternion=rr.Quaternion(xyzw=matrix_to_quaternion_xyzw_np(T[:3, :3]))))
     rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(K, np.float64)[:3, :3],
                                        resolution=[int(size[0]), int(size[1])], camera_xyz=rr.ViewCoordinates.RDF))
     if image is not None:
-        rec.log("world/camera/image", rr.Image(_rgb8(image)))
+        img = rr.Image(_rgb8(image))
+        rec.log("world/camera/image", img.compress(jpeg_quality=int(jpeg_quality)) if jpeg_quality else img)
     if depth is not None:
-        rec.log("world/camera/depth", rr.DepthImage(np.asarray(depth, np.float32), meter=1000.0))
+        d = np.asarray(depth, np.float64)
+        steps = np.clip(np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) / depth_unit), 0, 65535).astype(np.uint16)
+        rec.log("world/camera/depth", rr.DepthImage(steps, meter=float(units_per_metre / depth_unit)))
+
+
+def log_scalar(rec: rr.RecordingStream, name: str, value: float) -> None:
+    """One value on a time series at ``metrics/<name>`` (e.g. the per-frame scale factor)."""
+    rec.log(f"metrics/{name}", rr.Scalars([float(value)]))
 
 
 def log_trajectory(rec: rr.RecordingStream, positions: np.ndarray) -> None:

@@ -158,7 +158,7 @@ def test_recording_has_the_entities(oracle_out):
         assert p in paths, paths
     assert any(p.startswith("/world/points/") for p in paths)
     kinds = set(schema.archetypes())
-    for a in ("LineStrips3D", "Transform3D", "Pinhole", "Image", "DepthImage", "Points3D", "Mesh3D"):
+    for a in ("LineStrips3D", "Transform3D", "Pinhole", "EncodedImage", "DepthImage", "Points3D", "Mesh3D"):
         assert f"rerun.archetypes.{a}" in kinds, kinds
 
 
@@ -216,9 +216,9 @@ def test_network_mode_end_to_end(data_root, tmp_path):
     assert code == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["depth_source"] == s["pose_source"] == "net" and s["keyframes"] == N // 2
-    assert s["scale"]["mode"] == "per-frame-gt" and len(s["scale"]["per_frame"]) == N
-    assert set(s["evaluation"]["depth"]) >= {"abs_rel", "rmse", "a1"} and "ate_sim3_mm" in s["evaluation"]["pose"]
-    assert "accuracy_mm" in s["evaluation"]["mesh"]
+    assert s["scale"]["mode"] == "gt" and s["units"]["name"] == "mm"
+    assert set(s["evaluation"]["depth"]) >= {"abs_rel", "rmse", "a1"} and "ate_sim3" in s["evaluation"]["pose"]
+    assert "accuracy" in s["evaluation"]["mesh"]
     with np.load(out / "depth.npz") as z:
         depth = z["depth"]
     # Per-frame median scaling: each frame's median over GT-valid pixels equals the GT median.
@@ -248,7 +248,7 @@ def test_bad_inputs_exit_2(data_root, tmp_path, capsys):
         (["--sequence", "synthetic/nope"], "not found"),
         (["--sequence", "synthetic/tiny", "--weights", str(tmp_path / "missing.ckpt")], "weights not found"),
         (["--sequence", "synthetic/tiny", "--depth-source", "gt", "--pose-source", "gt", "--max-depth", "1"],
-         "nothing was integrated"),
+         "no keyframe has depth within the depth cap"),
         (["--sequence", "synthetic/tiny", "--depth-source", "gt", "--pose-source", "gt", "--block-count", "2"],
          "--block-count"),
     ]
@@ -264,17 +264,24 @@ def test_bad_inputs_exit_2(data_root, tmp_path, capsys):
 
 
 def test_default_falls_back_to_oracle_without_demo_weights(data_root, tmp_path, monkeypatch, capsys):
-    import pipelines.reconstruct as rc
+    import hashlib
 
-    monkeypatch.setattr(rc, "DEMO_WEIGHTS", tmp_path / "absent.ckpt")
-    s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "d"),
-                                    progress=False, recording=False, evaluate=False, max_frames=3))
+    import pipelines.reconstruct as rc
+    import pipelines.run_plan as plan
+    from pipelines.run_config import EvaluationConfig, RecordingConfig
+
+    off = dict(progress=False, recording=RecordingConfig(enabled=False), evaluation=EvaluationConfig(enabled=False),
+               max_frames=3)
+    monkeypatch.setattr(plan, "DEMO_WEIGHTS", tmp_path / "absent.ckpt")
+    s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "d"), **off))
     assert "NOTICE" in capsys.readouterr().out
-    assert s["depth_source"] == s["pose_source"] == "gt"
-    monkeypatch.setattr(rc, "DEMO_WEIGHTS", _tiny_checkpoint(tmp_path / "demo.ckpt", use_flow=False))
+    assert s.depth_source == s.pose_source == "gt" and "weights" not in s.provenance
+    demo = _tiny_checkpoint(tmp_path / "demo.ckpt", use_flow=False)
+    monkeypatch.setattr(plan, "DEMO_WEIGHTS", demo)
     s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "e"),
-                                    progress=False, recording=False, evaluate=False, max_frames=3, precision="fp32"))
-    assert s["depth_source"] == s["pose_source"] == "net" and s["weights"] == str(rc.DEMO_WEIGHTS)
+                                    precision="fp32", **off))
+    assert s.depth_source == s.pose_source == "net"
+    assert s.provenance["weights_sha256"] == hashlib.sha256(demo.read_bytes()).hexdigest()
 
 
 def test_demo_sequence_is_regenerated_when_made_by_an_older_generator(tmp_path, monkeypatch):

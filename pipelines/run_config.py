@@ -1,0 +1,107 @@
+"""Settings of ``recon run`` as nested dataclasses: loaded from YAML (``--config``), overridable
+from the command line (the flags are generated from these fields by ``recon.cliargs``), saved
+with every result (``config.yaml`` and ``summary.json["settings"]``).
+
+``None`` means "derived from the data or the weights"; the help text says how.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from recon.cliargs import option
+from recon.config import parse_size
+
+DEMO_SEQUENCE = "synthetic/demo"
+
+ScaleMode = Literal["auto", "gt", "stereo", "fixed", "relative"]
+
+
+@dataclass
+class ScaleConfig:
+    """How network depth (up to scale) becomes metric depth, or stays relative."""
+
+    mode: ScaleMode = option(
+        "auto", "scale mode: gt = per-frame median ratio to GT depth (the paper's protocol; needs GT); "
+        "stereo = one metric factor from stereo matching on a few frames (needs a right view and a baseline); "
+        "fixed = --scale; relative = no metric scale, depth normalised to the first frame's median = 1 "
+        "relative unit; auto = gt with GT depth, else stereo where possible, else relative",
+        flag="scale-mode")
+    factor: float | None = option(None, "fixed mode: one factor, network units -> mm (implies --scale-mode fixed)",
+                                  flag="scale", metavar="F")
+    stereo_frames: int = option(5, "stereo mode: frames (spread over the sequence) the factor is estimated on")
+
+
+@dataclass
+class FusionConfig:
+    """TSDF fusion and the fused point cloud (lengths in the run's units: mm, or relative units)."""
+
+    max_depth: float | None = option(None, "depth cap for back-projection and fusion, in the run's units",
+                                     default_text="150 mm; no cap beyond the network's range in relative units")
+    stride: int = option(1, "fuse (and record) every N-th frame (keyframes)")
+    voxel_size: float | None = option(None, "TSDF voxel edge", default_text="median depth / 80, clamped to "
+                                      "0.25-4 mm in metric units")
+    truncation: float | None = option(None, "TSDF truncation distance", default_text="5 voxels")
+    block_count: int = option(20000, "TSDF voxel budget in blocks of 16^3 voxels (~80 kB each)")
+    min_weight: float | None = option(None, "marching-cubes weight threshold (frames that saw a voxel)",
+                                      default_text="min(3, keyframes)")
+    points_voxel: float | None = option(None, "points.ply voxel size", default_text="the TSDF voxel")
+
+
+@dataclass
+class RecordingConfig:
+    """The rerun recording."""
+
+    enabled: bool = option(True, "write recording.rrd (open with: rerun recording.rrd)", flag="recording")
+    spawn: bool = option(False, "also stream to a spawned rerun viewer (needs a display)")
+    appearance: bool = option(True, "log AFNet/OFNet outputs (appearance flow, optical flow, visibility, "
+                                    "refined frame) when the weights have them")
+    appearance_every: int = option(10, "... on every N-th keyframe (three extra network passes each)")
+    jpeg_quality: int = option(90, "JPEG quality of the frames stored in the recording (1-100)")
+
+
+@dataclass
+class EvaluationConfig:
+    """Metrics against ground truth, when the sequence has it (never needed to run)."""
+
+    enabled: bool = option(True, "depth / pose / mesh metrics against GT when the sequence has GT", flag="eval")
+    samples: int = option(20000, "mesh-metric sample count", flag="eval-samples")
+
+
+@dataclass
+class RunConfig:
+    """Settings of ``recon run``."""
+
+    sequence: str = option(DEMO_SEQUENCE, "a video file (mp4, avi, mov, mkv), an image folder, or a spec: "
+                                          "scared/d1k1, hamlyn/NAME, synthetic/NAME, a SCARED download folder")
+    intrinsics: str | None = option(None, "camera intrinsics: a 3x3 text file, an OpenCV calibration YAML/XML, a "
+                                          "JSON {fx, fy, cx, cy[, dist], width, height} or fx,fy,cx,cy inline; "
+                                          "overrides the sequence's own calibration", metavar="SPEC")
+    data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
+    weights: str | None = option(None, "recon checkpoint or reference (AF-SfMLearner/Monodepth2) weights folder",
+                                 default_text="the shipped demo model recon/assets/demo.ckpt")
+    out: str | None = option(None, "output folder", default_text="outputs/<sequence name>")
+    device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks and the TSDF")
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = option("auto", "network inference precision "
+                                                                        "(auto: bf16 where fast)")
+    depth_source: Literal["net", "gt"] = option("net", "depth from DepthNet, or the sequence's GT (oracle)")
+    pose_source: Literal["net", "gt"] = option("net", "poses from PoseNet, or the sequence's GT (oracle)")
+    undistort: bool = option(True, "undistort frames when distortion coefficients are known")
+    size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
+                                          default_text="the size the weights were trained at; native in "
+                                                       "oracle mode")
+    max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")
+    fps: float | None = option(None, "frame rate for timestamps when the sequence has none",
+                               default_text="the video's, else recon.trajectory.NOMINAL_FPS")
+    batch_size: int = option(8, "frames per network batch")
+    depth_on_keyframes_only: bool = option(False, "fast path: run DepthNet on keyframes only")
+    progress: bool = option(True, "show a progress bar")
+    verbose: bool = option(True, "print what the run does", cli=False)
+    scale: ScaleConfig = option(default_factory=ScaleConfig)
+    fusion: FusionConfig = option(default_factory=FusionConfig)
+    recording: RecordingConfig = option(default_factory=RecordingConfig)
+    evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
+
+
+GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation"}

@@ -1,0 +1,306 @@
+"""Stage 1 of ``recon run``: decide everything once, before the first frame is processed.
+
+``make_plan(cfg)`` opens the sequence, loads the weights, picks the sources, the working size
+and K, the frame timestamps, and resolves the scale: which mode, which units, and (for the
+global modes) the factor. The result is a frozen ``RunPlan`` that the later stages only read.
+
+Scale modes (``ScaleConfig.mode``):
+
+* ``gt``: each frame's network depth times its median ratio ``median(gt) / median(pred)`` over
+  the evaluated pixels (the paper's protocol); units mm. A pair's translation takes the factor of
+  its target frame (the frame whose depth PoseNet's translation is consistent with in training).
+* ``stereo``: one metric factor, the median of per-frame median ratios of stereo-matched depth
+  (``recon.stereo``) to network depth on ``stereo_frames`` frames; units mm.
+* ``fixed``: ``--scale F``; units mm.
+* ``relative``: no metric information. Depth and translations are multiplied by one factor that
+  makes the median network depth of the first frame 1 *relative unit*; every output says so.
+* ``auto``: ``gt`` when the sequence has GT depth, else ``stereo`` when it has a stereo rig (falling
+  back to ``relative``, with a notice, when stereo matching finds too little), else ``relative``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipelines.run_config import DEMO_SEQUENCE, RunConfig
+from recon.errors import ReconError
+
+DEMO_WEIGHTS = Path(__file__).resolve().parent.parent / "recon" / "assets" / "demo.ckpt"
+METRIC_MAX_DEPTH_MM = 150.0  # the evaluation cap (FACTS: SCARED / Hamlyn), also fusion's default
+
+
+@dataclass(frozen=True)
+class Units:
+    """Length unit of every output of a run."""
+
+    name: str  # "mm" | "relative"
+    depth_png_unit: float  # depth/%06d.png stores depth / depth_png_unit as uint16
+    description: str
+
+    @property
+    def metric(self) -> bool:
+        return self.name == "mm"
+
+
+MM = Units("mm", 0.01, "millimetres")
+RELATIVE = Units("relative", 1e-4, "relative units: 1 = the median network depth of the first frame "
+                                   "(no metric scale information)")
+
+
+@dataclass(frozen=True)
+class ScalePlan:
+    """The resolved scale: mode, units and (global modes) the factor network units -> run units."""
+
+    mode: str  # "gt" | "stereo" | "fixed" | "relative" | "oracle" (GT depth and poses: no network)
+    units: Units
+    factor: float | None  # None in per-frame mode "gt"
+    details: dict = field(default_factory=dict)
+
+    @property
+    def per_frame(self) -> bool:
+        return self.mode == "gt"
+
+
+@dataclass(frozen=True, eq=False)
+class RunPlan:
+    """Everything decided before the frame stream starts."""
+
+    cfg: RunConfig
+    seq: Any  # recon.data.types.Sequence
+    name: str
+    frames: int
+    size: tuple[int, int]  # working (W, H)
+    K: np.ndarray  # (3, 3) at the working size
+    timestamps: np.ndarray  # (frames,) seconds
+    timestamps_source: str
+    depth_source: str
+    pose_source: str
+    weights: Any | None  # recon.checkpoints.LoadedWeights
+    predictor: Any | None  # recon.inference.Predictor
+    scale: ScalePlan
+    max_depth: float  # run units
+    notices: tuple[str, ...] = ()
+
+    @property
+    def uses_net(self) -> bool:
+        return self.weights is not None
+
+    @property
+    def need_net_depth(self) -> bool:
+        """DepthNet runs for depth, or for the per-frame scale of PoseNet's translations."""
+        return self.depth_source == "net" or (self.pose_source == "net" and self.scale.per_frame)
+
+    @property
+    def need_gt_depth(self) -> bool:
+        return self.seq.has_depth and (self.depth_source == "gt" or self.scale.per_frame
+                                       or self.cfg.evaluation.enabled)
+
+    def is_keyframe(self, i: int) -> bool:
+        return i % self.cfg.fusion.stride == 0
+
+    def runs_depth_on(self, i: int) -> bool:
+        return self.need_net_depth and (self.is_keyframe(i) or not self.cfg.depth_on_keyframes_only)
+
+
+def validate(cfg: RunConfig) -> None:
+    """One-line errors for settings that no data could make valid."""
+    checks = [
+        (cfg.fusion.stride >= 1, f"--stride {cfg.fusion.stride}: must be >= 1"),
+        (cfg.batch_size >= 1, f"--batch-size {cfg.batch_size}: must be >= 1"),
+        (cfg.max_frames is None or cfg.max_frames >= 1, f"--frames {cfg.max_frames}: must be >= 1 (or left out)"),
+        (cfg.recording.appearance_every >= 1, f"--appearance-every {cfg.recording.appearance_every}: must be >= 1"),
+        (1 <= cfg.recording.jpeg_quality <= 100, f"--jpeg-quality {cfg.recording.jpeg_quality}: must be in 1-100"),
+        (cfg.scale.stereo_frames >= 1, f"--stereo-frames {cfg.scale.stereo_frames}: must be >= 1"),
+        (cfg.evaluation.samples >= 1, f"--eval-samples {cfg.evaluation.samples}: must be >= 1"),
+    ]
+    for name, value in (("--scale", cfg.scale.factor), ("--max-depth", cfg.fusion.max_depth),
+                        ("--voxel-size", cfg.fusion.voxel_size), ("--truncation", cfg.fusion.truncation),
+                        ("--points-voxel", cfg.fusion.points_voxel), ("--fps", cfg.fps)):
+        checks.append((value is None or (np.isfinite(value) and value > 0), f"{name} {value}: must be a positive number"))
+    checks.append((cfg.fusion.min_weight is None or (np.isfinite(cfg.fusion.min_weight) and cfg.fusion.min_weight >= 0),
+                   f"--min-weight {cfg.fusion.min_weight}: must be a number >= 0"))
+    if cfg.size is not None:
+        w, h = cfg.size
+        checks.append((w >= 32 and h >= 32 and w % 32 == 0 and h % 32 == 0,
+                       f"--size {w}x{h}: width and height must be positive multiples of 32 (e.g. 320x256)"))
+    for ok, msg in checks:
+        if not ok:
+            raise ReconError(msg)
+
+
+def open_input(cfg: RunConfig):
+    """The sequence of ``cfg.sequence`` (intrinsics override and undistortion as configured)."""
+    from recon.data import open_sequence
+
+    kwargs: dict[str, Any] = {}
+    if cfg.intrinsics is not None:
+        kwargs["intrinsics"] = cfg.intrinsics
+    if not cfg.undistort:
+        kwargs["undistort"] = False
+    seq = open_sequence(cfg.sequence, cfg.data_root, **kwargs)
+    return seq
+
+
+def _sources(cfg: RunConfig, seq) -> tuple[str, str, str | None, list[str]]:
+    """(depth source, pose source, weights path or None, notices)."""
+    depth_source, pose_source, weights = cfg.depth_source, cfg.pose_source, cfg.weights
+    notices: list[str] = []
+    if (depth_source == "net" or pose_source == "net") and weights is None:
+        if DEMO_WEIGHTS.is_file():
+            weights = str(DEMO_WEIGHTS)
+        elif seq.has_depth and seq.has_poses:
+            depth_source, pose_source = "gt", "gt"
+            notices.append("no --weights given and the demo weights recon/assets/demo.ckpt are missing; "
+                           "reconstructing from the sequence's GT depth and poses (oracle mode) instead")
+        else:
+            raise ReconError(f"{cfg.sequence}: no --weights given and the demo weights recon/assets/demo.ckpt "
+                             "are missing; pass --weights CHECKPOINT_OR_FOLDER")
+    if depth_source == "gt" and not seq.has_depth:
+        raise ReconError(f"{cfg.sequence}: --depth-source gt but the sequence has no GT depth; use --depth-source net")
+    if pose_source == "gt" and not seq.has_poses:
+        raise ReconError(f"{cfg.sequence}: --pose-source gt but the sequence has no GT poses; use --pose-source net")
+    if depth_source == "gt" and pose_source == "gt":
+        weights = None
+    return depth_source, pose_source, weights, notices
+
+
+def _timestamps(cfg: RunConfig, seq, n: int) -> tuple[np.ndarray, str]:
+    own = seq.timestamps() if hasattr(seq, "timestamps") else None
+    if own is not None and len(own) >= n:
+        return np.asarray(own[:n], np.float64), "the sequence's own timestamps"
+    from recon.trajectory import NOMINAL_FPS, frame_timestamps
+
+    fps = float(cfg.fps or getattr(seq, "fps", None) or NOMINAL_FPS)
+    return frame_timestamps(np.arange(n), fps), f"frame index / {fps:g} fps"
+
+
+def make_plan(cfg: RunConfig) -> RunPlan:
+    """Open the input, load the weights and resolve sources, size, K, timestamps and scale."""
+    validate(cfg)
+    seq = open_input(cfg)
+    n = len(seq) if cfg.max_frames is None else min(len(seq), int(cfg.max_frames))
+    if n < 1:
+        raise ReconError(f"{cfg.sequence}: the sequence has no frames")
+    depth_source, pose_source, weights_path, notices = _sources(cfg, seq)
+    weights = predictor = None
+    if weights_path is not None:
+        from recon.checkpoints import load_weights
+        from recon.inference import Predictor, resolve_device
+
+        device = resolve_device(cfg.device)  # "cuda" without a GPU -> a one-line error
+        weights = load_weights(weights_path, device=device)
+        predictor = Predictor(weights.networks, device=device, precision=cfg.precision, batch_size=cfg.batch_size)
+    if cfg.size is not None:
+        size = (int(cfg.size[0]), int(cfg.size[1]))
+    elif weights is not None:
+        size = weights.input_size
+    else:
+        size = tuple(seq.intrinsics.size)
+    K = seq.intrinsics.scaled(*size).K if tuple(size) != tuple(seq.intrinsics.size) else seq.intrinsics.K
+    timestamps, ts_source = _timestamps(cfg, seq, n)
+    plan = RunPlan(cfg=cfg, seq=seq, name=str(seq.name), frames=n, size=size, K=K, timestamps=timestamps,
+                   timestamps_source=ts_source, depth_source=depth_source, pose_source=pose_source,
+                   weights=weights, predictor=predictor, scale=ScalePlan("oracle", MM, 1.0),
+                   max_depth=METRIC_MAX_DEPTH_MM, notices=tuple(notices))
+    scale, more = resolve_scale(plan)
+    max_depth = cfg.fusion.max_depth
+    if max_depth is None:
+        max_depth = METRIC_MAX_DEPTH_MM if scale.units.metric else float("inf")
+    return dataclasses.replace(plan, scale=scale, max_depth=float(max_depth), notices=plan.notices + tuple(more))
+
+
+# --------------------------------------------------------------------------- scale
+def _requested_mode(plan: RunPlan) -> str:
+    cfg, seq = plan.cfg, plan.seq
+    mode = cfg.scale.mode
+    if cfg.scale.factor is not None:
+        if mode not in ("auto", "fixed"):
+            raise ReconError(f"--scale {cfg.scale.factor} with --scale-mode {mode}: --scale sets a fixed factor; "
+                             "drop one of them")
+        return "fixed"
+    if mode == "fixed":
+        raise ReconError("--scale-mode fixed needs --scale F (network units -> mm)")
+    if mode == "auto":
+        if seq.has_depth:
+            return "gt"
+        return "stereo" if _stereo_rig(seq) is not None else "relative"
+    if mode == "gt" and not seq.has_depth:
+        raise ReconError(f"{cfg.sequence}: --scale-mode gt needs GT depth, which this sequence has not; use "
+                         "--scale-mode stereo, relative or --scale F")
+    if mode == "stereo" and _stereo_rig(seq) is None:
+        raise ReconError(f"{cfg.sequence}: --scale-mode stereo needs a right view and a stereo calibration, which "
+                         "this sequence has not; use --scale-mode relative or --scale F")
+    return mode
+
+
+def _stereo_rig(seq):
+    rig = getattr(seq, "stereo_rig", None)
+    return rig() if callable(rig) else None
+
+
+def resolve_scale(plan: RunPlan) -> tuple[ScalePlan, list[str]]:
+    """The ``ScalePlan`` of a run (see the module docstring), and notices to print."""
+    if not plan.uses_net:
+        return ScalePlan("oracle", MM, 1.0, {"note": "GT depth and poses: already in mm"}), []
+    mode = _requested_mode(plan)
+    if mode in ("relative",) and (plan.depth_source == "gt" or plan.pose_source == "gt"):
+        raise ReconError("relative scale with GT depth or GT poses (in mm) would mix units; use --scale-mode gt "
+                         "or --scale F")
+    if mode == "gt":
+        return ScalePlan("gt", MM, None, {"method": "per-frame median ratio median(gt) / median(pred)",
+                                          "translation": "the factor of the pair's target frame (the latest "
+                                                         "available one when it has no depth)"}), []
+    if mode == "fixed":
+        return ScalePlan("fixed", MM, float(plan.cfg.scale.factor), {"method": "--scale"}), []
+    if mode == "stereo":
+        try:
+            return _stereo_scale(plan), []
+        except ReconError as exc:
+            if plan.cfg.scale.mode != "auto":
+                raise
+            notice = f"stereo scale failed ({exc}); falling back to relative units"
+            return _relative_scale(plan), [notice]
+    return _relative_scale(plan), ["no metric scale information (no GT depth, no stereo, no --scale): outputs are "
+                                   "in relative units, 1 = the median depth of the first frame"]
+
+
+def _net_depth(plan: RunPlan, index: int) -> np.ndarray:
+    import torch
+
+    frame = plan.seq.frame(index, size=plan.size, with_depth=False)
+    images = torch.from_numpy(frame.image).permute(2, 0, 1)[None].contiguous()
+    return plan.predictor.depth(images)[0, 0].cpu().numpy()
+
+
+def _relative_scale(plan: RunPlan) -> ScalePlan:
+    d = _net_depth(plan, 0)
+    valid = d[np.isfinite(d) & (d > 0)]
+    if not valid.size:
+        raise ReconError(f"{plan.name} frame 0: the network predicted no valid depth; check the weights")
+    median = float(np.median(valid))
+    return ScalePlan("relative", RELATIVE, 1.0 / median,
+                     {"reference": "median network depth of frame 0 = 1 relative unit",
+                      "reference_network_depth": median})
+
+
+def _stereo_scale(plan: RunPlan) -> ScalePlan:
+    import torch
+
+    from recon.stereo import estimate_stereo_scale
+
+    def depth_fn(image: np.ndarray) -> np.ndarray:
+        images = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].contiguous()
+        return plan.predictor.depth(images)[0, 0].cpu().numpy()
+
+    n = plan.frames
+    k = min(plan.cfg.scale.stereo_frames, n)
+    frames = sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
+    res = estimate_stereo_scale(plan.seq, depth_fn, plan.size, frames=frames, max_frames=k)
+    details = {"method": "median over frames of median(stereo depth / network depth)", "frames": list(res.frames),
+               "per_frame": [float(f) for f in res.per_frame], "spread": float(res.spread)}
+    return ScalePlan("stereo", MM, float(res.factor), details)

@@ -1,0 +1,371 @@
+"""Stage 3 of ``recon run``: sinks that consume the stream of ``FrameEstimate``s.
+
+Each sink has ``consume(est)`` (called once per frame, in order) and ``finish(...)``; they write
+only into the run's staging folder (``StagedOutput``), which is published atomically at the end,
+so a killed or failing run leaves no partial file under a final name.
+
+* ``DepthSink``      depth/%06d.png (uint16, ``units.depth_png_unit`` per step) + depth.npz
+* ``FusionSink``     TSDF (Open3D VoxelBlockGrid) -> mesh, and the voxel-merged point cloud
+* ``TrajectorySink`` camera-to-world poses -> trajectory.txt (TUM: metres, seconds)
+* ``RecordingSink``  recording.rrd (rerun), JPEG-compressed frames
+* ``EvaluationSink`` depth / pose / mesh metrics against GT, when the sequence has GT
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from pipelines.run_plan import RunPlan
+from pipelines.run_stream import FrameEstimate
+from recon.errors import ReconError
+
+STAGING_PREFIX = ".recon-partial-"
+# Everything a run may publish: a re-run into the same folder removes what it does not write again.
+OUTPUT_NAMES = ("depth.npz", "points.ply", "trajectory.txt", "recording.rrd", "mesh.ply", "config.yaml",
+                "summary.json")
+OUTPUT_DIRS = ("depth",)
+
+
+# --------------------------------------------------------------------------- staging
+class StagedOutput:
+    """A hidden staging folder inside ``out``; ``publish`` renames its files into place.
+
+    Use as a context manager: on exit the staging folder is removed (after ``publish`` it is
+    empty). Staging folders of killed runs (their pid is gone) are removed on entry.
+    """
+
+    def __init__(self, out: Path):
+        self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise ReconError(f"--out {self.out}: exists and is not a folder; pass a folder path")
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ReconError(f"--out {self.out}: cannot create the output folder ({exc.strerror}); "
+                             "pass a writable folder") from None
+        if not os.access(self.out, os.W_OK | os.X_OK):
+            raise ReconError(f"--out {self.out}: the folder is not writable; pass a writable folder")
+        self._clean_stale()
+        self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}-{int(time.time() * 1000) % 10**9}"
+        self.dir.mkdir()
+
+    def _clean_stale(self) -> None:
+        for p in self.out.glob(STAGING_PREFIX + "*"):
+            try:
+                os.kill(int(p.name[len(STAGING_PREFIX):].split("-")[0]), 0)
+            except ProcessLookupError:
+                shutil.rmtree(p, ignore_errors=True)
+            except (ValueError, PermissionError):
+                pass
+
+    def path(self, name: str) -> Path:
+        return self.dir / name
+
+    def publish(self) -> list[str]:
+        """Move every staged output into ``out`` (replacing the previous run's) and remove the
+        previous run's outputs that this run did not produce. Returns the published names."""
+        published = []
+        for name in OUTPUT_DIRS:
+            src, dst = self.dir / name, self.out / name
+            old = self.out / f".{name}-old-{os.getpid()}"
+            if dst.exists():
+                os.replace(dst, old)
+            if src.exists():
+                os.replace(src, dst)
+                published.append(name)
+            shutil.rmtree(old, ignore_errors=True)
+        for name in OUTPUT_NAMES:
+            src, dst = self.dir / name, self.out / name
+            if src.exists():
+                os.replace(src, dst)
+                published.append(name)
+            elif dst.exists():
+                dst.unlink()
+        return published
+
+    def __enter__(self) -> "StagedOutput":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- depth
+def depth_to_png(depth: np.ndarray, unit: float) -> np.ndarray:
+    """(H, W) depth -> uint16 in steps of ``unit`` (0 = unknown, saturating at 65535 units)."""
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0) / unit
+    return np.clip(np.rint(d), 0, 65535).astype(np.uint16)
+
+
+class DepthSink:
+    """Per-frame depth to ``depth/%06d.png`` and a raw float32 stream that becomes ``depth.npz``
+    (``depth``: (M, H, W) float32 in run units, ``frames``: (M,) frame indices)."""
+
+    def __init__(self, plan: RunPlan, staged: StagedOutput):
+        import cv2
+
+        self._cv2 = cv2
+        self.unit = plan.scale.units.depth_png_unit
+        self.dir = staged.path("depth")
+        self.dir.mkdir()
+        self.raw_path = staged.path("depth.f32")
+        self._raw = open(self.raw_path, "wb")
+        self.frames: list[int] = []
+        self.size = plan.size
+
+    def consume(self, est: FrameEstimate) -> None:
+        if est.depth is None:
+            return
+        ok = self._cv2.imwrite(str(self.dir / f"{est.index:06d}.png"), depth_to_png(est.depth, self.unit),
+                               [self._cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise ReconError(f"{self.dir}: could not write a depth PNG; check free space and permissions")
+        self._raw.write(np.ascontiguousarray(est.depth, np.float32).tobytes())
+        self.frames.append(est.index)
+
+    def finish(self, npz_path: Path) -> None:
+        """Stream the raw maps into an (uncompressed) .npz without loading them."""
+        self._raw.close()
+        W, H = self.size
+        with zipfile.ZipFile(npz_path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            with zf.open("depth.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array_header_2_0(
+                    f, {"descr": "<f4", "fortran_order": False, "shape": (len(self.frames), H, W)})
+                with open(self.raw_path, "rb") as src:
+                    shutil.copyfileobj(src, f, 16 << 20)
+            with zf.open("frames.npy", "w") as f:
+                np.lib.format.write_array(f, np.asarray(self.frames, np.int64))
+        self.raw_path.unlink()
+
+    def close(self) -> None:
+        if not self._raw.closed:
+            self._raw.close()
+
+
+# --------------------------------------------------------------------------- fusion
+class FusionSink:
+    """Integrates keyframes into a TSDF sized from the first keyframe with depth, and keeps a
+    voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count)."""
+
+    POINTS_MERGE_EVERY = 200_000
+
+    def __init__(self, plan: RunPlan):
+        self.plan = plan
+        self.tsdf = None
+        self.voxel: float | None = None
+        self.step = 1
+        self.points = None
+        self.keyframes: list[int] = []
+        self.median_depth: float | None = None
+
+    def _start(self, depth: np.ndarray) -> bool:
+        from recon.fusion import TSDFVolume, default_voxel_size
+        from recon.pointcloud import VoxelCloudAccumulator, pixel_step
+
+        cfg, plan = self.plan.cfg.fusion, self.plan
+        valid = depth[np.isfinite(depth) & (depth > 0) & (depth <= plan.max_depth)]
+        if not valid.size:
+            return False  # nothing to size the voxels from yet: wait for a keyframe with depth
+        self.median_depth = float(np.median(valid))
+        self.voxel = cfg.voxel_size or default_voxel_size(self.median_depth, metric=plan.scale.units.metric)
+        depth_max = plan.max_depth if np.isfinite(plan.max_depth) else 1e3 * self.median_depth
+        self.tsdf = TSDFVolume(self.voxel, cfg.truncation, cfg.block_count, depth_max, plan.cfg.device)
+        # Back-project every step-th pixel: the cloud keeps one point per voxel anyway.
+        points_voxel = cfg.points_voxel or self.voxel
+        self.step = pixel_step(points_voxel, self.median_depth, float(max(plan.K[0, 0], plan.K[1, 1])))
+        self.points = VoxelCloudAccumulator(points_voxel, merge_every=self.POINTS_MERGE_EVERY)
+        return True
+
+    def fuse_depth(self, depth: np.ndarray) -> np.ndarray:
+        """The depth that is fused: unknown and beyond the cap set to 0."""
+        return np.where(np.isfinite(depth) & (depth <= self.plan.max_depth), depth, 0.0).astype(np.float32)
+
+    def consume(self, est: FrameEstimate):
+        """Fuse a keyframe; returns its world cloud (for the recording) or None."""
+        from recon.pointcloud import depth_to_world_points
+
+        if not est.is_keyframe or est.depth is None:
+            return None
+        if self.tsdf is None and not self._start(est.depth):
+            return None
+        d = self.fuse_depth(est.depth)
+        if self.tsdf.integrate(d, est.image, self.plan.K, est.T_world_cam):
+            self.keyframes.append(est.index)
+        cloud = depth_to_world_points(d, est.image, self.plan.K, est.T_world_cam, self.plan.max_depth, step=self.step)
+        self.points.add(cloud)
+        return cloud
+
+    def finish(self):
+        """(mesh, fused cloud) — ``recon.fusion.Mesh`` and ``recon.pointcloud.PointCloud``."""
+        if self.tsdf is None:
+            raise ReconError(f"{self.plan.cfg.sequence}: no keyframe has depth within the depth cap "
+                             f"({self.plan.max_depth:g} {self.plan.scale.units.name}); check --max-depth, "
+                             "--stride and the depth source")
+        return self.tsdf.extract_mesh(self.plan.cfg.fusion.min_weight), self.points.cloud()
+
+    def summary(self) -> dict:
+        units = self.plan.scale.units.name
+        return {"units": units, "voxel_size": self.voxel, "truncation": self.tsdf.truncation,
+                "median_depth_first_keyframe": self.median_depth, "block_count": self.plan.cfg.fusion.block_count,
+                "active_blocks": self.tsdf.active_blocks, "device": str(self.tsdf.device),
+                "stride": self.plan.cfg.fusion.stride, "max_depth": self.plan.max_depth if
+                np.isfinite(self.plan.max_depth) else None, "keyframes_fused": len(self.keyframes),
+                "min_weight": self.plan.cfg.fusion.min_weight if self.plan.cfg.fusion.min_weight is not None
+                else float(min(3, self.tsdf.frames)), "points_pixel_step": self.step}
+
+
+# --------------------------------------------------------------------------- trajectory
+class TrajectorySink:
+    """Collects the camera-to-world poses ((N, 4, 4), 128 bytes a frame) for the trajectory file
+    and the pose metrics."""
+
+    def __init__(self, plan: RunPlan):
+        self.T_world = np.zeros((plan.frames, 4, 4), np.float64)
+        self.timestamps = plan.timestamps
+
+    def consume(self, est: FrameEstimate) -> None:
+        self.T_world[est.index] = est.T_world_cam
+
+    def finish(self, path: Path, metric: bool) -> None:
+        """TUM file: metres when the run is metric; in relative mode the relative units are
+        written as they are (``write_tum`` takes mm, hence the x1000 that it undoes)."""
+        from recon.trajectory import MM_PER_M, write_tum
+
+        T = self.T_world
+        if not metric:
+            T = T.copy()
+            T[:, :3, 3] *= MM_PER_M
+        write_tum(path, T, self.timestamps)
+
+
+# --------------------------------------------------------------------------- recording
+def _to_hwc(x) -> np.ndarray:
+    """Tensor (C, H, W) / (1, C, H, W) -> numpy (H, W, C) (or (H, W) for C = 1)."""
+    a = x.detach().float().cpu().numpy()
+    if a.ndim == 4:
+        a = a[0]
+    a = np.moveaxis(a, 0, -1)
+    return a[..., 0] if a.shape[-1] == 1 else a
+
+
+class RecordingSink:
+    """The rerun recording of the keyframes: camera, JPEG frame, depth, the keyframe's cloud,
+    the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs."""
+
+    TRAJECTORY_EVERY = 10  # keyframes between trajectory updates (each logs the whole path so far)
+
+    def __init__(self, plan: RunPlan, path: Path):
+        from recon import viz
+
+        self.viz, self.plan, self.cfg = viz, plan, plan.cfg.recording
+        self.rec = viz.open_recording(path, spawn=self.cfg.spawn, application_id="recon")
+        self.units_per_metre = 1000.0 if plan.scale.units.metric else 1.0
+        self.logged = 0
+        self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
+
+    def consume(self, est: FrameEstimate, cloud, fusion: FusionSink, trajectory: TrajectorySink) -> None:
+        from recon.pointcloud import voxel_downsample
+
+        if cloud is None:
+            return
+        viz, rec, i = self.viz, self.rec, est.index
+        viz.set_frame(rec, i)
+        viz.log_camera(rec, est.T_world_cam, self.plan.K, self.plan.size, est.image, est.depth,
+                       jpeg_quality=self.cfg.jpeg_quality, depth_unit=self.plan.scale.units.depth_png_unit,
+                       units_per_metre=self.units_per_metre)
+        if self.logged % self.TRAJECTORY_EVERY == 0:
+            viz.log_trajectory(rec, trajectory.T_world[: i + 1, :3, 3])
+        small = voxel_downsample(cloud, 2.0 * fusion.voxel)
+        viz.log_points(rec, f"kf_{i:06d}", small.points, small.colors, radius=0.5 * fusion.voxel)
+        if est.factor is not None:
+            viz.log_scalar(rec, "scale_factor", est.factor)
+        if self.appearance and est.source_image is not None and self.logged >= 1 and \
+                (self.logged - 1) % self.cfg.appearance_every == 0:
+            self._log_appearance(est)
+        self.logged += 1
+
+    def _log_appearance(self, est: FrameEstimate) -> None:
+        import torch
+
+        as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None]  # noqa: E731
+        app = self.plan.predictor.appearance(as_t(est.source_image), as_t(est.image))
+        self.viz.log_appearance(self.rec, _to_hwc(app.af), _to_hwc(app.of), _to_hwc(app.visibility),
+                                _to_hwc(app.refined))
+
+    def finish(self, mesh, trajectory: TrajectorySink) -> None:
+        self.viz.set_frame(self.rec, self.plan.frames - 1)
+        self.viz.log_trajectory(self.rec, trajectory.T_world[:, :3, 3])
+        self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
+        self.close()
+
+    def close(self) -> None:
+        if self.rec is not None:
+            try:
+                self.viz.close_recording(self.rec)
+            finally:
+                self.rec = None
+
+
+# --------------------------------------------------------------------------- evaluation
+class EvaluationSink:
+    """Metrics against the sequence's GT (only when it has GT; never needed to run), through
+    ``recon.evaluation`` so that they equal ``recon eval-depth`` / ``eval-pose`` /
+    ``eval-pointcloud`` on the run's output files:
+
+    * depth: every frame with network depth, against its GT at the GT's native size (the
+      reference's protocol: per-frame median scaling, whatever the run's scale mode);
+    * pose: the trajectory against the GT poses (Sim(3) ATE and the reference's snippet ATE);
+    * mesh: the fused mesh against the sequence's GT mesh (or cloud), and, as
+      ``completeness_seen``, against the GT depth of the fused keyframes back-projected with the
+      GT poses (the part of the GT the cameras saw).
+    """
+
+    def __init__(self, plan: RunPlan):
+        from recon.evaluation import DepthEvaluator, DepthProtocol
+
+        self.plan = plan
+        self.depth = DepthEvaluator(DepthProtocol(), label=plan.name)
+        self.gt_T: np.ndarray | None = np.zeros((plan.frames, 4, 4)) if plan.seq.has_poses else None
+        self.seen = None
+
+    def consume(self, est: FrameEstimate, fusion: FusionSink) -> None:
+        from recon.pointcloud import VoxelCloudAccumulator, depth_to_world_points
+
+        if est.net_depth is not None and self.plan.seq.has_depth:
+            native = self.plan.seq.frame(est.index, with_depth=True).depth  # the GT at its own size
+            self.depth.add(est.index, est.net_depth, native)
+        if self.gt_T is not None:
+            self.gt_T[est.index] = est.gt_T_world_cam
+        just_fused = bool(fusion.keyframes) and fusion.keyframes[-1] == est.index
+        if just_fused and est.gt_depth is not None and est.gt_T_world_cam is not None:
+            if self.seen is None:
+                self.seen = VoxelCloudAccumulator(fusion.voxel, merge_every=FusionSink.POINTS_MERGE_EVERY)
+            self.seen.add(depth_to_world_points(est.gt_depth, est.image, self.plan.K, est.gt_T_world_cam,
+                                                self.depth.protocol.max_depth, step=fusion.step))
+
+    def finish(self, mesh, trajectory: TrajectorySink) -> dict:
+        from recon import evaluation as ev
+
+        plan, cfg, out = self.plan, self.plan.cfg.evaluation, {}
+        if self.depth.n_frames:
+            out["depth"] = self.depth.result().to_dict(per_frame=False)
+        if plan.pose_source == "net" and self.gt_T is not None and plan.frames >= 3:
+            out["pose"] = ev.pose_metrics(trajectory.T_world, self.gt_T).to_dict(per_snippet=False)
+        gt_path = getattr(plan.seq, "gt_mesh_path", None)
+        if gt_path is not None and Path(gt_path).is_file() and plan.scale.units.metric:
+            res = ev.surface_metrics((mesh.vertices, mesh.faces), gt_path, n_samples=cfg.samples).to_dict()
+            if self.seen is not None and len(self.seen.cloud()):
+                seen = ev.surface_metrics((mesh.vertices, mesh.faces), self.seen.cloud().points,
+                                          n_samples=cfg.samples, crop_margin=None)
+                res["completeness_seen"] = seen.completeness
+                res["recall_seen"] = seen.recall
+            res["frame"] = ("GT world (first camera)" if plan.pose_source == "gt"
+                            else "estimated trajectory, anchored at frame 0, not aligned to GT")
+            out["mesh"] = res
+        return out

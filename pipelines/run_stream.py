@@ -1,0 +1,162 @@
+"""Stage 2 of ``recon run``: the stream of per-frame estimates.
+
+``estimate_frames(plan)`` reads the sequence in chunks of ``batch_size`` frames, runs DepthNet
+batched on each chunk and PoseNet on its consecutive pairs (source = i, target = i - 1, so
+``T_src_tgt`` maps camera i - 1 into camera i), scales depth and translations as the plan says,
+chains the poses and yields one ``FrameEstimate`` per frame, in order. Nothing is kept from
+earlier chunks except the previous frame's image, pose and factor: memory does not grow with
+the sequence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+from pipelines.run_plan import RunPlan
+from recon.errors import ReconError
+from recon.evaluation import median_ratio  # the evaluated pixels of the depth protocol
+
+
+@dataclass
+class FrameEstimate:
+    """One frame's estimates, in the run's units (``plan.scale.units``).
+
+    image: (H, W, 3) float32 RGB [0, 1] at the working size; depth: (H, W) float32 (0 = unknown)
+    or None when no depth was estimated for this frame; T_world_cam: (4, 4) camera-to-world;
+    factor: network units -> run units used for this frame's depth (None without network depth);
+    net_depth: (H, W) network units; gt_depth: (H, W) mm; gt_T_world_cam: (4, 4) mm;
+    source_image: the previous frame's image (for the appearance outputs), None for frame 0.
+    """
+
+    index: int
+    timestamp: float
+    image: np.ndarray
+    T_world_cam: np.ndarray
+    is_keyframe: bool
+    depth: np.ndarray | None = None
+    factor: float | None = None
+    net_depth: np.ndarray | None = None
+    gt_depth: np.ndarray | None = None
+    gt_T_world_cam: np.ndarray | None = None
+    source_image: np.ndarray | None = None
+
+
+def check_finite(values: np.ndarray, what: str, frames: list[int], name: str) -> None:
+    """values: (n, ...) per frame; raise naming the first frame with NaN/inf."""
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        i = frames[int(np.argmax(bad))]
+        raise ReconError(f"{name} frame {i}: the network produced NaN/inf {what}; the weights are broken "
+                         "(check the checkpoint or retrain); nothing was written")
+
+
+class _Factors:
+    """Per-frame depth factors and the translation factor of each pair (the target frame's
+    factor, or the latest one when the target has no depth of its own)."""
+
+    def __init__(self, plan: RunPlan):
+        self.plan = plan
+        self.latest: float | None = plan.scale.factor
+
+    def frame(self, net_depth: np.ndarray | None, gt_depth: np.ndarray | None) -> float | None:
+        if net_depth is None:
+            return None
+        if self.plan.scale.per_frame:
+            r = median_ratio(net_depth, gt_depth) if gt_depth is not None else None
+            f = r if r is not None else self.latest
+        else:
+            f = self.plan.scale.factor
+        if f is not None:
+            self.latest = f
+        return f
+
+
+class _PoseChain:
+    """Chains scaled relative motions into camera-to-world poses across chunks."""
+
+    def __init__(self):
+        self.last_T: np.ndarray | None = None
+        self.last_image = None  # (3, H, W) tensor of the previous frame
+        self.last_factor: float | None = None
+
+    def extend(self, plan: RunPlan, images, idx: list[int], factors: list[float | None]) -> np.ndarray:
+        """Camera-to-world (len(idx), 4, 4) of the chunk's frames. images: (n, 3, H, W) tensor."""
+        import torch
+
+        from recon.geometry import chain_relative_poses_np
+
+        if self.last_image is None:
+            src, tgt, tgt_factors = images[1:], images[:-1], factors[:-1]
+            start, head = np.eye(4), [np.eye(4)]
+        else:
+            src, tgt = images, torch.cat([self.last_image[None], images[:-1]])
+            tgt_factors = [self.last_factor] + factors[:-1]
+            start, head = self.last_T, []
+        out = np.stack(head) if head else np.zeros((0, 4, 4))
+        if len(src):
+            T = plan.predictor.relative_poses(src, tgt).cpu().numpy().astype(np.float64)
+            check_finite(T, "pose", idx[len(head):], plan.name)
+            fallback = next((f for f in factors if f is not None), None) or 1.0
+            for k, f in enumerate(tgt_factors):
+                T[k, :3, 3] *= f if f is not None else fallback
+            chained = chain_relative_poses_np(T, start)[1:]
+            out = np.concatenate([out, chained]) if len(out) else chained
+        self.last_T, self.last_image = out[-1], images[-1]
+        return out
+
+
+def _carry(factors: list[float | None], previous: float | None) -> list[float | None]:
+    """The latest known factor at or before each frame."""
+    out, running = [], previous
+    for f in factors:
+        running = f if f is not None else running
+        out.append(running)
+    return out
+
+
+def estimate_frames(plan: RunPlan, timer=None) -> Iterator[FrameEstimate]:
+    """Yield a ``FrameEstimate`` per frame of the plan, in order (see the module docstring)."""
+    import torch
+
+    seq, cfg = plan.seq, plan.cfg
+    factors_of = _Factors(plan)
+    chain = _PoseChain()
+    prev_image_np = None
+    for c0 in range(0, plan.frames, cfg.batch_size):
+        idx = list(range(c0, min(plan.frames, c0 + cfg.batch_size)))
+        t = timer.start() if timer else None
+        frames = [seq.frame(i, size=plan.size, with_depth=plan.need_gt_depth) for i in idx]
+        images = torch.from_numpy(np.stack([f.image for f in frames])).permute(0, 3, 1, 2).contiguous()
+        t = timer.lap("read", t) if timer else None
+        net_depth: dict[int, np.ndarray] = {}
+        sel = [j for j, i in enumerate(idx) if plan.runs_depth_on(i)]
+        if sel:
+            d = plan.predictor.depth(images[sel])[:, 0].cpu().numpy()
+            check_finite(d, "depth", [idx[j] for j in sel], plan.name)
+            net_depth = {j: d[k] for k, j in enumerate(sel)}
+        t = timer.lap("depth", t) if timer else None
+        factors = [factors_of.frame(net_depth.get(j), f.depth) for j, f in enumerate(frames)]
+        carried = _carry(factors, chain.last_factor)
+        if plan.pose_source == "gt":
+            T_world = np.stack([f.T_world_cam for f in frames])
+            if not np.all(np.isfinite(T_world)):
+                raise ReconError(f"{plan.name}: NaN/inf in the GT poses of frames {idx[0]}-{idx[-1]}; check the pose files")
+        else:
+            T_world = chain.extend(plan, images, idx, carried)
+        chain.last_factor = carried[-1]
+        if timer:
+            timer.lap("pose", t)
+        for j, f in enumerate(frames):
+            nd = net_depth.get(j)
+            if plan.depth_source == "gt":
+                depth = f.depth.astype(np.float32)
+            else:
+                depth = (nd * factors[j]).astype(np.float32) if nd is not None else None
+            yield FrameEstimate(index=idx[j], timestamp=float(plan.timestamps[idx[j]]), image=f.image,
+                                T_world_cam=T_world[j], is_keyframe=plan.is_keyframe(idx[j]), depth=depth,
+                                factor=factors[j], net_depth=nd, gt_depth=f.depth, gt_T_world_cam=f.T_world_cam,
+                                source_image=prev_image_np)
+            prev_image_np = f.image
