@@ -1,112 +1,136 @@
 """Evaluation pipelines behind ``recon eval-depth``, ``eval-pose``, ``eval-pointcloud`` and
-``export-gt``: load predictions and ground truth from the formats users hold, apply the paper's
-protocols (``recon.metrics``), summarise per-frame values (``recon.stats``) and return plain
-JSON-serialisable dicts. Writing files is left to the caller (the CLI writes them atomically).
+``export-gt``: read predictions and ground truth from the formats users hold, pair their frames,
+and evaluate them with ``recon.evaluation`` (the one evaluation API, shared with ``recon run``,
+training validation and the ablation). Results are plain JSON-serialisable dicts; the CLI
+writes them atomically.
 
 Inputs
 ------
-Predicted depth ``pred``: a ``.npy`` stack (N, h, w) (or (N, 1, h, w)) of depth, or of sigmoid
-disparity with ``disp=True`` (converted with ``recon.geometry.disp_to_depth``, min 0.1 / max
-150); a ``recon predict`` output folder (``depth.npy``, or ``disp.npy`` with ``disp=True``); a
-``recon run`` output folder (``depth.npz`` key ``depth``, else ``depth/*.png`` 16-bit in units
-of 0.01 mm, sorted by name).
+Predicted depth ``pred``: a ``.npy`` stack (N, h, w) (or (N, 1, h, w)), or an ``.npz`` (key
+``depth``, ``disp``, ``data`` or ``arr_0``; optional ``frames``); a ``recon predict`` output
+folder (``depth.npy``, or ``disp.npy`` with ``pred_kind="sigmoid"``); a ``recon run`` output
+folder (``depth.npz``: ``depth`` with the evaluated frame indices ``frames``, so keyframe-only
+runs are paired with their GT frames; else ``depth/*.png`` 16-bit in units of 0.01 mm, sorted
+by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
+reference's ``--save_pred_disps`` file: scaled disparity, 1/depth); disparities are resized
+to the GT size as disparity and then inverted (the reference's order).
 
-GT depth ``gt``: a ``.npy`` stack (N, H, W) mm, an ``.npz`` with key ``data`` (the reference's
-``gt_depths.npz``, also what ``export_gt`` writes), or a sequence spec / folder opened with
-``recon.data.open_sequence`` (``scared/d1k1``, ``synthetic/<name>``, a path).
+GT depth ``gt``: a ``.npy`` stack (N, H, W) mm, an ``.npz`` with key ``data`` or ``arr_0``
+(the reference's ``gt_depths.npz``, also what ``export_gt`` writes), or a sequence spec /
+folder opened with ``recon.data.open_sequence`` (``scared/d1k1``, ``synthetic/<name>``, a path).
 
-Trajectories: TUM files (``recon.trajectory.read_tum``), ``.npy`` / ``.npz`` (key ``data``)
-(N, 4, 4) camera-to-world, or relative motions (N-1, 4, 4) where entry i maps camera-i points
-into camera i+1 (``recon predict``'s ``poses.npy`` for pred with ``relative``; the reference's /
-``export_gt``'s GT pose exports with ``gt_relative``), ``recon run`` folders (``trajectory.txt``),
-``recon predict`` folders (``poses.npy``, always relative), or a sequence with GT poses.
+Trajectories: ``recon.trajectory.read_trajectory`` files (TUM in m / s, KITTI in m, ``.npy`` /
+``.npz`` (N, 4, 4) mm camera-to-world, or relative motions (N-1, 4, 4) with ``relative`` /
+``gt_relative``, entry i mapping camera i into camera i+1: ``recon predict``'s ``poses.npy``,
+the reference's / ``export_gt``'s GT pose exports), ``recon run`` folders (``trajectory.txt``),
+``recon predict`` folders (``poses.npy``, always relative), or a sequence with GT poses (its
+frames timed at ``fps``). Pairing: two trajectories that both carry timestamps from files are
+associated by timestamp as evo does (``recon.trajectory.associate``, ``t_max_diff`` s); a
+sequence's frame-rate clock is used only when the lengths differ; otherwise the lengths must
+be equal and poses pair by index.
 
-Outputs: see ``DEPTH_JSON_KEYS``, ``POSE_JSON_KEYS``, ``POINTCLOUD_JSON_KEYS`` and
+Outputs: ``DEPTH_JSON_KEYS``, ``POSE_JSON_KEYS``, ``POINTCLOUD_JSON_KEYS`` and
 ``MESH_JSON_KEYS`` (documented again in each command's ``--help``).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import numpy as np
 
 from recon import metrics as M
 from recon.errors import ReconError
-from recon.stats import ci95, paired_tests, summarize
+from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, SNIPPET_TRACK_LENGTH, DepthEvaluator,
+                              DepthProtocol, PoseEvalResult, SurfaceEvalResult, pose_metrics, surface_metrics)
+from recon.stats import ci95, paired_tests
+from recon.trajectory import (DEFAULT_MAX_DIFF_S, NOMINAL_FPS, Trajectory, associate, check_poses, frame_timestamps,
+                              read_trajectory)
 
 DEPTH_PNG_UNIT_MM = 0.01  # `recon run` writes depth/ PNGs as uint16 in 0.01 mm
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
-                   "warnings", "compare", "settings")
+                   "warnings", "protocol", "compare", "settings")
 DEPTH_PER_FRAME_KEYS = ("frame", *M.DEPTH_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
-POSE_JSON_KEYS = ("ate_snippet", "ate_snippet_sfmlearner", "re_snippet", "ate_sim3", "sim3_scale", "rpe_trans",
-                  "rpe_rot", "n_frames", "n_snippets", "per_snippet", "plot", "settings")
-POSE_PER_SNIPPET_KEYS = ("start", "ate", "ate_sfmlearner", "re", "scale")
+POSE_JSON_KEYS = (*(f.name for f in fields(PoseEvalResult)), "association", "plot", "settings")
+POSE_PER_SNIPPET_KEYS = ("start", "n_positions", "ate", "re", "scale")
 POINTCLOUD_JSON_KEYS = ("mode", *M.POINTCLOUD_METRICS, "n_frames", "n_frames_total", "n_frames_excluded",
-                        "per_frame", "warnings", "settings")
+                        "per_frame", "warnings", "protocol", "settings")
 POINTCLOUD_PER_FRAME_KEYS = ("frame", *M.POINTCLOUD_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
-MESH_JSON_KEYS = ("mode", *M.CLOUD_METRICS, "n_pred_points", "n_gt_points", "settings")
+MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "settings")
+
+PRED_DEPTH_KEYS = ("depth", "disp", "data", "arr_0")
+GT_DEPTH_KEYS = ("data", "arr_0")
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb")
 
 
 # --------------------------------------------------------------------------- configs
 @dataclass
 class DepthEvalConfig:
-    pred: str  # prediction: .npy stack, `recon predict` or `recon run` folder
-    gt: str  # GT: .npy stack, .npz (key data) or sequence spec / folder
-    min_depth: float = 1e-3  # GT valid above this (mm); predictions clamped to it
-    max_depth: float = 150.0  # GT valid below this (mm); 150 SCARED/Hamlyn, 180 SERV-CT
-    median_scaling: bool = True  # per-frame median(gt)/median(pred) scale
-    disp: bool = False  # pred holds sigmoid disparity, converted with disp_to_depth
-    compare: str | None = None  # a second prediction for paired tests
+    pred: str  # prediction: .npy/.npz stack, `recon predict` or `recon run` folder
+    gt: str  # GT: .npy stack, .npz (key data / arr_0) or sequence spec / folder
+    min_depth: float = DepthProtocol.min_depth  # GT valid above this (mm); predictions clamped to it
+    max_depth: float = DepthProtocol.max_depth  # GT valid below this (mm); 150 SCARED/Hamlyn, 180 SERV-CT
+    median_scaling: bool = DepthProtocol.median_scaling  # per-frame median(gt)/median(pred) scale
+    pred_kind: str = "depth"  # depth | sigmoid (DepthNet's disparity) | disparity (scaled, the reference's saved file)
+    compare: str | None = None  # a second prediction (same pred_kind) for paired tests
     data_root: str | None = None  # root for sequence specs
+
+    @property
+    def protocol(self) -> DepthProtocol:
+        return DepthProtocol(self.min_depth, self.max_depth, self.median_scaling)
 
 
 @dataclass
 class PoseEvalConfig:
     pred: str  # predicted trajectory
     gt: str  # GT trajectory or sequence spec
-    snippet: int = 5  # snippet length of the SfMLearner ATE
+    snippet: int = SNIPPET_TRACK_LENGTH  # positions per full window of the snippet metrics (the reference's track_length)
     relative: bool = False  # pred is relative motions (recon predict's poses.npy)
     gt_relative: bool = False  # GT array is relative motions (the reference's / export-gt's pose export)
+    t_max_diff: float = DEFAULT_MAX_DIFF_S  # association by timestamp: max difference, seconds (evo's default)
+    fps: float = NOMINAL_FPS  # clock of a sequence's GT frames (frame i at i / fps s)
     plot: str | None = None  # write a PNG of the aligned trajectories here
     data_root: str | None = None
 
 
 @dataclass
 class PointCloudEvalConfig:
-    pred: str  # depth prediction (as DepthEvalConfig.pred) or a mesh (.ply/.obj/.off/.stl)
-    gt: str  # GT depth (as DepthEvalConfig.gt) or a mesh
+    pred: str  # depth prediction (as DepthEvalConfig.pred), or a mesh / point cloud file
+    gt: str  # GT depth (as DepthEvalConfig.gt), or a mesh / point cloud file (e.g. SCARED point_cloud.obj)
     tau: float = 1.0  # F-score threshold, mm
-    min_depth: float = 1e-3
-    max_depth: float = 150.0
-    median_scaling: bool = True
-    disp: bool = False
+    min_depth: float = DepthProtocol.min_depth
+    max_depth: float = DepthProtocol.max_depth
+    median_scaling: bool = DepthProtocol.median_scaling
+    pred_kind: str = "depth"
     intrinsics: str | None = None  # K file; default: the sequence's K, else the SCARED normalised K
-    samples: int = 200000  # mesh mode: surface samples per mesh
-    seed: int = 0  # mesh mode: sampling seed
-    crop_to_pred_bbox: bool = False  # mesh mode: drop GT samples outside the prediction's bbox
+    samples: int = DEFAULT_SURFACE_SAMPLES  # surface mode: samples per mesh
+    seed: int = 0  # surface mode: sampling seed (pred; GT uses seed + 1)
+    crop_margin: float | None = DEFAULT_CROP_MARGIN_MM  # surface mode: GT cropped to pred's bbox + this (mm); None: no crop
     stride: int = 1  # depth mode: use every stride-th pixel (both clouds) for speed; 1 = all
     data_root: str | None = None
 
-
-MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb")
+    @property
+    def protocol(self) -> DepthProtocol:
+        return DepthProtocol(self.min_depth, self.max_depth, self.median_scaling)
 
 
 # --------------------------------------------------------------------------- loading
-def _load_array(path: Path, keys: tuple[str, ...] = ("data",)) -> np.ndarray:
-    """A .npy array (memory-mapped) or the first of ``keys`` in an .npz; ReconError if unreadable."""
+def _load_array(path: Path, keys: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray | None]:
+    """A .npy array (memory-mapped), or the first of ``keys`` in an .npz with its ``frames``
+    entry (None if absent); ReconError if unreadable."""
     try:
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 for k in keys:
                     if k in z.files:
-                        return z[k]
+                        frames = np.asarray(z["frames"]) if "frames" in z.files else None
+                        return z[k], frames
                 raise ReconError(f"{path}: no key {' or '.join(map(repr, keys))} in .npz (has {z.files}); "
                                  f"save the stack under key {keys[0]!r}")
-        return np.load(path, mmap_mode="r", allow_pickle=False)
+        return np.load(path, mmap_mode="r", allow_pickle=False), None
     except ReconError:
         raise
     except Exception as exc:
@@ -141,51 +165,64 @@ def _read_depth_pngs(folder: Path) -> np.ndarray:
     return np.stack(out)
 
 
-def load_pred_depth(path: str | Path, disp: bool = False) -> np.ndarray:
-    """Predicted depth stack (N, h, w) (float array or memmap) from any supported input."""
-    path = Path(path)
+@dataclass
+class PredictedDepth:
+    """A prediction stack (N, h, w) of ``kind`` (indexable; array or memmap) and, when the file
+    says so, the GT frame index of each entry (``frames`` (N,) int, e.g. a keyframe-only run)."""
+
+    stack: object
+    frames: np.ndarray | None
+    source: str
+    kind: str
+
+    def __len__(self) -> int:
+        return len(self.stack)
+
+
+def _check_kind(kind: str) -> str:
+    if kind not in M.PRED_KINDS:
+        raise ReconError(f"prediction kind {kind!r}: expected one of {', '.join(M.PRED_KINDS)}")
+    return kind
+
+
+def load_pred_depth(path: str | Path, pred_kind: str = "depth") -> PredictedDepth:
+    """Predicted depth / disparity stack from any supported input (see the module doc)."""
+    path, kind = Path(path), _check_kind(pred_kind)
+    frames = None
     if path.is_dir():
-        if disp:
+        if kind == "sigmoid":
             cand = path / "disp.npy"
             if not cand.is_file():
                 raise ReconError(f"{path}: no disp.npy for --disp; pass a `recon predict` folder or drop --disp")
-            stack = _as_stack(_load_array(cand), cand, "disparity")
+            stack = _as_stack(_load_array(cand, PRED_DEPTH_KEYS)[0], cand, "disparity")
+        elif kind == "disparity":
+            raise ReconError(f"{path}: --scaled-disp needs the reference's saved disparity file (.npy), not a folder")
         elif (path / "depth.npy").is_file():
-            stack = _as_stack(_load_array(path / "depth.npy"), path / "depth.npy", "depth")
+            stack = _as_stack(_load_array(path / "depth.npy", PRED_DEPTH_KEYS)[0], path / "depth.npy", "depth")
         elif (path / "depth.npz").is_file():
-            stack = _as_stack(_load_array(path / "depth.npz", ("depth", "data")), path / "depth.npz", "depth")
+            a, frames = _load_array(path / "depth.npz", PRED_DEPTH_KEYS)
+            stack = _as_stack(a, path / "depth.npz", "depth")
         elif (path / "depth").is_dir():
-            return _read_depth_pngs(path / "depth")
+            stack = _read_depth_pngs(path / "depth")
         else:
             raise ReconError(f"{path}: no depth.npy, depth.npz or depth/ in folder; pass a `recon predict`/`recon run` output")
     elif path.is_file():
         if path.suffix not in (".npy", ".npz"):
-            raise ReconError(f"{path}: unsupported prediction file; pass a .npy stack (N, H, W) or an output folder")
-        stack = _as_stack(_load_array(path, ("depth", "disp", "data")), path, "prediction")
+            raise ReconError(f"{path}: unsupported prediction file; pass a .npy/.npz stack (N, H, W) or an output folder")
+        a, frames = _load_array(path, PRED_DEPTH_KEYS)
+        stack = _as_stack(a, path, "prediction")
     else:
         raise ReconError(f"{path}: prediction not found")
-    if disp:
-        from recon.geometry import disp_to_depth
-
-        return _LazyMap(stack, lambda d: disp_to_depth(np.asarray(d, dtype=np.float64))[1])
-    return stack
-
-
-class _LazyMap:
-    """Frames of ``base`` transformed on access (keeps memory flat for long stacks)."""
-
-    def __init__(self, base, fn: Callable[[np.ndarray], np.ndarray]):
-        self.base, self.fn = base, fn
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, i: int) -> np.ndarray:
-        return self.fn(self.base[i])
+    if frames is not None:
+        frames = np.asarray(frames).ravel()
+        if len(frames) != len(stack) or not np.issubdtype(frames.dtype, np.integer):
+            raise ReconError(f"{path}: 'frames' must hold one integer frame index per prediction "
+                             f"({len(stack)}), got {frames.shape} {frames.dtype}")
+    return PredictedDepth(stack, frames, str(path), kind)
 
 
 def _open_sequence(spec: str, data_root: str | None):
-    if Path(spec).suffix.lower() in (".npy", ".npz", ".txt", ".tum", *MESH_SUFFIXES):
+    if Path(spec).suffix.lower() in (".npy", ".npz", ".txt", ".tum", ".kitti", *MESH_SUFFIXES):
         raise ReconError(f"{spec}: file not found")
     try:
         from recon.data import open_sequence
@@ -199,7 +236,7 @@ def _open_sequence(spec: str, data_root: str | None):
 class GroundTruthDepth:
     """GT depth frames (N, H, W) mm, indexable; ``K`` (3, 3) at the GT resolution when known."""
 
-    frames: object  # array, memmap or _LazyMap
+    frames: object  # array, memmap or _SeqDepth
     K: np.ndarray | None
     source: str
 
@@ -207,21 +244,7 @@ class GroundTruthDepth:
         return len(self.frames)
 
 
-def load_gt_depth(spec: str | Path, data_root: str | None = None) -> GroundTruthDepth:
-    """GT depth from a .npy stack, an .npz (key ``data``) or a sequence spec / folder."""
-    path = Path(spec)
-    if path.is_file():
-        if path.suffix not in (".npy", ".npz"):
-            raise ReconError(f"{path}: unsupported GT file; pass a .npy stack, an .npz with key 'data' or a sequence")
-        return GroundTruthDepth(_as_stack(_load_array(path, ("data",)), path, "GT depth"), None, str(path))
-    seq = _open_sequence(str(spec), data_root)
-    if not seq.has_depth:
-        raise ReconError(f"{spec}: sequence has no GT depth; evaluate on a sequence with ground truth")
-    intr = seq.intrinsics
-    return GroundTruthDepth(_LazyMap(_SeqIndex(seq), lambda d: d), intr.K, str(spec))
-
-
-class _SeqIndex:
+class _SeqDepth:
     """GT depth of a sequence as an indexable stack."""
 
     def __init__(self, seq):
@@ -234,83 +257,69 @@ class _SeqIndex:
         return self.seq.frame(i).depth
 
 
-# --------------------------------------------------------------------------- depth
-@dataclass
-class _FrameOutcome:
-    index: int
-    frame: M.DepthFrame | None
-    gt: np.ndarray
+def load_gt_depth(spec: str | Path, data_root: str | None = None) -> GroundTruthDepth:
+    """GT depth from a .npy stack, an .npz (key ``data`` or ``arr_0``) or a sequence spec / folder."""
+    path = Path(spec)
+    if path.is_file():
+        if path.suffix not in (".npy", ".npz"):
+            raise ReconError(f"{path}: unsupported GT file; pass a .npy stack, an .npz with key 'data' or a sequence")
+        return GroundTruthDepth(_as_stack(_load_array(path, GT_DEPTH_KEYS)[0], path, "GT depth"), None, str(path))
+    seq = _open_sequence(str(spec), data_root)
+    if not seq.has_depth:
+        raise ReconError(f"{spec}: sequence has no GT depth; evaluate on a sequence with ground truth")
+    return GroundTruthDepth(_SeqDepth(seq), seq.intrinsics.K, str(spec))
 
 
-def _iter_depth_frames(pred, gt: GroundTruthDepth, min_depth: float, max_depth: float, median_scaling: bool,
-                       warnings: list, label: str = "pred", progress: bool = True) -> Iterator[_FrameOutcome]:
-    """Prepare every frame; frames that cannot be evaluated are yielded with frame=None and a warning."""
+def _pairs(pred: PredictedDepth, gt: GroundTruthDepth, progress: bool = True) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """``(GT frame index, pred (h, w), gt (H, W) mm)`` for every prediction, in order."""
     from tqdm import tqdm
 
-    if len(pred) != len(gt):
-        raise ReconError(f"{label} has {len(pred)} frames but GT {gt.source} has {len(gt)}; "
-                         "pass predictions for exactly the GT frames, in order")
-    for i in tqdm(range(len(gt)), desc=f"eval {label}", unit="frame", disable=None if progress else True, leave=False):
-        g = np.asarray(gt.frames[i], dtype=np.float64)
-        p = np.asarray(pred[i], dtype=np.float64)
-        f = M.prepare_depth_frame(p, g, min_depth, max_depth, median_scaling)
-        if f.n_nonfinite_input:
-            warnings.append({"frame": i, "kind": "nonfinite_pred", "count": f.n_nonfinite_input,
-                             "message": f"{label} frame {i}: {f.n_nonfinite_input} NaN/inf predicted pixels "
-                                        f"excluded ({f.n_excluded} GT-valid pixels dropped)"})
-        if f.problem:
-            kind = "no_valid_gt" if f.n_gt_valid == 0 else "no_valid_pred"
-            warnings.append({"frame": i, "kind": kind, "count": 1,
-                             "message": f"{label} frame {i}: {f.problem}; frame excluded"})
-            yield _FrameOutcome(i, None, g)
-        else:
-            yield _FrameOutcome(i, f, g)
+    if pred.frames is None:
+        if len(pred) != len(gt):
+            raise ReconError(f"{pred.source} has {len(pred)} frames but GT {gt.source} has {len(gt)}; pass predictions "
+                             "for exactly the GT frames, in order (or an .npz with their indices under 'frames')")
+        index = np.arange(len(gt))
+    else:
+        index = pred.frames
+        bad = index[(index < 0) | (index >= len(gt))]
+        if len(bad):
+            raise ReconError(f"{pred.source}: frame index {int(bad[0])} is outside GT {gt.source} (0..{len(gt) - 1}); "
+                             "evaluate against the sequence the prediction was made from")
+    for j in tqdm(range(len(index)), desc="eval", unit="frame", disable=None if progress else True, leave=False):
+        i = int(index[j])
+        yield i, np.asarray(pred.stack[j], dtype=np.float64), np.asarray(gt.frames[i], dtype=np.float64)
 
 
-def _frame_common(f: M.DepthFrame) -> dict:
-    return {"scale": f.scale, "n_valid": f.n_valid, "n_excluded": f.n_excluded, "n_nonfinite": f.n_nonfinite_input}
-
-
-def _depth_per_frame(pred, gt: GroundTruthDepth, cfg, warnings: list, label: str) -> list[dict]:
-    rows = []
-    for o in _iter_depth_frames(pred, gt, cfg.min_depth, cfg.max_depth, cfg.median_scaling, warnings, label):
-        if o.frame is None:
-            continue
-        m = M.depth_errors(o.gt[o.frame.mask], o.frame.pred[o.frame.mask])
-        rows.append({"frame": o.index, **m, **_frame_common(o.frame)})
-    return rows
-
-
-def _summary(rows: list[dict], keys, source: str) -> dict:
-    if not rows:
-        raise ReconError(f"{source}: no frame could be evaluated (no valid GT/prediction pixel in any frame); "
-                         "check --min-depth/--max-depth and the GT units (mm)")
-    return {k: {"mean": float(np.mean([r[k] for r in rows])), "ci95": list(ci95([r[k] for r in rows]))} for k in keys}
+# --------------------------------------------------------------------------- depth
+def _evaluate_depth_stack(pred: PredictedDepth, gt: GroundTruthDepth, protocol: DepthProtocol, label: str) -> DepthEvaluator:
+    ev = DepthEvaluator(protocol, pred.kind, label)
+    for i, p, g in _pairs(pred, gt):
+        ev.add(i, p, g)
+    return ev
 
 
 def evaluate_depth(cfg: DepthEvalConfig) -> dict:
-    """Table 2's depth evaluation. Returns a dict with exactly ``DEPTH_JSON_KEYS``:
+    """Table 2's depth evaluation (``recon.evaluation.DepthEvaluator``). Returns a dict with
+    exactly ``DEPTH_JSON_KEYS``:
 
     each of ``abs_rel sq_rel rmse rmse_log a1 a2 a3``: ``{"mean": m, "ci95": [lo, hi]}`` over the
-    evaluated frames; ``n_frames`` (evaluated), ``n_frames_total``, ``n_frames_excluded``;
-    ``per_frame``: list of ``{frame, <metrics>, scale, n_valid, n_excluded, n_nonfinite}``;
-    ``warnings``: list of ``{frame, kind, count, message}`` with kind ``nonfinite_pred`` (count =
-    NaN/inf pixels of the input), ``no_valid_gt`` or ``no_valid_pred`` (frame excluded);
-    ``compare``: null, or ``{"pred", "n_frames", "metrics": {m: {"mean", "ci95", "mean_diff",
-    "t_test_p", "wilcoxon_p"}}}`` for the second prediction on the frames valid in both
-    (mean_diff = pred - compare); ``settings``: the config.
+    evaluated frames; ``n_frames`` (evaluated), ``n_frames_total`` (predicted frames paired with
+    GT), ``n_frames_excluded``; ``per_frame``: list of ``{frame (GT index), <metrics>, scale,
+    n_valid, n_excluded, n_nonfinite}``; ``warnings``: list of ``{frame, kind, count, message}``
+    with kind ``nonfinite_pred`` (count = NaN/inf pixels of the input), ``no_valid_gt`` or
+    ``no_valid_pred`` (frame excluded); ``protocol``: ``{min_depth, max_depth, median_scaling,
+    pred_kind}``; ``compare``: null, or ``{"pred", "n_frames", "metrics": {m: {"mean", "ci95",
+    "mean_diff", "t_test_p", "wilcoxon_p"}}}`` for the second prediction on the frames valid in
+    both (mean_diff = pred - compare); ``settings``: the config.
     """
+    protocol = cfg.protocol
     gt = load_gt_depth(cfg.gt, cfg.data_root)
-    pred = load_pred_depth(cfg.pred, cfg.disp)
-    warnings: list[dict] = []
-    rows = _depth_per_frame(pred, gt, cfg, warnings, "pred")
-    result = {**_summary(rows, M.DEPTH_METRICS, str(cfg.pred)), "n_frames": len(rows), "n_frames_total": len(gt),
-              "n_frames_excluded": len(gt) - len(rows), "per_frame": rows, "warnings": warnings, "compare": None,
-              "settings": asdict(cfg)}
+    ev = _evaluate_depth_stack(load_pred_depth(cfg.pred, cfg.pred_kind), gt, protocol, "pred")
+    result = {**ev.result().to_dict(), "compare": None, "settings": asdict(cfg)}
     if cfg.compare:
-        pred2 = load_pred_depth(cfg.compare, cfg.disp)
-        rows2 = _depth_per_frame(pred2, gt, cfg, warnings, "compare")
-        result["compare"] = _compare(rows, rows2, M.DEPTH_METRICS, cfg.compare)
+        ev2 = _evaluate_depth_stack(load_pred_depth(cfg.compare, cfg.pred_kind), gt, protocol, "compare")
+        result["warnings"] += ev2.warnings
+        result["compare"] = _compare(result["per_frame"], [r.to_dict() for r in ev2.rows], M.DEPTH_METRICS, cfg.compare)
     return result
 
 
@@ -328,37 +337,37 @@ def _compare(rows_a: list[dict], rows_b: list[dict], keys, label: str) -> dict:
 
 
 # --------------------------------------------------------------------------- point clouds
-def _is_mesh(path: str) -> bool:
+def _is_surface_file(path: str) -> bool:
     return Path(path).suffix.lower() in MESH_SUFFIXES
 
 
 def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
-    """Table 9's point-cloud evaluation, or mesh-to-mesh distances when both inputs are meshes.
+    """Table 9's point-cloud evaluation from depth, or surface distances between meshes / clouds.
 
     Depth mode: exactly ``POINTCLOUD_JSON_KEYS``: ``mode`` = "depth"; each of ``accuracy sq_rel
     rmse_log completeness chamfer fscore`` as ``{"mean", "ci95"}`` (see
     ``recon.metrics.pointcloud_frame_metrics``; mm, fscore at ``tau``); ``n_frames``,
     ``n_frames_total``, ``n_frames_excluded``, ``per_frame`` (``{frame, <metrics>, scale, n_valid,
-    n_excluded, n_nonfinite}``), ``warnings`` (as eval-depth), ``settings`` (config + the K used).
-    Mesh mode: exactly ``MESH_JSON_KEYS``: ``mode`` = "mesh", ``accuracy completeness chamfer
-    fscore precision recall`` (floats, ``recon.metrics.mesh_metrics``), ``n_pred_points``,
-    ``n_gt_points``, ``settings``.
+    n_excluded, n_nonfinite}``), ``warnings`` (as eval-depth), ``protocol``, ``settings`` (config
+    + the K used). Surface mode (either input a .ply/.obj/... file): exactly ``MESH_JSON_KEYS``:
+    ``mode`` = "mesh" and ``recon.evaluation.SurfaceEvalResult.to_dict()`` (``accuracy
+    completeness chamfer precision recall fscore``, ``tau``, point counts, ``pred_kind`` /
+    ``gt_kind`` "mesh" | "cloud", ``crop_margin``, ``n_samples``, ``seed``), ``settings``.
     """
-    if _is_mesh(cfg.pred) or _is_mesh(cfg.gt):
-        if not (_is_mesh(cfg.pred) and _is_mesh(cfg.gt)):
-            raise ReconError(f"{cfg.pred} / {cfg.gt}: mesh mode needs meshes for both --pred and --gt")
-        for p in (cfg.pred, cfg.gt):
-            if not Path(p).is_file():
-                raise ReconError(f"{p}: mesh not found")
-        m = M.mesh_metrics(cfg.pred, cfg.gt, tau=cfg.tau, n_samples=cfg.samples, seed=cfg.seed,
-                           crop_to_pred_bbox=cfg.crop_to_pred_bbox)
-        return {"mode": "mesh", **m, "n_pred_points": int(cfg.samples), "n_gt_points": int(cfg.samples),
-                "settings": asdict(cfg)}
+    if _is_surface_file(cfg.pred) or _is_surface_file(cfg.gt):
+        if not (_is_surface_file(cfg.pred) and _is_surface_file(cfg.gt)):
+            raise ReconError(f"{cfg.pred} / {cfg.gt}: surface mode needs mesh / point cloud files for both --pred and --gt")
+        r = surface_metrics(cfg.pred, cfg.gt, tau=cfg.tau, n_samples=cfg.samples, seed=cfg.seed,
+                            crop_margin=cfg.crop_margin)
+        return {"mode": "mesh", **r.to_dict(), "settings": asdict(cfg)}
 
     if cfg.stride < 1:
         raise ReconError(f"--stride {cfg.stride}: must be at least 1")
+    if not cfg.tau > 0:
+        raise ReconError(f"--tau {cfg.tau}: must be positive (mm)")
+    protocol = cfg.protocol
     gt = load_gt_depth(cfg.gt, cfg.data_root)
-    pred = load_pred_depth(cfg.pred, cfg.disp)
+    pred = load_pred_depth(cfg.pred, cfg.pred_kind)
     H, W = np.asarray(gt.frames[0]).shape
     if cfg.intrinsics:
         from recon.data.folder import read_intrinsics_file
@@ -370,47 +379,44 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
         from recon.data.types import Intrinsics
 
         K = Intrinsics.scared_normalised(W, H).K
-    warnings: list[dict] = []
+    ev = DepthEvaluator(protocol, pred.kind, "pred")
     rows = []
-    for o in _iter_depth_frames(pred, gt, cfg.min_depth, cfg.max_depth, cfg.median_scaling, warnings, "pred"):
-        if o.frame is None:
-            continue
-        if o.gt.shape != (H, W):
-            raise ReconError(f"{cfg.gt}: GT frame {o.index} is {o.gt.shape[1]}x{o.gt.shape[0]}, frame 0 is {W}x{H}; "
+    for i, p, g in _pairs(pred, gt):
+        if g.shape != (H, W):
+            raise ReconError(f"{cfg.gt}: GT frame {i} is {g.shape[1]}x{g.shape[0]}, frame 0 is {W}x{H}; "
                              "all GT frames must share one resolution")
-        f, g, Ks = M.subsample_frame(o.frame, o.gt, K, cfg.stride)
-        if f.problem:
-            warnings.append({"frame": o.index, "kind": "no_valid_pred", "count": 1,
-                             "message": f"pred frame {o.index}: {f.problem}; frame excluded"})
+        f = ev.prepare(i, p, g)
+        if f is None:
             continue
-        m = M.pointcloud_frame_metrics(f, g, Ks, cfg.tau)
-        rows.append({"frame": o.index, **m, **_frame_common(f)})
-    return {"mode": "depth", **_summary(rows, M.POINTCLOUD_METRICS, str(cfg.pred)), "n_frames": len(rows),
-            "n_frames_total": len(gt), "n_frames_excluded": len(gt) - len(rows), "per_frame": rows,
-            "warnings": warnings, "settings": {**asdict(cfg), "K": K.tolist()}}
+        f, gs, Ks = M.subsample_frame(f, g, K, cfg.stride)
+        if f.problem:
+            ev.warnings.append({"frame": i, "kind": "no_valid_pred", "count": 1,
+                                "message": f"pred frame {i}: {f.problem}; frame excluded"})
+            continue
+        m = M.pointcloud_frame_metrics(f, gs, Ks, cfg.tau)
+        rows.append({"frame": i, **m, "scale": f.scale, "n_valid": f.n_valid, "n_excluded": f.n_excluded,
+                     "n_nonfinite": f.n_nonfinite_input})
+    if not rows:
+        raise ReconError(f"{cfg.pred}: no frame could be evaluated (no valid GT/prediction pixel in any frame); "
+                         "check --min-depth/--max-depth and the GT units (mm)")
+    summary = {k: {"mean": float(np.mean([r[k] for r in rows])), "ci95": list(ci95([r[k] for r in rows]))}
+               for k in M.POINTCLOUD_METRICS}
+    return {"mode": "depth", **summary, "n_frames": len(rows), "n_frames_total": ev.n_added,
+            "n_frames_excluded": ev.n_added - len(rows), "per_frame": rows, "warnings": ev.warnings,
+            "protocol": {**asdict(protocol), "pred_kind": pred.kind}, "settings": {**asdict(cfg), "K": K.tolist()}}
 
 
 # --------------------------------------------------------------------------- pose
-def _check_T(T: np.ndarray, source: str) -> np.ndarray:
-    T = np.array(T, dtype=np.float64)  # a writable copy (inputs may be read-only memmaps)
-    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0:
-        raise ReconError(f"{source}: poses must be an array (N, 4, 4), got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        bad = np.unique(np.nonzero(~np.isfinite(T))[0]).tolist()
-        raise ReconError(f"{source}: NaN/inf in poses {bad[:10]}; regenerate the trajectory")
-    if not np.allclose(T[:, 3], [0, 0, 0, 1], atol=1e-6):
-        raise ReconError(f"{source}: poses are not rigid 4x4 transforms (last row != [0 0 0 1])")
-    return T
+@dataclass
+class _LoadedTrajectory:
+    traj: Trajectory
+    file_clock: bool  # timestamps came from the file (not a sequence's frame-rate clock)
 
 
-def load_trajectory(spec: str | Path, relative: bool = False, data_root: str | None = None) -> np.ndarray:
-    """Camera-to-world poses (N, 4, 4) from any supported trajectory input (see module doc).
-
-    ``relative``: a .npy/.npz array holds motions (N-1, 4, 4), entry i mapping camera i into
-    camera i+1; they are chained with camera 0 at the origin.
-    """
-    from recon.geometry import chain_relative_poses_np
-
+def load_trajectory(spec: str | Path, relative: bool = False, data_root: str | None = None,
+                    fps: float = NOMINAL_FPS) -> _LoadedTrajectory:
+    """Camera-to-world poses (N, 4, 4) mm from any supported trajectory input (see module doc),
+    with timestamps in seconds where known."""
     path = Path(spec)
     if path.is_dir():
         if (path / "trajectory.txt").is_file():
@@ -418,58 +424,68 @@ def load_trajectory(spec: str | Path, relative: bool = False, data_root: str | N
         elif (path / "poses.npy").is_file():
             path, relative = path / "poses.npy", True
         else:
-            seq = _open_sequence(str(spec), data_root)
-            if not seq.has_poses:
-                raise ReconError(f"{spec}: folder has no trajectory.txt, poses.npy or GT poses")
-            return _check_T(seq.poses(), str(spec))
+            return _sequence_trajectory(str(spec), data_root, fps, "folder has no trajectory.txt, poses.npy or GT poses")
     elif not path.is_file():
-        seq = _open_sequence(str(spec), data_root)
-        if not seq.has_poses:
-            raise ReconError(f"{spec}: sequence has no GT poses")
-        return _check_T(seq.poses(), str(spec))
-    if path.suffix in (".npy", ".npz"):
-        T = _check_T(np.asarray(_load_array(path, ("data", "poses"))), str(path))
-        return chain_relative_poses_np(T) if relative else T
-    from recon.trajectory import read_tum
+        return _sequence_trajectory(str(spec), data_root, fps, "sequence has no GT poses")
+    t = read_trajectory(path, relative)
+    return _LoadedTrajectory(t, t.timestamps is not None)
 
-    return _check_T(read_tum(path)[1], str(path))
+
+def _sequence_trajectory(spec: str, data_root: str | None, fps: float, why: str) -> _LoadedTrajectory:
+    seq = _open_sequence(spec, data_root)
+    if not seq.has_poses:
+        raise ReconError(f"{spec}: {why}")
+    T = check_poses(seq.poses(), spec)
+    return _LoadedTrajectory(Trajectory(T, frame_timestamps(np.arange(len(T)), fps), spec), False)
+
+
+def pair_trajectories(pred: _LoadedTrajectory, gt: _LoadedTrajectory, max_diff: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Pair predicted and GT poses (see the module doc). Returns ``(pred (M, 4, 4), gt (M, 4, 4),
+    association {"method": "timestamps" | "index", "t_max_diff", "n_pred", "n_gt", "n_matched"})``."""
+    p, g = pred.traj, gt.traj
+    info = {"method": "index", "t_max_diff": None, "n_pred": len(p), "n_gt": len(g), "n_matched": min(len(p), len(g))}
+    have_ts = p.timestamps is not None and g.timestamps is not None
+    if have_ts and ((pred.file_clock and gt.file_clock) or len(p) != len(g)):
+        if not max_diff >= 0:
+            raise ReconError(f"--t-max-diff {max_diff}: must be >= 0 seconds")
+        ip, ig = associate(p.timestamps, g.timestamps, max_diff)
+        info.update(method="timestamps", t_max_diff=float(max_diff), n_matched=len(ip))
+        if len(ip) < 3:
+            raise ReconError(f"{p.source}: only {len(ip)} of its {len(p)} poses match a GT timestamp of {g.source} within "
+                             f"{max_diff} s; both must be in seconds on one clock (TUM), or raise --t-max-diff")
+        return p.T_world_cam[ip], g.T_world_cam[ig], info
+    if len(p) != len(g):
+        raise ReconError(f"{p.source}: {len(p)} poses but GT {g.source} has {len(g)}, and without timestamps on both "
+                         "they cannot be associated; pass TUM files with timestamps (relative exports have one "
+                         "entry fewer: use --relative/--gt-relative)")
+    return p.T_world_cam, g.T_world_cam, info
 
 
 def evaluate_pose(cfg: PoseEvalConfig) -> dict:
-    """Ego-motion evaluation. Returns exactly ``POSE_JSON_KEYS``:
-
-    ``ate_snippet`` / ``ate_snippet_sfmlearner`` / ``re_snippet``: ``{"mean", "std", "ci95"}``
-    over all overlapping ``snippet``-frame windows (``recon.metrics.ate_snippets``: GT units;
-    re in degrees); ``ate_sim3`` (RMSE after Umeyama Sim(3), GT units) and ``sim3_scale``;
-    ``rpe_trans`` (GT units) / ``rpe_rot`` (degrees), RMSE of frame-to-frame errors after the
-    Sim(3) scale; ``n_frames``, ``n_snippets``; ``per_snippet``: list of ``{start, ate,
-    ate_sfmlearner, re, scale}``; ``plot``: the PNG path or null; ``settings``: the config.
+    """Ego-motion evaluation (``recon.evaluation.pose_metrics``). Returns exactly ``POSE_JSON_KEYS``:
+    the fields of ``PoseEvalResult`` (``ate_sim3``, ``sim3_scale``, ``ate_snippet`` (+ ``_std``,
+    ``_ci95``), ``re_snippet`` (radians, + ``_std``, ``_ci95``), ``ate_window_rmse``,
+    ``rpe_trans``, ``rpe_rot``, ``n_poses``, ``n_snippets``, ``track_length``, ``per_snippet``:
+    ``[{start, n_positions, ate, re, scale}]``), ``association`` (see ``pair_trajectories``),
+    ``plot`` (the PNG path or null) and ``settings`` (the config).
     """
-    pred = load_trajectory(cfg.pred, cfg.relative, cfg.data_root)
-    gt = load_trajectory(cfg.gt, cfg.gt_relative, cfg.data_root)
-    if len(pred) != len(gt):
-        raise ReconError(f"{cfg.pred}: {len(pred)} poses but GT {cfg.gt} has {len(gt)}; trajectories must cover "
-                         "the same frames (relative exports have one entry fewer: use --relative/--gt-relative)")
     if cfg.snippet < 2:
         raise ReconError(f"--snippet {cfg.snippet}: must be at least 2")
-    if len(gt) < max(cfg.snippet, 3):
-        raise ReconError(f"{cfg.gt}: {len(gt)} poses; need at least {max(cfg.snippet, 3)} for this evaluation")
-    sn = M.ate_snippets(pred, gt, cfg.snippet)
-    aligned, s = M.align_sim3(pred, gt)
-    ate = M.ate_sim3(pred, gt)
-    rpe = M.rpe(pred, gt, scale=s)
+    pred = load_trajectory(cfg.pred, cfg.relative, cfg.data_root, cfg.fps)
+    gt = load_trajectory(cfg.gt, cfg.gt_relative, cfg.data_root, cfg.fps)
+    P, G, info = pair_trajectories(pred, gt, cfg.t_max_diff)
+    if len(G) < 3:
+        raise ReconError(f"{cfg.gt}: {len(G)} poses; the pose evaluation needs at least 3")
+    res = pose_metrics(P, G, cfg.snippet)
     plot = None
     if cfg.plot:
         from recon.io import write_atomic
 
-        img = draw_trajectories(gt[:, :3, 3], aligned[:, :3, 3])
+        aligned, _ = M.align_sim3(P, G)
+        img = draw_trajectories(G[:, :3, 3], aligned[:, :3, 3])
         write_atomic(cfg.plot, lambda p: _imwrite(p, img))
         plot = str(cfg.plot)
-    per = [{"start": int(i), "ate": float(a), "ate_sfmlearner": float(b), "re": float(r), "scale": float(c)}
-           for i, a, b, r, c in zip(sn.start, sn.ate, sn.ate_sfmlearner, sn.re, sn.scale)]
-    return {"ate_snippet": summarize(sn.ate), "ate_snippet_sfmlearner": summarize(sn.ate_sfmlearner),
-            "re_snippet": summarize(sn.re), "ate_sim3": ate, "sim3_scale": float(s), **rpe,
-            "n_frames": len(gt), "n_snippets": len(per), "per_snippet": per, "plot": plot, "settings": asdict(cfg)}
+    return {**res.to_dict(), "association": info, "plot": plot, "settings": asdict(cfg)}
 
 
 def _imwrite(path: Path, img: np.ndarray) -> None:
@@ -550,21 +566,24 @@ def draw_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, size: tuple[int,
 
 
 # --------------------------------------------------------------------------- export
-def export_gt(sequence: str, out: str | Path, poses: bool = False, data_root: str | None = None,
-              progress: bool = True) -> dict:
-    """Write a sequence's GT in the reference's layout.
+def export_gt(sequence: str, out: str | Path, poses: bool = False, fps: float = NOMINAL_FPS,
+              data_root: str | None = None, progress: bool = True) -> dict:
+    """Write a sequence's GT in the reference's layout, and its trajectory as TUM.
 
     ``out`` (.npz): key ``data`` = GT depth (N, H, W) float32 mm at the native resolution, 0
-    where unknown (the reference's ``gt_depths.npz``). With ``poses``, a second file
+    where unknown (the reference's ``gt_depths.npz``). With ``poses``, two more files:
     ``<out stem>_poses.npz`` with key ``data`` = relative GT poses (N-1, 4, 4) float64, entry
     i-1 = pose_i . pose_{i-1}^-1 = inv(T_i) @ T_{i-1} for camera-to-world T_i, i.e. it maps
     camera i-1 points into camera i (the reference's ``gt_poses_*.npz``; the same direction as
-    ``recon predict``'s ``poses.npy``; evaluate with ``recon eval-pose --gt-relative``).
-    Returns ``{"depth": path, "poses": path or None, "frames": N, "size": [W, H]}``.
+    ``recon predict``'s ``poses.npy``; evaluate with ``recon eval-pose --gt-relative``), and
+    ``<out stem>_trajectory.txt``, the camera-to-world poses as TUM (metres, frame i at i / fps
+    seconds) for evo. Everything is computed before anything is written. Returns ``{"depth":
+    path, "poses": path or None, "trajectory": path or None, "frames": N, "size": [W, H]}``.
     """
     from tqdm import tqdm
 
     from recon.io import save_npz_atomic
+    from recon.trajectory import motions_from_trajectory, write_tum
 
     out = Path(out)
     if out.suffix != ".npz":
@@ -578,15 +597,18 @@ def export_gt(sequence: str, out: str | Path, poses: bool = False, data_root: st
               for i in tqdm(range(len(seq)), desc="export GT", unit="frame", disable=None if progress else True, leave=False)]
     if len({d.shape for d in depths}) != 1:
         raise ReconError(f"{sequence}: GT depth frames differ in size; cannot stack them")
-    pose_path = None
+    pose_path = tum_path = None
     if poses:
-        T = _check_T(seq.poses(), sequence)
-        rel = np.linalg.inv(T[1:]) @ T[:-1]
+        T = check_poses(seq.poses(), sequence)
+        ts = frame_timestamps(np.arange(len(T)), fps)
         pose_path = out.with_name(out.stem + "_poses.npz")
-        save_npz_atomic(pose_path, data=rel)
+        tum_path = out.with_name(out.stem + "_trajectory.txt")
+        save_npz_atomic(pose_path, data=motions_from_trajectory(T))
+        write_tum(tum_path, T, ts)
     save_npz_atomic(out, data=np.stack(depths))
     H, W = depths[0].shape
-    return {"depth": str(out), "poses": str(pose_path) if pose_path else None, "frames": len(depths), "size": [W, H]}
+    return {"depth": str(out), "poses": str(pose_path) if pose_path else None,
+            "trajectory": str(tum_path) if tum_path else None, "frames": len(depths), "size": [W, H]}
 
 
 # --------------------------------------------------------------------------- text output

@@ -6,18 +6,25 @@ and the prediction finite:
 * ``abs_rel = mean(|d* - d| / d*)``, ``sq_rel = mean((d* - d)^2 / d*)``,
   ``rmse = sqrt(mean((d* - d)^2))``, ``rmse_log = sqrt(mean((log d* - log d)^2))``,
   ``a1, a2, a3 = mean(max(d/d*, d*/d) < 1.25^k)`` for k = 1, 2, 3.
-* Protocol: the prediction is resized to the GT size (bilinear), multiplied by the per-frame
-  median ratio ``median(d*) / median(d)`` over the valid pixels (unless disabled), then clamped
-  to ``[min_depth, max_depth]``.
+* Protocol (``DepthProtocol``, the only place the limits are written): the prediction is
+  resized to the GT size (bilinear; a disparity is resized as disparity and then inverted, the
+  reference's order), multiplied by the per-frame median ratio ``median(d*) / median(d)`` over
+  the valid pixels (unless disabled), then clamped to ``[min_depth, max_depth]``.
 
-Pose (``T_world_cam`` camera-to-world, (N, 4, 4); positions in the GT's unit):
+Pose (``T_world_cam`` camera-to-world, (N, 4, 4); motions ``T_next_prev`` (N-1, 4, 4), entry i
+mapping camera-i points into camera i+1; positions in the GT's unit):
 
-* ``ate_snippets``: SfMLearner's k-frame snippet ATE. See its docstring for the exact definition.
-* ``ate_sim3``: RMSE of the positions after a Umeyama Sim(3) alignment of the whole trajectory.
+* ``reference_snippet_errors``: the reference's ``evaluate_pose.py`` loop (snippet ATE and RE),
+  what the paper's pose numbers are. See its docstring.
+* ``ate_snippets``: a different, RMSE-normalised variant over full windows only (kept for
+  ``ate_window_rmse``); its numbers are not the paper's.
+* ``ate_sim3``: RMSE of the positions after a Umeyama Sim(3) alignment of the whole trajectory
+  (= ``evo_ape ... -as``).
 * ``rpe``: frame-to-frame relative pose error after the Sim(3) scale.
 
 Point clouds (mm): nearest-neighbour distances with scipy's cKDTree (``cloud_metrics``), from
-depth maps (``pointcloud_frame_metrics``, Table 9's protocol) or meshes (``mesh_metrics``).
+depth maps (``pointcloud_frame_metrics``, Table 9's protocol); meshes and clouds through
+``recon.evaluation.surface_metrics``.
 
 Inputs are never modified in place.
 """
@@ -34,6 +41,36 @@ POINTCLOUD_METRICS: tuple[str, ...] = ("accuracy", "sq_rel", "rmse_log", "comple
 
 
 # --------------------------------------------------------------------------- depth
+PRED_KINDS: tuple[str, ...] = ("depth", "disparity", "sigmoid")
+
+
+@dataclass(frozen=True)
+class DepthProtocol:
+    """Table 2's evaluation rules (the reference's ``evaluate_depth.py``), in one place.
+
+    GT pixels are valid in the open interval (min_depth, max_depth) mm; predictions are clamped
+    to [min_depth, max_depth] after the per-frame median scaling. max_depth: 150 mm for SCARED
+    and Hamlyn, 180 mm for SERV-CT.
+    """
+
+    min_depth: float = 1e-3  # mm
+    max_depth: float = 150.0  # mm
+    median_scaling: bool = True  # per-frame median(gt) / median(pred) over the evaluated pixels
+
+    def __post_init__(self):
+        if not (0 <= self.min_depth < self.max_depth):
+            from recon.errors import ReconError
+
+            raise ReconError(f"depth limits ({self.min_depth}, {self.max_depth}) mm: need 0 <= min_depth < max_depth; "
+                             "fix --min-depth / --max-depth")
+
+    def gt_valid(self, gt: np.ndarray) -> np.ndarray:
+        """(H, W) bool: GT pixels the protocol evaluates (finite, in (min_depth, max_depth))."""
+        gt = np.asarray(gt, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(gt) & (gt > self.min_depth) & (gt < self.max_depth)
+
+
 def depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     """Table 2's metrics on matched values. gt, pred: (M,) positive depths, same unit, M >= 1."""
     gt = np.asarray(gt, dtype=np.float64).ravel()
@@ -74,6 +111,47 @@ def resize_to(pred: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(pred, (int(shape[1]), int(shape[0])), interpolation=cv2.INTER_LINEAR)
 
 
+def resize_finite(x: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, int]:
+    """``resize_to`` that keeps NaN/inf from bleeding into neighbours through the bilinear filter.
+
+    x: (h, w). Returns ``(resized (H, W) float64, n_nonfinite input pixels)``; output pixels whose
+    filter footprint touched a non-finite input pixel are NaN.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    finite = np.isfinite(x)
+    n_nonfinite = int(x.size - finite.sum())
+    if not n_nonfinite:
+        return resize_to(x, shape), 0
+    resized = resize_to(np.where(finite, x, 0.0), shape)
+    ok = resize_to(finite.astype(np.float64), shape) > 1.0 - 1e-6
+    resized[~ok] = np.nan
+    return resized, n_nonfinite
+
+
+def pred_to_depth_at(pred: np.ndarray, shape: tuple[int, int], pred_kind: str = "depth") -> tuple[np.ndarray, int]:
+    """A prediction as depth at the GT size, in the reference's order of operations.
+
+    pred: (h, w); ``pred_kind``: ``"depth"`` (resized as depth), ``"disparity"`` (scaled
+    disparity 1/depth, e.g. the reference's ``--save_pred_disps`` file: resized, then inverted),
+    ``"sigmoid"`` (DepthNet's sigmoid output: ``geometry.disp_to_depth``'s scaled disparity,
+    resized, then inverted; the reference's ``evaluate_depth.py``). Returns ``(depth (H, W)
+    float64, n_nonfinite input pixels)``; a disparity <= 0 gives a non-positive or infinite depth,
+    which the evaluation excludes.
+    """
+    if pred_kind not in PRED_KINDS:
+        raise ValueError(f"pred_kind {pred_kind!r}: expected one of {PRED_KINDS}")
+    pred = np.asarray(pred, dtype=np.float64)
+    if pred_kind == "sigmoid":
+        from recon.geometry import disp_to_depth
+
+        pred = disp_to_depth(pred)[0]
+    resized, n_nonfinite = resize_finite(pred, shape)
+    if pred_kind == "depth":
+        return resized, n_nonfinite
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 1.0 / resized, n_nonfinite
+
+
 @dataclass
 class DepthFrame:
     """A prediction prepared for evaluation against one GT frame (Table 2's protocol).
@@ -98,31 +176,24 @@ class DepthFrame:
         return int(self.mask.sum())
 
 
-def prepare_depth_frame(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3,
-                        max_depth: float = 150.0, median_scaling: bool = True) -> DepthFrame:
-    """Resize, mask, median-scale and clamp one predicted depth map.
+def prepare_depth_frame(pred: np.ndarray, gt: np.ndarray, min_depth: float = DepthProtocol.min_depth,
+                        max_depth: float = DepthProtocol.max_depth,
+                        median_scaling: bool = DepthProtocol.median_scaling, pred_kind: str = "depth") -> DepthFrame:
+    """Resize, mask, median-scale and clamp one prediction (``DepthProtocol``'s rules).
 
-    pred: (h, w) depth (any unit for median scaling, else the GT's); gt: (H, W) mm, invalid
-    pixels 0/NaN or outside (min_depth, max_depth). Non-finite predicted pixels are counted
-    and excluded, never silently used. ``problem`` is set when nothing can be evaluated.
+    pred: (h, w) depth (any unit for median scaling, else the GT's), or a disparity
+    (``pred_kind``, see ``pred_to_depth_at``); gt: (H, W) mm, invalid pixels 0/NaN or outside
+    (min_depth, max_depth). Non-finite predicted pixels are counted and excluded, never silently
+    used. ``problem`` is set when nothing can be evaluated.
     """
+    protocol = DepthProtocol(min_depth, max_depth, median_scaling)
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
     if pred.ndim != 2 or gt.ndim != 2:
         raise ValueError(f"prepare_depth_frame: need 2-D maps, got {pred.shape} and {gt.shape}")
-    finite_in = np.isfinite(pred)
-    n_nonfinite = int(pred.size - finite_in.sum())
-    if n_nonfinite:
-        # NaN would bleed into neighbours through the bilinear filter: resize a 0-filled copy and
-        # the finite mask, and keep only pixels whose whole footprint was finite.
-        filled = np.where(finite_in, pred, 0.0)
-        resized = resize_to(filled, gt.shape)
-        ok = resize_to(finite_in.astype(np.float64), gt.shape) > 1.0 - 1e-6
-        resized[~ok] = np.nan
-    else:
-        resized = resize_to(pred, gt.shape)
+    resized, n_nonfinite = pred_to_depth_at(pred, gt.shape, pred_kind)
+    gt_valid = protocol.gt_valid(gt)
     with np.errstate(invalid="ignore"):
-        gt_valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth)
         pred_ok = np.isfinite(resized) & (resized > 0)
     mask = gt_valid & pred_ok
     n_gt = int(gt_valid.sum())
@@ -141,8 +212,9 @@ def prepare_depth_frame(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-
     return frame
 
 
-def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max_depth: float = 150.0,
-                  median_scaling: bool = True) -> dict[str, float]:
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = DepthProtocol.min_depth,
+                  max_depth: float = DepthProtocol.max_depth,
+                  median_scaling: bool = DepthProtocol.median_scaling) -> dict[str, float]:
     """Table 2's metrics of one frame (``DEPTH_METRICS`` keys).
 
     pred: (h, w) depth, resized to gt's size; gt: (H, W) mm. Raises ValueError when the frame
@@ -244,6 +316,81 @@ def ate_snippets(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray, snipp
         re.append(_rotation_angle_deg(R_err).mean())
         scales.append(s)
     return SnippetErrors(starts, np.asarray(ate), np.asarray(ate_sfm), np.asarray(re), np.asarray(scales))
+
+
+@dataclass
+class ReferenceSnippetErrors:
+    """Per-window errors of the reference's pose evaluation (``reference_snippet_errors``).
+
+    start: (S,) index of the window's first motion (= its first frame); n_positions: (S,)
+    positions in the window (motions + 1; 5 for full windows, fewer at the tail); ate: (S,)
+    ``sqrt(sum |s p - g|^2) / n_positions``, GT units; re: (S,) summed rotation angle over the
+    window's positions divided by n_positions, radians; scale: (S,) the least-squares scales.
+    """
+
+    start: np.ndarray
+    n_positions: np.ndarray
+    ate: np.ndarray
+    re: np.ndarray
+    scale: np.ndarray = field(repr=False)
+
+
+def _reference_chain(motions: np.ndarray) -> np.ndarray:
+    """(k, 4, 4) motions -> (k + 1, 4, 4) running products from the identity, multiplied on the
+    right (``P_0 = I, P_j = P_{j-1} @ motions[j-1]``), the reference's ``dump_xyz`` / ``dump_r``."""
+    out = np.empty((len(motions) + 1, 4, 4))
+    out[0] = np.eye(4)
+    for j, m in enumerate(motions):
+        out[j + 1] = out[j] @ m
+    return out
+
+
+def reference_snippet_errors(pred_T_next_prev: np.ndarray, gt_T_next_prev: np.ndarray,
+                             track_length: int = 5) -> ReferenceSnippetErrors:
+    """The snippet ATE / RE loop of the reference's ``evaluate_pose.py`` (what the paper reports).
+
+    pred_T_next_prev, gt_T_next_prev: (N, 4, 4) relative motions, entry i mapping camera-i points
+    into camera i+1 (PoseNet's output for the pair source = i+1, target = i; the GT
+    ``pose_i @ inv(pose_{i-1})`` of SCARED, the reference's ``gt_poses`` npz), N >= 2. For
+    ``i in range(0, N - 1)`` the window is ``motions[i : i + track_length - 1]`` (so the tail
+    windows are shorter; the last one has 2 motions and the final motion never starts a window),
+    chained from the identity by right multiplication as the reference does (for these motions
+    that product is not the windows' camera-to-world poses, whose chain would use the inverses;
+    we keep the reference's product because its numbers are the paper's). With positions p_j
+    (pred) and g_j (GT), j = 0..k-1 (p_0 = g_0 = 0, so the reference's offset alignment is a
+    no-op), the scale ``s = sum g.p / sum |p|^2`` (0 when p is all zero: any s gives the same
+    error), ``ate = sqrt(sum_j |s p_j - g_j|^2) / k``; with rotations Rp_j, Rg_j of the same
+    products, ``re = sum_j angle(Rp_j @ inv(Rg_j)) / k`` in radians (angle = atan2(|skew|, trace
+    - 1) as the reference's ``compute_re``; j = 0 contributes 0). The reference prints the mean
+    and ``np.std`` of ``ate`` and ``re`` over the windows.
+    """
+    pred = np.asarray(pred_T_next_prev, dtype=np.float64)
+    gt = np.asarray(gt_T_next_prev, dtype=np.float64)
+    if pred.ndim != 3 or pred.shape[1:] != (4, 4) or gt.shape != pred.shape:
+        raise ValueError(f"need two (N, 4, 4) motion arrays of equal length, got {pred.shape} and {gt.shape}")
+    if track_length < 2:
+        raise ValueError(f"track_length must be >= 2, got {track_length}")
+    if len(pred) < 2:
+        raise ValueError(f"need at least 2 motions (3 poses) for one window, got {len(pred)}")
+    starts = np.arange(len(pred) - 1)
+    n_pos, ate, re, scales = [], [], [], []
+    for i in starts:
+        Pp = _reference_chain(pred[i : i + track_length - 1])
+        Pg = _reference_chain(gt[i : i + track_length - 1])
+        p = Pp[:, :3, 3] + (Pg[0, :3, 3] - Pp[0, :3, 3])  # the reference's offset (zero here)
+        g = Pg[:, :3, 3]
+        k = len(g)
+        denom = float(np.sum(p**2))
+        s = float(np.sum(g * p) / denom) if denom > 0 else 0.0
+        ate.append(np.sqrt(np.sum((p * s - g) ** 2)) / k)
+        R = Pp[:, :3, :3] @ np.linalg.inv(Pg[:, :3, :3])
+        sin2 = np.linalg.norm(np.stack([R[:, 0, 1] - R[:, 1, 0], R[:, 1, 2] - R[:, 2, 1],
+                                        R[:, 0, 2] - R[:, 2, 0]], axis=1), axis=1)
+        cos2 = np.trace(R, axis1=1, axis2=2) - 1.0
+        re.append(np.sum(np.arctan2(sin2, cos2)) / k)
+        n_pos.append(k)
+        scales.append(s)
+    return ReferenceSnippetErrors(starts, np.asarray(n_pos), np.asarray(ate), np.asarray(re), np.asarray(scales))
 
 
 def align_sim3(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray) -> tuple[np.ndarray, float]:
@@ -388,28 +535,3 @@ def sample_mesh(mesh, n_samples: int = 200000, seed: int = 0) -> np.ndarray:
     m = _as_trimesh(mesh)
     points, _ = trimesh.sample.sample_surface(m, int(n_samples), seed=seed)
     return np.asarray(points, dtype=np.float64)
-
-
-def mesh_metrics(pred_mesh, gt_mesh=None, tau: float = 1.0, n_samples: int = 200000, seed: int = 0,
-                 crop_to_pred_bbox: bool = False, gt_points: np.ndarray | None = None) -> dict[str, float]:
-    """Distances between a reconstructed surface and the GT surface (``CLOUD_METRICS`` keys), mm.
-
-    pred_mesh, gt_mesh: ``trimesh.Trimesh`` or mesh file paths; both are sampled with
-    ``sample_surface`` (``n_samples`` points each, ``seed``). ``gt_points`` (K, 3), if given,
-    replaces the GT samples, e.g. GT restricted to the surface the cameras saw, so completeness
-    is not penalised for never-observed regions. ``crop_to_pred_bbox`` keeps only GT points
-    inside the prediction's axis-aligned bounding box grown by ``tau``.
-    """
-    P = sample_mesh(pred_mesh, n_samples, seed)
-    if gt_points is not None:
-        G = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
-    elif gt_mesh is not None:
-        G = sample_mesh(gt_mesh, n_samples, seed + 1)
-    else:
-        raise ValueError("mesh_metrics: pass gt_mesh or gt_points")
-    if crop_to_pred_bbox:
-        lo, hi = P.min(0) - tau, P.max(0) + tau
-        G = G[np.all((G >= lo) & (G <= hi), axis=1)]
-        if len(G) == 0:
-            raise ValueError("mesh_metrics: no GT point inside the prediction's bounding box; are both in the same frame and unit?")
-    return cloud_metrics(P, G, tau)

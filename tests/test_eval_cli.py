@@ -13,15 +13,18 @@ from recon.trajectory import write_tum
 
 # The documented JSON keys (the commands' --help epilogs), written out independently of the code.
 DEPTH_KEYS = {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "n_frames", "n_frames_total",
-              "n_frames_excluded", "per_frame", "warnings", "compare", "settings"}
+              "n_frames_excluded", "per_frame", "warnings", "protocol", "compare", "settings"}
 DEPTH_FRAME_KEYS = {"frame", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "scale", "n_valid",
                     "n_excluded", "n_nonfinite"}
-POSE_KEYS = {"ate_snippet", "ate_snippet_sfmlearner", "re_snippet", "ate_sim3", "sim3_scale", "rpe_trans",
-             "rpe_rot", "n_frames", "n_snippets", "per_snippet", "plot", "settings"}
+# Issue 13: ate_snippet / re_snippet are now the reference's numbers (floats, its windows and
+# normalisation; RE in radians), the old RMSE variant is ate_window_rmse; pairing is reported.
+POSE_KEYS = {"ate_sim3", "sim3_scale", "ate_snippet", "ate_snippet_std", "ate_snippet_ci95", "re_snippet",
+             "re_snippet_std", "re_snippet_ci95", "ate_window_rmse", "rpe_trans", "rpe_rot", "n_poses", "n_snippets",
+             "track_length", "per_snippet", "association", "plot", "settings"}
 PC_KEYS = {"mode", "accuracy", "sq_rel", "rmse_log", "completeness", "chamfer", "fscore", "n_frames",
-           "n_frames_total", "n_frames_excluded", "per_frame", "warnings", "settings"}
-MESH_KEYS = {"mode", "accuracy", "completeness", "chamfer", "fscore", "precision", "recall", "n_pred_points",
-             "n_gt_points", "settings"}
+           "n_frames_total", "n_frames_excluded", "per_frame", "warnings", "protocol", "settings"}
+MESH_KEYS = {"mode", "accuracy", "completeness", "chamfer", "fscore", "precision", "recall", "tau", "n_pred_points",
+             "n_gt_points", "pred_kind", "gt_kind", "crop_margin", "n_samples", "seed", "settings"}
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -160,10 +163,12 @@ def test_eval_pose_tum_relative_and_plot(tmp_path):
                  "--plot", str(png), "--json", str(tmp_path / "o.json")]) == 0
     r = _json(tmp_path / "o.json")
     assert set(r) == POSE_KEYS
-    assert r["n_frames"] == 12 and r["n_snippets"] == 8 and len(r["per_snippet"]) == 8
-    assert r["ate_snippet"]["mean"] == pytest.approx(0, abs=1e-6)
+    # 11 motions: the reference's loop has windows i = 0..9 (range(0, N - 1)), the last two shorter
+    assert r["n_poses"] == 12 and r["n_snippets"] == 10 and len(r["per_snippet"]) == 10
+    assert [s["n_positions"] for s in r["per_snippet"]] == [5] * 8 + [4, 3]
+    assert r["ate_snippet"] == pytest.approx(0, abs=1e-6) and r["ate_window_rmse"] == pytest.approx(0, abs=1e-6)
     assert r["ate_sim3"] == pytest.approx(0, abs=1e-6) and r["sim3_scale"] == pytest.approx(10.0)
-    assert r["re_snippet"]["mean"] == pytest.approx(0, abs=1e-5) and r["rpe_rot"] == pytest.approx(0, abs=1e-5)
+    assert r["re_snippet"] == pytest.approx(0, abs=1e-6) and r["rpe_rot"] == pytest.approx(0, abs=1e-5)
     img = cv2.imread(str(png))
     assert img is not None and img.shape[1] > img.shape[0]
     left, right = img[:, : img.shape[1] // 2], img[:, img.shape[1] // 2 :]
@@ -181,7 +186,7 @@ def test_eval_pose_npy_noise_and_bad_input(tmp_path, capsys):
     assert main(["eval-pose", "--pred", str(tmp_path / "pred.npy"), "--gt", str(tmp_path / "gt.npy"),
                  "--json", str(tmp_path / "o.json")]) == 0
     r = _json(tmp_path / "o.json")
-    assert 0 < r["ate_sim3"] < 0.3 and r["ate_snippet"]["ci95"][0] <= r["ate_snippet"]["mean"] <= r["ate_snippet"]["ci95"][1]
+    assert 0 < r["ate_sim3"] < 0.3 and r["ate_snippet_ci95"][0] <= r["ate_snippet"] <= r["ate_snippet_ci95"][1]
     np.save(tmp_path / "short.npy", pred[:7])
     assert main(["eval-pose", "--pred", str(tmp_path / "short.npy"), "--gt", str(tmp_path / "gt.npy")]) == 2
     assert "7 poses" in capsys.readouterr().err

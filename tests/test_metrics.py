@@ -225,20 +225,23 @@ def test_pointcloud_frame_self_zero_and_1mm_shift():
     assert m1["rmse_log"] == pytest.approx(math.log(21 / 20))
 
 
-def test_mesh_metrics_plane_shift():
+def test_surface_metrics_plane_shift():
+    from recon.evaluation import surface_metrics
+
     quad = trimesh.Trimesh(vertices=[[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0]], faces=[[0, 1, 2], [0, 2, 3]])
     shifted = quad.copy()
     shifted.apply_translation([0, 0, 1.0])
-    same = M.mesh_metrics(quad, quad, n_samples=20000)
-    assert same["accuracy"] < 0.05  # different seeds: sampling spacing only
-    m = M.mesh_metrics(shifted, quad, n_samples=20000)
-    assert m["accuracy"] == pytest.approx(1.0, abs=0.05) and m["completeness"] == pytest.approx(1.0, abs=0.05)
-    # GT restricted to an observed part: completeness only over it
+    same = surface_metrics(quad, quad, n_samples=20000)
+    assert same.accuracy < 0.05  # different seeds: sampling spacing only
+    m = surface_metrics(shifted, quad, n_samples=20000)
+    assert m.accuracy == pytest.approx(1.0, abs=0.05) and m.completeness == pytest.approx(1.0, abs=0.05)
+    # GT given as a cloud of an observed part: completeness only over it (cloud used as is)
     seen = _plane_points(0.0, step=0.1, half=1.0)
-    m2 = M.mesh_metrics(quad, gt_points=seen, n_samples=20000)
-    assert m2["completeness"] < 0.05 and m2["accuracy"] > 1.0
+    m2 = surface_metrics(quad, seen, n_samples=20000)
+    assert m2.gt_kind == "cloud" and m2.n_gt_points == len(seen)
+    assert m2.completeness < 0.05 and m2.accuracy > 1.0
     # deterministic with a fixed seed
-    assert M.mesh_metrics(shifted, quad, n_samples=5000, seed=3) == M.mesh_metrics(shifted, quad, n_samples=5000, seed=3)
+    assert surface_metrics(shifted, quad, n_samples=5000, seed=3) == surface_metrics(shifted, quad, n_samples=5000, seed=3)
 
 
 # --------------------------------------------------------------------------- stats

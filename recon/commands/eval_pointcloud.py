@@ -1,12 +1,17 @@
-"""`recon eval-pointcloud`: Table 9's point-cloud metrics from depth, or mesh-to-mesh distances."""
+"""`recon eval-pointcloud`: Table 9's point-cloud metrics from depth, or mesh / cloud surface distances."""
 
-HELP = "evaluate point clouds from depth + K (Table 9), or a mesh against a GT mesh"
+HELP = "evaluate point clouds from depth + K (Table 9), or a mesh / point cloud against a GT mesh / cloud"
 DESCRIPTION = (
     "Depth mode: per frame, the prediction is prepared as in eval-depth (resize, median scaling, clamp), "
     "both depth maps are back-projected with K, and accuracy (pred -> nearest GT point, mm), sq_rel and "
     "rmse_log on per-point ranges |p| of pixel-matched points, completeness (GT -> pred), chamfer (their "
-    "mean) and fscore at --tau mm are computed. Mesh mode (--pred and --gt meshes): both surfaces are "
-    "sampled (--samples, --seed) and the same distances reported."
+    "mean) and fscore at --tau mm are computed; a `recon run` folder's depth.npz pairs keyframe-only runs "
+    "with their GT frames. Surface mode (--pred and --gt are .ply/.obj/... files): meshes are sampled "
+    "area-uniformly (--samples; pred with --seed, GT with --seed + 1), files without faces (e.g. SCARED's "
+    "point_cloud.obj) are point clouds used as they are (cloud-to-cloud). Crop rule: the GT keeps what lies "
+    "inside the prediction's axis-aligned bounding box grown by --crop-margin mm (a mesh: the triangles "
+    "whose centroid is inside, sampled afterwards; a cloud: its points inside); --no-crop uses all of it. "
+    "`recon run`'s summary.json uses the same function and defaults."
 )
 EPILOG = """\
 JSON keys, depth mode (exactly these):
@@ -15,51 +20,68 @@ JSON keys, depth mode (exactly these):
   n_frames, n_frames_total, n_frames_excluded
   per_frame           [{"frame", <6 metrics>, "scale", "n_valid", "n_excluded", "n_nonfinite"}]
   warnings            as eval-depth
+  protocol            as eval-depth
   settings            the options used, plus "K" (3x3 at the GT resolution)
-JSON keys, mesh mode (exactly these):
-  mode ("mesh"), accuracy, completeness, chamfer, fscore, precision, recall (floats, mm / fractions),
-  n_pred_points, n_gt_points, settings
+JSON keys, surface mode (exactly these):
+  mode ("mesh"), accuracy, completeness, chamfer, precision, recall, fscore (mm / fractions), tau,
+  n_pred_points, n_gt_points, pred_kind, gt_kind ("mesh" | "cloud"), crop_margin, n_samples, seed,
+  settings
 K: --intrinsics (.txt 3x3/4x4, .json {"K"} or fx/fy/cx/cy [+width/height], OpenCV .yaml M1), else the
-sequence's K, else the SCARED normalised K (fx=0.82W, fy=1.02H, centre) at the GT resolution."""
+sequence's K, else the SCARED normalised K (fx=0.82W, fy=1.02H, centre) at the GT resolution.
+Exit status 2 on unusable input (unreadable or empty clouds, no GT inside the crop, ...)."""
 
 
 def add_arguments(parser) -> None:
     import argparse
 
+    from recon.evaluation import DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES
+    from recon.metrics import DepthProtocol
+
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--pred", required=True, help="predicted depth (as eval-depth) or a mesh (.ply/.obj)")
-    parser.add_argument("--gt", required=True, help="GT depth (as eval-depth) or a GT mesh (.ply/.obj)")
+    parser.add_argument("--pred", required=True, help="predicted depth (as eval-depth), or a mesh / point cloud (.ply/.obj)")
+    parser.add_argument("--gt", required=True, help="GT depth (as eval-depth), or a GT mesh / point cloud (.ply/.obj)")
     parser.add_argument("--tau", type=float, default=1.0, help="F-score distance threshold in mm (default 1.0)")
-    parser.add_argument("--min-depth", type=float, default=1e-3, help="GT valid above this (mm) (default 1e-3)")
-    parser.add_argument("--max-depth", type=float, default=150.0, help="GT valid below this (mm) (default 150)")
+    parser.add_argument("--min-depth", type=float, default=DepthProtocol.min_depth,
+                        help=f"GT valid above this (mm) (default {DepthProtocol.min_depth:g})")
+    parser.add_argument("--max-depth", type=float, default=DepthProtocol.max_depth,
+                        help=f"GT valid below this (mm) (default {DepthProtocol.max_depth:g})")
     parser.add_argument("--no-median-scaling", action="store_true", help="use absolute predicted depths")
-    parser.add_argument("--disp", action="store_true", help="prediction is sigmoid disparity")
+    kind = parser.add_mutually_exclusive_group()
+    kind.add_argument("--disp", action="store_true", help="prediction is DepthNet's sigmoid disparity")
+    kind.add_argument("--scaled-disp", action="store_true", help="prediction is scaled disparity 1/depth (the reference's saved file)")
     parser.add_argument("--intrinsics", metavar="FILE", help="K at the GT resolution (default: sequence K, else SCARED normalised K)")
     parser.add_argument("--stride", type=int, default=1,
                         help="depth mode: keep every STRIDE-th pixel of both clouds (K adjusted); 2-4 speeds up full-resolution "
                              "SCARED frames 4-16x; accuracy is biased up by the sparser GT cloud (about the GT pixel spacing) (default 1)")
-    parser.add_argument("--samples", type=int, default=200000, help="mesh mode: surface samples per mesh (default 200000)")
-    parser.add_argument("--seed", type=int, default=0, help="mesh mode: sampling seed (default 0)")
-    parser.add_argument("--crop-to-pred-bbox", action="store_true", help="mesh mode: ignore GT outside the prediction's bounding box")
+    parser.add_argument("--samples", type=int, default=DEFAULT_SURFACE_SAMPLES,
+                        help=f"surface mode: samples per mesh (default {DEFAULT_SURFACE_SAMPLES})")
+    parser.add_argument("--seed", type=int, default=0, help="surface mode: sampling seed (default 0)")
+    crop = parser.add_mutually_exclusive_group()
+    crop.add_argument("--crop-margin", type=float, default=DEFAULT_CROP_MARGIN_MM, metavar="MM",
+                      help=f"surface mode: crop the GT to the prediction's bounding box grown by MM (default {DEFAULT_CROP_MARGIN_MM:g})")
+    crop.add_argument("--no-crop", action="store_true", help="surface mode: use all of the GT")
     parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
 
 
 def run(args) -> int:
     from pipelines.evaluate import PointCloudEvalConfig, evaluate_pointcloud, markdown_table
+    from recon.commands.eval_depth import pred_kind
     from recon.io import write_json_atomic
     from recon.metrics import CLOUD_METRICS, POINTCLOUD_METRICS
 
     cfg = PointCloudEvalConfig(pred=args.pred, gt=args.gt, tau=args.tau, min_depth=args.min_depth,
-                               max_depth=args.max_depth, median_scaling=not args.no_median_scaling, disp=args.disp,
-                               intrinsics=args.intrinsics, samples=args.samples, seed=args.seed,
-                               crop_to_pred_bbox=args.crop_to_pred_bbox, stride=args.stride, data_root=args.data_root)
+                               max_depth=args.max_depth, median_scaling=not args.no_median_scaling,
+                               pred_kind=pred_kind(args), intrinsics=args.intrinsics, samples=args.samples,
+                               seed=args.seed, crop_margin=None if args.no_crop else args.crop_margin,
+                               stride=args.stride, data_root=args.data_root)
     r = evaluate_pointcloud(cfg)
     if args.json:
         write_json_atomic(args.json, r)
     if r["mode"] == "mesh":
-        print("### mesh\n\n| metric | value |\n|---|---|")
+        print(f"### surface: {r['pred_kind']} ({r['n_pred_points']} points) vs GT {r['gt_kind']} "
+              f"({r['n_gt_points']} points)\n\n| metric | value |\n|---|---|")
         for k in CLOUD_METRICS:
             print(f"| {k} | {r[k]:.4f} |")
     else:

@@ -1,37 +1,57 @@
-"""`recon eval-pose`: 5-frame snippet ATE (SfMLearner), Sim(3) ATE, RPE and a trajectory plot."""
+"""`recon eval-pose`: the reference's snippet ATE / RE, evo's Sim(3) ATE, RPE and a trajectory plot."""
 
-HELP = "evaluate a predicted trajectory (snippet ATE, Sim(3) ATE, RPE; optional plot)"
+HELP = "evaluate a predicted trajectory (reference snippet ATE/RE, Sim(3) ATE as evo, RPE; optional plot)"
 DESCRIPTION = (
-    "Snippet ATE (SfMLearner protocol): every overlapping k-frame window is expressed relative to its "
-    "first camera, the prediction gets the least-squares scale, ATE = RMSE of the k positions; "
-    "re_snippet = mean rotation error (degrees) of frames 1..k-1 of the window. ate_sim3: RMSE after "
-    "Umeyama Sim(3) alignment of the whole trajectory; RPE: frame-to-frame errors after that scale."
+    "Protocol. ate_snippet / re_snippet: the reference's evaluate_pose.py. With the N relative motions "
+    "inv(T_{i+1}) T_i of each trajectory (camera i -> camera i+1), for i in range(0, N - 1) the window is "
+    "motions[i : i + snippet - 1] (the tail windows are shorter), chained from the identity by right "
+    "multiplication as the reference does; the prediction's positions get the least-squares scale "
+    "s = sum(g.p)/sum(|p|^2); ate = sqrt(sum |s p - g|^2) / k over the window's k positions; re = sum of "
+    "the rotation angles of the k chained rotations / k (radians); both are averaged over the windows "
+    "(std: np.std, as the reference prints). ate_sim3: RMSE of the positions after Umeyama Sim(3) "
+    "alignment of the whole trajectory, = `evo_ape tum gt.txt est.txt -as` (recon's TUM files are in m; "
+    "recon reports mm). ate_window_rmse: a different variant (full windows only, RMSE over positions "
+    "relative to each window's first camera). RPE: frame-to-frame errors after the Sim(3) scale, RMSE."
 )
 EPILOG = """\
-JSON keys (exactly these):
-  ate_snippet, ate_snippet_sfmlearner, re_snippet   {"mean", "std", "ci95": [lo, hi]} over snippets
-                      (ate_snippet_sfmlearner = sqrt(sum |e|^2)/k, the normalisation of SfMLearner's
-                      and the reference's code, = ate_snippet/sqrt(k))
-  ate_sim3, sim3_scale, rpe_trans, rpe_rot           floats (GT units; rpe_rot degrees, RMSE)
-  n_frames, n_snippets
-  per_snippet         [{"start", "ate", "ate_sfmlearner", "re", "scale"}]
+JSON keys (exactly these; positions in mm):
+  ate_sim3, sim3_scale                    floats
+  ate_snippet, ate_snippet_std, ate_snippet_ci95    the reference's snippet ATE (mean, np.std, [lo, hi])
+  re_snippet, re_snippet_std, re_snippet_ci95       the reference's snippet RE, radians
+  ate_window_rmse                         RMSE variant over full windows (null if too few poses)
+  rpe_trans, rpe_rot                      RMSE of frame-to-frame errors (mm, degrees)
+  n_poses, n_snippets, track_length
+  per_snippet         [{"start", "n_positions", "ate", "re", "scale"}]
+  association         {"method": "timestamps" | "index", "t_max_diff", "n_pred", "n_gt", "n_matched"}
   plot                the PNG path or null
   settings            the options used
-Inputs: TUM files, .npy/.npz (key data) arrays (N,4,4) camera-to-world, relative motions (N-1,4,4)
+Inputs: TUM files (timestamp tx ty tz qx qy qz qw; metres, seconds), KITTI files (12 values, metres),
+.npy/.npz (key data/poses/arr_0) arrays (N,4,4) camera-to-world in mm, relative motions (N-1,4,4)
 (entry i maps camera i into camera i+1) with --relative (pred) / --gt-relative (GT), `recon run`
-folders (trajectory.txt), `recon predict` folders (poses.npy, relative), or a sequence with GT poses."""
+folders (trajectory.txt), `recon predict` folders (poses.npy, relative), or a sequence with GT poses
+(frame i at i/--fps s). Two timestamped files are associated by timestamp like evo (--t-max-diff);
+otherwise lengths must match (a sequence's frame clock is used when they differ).
+Exit status 2 on unusable input (unknown format, lengths that cannot be paired, NaN poses)."""
 
 
 def add_arguments(parser) -> None:
     import argparse
 
+    from recon.evaluation import SNIPPET_TRACK_LENGTH
+    from recon.trajectory import DEFAULT_MAX_DIFF_S, NOMINAL_FPS
+
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--pred", required=True, help="predicted trajectory (TUM, .npy, run/predict folder)")
-    parser.add_argument("--gt", required=True, help="GT trajectory (TUM, .npy/.npz, or sequence spec with GT poses)")
-    parser.add_argument("--snippet", type=int, default=5, help="snippet length for the SfMLearner ATE (default 5)")
+    parser.add_argument("--pred", required=True, help="predicted trajectory (TUM, KITTI, .npy/.npz, run/predict folder)")
+    parser.add_argument("--gt", required=True, help="GT trajectory (TUM, KITTI, .npy/.npz, or sequence spec with GT poses)")
+    parser.add_argument("--snippet", type=int, default=SNIPPET_TRACK_LENGTH,
+                        help=f"positions per full snippet window (the reference's track_length, default {SNIPPET_TRACK_LENGTH})")
     parser.add_argument("--relative", action="store_true", help="--pred array holds relative motions (recon predict's poses.npy)")
     parser.add_argument("--gt-relative", action="store_true", help="--gt array holds relative motions (reference / export-gt pose exports)")
+    parser.add_argument("--t-max-diff", type=float, default=DEFAULT_MAX_DIFF_S,
+                        help=f"association by timestamp: max difference in seconds (evo's default {DEFAULT_MAX_DIFF_S})")
+    parser.add_argument("--fps", type=float, default=NOMINAL_FPS,
+                        help=f"frame rate giving a sequence's GT frames their timestamps (default {NOMINAL_FPS:g})")
     parser.add_argument("--plot", metavar="OUT.png", help="draw the Sim(3)-aligned trajectories (top and side views)")
     parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
@@ -42,15 +62,20 @@ def run(args) -> int:
     from recon.io import write_json_atomic
 
     cfg = PoseEvalConfig(pred=args.pred, gt=args.gt, snippet=args.snippet, relative=args.relative,
-                         gt_relative=args.gt_relative, plot=args.plot, data_root=args.data_root)
+                         gt_relative=args.gt_relative, t_max_diff=args.t_max_diff, fps=args.fps, plot=args.plot,
+                         data_root=args.data_root)
     r = evaluate_pose(cfg)
     if args.json:
         write_json_atomic(args.json, r)
-    print(f"### pose: {r['n_frames']} frames, {r['n_snippets']} snippets of {cfg.snippet}\n")
+    a = r["association"]
+    how = (f"associated by timestamp ({a['n_matched']} of {a['n_pred']} predicted poses)" if a["method"] == "timestamps"
+           else "paired by index")
+    print(f"### pose: {r['n_poses']} poses {how}, {r['n_snippets']} snippets (track length {r['track_length']})\n")
     print("| metric | value | 95% CI |\n|---|---|---|")
-    for k in ("ate_snippet", "ate_snippet_sfmlearner", "re_snippet"):
-        v = r[k]
-        print(f"| {k} | {v['mean']:.4f} ± {v['std']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |")
-    for k in ("ate_sim3", "sim3_scale", "rpe_trans", "rpe_rot"):
-        print(f"| {k} | {r[k]:.4f} | |")
+    for k, unit in (("ate_snippet", "mm"), ("re_snippet", "rad")):
+        lo, hi = r[f"{k}_ci95"]
+        print(f"| {k} ({unit}) | {r[k]:.4f} ± {r[k + '_std']:.4f} | [{lo:.4f}, {hi:.4f}] |")
+    for k in ("ate_sim3", "sim3_scale", "ate_window_rmse", "rpe_trans", "rpe_rot"):
+        if r[k] is not None:
+            print(f"| {k} | {r[k]:.4f} | |")
     return 0
