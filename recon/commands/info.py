@@ -2,17 +2,34 @@
 
 HELP = "print the summary of a sequence (layout, frames, intrinsics, ground truth)"
 DESCRIPTION = (
-    "Open a sequence (scared/d1k1, hamlyn/NAME, synthetic/NAME or a folder path; layouts in "
-    "data/README.md) and print its summary. With --check every frame, GT depth map and pose is "
-    "read and validated, which finds corrupt, truncated or odd-sized frames anywhere in the sequence."
+    "Open a sequence (scared/d1k1, hamlyn/NAME, synthetic/NAME, a folder path or a video file; "
+    "layouts and intrinsics formats in data/README.md) and print its summary, including the "
+    "intrinsics the frames are read with and whether they are undistorted. With --check every "
+    "frame, GT depth map and pose is read and validated, which finds corrupt, truncated or "
+    "odd-sized frames anywhere in the sequence."
 )
+
+
+def add_input_arguments(parser) -> None:
+    """--data-root, --intrinsics and --no-undistort: how a --sequence/--input spec is opened
+    (shared by the commands that read sequences)."""
+    parser.add_argument("--data-root", default=None,
+                        help="data root that specs are looked up in (default: $RECON_DATA, else ./data)")
+    parser.add_argument("--intrinsics", default=None, metavar="FILE|fx,fy,cx,cy",
+                        help="camera intrinsics replacing the sequence's own: a 3x3 text matrix, an OpenCV "
+                             "YAML/XML calibration (M1/D1, camera_matrix/distortion_coefficients), a JSON "
+                             "{fx, fy, cx, cy[, dist], width, height}, or fx,fy,cx,cy inline; values for "
+                             "another resolution are rescaled")
+    parser.add_argument("--no-undistort", dest="undistort", action="store_false",
+                        help="read frames as recorded even when distortion coefficients are known "
+                             "(by default they are undistorted)")
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--sequence", "-s", required=True,
-                        help="sequence spec (scared/d1k1, hamlyn/NAME, synthetic/NAME) or folder path")
-    parser.add_argument("--data-root", default=None,
-                        help="data root that specs are looked up in; None means $RECON_DATA, else ./data")
+                        help="sequence spec (scared/d1k1, hamlyn/NAME, synthetic/NAME), folder or video file "
+                             "(.mp4, .avi, .mov, .mkv)")
+    add_input_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     parser.add_argument("--check", action="store_true",
                         help="read and validate every frame (and GT depth/pose) instead of only the first")
@@ -36,7 +53,7 @@ def run(args) -> int:
 
     from recon.data import open_sequence
 
-    seq = open_sequence(args.sequence, args.data_root)
+    seq = open_sequence(args.sequence, args.data_root, intrinsics=args.intrinsics, undistort=args.undistort)
     summary = seq.summary()
     if args.check:
         summary["check"] = check_sequence(seq, progress=sys.stderr.isatty())
@@ -46,7 +63,8 @@ def run(args) -> int:
     rows = []
     for key, value in summary.items():
         if isinstance(value, dict):
-            value = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in value.items())
+            value = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in value.items()
+                              if v is not None)
         rows.append((key, value))
     width = max(len(k) for k, _ in rows)
     for k, v in rows:

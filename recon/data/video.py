@@ -21,6 +21,7 @@ than ``len()`` says.
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,9 @@ class VideoFrames:
         import cv2
 
         if self._cap is None:
+            # FFmpeg's own log lines ("moov atom not found") would precede the one-line ReconError that
+            # says what is wrong; read once, at the process's first capture. A user's setting wins.
+            os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
             cap = cv2.VideoCapture(str(self.path))
             if not cap.isOpened():
                 raise ReconError(f"{self.path}: cannot open video (corrupt, truncated, empty or unsupported "
