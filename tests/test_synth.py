@@ -331,7 +331,8 @@ def test_cli_names_match_library():
     import recon.commands.synth as cmd
     import recon.synth as synth
 
-    assert (cmd.SCENES, cmd.LIGHTINGS, cmd.LAYOUTS) == (synth.SCENES, synth.LIGHTING_NAMES, synth.LAYOUTS)
+    assert (cmd.SCENES, cmd.LIGHTINGS, cmd.LAYOUTS, cmd.FORMATS) == \
+        (synth.SCENES, synth.LIGHTING_NAMES, synth.LAYOUTS, synth.FORMATS)
 
 
 # ----------------------------------------------------------------------------- anti-aliasing
@@ -386,3 +387,75 @@ def test_sequence_is_current_checks_version_and_frames(tmp_path):
     assert not sequence_is_current(tmp_path, 60)
     (tmp_path / "sequence.json").write_text(json.dumps({"version": GENERATOR_VERSION - 1, "frames": 100}))
     assert not sequence_is_current(tmp_path, 100)
+
+
+# ----------------------------------------------------------------------------- --format video (issue 11)
+def _read_video(path: Path) -> tuple[list[np.ndarray], float]:
+    cap = cv2.VideoCapture(str(path))
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    return frames, fps
+
+
+def _all_files(root: Path) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")}
+
+
+@pytest.mark.parametrize("layout", ["scared", "scared-download"])
+def test_video_format_writes_only_clip_and_K(seqs, tmp_path, capsys, layout):
+    n, w, h = 5, 64, 48
+    out, gt = tmp_path / "user", tmp_path / "hidden"
+    args = ["synth", "--out", str(out), "--format", "video", "--frames", str(n), "--size", f"{w}x{h}",
+            "--seed", str(SEED), "--lighting", "severe", "--layout", layout, "--no-progress"]
+    assert main(args) == 0
+    assert "clip.mp4" in capsys.readouterr().out
+    assert _all_files(out) == {"clip.mp4", "K.txt"}  # no GT, no metadata: what a user holds
+    np.testing.assert_allclose(np.loadtxt(out / "K.txt"), _K(w, h), rtol=1e-9)
+    frames, fps = _read_video(out / "clip.mp4")
+    assert len(frames) == n and frames[0].shape == (h, w, 3) and fps == pytest.approx(25.0)
+    # the GT, only where asked for and elsewhere: the tree of the same frames
+    assert main(args + ["--gt-dir", str(gt), "--overwrite"]) == 0
+    assert "GT of the same frames" in capsys.readouterr().out
+    assert _all_files(out) == {"clip.mp4", "K.txt"}
+    assert "sequence.json" in _all_files(gt) and json.loads((gt / "sequence.json").read_text())["layout"] == layout
+    reference = _gen(seqs["root"], f"ref-{layout}", lighting="severe", frames=n, width=w, height=h)
+    for i, frame in enumerate(_read_video(out / "clip.mp4")[0]):
+        left = cv2.imread(str(reference / "image_02/data" / f"{i + 1:010d}.png"))
+        assert np.abs(frame.astype(float) - left).mean() < 8.0  # mp4v is lossy
+    if layout == "scared":  # the hidden tree is exactly what --format tree writes
+        for i in range(n):
+            name = f"image_02/data/{i + 1:010d}.png"
+            assert (gt / name).read_bytes() == (reference / name).read_bytes()
+        assert (gt / "image_02/data/groundtruth/scene_points000004.tiff").read_bytes() == \
+            (reference / "image_02/data/groundtruth/scene_points000004.tiff").read_bytes()
+    else:
+        assert (gt / "data" / "rgb.mp4").is_file() and (gt / "data" / "scene_points.tar.gz").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hidden", "user"]  # no temporary folders left
+
+
+def test_video_format_library_call(tmp_path):
+    out = generate(SynthConfig(frames=2, width=64, height=48), tmp_path / "v", progress=False, output_format="video")
+    assert _all_files(out) == {"clip.mp4", "K.txt"}
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--format", "mp4"], "--format 'mp4': unknown format; choose one of tree, video"),
+    (["--gt-dir", "{tmp}/gt"], "only with --format video"),
+    (["--format", "video", "--gt-dir", "{tmp}/out/gt"], "must lie outside --out"),
+    (["--format", "video", "--gt-dir", "{tmp}"], "must lie outside --out"),
+    (["--format", "video", "--gt-dir", "{tmp}/full"], "full: folder exists and is not empty"),
+])
+def test_video_format_bad_input(tmp_path, capsys, extra, needle):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("x")
+    extra = [e.replace("{tmp}", str(tmp_path)) for e in extra]
+    code = main(["synth", "--out", str(tmp_path / "out"), "--frames", "2", "--size", "64x48", "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full"]  # nothing written

@@ -5,13 +5,16 @@ DESCRIPTION = (
     "Render a synthetic endoscopy sequence (Open3D ray casting) with exact ground truth and write it "
     "in the SCARED layout: RGB frames, per-pixel XYZ (mm) TIFFs, per-frame camera-pose JSON, "
     "endoscope_calibration.yaml, gt_mesh.ply (mm, first camera's frame) and sequence.json. "
-    "Intrinsics: fx = 0.82 W, fy = 1.02 H, principal point at the centre. Deterministic per --seed."
+    "Intrinsics: fx = 0.82 W, fy = 1.02 H, principal point at the centre. Deterministic per --seed. "
+    "--format video writes only clip.mp4 and K.txt instead: an input like a user's own video, without GT "
+    "(--gt-dir keeps the same frames' SCARED tree elsewhere for evaluation)."
 )
 
 # the valid names (validated, with a one-line error, by recon.synth.SynthConfig.validate)
 SCENES = ("abdomen", "colon")
 LIGHTINGS = ("constant", "endoscope", "severe")
 LAYOUTS = ("scared", "scared-download")
+FORMATS = ("tree", "video")
 
 
 def add_arguments(parser) -> None:
@@ -30,25 +33,44 @@ def add_arguments(parser) -> None:
     parser.add_argument("--layout", default="scared", metavar="{" + ",".join(LAYOUTS) + "}",
                         help="scared: extracted PNG/TIFF/JSON tree (image_02/data/...); scared-download: "
                              "data/rgb.mp4 (left over right view) with frame_data.tar.gz and scene_points.tar.gz")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out folder")
+    parser.add_argument("--format", default="tree", metavar="{" + ",".join(FORMATS) + "}", dest="output_format",
+                        help="tree: the SCARED tree of --layout with all GT; video: only --out/clip.mp4 (left view, "
+                             "mp4v, 25 fps) and --out/K.txt (3x3 intrinsics at the video's size), no GT")
+    parser.add_argument("--gt-dir", default=None, metavar="DIR",
+                        help="with --format video: also write the same frames' SCARED tree (--layout, all GT) "
+                             "into DIR, outside --out, for evaluating against the hidden GT")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing non-empty --out (and --gt-dir) folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args) -> int:
     import json
     import time
+    from pathlib import Path
 
     from recon.synth import SynthConfig, generate, parse_size
+    from recon.synth.writer import VIDEO_FPS
 
     width, height = parse_size(args.size)
     cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
                       seed=args.seed, layout=args.layout).validate()
     start = time.perf_counter()
-    out = generate(cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite)
-    meta = json.loads((out / "sequence.json").read_text())
+    out = generate(cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite,
+                   output_format=args.output_format, gt_dir=args.gt_dir)
+    what = f"{cfg.frames} frames {width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}"
+    took = f"{time.perf_counter() - start:.1f} s"
+    if args.output_format == "video":
+        print(f"wrote {out / 'clip.mp4'} and {out / 'K.txt'} (no GT) in {took}: {what}, {VIDEO_FPS:g} fps")
+        if args.gt_dir is None:
+            return 0
+        tree = Path(args.gt_dir)
+        print(f"  GT of the same frames: {tree} ({cfg.layout} layout)")
+    else:
+        tree = out
+        print(f"wrote {out} ({cfg.layout} layout) in {took}: {what}")
+    meta = json.loads((tree / "sequence.json").read_text())
     d, tr, rot = meta["depth_mm"], meta["translation_mm_per_frame"], meta["rotation_deg_per_frame"]
-    print(f"wrote {out} ({cfg.layout} layout) in {time.perf_counter() - start:.1f} s: {cfg.frames} frames "
-          f"{width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}")
     print(f"  depth {d['min']:.1f}-{d['max']:.1f} mm (median {d['median_of_frame_medians']:.1f}), "
           f"valid pixels >= {100 * meta['valid_fraction_min']:.1f}%; motion per frame "
           f"{tr['median']:.2f} mm (max {tr['max']:.2f}), {rot['median']:.2f} deg (max {rot['max']:.2f})")

@@ -4,6 +4,8 @@
 smooth camera trajectory inside it, ray-casts every frame with Open3D and writes a SCARED-style
 tree: RGB frames, per-pixel XYZ ground truth (mm, current camera), ``camera-pose`` per frame,
 the calibration, ``gt_mesh.ply`` (mm, first camera's frame) and ``sequence.json``.
+``generate(..., output_format="video")`` writes only ``clip.mp4`` + ``K.txt`` instead (no GT;
+optionally the same frames' tree into ``gt_dir``).
 
 The world frame of everything written is the first (left) camera's frame. Intrinsics follow
 the SCARED normalisation: fx = 0.82 W, fy = 1.02 H, cx = 0.5 W, cy = 0.5 H. The output is
@@ -16,7 +18,7 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterator, Literal, get_args
 
@@ -27,9 +29,11 @@ from recon.errors import ReconError
 Scene = Literal["abdomen", "colon"]
 LightingName = Literal["constant", "endoscope", "severe"]
 Layout = Literal["scared", "scared-download"]
+OutputFormat = Literal["tree", "video"]
 SCENES: tuple[str, ...] = get_args(Scene)
 LIGHTING_NAMES: tuple[str, ...] = get_args(LightingName)
 LAYOUTS: tuple[str, ...] = get_args(Layout)
+FORMATS: tuple[str, ...] = get_args(OutputFormat)
 GENERATOR_VERSION = 2  # 2: anti-aliased texture and a lens blur
 STEREO_BASELINE_MM = 4.0  # right camera of the download layout: left camera moved +4 mm along x
 MIN_SIZE, MAX_SIZE = 32, 4096
@@ -49,13 +53,13 @@ class SynthConfig:
 
     def validate(self) -> "SynthConfig":
         """Raise ReconError (one line, naming the value and the fix) for invalid fields."""
-        for field, value, choices in (("scene", self.scene, SCENES), ("lighting", self.lighting, LIGHTING_NAMES),
-                                      ("layout", self.layout, LAYOUTS)):
+        for name, value, choices in (("scene", self.scene, SCENES), ("lighting", self.lighting, LIGHTING_NAMES),
+                                     ("layout", self.layout, LAYOUTS)):
             if value not in choices:
-                raise ReconError(f"--{field} {value!r}: unknown {field}; choose one of {', '.join(choices)}")
-        for field, value in (("width", self.width), ("height", self.height)):
+                raise ReconError(f"--{name} {value!r}: unknown {name}; choose one of {', '.join(choices)}")
+        for name, value in (("width", self.width), ("height", self.height)):
             if not isinstance(value, (int, np.integer)) or not MIN_SIZE <= value <= MAX_SIZE or value % 2:
-                raise ReconError(f"--size: {field} {value!r} is invalid; width and height must be even integers "
+                raise ReconError(f"--size: {name} {value!r} is invalid; width and height must be even integers "
                                  f"in {MIN_SIZE}-{MAX_SIZE} (e.g. --size 320x256)")
         if not isinstance(self.frames, (int, np.integer)) or not 1 <= self.frames <= 100000:
             raise ReconError(f"--frames {self.frames!r}: must be an integer in 1-100000")
@@ -219,59 +223,118 @@ class SyntheticScene:
             yield RenderedFrame(i, left, right, hit, self.poses[i])
 
 
-def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False) -> Path:
+@dataclass
+class _DepthStats:
+    """Running GT statistics of the written frames (for ``sequence.json``)."""
+
+    depth_min: float = np.inf
+    depth_max: float = 0.0
+    depth_medians: list[float] = field(default_factory=list)
+    valid_fraction: list[float] = field(default_factory=list)
+
+    def add(self, hit) -> None:
+        d = hit.depth[hit.valid]
+        if d.size:
+            self.depth_min, self.depth_max = min(self.depth_min, float(d.min())), max(self.depth_max, float(d.max()))
+            self.depth_medians.append(float(np.median(d)))
+        self.valid_fraction.append(float(hit.valid.mean()))
+
+
+def _write_tree_files(root: Path, cfg: SynthConfig, synthetic: SyntheticScene, stats: _DepthStats,
+                      right_view: bool) -> None:
+    """Calibration, ``gt_mesh.ply`` and ``sequence.json`` of a SCARED tree (after its frames)."""
+    from recon.synth.trajectory import motion_per_frame
+    from recon.synth.writer import write_calibration, write_mesh_ply
+
+    K = cfg.K
+    write_calibration(root / "endoscope_calibration.yaml", K, STEREO_BASELINE_MM)
+    write_mesh_ply(root / "gt_mesh.ply", synthetic.mesh)
+    trans, rot = motion_per_frame(synthetic.poses)
+    meta = {"generator": "recon.synth", "version": GENERATOR_VERSION, "scene": cfg.scene,
+            "lighting": cfg.lighting, "seed": int(cfg.seed), "frames": int(cfg.frames),
+            "width": int(cfg.width), "height": int(cfg.height), "K": K.tolist(), "layout": cfg.layout,
+            "units": "mm", "world_frame": "first left camera (OpenCV axes)",
+            "stereo_baseline_mm": STEREO_BASELINE_MM,
+            "right_view": ("rendered from the left camera moved +4 mm along its x axis"
+                           if right_view else "not written"),
+            "depth_mm": {"min": stats.depth_min if np.isfinite(stats.depth_min) else 0.0,
+                         "median_of_frame_medians": float(np.median(stats.depth_medians))
+                         if stats.depth_medians else 0.0,
+                         "max": stats.depth_max},
+            "valid_fraction_min": float(min(stats.valid_fraction)),
+            "translation_mm_per_frame": _stats(trans), "rotation_deg_per_frame": _stats(rot),
+            "config": asdict(cfg)}
+    (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _destinations(out_dir: Path, output_format: str, gt_dir) -> tuple[Path | None, Path | None]:
+    """(video folder or None, SCARED tree folder or None) after checking the format and --gt-dir."""
+    if output_format not in FORMATS:
+        raise ReconError(f"--format {output_format!r}: unknown format; choose one of {', '.join(FORMATS)}")
+    if output_format == "tree":
+        if gt_dir is not None:
+            raise ReconError(f"--gt-dir {gt_dir}: only with --format video (the tree format writes its GT into --out)")
+        return None, out_dir
+    if gt_dir is None:
+        return out_dir, None
+    gt_dir = Path(gt_dir)
+    a, b = out_dir.resolve(), gt_dir.resolve()
+    if a == b or a in b.parents or b in a.parents:
+        raise ReconError(f"--gt-dir {gt_dir}: must lie outside --out {out_dir} (and not contain it): the video "
+                         "folder holds only clip.mp4 and K.txt")
+    return out_dir, gt_dir
+
+
+def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False,
+             output_format: OutputFormat = "tree", gt_dir: str | os.PathLike | None = None) -> Path:
     """Render and write a synthetic sequence into ``out_dir``; returns ``out_dir`` as a Path.
 
-    Everything is written into a temporary folder next to ``out_dir`` that is renamed at the
-    end, so an interrupted run leaves nothing half-written. An existing non-empty ``out_dir``
-    is an error unless ``overwrite``.
+    output_format ``tree``: the SCARED tree of ``cfg.layout`` with all GT. ``video``: only
+    ``clip.mp4`` (the left view, mp4v at ``VIDEO_FPS``) and ``K.txt`` (3x3 at its resolution),
+    the input a user without GT holds; with ``gt_dir``, the same frames' SCARED tree (of
+    ``cfg.layout``) is written there too, for evaluating against the hidden GT.
+
+    Everything is written into temporary folders next to the destinations that are renamed at
+    the end, so an interrupted run leaves nothing half-written. An existing non-empty
+    destination is an error unless ``overwrite``.
     """
     from recon.geometry import invert_transform_np
-    from recon.synth.trajectory import motion_per_frame
-    from recon.synth.writer import WRITERS, write_calibration, write_mesh_ply
+    from recon.synth.writer import WRITERS, ClipWriter
 
     cfg.validate()
     out_dir = Path(out_dir)
-    _prepare_destination(out_dir, overwrite)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    video_dir, tree_dir = _destinations(out_dir, output_format, gt_dir)
+    dests = [d for d in (video_dir, tree_dir) if d is not None]
+    for d in dests:
+        _prepare_destination(d, overwrite)
+    tmps: dict[Path, Path] = {}
     try:
-        K = cfg.K
-        writer_cls = WRITERS[cfg.layout]
+        for d in dests:
+            d.parent.mkdir(parents=True, exist_ok=True)
+            tmps[d] = Path(tempfile.mkdtemp(prefix=f".{d.name}.tmp-", dir=d.parent))
         synthetic = SyntheticScene(cfg)
-        mesh, poses = synthetic.mesh, synthetic.poses
-        writer = writer_cls(tmp, K, STEREO_BASELINE_MM, cfg.width, cfg.height)
-        depth_min, depth_max, depth_medians, valid_fraction = np.inf, 0.0, [], []
+        writers = []
+        if video_dir is not None:
+            writers.append(ClipWriter(tmps[video_dir], cfg.K, cfg.width, cfg.height))
+        if tree_dir is not None:
+            writers.append(WRITERS[cfg.layout](tmps[tree_dir], cfg.K, STEREO_BASELINE_MM, cfg.width, cfg.height))
+        right_view = any(w.needs_right_view for w in writers)
+        stats = _DepthStats()
         try:
-            for fr in synthetic.frames(progress=progress, right_view=writer_cls.needs_right_view):
-                hit = fr.hit
-                writer.write(fr.index, fr.left, fr.right, hit.points, invert_transform_np(fr.T_first_cam))
-                d = hit.depth[hit.valid]
-                if d.size:
-                    depth_min, depth_max = min(depth_min, float(d.min())), max(depth_max, float(d.max()))
-                    depth_medians.append(float(np.median(d)))
-                valid_fraction.append(float(hit.valid.mean()))
+            for fr in synthetic.frames(progress=progress, right_view=right_view):
+                camera_pose = invert_transform_np(fr.T_first_cam)
+                for w in writers:
+                    w.write(fr.index, fr.left, fr.right, fr.hit.points, camera_pose)
+                stats.add(fr.hit)
         finally:
-            writer.close()
-        write_calibration(tmp / "endoscope_calibration.yaml", K, STEREO_BASELINE_MM)
-        write_mesh_ply(tmp / "gt_mesh.ply", mesh)
-        trans, rot = motion_per_frame(poses)
-        meta = {"generator": "recon.synth", "version": GENERATOR_VERSION, "scene": cfg.scene,
-                "lighting": cfg.lighting, "seed": int(cfg.seed), "frames": int(cfg.frames),
-                "width": int(cfg.width), "height": int(cfg.height), "K": K.tolist(), "layout": cfg.layout,
-                "units": "mm", "world_frame": "first left camera (OpenCV axes)",
-                "stereo_baseline_mm": STEREO_BASELINE_MM,
-                "right_view": ("rendered from the left camera moved +4 mm along its x axis"
-                               if writer_cls.needs_right_view else "not written"),
-                "depth_mm": {"min": depth_min if np.isfinite(depth_min) else 0.0,
-                             "median_of_frame_medians": float(np.median(depth_medians)) if depth_medians else 0.0,
-                             "max": depth_max},
-                "valid_fraction_min": float(min(valid_fraction)),
-                "translation_mm_per_frame": _stats(trans), "rotation_deg_per_frame": _stats(rot),
-                "config": asdict(cfg)}
-        (tmp / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
-        _move_into_place(tmp, out_dir)
+            for w in writers:
+                w.close()
+        if tree_dir is not None:
+            _write_tree_files(tmps[tree_dir], cfg, synthetic, stats, WRITERS[cfg.layout].needs_right_view)
+        for d in dests:
+            _move_into_place(tmps[d], d)
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        for tmp in tmps.values():
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
     return out_dir

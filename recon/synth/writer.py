@@ -10,6 +10,9 @@ Both also get ``endoscope_calibration.yaml`` (written by ``write_calibration``).
 write into whatever folder they are given; ``recon.synth.generate`` gives them a temporary
 folder that it renames when everything is written.
 
+``ClipWriter`` is the user-like input without ground truth (``recon synth --format video``):
+``clip.mp4`` (the left view) and ``K.txt`` (its 3x3 intrinsics), nothing else.
+
 TIFFs: float32, 3 channels, stored so that ``cv2.imread(p, cv2.IMREAD_UNCHANGED)`` returns
 ``[Z, Y, X]`` (OpenCV's BGR order), millimetres in the current left camera frame, 0 = no hit.
 ``camera-pose`` maps points of the first camera's frame into the current camera.
@@ -24,6 +27,9 @@ import tarfile
 from pathlib import Path
 
 import numpy as np
+
+VIDEO_FPS = 25.0  # frame rate written into the videos (SCARED's endoscope records 25 fps)
+VIDEO_FOURCC = "mp4v"  # in every opencv-python wheel with FFmpeg
 
 
 def scene_points_bgr(points: np.ndarray) -> np.ndarray:
@@ -121,24 +127,57 @@ def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
     tar.addfile(info, io.BytesIO(data))
 
 
+def open_video(path: Path, fps: float, width: int, height: int, fallback: str):
+    """An OpenCV mp4v writer of ``width x height`` frames (BGR uint8); ReconError naming the
+    file and ``fallback`` (what to use instead) when this OpenCV build cannot write it."""
+    import cv2
+
+    video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), float(fps), (int(width), int(height)))
+    if not video.isOpened():
+        from recon.errors import ReconError
+
+        raise ReconError(f"{path}: OpenCV cannot write {VIDEO_FOURCC} video here; "
+                         f"install an opencv-python build with FFmpeg or use {fallback}")
+    return video
+
+
+def write_K_txt(path: Path, K: np.ndarray) -> None:
+    """The 3x3 K as three lines of whitespace-separated numbers (what ``--intrinsics K.txt`` reads)."""
+    np.savetxt(path, np.asarray(K, np.float64).reshape(3, 3), fmt="%.10g")
+
+
+class ClipWriter:
+    """A plain video under ``root``: ``clip.mp4`` (left view, mp4v, ``fps``) and ``K.txt`` (3x3 at
+    the video's resolution). No ground truth: the points and poses given to ``write`` are dropped."""
+
+    needs_right_view = False
+
+    def __init__(self, root: Path, K: np.ndarray, width: int, height: int, fps: float = VIDEO_FPS):
+        root = Path(root)
+        root.mkdir(parents=True, exist_ok=True)
+        self.video = open_video(root / "clip.mp4", fps, width, height, "--format tree")
+        write_K_txt(root / "K.txt", K)
+
+    def write(self, index: int, left: np.ndarray, right: np.ndarray | None, points: np.ndarray,
+              camera_pose: np.ndarray) -> None:
+        """left: (H, W, 3) uint8 RGB; the other arguments are ignored (no GT is written)."""
+        self.video.write(np.ascontiguousarray(left[..., ::-1]))
+
+    def close(self) -> None:
+        self.video.release()
+
+
 class ScaredDownloadWriter:
     """The download layout under ``root``: ``data/rgb.mp4`` + the two tar.gz archives."""
 
     needs_right_view = True
 
-    def __init__(self, root: Path, K: np.ndarray, baseline_mm: float, width: int, height: int, fps: float = 25.0):
-        import cv2
-
+    def __init__(self, root: Path, K: np.ndarray, baseline_mm: float, width: int, height: int,
+                 fps: float = VIDEO_FPS):
         self.dir = Path(root) / "data"
         self.dir.mkdir(parents=True)
         self.K, self.baseline = K, baseline_mm
-        self.video = cv2.VideoWriter(str(self.dir / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                                     (int(width), 2 * int(height)))
-        if not self.video.isOpened():
-            from recon.errors import ReconError
-
-            raise ReconError(f"{self.dir / 'rgb.mp4'}: OpenCV cannot write mp4v video here; "
-                             "install an opencv-python build with FFmpeg or use --layout scared")
+        self.video = open_video(self.dir / "rgb.mp4", fps, width, 2 * int(height), "--layout scared")
         self.frames_tar = _open_tar_gz(self.dir / "frame_data.tar.gz")
         self.points_tar = _open_tar_gz(self.dir / "scene_points.tar.gz")
 
