@@ -228,6 +228,7 @@ def evaluate_run(weights: Path, test_specs: list[str], data_root: Path, setting:
     from recon import metrics as M
     from recon.checkpoints import load_networks
     from recon.data import open_sequence
+    from recon.evaluation import DepthEvaluator, DepthProtocol
     from recon.inference import Predictor
     from recon.stats import summarize
 
@@ -241,13 +242,13 @@ def evaluate_run(weights: Path, test_specs: list[str], data_root: Path, setting:
         seq = open_sequence(spec, data_root)
         frames, images = _load_frames(seq, size)
         depth = pred.depth(images)[:, 0].numpy()
+        ev = DepthEvaluator(DepthProtocol(max_depth=MAX_DEPTH_MM), label=spec)
         for f, d in zip(frames, depth):
-            try:
-                m = M.depth_metrics(d, f.depth, min_depth=1e-3, max_depth=MAX_DEPTH_MM, median_scaling=True)
-            except ValueError as exc:
-                excluded.append({"sequence": spec, "frame": f.index, "why": str(exc)})
+            row = ev.add(f.index, d, f.depth)
+            if row is None:
+                excluded.append({"sequence": spec, "frame": f.index, "why": ev.warnings[-1]["message"]})
                 continue
-            per_frame.append({"sequence": spec, "frame": f.index, **m})
+            per_frame.append({"sequence": spec, "frame": f.index, **row.metrics})
         # PoseNet on (source = i+1, target = i) gives T_{i+1 <- i}; chained to camera-to-world
         T_next_prev = pred.relative_poses(images[1:], images[:-1]).numpy()
         traj = geometry.chain_relative_poses_np(T_next_prev)
@@ -335,6 +336,7 @@ def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict
 
     from recon import metrics as M
     from recon.data import open_sequence
+    from recon.evaluation import DepthEvaluator, DepthProtocol
     from recon.io import write_json_atomic
     from recon.stats import summarize
 
@@ -344,18 +346,15 @@ def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict
     _, test = sequences(setting, lighting)
     if not all((out / "data" / "synthetic" / n / "sequence.json").is_file() for n in test):
         return None
-    rows = []
+    ev = DepthEvaluator(DepthProtocol(max_depth=MAX_DEPTH_MM), label="constant depth")
     for name in test:
         seq = open_sequence(f"synthetic/{name}", out / "data")
         for i in range(len(seq)):
             gt = seq.frame(i, size=(setting.width, setting.height)).depth
-            try:
-                rows.append(M.depth_metrics(np.ones_like(gt), gt, 1e-3, MAX_DEPTH_MM, median_scaling=True))
-            except ValueError:
-                continue
-    if not rows:
+            ev.add(i, np.ones_like(gt), gt)  # frames without valid GT are skipped
+    if not ev.rows:
         return None
-    ref = {"depth": {k: summarize([r[k] for r in rows]) for k in M.DEPTH_METRICS}, "n_frames": len(rows)}
+    ref = {"depth": {k: summarize([r.metrics[k] for r in ev.rows]) for k in M.DEPTH_METRICS}, "n_frames": ev.n_frames}
     write_json_atomic(cache, ref)
     return ref
 

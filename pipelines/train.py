@@ -432,15 +432,16 @@ def _init_imagenet(networks, cfg: TrainConfig, d: Dist) -> None:
 
 # --------------------------------------------------------------------------- validation & samples
 def validate(networks, cfg: TrainConfig, device: torch.device, autocast) -> dict[str, float] | None:
-    """Mean Table 2 depth metrics (median scaling) over ``data.val_frames`` frames of each
-    validation sequence with GT depth; None when there is none."""
+    """Mean Table 2 depth metrics over ``data.val_frames`` frames of each validation sequence with
+    GT depth (``recon.evaluation.DepthEvaluator``, the protocol of ``recon eval-depth --disp``:
+    sigmoid disparity resized as disparity, then inverted; per-frame median scaling); None when
+    there is none."""
     if not cfg.data.val:
         return None
-    from recon import geometry
     from recon.data import open_sequence
-    from recon.metrics import DEPTH_METRICS, depth_metrics
+    from recon.evaluation import DepthEvaluator, DepthProtocol
 
-    rows = []
+    ev = DepthEvaluator(DepthProtocol(), pred_kind="sigmoid", label="validation")
     was_training = networks.depth.training
     networks.depth.eval()
     for spec in cfg.data.val:
@@ -454,15 +455,9 @@ def validate(networks, cfg: TrainConfig, device: torch.device, autocast) -> dict
             img = torch.from_numpy(np.ascontiguousarray(small.image)).permute(2, 0, 1)[None].to(device)
             with torch.no_grad(), autocast():
                 disp = networks.depth(img).disp[0].float()
-            depth = geometry.disp_to_depth(disp)[1][0, 0].cpu().numpy()
-            try:
-                rows.append(depth_metrics(depth, full.depth))
-            except ValueError:
-                continue
+            ev.add(int(i), disp[0, 0].cpu().numpy(), full.depth)  # frames without valid GT are skipped
     networks.depth.train(was_training)
-    if not rows:
-        return None
-    return {k: float(np.mean([r[k] for r in rows])) for k in DEPTH_METRICS}
+    return ev.means()
 
 
 def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> list[Path]:
