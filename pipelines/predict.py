@@ -1,20 +1,31 @@
-"""Prediction: per-frame disparity/depth and consecutive relative poses for images or a folder.
+"""Prediction: per-frame disparity/depth and consecutive relative poses for any input recon reads.
 
-    summary = predict(PredictConfig(weights="weights/", input="frames/", out="pred/"))
+    summary = predict(PredictConfig(weights="weights/", input="clip.mp4", out="pred/"))
+
+``input`` is what ``recon.data.open_sequence`` opens (a video file, an image folder, one image,
+``scared/...``, ``hamlyn/...``, ``synthetic/...`` specs, the SCARED download layout), opened
+without requiring intrinsics: predict needs no camera model, but frames are undistorted when
+distortion coefficients are known (from the sequence or ``intrinsics``) unless ``undistort`` is off.
+
+Network size: ``size`` if given, else the weights' trained input size (``recon.checkpoints.
+load_weights``: the one size rule ``run`` uses too).
 
 Writes to ``out``: ``disp.npy`` (N, H, W) float32, the scale-0 sigmoid disparity at the network
 resolution; ``depth.npy`` (N, H, W) float32, ``disp_to_depth`` with min 0.1 / max 150 (network
-units); for a folder of N >= 2 frames ``poses.npy`` (N-1, 4, 4) float64, entry i = PoseNet on
-the pair (source = frame i+1, target = frame i), channel order [source, target], as a matrix
+units); for N >= 2 frames ``poses.npy`` (N-1, 4, 4) float64, entry i = PoseNet on the pair
+(source = frame i+1, target = frame i), channel order [source, target], as a matrix
 ``pose_vec_to_matrix(axis_angle, translation)`` (not inverted): it maps camera-i points into
-camera i+1 (``T_next_prev``, ready for ``geometry.chain_relative_poses``); with ``png`` colour-
-mapped disparity images ``png/<frame>.png``; and ``predict.json`` with the settings and frame
-names. Every file is written atomically.
+camera i+1 (``T_next_prev``, ready for ``geometry.chain_relative_poses``); ``timestamps.npy`` (N,)
+float64 seconds when the input knows them (videos: i / fps); with ``png`` colour-mapped disparity
+images ``png/<frame>.png``; and ``predict.json`` with provenance, settings, the input's summary and
+frame names (paths relative, never absolute). Results stream to disk (memory does not grow with
+N) and are published only when every frame succeeded: on an error nothing is left in ``out``.
 """
 
 from __future__ import annotations
 
-import re
+import shutil
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,8 +35,8 @@ import torch
 
 from recon.errors import ReconError
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
-DEFAULT_SIZE = (320, 256)
+DEFAULT_SIZE = (320, 256)  # kept for callers; the size rule lives in recon.checkpoints.load_weights
+OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "timestamps.npy", "png")  # besides predict.json
 
 
 @dataclass
@@ -33,11 +44,11 @@ class PredictConfig:
     weights: str
     """Reference weights folder (encoder.pth, depth.pth, ...) or a recon checkpoint file."""
     input: str
-    """One image, or a folder of ordered frames (sorted in natural order: 2 before 10)."""
+    """A video, an image or image folder (natural order: 2 before 10), or a sequence spec/folder."""
     out: str
     """Output folder."""
     size: tuple[int, int] | None = None
-    """Network input size (W, H), multiples of 32; None: the weights' own size, else 320x256."""
+    """Network input size (W, H), multiples of 32; None: the size the weights were trained at."""
     device: str = "auto"
     """auto | cpu | cuda."""
     precision: str = "auto"
@@ -47,33 +58,17 @@ class PredictConfig:
     png: bool = False
     """Also write colour-mapped disparity PNGs."""
     pose_scale: float | None = None
+    """PoseNet output scale; None: the checkpoint's (0.001 for reference folders; 0.01 for Monodepth2 weights)."""
     monodepth2: bool = False
     """Weights are Monodepth2's: inputs normalised inside the encoders, pose scale 0.01 by default."""
-    """PoseNet output scale; None: the checkpoint's (0.001 for reference folders; 0.01 for Monodepth2 weights)."""
     progress: bool = True
     """Show a progress bar."""
-
-
-def natural_key(name: str) -> list:
-    """Sort key in natural order: "frame2" < "frame10"."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
-
-
-def list_images(path: str | Path) -> list[Path]:
-    """An image file -> [it]; a folder -> its image files (png/jpg/jpeg/bmp) in natural order."""
-    path = Path(path)
-    if path.is_file():
-        if path.suffix.lower() not in IMAGE_SUFFIXES:
-            raise ReconError(f"{path}: not an image ({', '.join(IMAGE_SUFFIXES)}); pass an image or a folder of frames")
-        return [path]
-    if not path.is_dir():
-        raise ReconError(f"{path}: input not found; pass an image file or a folder of frames")
-    files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
-                   key=lambda p: natural_key(p.name))
-    if not files:
-        raise ReconError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder; pass the folder that "
-                         f"holds the frames (for SCARED: .../image_02/data)")
-    return files
+    data_root: str | None = None
+    """Data root for specs (None: $RECON_DATA, else ./data)."""
+    intrinsics: str | None = None
+    """Intrinsics replacing the input's own (file or fx,fy,cx,cy); only used to undistort here."""
+    undistort: bool = True
+    """Undistort frames when distortion coefficients are known."""
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -101,81 +96,173 @@ def colorize_disparity(disp: np.ndarray) -> np.ndarray:
     return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
 
 
-def _load_batch(files: list[Path], size: tuple[int, int]) -> torch.Tensor:
-    from recon.data.images import read_rgb, resize_image
+def open_input(cfg: PredictConfig):
+    """The sequence ``cfg.input`` names, opened without requiring intrinsics."""
+    from recon.data import open_sequence
 
-    imgs = [resize_image(read_rgb(f), size) for f in files]
+    return open_sequence(cfg.input, cfg.data_root, intrinsics=cfg.intrinsics, undistort=cfg.undistort,
+                         require_intrinsics=False)
+
+
+def frame_names(seq) -> list[str]:
+    """File names of an image sequence, else zero-padded frame indices (videos, archives)."""
+    files = getattr(seq, "files", None)
+    if files is not None and len(files) == len(seq):
+        return [Path(f).name for f in files]
+    return [f"{i:06d}" for i in range(len(seq))]
+
+
+def _load_batch(seq, indices: range, size: tuple[int, int]) -> torch.Tensor:
+    """(B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the sequence says."""
+    imgs = [seq.frame(i, size=size, with_depth=False).image for i in indices]
     return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
+
+
+def _load_weights(cfg: PredictConfig):
+    from recon.checkpoints import load_weights
+
+    overrides = {"pose_scale": cfg.pose_scale}
+    if cfg.monodepth2:
+        overrides = {"normalize_input": True, "pose_scale": 0.01 if cfg.pose_scale is None else cfg.pose_scale}
+    return load_weights(cfg.weights, "cpu", **overrides)
+
+
+class _Outputs:
+    """Staging folder inside ``out``: arrays are written there as frames come, then moved into
+    ``out`` together; on an error the stage is removed and ``out`` is untouched."""
+
+    def __init__(self, out: Path, n: int, size: tuple[int, int], png: bool):
+        out.mkdir(parents=True, exist_ok=True)
+        self.out = out
+        self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
+        w, h = size
+        self.disp = np.lib.format.open_memmap(self.stage / "disp.npy", mode="w+", dtype=np.float32, shape=(n, h, w))
+        self.depth = np.lib.format.open_memmap(self.stage / "depth.npy", mode="w+", dtype=np.float32, shape=(n, h, w))
+        self.png_dir = self.stage / "png" if png else None
+        if self.png_dir is not None:
+            self.png_dir.mkdir()
+
+    def write_png(self, name: str, disp: np.ndarray) -> None:
+        import cv2
+
+        if not cv2.imwrite(str(self.png_dir / f"{Path(name).stem}.png"), colorize_disparity(disp)):
+            raise ReconError(f"{self.out / 'png'}: could not write PNG files; check the folder is writable")
+
+    def publish(self, arrays: dict[str, np.ndarray]) -> dict[str, str]:
+        """Flush, write ``arrays`` (name -> array) and move everything into ``out``; returns the
+        files written, relative to ``out``."""
+        from recon.io import current_umask
+
+        self.disp.flush()
+        self.depth.flush()
+        del self.disp, self.depth  # release the memmaps before renaming (portable)
+        for name, array in arrays.items():
+            np.save(self.stage / f"{name}.npy", array)
+        written = {}
+        mode = 0o666 & ~current_umask()  # mkdtemp/memmap files would otherwise keep 0600
+        for p in sorted(self.stage.iterdir()):
+            target = self.out / p.name
+            if p.is_dir():
+                shutil.rmtree(target, ignore_errors=True)  # no stale PNGs of an earlier run
+                for f in p.iterdir():
+                    f.chmod(mode)
+                p.chmod(0o777 & ~current_umask())
+            else:
+                p.chmod(mode)
+            p.replace(target)
+            written[p.stem] = p.name + ("/" if target.is_dir() else "")
+        self.stage.rmdir()
+        for name in OUTPUT_NAMES:  # what an earlier run into the same folder wrote and this one did not
+            stale = self.out / name
+            if Path(name).stem not in written and (stale.is_file() or stale.is_dir()):
+                shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+        return written
+
+    def discard(self) -> None:
+        shutil.rmtree(self.stage, ignore_errors=True)
+
+
+def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[str], progress: bool) -> np.ndarray:
+    """Disparity of every frame into ``outputs`` (and PNGs); returns the (N-1, 4, 4) poses."""
+    from tqdm import tqdm
+
+    from recon.geometry import disp_to_depth
+
+    n = len(seq)
+    poses: list[np.ndarray] = []
+    prev: torch.Tensor | None = None
+    with tqdm(total=n, desc="predict", unit="frame", disable=not progress) as bar:
+        for start in range(0, n, batch_size):
+            idx = range(start, min(start + batch_size, n))
+            images = _load_batch(seq, idx, size)
+            disp = predictor.disparity(images)[:, 0].numpy().astype(np.float32)
+            outputs.disp[idx.start:idx.stop] = disp
+            outputs.depth[idx.start:idx.stop] = disp_to_depth(disp.astype(np.float64))[1]
+            if outputs.png_dir is not None:
+                for i, d in zip(idx, disp):
+                    outputs.write_png(names[i], d)
+            frames = images if prev is None else torch.cat([prev, images])
+            if frames.shape[0] >= 2:  # pairs (source = k+1, target = k)
+                poses.append(predictor.relative_poses(frames[1:], frames[:-1]).numpy())
+            prev = images[-1:]
+            bar.update(len(idx))
+    return np.concatenate(poses).astype(np.float64) if poses else np.zeros((0, 4, 4))
 
 
 def predict(cfg: PredictConfig) -> dict:
     """Run DepthNet (every frame) and PoseNet (consecutive pairs) and write the outputs; returns
     the summary also written to ``predict.json``."""
-    import cv2
-    from tqdm import tqdm
-
-    from recon.checkpoints import load_networks
-    from recon.geometry import disp_to_depth
     from recon.inference import Predictor, resolve_device
-    from recon.io import atomic_path, save_npy_atomic, write_json_atomic
+    from recon.io import write_json_atomic
+    from recon.provenance import display_path, provenance
 
-    files = list_images(cfg.input)
-    device = resolve_device(cfg.device)
-    overrides = {"pose_scale": cfg.pose_scale}
-    if cfg.monodepth2:
-        overrides = {"normalize_input": True, "pose_scale": 0.01 if cfg.pose_scale is None else cfg.pose_scale}
-    networks, info = load_networks(cfg.weights, "cpu", **overrides)
-    size = check_size(cfg.size or info.get("size") or DEFAULT_SIZE)
-    predictor = Predictor(networks, device=device, precision=cfg.precision, batch_size=cfg.batch_size)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    is_sequence = Path(cfg.input).is_dir() and len(files) >= 2
+    if cfg.batch_size < 1:
+        raise ReconError(f"--batch-size {cfg.batch_size}: must be >= 1")
+    size = check_size(cfg.size) if cfg.size else None
+    seq = open_input(cfg)
+    weights = _load_weights(cfg)
+    size = size or check_size(weights.input_size)
+    predictor = Predictor(weights.networks, device=resolve_device(cfg.device), precision=cfg.precision,
+                          batch_size=cfg.batch_size)
+    names, n, out = frame_names(seq), len(seq), Path(cfg.out)
+    timestamps = seq.timestamps()
 
     start = time.perf_counter()
-    disps: list[np.ndarray] = []
-    poses: list[np.ndarray] = []
-    prev: torch.Tensor | None = None
-    bar = tqdm(total=len(files), desc="predict", unit="frame", disable=not cfg.progress)
-    for i in range(0, len(files), cfg.batch_size):
-        images = _load_batch(files[i : i + cfg.batch_size], size)
-        disps.append(predictor.disparity(images)[:, 0].numpy())
-        if is_sequence:
-            frames = images if prev is None else torch.cat([prev, images])
-            if frames.shape[0] >= 2:  # pairs (source = k+1, target = k)
-                poses.append(predictor.relative_poses(frames[1:], frames[:-1]).numpy())
-            prev = images[-1:]
-        bar.update(images.shape[0])
-    bar.close()
-    seconds = time.perf_counter() - start
+    outputs = _Outputs(out, n, size, cfg.png)
+    try:
+        poses = _run(seq, predictor, size, cfg.batch_size, outputs, names, cfg.progress)
+        seconds = time.perf_counter() - start
+        arrays = {"poses": poses} if n >= 2 else {}
+        if timestamps is not None:
+            arrays["timestamps"] = np.asarray(timestamps, np.float64)
+        written = outputs.publish(arrays)
+    except BaseException:
+        outputs.discard()
+        raise
 
-    disp = np.concatenate(disps).astype(np.float32)
-    depth = disp_to_depth(disp.astype(np.float64))[1].astype(np.float32)
-    written = {"disp": str(save_npy_atomic(out / "disp.npy", disp)),
-               "depth": str(save_npy_atomic(out / "depth.npy", depth))}
-    if is_sequence:
-        written["poses"] = str(save_npy_atomic(out / "poses.npy", np.concatenate(poses).astype(np.float64)))
-    if cfg.png:
-        for f, d in zip(files, disp):
-            with atomic_path(out / "png" / f"{f.stem}.png") as tmp:
-                if not cv2.imwrite(str(tmp), colorize_disparity(d)):
-                    raise ReconError(f"{out / 'png'}: could not write PNG files; check the folder is writable")
-        written["png"] = str(out / "png")
-
+    settings = {**asdict(cfg), "size": list(size)}
+    for key in ("weights", "input", "out", "intrinsics"):
+        if settings[key] is not None and (key != "intrinsics" or Path(settings[key]).is_file()):
+            settings[key] = display_path(settings[key])
     summary = {
         "command": "predict",
-        "settings": {**asdict(cfg), "size": list(size)},
-        "weights_source": info["source"],
-        "net_config": info["net_config"],
+        "provenance": provenance(weights=weights.path, weights_sha256=weights.sha256()),
+        "settings": settings,
+        "size_source": "--size" if cfg.size else weights.input_size_source,
+        "weights_source": weights.source,
+        "net_config": weights.net_config,
+        "input": seq.summary(),
         "device": str(predictor.device),
         "precision": predictor.precision,
-        "frames": [f.name for f in files],
-        "num_frames": len(files),
-        "num_poses": int(sum(p.shape[0] for p in poses)),
+        "frames": names,
+        "num_frames": n,
+        "num_poses": int(poses.shape[0]) if n >= 2 else 0,
+        "fps": getattr(seq, "fps", None),
         "pose_convention": "poses[i] = T_next_prev: maps camera-i points into camera i+1 "
                            "(PoseNet on source = frame i+1, target = frame i; Monodepth2 M = T R)",
         "depth_range": [0.1, 150.0],
         "seconds": round(seconds, 3),
-        "frames_per_second": round(len(files) / max(seconds, 1e-9), 2),
+        "frames_per_second": round(n / max(seconds, 1e-9), 2),
         "outputs": written,
     }
     write_json_atomic(out / "predict.json", summary)

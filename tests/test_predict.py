@@ -130,3 +130,119 @@ def test_predict_monodepth2_flag_normalises_inputs_and_scales_poses(setup, tmp_p
         np.testing.assert_allclose(disp[0], nets.depth(norm[0]).disp[0][0, 0].numpy(), atol=1e-5)
         p = nets.pose(norm[1], norm[0])  # pose decoder scale 0.001 in `nets`
     np.testing.assert_allclose(poses[0][:3, 3], 10 * p.translation[0].double().numpy(), rtol=1e-4, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- inputs, size rule, provenance
+def _write_clip(path, n=5, size=(80, 48), fps=8.0):
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 256, (size[1] // 8, size[0] // 8, 3), dtype=np.uint8)
+    for i in range(n):
+        vw.write(cv2.resize(np.roll(base, i, axis=1), size, interpolation=cv2.INTER_LINEAR))
+    vw.release()
+    return path
+
+
+def test_predict_recon_checkpoint_runs_at_its_trained_size_with_provenance(setup, tmp_path, monkeypatch):
+    """A recon checkpoint trained at 128x64 runs at 128x64 without --size (the one size rule of
+    load_weights); predict.json carries the checkpoint's SHA-256 and no absolute paths."""
+    import hashlib
+
+    from recon.checkpoints import save_checkpoint
+
+    _, nets, _, frames = setup
+    ckpt = save_checkpoint(tmp_path / "model.ckpt", nets, {"data": {"width": 128, "height": 64}})
+    monkeypatch.chdir(tmp_path)
+    rc = main(["predict", "--weights", str(ckpt), "--input", str(frames), "--out", "pred", "--precision", "fp32",
+               "--no-progress"])
+    assert rc == 0
+    assert np.load(tmp_path / "pred" / "disp.npy").shape == (3, 64, 128)
+    summary = json.loads((tmp_path / "pred" / "predict.json").read_text())
+    assert summary["settings"]["size"] == [128, 64] and "training config" in summary["size_source"]
+    prov = summary["provenance"]
+    assert prov["weights_sha256"] == hashlib.sha256(ckpt.read_bytes()).hexdigest() and prov["recon_version"]
+    assert prov["weights"] == "model.ckpt" and summary["settings"]["out"] == "pred"
+    text = (tmp_path / "pred" / "predict.json").read_text()
+    assert str(tmp_path) not in text and "/tmp/" not in text  # frames live under tmp_path too
+    assert summary["outputs"]["disp"] == "disp.npy"
+    # --size wins over the trained size
+    assert main(["predict", "--weights", str(ckpt), "--input", str(frames), "--out", "pred2", "--size", "64x64",
+                 "--no-progress"]) == 0
+    assert np.load(tmp_path / "pred2" / "disp.npy").shape == (3, 64, 64)
+
+
+def test_predict_on_video_writes_timestamps(setup, tmp_path):
+    _, nets, weights, _ = setup
+    clip = _write_clip(tmp_path / "clip.mp4")
+    out = tmp_path / "out"
+    rc = main(["predict", "--weights", str(weights), "--sequence", str(clip), "--out", str(out), "--size", "64x64",
+               "--precision", "fp32", "--batch-size", "2", "--no-progress"])
+    assert rc == 0  # no intrinsics needed for predict
+    disp, poses, ts = (np.load(out / f) for f in ("disp.npy", "poses.npy", "timestamps.npy"))
+    assert disp.shape == (5, 64, 64) and poses.shape == (4, 4, 4)
+    np.testing.assert_allclose(ts, np.arange(5) / 8.0)
+    summary = json.loads((out / "predict.json").read_text())
+    assert summary["fps"] == 8.0 and summary["input"]["layout"] == "video" and summary["frames"][0] == "000000"
+    # independent check of frame 3: decode it with OpenCV, resize as the loader does, run DepthNet
+    cap = cv2.VideoCapture(str(clip))
+    for _ in range(4):
+        ok, bgr = cap.read()
+    rgb = cv2.resize(bgr[..., ::-1].astype(np.float32) / 255, (64, 64), interpolation=cv2.INTER_LINEAR)
+    with torch.no_grad():
+        ref = nets.depth(torch.from_numpy(rgb).permute(2, 0, 1)[None]).disp[0][0, 0].numpy()
+    np.testing.assert_allclose(disp[3], ref, atol=1e-5)
+
+
+def test_predict_on_sequence_specs_and_undistorts(setup, tmp_path):
+    """scared/... specs and the download layout work; with distortion coefficients (here from
+    --intrinsics) the network sees undistorted frames."""
+    from data_fixtures import write_download, write_scared
+
+    from recon.data import open_sequence
+
+    _, nets, weights, _ = setup
+    write_scared(tmp_path / "root" / "scared" / "dataset1" / "keyframe1")
+    write_download(tmp_path / "root" / "scared" / "dataset_2" / "keyframe_1", n=3)
+    base = ["predict", "--weights", str(weights), "--data-root", str(tmp_path / "root"), "--size", "64x64",
+            "--precision", "fp32", "--no-progress"]
+    assert main(base + ["--input", "scared/d1k1", "--out", str(tmp_path / "a")]) == 0
+    assert np.load(tmp_path / "a" / "disp.npy").shape == (4, 64, 64)
+    assert main(base + ["--input", "scared/d2k1", "--out", str(tmp_path / "b")]) == 0
+    assert np.load(tmp_path / "b" / "poses.npy").shape == (2, 4, 4)
+    # inline intrinsics with strong pincushion distortion for the 32x24 frames (the fixture's frames are
+    # uniform: only the corners, which get no source pixels, change)
+    spec = "30,30,16,12,0.4,0.1,0,0"
+    assert main(base + ["--input", "scared/d1k1", "--intrinsics", spec, "--out", str(tmp_path / "c")]) == 0
+    summary = json.loads((tmp_path / "c" / "predict.json").read_text())
+    assert summary["input"]["undistorted"] and summary["input"]["distortion"] == [0.4, 0.1, 0, 0]
+    seq = open_sequence("scared/d1k1", tmp_path / "root", intrinsics=spec)
+    x = torch.from_numpy(seq.frame(2, size=(64, 64)).image).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        ref = nets.depth(x).disp[0][0, 0].numpy()
+    np.testing.assert_allclose(np.load(tmp_path / "c" / "disp.npy")[2], ref, atol=1e-5)
+    assert np.abs(np.load(tmp_path / "a" / "disp.npy")[2] - ref).max() > 1e-3  # raw frames give another answer
+
+
+def test_predict_error_leaves_nothing_and_rerun_removes_stale_files(setup, tmp_path, capsys):
+    _, _, weights, frames = setup
+    out = tmp_path / "out"
+    base = ["predict", "--weights", str(weights), "--out", str(out), "--size", "64x64", "--no-progress"]
+    assert main(base + ["--input", str(frames), "--png"]) == 0
+    assert (out / "poses.npy").is_file() and (out / "png").is_dir()
+    assert main(base + ["--input", str(frames / "2.png")]) == 0  # one image: no poses, no PNGs asked
+    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "predict.json"]
+    import os
+    umask = os.umask(0)
+    os.umask(umask)
+    assert all((p.stat().st_mode & 0o777) == 0o666 & ~umask for p in out.iterdir())  # not mkstemp's 0600
+    # a frame that cannot be decoded half-way: exit 2, the previous results untouched, no stage left
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(bad / f"{i}.png"), np.full((48, 80, 3), 50 * i, np.uint8))
+    (bad / "2.png").write_bytes(b"not a png")
+    before = (out / "predict.json").read_text()
+    assert main(base + ["--input", str(bad)]) == 2
+    assert "2.png" in capsys.readouterr().err
+    assert (out / "predict.json").read_text() == before
+    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "predict.json"]

@@ -1,27 +1,35 @@
 """`recon predict`: depth and relative poses for an image or a folder of frames."""
 
-HELP = "predict disparity/depth (and poses for a folder) with trained or released weights"
+HELP = "predict disparity/depth (and poses for a sequence) with trained or released weights"
 
 DESCRIPTION = (
-    "Run DepthNet on every frame and PoseNet on consecutive pairs. Writes to --out: disp.npy "
-    "(N,H,W float32, scale-0 sigmoid disparity at the network size), depth.npy (N,H,W float32, "
-    "disparity converted with min depth 0.1 / max depth 150), for a folder of >= 2 frames "
-    "poses.npy (N-1,4,4 float64; entry i from the pair source = frame i+1, target = frame i: it "
-    "maps camera-i points into camera i+1), optional colour-mapped PNGs, and predict.json with "
-    "the settings. --weights takes a Monodepth2/AF-SfMLearner weights folder (encoder.pth, "
-    "depth.pth, pose_encoder.pth, pose.pth, ...) or a recon checkpoint file."
+    "Run DepthNet on every frame and PoseNet on consecutive pairs. --input takes what --sequence of "
+    "`recon run` / `recon info` takes: a video (.mp4, .avi, .mov, .mkv), an image or a folder of "
+    "frames, a spec (scared/d1k1, hamlyn/NAME, synthetic/NAME) or a SCARED folder in either layout; "
+    "frames are undistorted when distortion coefficients are known. The network runs at --size, "
+    "else at the size the weights were trained at. Writes to --out: disp.npy (N,H,W float32, "
+    "scale-0 sigmoid disparity at the network size), depth.npy (N,H,W float32, disparity converted "
+    "with min depth 0.1 / max depth 150), for >= 2 frames poses.npy (N-1,4,4 float64; entry i from "
+    "the pair source = frame i+1, target = frame i: it maps camera-i points into camera i+1), "
+    "timestamps.npy (N float64 seconds) when the input knows them (videos), optional colour-mapped "
+    "PNGs, and predict.json with provenance and settings. --weights takes a Monodepth2/AF-SfMLearner "
+    "weights folder (encoder.pth, depth.pth, pose_encoder.pth, pose.pth, ...) or a recon checkpoint file."
 )
 
 
 def add_arguments(parser) -> None:
+    from recon.commands.info import add_input_arguments
+
     parser.add_argument("--weights", required=True,
                         help="reference weights folder or recon checkpoint (.ckpt/.pth); loaded with "
                              "torch.load(weights_only=True), files that would run code are refused")
-    parser.add_argument("--input", required=True,
-                        help="an image, or a folder of ordered frames (png/jpg/bmp, natural sort order)")
+    parser.add_argument("--input", "--sequence", "-s", dest="input", required=True,
+                        help="a video, an image, a folder of ordered frames (png/jpg/bmp, natural sort order), or "
+                             "a sequence spec/folder as for `recon run --sequence`")
     parser.add_argument("--out", required=True, help="output folder (created if missing)")
     parser.add_argument("--size", default=None, metavar="WxH",
-                        help="network input size, multiples of 32; default: the size stored with the weights, "
+                        help="network input size, multiples of 32; default: the size the weights were trained at "
+                             "(a reference folder's encoder.pth width/height, a recon checkpoint's training size), "
                              "else 320x256")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
                         help="auto = cuda when available, else cpu")
@@ -37,6 +45,7 @@ def add_arguments(parser) -> None:
                         help="weights are Monodepth2's own: normalise inputs with (x - 0.45) / 0.225 inside the "
                              "encoders as Monodepth2 does, and use pose scale 0.01 unless --pose-scale is given")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
+    add_input_arguments(parser)
 
 
 def run(args) -> int:
@@ -47,8 +56,11 @@ def run(args) -> int:
         size=parse_size(args.size) if args.size else None,
         device=args.device, precision=args.precision, batch_size=args.batch_size,
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
+        data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort,
     )
     summary = predict(cfg)
-    print(f"recon predict: {summary['num_frames']} frames, {summary['num_poses']} poses "
+    w, h = summary["settings"]["size"]
+    undistorted = ", undistorted" if summary["input"]["undistorted"] else ""
+    print(f"recon predict: {summary['num_frames']} frames, {summary['num_poses']} poses at {w}x{h}{undistorted} "
           f"({summary['device']}, {summary['precision']}, {summary['frames_per_second']} frames/s) -> {args.out}")
     return 0
