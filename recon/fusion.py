@@ -145,4 +145,25 @@ class TSDFVolume:
                              "or raise --truncation / --voxel-size")
         colors = (mesh.vertex.colors.numpy().astype(np.float32) if "colors" in mesh.vertex
                   else np.full_like(vertices, 0.7))
-        return Mesh(vertices, faces, np.clip(colors, 0.0, 1.0))
+        return canonical_mesh(Mesh(vertices, faces, np.clip(colors, 0.0, 1.0)))
+
+
+def canonical_mesh(mesh: Mesh) -> Mesh:
+    """The same surface with vertices and faces in a canonical order, so that one scene always
+    gives byte-identical files (Open3D's parallel hash map numbers the vertices differently from
+    run to run, which also moved surface samples and their metrics in the third digit).
+
+    Vertices are sorted by (x, y, z, r, g, b) with exact duplicates merged; each face is rotated
+    so its smallest vertex index comes first (the winding, hence the normal, is kept), faces
+    that collapse are dropped, and the faces are sorted and de-duplicated.
+    """
+    key = np.concatenate([mesh.vertices, mesh.colors], axis=1)
+    uniq, inverse = np.unique(key, axis=0, return_inverse=True)  # lexicographic rows
+    faces = inverse.reshape(-1)[mesh.faces].astype(np.int64)
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    shift = np.argmin(faces, axis=1)
+    rows = np.arange(len(faces))[:, None]
+    faces = faces[rows, (shift[:, None] + np.arange(3)) % 3]
+    faces = np.unique(faces, axis=0)
+    return Mesh(np.ascontiguousarray(uniq[:, :3], np.float32), faces.astype(np.int32),
+                np.ascontiguousarray(uniq[:, 3:], np.float32))
