@@ -343,3 +343,34 @@ def test_download_sequence_pickles_for_dataloader_workers(tmp_path):
     clone = pickle.loads(pickle.dumps(seq))
     np.testing.assert_allclose(clone.frame(2).depth, expected_depth(2), atol=1e-5)
     np.testing.assert_allclose(clone.frame(2).image, seq.frame(2).image, atol=0)
+
+
+# --------------------------------------------------------------------------- distortion coefficients of SCARED files
+def test_scared_distortion_is_read_and_undistorts(tmp_path):
+    """D1 of endoscope_calibration.yaml (and DL of frame_data) are read, not ignored: non-zero
+    coefficients make frame() undistort and the summary says so; all-zero ones (what recon synth
+    writes) leave the frames as they are."""
+    kf = tmp_path / "kf"
+    write_scared(kf, calib_K=np.array([[1024.0, 0, 640], [0, 1024, 480], [0, 0, 1]]))  # 32x24 frames
+    seq = open_sequence(str(kf))
+    assert not seq.undistorting and seq.summary()["distortion"] is None
+    fs = cv2.FileStorage(str(kf / "endoscope_calibration.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("M1", np.array([[1024.0, 0, 640], [0, 1024, 480], [0, 0, 1]]))
+    fs.write("D1", np.array([[0.3, 0.0, 0.0, 0.0, 0.0]]))
+    fs.release()
+    seq = open_sequence(str(kf))
+    s = seq.summary()
+    assert seq.undistorting and s["undistorted"] and s["distortion"] == [0.3, 0, 0, 0, 0]
+    assert s["intrinsics"]["dist"] is None and seq.calibration.dist == (0.3, 0, 0, 0, 0)
+    f = seq.frame(0)
+    # pincushion: the corner samples outside the raw frame (black, depth unknown), the centre is kept
+    assert f.image[0, 0].max() == 0 and f.depth[0, 0] == 0
+    np.testing.assert_allclose(f.image[12, 16], np.array([200, 100, 20]) / 255, atol=1e-6)
+    assert not open_sequence(str(kf), undistort=False).undistorting
+    # frame_data's DL when there is no calibration file
+    (kf / "endoscope_calibration.yaml").unlink()
+    for p in (kf / "image_02" / "data" / "frame_data").iterdir():
+        d = json.loads(p.read_text())
+        d["camera-calibration"]["DL"] = [-0.1, 0.01, 0, 0, 0]
+        p.write_text(json.dumps(d))
+    assert open_sequence(str(kf)).calibration.dist == (-0.1, 0.01, 0, 0, 0)
