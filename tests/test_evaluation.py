@@ -204,21 +204,25 @@ def test_evo_ape_equals_recon_eval_pose(tmp_path):
     if not exe.is_file():
         pytest.skip("evo_ape not installed next to this interpreter")
     gt = _trajectory(25, 6)
+    gt[:, :3, 3] *= 50.0  # steps of ~100 mm: evo's 6 printed decimals (of metres) resolve the error
     pred = gt.copy()
-    pred[:, :3, 3] = pred[:, :3, 3] * 0.02 + np.random.default_rng(7).normal(scale=0.01, size=(25, 3))
+    pred[:, :3, 3] = pred[:, :3, 3] * 0.02 + np.random.default_rng(7).normal(scale=0.3, size=(25, 3))
     ts = np.arange(25) / 30.0
     write_tum(tmp_path / "gt.txt", gt, ts)
     write_tum(tmp_path / "est.txt", pred, ts)
+    keep = np.arange(1, 25, 3)  # a subsampled estimate, 3 ms late: evo associates by timestamp
+    write_tum(tmp_path / "sub.txt", pred[keep], ts[keep] + 0.003)
     env = {**os.environ, "HOME": str(tmp_path)}  # evo writes its settings under ~/.evo
-    out = subprocess.run([str(exe), "tum", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "-as"],
-                         capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
-    assert "APE w.r.t. translation part (m)" in out.stdout
-    rmse_m = float(next(line.split()[1] for line in out.stdout.splitlines() if line.strip().startswith("rmse")))
-    assert main(["eval-pose", "--pred", str(tmp_path / "est.txt"), "--gt", str(tmp_path / "gt.txt"),
-                 "--json", str(tmp_path / "o.json")]) == 0
-    ate_mm = _json(tmp_path / "o.json")["ate_sim3"]
-    assert ate_mm / 1000.0 == pytest.approx(rmse_m, rel=1e-5, abs=1e-6)  # evo prints 6 decimals
+    for est in ("est.txt", "sub.txt"):
+        out = subprocess.run([str(exe), "tum", str(tmp_path / "gt.txt"), str(tmp_path / est), "-as"],
+                             capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        assert "APE w.r.t. translation part (m)" in out.stdout
+        rmse_m = float(next(line.split()[1] for line in out.stdout.splitlines() if line.strip().startswith("rmse")))
+        assert main(["eval-pose", "--pred", str(tmp_path / est), "--gt", str(tmp_path / "gt.txt"),
+                     "--json", str(tmp_path / "o.json")]) == 0
+        ate_mm = _json(tmp_path / "o.json")["ate_sim3"]
+        assert rmse_m > 1e-3 and ate_mm / 1000.0 == pytest.approx(rmse_m, abs=5e-7)  # evo prints 6 decimals
 
 
 # --------------------------------------------------------------------------- depth
