@@ -99,7 +99,7 @@ class Frame:
 
     index: int
     image: np.ndarray
-    intrinsics: Intrinsics
+    intrinsics: Intrinsics | None  # of this image (pinhole when undistorted); None if the sequence has none
     depth: np.ndarray | None = None
     T_world_cam: np.ndarray | None = None
 
