@@ -153,7 +153,8 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
     bar = tqdm(total=plan.frames, desc=f"recon run {plan.name}", unit="frame", disable=not cfg.progress,
                file=sys.stderr)
     try:
-        for est in estimate_frames(plan, timer):
+        factor_log: list[float] = []
+        for est in estimate_frames(plan, timer, factor_log):
             t = timer.start()
             depth_sink.consume(est)
             trajectory.consume(est)
@@ -190,6 +191,10 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
         if recording is not None:
             recording.close()
     summary = _summary(plan, fusion, depth_sink, mesh, cloud, metrics, timer, t_start)
+    if factor_log:
+        f = np.asarray(factor_log)
+        summary.scale.update(per_frame_median=float(np.median(f)), per_frame_min=float(f.min()),
+                             per_frame_max=float(f.max()), per_frame_count=int(len(f)))
     _write_settings(plan, staged, summary)
     return summary
 
@@ -213,7 +218,7 @@ def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, time
     input_info["K_working"] = plan.K.tolist()
     weights = plan.weights
     return RunSummary(
-        sequence=plan.cfg.sequence, name=plan.name, frames=plan.frames, keyframes=len(fusion.keyframes),
+        sequence=_relative_paths({"sequence": plan.cfg.sequence})["sequence"], name=plan.name, frames=plan.frames, keyframes=len(fusion.keyframes),
         depth_maps=len(depth_sink.frames), size=list(plan.size), K=plan.K.tolist(),
         units={"name": units.name, "description": units.description, "depth_png_unit": units.depth_png_unit},
         scale=scale, depth_source=plan.depth_source, pose_source=plan.pose_source, input=input_info,

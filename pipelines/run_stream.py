@@ -60,6 +60,7 @@ class _Factors:
     def __init__(self, plan: RunPlan):
         self.plan = plan
         self.latest: float | None = plan.scale.factor
+        self.measured: list[float] = []  # per-frame GT ratios (gt mode; 8 bytes a frame)
 
     def frame(self, net_depth: np.ndarray | None, gt_depth: np.ndarray | None) -> float | None:
         if net_depth is None:
@@ -67,6 +68,8 @@ class _Factors:
         if self.plan.scale.per_frame:
             r = median_ratio(net_depth, gt_depth) if gt_depth is not None else None
             f = r if r is not None else self.latest
+            if r is not None:
+                self.measured.append(r)
         else:
             f = self.plan.scale.factor
         if f is not None:
@@ -117,12 +120,17 @@ def _carry(factors: list[float | None], previous: float | None) -> list[float | 
     return out
 
 
-def estimate_frames(plan: RunPlan, timer=None) -> Iterator[FrameEstimate]:
-    """Yield a ``FrameEstimate`` per frame of the plan, in order (see the module docstring)."""
+def estimate_frames(plan: RunPlan, timer=None, factor_log: list[float] | None = None) -> Iterator[FrameEstimate]:
+    """Yield a ``FrameEstimate`` per frame of the plan, in order (see the module docstring).
+
+    factor_log: a list that receives each per-frame GT ratio of the ``gt`` scale mode.
+    """
     import torch
 
     seq, cfg = plan.seq, plan.cfg
     factors_of = _Factors(plan)
+    if factor_log is not None:
+        factors_of.measured = factor_log
     chain = _PoseChain()
     prev_image_np = None
     for c0 in range(0, plan.frames, cfg.batch_size):

@@ -87,10 +87,33 @@ def fold_batchnorm(module: nn.Module) -> nn.Module:
     return module
 
 
+class _Fp32Head(nn.Module):
+    """An output head run in fp32 on a low-precision trunk's features.
+
+    A bf16 head + sigmoid quantises disparity to bf16's 8-bit mantissa: the depth maps come out
+    in a few dozen levels (terraces in the fused mesh). The head is a 3x3 conv to 1-3 channels,
+    so fp32 costs next to nothing here.
+    """
+
+    def __init__(self, head: nn.Module):
+        super().__init__()
+        self.head = head.float()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(x.float())
+
+
 def _fast_copy(module: nn.Module, dtype: torch.dtype, device: torch.device) -> nn.Module:
-    """Inference-only copy: BatchNorm folded, weights in ``dtype``, channels_last."""
+    """Inference-only copy: BatchNorm folded, weights in ``dtype``, channels_last; the decoders'
+    output heads stay fp32 (``_Fp32Head``)."""
     fast = fold_batchnorm(copy.deepcopy(module).eval().float()).to(device=device, dtype=dtype)
-    return fast.to(memory_format=torch.channels_last)
+    fast = fast.to(memory_format=torch.channels_last)
+    for sub in fast.modules():
+        heads = getattr(sub, "heads", None)
+        if isinstance(heads, nn.ModuleList):
+            for k, head in enumerate(heads):
+                heads[k] = _Fp32Head(head)
+    return fast
 
 
 @dataclass

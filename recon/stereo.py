@@ -224,11 +224,16 @@ def rectified_disparity(left_rgb: np.ndarray, right_rgb: np.ndarray, rect: Recti
     # SGBM's sub-pixel fit pulls disparities toward integers ("pixel locking", up to ~0.25 px: 2 %
     # at 12 px). The bias is periodic in the disparity's fraction, so two runs with the right view
     # moved by +-0.25 px (half a period apart, equally interpolated) cancel it in their mean.
+    # SGBM leaves the leftmost minDisparity + numDisparities columns unmatched; padding both views
+    # by that much lets the left-edge pixels whose match lies inside the right view be matched
+    # (matches into the padding are removed below, with xr < 0).
+    pad = rect.min_disparity + rect.num_disparities
+    padded = lambda img: cv2.copyMakeBorder(img, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)  # noqa: E731
     runs = []
     for shift in (0.25, -0.25):
         moved = cv2.warpAffine(cr, np.float32([[1, 0, -shift], [0, 1, 0]]), (cr.shape[1], cr.shape[0]),
                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)  # moved(x) = cr(x + shift)
-        raw = matcher.compute(cl, moved)
+        raw = matcher.compute(padded(cl), padded(moved))[:, pad:]
         d = raw.astype(np.float32) / 16.0 - shift  # SGBM's fixed point: 4 fractional bits
         d[raw < 16 * rect.min_disparity] = np.nan  # SGBM marks failures below minDisparity
         runs.append(d)
@@ -360,6 +365,33 @@ def default_stereo_frames(n: int, max_frames: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(n, max_frames))})
 
 
+def _stereo_pair(seq, i: int, work: StereoRig) -> tuple[np.ndarray, np.ndarray]:
+    from recon.data.images import resize_image
+
+    left, right = seq._load_image(i), seq._load_right_image(i)
+    if right is None:
+        raise ReconError(f"{seq.name}: frame {i} has no right view; restore the right frames")
+    if (left.shape[1], left.shape[0]) != work.size:
+        left, right = resize_image(left, work.size), resize_image(right, work.size)
+    return left, right
+
+
+def narrowed_rectification(seq, rig: StereoRig, probe: int) -> Rectification:
+    """A rectification whose disparity search range fits the scene: matched once over the full
+    plausible range on frame ``probe``, then narrowed to its depth percentiles 1-99 with a 25 %
+    margin. SGBM leaves the leftmost ``minDisparity + numDisparities`` columns unmatched; with the
+    full 20-300 mm range that band was ~20 % of the image, and a network's depth error that varies
+    across the image then biased the factor by several percent."""
+    rect = rectify(rig)
+    depth = stereo_depth(*_stereo_pair(seq, probe, rig), rig, rectification=rect)
+    valid = depth[depth > 0]
+    if valid.size < MIN_VALID_PIXELS:
+        return rect
+    lo, hi = np.percentile(valid, [1, 99])
+    lo, hi = max(MIN_DEPTH_MM, 0.8 * float(lo)), min(MAX_DEPTH_MM, 1.25 * float(hi))
+    return rectify(rig, lo, hi) if hi > lo else rect
+
+
 def estimate_stereo_scale(seq, depth_fn: Callable[[np.ndarray], np.ndarray], size: tuple[int, int],
                           frames: Seq[int] | None = None, max_frames: int = 5, max_width: int = 640) -> StereoScale:
     """Metric factor for ``depth_fn``'s depth on ``seq`` from its stereo view.
@@ -371,8 +403,6 @@ def estimate_stereo_scale(seq, depth_fn: Callable[[np.ndarray], np.ndarray], siz
     the raw pair at most ``max_width`` pixels wide (rig rescaled); the stereo depth is sampled
     directly in the network frame (``seq.frame``'s intrinsics at ``size``).
     """
-    from recon.data.images import resize_image
-
     rig = seq.stereo_rig()
     if rig is None:
         raise ReconError(f"{seq.name}: no stereo view (right frames and a calibration with M2, D2, R, T); "
@@ -386,15 +416,11 @@ def estimate_stereo_scale(seq, depth_fn: Callable[[np.ndarray], np.ndarray], siz
     if max_width and rig.width > max_width:
         s = max_width / rig.width
         work = rig.scaled(max_width, max(1, int(round(rig.height * s))))
-    rect = rectify(work)
+    rect = narrowed_rectification(seq, work, idx[0])
 
     def pairs():
         for i in idx:
-            left, right = seq._load_image(i), seq._load_right_image(i)
-            if right is None:
-                raise ReconError(f"{seq.name}: frame {i} has no right view; restore the right frames")
-            if work is not rig:
-                left, right = resize_image(left, work.size), resize_image(right, work.size)
+            left, right = _stereo_pair(seq, i, work)
             frame = seq.frame(i, size=size, with_depth=False)
             stereo = stereo_depth(left, right, work, K_out=frame.intrinsics.K, out_size=size, rectification=rect)
             yield np.asarray(depth_fn(frame.image)), stereo

@@ -117,7 +117,8 @@ def test_outputs_load_with_expected_counts_and_colours(data_root, oracle_out):
     err = np.abs(fused - f.image[v[inside], u[inside]])
     # Fused colours average frames under moving endoscope light: close to frame 0's pixels, and far
     # closer than the same colours matched to the wrong pixels.
-    wrong = np.abs(fused - f.image[v[inside][::-1], u[inside][::-1]])
+    perm = np.random.default_rng(0).permutation(int(inside.sum()))  # the same pixels, shuffled
+    wrong = np.abs(fused - f.image[v[inside][perm], u[inside][perm]])
     assert np.median(err) < 0.08 and np.median(err) < 0.5 * np.median(wrong)
 
     tp = trimesh.load(oracle_out / "points.ply", process=False)

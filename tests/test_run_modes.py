@@ -1,0 +1,212 @@
+"""`recon run` as a user without ground truth runs it: a video + intrinsics, the scale modes,
+re-runs into the same folder, provenance. GT is generated alongside but hidden from the run and
+only used by the checks."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recon.cli import main
+
+DEMO = Path(__file__).resolve().parent.parent / "recon" / "assets" / "demo.ckpt"
+N = 24
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> dict:
+    """A synthetic SCARED-layout sequence (with GT) and the same frames as clip.mp4 + K.txt (without)."""
+    import cv2
+
+    from recon.synth import SynthConfig, generate
+
+    root = tmp_path_factory.mktemp("scene")
+    seq = generate(SynthConfig(frames=N, seed=5), root / "synthetic" / "gt", progress=False)
+    frames = sorted((seq / "image_02" / "data").glob("*.png"))
+    user = root / "user"
+    user.mkdir()
+    writer = cv2.VideoWriter(str(user / "clip.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 20.0, (320, 256))
+    for f in frames:
+        writer.write(cv2.imread(str(f)))
+    writer.release()
+    K = np.array([[0.82 * 320, 0, 160], [0, 1.02 * 256, 128], [0, 0, 1]])  # what the generator renders with
+    np.savetxt(user / "K.txt", K)
+    return {"root": root, "gt": seq, "video": user / "clip.mp4", "K": user / "K.txt"}
+
+
+def _run(args: list[str]) -> dict:
+    assert main(["run", "--no-progress", *args]) == 0
+    out = Path(args[args.index("--out") + 1])
+    return json.loads((out / "summary.json").read_text())
+
+
+def _anchored_scale(T: np.ndarray, gt: np.ndarray) -> float:
+    """Least-squares s with s * positions ~ GT positions; both worlds are the first camera."""
+    p, g = T[:, :3, 3], gt[:, :3, 3]
+    return float((p * g).sum() / (p * p).sum())
+
+
+@pytest.fixture(scope="module")
+def video_run(scene, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("video")
+    _run(["--sequence", str(scene["video"]), "--intrinsics", str(scene["K"]), "--out", str(out)])
+    return out
+
+
+@pytest.fixture(scope="module")
+def gt_scaled_run(scene, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("gtscaled")
+    _run(["--sequence", str(scene["gt"]), "--out", str(out), "--no-recording"])
+    return out
+
+
+def test_video_without_gt_is_in_relative_units(scene, video_run):
+    import cv2
+
+    s = json.loads((video_run / "summary.json").read_text())
+    assert s["scale"]["mode"] == "relative" and s["units"]["name"] == "relative"
+    assert s["evaluation"] == {} and s["frames"] == N
+    assert "relative units" in (video_run / "mesh.ply").read_bytes()[:600].decode("ascii", "replace")
+    with np.load(video_run / "depth.npz") as z:
+        d0 = z["depth"][0]
+    assert np.median(d0[d0 > 0]) == pytest.approx(1.0, rel=1e-4)  # the stated reference: frame 0's median = 1
+    png = cv2.imread(str(video_run / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16 and len(np.unique(png)) > 2000  # precision kept in relative units
+    stamps = [float(line.split(" ")[0]) for line in (video_run / "trajectory.txt").read_text().splitlines()]
+    np.testing.assert_allclose(stamps, np.arange(N) / 20.0, atol=1e-6)  # the video's frame rate
+    assert s["fusion"]["voxel_size"] == pytest.approx(s["fusion"]["median_depth_first_keyframe"] / 80, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_video_mesh_is_as_good_as_the_gt_scaled_run(scene, video_run, gt_scaled_run):
+    """After giving each run's trajectory the scale that best fits the hidden GT trajectory (both
+    anchored at the first camera), the relative-units mesh is about as accurate as the mesh of
+    the per-frame GT-scaled run on the same frames."""
+    import trimesh
+
+    from recon.data import open_sequence
+    from recon.evaluation import surface_metrics
+    from recon.trajectory import read_trajectory
+
+    seq = open_sequence(str(scene["gt"]))
+    gt_T = seq.poses()
+    acc = {}
+    for name, out, file_units_per_run_unit in (("video", video_run, 1000.0), ("gt", gt_scaled_run, 1.0)):
+        # A relative-units TUM file holds the units as they are; read_trajectory takes them for
+        # metres (x1000), hence the factor back to the mesh's units.
+        T = read_trajectory(out / "trajectory.txt").T_world_cam
+        s = _anchored_scale(T, gt_T) * file_units_per_run_unit
+        mesh = trimesh.load(out / "mesh.ply", process=False)
+        assert len(mesh.faces) > 1000
+        acc[name] = surface_metrics((np.asarray(mesh.vertices) * s, mesh.faces), seq.gt_mesh_path,
+                                    n_samples=20000).accuracy
+    assert acc["video"] < 1.3 * acc["gt"] + 1.0, acc
+
+
+def test_fixed_scale_multiplies_network_depth(scene, tmp_path):
+    import torch
+
+    from recon.checkpoints import load_weights
+    from recon.data import open_sequence
+    from recon.geometry import disp_to_depth
+
+    out = tmp_path / "fixed"
+    s = _run(["--sequence", str(scene["video"]), "--intrinsics", str(scene["K"]), "--out", str(out), "--scale", "70",
+              "--frames", "3", "--precision", "fp32", "--no-recording"])
+    assert s["scale"]["mode"] == "fixed" and s["units"]["name"] == "mm"
+    # Independently: the network's sigmoid output by hand, Monodepth2's disp_to_depth, times 70.
+    nets = load_weights(DEMO).networks
+    img = open_sequence(str(scene["video"]), intrinsics=str(scene["K"])).frame(2, size=(160, 128)).image
+    with torch.no_grad():
+        disp = nets.depth(torch.from_numpy(img).permute(2, 0, 1)[None]).disp[0][0, 0].numpy()
+    with np.load(out / "depth.npz") as z:
+        np.testing.assert_allclose(z["depth"][2], 70.0 * disp_to_depth(disp.astype(np.float64))[1], rtol=1e-4)
+
+
+def test_stereo_scale_is_within_3_percent_of_the_gt_factor(tmp_path):
+    """The stereo factor against the GT factor of the same frames: the median over those frames
+    of median(GT depth) / median(network depth) on the GT-valid pixels."""
+    from recon.data import open_sequence
+    from recon.synth import SynthConfig, generate
+
+    seq_dir = generate(SynthConfig(frames=12, seed=7, layout="scared-download"), tmp_path / "dl", progress=False)
+    common = ["--sequence", str(seq_dir), "--no-recording", "--no-eval"]
+    st = _run(common + ["--out", str(tmp_path / "s"), "--scale-mode", "stereo"])
+    assert st["scale"]["mode"] == "stereo" and st["units"]["name"] == "mm"
+    factor = st["scale"]["factor"]
+    seq = open_sequence(str(seq_dir))
+    with np.load(tmp_path / "s" / "depth.npz") as z:
+        net = {int(i): d / factor for i, d in zip(z["frames"], z["depth"])}  # back to network units
+    ratios = []
+    for i in st["scale"]["frames"]:
+        gt = seq.frame(i, size=tuple(st["size"])).depth
+        valid = (gt > 1e-3) & (gt < 150)
+        ratios.append(np.median(gt[valid]) / np.median(net[i][valid]))
+    assert len(ratios) >= 3
+    assert factor == pytest.approx(float(np.median(ratios)), rel=0.03)
+    auto = _run(common + ["--out", str(tmp_path / "a"), "--frames", "4"])  # GT depth present: gt by default
+    assert auto["scale"]["mode"] == "gt"
+
+
+def test_scale_mode_errors(scene, tmp_path, capsys):
+    base = ["run", "--no-progress", "--no-recording", "--frames", "3", "--out", str(tmp_path / "o")]
+    video = ["--sequence", str(scene["video"]), "--intrinsics", str(scene["K"])]
+    for extra, msg in ((["--scale-mode", "gt"], "needs GT depth"),
+                       (["--scale-mode", "stereo"], "needs a right view"),
+                       (["--scale-mode", "fixed"], "needs --scale"),
+                       (["--scale", "5", "--scale-mode", "relative"], "drop one of them"),
+                       (["--scale", "-2"], "must be a positive number")):
+        assert main(base + video + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_rerun_replaces_outputs_and_keeps_no_stale_files(scene, tmp_path):
+    out = tmp_path / "again"
+    args = ["--sequence", str(scene["video"]), "--intrinsics", str(scene["K"]), "--out", str(out), "--frames", "4"]
+    old = os.umask(0o022)
+    try:
+        _run(args)
+        assert (out / "recording.rrd").is_file()
+        _run(args + ["--no-recording", "--stride", "2"])
+    finally:
+        os.umask(old)
+    assert not (out / "recording.rrd").exists()  # not written this time: the old one is gone too
+    assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{i:06d}.png" for i in range(4)]
+    for name in ("mesh.ply", "points.ply", "trajectory.txt", "summary.json", "depth.npz", "config.yaml"):
+        assert (out / name).stat().st_mode & 0o777 == 0o644, name
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+
+
+def test_summary_provenance_and_no_machine_paths(scene, video_run):
+    import hashlib
+
+    import recon
+
+    text = (video_run / "summary.json").read_text()
+    s = json.loads(text)
+    prov = s["provenance"]
+    assert prov["recon_version"] == recon.__version__ and prov["date"][:4].isdigit()
+    assert prov["weights_sha256"] == hashlib.sha256(DEMO.read_bytes()).hexdigest()
+    for root in (str(scene["root"]), str(Path.cwd()), str(Path.home())):
+        assert root not in text and root not in (video_run / "config.yaml").read_text()
+
+
+def test_python_api(scene, tmp_path):
+    import cv2
+
+    import recon
+
+    img = cv2.imread(str(sorted((scene["gt"] / "image_02" / "data").glob("*.png"))[0]))[..., ::-1]
+    depth = recon.predict_depth(img)
+    assert depth.shape == img.shape[:2] and depth.dtype == np.float32 and np.all(depth > 0)
+    np.testing.assert_allclose(recon.predict_depth(img, scale=10.0), 10.0 * depth, rtol=1e-6)
+    s = recon.reconstruct(str(scene["video"]), intrinsics=str(scene["K"]), out=str(tmp_path / "api"),
+                          max_frames=4, recording={"enabled": False})
+    assert s.scale["mode"] == "relative" and len(s.mesh.faces) > 0
+    assert json.loads((tmp_path / "api" / "summary.json").read_text())["mesh"]["faces"] == len(s.mesh.faces)
