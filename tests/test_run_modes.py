@@ -210,3 +210,31 @@ def test_python_api(scene, tmp_path):
                           max_frames=4, recording={"enabled": False})
     assert s.scale["mode"] == "relative" and len(s.mesh.faces) > 0
     assert json.loads((tmp_path / "api" / "summary.json").read_text())["mesh"]["faces"] == len(s.mesh.faces)
+
+
+@pytest.mark.slow
+def test_summary_equals_the_eval_commands_on_the_run_files(scene, gt_scaled_run, tmp_path):
+    """summary.json's metrics are those `recon eval-depth`, `eval-pose` and `eval-pointcloud`
+    give on the run's own output files against the sequence's GT."""
+    s = json.loads((gt_scaled_run / "summary.json").read_text())
+    ev = s["evaluation"]
+    gt = str(scene["gt"])
+    for cmd, extra in (("eval-depth", ["--pred", str(gt_scaled_run), "--gt", gt]),
+                       ("eval-pose", ["--pred", str(gt_scaled_run / "trajectory.txt"), "--gt", gt]),
+                       ("eval-pointcloud", ["--pred", str(gt_scaled_run / "mesh.ply"), "--gt",
+                                            str(scene["gt"] / "gt_mesh.ply"),
+                                            "--samples", str(ev["mesh"]["n_samples"])])):
+        out = tmp_path / f"{cmd}.json"
+        assert main([cmd, *extra, "--json", str(out)]) == 0
+        got = json.loads(out.read_text())
+        if cmd == "eval-depth":
+            for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):
+                # depth.npz holds the scaled float32 maps; median scaling makes the factor cancel
+                assert got[k]["mean"] == pytest.approx(ev["depth"][k]["mean"], rel=1e-5), k
+        elif cmd == "eval-pose":
+            for k in ("ate_sim3", "ate_snippet", "re_snippet"):
+                # the TUM file's 6-decimal metres (1 um) are the only difference
+                assert got[k] == pytest.approx(ev["pose"][k], rel=1e-3, abs=1e-3), k
+        else:
+            for k in ("accuracy", "completeness", "fscore"):
+                assert got[k] == pytest.approx(ev["mesh"][k], rel=1e-4), k
