@@ -81,6 +81,8 @@ class ImageFileSequence(Sequence):
 class FolderSequence(ImageFileSequence):
     """Plain folder of frames (or one image file) with an intrinsics file; no ground truth.
 
+    Frames are numbered by their position in natural order (``frame_ids``), not by their names.
+
     intrinsics: a spec for ``parse_intrinsics`` (file or ``fx,fy,cx,cy``) or an ``Intrinsics``
     that replaces the folder's own file. require_intrinsics=False opens a folder without any
     (``calibration`` None), for commands that need no camera model.
@@ -100,7 +102,8 @@ class FolderSequence(ImageFileSequence):
         self.name = folder.stem if single else folder.name
         self.undistort = undistort
         self.files = [folder] if single else list_images(folder)
-        self.frame_ids = list(range(len(self.files)))
+        # numbered by position: plain folders' names may be timestamps or anything else
+        self.frame_ids = range(len(self.files))
         w, h = self._init_frames(f"{folder}: empty folder (no images: *.png / *.jpg / *.bmp frames); put the frames there")
         where = folder.parent if single else folder
         self.intrinsics, self.intrinsics_source = resolve_intrinsics(

@@ -1,6 +1,6 @@
 """Hamlyn rectified sequences, as distributed with Endo-Depth-and-Motion.
 
-Layout: ``rectifiedNN/color/%010d.jpg``, ``rectifiedNN/depth/%010d.png`` (uint16, mm, from
+Layout: ``rectifiedNN/color/%010d.jpg`` (``frame_ids`` are these numbers), ``rectifiedNN/depth/%010d.png`` (uint16, mm, from
 stereo; optional; float ``.tiff`` in mm also accepted), ``rectifiedNN/intrinsics.txt`` (3x3 or 4x4). Depth under 1 mm or over
 300 mm is invalid (set to 0), as in that dataset's evaluation. No GT poses.
 """
@@ -30,7 +30,10 @@ class HamlynSequence(ImageFileSequence):
         self.root, self.undistort = folder, undistort
         self.name = folder.name
         self.files = list_images(folder / "color")
-        self.frame_ids = list(range(len(self.files)))
+        # frames are numbered by their names (%010d.jpg), so a missing file is a gap, not a step
+        numbers = [int(f.stem) if f.stem.isdigit() else -1 for f in self.files]
+        numbered = numbers[0] >= 0 and all(b > a for a, b in zip(numbers, numbers[1:]))
+        self.frame_ids = numbers if numbered else range(len(self.files))
         w, h = self._init_frames(f"{folder / 'color'}: empty folder (no *.jpg / *.png frames); "
                                  "copy the rectified colour frames there")
         k_path = folder / "intrinsics.txt"

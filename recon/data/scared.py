@@ -56,6 +56,7 @@ from recon.errors import ReconError
 from recon.provenance import display_path
 
 CALIBRATION_FILE = "endoscope_calibration.yaml"
+NORMALISED_SOURCE = "normalised (fx=0.82W, fy=1.02H, centre)"  # intrinsics_source of the reference's K
 _SIDES = {"l": "image_02", "r": "image_03"}
 _FRAME_DATA_K = {"l": "KL", "r": "KR"}
 _FRAME_DATA_D = {"l": "DL", "r": "DR"}
@@ -198,7 +199,7 @@ def _initial_intrinsics(root: Path, side: str, width: int, height: int, mode: st
         if mode == "calibration":
             raise ReconError(f"{root / CALIBRATION_FILE}: calibration file missing; add it or use "
                              "intrinsics='normalised'")
-    return Intrinsics.scared_normalised(width, height), "normalised (fx=0.82W, fy=1.02H, centre)"
+    return Intrinsics.scared_normalised(width, height), NORMALISED_SOURCE
 
 
 def _finish(seq, root: Path) -> None:
@@ -241,6 +242,9 @@ class ScaredSequence(ImageFileSequence):
         files = [p for p in data_dir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")
                  and p.stem.isdigit() and p.is_file()]
         files.sort(key=lambda p: int(p.stem))
+        for a, b in zip(files, files[1:]):
+            if int(a.stem) == int(b.stem):
+                raise ReconError(f"{b}: frame {int(b.stem)} is also {a.name}; keep one file per frame number")
         self.files = files
         self.frame_ids = [int(p.stem) for p in files]
         w, h = self._init_frames(f"{data_dir}: empty folder (no numbered .png/.jpg frames); "

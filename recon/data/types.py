@@ -125,6 +125,12 @@ class Sequence(abc.ABC):
     ``intrinsics`` reads back the pinhole K (``dist=None``) of the frames ``frame()`` returns.
     ``_load_image`` / ``_load_depth`` stay raw. ``calibration`` is None only for sequences opened
     without intrinsics (``require_intrinsics=False``, for ``recon predict``).
+
+    Frame numbers: position ``i`` (what ``frame(i)`` takes) holds frame number ``frame_ids[i]``
+    (strictly increasing): the number in the file name for SCARED (``0000000390.png`` -> 390)
+    and Hamlyn, the position for videos and plain folders (whose names may be anything, e.g.
+    timestamps). Temporal neighbours are paired by number (``neighbour``), never by position,
+    so a missing file shows up as a gap (``gaps``) instead of a silent two-frame step.
     """
 
     name: str
@@ -164,6 +170,43 @@ class Sequence(abc.ABC):
     def timestamps(self) -> np.ndarray | None:
         """(N,) float64 time of each frame in seconds from the first, or None when unknown."""
         return None
+
+    @property
+    def frame_ids(self) -> list[int]:
+        """Frame number of each position (see the class docstring); default: the positions."""
+        ids = self.__dict__.get("_frame_ids")
+        return list(range(len(self))) if ids is None else ids
+
+    @frame_ids.setter
+    def frame_ids(self, value) -> None:
+        ids = [int(v) for v in value]
+        if any(b <= a for a, b in zip(ids, ids[1:])):
+            raise ValueError(f"{getattr(self, 'name', 'sequence')}: frame numbers must increase strictly")
+        self._frame_ids = ids
+        self._positions = {f: i for i, f in enumerate(ids)}
+
+    def position_of(self, frame_id: int) -> int | None:
+        """Position of frame number ``frame_id``, or None when the sequence lacks it."""
+        positions = self.__dict__.get("_positions")
+        if positions is None:  # default numbering: frame number = position
+            return int(frame_id) if 0 <= int(frame_id) < len(self) else None
+        return positions.get(int(frame_id))
+
+    def neighbour(self, i: int, offset: int) -> int | None:
+        """Position of the frame numbered ``frame_ids[i] + offset``, or None when it is missing."""
+        return self.position_of(self.frame_ids[i] + int(offset))
+
+    def gaps(self, n: int | None = None) -> list[tuple[int, int]]:
+        """``(frame number, next frame number present)`` for each pair of consecutive positions
+        among the first ``n`` (default all) whose numbers are not consecutive."""
+        ids = self.frame_ids[:n]
+        return [(a, b) for a, b in zip(ids, ids[1:]) if b != a + 1]
+
+    def frame_steps(self, n: int | None = None) -> np.ndarray:
+        """(n,) int64 frame numbers of the first ``n`` positions minus the first one: the
+        frame-rate clock in frames (``/ fps`` gives seconds; missing frames leave gaps)."""
+        ids = np.asarray(self.frame_ids[:n], dtype=np.int64)
+        return ids - ids[0] if len(ids) else ids
 
     @abc.abstractmethod
     def __len__(self) -> int: ...
@@ -239,14 +282,18 @@ class Sequence(abc.ABC):
     def summary(self) -> dict:
         """What the sequence holds. ``intrinsics``: those of the frames ``frame()`` returns;
         ``undistorted``: whether frames are undistorted, ``distortion``: the coefficients known
-        (OpenCV order; None when there are none), applied or not."""
+        (OpenCV order; None when there are none), applied or not; ``frame_numbers``: the first and
+        last frame number, ``missing_frames``: how many numbers between them have no frame."""
         from recon.provenance import display_path  # no absolute machine paths in summaries
 
         cal = self.calibration
+        ids, gaps = self.frame_ids, self.gaps()
         return {
             "name": self.name,
             "root": display_path(self.root),
             "frames": len(self),
+            "frame_numbers": [ids[0], ids[-1]] if ids else None,
+            "missing_frames": sum(b - a - 1 for a, b in gaps),  # inside the numbered range
             "intrinsics": self.intrinsics.to_dict() if self.intrinsics is not None else None,
             "intrinsics_source": self.intrinsics_source,
             "undistorted": self.undistorting,
