@@ -1,6 +1,6 @@
 """Benchmark of `recon run`: end-to-end frames/s with the per-stage split, and peak memory.
 
-    .venv/bin/python benchmarks/reconstruct.py                      # 100 and 1,000 frames
+    .venv/bin/python benchmarks/reconstruct.py                      # 50 and 400 frames
     .venv/bin/python benchmarks/reconstruct.py --lengths 100 --modes net-fast
 
 Each (mode, length) runs in its own subprocess so its peak RSS (``VmHWM`` from
@@ -9,7 +9,7 @@ Each (mode, length) runs in its own subprocess so its peak RSS (``VmHWM`` from
 * ``net-fast``: full-width ResNet-18 DepthNet + PoseNet (random init: speed does not depend on
   the weights), the fast path: DepthNet on keyframes only (``--stride``), PoseNet batched on
   every consecutive pair, fusion and recording on keyframes only, bf16 where the CPU has it.
-* ``net``: the default settings (stride 1, DepthNet on every frame).
+* ``net``: the default settings (stride 1, DepthNet on every frame), relative scale (no GT used).
 * ``oracle``: GT depth and poses (no networks): the cost of reading, fusion, writing and
   recording alone, and the memory of the streaming pipeline itself.
 
@@ -34,15 +34,19 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 CHILD = r"""
-import json, sys, time
+import json, os, sys
 from pipelines.reconstruct import RunConfig, reconstruct
-cfg = RunConfig(**json.loads(sys.argv[1]))
+from recon.config import from_dict
+cfg = from_dict(RunConfig, json.loads(sys.argv[1]))
 s = reconstruct(cfg)
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
-print("RESULT " + json.dumps({"frames": s["frames"], "keyframes": s["keyframes"], "total_s": s["total_s"],
-                             "frames_per_s": s["frames_per_s"],
-                             "frames_per_s_after_setup": s["frames_per_s_after_setup"], "timings_s": s["timings_s"],
-                             "peak_rss_mib": hwm / 1024.0}))
+rrd = os.path.join(cfg.out, "recording.rrd")
+rrd_mb = os.path.getsize(rrd) / 1e6 if os.path.exists(rrd) else None
+after_setup = s.frames / max(s.total_s - s.timings_s["setup"], 1e-9)
+print("RESULT " + json.dumps({"frames": s.frames, "keyframes": s.keyframes, "total_s": s.total_s,
+                             "frames_per_s": s.frames_per_s, "frames_per_s_after_setup": after_setup,
+                             "timings_s": s.timings_s, "peak_rss_mib": hwm / 1024.0, "recording_mb": rrd_mb,
+                             "recording_mb_per_keyframe": rrd_mb / s.keyframes if rrd_mb else None}))
 """
 
 
@@ -76,8 +80,8 @@ def _baseline(size: tuple[int, int], frames: int = 8) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--lengths", type=int, nargs="+", default=[100, 1000])
-    ap.add_argument("--modes", nargs="+", default=["net-fast", "oracle"], choices=["net-fast", "net", "oracle"])
+    ap.add_argument("--lengths", type=int, nargs="+", default=[50, 400])
+    ap.add_argument("--modes", nargs="+", default=["net", "net-fast", "oracle"], choices=["net-fast", "net", "oracle"])
     ap.add_argument("--stride", type=int, default=4, help="keyframe stride of the fast path")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--data-root", default=None)
@@ -114,13 +118,15 @@ def main() -> int:
         for mode in args.modes:
             for n in args.lengths:
                 cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}"), "max_frames": n,
-                       "progress": False, "verbose": False, "evaluate": False, "batch_size": args.batch_size}
+                       "progress": False, "verbose": False, "evaluation": {"enabled": False},
+                       "batch_size": args.batch_size}
                 if mode == "oracle":
-                    cfg.update(depth_source="gt", pose_source="gt", stride=args.stride)
+                    cfg.update(depth_source="gt", pose_source="gt", fusion={"stride": args.stride})
                 else:
-                    cfg.update(weights=str(ckpt), size=list(size))
+                    # The scale mode of a user without GT: relative (the benchmark data has GT).
+                    cfg.update(weights=str(ckpt), size=list(size), scale={"mode": "relative"})
                     if mode == "net-fast":
-                        cfg.update(stride=args.stride, depth_on_keyframes_only=True)
+                        cfg.update(fusion={"stride": args.stride}, depth_on_keyframes_only=True)
                 t0 = time.perf_counter()
                 proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], cwd=REPO,
                                       capture_output=True, text=True)
@@ -135,7 +141,8 @@ def main() -> int:
                 results["runs"].append(r)
                 print(f"{mode:9s} {n:5d} frames: {r['frames_per_s']:.2f} frames/s "
                       f"({r['frames_per_s_after_setup']:.2f} after setup), peak RSS {r['peak_rss_mib']:.0f} MiB, "
-                      f"stages {r['timings_s']}", flush=True)
+                      f"recording {r['recording_mb']:.1f} MB ({1e3 * r['recording_mb_per_keyframe']:.0f} kB per "
+                      f"keyframe), stages {r['timings_s']}", flush=True)
     for mode in args.modes:
         rs = {r["frames"]: r for r in results["runs"] if r["mode"] == mode}
         if len(rs) >= 2:

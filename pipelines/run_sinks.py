@@ -296,7 +296,7 @@ class RecordingSink:
         as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None]  # noqa: E731
         app = self.plan.predictor.appearance(as_t(est.source_image), as_t(est.image))
         self.viz.log_appearance(self.rec, _to_hwc(app.af), _to_hwc(app.of), _to_hwc(app.visibility),
-                                _to_hwc(app.refined))
+                                _to_hwc(app.refined), jpeg_quality=self.cfg.jpeg_quality)
 
     def finish(self, mesh, trajectory: TrajectorySink) -> None:
         self.viz.set_frame(self.rec, self.plan.frames - 1)

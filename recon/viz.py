@@ -114,17 +114,23 @@ def flow_to_rgb(flow: np.ndarray, max_magnitude: float | None = None) -> np.ndar
 
 def log_appearance(rec: rr.RecordingStream, appearance_flow: np.ndarray | None = None,
                    optical_flow: np.ndarray | None = None, visibility: np.ndarray | None = None,
-                   refined: np.ndarray | None = None) -> None:
+                   refined: np.ndarray | None = None, jpeg_quality: int | None = None) -> None:
     """AFNet/OFNet outputs of one keyframe pair (all (H, W, C) numpy).
 
     appearance_flow: (H, W, 3) in [-1, 1] (shown as 0.5 + 0.5 C); optical_flow: (H, W, 2) pixels;
     visibility: (H, W) in [0, 1]; refined: (H, W, 3) [0, 1], the brightness-calibrated target.
+    jpeg_quality: store the colour images JPEG-encoded (None: raw).
     """
+
+    def image(rgb8: np.ndarray):
+        img = rr.Image(rgb8)
+        return img.compress(jpeg_quality=int(jpeg_quality)) if jpeg_quality else img
+
     if appearance_flow is not None:
-        rec.log("flow/appearance", rr.Image(_rgb8(0.5 + 0.5 * np.asarray(appearance_flow))))
+        rec.log("flow/appearance", image(_rgb8(0.5 + 0.5 * np.asarray(appearance_flow))))
     if optical_flow is not None:
-        rec.log("flow/optical", rr.Image(flow_to_rgb(optical_flow)))
-    if visibility is not None:
+        rec.log("flow/optical", image(flow_to_rgb(optical_flow)))
+    if visibility is not None:  # binary: kept lossless (8-bit, one channel)
         rec.log("flow/visibility", rr.Image(_rgb8(np.asarray(visibility, np.float32))))
     if refined is not None:
-        rec.log("flow/refined", rr.Image(_rgb8(refined)))
+        rec.log("flow/refined", image(_rgb8(refined)))
