@@ -20,6 +20,7 @@ data:
   batch_size: 12
   num_workers: 2
   augment: true
+  intrinsics: normalised  # the reference trains with fx = 0.82 W, fy = 1.02 H, centre (not the calibration)
 nets:
   num_layers: 18
   width: 1.0

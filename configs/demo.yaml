@@ -25,6 +25,7 @@ data:
   batch_size: 4
   num_workers: 0
   val_frames: 8
+  intrinsics: calibration  # synthetic sequences carry their exact K (here equal to the normalised one)
 nets:
   num_layers: 18
   width: 0.25

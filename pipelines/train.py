@@ -11,6 +11,9 @@ Run directory (only rank 0 writes):
   optimiser, scheduler, RNG and data-order state (``train_state``), so ``--resume`` continues
   exactly where it stopped; ``<stage>-epoch<NN>.ckpt`` per epoch; ``final.ckpt`` (networks +
   config only) at the end. All written atomically (temp file + rename).
+* ``data.json`` -- the training data: snippets, targets skipped for a missing neighbour frame
+  (how many, why, examples; also printed once at the start), ``data.intrinsics`` and each
+  sequence's intrinsics source;
 * ``metrics.jsonl`` -- one JSON record per log step (losses, lr, samples/s) and per validation;
 * ``samples/`` -- PNGs of depth, appearance flow, optical flow, V and the refined target.
 
@@ -55,10 +58,12 @@ from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
 from recon.inference import PRECISION_DTYPES, resolve_precision
+from recon.io import write_json_atomic
 
 LATEST = "latest.ckpt"
 FINAL = "final.ckpt"
 METRICS = "metrics.jsonl"
+DATA_REPORT = "data.json"
 
 
 # --------------------------------------------------------------------------- results / state
@@ -73,6 +78,8 @@ class TrainResult:
     last_val: dict[str, float] | None = None
     seconds: float = 0.0
     stopped_early: bool = False
+    data: dict = field(default_factory=dict)
+    """The training data's account (``data.json``): snippets, skipped targets and why, intrinsics."""
     networks: object = field(default=None, repr=False, compare=False)
     """The trained ``nets.Networks`` (eval mode), for notebooks and tests; not serialised."""
 
@@ -238,8 +245,10 @@ class _EpochItems(torch.utils.data.Dataset):
 
 
 def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
+    """The training snippets of ``cfg.data`` (camera: ``data.intrinsics``); ``.report`` is the
+    account of targets and skipped targets (``recon.data.dataset.data_report``)."""
     from recon.data import open_sequence
-    from recon.data.dataset import SnippetDataset
+    from recon.data.dataset import SnippetDataset, data_report, use_training_intrinsics
 
     dc = cfg.data
     if not dc.train:
@@ -256,12 +265,23 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
             if not path.is_file():
                 raise ReconError(f"{entry}: split file not found; give a path to a split file (one "
                                  f"'dataset3/keyframe4 390 l' per line) or a sequence spec")
-            parts.append(SnippetDataset.from_split(path, data_root=dc.data_root, **kw))
+            parts.append(SnippetDataset.from_split(path, data_root=dc.data_root, intrinsics=dc.intrinsics, **kw))
         else:
-            sequences.append(open_sequence(entry, dc.data_root))
+            sequences.append(use_training_intrinsics(open_sequence(entry, dc.data_root), dc.intrinsics))
     if sequences:
         parts.append(SnippetDataset.from_sequences(sequences, **kw))
-    return _EpochItems(parts)
+    items = _EpochItems(parts)
+    items.report = data_report(parts, dc.intrinsics)
+    return items
+
+
+def _report_data(report: dict, main: bool) -> None:
+    """Say once per run (rank 0, stderr) how many training targets were skipped and why."""
+    from recon.data.dataset import skip_notice
+
+    notice = skip_notice(report)
+    if main and notice:
+        print(f"recon train: NOTICE: {notice} (details: {DATA_REPORT})", file=sys.stderr, flush=True)
 
 
 def _collate(samples):
@@ -552,6 +572,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
         state = TrainState(**ckpt["train_state"])
 
     dataset = build_train_dataset(cfg)  # before anything slow: bad data paths fail first
+    _report_data(dataset.report, d.main)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     if ckpt is not None:
@@ -570,6 +591,7 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
     if writes:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, run_dir / "config.yaml")
+        write_json_atomic(run_dir / DATA_REPORT, dataset.report)
         if resume:
             _truncate_metrics(run_dir / METRICS, state.global_step)
     metrics_file = open(run_dir / METRICS, "a") if writes else None
@@ -584,7 +606,8 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
     model = TrainModel(networks, cfg.method, cfg.losses, autocast=autocast,
                        channels_last=cfg.device.channels_last)
     scaler = torch.amp.GradScaler(device.type, enabled=(dtype == torch.float16 and device.type == "cuda"))
-    result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None, global_step=state.global_step)
+    result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None, global_step=state.global_step,
+                         data=dataset.report)
     last_good = str(run_dir / LATEST) if (resume and run_dir) else None
     last_val = None
 

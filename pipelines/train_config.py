@@ -94,6 +94,11 @@ class DataConfig:
     """Colour jitter + horizontal flip on the network inputs (losses see the raw frames)."""
     val_frames: int = 8
     """Frames per validation sequence (evenly spaced)."""
+    intrinsics: Literal["calibration", "normalised"] = "calibration"
+    """Camera of the training snippets: ``calibration`` = each sequence's own (SCARED:
+    ``endoscope_calibration.yaml`` M1, else frame_data ``camera-calibration``; an error where a
+    keyframe has neither), ``normalised`` = the reference's fx = 0.82 W, fy = 1.02 H, centre
+    principal point, frames not undistorted (the paper presets). ``recon.data.dataset``."""
 
 
 @dataclass

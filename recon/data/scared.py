@@ -43,6 +43,7 @@ import json
 import re
 import tarfile
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,7 @@ import numpy as np
 from recon.data.folder import ImageFileSequence
 from recon.data.images import check_depth_values
 from recon.data.intrinsics import SCARED_VIEW_SIZE, assumed_size, check_dist, check_K, read_opencv
+from recon.data.splits import SplitEntry, read_split
 from recon.data.types import Intrinsics, Sequence
 from recon.data.video import VideoFrames, bgr_to_rgb_float
 from recon.errors import ReconError
@@ -517,3 +519,71 @@ class ScaredDownloadSequence(Sequence):
         d.update(layout=self.layout, size=list(self._size), side=self.side,
                  intrinsics_source=self.intrinsics_source)
         return d
+
+
+# --------------------------------------------------------------------------- split files
+@dataclass(frozen=True, eq=False)
+class SplitSample:
+    """One line of a split file, resolved: its entry (``entry.line_no`` is the 1-based line),
+    the keyframe sequence it names and the position of its frame in that sequence."""
+
+    entry: SplitEntry
+    seq: Sequence
+    position: int
+
+
+def _frame_file(seq: Sequence, frame_id: int) -> Path:
+    """The file frame number ``frame_id`` of a SCARED sequence would be read from."""
+    if isinstance(seq, ScaredDownloadSequence):
+        return seq.root / "data" / "rgb.mp4"
+    return seq.root / _SIDES[seq.side] / "data" / f"{frame_id:010d}.png"
+
+
+def split_scared_root(data_root=None, scared_root: str | Path | None = None) -> Path:
+    """The folder split lines are relative to: ``scared_root``, else ``<data root>/scared``."""
+    from recon.data import _require_root, resolve_data_root
+
+    if scared_root is None:
+        root = resolve_data_root(data_root)
+        _require_root(root)
+        scared_root = root / "scared"
+    scared_root = Path(scared_root)
+    if not scared_root.is_dir():
+        raise ReconError(f"{scared_root}: SCARED root not found; pass --data-root (with a scared/ folder) "
+                         "or the SCARED root itself")
+    return scared_root
+
+
+def open_split(split_file: str | Path, data_root=None, scared_root: str | Path | None = None,
+               intrinsics: str = "auto") -> list[SplitSample]:
+    """Every line of a reference split file (``dataset3/keyframe4 390 l``), in order, resolved
+    to its sequence (opened once per folder and side, either SCARED layout) and frame position.
+
+    The frame index is the number in the PNG name (``frame_ids``). A line naming a folder or a
+    frame that does not exist raises one ReconError naming ``<split file>:<line>`` and the file.
+    """
+    from recon.data import detect_layout, resolve_scared_folder
+
+    entries = read_split(split_file)
+    root = split_scared_root(data_root, scared_root)
+    cache: dict[tuple[str, str], Sequence] = {}
+    out = []
+    for e in entries:
+        where = f"{split_file}:{e.line_no}"
+        key = (e.folder, e.side)
+        if key not in cache:
+            try:
+                folder = resolve_scared_folder(root, e.folder)
+                loader = ScaredDownloadSequence if detect_layout(folder) == "scared-download" else ScaredSequence
+                cache[key] = loader(folder, side=e.side, intrinsics=intrinsics)
+            except ReconError as exc:
+                raise ReconError(f"{where}: {exc}") from None
+        seq = cache[key]
+        i = seq.position_of(e.frame_id)
+        if i is None:
+            ids = seq.frame_ids
+            raise ReconError(f"{where}: {_frame_file(seq, e.frame_id)}: frame {e.frame_id} of {e.folder} ({e.side}) "
+                             f"not found ({len(ids)} frames numbered {ids[0]}..{ids[-1]}); fix the line or restore "
+                             "the frame")
+        out.append(SplitSample(e, seq, i))
+    return out

@@ -7,7 +7,7 @@ unchanged; blank lines and ``#`` comments are skipped.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from recon.errors import ReconError
@@ -18,6 +18,7 @@ class SplitEntry:
     folder: str
     frame_id: int
     side: str = "l"
+    line_no: int = field(default=0, compare=False)  # 1-based line in the file read (0: not from a file)
 
     def line(self) -> str:
         return f"{self.folder} {self.frame_id} {self.side}"
@@ -38,7 +39,7 @@ def read_split(path: str | Path) -> list[SplitEntry]:
                 (len(parts) == 3 and parts[2] not in ("l", "r")):
             raise ReconError(f"{path}:{n}: malformed split line {raw.strip()!r}; expected "
                              "'FOLDER FRAME SIDE' like 'dataset3/keyframe4 390 l'")
-        entries.append(SplitEntry(parts[0], int(parts[1]), parts[2] if len(parts) == 3 else "l"))
+        entries.append(SplitEntry(parts[0], int(parts[1]), parts[2] if len(parts) == 3 else "l", line_no=n))
     if not entries:
         raise ReconError(f"{path}: split file has no entries; add lines like 'dataset3/keyframe4 390 l'")
     return entries
