@@ -566,49 +566,138 @@ def draw_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, size: tuple[int,
 
 
 # --------------------------------------------------------------------------- export
-def export_gt(sequence: str, out: str | Path, poses: bool = False, fps: float = NOMINAL_FPS,
-              data_root: str | None = None, progress: bool = True) -> dict:
-    """Write a sequence's GT in the reference's layout, and its trajectory as TUM.
+def _gt_depth(seq, i: int) -> np.ndarray:
+    """(H, W) float32 mm GT depth of position ``i`` at the native resolution, 0 where unknown."""
+    return np.nan_to_num(np.asarray(seq.frame(i).depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
 
-    ``out`` (.npz): key ``data`` = GT depth (N, H, W) float32 mm at the native resolution, 0
-    where unknown (the reference's ``gt_depths.npz``). With ``poses``, two more files:
-    ``<out stem>_poses.npz`` with key ``data`` = relative GT poses (N-1, 4, 4) float64, entry
-    i-1 = pose_i . pose_{i-1}^-1 = inv(T_i) @ T_{i-1} for camera-to-world T_i, i.e. it maps
-    camera i-1 points into camera i (the reference's ``gt_poses_*.npz``; the same direction as
-    ``recon predict``'s ``poses.npy``; evaluate with ``recon eval-pose --gt-relative``), and
-    ``<out stem>_trajectory.txt``, the camera-to-world poses as TUM (metres, frame i at i / fps
-    seconds) for evo. Everything is computed before anything is written. Returns ``{"depth":
-    path, "poses": path or None, "trajectory": path or None, "frames": N, "size": [W, H]}``.
-    """
+
+def _stack_depths(depths: list[np.ndarray], what: str) -> np.ndarray:
+    if len({d.shape for d in depths}) != 1:
+        raise ReconError(f"{what}: GT depth frames differ in size; cannot stack them (export one keyframe size at a time)")
+    return np.stack(depths)
+
+
+def _skipped_motions_notice(skipped: list[dict], total: int, why: str) -> list[str]:
+    if not skipped:
+        return []
+    s = skipped[0]
+    return [f"{len(skipped)} of {total} GT motions skipped ({why}), e.g. {s['from']} -> {s['to']}; no motion "
+            "spans more than one frame"]
+
+
+def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress: bool) -> dict:
+    """Depth stack, motions between consecutive frame numbers and the TUM poses of a sequence."""
     from tqdm import tqdm
 
-    from recon.io import save_npz_atomic
-    from recon.trajectory import motions_from_trajectory, write_tum
+    from recon.trajectory import motions_from_trajectory
 
-    out = Path(out)
-    if out.suffix != ".npz":
-        raise ReconError(f"{out}: output must be an .npz file")
     seq = _open_sequence(sequence, data_root)
     if not seq.has_depth:
         raise ReconError(f"{sequence}: sequence has no GT depth to export")
     if poses and not seq.has_poses:
         raise ReconError(f"{sequence}: sequence has no GT poses; drop --poses")
-    depths = [np.nan_to_num(np.asarray(seq.frame(i).depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-              for i in tqdm(range(len(seq)), desc="export GT", unit="frame", disable=None if progress else True, leave=False)]
-    if len({d.shape for d in depths}) != 1:
-        raise ReconError(f"{sequence}: GT depth frames differ in size; cannot stack them")
-    pose_path = tum_path = None
+    bar = tqdm(range(len(seq)), desc="export GT", unit="frame", disable=None if progress else True, leave=False)
+    out = {"depth": _stack_depths([_gt_depth(seq, i) for i in bar], sequence), "lines": None, "notices": []}
     if poses:
         T = check_poses(seq.poses(), sequence)
-        ts = frame_timestamps(np.arange(len(T)), fps)
+        ids = seq.frame_ids
+        keep = [k for k in range(len(ids) - 1) if ids[k + 1] == ids[k] + 1]  # pairs by frame number
+        skipped = [{"from": a, "to": b} for a, b in seq.gaps()]
+        out.update(motions=motions_from_trajectory(T)[keep],
+                   motion_frames=np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2),
+                   skipped=skipped, T=T, timestamps=frame_timestamps(seq.frame_steps(), fps),
+                   notices=_skipped_motions_notice(skipped, len(ids) - 1, "a frame is missing between them"))
+    return out
+
+
+def _export_split(split: str, data_root, poses: bool, progress: bool) -> dict:
+    """Depth of each split line in order; motions between consecutive lines that are consecutive
+    frames of one keyframe (``recon.data.scared.open_split`` resolves the lines)."""
+    from tqdm import tqdm
+
+    from recon.data.scared import open_split
+    from recon.trajectory import motions_from_trajectory
+
+    samples = open_split(split, data_root)
+    for s in samples:
+        e = s.entry
+        if not s.seq.has_depth:
+            raise ReconError(f"{split}:{e.line_no}: {s.seq.root}: {e.folder} ({e.side}) has no GT depth (SCARED GT is "
+                             "the left camera's, side l); fix the line")
+        if poses and not s.seq.has_poses:
+            raise ReconError(f"{split}:{e.line_no}: {s.seq.root}: {e.folder} ({e.side}) has no GT poses; drop --poses")
+    bar = tqdm(samples, desc="export GT", unit="line", disable=None if progress else True, leave=False)
+    out = {"depth": _stack_depths([_gt_depth(s.seq, s.position) for s in bar], split), "lines": len(samples),
+           "notices": []}
+    if poses:
+        motions, frames, lines, skipped = [], [], [], []
+        for a, b in zip(samples, samples[1:]):
+            ea, eb = a.entry, b.entry
+            if b.seq is a.seq and eb.frame_id == ea.frame_id + 1:
+                T = np.stack([x.seq.frame(x.position, with_depth=False).T_world_cam for x in (a, b)])
+                motions.append(motions_from_trajectory(check_poses(T, split))[0])
+                frames.append([ea.frame_id, eb.frame_id])
+                lines.append([ea.line_no, eb.line_no])
+            else:
+                skipped.append({"from": f"line {ea.line_no}", "to": f"line {eb.line_no}"})
+        if not motions:
+            raise ReconError(f"{split}: no two consecutive lines are consecutive frames of one keyframe, so there is "
+                             "no GT motion to export; drop --poses (or export a sequence with --sequence --poses)")
+        out.update(motions=np.stack(motions), motion_frames=np.array(frames, np.int64),
+                   motion_lines=np.array(lines, np.int64), skipped=skipped,
+                   notices=_skipped_motions_notice(skipped, len(samples) - 1,
+                                                   "consecutive lines that are not consecutive frames of one keyframe"))
+    return out
+
+
+def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: float = NOMINAL_FPS,
+              data_root: str | None = None, progress: bool = True, split: str | None = None) -> dict:
+    """Write GT in the reference's layout: of a ``sequence``, or of exactly the lines of a ``split`` file.
+
+    ``out`` (.npz): key ``data`` = GT depth (N, H, W) float32 mm at the native resolution, 0
+    where unknown (the reference's ``gt_depths.npz``): every frame of the sequence, or one
+    entry per split line in the file's order. With ``poses``: ``<out stem>_poses.npz`` with key
+    ``data`` = relative GT poses (M, 4, 4) float64, each ``inv(T_b) @ T_a`` for camera-to-world
+    poses of frames a -> b = a + 1, i.e. it maps camera-a points into camera b (the reference's
+    ``gt_poses_*.npz``; the direction of ``recon predict``'s ``poses.npy``; evaluate with ``recon
+    eval-pose --gt-relative``), and key ``frames`` (M, 2) int64, the frame numbers (a, b). Frames
+    are paired by number: a motion across a missing frame (sequence) or between consecutive
+    split lines that are not consecutive frames of one keyframe is skipped and reported in
+    ``notices``, never exported as a two-frame motion; split exports also hold ``lines`` (M, 2),
+    the 1-based line numbers of each motion. A sequence export also writes ``<out
+    stem>_trajectory.txt``, its camera-to-world poses as TUM (metres; frame number f at
+    (f - first) / fps seconds) for evo; a split export writes none (its lines may come from
+    several keyframes, each with its own world frame).
+
+    Everything is computed before anything is written. A split line naming a missing folder or
+    frame is a ReconError naming the line. Returns ``{"depth": path, "poses": path or None,
+    "trajectory": path or None, "frames": N, "size": [W, H], "lines": N or None, "motions": M or
+    None, "skipped_motions": [{"from", "to"}], "notices": [str]}``.
+    """
+    from recon.io import save_npz_atomic
+    from recon.trajectory import write_tum
+
+    if (sequence is None) == (split is None):
+        raise ReconError("export-gt: pass exactly one of --sequence SPEC and --split FILE")
+    out = Path(out)
+    if out.suffix != ".npz":
+        raise ReconError(f"{out}: output must be an .npz file")
+    r = _export_sequence(sequence, data_root, poses, fps, progress) if split is None else \
+        _export_split(split, data_root, poses, progress)
+    pose_path = tum_path = None
+    if poses:
         pose_path = out.with_name(out.stem + "_poses.npz")
-        tum_path = out.with_name(out.stem + "_trajectory.txt")
-        save_npz_atomic(pose_path, data=motions_from_trajectory(T))
-        write_tum(tum_path, T, ts)
-    save_npz_atomic(out, data=np.stack(depths))
-    H, W = depths[0].shape
+        extra = {"lines": r["motion_lines"]} if "motion_lines" in r else {}
+        save_npz_atomic(pose_path, data=r["motions"], frames=r["motion_frames"], **extra)
+        if "T" in r:
+            tum_path = out.with_name(out.stem + "_trajectory.txt")
+            write_tum(tum_path, r["T"], r["timestamps"])
+    save_npz_atomic(out, data=r["depth"])
+    N, H, W = r["depth"].shape
     return {"depth": str(out), "poses": str(pose_path) if pose_path else None,
-            "trajectory": str(tum_path) if tum_path else None, "frames": len(depths), "size": [W, H]}
+            "trajectory": str(tum_path) if tum_path else None, "frames": N, "size": [W, H], "lines": r["lines"],
+            "motions": int(len(r["motions"])) if poses else None, "skipped_motions": r.get("skipped", []),
+            "notices": r["notices"]}
 
 
 # --------------------------------------------------------------------------- text output
