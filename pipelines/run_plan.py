@@ -176,7 +176,20 @@ def _timestamps(cfg: RunConfig, seq, n: int) -> tuple[np.ndarray, str]:
     from recon.trajectory import NOMINAL_FPS, frame_timestamps
 
     fps = float(cfg.fps or getattr(seq, "fps", None) or NOMINAL_FPS)
-    return frame_timestamps(np.arange(n), fps), f"frame index / {fps:g} fps"
+    # by frame number, so a missing frame leaves a gap in time too (TUM association with GT)
+    return frame_timestamps(seq.frame_steps(n), fps), f"frame number / {fps:g} fps"
+
+
+def _gap_notices(seq, n: int, pose_source: str) -> list[str]:
+    """Missing frame numbers among the first ``n`` frames: the stream still pairs the two frames
+    present across each gap (``run_stream``), which is then a motion of more than one frame."""
+    gaps = seq.gaps(n)
+    if not gaps or pose_source != "net":
+        return []
+    missing = sum(b - a - 1 for a, b in gaps)
+    return [f"{len(gaps)} gap(s) in the frame numbers ({missing} frame(s) missing, e.g. frame {gaps[0][0]} is followed "
+            f"by {gaps[0][1]}): PoseNet estimates each motion across a gap from the two frames present, a step of "
+            "more than one frame; the trajectory is less reliable there"]
 
 
 def make_plan(cfg: RunConfig) -> RunPlan:
@@ -187,6 +200,7 @@ def make_plan(cfg: RunConfig) -> RunPlan:
     if n < 1:
         raise ReconError(f"{cfg.sequence}: the sequence has no frames")
     depth_source, pose_source, weights_path, notices = _sources(cfg, seq)
+    notices += _gap_notices(seq, n, pose_source)
     weights = predictor = None
     if weights_path is not None:
         from recon.checkpoints import load_weights

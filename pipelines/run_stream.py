@@ -3,7 +3,10 @@
 ``estimate_frames(plan)`` reads the sequence in chunks of ``batch_size`` frames, runs DepthNet
 batched on each chunk and PoseNet on its consecutive pairs (source = i, target = i - 1, so
 ``T_src_tgt`` maps camera i - 1 into camera i), scales depth and translations as the plan says,
-chains the poses and yields one ``FrameEstimate`` per frame, in order. Nothing is kept from
+chains the poses and yields one ``FrameEstimate`` per frame, in order. Pairs are consecutive
+positions: where frame numbers are missing between them (``Sequence.gaps``) the motion is still
+estimated from the two frames present, so the trajectory stays connected, and ``make_plan``
+reports each such gap in the plan's notices (printed, and in ``summary.json``). Nothing is kept from
 earlier chunks except the previous frame's image, pose and factor: memory does not grow with
 the sequence.
 """
