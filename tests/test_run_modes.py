@@ -238,3 +238,19 @@ def test_summary_equals_the_eval_commands_on_the_run_files(scene, gt_scaled_run,
         else:
             for k in ("accuracy", "completeness", "fscore"):
                 assert got[k] == pytest.approx(ev["mesh"][k], rel=1e-4), k
+
+
+def test_readme_python_snippet_runs(tmp_path, monkeypatch):
+    """The README's Python section, run as written (on a short clip made as the README says)."""
+    import re
+
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = text[text.index("## Python"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    assert main(["synth", "--format", "video", "--out", "clip/", "--frames", "5", "--no-progress"]) == 0
+    image = np.zeros((256, 320, 3), np.uint8) + np.arange(320, dtype=np.uint8)[None, :, None]
+    scope = {"image": image}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["depth"].shape == (256, 320)
+    assert scope["summary"].units["name"] == "relative" and (tmp_path / "outputs" / "clip" / "mesh.ply").is_file()
