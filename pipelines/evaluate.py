@@ -436,7 +436,8 @@ def _sequence_trajectory(spec: str, data_root: str | None, fps: float, why: str)
     if not seq.has_poses:
         raise ReconError(f"{spec}: {why}")
     T = check_poses(seq.poses(), spec)
-    return _LoadedTrajectory(Trajectory(T, frame_timestamps(np.arange(len(T)), fps), spec), False)
+    # frame-number clock, as `recon run` and export-gt time frames (a missing frame leaves a gap)
+    return _LoadedTrajectory(Trajectory(T, frame_timestamps(seq.frame_steps(), fps), spec), False)
 
 
 def pair_trajectories(pred: _LoadedTrajectory, gt: _LoadedTrajectory, max_diff: float) -> tuple[np.ndarray, np.ndarray, dict]:
