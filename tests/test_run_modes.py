@@ -254,3 +254,31 @@ def test_readme_python_snippet_runs(tmp_path, monkeypatch):
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["depth"].shape == (256, 320)
     assert scope["summary"].units["name"] == "relative" and (tmp_path / "outputs" / "clip" / "mesh.ply").is_file()
+
+
+def test_bad_video_and_intrinsics_inputs_exit_2_and_write_nothing(scene, tmp_path, capsys):
+    data = scene["video"].read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(data[: len(data) // 3])
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    (tmp_path / "alone").mkdir()
+    (tmp_path / "alone" / "clip.mp4").write_bytes(data)  # no intrinsics file next to it
+    (tmp_path / "nokeys.json").write_text('{"fx": 200, "fy": 200}')
+    (tmp_path / "negative.txt").write_text("-200 0 160\n0 200 128\n0 0 1\n")
+    (tmp_path / "wide.json").write_text('{"fx": 200, "fy": 200, "cx": 320, "cy": 120, "width": 640, "height": 240}')
+    video, K = str(scene["video"]), str(scene["K"])
+    cases = [
+        ([str(tmp_path / "cut.mp4"), "--intrinsics", K], "cut.mp4"),
+        ([str(tmp_path / "empty.mp4"), "--intrinsics", K], "empty.mp4"),
+        ([video, "--intrinsics", str(tmp_path / "nokeys.json")], "nokeys.json"),
+        ([video, "--intrinsics", str(tmp_path / "negative.txt")], "negative.txt"),
+        ([video, "--intrinsics", str(tmp_path / "wide.json")], "wide.json"),
+        ([video, "--intrinsics", "100,100,0"], "100,100,0"),
+        ([str(tmp_path / "alone" / "clip.mp4")], "--intrinsics"),  # no intrinsics anywhere: say how to give them
+    ]
+    out = tmp_path / "out"
+    for extra, named in cases:
+        code = main(["run", "--no-progress", "--out", str(out), "--sequence", *extra])
+        err = capsys.readouterr().err.strip()
+        assert code == 2, (extra, err)
+        assert named in err and "Traceback" not in err and len(err.splitlines()) == 1, (extra, err)
+        assert not out.exists() or not any(out.iterdir()), extra
