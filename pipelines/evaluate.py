@@ -354,6 +354,12 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
     completeness chamfer precision recall fscore``, ``tau``, point counts, ``pred_kind`` /
     ``gt_kind`` "mesh" | "cloud", ``crop_margin``, ``n_samples``, ``seed``), ``settings``.
     """
+    from recon import validate as V
+
+    V.positive("--tau", cfg.tau, required=True, unit="mm")
+    V.at_least("--samples", cfg.samples, 1)
+    V.at_least("--stride", cfg.stride, 1)
+    V.non_negative("--crop-margin", cfg.crop_margin)
     if _is_surface_file(cfg.pred) or _is_surface_file(cfg.gt):
         if not (_is_surface_file(cfg.pred) and _is_surface_file(cfg.gt)):
             raise ReconError(f"{cfg.pred} / {cfg.gt}: surface mode needs mesh / point cloud files for both --pred and --gt")
@@ -361,10 +367,6 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
                             crop_margin=cfg.crop_margin)
         return {"mode": "mesh", **r.to_dict(), "settings": asdict(cfg)}
 
-    if cfg.stride < 1:
-        raise ReconError(f"--stride {cfg.stride}: must be at least 1")
-    if not cfg.tau > 0:
-        raise ReconError(f"--tau {cfg.tau}: must be positive (mm)")
     protocol = cfg.protocol
     gt = load_gt_depth(cfg.gt, cfg.data_root)
     pred = load_pred_depth(cfg.pred, cfg.pred_kind)
@@ -470,8 +472,13 @@ def evaluate_pose(cfg: PoseEvalConfig) -> dict:
     ``[{start, n_positions, ate, re, scale}]``), ``association`` (see ``pair_trajectories``),
     ``plot`` (the PNG path or null) and ``settings`` (the config).
     """
-    if cfg.snippet < 2:
-        raise ReconError(f"--snippet {cfg.snippet}: must be at least 2")
+    from recon import validate as V
+
+    V.at_least("--snippet", cfg.snippet, 2)
+    V.positive("--t-max-diff", cfg.t_max_diff, unit="s")
+    V.positive("--fps", cfg.fps)
+    if cfg.plot:
+        V.writable_file("--plot", cfg.plot, (".png", ".jpg", ".jpeg"), example="trajectory.png")
     pred = load_trajectory(cfg.pred, cfg.relative, cfg.data_root, cfg.fps)
     gt = load_trajectory(cfg.gt, cfg.gt_relative, cfg.data_root, cfg.fps)
     P, G, info = pair_trajectories(pred, gt, cfg.t_max_diff)
@@ -602,7 +609,7 @@ def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress
     if poses:
         T = check_poses(seq.poses(), sequence)
         ids = seq.frame_ids
-        keep = [k for k in range(len(ids) - 1) if ids[k + 1] == ids[k] + 1]  # pairs by frame number
+        keep = seq.one_frame_pairs()  # pairs by frame number
         skipped = [{"from": a, "to": b} for a, b in seq.gaps()]
         out.update(motions=motions_from_trajectory(T)[keep],
                    motion_frames=np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2),

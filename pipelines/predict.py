@@ -12,10 +12,14 @@ load_weights``: the one size rule ``run`` uses too).
 
 Writes to ``out``: ``disp.npy`` (N, H, W) float32, the scale-0 sigmoid disparity at the network
 resolution; ``depth.npy`` (N, H, W) float32, ``disp_to_depth`` with min 0.1 / max 150 (network
-units); for N >= 2 frames ``poses.npy`` (N-1, 4, 4) float64, entry i = PoseNet on the pair
-(source = frame i+1, target = frame i), channel order [source, target], as a matrix
-``pose_vec_to_matrix(axis_angle, translation)`` (not inverted): it maps camera-i points into
-camera i+1 (``T_next_prev``, ready for ``geometry.chain_relative_poses``); ``timestamps.npy`` (N,)
+units); for N >= 2 frames ``poses.npy`` (M, 4, 4) float64, one entry per pair of consecutive
+frame numbers (a, a+1): PoseNet on (source = frame a+1, target = frame a), channel order
+[source, target], as a matrix ``pose_vec_to_matrix(axis_angle, translation)`` (not inverted): it
+maps camera-a points into camera a+1 (``T_next_prev``, ready for ``geometry.chain_relative_poses``),
+and ``pose_frames.npy`` (M, 2) int64, the frame numbers (a, a+1) of each entry. Frames pair by
+number (``Sequence.frame_ids``): where a frame is missing (SCARED / Hamlyn numbered files) the
+motion across the gap is left out and reported (``skipped_motions``, ``notices``), so M = N - 1
+minus the gaps, as ``recon export-gt --poses`` pairs GT; ``timestamps.npy`` (N,)
 float64 seconds when the input knows them (videos: i / fps); with ``png`` colour-mapped disparity
 images ``png/<frame>.png``; and ``predict.json`` with provenance, settings, the input's summary and
 frame names (paths relative, never absolute). Results stream to disk (memory does not grow with
@@ -36,7 +40,7 @@ import torch
 from recon.errors import ReconError
 
 DEFAULT_SIZE = (320, 256)  # kept for callers; the size rule lives in recon.checkpoints.load_weights
-OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "timestamps.npy", "png")  # besides predict.json
+OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png")  # + predict.json
 
 
 @dataclass
@@ -225,6 +229,7 @@ def predict(cfg: PredictConfig) -> dict:
     predictor = Predictor(weights.networks, device=resolve_device(cfg.device), precision=cfg.precision,
                           batch_size=cfg.batch_size)
     names, n, out = frame_names(seq), len(seq), Path(cfg.out)
+    gaps = seq.gaps()
     timestamps = seq.timestamps()
 
     start = time.perf_counter()
@@ -232,7 +237,10 @@ def predict(cfg: PredictConfig) -> dict:
     try:
         poses = _run(seq, predictor, size, cfg.batch_size, outputs, names, cfg.progress)
         seconds = time.perf_counter() - start
-        arrays = {"poses": poses} if n >= 2 else {}
+        keep = seq.one_frame_pairs()  # pairs by frame number: none across a missing frame
+        ids = seq.frame_ids
+        arrays = {"poses": poses[keep],
+                  "pose_frames": np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2)} if n >= 2 else {}
         if timestamps is not None:
             arrays["timestamps"] = np.asarray(timestamps, np.float64)
         written = outputs.publish(arrays)
@@ -256,10 +264,14 @@ def predict(cfg: PredictConfig) -> dict:
         "precision": predictor.precision,
         "frames": names,
         "num_frames": n,
-        "num_poses": int(poses.shape[0]) if n >= 2 else 0,
+        "num_poses": int(arrays["poses"].shape[0]) if n >= 2 else 0,
+        "skipped_motions": [{"from": a, "to": b} for a, b in gaps],
+        "notices": [f"{len(gaps)} of {n - 1} motions skipped: a frame is missing between them (e.g. frame "
+                    f"{gaps[0][0]} -> {gaps[0][1]}); poses.npy holds one-frame motions only (pose_frames.npy)"]
+        if gaps else [],
         "fps": getattr(seq, "fps", None),
-        "pose_convention": "poses[i] = T_next_prev: maps camera-i points into camera i+1 "
-                           "(PoseNet on source = frame i+1, target = frame i; Monodepth2 M = T R)",
+        "pose_convention": "poses[j] = T_next_prev for pose_frames[j] = (a, a+1): maps camera-a points into "
+                           "camera a+1 (PoseNet on source = frame a+1, target = frame a; Monodepth2 M = T R)",
         "depth_range": [0.1, 150.0],
         "seconds": round(seconds, 3),
         "frames_per_second": round(n / max(seconds, 1e-9), 2),

@@ -9,8 +9,10 @@ DESCRIPTION = (
     "frames are undistorted when distortion coefficients are known. The network runs at --size, "
     "else at the size the weights were trained at. Writes to --out: disp.npy (N,H,W float32, "
     "scale-0 sigmoid disparity at the network size), depth.npy (N,H,W float32, disparity converted "
-    "with min depth 0.1 / max depth 150), for >= 2 frames poses.npy (N-1,4,4 float64; entry i from "
-    "the pair source = frame i+1, target = frame i: it maps camera-i points into camera i+1), "
+    "with min depth 0.1 / max depth 150), for >= 2 frames poses.npy (M,4,4 float64; one entry per pair "
+    "of consecutive frame numbers a, a+1, from source = frame a+1, target = frame a: it maps camera-a "
+    "points into camera a+1) with pose_frames.npy (M,2 int64, the frame numbers a, a+1; M = N-1 unless "
+    "numbered files are missing: motions across a missing frame are skipped and reported), "
     "timestamps.npy (N float64 seconds) when the input knows them (videos), optional colour-mapped "
     "PNGs, and predict.json with provenance and settings. --weights takes a Monodepth2/AF-SfMLearner "
     "weights folder (encoder.pth, depth.pth, pose_encoder.pth, pose.pth, ...) or a recon checkpoint file."
@@ -59,6 +61,8 @@ def run(args) -> int:
         data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort,
     )
     summary = predict(cfg)
+    for notice in summary["notices"]:
+        print(f"NOTICE: {notice}")
     w, h = summary["settings"]["size"]
     undistorted = ", undistorted" if summary["input"]["undistorted"] else ""
     print(f"recon predict: {summary['num_frames']} frames, {summary['num_poses']} poses at {w}x{h}{undistorted} "

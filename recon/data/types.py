@@ -202,6 +202,12 @@ class Sequence(abc.ABC):
         ids = self.frame_ids[:n]
         return [(a, b) for a, b in zip(ids, ids[1:]) if b != a + 1]
 
+    def one_frame_pairs(self, n: int | None = None) -> list[int]:
+        """Positions ``k`` (among the first ``n``) whose next position holds the next frame number:
+        the pairs ``(k, k + 1)`` that make one-frame motions (the others span a gap)."""
+        ids = self.frame_ids[:n]
+        return [k for k in range(len(ids) - 1) if ids[k + 1] == ids[k] + 1]
+
     def frame_steps(self, n: int | None = None) -> np.ndarray:
         """(n,) int64 frame numbers of the first ``n`` positions minus the first one: the
         frame-rate clock in frames (``/ fps`` gives seconds; missing frames leave gaps)."""
@@ -268,6 +274,16 @@ class Sequence(abc.ABC):
             depth = und.depth(depth) if depth is not None else None
         return Frame(index=i, image=image, intrinsics=K, depth=depth,
                      T_world_cam=self._load_pose(i) if self.has_poses else None)
+
+    def gt_depth(self, i: int) -> np.ndarray | None:
+        """GT depth (H, W) mm of frame ``i`` at the native resolution, undistorted as ``frame(i)``
+        would, without decoding the image; None without GT."""
+        if not self.has_depth:
+            return None
+        depth = self._load_depth(i % len(self))
+        if depth is not None and self.undistorting:
+            depth = self._undistorter((depth.shape[1], depth.shape[0])).depth(depth)
+        return depth
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
