@@ -41,16 +41,9 @@ class StagedOutput:
     """
 
     def __init__(self, out: Path):
-        self.out = Path(out)
-        if self.out.exists() and not self.out.is_dir():
-            raise ReconError(f"--out {self.out}: exists and is not a folder; pass a folder path")
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ReconError(f"--out {self.out}: cannot create the output folder ({exc.strerror}); "
-                             "pass a writable folder") from None
-        if not os.access(self.out, os.W_OK | os.X_OK):
-            raise ReconError(f"--out {self.out}: the folder is not writable; pass a writable folder")
+        from recon.validate import output_folder
+
+        self.out = output_folder("--out", out)  # a file, under a file, unwritable: one-line errors
         self._clean_stale()
         self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}-{int(time.time() * 1000) % 10**9}"
         self.dir.mkdir()
@@ -338,7 +331,7 @@ class EvaluationSink:
         from recon.pointcloud import VoxelCloudAccumulator, depth_to_world_points
 
         if est.net_depth is not None and self.plan.seq.has_depth:
-            native = self.plan.seq.frame(est.index, with_depth=True).depth  # the GT at its own size
+            native = self.plan.seq.gt_depth(est.index)  # the GT at its own size
             self.depth.add(est.index, est.net_depth, native)
         if self.gt_T is not None:
             self.gt_T[est.index] = est.gt_T_world_cam

@@ -326,3 +326,11 @@ def test_undistortion_of_gt_depth_is_nearest(distorted_folder):
     agree = (interior(f.depth) == interior(depth_ideal)).mean()
     assert agree > 0.97, agree  # only step edges may differ by one pixel
     assert np.abs(interior(f.image) - interior(ideal)).mean() < 0.004
+
+
+def test_gt_depth_alone_equals_the_frames_depth(distorted_folder):
+    _, ham, _, _, depth_ideal = distorted_folder
+    seq = open_sequence(str(ham), intrinsics=str(ham / "calib.json"))
+    d = seq.gt_depth(0)  # without decoding the image (recon run's evaluation reads it so)
+    np.testing.assert_array_equal(d, seq.frame(0).depth)
+    assert (interior(d) == interior(depth_ideal)).mean() > 0.97  # undistorted, not raw
