@@ -136,8 +136,9 @@ class _Outputs:
     ``out`` together; on an error the stage is removed and ``out`` is untouched."""
 
     def __init__(self, out: Path, n: int, size: tuple[int, int], png: bool):
-        out.mkdir(parents=True, exist_ok=True)
-        self.out = out
+        from recon.validate import output_folder
+
+        self.out = output_folder("--out", out)
         self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
         w, h = size
         self.disp = np.lib.format.open_memmap(self.stage / "disp.npy", mode="w+", dtype=np.float32, shape=(n, h, w))
@@ -220,8 +221,11 @@ def predict(cfg: PredictConfig) -> dict:
     from recon.io import write_json_atomic
     from recon.provenance import display_path, provenance
 
-    if cfg.batch_size < 1:
-        raise ReconError(f"--batch-size {cfg.batch_size}: must be >= 1")
+    from recon import validate as V
+
+    V.at_least("--batch-size", cfg.batch_size, 1)
+    V.positive("--pose-scale", cfg.pose_scale)
+    V.output_folder("--out", cfg.out, create=False)  # before the slow part; created when publishing
     size = check_size(cfg.size) if cfg.size else None
     seq = open_input(cfg)
     weights = _load_weights(cfg)

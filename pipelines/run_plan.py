@@ -108,29 +108,28 @@ class RunPlan:
 
 
 def validate(cfg: RunConfig) -> None:
-    """One-line errors for settings that no data could make valid."""
-    checks = [
-        (cfg.fusion.stride >= 1, f"--stride {cfg.fusion.stride}: must be >= 1"),
-        (cfg.batch_size >= 1, f"--batch-size {cfg.batch_size}: must be >= 1"),
-        (cfg.max_frames is None or cfg.max_frames >= 1, f"--frames {cfg.max_frames}: must be >= 1 (or left out)"),
-        (cfg.recording.appearance_every >= 1, f"--appearance-every {cfg.recording.appearance_every}: must be >= 1"),
-        (1 <= cfg.recording.jpeg_quality <= 100, f"--jpeg-quality {cfg.recording.jpeg_quality}: must be in 1-100"),
-        (cfg.scale.stereo_frames >= 1, f"--stereo-frames {cfg.scale.stereo_frames}: must be >= 1"),
-        (cfg.evaluation.samples >= 1, f"--eval-samples {cfg.evaluation.samples}: must be >= 1"),
-    ]
-    for name, value in (("--scale", cfg.scale.factor), ("--max-depth", cfg.fusion.max_depth),
+    """One-line errors for settings that no data could make valid (``recon.validate``), and an
+    unusable ``--out``, before anything is opened or written."""
+    from recon import validate as V
+
+    for flag, value, minimum in (("--stride", cfg.fusion.stride, 1), ("--batch-size", cfg.batch_size, 1),
+                                 ("--frames", cfg.max_frames, 1), ("--block-count", cfg.fusion.block_count, 1),
+                                 ("--appearance-every", cfg.recording.appearance_every, 1),
+                                 ("--stereo-frames", cfg.scale.stereo_frames, 1),
+                                 ("--eval-samples", cfg.evaluation.samples, 1)):
+        V.at_least(flag, value, minimum)
+    V.in_range("--jpeg-quality", cfg.recording.jpeg_quality, 1, 100)
+    for flag, value in (("--scale", cfg.scale.factor), ("--max-depth", cfg.fusion.max_depth),
                         ("--voxel-size", cfg.fusion.voxel_size), ("--truncation", cfg.fusion.truncation),
                         ("--points-voxel", cfg.fusion.points_voxel), ("--fps", cfg.fps)):
-        checks.append((value is None or (np.isfinite(value) and value > 0), f"{name} {value}: must be a positive number"))
-    checks.append((cfg.fusion.min_weight is None or (np.isfinite(cfg.fusion.min_weight) and cfg.fusion.min_weight >= 0),
-                   f"--min-weight {cfg.fusion.min_weight}: must be a number >= 0"))
+        V.positive(flag, value)
+    V.non_negative("--min-weight", cfg.fusion.min_weight)
     if cfg.size is not None:
         w, h = cfg.size
-        checks.append((w >= 32 and h >= 32 and w % 32 == 0 and h % 32 == 0,
-                       f"--size {w}x{h}: width and height must be positive multiples of 32 (e.g. 320x256)"))
-    for ok, msg in checks:
-        if not ok:
-            raise ReconError(msg)
+        if not (w >= 32 and h >= 32 and w % 32 == 0 and h % 32 == 0):
+            raise ReconError(f"--size {w}x{h}: width and height must be positive multiples of 32 (e.g. 320x256)")
+    if cfg.out is not None:
+        V.output_folder("--out", cfg.out, create=False)
 
 
 def open_input(cfg: RunConfig):

@@ -58,7 +58,9 @@ from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
 from recon.inference import PRECISION_DTYPES, resolve_precision
-from recon.io import write_json_atomic
+from recon import validate as V
+from recon.io import remove_stale_temps, write_json_atomic
+from recon.validate import output_folder
 
 LATEST = "latest.ckpt"
 FINAL = "final.ckpt"
@@ -528,15 +530,49 @@ def prepare_run(config: str | Path | None = None, overrides: list[str] | None = 
         if not (run_dir / "config.yaml").is_file() or not (run_dir / LATEST).is_file():
             raise ReconError(f"{run_dir}: not a resumable run (needs config.yaml and {LATEST}); "
                              f"pass the --out folder of an earlier `recon train`")
-        return load_train_config(run_dir / "config.yaml", overrides), run_dir, True
+        cfg = check_train_config(load_train_config(run_dir / "config.yaml", overrides))
+        output_folder("--resume", run_dir, create=False)
+        return cfg, run_dir, True
     if config is None:
         raise ReconError("give --config CONFIG.yaml (see configs/) or --resume RUN_DIR")
-    cfg = load_train_config(config, overrides)
+    cfg = check_train_config(load_train_config(config, overrides))
     run_dir = Path(out) if out is not None else Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    output_folder("--out", run_dir, create=False)  # nothing is written before the run starts
     if (run_dir / LATEST).exists():
         raise ReconError(f"{run_dir}: already holds a run ({LATEST}); continue it with --resume {run_dir} "
                          f"or choose another --out")
     return cfg, run_dir, False
+
+
+def _at_least(minimum: int):
+    return lambda key, value: V.at_least(key, value, minimum)
+
+
+# Numbers no data could make valid ({config key: check}); the messages name the key.
+TRAIN_LIMITS = {
+    "seed": _at_least(0), "data.width": _at_least(32), "data.height": _at_least(32),
+    "data.batch_size": _at_least(1), "data.num_workers": _at_least(0), "data.val_frames": _at_least(1),
+    "optim.lr": V.positive, "optim.weight_decay": V.non_negative, "optim.lr_step_epochs": _at_least(1),
+    "optim.lr_gamma": V.positive, "optim.grad_clip": V.positive,
+    "checkpoint.every_steps": _at_least(0), "log.every_steps": _at_least(1),
+    "log.val_every_steps": _at_least(0), "log.samples_every_steps": _at_least(0), "device.threads": _at_least(1),
+}
+
+
+def check_train_config(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` if its numbers are usable (``TRAIN_LIMITS``, loss weights >= 0, every stage's
+    max_steps >= 1), else ReconError naming the key (``config: data.batch_size -4: ...``)."""
+    try:
+        V.check_fields(cfg, TRAIN_LIMITS)
+        for f in dataclasses.fields(cfg.losses):
+            value = getattr(cfg.losses, f.name)
+            if isinstance(value, float):
+                V.non_negative(f"losses.{f.name}", value)
+        for i, st in enumerate(cfg.stages):
+            V.at_least(f"stages.{i}.max_steps", st.max_steps, 1)
+    except ReconError as exc:
+        raise ReconError(f"config: {exc}") from None
+    return cfg
 
 
 def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, stop_after: int | None = None,
@@ -588,12 +624,17 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
     if cfg.device.channels_last:
         networks.to(memory_format=torch.channels_last)
 
+    lock = None
     if writes:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        output_folder("--out", run_dir)
+        lock = _lock_run_dir(run_dir)
+        remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
         save_config(cfg, run_dir / "config.yaml")
         write_json_atomic(run_dir / DATA_REPORT, dataset.report)
         if resume:
             _truncate_metrics(run_dir / METRICS, state.global_step)
+        else:  # records of a run killed before its first checkpoint: that run is being redone
+            (run_dir / METRICS).unlink(missing_ok=True)
     metrics_file = open(run_dir / METRICS, "a") if writes else None
 
     sampler = EpochBatches(len(dataset), cfg.data.batch_size, cfg.seed, d)
@@ -721,9 +762,47 @@ def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, st
     finally:
         if metrics_file is not None:
             metrics_file.close()
+        if lock is not None:
+            remove_stale_temps(run_dir)
+            (run_dir / RUN_LOCK).unlink(missing_ok=True)  # while still held (see _lock_run_dir)
+            lock.close()  # releases the flock
         networks.eval()
         result.networks = networks
         L.use_compiled_losses(False)
+
+
+RUN_LOCK = ".lock"
+
+
+def _lock_run_dir(run_dir: Path):
+    """An exclusive ``flock`` on ``run_dir/.lock`` for the whole run (released when the process
+    ends, however it ends), so two ``recon train`` never write one run folder. Returns the open
+    lock file; ReconError when another process holds it. The file is removed at the end of the
+    run, before the lock is released; a killed run leaves an unlocked file that the next one reuses."""
+    import fcntl
+
+    path = run_dir / RUN_LOCK
+    while True:
+        f = open(path, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            f.close()
+            raise ReconError(f"{run_dir}: another recon train (pid {holder}) is writing into this run folder; "
+                             "wait for it to end or choose another --out") from None
+        try:
+            if os.fstat(f.fileno()).st_ino == os.stat(path).st_ino:
+                break  # locked the file that is there (not one a finishing run just removed)
+        except FileNotFoundError:
+            pass
+        f.close()
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
 
 
 def _finish(result: TrainResult, state: TrainState, last_val, t_start: float) -> TrainResult:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import Sequence
 
@@ -33,8 +34,16 @@ def _version() -> str:
     return __version__
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``recon CMD: error: MESSAGE (see recon CMD --help)``
+    instead of a multi-line usage block (the usage is one ``--help`` away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="recon",
         description="Endoscopic depth, ego-motion and 3D reconstruction with appearance flow "
         "(AF-SfMLearner). Run `recon COMMAND --help` for the options of a command.",
@@ -53,32 +62,85 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show full tracebacks on errors")
         module.add_arguments(p)
-        p.set_defaults(_module=module)
+        p.set_defaults(_module=module, _parser=p)
     return parser
+
+
+def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """Parse ``argv``; a command whose module names ``EXTRA_POSITIONALS`` (a list dest, e.g.
+    train's KEY=VALUE overrides) also takes those positionals after later options
+    (``recon train --config C a=1 --out R b=2``)."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        module = getattr(args, "_module", None)
+        dest = getattr(module, "EXTRA_POSITIONALS", None)
+        target = getattr(args, "_parser", parser)
+        if dest is None or any(e.startswith("-") for e in extra):
+            target.error(f"unrecognized arguments: {' '.join(extra)}")
+        setattr(args, dest, list(getattr(args, dest) or []) + extra)
+    return args
+
+
+def _quiet_native_decoders() -> None:
+    """OpenCV's own log lines (libtiff errors, ...) would print before recon's one-line error;
+    recon reports every unreadable file itself. A user's OPENCV_LOG_LEVEL wins."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+
+
+def _silence_stdout() -> None:
+    """After a BrokenPipeError (``recon ... | head``): point stdout at /dev/null so the
+    interpreter's final flush does not raise again (the recipe of Python's signal docs)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    if not argv:
-        argv = ["run"]  # the main job on its embedded default
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
+    command = "recon"
+    debug = "--debug" in argv
+    try:
+        _quiet_native_decoders()
+        parser = build_parser()
+        if not argv:  # bare `recon`: say what there is (`make demo` runs `recon run`)
+            parser.print_help()
+            return 0
+        args = _parse(parser, argv)
+        if args.command is None:
+            parser.print_help()
+            return 0
+        command = f"recon {args.command}"
+        debug = getattr(args, "debug", False)
+        return _run_command(args, command, debug)
+    except KeyboardInterrupt:
+        print(f"{command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE, what a shell reports for a reader that went away
+
+
+def _run_command(args: argparse.Namespace, command: str, debug: bool) -> int:
     from recon.errors import ReconError
 
     try:
         code = args._module.run(args)
         return int(code or 0)
     except ReconError as exc:
-        if getattr(args, "debug", False):
+        if debug:
             raise
-        print(f"recon {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"recon {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except OSError as exc:
+        # A file the system refused (disk full, permissions changed mid-run, ...): still the
+        # user's to fix, so one line; errors without a file name are bugs and keep their traceback.
+        if debug or exc.filename is None or isinstance(exc, BrokenPipeError):
+            raise
+        print(f"{command}: error: {exc.filename}: {exc.strerror or exc}; check the path, its "
+              "permissions and free space", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

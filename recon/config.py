@@ -9,6 +9,7 @@ Unknown keys and values of the wrong type raise ``ReconError`` naming the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
@@ -71,14 +72,19 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return value
         raise ReconError(f"config key '{key}' must be true or false, got {value!r}")
     if tp is float:
+        number = None
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            number = float(value)
+        elif isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
             try:
-                return float(value)
+                number = float(value)
             except ValueError:
                 pass
-        raise ReconError(f"config key '{key}' must be a number, got {value!r}")
+        if number is None:
+            raise ReconError(f"config key '{key}' must be a number, got {value!r}")
+        if not math.isfinite(number):  # no setting means anything with NaN; inf is spelt None
+            raise ReconError(f"config key '{key}' must be a finite number, got {value!r}")
+        return number
     if tp is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
@@ -139,12 +145,20 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     return data
 
 
-def load_yaml(path: str | Path) -> dict:
+def load_yaml(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """The mapping of a YAML config file, merged over the file its ``base:`` names (if any).
+
+    A ``base:`` chain that comes back to a file already in it is an error naming the loop."""
     import yaml
 
     path = Path(path)
     if not path.is_file():
-        raise ReconError(f"{path}: config file not found")
+        where = f" (named by 'base:' in {_chain[-1]})" if _chain else ""
+        raise ReconError(f"{path}: config file not found{where}")
+    key = path.resolve()
+    if key in _chain:
+        loop = " -> ".join(p.name for p in (*_chain[_chain.index(key):], key))
+        raise ReconError(f"{path}: 'base:' chain loops ({loop}); make the last 'base:' name a file outside the loop")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
@@ -153,7 +167,9 @@ def load_yaml(path: str | Path) -> dict:
         raise ReconError(f"{path}: a config must be a YAML mapping at the top level")
     base = data.pop("base", None)  # configs may extend another file: `base: stage2.yaml`
     if base:
-        parent = load_yaml(path.parent / base)
+        if not isinstance(base, str):
+            raise ReconError(f"{path}: 'base:' must be a file name, got {base!r}")
+        parent = load_yaml(path.parent / base, (*_chain, key))
         data = _deep_merge(parent, data)
     return data
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -40,6 +41,29 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+_TEMP_NAME = re.compile(r"\.(?P<name>.+)\.[A-Za-z0-9_]{8}(?P<suffix>\.[^.]*)?")
+
+
+def is_atomic_temp(name: str) -> bool:
+    """Whether a file name is one of ``atomic_path``'s temporary names (``.latest.ckpt.x1y2z3w4.ckpt``)."""
+    m = _TEMP_NAME.fullmatch(name)
+    return bool(m) and (m.group("suffix") or "") == Path(m.group("name")).suffix
+
+
+def remove_stale_temps(folder: str | os.PathLike, recursive: bool = True) -> list[Path]:
+    """Delete ``atomic_path`` temporaries under ``folder`` (left by a killed process; call it
+    only while no other process writes there, e.g. under a run-folder lock). Returns them."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for p in (folder.rglob(".*") if recursive else folder.glob(".*")):
+        if p.is_file() and not p.is_symlink() and is_atomic_temp(p.name):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def write_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path:

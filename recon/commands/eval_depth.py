@@ -62,8 +62,11 @@ def pred_kind(args) -> str:
 def run(args) -> int:
     from pipelines.evaluate import DepthEvalConfig, evaluate_depth, markdown_table
     from recon.io import write_json_atomic
+    from recon.validate import writable_file
     from recon.metrics import DEPTH_METRICS
 
+    if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
+        writable_file("--json", args.json)
     cfg = DepthEvalConfig(pred=args.pred, gt=args.gt, min_depth=args.min_depth, max_depth=args.max_depth,
                           median_scaling=not args.no_median_scaling, pred_kind=pred_kind(args), compare=args.compare,
                           data_root=args.data_root)

@@ -69,8 +69,11 @@ def run(args) -> int:
     from pipelines.evaluate import PointCloudEvalConfig, evaluate_pointcloud, markdown_table
     from recon.commands.eval_depth import pred_kind
     from recon.io import write_json_atomic
+    from recon.validate import writable_file
     from recon.metrics import CLOUD_METRICS, POINTCLOUD_METRICS
 
+    if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
+        writable_file("--json", args.json)
     cfg = PointCloudEvalConfig(pred=args.pred, gt=args.gt, tau=args.tau, min_depth=args.min_depth,
                                max_depth=args.max_depth, median_scaling=not args.no_median_scaling,
                                pred_kind=pred_kind(args), intrinsics=args.intrinsics, samples=args.samples,

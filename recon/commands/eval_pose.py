@@ -60,7 +60,10 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pipelines.evaluate import PoseEvalConfig, evaluate_pose
     from recon.io import write_json_atomic
+    from recon.validate import writable_file
 
+    if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
+        writable_file("--json", args.json)
     cfg = PoseEvalConfig(pred=args.pred, gt=args.gt, snippet=args.snippet, relative=args.relative,
                          gt_relative=args.gt_relative, t_max_diff=args.t_max_diff, fps=args.fps, plot=args.plot,
                          data_root=args.data_root)

@@ -12,6 +12,8 @@ DESCRIPTION = (
     "metrics.jsonl and samples/. Multi-GPU / multi-node: torchrun --nproc_per_node N -m recon train ..."
 )
 
+EXTRA_POSITIONALS = "overrides"  # KEY=VALUE overrides may also follow later options (recon/cli.py)
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--config", metavar="CONFIG.yaml", default=None,
