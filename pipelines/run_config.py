@@ -95,6 +95,7 @@ class RunConfig:
     fps: float | None = option(None, "frame rate for timestamps when the sequence has none",
                                default_text="the video's, else recon.trajectory.NOMINAL_FPS")
     batch_size: int = option(8, "frames per network batch")
+    read_ahead: int = option(2, "batches of frames read ahead in a background thread (0: read in turn)")
     depth_on_keyframes_only: bool = option(False, "fast path: run DepthNet on keyframes only")
     progress: bool = option(True, "show a progress bar")
     verbose: bool = option(True, "print what the run does", cli=False)

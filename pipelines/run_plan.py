@@ -116,7 +116,8 @@ def validate(cfg: RunConfig) -> None:
                                  ("--frames", cfg.max_frames, 1), ("--block-count", cfg.fusion.block_count, 1),
                                  ("--appearance-every", cfg.recording.appearance_every, 1),
                                  ("--stereo-frames", cfg.scale.stereo_frames, 1),
-                                 ("--eval-samples", cfg.evaluation.samples, 1)):
+                                 ("--eval-samples", cfg.evaluation.samples, 1),
+                                 ("--read-ahead", cfg.read_ahead, 0)):
         V.at_least(flag, value, minimum)
     V.in_range("--jpeg-quality", cfg.recording.jpeg_quality, 1, 100)
     for flag, value in (("--scale", cfg.scale.factor), ("--max-depth", cfg.fusion.max_depth),

@@ -123,25 +123,86 @@ def _carry(factors: list[float | None], previous: float | None) -> list[float | 
     return out
 
 
+def read_chunks(plan: RunPlan) -> Iterator[tuple[list[int], list, "torch.Tensor"]]:  # noqa: F821
+    """(frame indices, Frames at the working size, images (n, 3, H, W) float32) per chunk of
+    ``batch_size`` frames."""
+    import torch
+
+    step = plan.cfg.batch_size
+    for c0 in range(0, plan.frames, step):
+        idx = list(range(c0, min(plan.frames, c0 + step)))
+        frames = [plan.seq.frame(i, size=plan.size, with_depth=plan.need_gt_depth) for i in idx]
+        images = torch.from_numpy(np.stack([f.image for f in frames])).permute(0, 3, 1, 2).contiguous()
+        yield idx, frames, images
+
+
+_END = object()
+
+
+def read_ahead(items: Iterator, depth: int) -> Iterator:
+    """``items`` produced by a background thread at most ``depth`` items ahead (decoding and
+    resizing release the GIL, so reading overlaps the networks); errors are re-raised here.
+    depth 0: no thread."""
+    import queue
+    import threading
+
+    if depth <= 0:
+        yield from items
+        return
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for x in items:
+                if not put(x):
+                    return
+        except BaseException as exc:  # handed to the consumer, raised there
+            put(("__error__", exc))
+        put(_END)
+
+    thread = threading.Thread(target=work, name="recon-read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            x = q.get()
+            if x is _END:
+                return
+            if isinstance(x, tuple) and len(x) == 2 and x[0] == "__error__":
+                raise x[1]
+            yield x
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
 def estimate_frames(plan: RunPlan, timer=None, factor_log: list[float] | None = None) -> Iterator[FrameEstimate]:
     """Yield a ``FrameEstimate`` per frame of the plan, in order (see the module docstring).
 
     factor_log: a list that receives each per-frame GT ratio of the ``gt`` scale mode.
     """
-    import torch
-
-    seq, cfg = plan.seq, plan.cfg
     factors_of = _Factors(plan)
     if factor_log is not None:
         factors_of.measured = factor_log
     chain = _PoseChain()
     prev_image_np = None
-    for c0 in range(0, plan.frames, cfg.batch_size):
-        idx = list(range(c0, min(plan.frames, c0 + cfg.batch_size)))
+    chunks = read_ahead(read_chunks(plan), plan.cfg.read_ahead)
+    while True:
         t = timer.start() if timer else None
-        frames = [seq.frame(i, size=plan.size, with_depth=plan.need_gt_depth) for i in idx]
-        images = torch.from_numpy(np.stack([f.image for f in frames])).permute(0, 3, 1, 2).contiguous()
-        t = timer.lap("read", t) if timer else None
+        chunk = next(chunks, None)
+        if chunk is None:
+            return
+        idx, frames, images = chunk
+        t = timer.lap("read", t) if timer else None  # with read-ahead: the wait for the reader
         net_depth: dict[int, np.ndarray] = {}
         sel = [j for j, i in enumerate(idx) if plan.runs_depth_on(i)]
         if sel:
