@@ -576,7 +576,7 @@ def draw_trajectories(gt_xyz: np.ndarray, pred_xyz: np.ndarray, size: tuple[int,
 # --------------------------------------------------------------------------- export
 def _gt_depth(seq, i: int) -> np.ndarray:
     """(H, W) float32 mm GT depth of position ``i`` at the native resolution, 0 where unknown."""
-    return np.nan_to_num(np.asarray(seq.frame(i).depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.nan_to_num(np.asarray(seq.gt_depth(i), dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def _stack_depths(depths: list[np.ndarray], what: str) -> np.ndarray:
