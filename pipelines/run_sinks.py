@@ -200,7 +200,24 @@ class FusionSink:
             raise ReconError(f"{self.plan.cfg.sequence}: no keyframe has depth within the depth cap "
                              f"({self.plan.max_depth:g} {self.plan.scale.units.name}); check --max-depth, "
                              "--stride and the depth source")
-        return self.tsdf.extract_mesh(self.plan.cfg.fusion.min_weight), self.points.cloud()
+        try:
+            mesh = self.tsdf.extract_mesh(self.plan.cfg.fusion.min_weight)
+        except ReconError:
+            raise ReconError(self._empty_surface_advice()) from None
+        return mesh, self.points.cloud()
+
+    def _empty_surface_advice(self) -> str:
+        """Why a TSDF can come out empty, with the numbers that tell which cause it is."""
+        plan, cfg = self.plan, self.plan.cfg.fusion
+        u = plan.scale.units.name
+        what = (f"{plan.cfg.sequence}: the fused surface is empty ({len(self.keyframes)} keyframes fused, median "
+                f"depth {self.median_depth:.3g} {u}, voxels of {self.voxel:.3g} {u})")
+        if plan.scale.units.metric and self.voxel > self.median_depth / 20:
+            return what + ("; the voxels are coarse for this depth: is the scale right (--scale is network units "
+                           "-> mm; leave it out for relative units)? else pass a smaller --voxel-size")
+        if len(self.keyframes) < 3 and cfg.min_weight is None:
+            return what + "; fuse more keyframes (a lower --stride or more --frames)"
+        return what + "; lower --min-weight, or raise --truncation"
 
     def summary(self) -> dict:
         units = self.plan.scale.units.name

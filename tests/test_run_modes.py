@@ -159,7 +159,8 @@ def test_scale_mode_errors(scene, tmp_path, capsys):
                        (["--scale-mode", "stereo"], "needs a right view"),
                        (["--scale-mode", "fixed"], "needs --scale"),
                        (["--scale", "5", "--scale-mode", "relative"], "drop one of them"),
-                       (["--scale", "-2"], "must be a positive number")):
+                       (["--scale", "-2"], "must be a positive number"),
+                       (["--scale", "1"], "is the scale right")):  # ~0.2 mm of depth: an empty surface
         assert main(base + video + extra) == 2, extra
         err = capsys.readouterr().err
         assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
