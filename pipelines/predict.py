@@ -28,6 +28,7 @@ N) and are published only when every frame succeeded: on an error nothing is lef
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import tempfile
 import time
@@ -138,6 +139,7 @@ class _Outputs:
     def __init__(self, out: Path, n: int, size: tuple[int, int], png: bool):
         from recon.validate import output_folder
 
+        self._made = not out.exists()  # a folder made here is removed again if nothing is published
         self.out = output_folder("--out", out)
         self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
         w, h = size
@@ -185,6 +187,9 @@ class _Outputs:
 
     def discard(self) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)
+        if self._made:
+            with contextlib.suppress(OSError):  # only if still empty
+                self.out.rmdir()
 
 
 def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[str], progress: bool) -> np.ndarray:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import pickle
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -59,10 +60,17 @@ def safe_load(path: str | Path) -> Any:
     if not path.is_file():
         raise ReconError(f"{path}: checkpoint file not found; check the --weights path")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's note on a raw pickle's protocol: the error below says more
+            warnings.filterwarnings("ignore", message=".*pickle protocol", category=UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         lines = [ln.strip() for ln in str(exc).splitlines()]
         refused = [ln for ln in lines if "Unsupported global" in ln or "GLOBAL" in ln]
+        calls = [] if refused else _pickle_calls(path)
+        if calls:  # a plain pickle (not torch's zip format) that would construct or call objects
+            raise ReconError(f"{path}: refused: would run code while loading ({calls[0]}); weights_only loading "
+                             "executes nothing; only use checkpoints from a source you trust, re-saved as plain "
+                             "state dicts") from None
         if not refused:  # not a pickle of anything: garbage or truncated
             detail = next((ln for ln in lines if ln.startswith("Unsupported")), "")
             raise ReconError(f"{path}: not a readable PyTorch checkpoint ({detail[:100] or 'unpickling failed'}); "
@@ -75,6 +83,29 @@ def safe_load(path: str | Path) -> Any:
     except (RuntimeError, EOFError, OSError, ValueError, KeyError) as exc:
         raise ReconError(f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {str(exc)[:120]}); "
                          f"the file may be truncated or not a .pth file") from None
+
+
+def _pickle_calls(path: Path, limit: int = 1 << 26) -> list[str]:
+    """The ``module.name`` globals a raw pickle file would import (and call), read with
+    ``pickletools`` opcode by opcode: nothing is imported or executed. [] if the file is not a
+    pickle, names nothing, or is over ``limit`` bytes."""
+    import pickletools
+
+    if path.stat().st_size > limit:
+        return []
+    found: list[str] = []
+    strings: list[str] = []
+    try:
+        for op, arg, _ in pickletools.genops(path.read_bytes()):
+            if op.name == "GLOBAL" and isinstance(arg, str):
+                found.append(arg.replace(" ", "."))
+            elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                found.append(f"{strings[-2]}.{strings[-1]}")
+            elif isinstance(arg, str):
+                strings.append(arg)
+    except Exception:  # not a pickle, or cut short after the globals
+        pass
+    return found
 
 
 # --------------------------------------------------------------------------- key adapter

@@ -2,23 +2,67 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from recon.errors import ReconError
 
 
+@contextlib.contextmanager
+def native_stderr_captured() -> Iterator[list[str]]:
+    """Capture what native decoders print on file descriptor 2 (libpng's "libpng error: ...",
+    libjpeg's "Premature end of JPEG file") instead of letting it reach the terminal before
+    recon's own one-line error. Yields a list that holds the captured lines after the block."""
+    lines: list[str] = []
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no real fd 2 (embedded interpreters): capture nothing
+        yield lines
+        return
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            lines.extend(ln.strip() for ln in sink.read().decode(errors="replace").splitlines() if ln.strip())
+
+
+def _jpeg_truncated(data: bytes) -> bool:
+    """True when a JPEG stream ends before its image does: no end-of-image marker (FF D9) after
+    the last start-of-scan (FF DA). Entropy-coded data byte-stuffs FF, so neither marker can
+    appear inside a scan; an EXIF thumbnail's markers come before the main image's scan."""
+    return data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda")
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
-    """Read an 8- or 16-bit colour image as (H, W, 3) float32 RGB in [0, 1]."""
+    """Read an 8- or 16-bit colour image as (H, W, 3) float32 RGB in [0, 1].
+
+    Corrupt or truncated files raise ReconError naming the file (``cv2.imread`` returns a JPEG
+    cut short with grey rows and only a libjpeg warning); decoder messages are not printed."""
     import cv2
 
     path = Path(path)
     if not path.is_file():
         raise ReconError(f"{path}: image not found; check the sequence folder")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = np.fromfile(path, dtype=np.uint8)  # also reads names cv2.imread cannot (non-ASCII on some builds)
+    with native_stderr_captured() as said:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    said = [ln for ln in said if not ln.startswith("[")]  # the decoder's own words, not OpenCV's log lines
     if img is None:
-        raise ReconError(f"{path}: cannot decode image (corrupt or truncated?); re-export or delete the frame")
+        why = f": {said[0][:80]}" if said else ""
+        raise ReconError(f"{path}: cannot decode image (corrupt or truncated?{why}); re-export or delete the frame")
+    if _jpeg_truncated(data.tobytes()) or any("Premature end of JPEG" in ln for ln in said):
+        raise ReconError(f"{path}: truncated JPEG (the image data ends early); re-export or delete the frame")
     if img.ndim == 2 or img.shape[2] == 1:
         raise ReconError(f"{path}: grayscale image, but recon needs RGB frames; convert it to 3-channel colour")
     if img.shape[2] == 4:

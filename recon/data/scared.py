@@ -148,9 +148,18 @@ def pose_from_frame_data(data: dict, source) -> np.ndarray:
         raise ReconError(f"{source}: no valid 'camera-pose' (4x4) entry; restore the file from the SCARED "
                          "download") from None
     if T_cam_world.shape != (4, 4) or not np.isfinite(T_cam_world).all() \
-            or not np.allclose(T_cam_world[3], [0, 0, 0, 1]) or abs(np.linalg.det(T_cam_world[:3, :3])) < 1e-6:
+            or not np.allclose(T_cam_world[3], [0, 0, 0, 1]):
         raise ReconError(f"{source}: 'camera-pose' is not a finite rigid 4x4 transform; restore the file")
+    R = T_cam_world[:3, :3]
+    # rigid = a rotation (orthonormal, det +1); the tolerance allows poses printed with few digits
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > RIGID_TOL or abs(np.linalg.det(R) - 1) > RIGID_TOL:
+        raise ReconError(f"{source}: 'camera-pose' rotation is not a rotation (|R^T R - I| = {err:.3g}, det "
+                         f"{np.linalg.det(R):.3g}; scaled or sheared?); restore the file from the SCARED download")
     return np.linalg.inv(T_cam_world)
+
+
+RIGID_TOL = 1e-2  # max deviation of R^T R from I and of det R from 1 for a camera-pose to count as rigid
 
 
 def _parse_json(raw: bytes | str, source) -> dict:
