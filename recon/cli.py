@@ -87,6 +87,18 @@ def _quiet_native_decoders() -> None:
     os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
 
 
+def _from_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused by a Ctrl-C (an extension module's import turns a
+    KeyboardInterrupt into ``ImportError: initialization failed``)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def _silence_stdout() -> None:
     """After a BrokenPipeError (``recon ... | head``): point stdout at /dev/null so the
     interpreter's final flush does not raise again (the recipe of Python's signal docs)."""
@@ -120,6 +132,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         _silence_stdout()
         return 141  # 128 + SIGPIPE, what a shell reports for a reader that went away
+    except Exception as exc:
+        if debug or not _from_interrupt(exc):
+            raise
+        print(f"{command}: interrupted", file=sys.stderr)  # e.g. ImportError of an extension cut by Ctrl-C
+        return 130
 
 
 def _run_command(args: argparse.Namespace, command: str, debug: bool) -> int:
