@@ -39,6 +39,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--gt-dir", default=None, metavar="DIR",
                         help="with --format video: also write the same frames' SCARED tree (--layout, all GT) "
                              "into DIR, outside --out, for evaluating against the hidden GT")
+    parser.add_argument("--intermediates", action="store_true",
+                        help="also write the GT optical flow, visibility mask and brightness change of every "
+                             "adjacent frame pair, both directions, into the tree's intermediates/ folder "
+                             "(pair_TTTTTT_SSSSSS.npz; data/README.md; read with recon.synth.intermediates)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing non-empty --out (and --gt-dir) folder")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -57,7 +61,8 @@ def run(args) -> int:
                       seed=args.seed, layout=args.layout).validate()
     start = time.perf_counter()
     out = generate(cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite,
-                   output_format=args.output_format, gt_dir=args.gt_dir)
+                   output_format=args.output_format, gt_dir=args.gt_dir,
+                   intermediates=getattr(args, "intermediates", False))
     what = f"{cfg.frames} frames {width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}"
     took = f"{time.perf_counter() - start:.1f} s"
     if args.output_format == "video":
@@ -74,4 +79,6 @@ def run(args) -> int:
     print(f"  depth {d['min']:.1f}-{d['max']:.1f} mm (median {d['median_of_frame_medians']:.1f}), "
           f"valid pixels >= {100 * meta['valid_fraction_min']:.1f}%; motion per frame "
           f"{tr['median']:.2f} mm (max {tr['max']:.2f}), {rot['median']:.2f} deg (max {rot['max']:.2f})")
+    if "intermediates" in meta:
+        print(f"  GT intermediates: {meta['intermediates']['pairs']} pair files in {tree / 'intermediates'}")
     return 0

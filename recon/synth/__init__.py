@@ -5,7 +5,9 @@ smooth camera trajectory inside it, ray-casts every frame with Open3D and writes
 tree: RGB frames, per-pixel XYZ ground truth (mm, current camera), ``camera-pose`` per frame,
 the calibration, ``gt_mesh.ply`` (mm, first camera's frame) and ``sequence.json``.
 ``generate(..., output_format="video")`` writes only ``clip.mp4`` + ``K.txt`` instead (no GT;
-optionally the same frames' tree into ``gt_dir``).
+optionally the same frames' tree into ``gt_dir``). ``generate(..., intermediates=True)`` also writes
+the GT optical flow, visibility and brightness change of every adjacent frame pair
+(``recon.synth.intermediates``).
 
 The world frame of everything written is the first (left) camera's frame. Intrinsics follow
 the SCARED normalisation: fx = 0.82 W, fy = 1.02 H, cx = 0.5 W, cy = 0.5 H. The output is
@@ -166,13 +168,19 @@ def _stats(values: np.ndarray) -> dict:
 class RenderedFrame:
     """One rendered frame. left/right: (H, W, 3) uint8 RGB (right only when asked for);
     hit: the left view's ray cast (depth, camera-frame points, valid mask);
-    T_first_cam: (4, 4) camera-to-first-camera, mm."""
+    T_first_cam: (4, 4) camera-to-first-camera, mm. Only with ``frames(layers=True)`` (for
+    ``recon.synth.intermediates``): radiance (H, W, 3) float32, the left view's linear radiance
+    after the lens blur (what ``tone_map`` gets); specular (H, W) float32, its direct specular
+    part; exposure, the ``tone_map`` exposure (None under constant lighting)."""
 
     index: int
     left: np.ndarray
     right: np.ndarray | None
     hit: object
     T_first_cam: np.ndarray
+    radiance: np.ndarray | None = None
+    specular: np.ndarray | None = None
+    exposure: float | None = None
 
 
 class SyntheticScene:
@@ -186,7 +194,10 @@ class SyntheticScene:
         self.cfg = cfg.validate()
         self.mesh, self.poses = to_first_camera(*build_world(cfg))
 
-    def frames(self, progress: bool = False, right_view: bool = False) -> Iterator[RenderedFrame]:
+    def frames(self, progress: bool = False, right_view: bool = False,
+               layers: bool = False) -> Iterator[RenderedFrame]:
+        """Render the frames in order; ``layers`` also returns each left view's radiance layers
+        (``RenderedFrame.radiance``/``specular``/``exposure``; the images are the same either way)."""
         from tqdm import tqdm
 
         from recon.synth.render import (AE_JITTER, AE_RATE, LIGHTINGS, Renderer, exposure_for, median_level,
@@ -220,7 +231,11 @@ class SyntheticScene:
                 hit_r = renderer.cast(self.poses[i] @ T_cam_right)
                 right = sensor(tone_map(optical_blur(renderer.radiance(hit_r, lighting, ref)), exposure), lighting,
                                np.random.default_rng([int(cfg.seed), i, 1, 0x5E]), hit_r.valid)
-            yield RenderedFrame(i, left, right, hit, self.poses[i])
+            if not layers:
+                yield RenderedFrame(i, left, right, hit, self.poses[i])
+                continue
+            spec = optical_blur(renderer.specular_radiance(hit, lighting, ref))
+            yield RenderedFrame(i, left, right, hit, self.poses[i], rad, spec, exposure)
 
 
 @dataclass
@@ -241,7 +256,7 @@ class _DepthStats:
 
 
 def _write_tree_files(root: Path, cfg: SynthConfig, synthetic: SyntheticScene, stats: _DepthStats,
-                      right_view: bool) -> None:
+                      right_view: bool, intermediates: dict | None = None) -> None:
     """Calibration, ``gt_mesh.ply`` and ``sequence.json`` of a SCARED tree (after its frames)."""
     from recon.synth.trajectory import motion_per_frame
     from recon.synth.writer import write_calibration, write_mesh_ply
@@ -264,6 +279,8 @@ def _write_tree_files(root: Path, cfg: SynthConfig, synthetic: SyntheticScene, s
             "valid_fraction_min": float(min(stats.valid_fraction)),
             "translation_mm_per_frame": _stats(trans), "rotation_deg_per_frame": _stats(rot),
             "config": asdict(cfg)}
+    if intermediates is not None:  # only then: the default sequence.json stays byte-identical
+        meta["intermediates"] = intermediates
     (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
@@ -286,13 +303,18 @@ def _destinations(out_dir: Path, output_format: str, gt_dir) -> tuple[Path | Non
 
 
 def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False,
-             output_format: OutputFormat = "tree", gt_dir: str | os.PathLike | None = None) -> Path:
+             output_format: OutputFormat = "tree", gt_dir: str | os.PathLike | None = None,
+             intermediates: bool = False) -> Path:
     """Render and write a synthetic sequence into ``out_dir``; returns ``out_dir`` as a Path.
 
     output_format ``tree``: the SCARED tree of ``cfg.layout`` with all GT. ``video``: only
     ``clip.mp4`` (the left view, mp4v at ``VIDEO_FPS``) and ``K.txt`` (3x3 at its resolution),
     the input a user without GT holds; with ``gt_dir``, the same frames' SCARED tree (of
     ``cfg.layout``) is written there too, for evaluating against the hidden GT.
+
+    ``intermediates``: the tree also gets ``intermediates/pair_%06d_%06d.npz``, the GT optical
+    flow, visibility and brightness change of every adjacent frame pair in both directions
+    (``recon.synth.intermediates``; read them with its ``load_pair``). Needs a tree.
 
     Everything is written into temporary folders next to the destinations that are renamed at
     the end, so an interrupted run leaves nothing half-written. An existing non-empty
@@ -304,6 +326,8 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
     cfg.validate()
     out_dir = Path(out_dir)
     video_dir, tree_dir = _destinations(out_dir, output_format, gt_dir)
+    if intermediates and tree_dir is None:
+        raise ReconError("--intermediates: needs the GT tree; use --format tree, or --gt-dir DIR with --format video")
     dests = [d for d in (video_dir, tree_dir) if d is not None]
     for d in dests:
         _prepare_destination(d, overwrite)
@@ -320,17 +344,25 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
             writers.append(WRITERS[cfg.layout](tmps[tree_dir], cfg.K, STEREO_BASELINE_MM, cfg.width, cfg.height))
         right_view = any(w.needs_right_view for w in writers)
         stats = _DepthStats()
+        pairs = None
+        if intermediates:
+            from recon.synth.intermediates import PairWriter
+
+            pairs = PairWriter(tmps[tree_dir], cfg.K)
         try:
-            for fr in synthetic.frames(progress=progress, right_view=right_view):
+            for fr in synthetic.frames(progress=progress, right_view=right_view, layers=intermediates):
                 camera_pose = invert_transform_np(fr.T_first_cam)
                 for w in writers:
                     w.write(fr.index, fr.left, fr.right, fr.hit.points, camera_pose)
+                if pairs is not None:
+                    pairs.add(fr)
                 stats.add(fr.hit)
         finally:
             for w in writers:
                 w.close()
         if tree_dir is not None:
-            _write_tree_files(tmps[tree_dir], cfg, synthetic, stats, WRITERS[cfg.layout].needs_right_view)
+            _write_tree_files(tmps[tree_dir], cfg, synthetic, stats, WRITERS[cfg.layout].needs_right_view,
+                              pairs.summary() if pairs is not None else None)
         for d in dests:
             _move_into_place(tmps[d], d)
     finally:

@@ -143,6 +143,23 @@ class Renderer:
         footprint's two axes, which are 1 and 1/cos pixel sizes)."""
         return hit.dist * self._pixel_angle / np.sqrt(np.maximum(hit.cos_in, np.float32(0.1)))
 
+    def _direct_light(self, hit: Hit, lighting: Lighting, ref_distance: float):
+        """Per pixel (H*W,) float32 factors of the light at the camera: clipped incidence cosine,
+        falloff (inverse square x vignetting) and the Blinn-Phong specular strength."""
+        cos = np.clip(hit.cos_in, 0.0, 1.0)
+        fall = (np.float32(ref_distance) / hit.dist) ** 2 * self.vignetting
+        spec = np.float32(lighting.specular) * cos ** np.float32(lighting.shininess)
+        return cos, fall, spec
+
+    def specular_radiance(self, hit: Hit, lighting: Lighting, ref_distance: float) -> np.ndarray:
+        """The direct specular part of ``radiance``: (H, W) float32, the same for every channel;
+        0 where no hit and under lighting without falloff (for the GT brightness-change parts)."""
+        H, W = self.height, self.width
+        if not lighting.falloff:
+            return np.zeros((H, W), np.float32)
+        _, fall, spec = self._direct_light(hit, lighting, ref_distance)
+        return np.where(hit.valid.reshape(-1), fall * spec, np.float32(0)).reshape(H, W)
+
     def radiance(self, hit: Hit, lighting: Lighting, ref_distance: float) -> np.ndarray:
         """Linear radiance (H, W, 3) float32 of a cast frame (0 where no hit)."""
         H, W = self.height, self.width
@@ -150,9 +167,7 @@ class Renderer:
         valid = hit.valid.reshape(-1, 1)
         if not lighting.falloff:
             return np.where(valid, albedo, np.float32(0)).reshape(H, W, 3)
-        cos = np.clip(hit.cos_in, 0.0, 1.0)
-        fall = (np.float32(ref_distance) / hit.dist) ** 2 * self.vignetting
-        spec = np.float32(lighting.specular) * cos ** np.float32(lighting.shininess)
+        cos, fall, spec = self._direct_light(hit, lighting, ref_distance)
         out = fall[:, None] * (albedo * cos[:, None] + spec[:, None])
         out = np.where(valid, out, np.float32(0)).reshape(H, W, 3)
         if lighting.ambient > 0:
