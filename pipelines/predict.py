@@ -139,7 +139,8 @@ class _Outputs:
     def __init__(self, out: Path, n: int, size: tuple[int, int], png: bool):
         from recon.validate import output_folder
 
-        self._made = not out.exists()  # a folder made here is removed again if nothing is published
+        # folders made here (out and missing parents, deepest first) are removed again if nothing is published
+        self._made = [p for p in (out, *out.parents) if not p.exists()]
         self.out = output_folder("--out", out)
         self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
         w, h = size
@@ -187,9 +188,9 @@ class _Outputs:
 
     def discard(self) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)
-        if self._made:
-            with contextlib.suppress(OSError):  # only if still empty
-                self.out.rmdir()
+        with contextlib.suppress(OSError):  # only while still empty
+            for folder in self._made:
+                folder.rmdir()
 
 
 def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[str], progress: bool) -> np.ndarray:

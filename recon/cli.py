@@ -85,6 +85,12 @@ def _quiet_native_decoders() -> None:
     """OpenCV's own log lines (libtiff errors, ...) would print before recon's one-line error;
     recon reports every unreadable file itself. A user's OPENCV_LOG_LEVEL wins."""
     os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+    cv2 = sys.modules.get("cv2")  # already imported (Python callers of main): its level is set by now
+    if cv2 is not None and os.environ["OPENCV_LOG_LEVEL"] == "OFF":
+        try:
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        except AttributeError:
+            pass
 
 
 def _from_interrupt(exc: BaseException) -> bool:
