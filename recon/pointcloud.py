@@ -168,7 +168,8 @@ def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None 
 
     def _write(p: Path) -> None:
         with open(p, "wb") as f:
-            f.write(("\n".join(header) + "\n").encode("ascii"))
+            # PLY headers are ASCII: other characters (a sequence name's) are written as \u escapes
+            f.write(("\n".join(header) + "\n").encode("ascii", errors="backslashreplace"))
             f.write(rec.tobytes())
             if face_rec is not None:
                 f.write(face_rec.tobytes())

@@ -237,13 +237,16 @@ def test_valid_controls_still_work(env, tmp_path, capfd):
     assert main(["info", "--check", "--sequence", str(seq)]) == 0
 
 
-@pytest.mark.xfail(strict=True, reason="recon/pointcloud.py encodes the PLY header (it holds the sequence "
-                   "name) as ASCII: UnicodeEncodeError for a non-ASCII name; drop this mark once fixed")
 def test_non_ascii_sequence_name(env, tmp_path):
+    import trimesh
+
     seq = tmp_path / "séq"
     shutil.copytree(env["data"] / "synthetic" / "good", seq)
     assert main(["run", "--sequence", str(seq), "--out", str(tmp_path / "o"), "--depth-source", "gt",
                  "--pose-source", "gt", "--no-progress", "--no-recording", "--no-eval", "--debug"]) == 0
+    header = (tmp_path / "o" / "mesh.ply").read_bytes()[:400]
+    assert b"s\\xe9q" in header  # the name, escaped into the ASCII header
+    assert len(trimesh.load(tmp_path / "o" / "mesh.ply", process=False).faces) > 0
 
 
 # --------------------------------------------------------------------------- the CLI itself
