@@ -43,6 +43,7 @@ class StagedOutput:
     def __init__(self, out: Path):
         from recon.validate import output_folder
 
+        self.created = not Path(out).exists()
         self.out = output_folder("--out", out)  # a file, under a file, unwritable: one-line errors
         self._clean_stale()
         self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}-{int(time.time() * 1000) % 10**9}"
@@ -85,8 +86,13 @@ class StagedOutput:
     def __enter__(self) -> "StagedOutput":
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, *exc) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
+        if exc_type is not None and self.created:  # a failed run leaves no folder it made itself
+            try:
+                self.out.rmdir()
+            except OSError:  # not empty (something else wrote there): keep it
+                pass
 
 
 # --------------------------------------------------------------------------- depth
@@ -299,6 +305,18 @@ class RecordingSink:
                 (self.logged - 1) % self.cfg.appearance_every == 0:
             self._log_appearance(est)
         self.logged += 1
+
+    def log_tracking(self, est: FrameEstimate, diag: dict, fusion: FusionSink, trajectory: TrajectorySink) -> None:
+        """Per-frame tracking scalars (``recon.tracking``: fitness, residual, fallbacks so far) on the
+        timeline, and the fused keyframes' poses (every ``TRAJECTORY_EVERY`` keyframes)."""
+        if diag.get("index") != est.index:
+            return
+        self.viz.set_frame(self.rec, est.index)
+        for name in ("fitness", "residual", "fallbacks"):
+            if np.isfinite(diag[name]):
+                self.viz.log_scalar(self.rec, f"tracking/{name}", diag[name])
+        if fusion.keyframes and fusion.keyframes[-1] == est.index and self.logged % self.TRAJECTORY_EVERY == 1:
+            self.viz.log_keyframe_poses(self.rec, trajectory.T_world[fusion.keyframes], 2.0 * fusion.voxel)
 
     def _log_appearance(self, est: FrameEstimate) -> None:
         import torch

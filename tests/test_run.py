@@ -201,7 +201,7 @@ def test_failure_midway_cleans_up(data_root, tmp_path, monkeypatch):
     code = main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
                  "--depth-source", "gt", "--pose-source", "gt", "--no-progress", "--no-eval", "--frames", "3"])
     assert code == 130
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # the run made the folder, and removed it again with nothing in it
 
 
 @pytest.mark.slow
