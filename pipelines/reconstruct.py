@@ -86,6 +86,7 @@ class RunSummary:
     provenance: dict
     settings: dict
     notices: list[str] = field(default_factory=list)
+    tracking: dict = field(default_factory=dict)  # recon.tracking.ModelTracker.summary(); {"method": "none"} off
     outputs: dict[str, str] = field(default_factory=dict)  # name -> path relative to the working folder
     mesh: Any = None  # recon.fusion.Mesh (vertices, faces, colors), not serialised
 
@@ -154,7 +155,8 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
                file=sys.stderr)
     try:
         factor_log: list[float] = []
-        for est in estimate_frames(plan, timer, factor_log):
+        stream, tracker = _tracked(plan, estimate_frames(plan, timer, factor_log), fusion, timer)
+        for est in stream:
             t = timer.start()
             depth_sink.consume(est)
             trajectory.consume(est)
@@ -166,6 +168,8 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
                 t = timer.lap("evaluation", t)
             if recording is not None:
                 recording.consume(est, cloud, fusion, trajectory)
+                if tracker is not None:
+                    recording.log_tracking(est, tracker.last, fusion, trajectory)
                 timer.lap("recording", t)
             bar.update(1)
         bar.close()
@@ -195,8 +199,20 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
         f = np.asarray(factor_log)
         summary.scale.update(per_frame_median=float(np.median(f)), per_frame_min=float(f.min()),
                              per_frame_max=float(f.max()), per_frame_count=int(len(f)))
+    summary.tracking = tracker.summary() if tracker is not None else {"method": "none"}
     _write_settings(plan, staged, summary)
     return summary
+
+
+def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
+    """(stream, tracker): the estimate stream with each pose refined against the fused model
+    (``recon.tracking``), or unchanged (tracker None) with ``--tracking none`` or GT poses."""
+    if plan.cfg.tracking.method == "none" or plan.pose_source == "gt":
+        return stream, None
+    from recon.tracking import ModelTracker, track_frames
+
+    tracker = ModelTracker(plan.cfg.tracking, plan.K, plan.size, fusion, plan.cfg.device)
+    return track_frames(stream, tracker, timer), tracker
 
 
 def _ply_comments(plan: RunPlan) -> tuple[str, ...]:

@@ -70,6 +70,30 @@ class EvaluationConfig:
 
 
 @dataclass
+class TrackingConfig:
+    """Refining each frame's pose against the model fused so far (``recon.tracking``), starting from
+    PoseNet's motion; a frame whose alignment is poor keeps the PoseNet motion (a counted fallback)."""
+
+    method: Literal["none", "icp"] = option(
+        "none", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
+        "against the ray-cast TSDF, PoseNet's motion as the initial guess", flag="tracking")
+    iterations: int = option(10, "Gauss-Newton iterations per frame", flag="track-iterations")
+    pixel_step: int = option(2, "use every N-th pixel of the frame's depth", flag="track-step")
+    min_points: int = option(200, "fall back when the frame has fewer valid depth points",
+                             flag="track-min-points")
+    max_distance: float = option(3.0, "pairs farther apart than this many voxels are outliers",
+                                 flag="track-max-distance")
+    min_fitness: float = option(0.3, "fall back when fewer than this fraction of the points are inliers",
+                                flag="track-min-fitness")
+    max_residual: float = option(1.0, "fall back when the inliers' RMS point-to-plane residual exceeds this "
+                                      "many voxels", flag="track-max-residual")
+    max_correction: float = option(0.05, "fall back when ICP moves the camera by more than this fraction of "
+                                         "the median scene depth", flag="track-max-correction")
+    max_rotation: float = option(3.0, "fall back when ICP rotates the camera by more than this (degrees)",
+                                 flag="track-max-rotation")
+
+
+@dataclass
 class RunConfig:
     """Settings of ``recon run``."""
 
@@ -103,6 +127,8 @@ class RunConfig:
     fusion: FusionConfig = option(default_factory=FusionConfig)
     recording: RecordingConfig = option(default_factory=RecordingConfig)
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
+    tracking: TrackingConfig = option(default_factory=TrackingConfig)
 
 
-GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation"}
+GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
+                "tracking": "tracking"}

@@ -126,6 +126,30 @@ class TSDFVolume:
                 f"{self.voxel_size:g} mm); raise --block-count or use a larger --voxel-size")
         return True
 
+    def ray_cast(self, K: np.ndarray, T_world_cam: np.ndarray, size: tuple[int, int], depth_hint: np.ndarray,
+                 weight_threshold: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Render the surface seen from a camera: (vertex, normal), each (H, W, 3) float32 in that
+        camera's frame (zero where no surface was hit). K: (3, 3); T_world_cam: (4, 4);
+        size: (W, H); depth_hint: (H, W) a depth map near that view (its frustum's blocks bound the
+        search). Works at metre-like scales only (FACTS: Open3D finds no surface in mm units)."""
+        o3d, o3c = self._o3d, self._o3c
+        W, H = int(size[0]), int(size[1])
+        K_t = o3c.Tensor(np.asarray(K, np.float64)[:3, :3])
+        T_cam_world = invert_transform_np(np.asarray(T_world_cam, np.float64))
+        mult = self.truncation / self.voxel_size
+        hint = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_hint, np.float32)).to(self.device))
+        # The frustum's blocks, not the whole hash map: ray_cast over all keys can hang (Open3D #6821).
+        blocks = self._grid.compute_unique_block_coordinates(hint, K_t, o3c.Tensor(T_cam_world), 1.0,
+                                                             self.max_depth, mult)
+        zeros = np.zeros((H, W, 3), np.float32)
+        if blocks.shape[0] == 0:
+            return zeros, zeros
+        r = self._grid.ray_cast(blocks, K_t, o3c.Tensor(T_cam_world), W, H, ["vertex", "normal"], 1.0,
+                                self.voxel_size, self.max_depth, weight_threshold, mult, 8)
+        vertex = r["vertex"].cpu().numpy().reshape(H, W, 3)
+        normal = r["normal"].cpu().numpy().reshape(H, W, 3)
+        return vertex.astype(np.float32), normal.astype(np.float32)
+
     def extract_mesh(self, min_weight: float | None = None) -> Mesh:
         """Marching cubes on the zero level set, with vertex colours.
 

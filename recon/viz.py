@@ -10,6 +10,8 @@ RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline
 * ``world/points/kf_NNNNNN``       Points3D, each keyframe's downsampled cloud (so the cloud grows)
 * ``world/mesh``                   Mesh3D, the final TSDF surface with vertex colours
 * ``metrics/scale_factor``         Scalars, the depth scale factor of each keyframe
+* ``metrics/tracking/*``          Scalars, per-frame tracking fitness, residual and fallbacks so far
+* ``world/keyframes``             Arrows3D, the fused keyframes' poses (centre + optical axis)
 * ``flow/appearance``, ``flow/optical``, ``flow/visibility``, ``flow/refined``: AFNet/OFNet outputs
 """
 
@@ -84,6 +86,15 @@ def log_scalar(rec: rr.RecordingStream, name: str, value: float) -> None:
 def log_trajectory(rec: rr.RecordingStream, positions: np.ndarray) -> None:
     """positions: (N, 3) camera centres in mm."""
     rec.log("world/trajectory", rr.LineStrips3D([np.asarray(positions, np.float32)], colors=[[255, 200, 0]]))
+
+
+def log_keyframe_poses(rec: rr.RecordingStream, T_world_cam: np.ndarray, length: float) -> None:
+    """Past keyframe poses (K, 4, 4) camera-to-world at ``world/keyframes``: a point at each centre
+    and an arrow of ``length`` (run units) along each optical axis."""
+    T = np.asarray(T_world_cam, np.float64).reshape(-1, 4, 4)
+    rec.log("world/keyframes", rr.Arrows3D(origins=T[:, :3, 3].astype(np.float32),
+                                           vectors=(T[:, :3, 2] * float(length)).astype(np.float32),
+                                           colors=[[80, 160, 255]]))
 
 
 def log_points(rec: rr.RecordingStream, name: str, points: np.ndarray, colors: np.ndarray, radius: float = 0.3) -> None:
