@@ -72,7 +72,8 @@ def read_pairs(seq: Path) -> dict:
 
     d = seq / "image_02" / "data"
     image = lambda i: cv2.imread(str(d / f"{i + 1:010d}.png"), cv2.IMREAD_COLOR)[..., ::-1] / 255.0  # noqa: E731
-    depth = lambda i: cv2.imread(str(d / "groundtruth" / f"scene_points{i:06d}.tiff"), cv2.IMREAD_UNCHANGED)[..., 0]  # noqa: E731
+    depth = lambda i: cv2.imread(str(d / "groundtruth" / f"scene_points{i:06d}.tiff"),  # noqa: E731
+                                 cv2.IMREAD_UNCHANGED)[..., 0]  # channel 0 of the [Z, Y, X] TIFF
     pairs = list_pairs(seq)
     gts = [load_pair(seq, t, s) for t, s in pairs]
     f32 = lambda xs: torch.as_tensor(np.stack(xs), dtype=torch.float32)  # noqa: E731
@@ -178,7 +179,8 @@ def pose_sweep(gt: dict, refined: dict, names: tuple[str, ...]) -> dict:
     out = {n: {"translation_mm": np.zeros((P, 3)), "rotation_deg": np.zeros((P, 3)), "at_edge": np.zeros((P, 6)),
                "rise": np.zeros((P, 6))} for n in names}
     for p in range(P):
-        src, depth, K, mask = gt["source"][p:p + 1], gt["depth"][p:p + 1].double(), gt["K"][p:p + 1], gt["visible"][p:p + 1]
+        src, depth, K = gt["source"][p:p + 1], gt["depth"][p:p + 1].double(), gt["K"][p:p + 1]
+        mask = gt["visible"][p:p + 1]
         grid = geometry.pixel_grid(*depth.shape[-2:], dtype=torch.float64)
         for axis in range(6):
             offsets = T_OFFSETS_MM if axis < 3 else R_OFFSETS_DEG
@@ -232,15 +234,18 @@ TABLE = [  # (header, key, format)
     ("OF EPE", "of_epe_px", "{:.2f}"), ("zero EPE", "zero_flow_epe_px", "{:.2f}"),
     ("V IoU vis", "V_iou_visible", "{:.3f}"), ("V IoU hid", "V_iou_hidden", "{:.3f}"),
     ("ones IoU", "all_ones_iou_visible", "{:.3f}"),
-    ("C corr", "afnet_corr_with_perfect_C", "{:.2f}"), ("C corr GTreg", "afnet_gt_registration_corr_with_perfect_C", "{:.2f}"),
+    ("C corr", "afnet_corr_with_perfect_C", "{:.2f}"),
+    ("C corr GTreg", "afnet_gt_registration_corr_with_perfect_C", "{:.2f}"),
     ("res none", "residual_none_grey", "{:.2f}"), ("res AF", "residual_afnet_grey", "{:.2f}"),
-    ("res AF GTreg", "residual_afnet_gt_registration_grey", "{:.2f}"), ("res GT", "residual_gt_lighting_grey", "{:.2f}"),
+    ("res AF GTreg", "residual_afnet_gt_registration_grey", "{:.2f}"),
+    ("res GT", "residual_gt_lighting_grey", "{:.2f}"),
 ]
 TABLE2 = [
     ("D none", "data_term_none", "{:.4f}"), ("D AF", "data_term_afnet", "{:.4f}"),
     ("D AF GTreg", "data_term_afnet_gt_registration", "{:.4f}"), ("D GT", "data_term_gt_lighting", "{:.4f}"),
     ("D GT+noise", "data_term_gt_full", "{:.4f}"),
-    ("t* none", "sweep_none_translation_min_abs_mm", "{:.3f}"), ("t* AF", "sweep_afnet_translation_min_abs_mm", "{:.3f}"),
+    ("t* none", "sweep_none_translation_min_abs_mm", "{:.3f}"),
+    ("t* AF", "sweep_afnet_translation_min_abs_mm", "{:.3f}"),
     ("t* GT", "sweep_gt_lighting_translation_min_abs_mm", "{:.3f}"),
     ("r* none", "sweep_none_rotation_min_abs_deg", "{:.3f}"), ("r* AF", "sweep_afnet_rotation_min_abs_deg", "{:.3f}"),
     ("r* GT", "sweep_gt_lighting_rotation_min_abs_deg", "{:.3f}"),
@@ -288,13 +293,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{lighting}: {len(results[lighting]['pairs'])} pairs ({time.perf_counter() - start:.0f} s)",
                   file=sys.stderr)
     report = {"what": "OFNet / V / AFNet / data term against recon synth --intermediates GT (issue 14, item 2)",
-              "command": "python benchmarks/diagnostics.py " + " ".join(shlex.quote(a) for a in argv),
+              "command": " ".join(["python benchmarks/diagnostics.py", *map(shlex.quote, argv)]),
               "machine": machine(), "wall_s": round(time.perf_counter() - start, 1),
               "settings": {"weights": str(args.weights), "input_size": [width, height], "scene": args.scene,
                            "seed": args.seed, "frames": args.frames, "precision": "fp32",
-                           "translation_offsets_mm": T_OFFSETS_MM.tolist(), "rotation_offsets_deg": R_OFFSETS_DEG.tolist(),
+                           "translation_offsets_mm": T_OFFSETS_MM.tolist(),
+                           "rotation_offsets_deg": R_OFFSETS_DEG.tolist(),
                            "mask": "GT visibility (the data term and every score)",
-                           "units": {"epe": "px", "residual": "grey levels (1/255)", "sweep": "mean |argmin| mm / deg"}},
+                           "units": {"epe": "px", "residual": "grey levels (1/255)",
+                                     "sweep": "mean |argmin| mm / deg; rise: D at +-1 mm / deg minus min D"}},
               "results": results}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
