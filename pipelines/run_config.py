@@ -78,7 +78,8 @@ class TrackingConfig:
         "none", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
         "against the ray-cast TSDF, PoseNet's motion as the initial guess", flag="tracking")
     iterations: int = option(10, "Gauss-Newton iterations per frame", flag="track-iterations")
-    pixel_step: int = option(2, "use every N-th pixel of the frame's depth", flag="track-step")
+    pixel_step: int | None = option(None, "use every N-th pixel of the frame's depth", flag="track-step",
+                                    default_text="about 3,000 points a frame")
     min_points: int = option(200, "fall back when the frame has fewer valid depth points",
                              flag="track-min-points")
     max_distance: float = option(3.0, "pairs farther apart than this many voxels are outliers",

@@ -144,9 +144,15 @@ class TSDFVolume:
         zeros = np.zeros((H, W, 3), np.float32)
         if blocks.shape[0] == 0:
             return zeros, zeros
-        r = self._grid.ray_cast(blocks, K_t, o3c.Tensor(T_cam_world), W, H, ["vertex", "normal"], 1.0,
-                                self.voxel_size, self.max_depth, weight_threshold, mult, 8)
-        vertex = r["vertex"].cpu().numpy().reshape(H, W, 3)
+        expected = 0.5 * np.count_nonzero(np.asarray(depth_hint) > 0)
+        for _ in range(2):
+            r = self._grid.ray_cast(blocks, K_t, o3c.Tensor(T_cam_world), W, H, ["vertex", "normal"], 1.0,
+                                    self.voxel_size, self.max_depth, weight_threshold, mult, 8)
+            vertex = r["vertex"].cpu().numpy().reshape(H, W, 3)
+            # When Open3D's range-map buffer is too small it grows it but renders little or nothing
+            # that time (it logs "Reallocating ... fragments"): cast again.
+            if np.count_nonzero(vertex[..., 2] > 0) >= expected:
+                break
         normal = r["normal"].cpu().numpy().reshape(H, W, 3)
         return vertex.astype(np.float32), normal.astype(np.float32)
 

@@ -34,9 +34,11 @@ from recon.geometry import axis_angle_to_matrix_np, invert_transform_np, rotatio
 
 TRACK_MEDIAN_DEPTH = 0.075  # scene median depth in tracking units (metre-like: Open3D's ray cast works there)
 
-# Why a frame kept the PoseNet prediction (0 = tracked).
+# Why a frame kept the PoseNet prediction (0 = tracked). 1-2 are skips (nothing to align: frame 0, a frame
+# without depth, e.g. non-keyframes of the fast path); 3-7 are fallbacks (the alignment was judged poor).
 STATUS = ("tracked", "no_model", "no_depth", "few_points", "low_fitness", "high_residual", "large_correction",
           "singular")
+SKIPS = (1, 2)
 
 
 @dataclass
@@ -127,7 +129,7 @@ def validate(cfg) -> None:
     from recon.errors import ReconError
 
     checks = [(cfg.iterations >= 1, f"--track-iterations {cfg.iterations}: must be >= 1"),
-              (cfg.pixel_step >= 1, f"--track-step {cfg.pixel_step}: must be >= 1"),
+              (cfg.pixel_step is None or cfg.pixel_step >= 1, f"--track-step {cfg.pixel_step}: must be >= 1"),
               (cfg.min_points >= 6, f"--track-min-points {cfg.min_points}: must be >= 6 (six unknowns)"),
               (0.0 <= cfg.min_fitness <= 1.0, f"--track-min-fitness {cfg.min_fitness}: must be in 0-1")]
     for name, value in (("--track-max-distance", cfg.max_distance), ("--track-max-residual", cfg.max_residual),
@@ -168,24 +170,34 @@ class ModelTracker:
         self.prev_raw: np.ndarray | None = None
         self.prev_refined: np.ndarray | None = None
         self.log = TrackingLog()
+        self.n_fallbacks = 0
         self.last: dict = {}
 
     # -- model --------------------------------------------------------------------------
     def integrate(self, est) -> None:
         """Fuse ``est`` into the tracking model if the FusionSink has just fused it (same
         keyframes, same depth, same refined pose)."""
-        from recon.fusion import TSDFVolume
-
         fusion = self.fusion
         if not fusion.keyframes or fusion.keyframes[-1] != est.index:
             return
         if self.model is None:
-            self.to_track = TRACK_MEDIAN_DEPTH / fusion.median_depth
-            voxel = fusion.voxel * self.to_track
-            self.model = TSDFVolume(voxel, fusion.tsdf.truncation * self.to_track, fusion.plan.cfg.fusion.block_count,
-                                    fusion.tsdf.max_depth * self.to_track, self.device)
-        depth = fusion.fuse_depth(est.depth) * np.float32(self.to_track)
-        self.model.integrate(depth, est.image, self.K, self._scaled(est.T_world_cam))
+            self.start_model(fusion.voxel, fusion.tsdf.truncation, fusion.tsdf.max_depth, fusion.median_depth,
+                             fusion.plan.cfg.fusion.block_count)
+        self.fuse(fusion.fuse_depth(est.depth), est.image, est.T_world_cam)
+
+    def start_model(self, voxel: float, truncation: float, max_depth: float, median_depth: float,
+                    block_count: int = 20000) -> None:
+        """Create the model TSDF: lengths in run units, scaled by TRACK_MEDIAN_DEPTH / median_depth."""
+        from recon.fusion import TSDFVolume
+
+        self.to_track = TRACK_MEDIAN_DEPTH / median_depth
+        s = self.to_track
+        self.model = TSDFVolume(voxel * s, truncation * s, block_count, max_depth * s, self.device)
+
+    def fuse(self, depth: np.ndarray, image: np.ndarray, T_world_cam: np.ndarray) -> None:
+        """depth: (H, W) run units (0 = unknown); image: (H, W, 3) [0, 1]; T_world_cam: (4, 4) run units."""
+        self.model.integrate(np.asarray(depth, np.float32) * np.float32(self.to_track), image, self.K,
+                             self._scaled(T_world_cam))
 
     def _scaled(self, T: np.ndarray) -> np.ndarray:
         T = np.array(T, np.float64)
@@ -203,13 +215,11 @@ class ModelTracker:
         T, fitness, residual, status = self._align(est, pred)
         self.prev_raw, self.prev_refined = raw, T
         self.log.add(fitness, residual, status)
+        if status not in SKIPS and status != 0:
+            self.n_fallbacks += 1
         self.last = {"index": est.index, "fitness": fitness, "residual": residual, "status": STATUS[status],
-                     "fallbacks": self.fallbacks}
+                     "fallbacks": self.n_fallbacks}
         return dataclasses.replace(est, T_world_cam=T)
-
-    @property
-    def fallbacks(self) -> int:
-        return int(sum(1 for s in self.log.status if s != 0))
 
     def _align(self, est, pred: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """(pose, fitness, residual in run units, status index)."""
@@ -218,10 +228,12 @@ class ModelTracker:
             return pred, 0.0, float("nan"), 1
         if est.depth is None:
             return pred, 0.0, float("nan"), 2
-        depth = self.fusion.fuse_depth(est.depth) * np.float32(self.to_track)
+        depth = np.where(np.isfinite(est.depth) & (est.depth <= self.model.max_depth / self.to_track), est.depth, 0.0)
+        depth = depth.astype(np.float32) * np.float32(self.to_track)
         if not np.any(depth > 0):
             return pred, 0.0, float("nan"), 2
-        pts = sample_points(depth, self.K, cfg.pixel_step)
+        step = cfg.pixel_step or max(1, int(round(np.sqrt(depth.size / 3000.0))))
+        pts = sample_points(depth, self.K, step)
         if len(pts) < cfg.min_points:
             return pred, 0.0, float("nan"), 3
         pred_t = self._scaled(pred)
@@ -255,11 +267,12 @@ class ModelTracker:
         st = np.asarray(self.log.status, np.int64)
         fit = np.asarray(self.log.fitness, np.float64)
         tracked = st == 0
+        skipped = np.isin(st, SKIPS)
         counts = {name: int(np.sum(st == k)) for k, name in enumerate(STATUS) if np.any(st == k)}
         res = np.asarray(self.log.residual, np.float64)
         return {
             "method": self.cfg.method, "frames": int(len(st)), "tracked": int(tracked.sum()),
-            "fallbacks": int((~tracked).sum()), "status_counts": counts,
+            "fallbacks": int((~tracked & ~skipped).sum()), "skipped": int(skipped.sum()), "status_counts": counts,
             "fitness_median": float(np.median(fit[tracked])) if tracked.any() else None,
             "residual_median": float(np.median(res[tracked])) if tracked.any() else None,
             "thresholds": {"min_fitness": self.cfg.min_fitness, "max_residual_voxels": self.cfg.max_residual,

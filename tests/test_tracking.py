@@ -1,0 +1,208 @@
+"""Frame-to-model tracking (recon.tracking): ICP on closed-form geometry, recovery of a known
+rigid perturbation against a fused model of GT depth, fallback on untrackable frames, and
+``--tracking none`` = the plain PoseNet chain, byte for byte."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipelines.run_config import TrackingConfig
+from recon.geometry import axis_angle_to_matrix_np, invert_transform_np, rotation_angle_np
+from recon.tracking import STATUS, ModelTracker, icp_point_to_plane, sample_points
+
+W, H, N = 96, 64, 8
+
+
+def _rigid(rotvec_deg, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix_np(np.radians(np.asarray(rotvec_deg, np.float64)))
+    T[:3, 3] = t
+    return T
+
+
+def _corner_view(T_world_cam: np.ndarray, K: np.ndarray, w: int, h: int):
+    """Rays of a camera into the corner of three orthogonal planes (x = 1, y = 1, z = 3, world
+    units), intersected in closed form: (depth (h, w), vertex (h, w, 3) and normal (h, w, 3) in the
+    camera frame)."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)  # z = 1
+    R, c = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    rays = rays_cam @ R.T
+    best = np.full((h, w), np.inf)
+    normal_w = np.zeros((h, w, 3))
+    for axis, offset in ((0, 1.0), (1, 1.0), (2, 3.0)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (offset - c[axis]) / rays[..., axis]
+        hit = (s > 0) & (s < best)
+        best[hit] = s[hit]
+        n = np.zeros(3)
+        n[axis] = 1.0
+        normal_w[hit] = n
+    depth = best  # rays_cam have z = 1, so the ray parameter is the depth
+    vertex = rays_cam * depth[..., None]
+    return depth, vertex, normal_w @ R  # normals into the camera frame: R^T n
+
+
+def test_icp_recovers_a_known_motion_of_a_closed_form_corner():
+    K = np.array([[60.0, 0, 48], [0, 60.0, 32], [0, 0, 1]])
+    T_target = np.eye(4)
+    _, vertex, normal = _corner_view(T_target, K, W, H)
+    T_src = _rigid([1.0, -1.5, 0.8], [0.03, -0.02, 0.04])  # the source camera, in the target's frame
+    depth_src, _, _ = _corner_view(T_src, K, W, H)
+    pts = sample_points(depth_src, K, 1)
+    res = icp_point_to_plane(pts, vertex.astype(np.float32), normal.astype(np.float32), K,
+                             max_distance=0.3, huber=0.01, iterations=20)
+    err = invert_transform_np(T_src) @ res.T
+    assert np.linalg.norm(err[:3, 3]) < 1e-3  # against 0.054 of motion
+    assert np.degrees(rotation_angle_np(err[:3, :3])) < 0.02  # against ~2 degrees
+    assert res.fitness > 0.9 and not res.singular
+
+
+def test_sample_points_backprojects_every_step_th_pixel():
+    K = np.array([[10.0, 0, 2], [0, 20.0, 1], [0, 0, 1]])
+    d = np.zeros((4, 6), np.float32)
+    d[2, 4] = 5.0
+    d[1, 1] = 3.0  # not on the step-2 grid
+    pts = sample_points(d, K, 2)
+    np.testing.assert_allclose(pts, [[(4 - 2) / 10 * 5, (2 - 1) / 20 * 5, 5]])
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    from recon.synth import SynthConfig, generate
+
+    root = tmp_path_factory.mktemp("data")
+    generate(SynthConfig(frames=N, width=W, height=H, seed=5), root / "synthetic" / "trk", progress=False)
+    return root
+
+
+def _tracker_with_model(seq, cfg: TrackingConfig, frames=(0, 1, 2)) -> ModelTracker:
+    """A tracker whose model holds the GT depth of ``frames`` at their GT poses (mm)."""
+    f0 = seq.frame(0)
+    tracker = ModelTracker(cfg, f0.intrinsics.K, (W, H), fusion=None)
+    median = float(np.median(f0.depth[f0.depth > 0]))
+    tracker.start_model(voxel=median / 80, truncation=5 * median / 80, max_depth=150.0, median_depth=median)
+    for i in frames:
+        f = seq.frame(i)
+        tracker.fuse(f.depth, f.image, f.T_world_cam)
+    return tracker
+
+
+def _estimate(image, T_world_cam, depth, index=0):
+    from pipelines.run_stream import FrameEstimate
+
+    return FrameEstimate(index=index, timestamp=0.0, image=image, T_world_cam=T_world_cam, is_keyframe=True,
+                         depth=depth)
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: Open3D's ray cast of this corner model is biased "
+                   "(surfaces ~1 mm short of the fused depth, normals ~10 degrees off), so ICP cannot recover "
+                   "the motion to 0.1 mm; see the report of issue 12")
+def test_tracking_recovers_a_known_small_rigid_motion_against_the_fused_model():
+    """A sequence looking into a corner of three walls (closed-form depth, mm), camera rotated
+    ~10 degrees from the world axes and moving: the model fuses frames 0-2 at their true poses;
+    frame 3 is predicted with a PoseNet-sized error and tracking removes it."""
+    K = np.array([[60.0, 0, 48], [0, 60.0, 32], [0, 0, 1]])
+    scale = 25.0  # corner units -> mm (walls at x = 25, y = 25, z = 75 mm)
+    poses = [_rigid([4.0 + i, -6.0, 5.0], [-10.0 + 0.5 * i, -8.0, -5.0 + 0.3 * i]) for i in range(4)]
+    depth = []
+    for T in poses:
+        T_unit = T.copy()
+        T_unit[:3, 3] /= scale
+        depth.append(_corner_view(T_unit, K, W, H)[0] * scale)
+    image = np.full((H, W, 3), 0.5, np.float32)
+    tracker = ModelTracker(TrackingConfig(method="icp", iterations=20), K, (W, H), fusion=None)
+    tracker.start_model(voxel=0.5, truncation=2.5, max_depth=150.0, median_depth=float(np.median(depth[0])))
+    for T, d in zip(poses[:3], depth[:3]):
+        tracker.fuse(d, image, T)
+    delta = _rigid([0.6, -0.4, 0.3], [0.6, -0.5, 0.4])  # degrees and mm
+    out = tracker.refine(_estimate(image, poses[3] @ delta, depth[3]))  # its first frame: pose as given
+    err = invert_transform_np(poses[3]) @ out.T_world_cam
+    assert tracker.log.status[-1] == 0, STATUS[tracker.log.status[-1]]
+    assert np.linalg.norm(err[:3, 3]) < 0.1  # mm, against 0.88 mm of error
+    assert np.degrees(rotation_angle_np(err[:3, :3])) < 0.05  # against 0.78 degrees
+
+
+def test_untrackable_frames_fall_back_to_the_posenet_motion(data_root):
+    from recon.data import open_sequence
+
+    seq = open_sequence("synthetic/trk", data_root)
+    tracker = _tracker_with_model(seq, TrackingConfig(method="icp"))
+    f3, f4, f5 = seq.frame(3), seq.frame(4), seq.frame(5)
+    # Raw (PoseNet-chained) poses: an arbitrary chain; the tracker must apply its motions.
+    raw3, raw4, raw5 = f3.T_world_cam, f4.T_world_cam @ _rigid([0.2, 0, 0], [0.3, 0, 0]), f5.T_world_cam
+    ref3 = tracker.refine(_estimate(f3.image, raw3, f3.depth, 3)).T_world_cam
+    blank = np.full_like(f4.depth, 1.5 * float(np.median(f4.depth)))  # a wall far behind the model (< 150 mm)
+    out4 = tracker.refine(_estimate(f4.image, raw4, blank, 4))
+    np.testing.assert_allclose(out4.T_world_cam, ref3 @ invert_transform_np(raw3) @ raw4, atol=1e-9)
+    assert STATUS[tracker.log.status[-1]] in ("few_points", "low_fitness", "high_residual", "large_correction",
+                                              "singular") and tracker.n_fallbacks == 1
+    out5 = tracker.refine(_estimate(f5.image, raw5, np.zeros_like(f5.depth), 5))  # no depth at all: skipped
+    np.testing.assert_allclose(out5.T_world_cam, out4.T_world_cam @ invert_transform_np(raw4) @ raw5, atol=1e-9)
+    assert STATUS[tracker.log.status[-1]] == "no_depth"
+    summary = tracker.summary()
+    assert summary["fallbacks"] == 1 and summary["skipped"] == 1 and summary["frames"] == 3
+
+
+def _run(data_root, out, *extra) -> Path:
+    from recon.cli import main
+
+    code = main(["run", "--sequence", "synthetic/trk", "--data-root", str(data_root), "--out", str(out),
+                 "--no-progress", "--no-recording", "--voxel-size", "1", *extra])
+    assert code == 0
+    return out
+
+
+def _tiny_checkpoint(path: Path) -> Path:
+    import torch
+
+    from nets import NetConfig, Networks
+    from recon.checkpoints import save_checkpoint
+
+    torch.manual_seed(0)
+    nets = Networks(NetConfig(width=0.25, use_af=False, use_of=False))
+    return save_checkpoint(path, nets, {"data": {"width": W, "height": H}})
+
+
+def test_tracking_none_is_the_plain_chain_byte_for_byte(data_root, tmp_path):
+    from recon.trajectory import read_tum
+
+    ckpt = str(_tiny_checkpoint(tmp_path / "tiny.ckpt"))
+    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt)
+    none = _run(data_root, tmp_path / "none", "--weights", ckpt, "--tracking", "none")
+    for name in ("trajectory.txt", "mesh.ply", "points.ply", "depth.npz"):
+        assert (plain / name).read_bytes() == (none / name).read_bytes(), name
+    # ICP whose every correction is rejected keeps exactly the chained PoseNet motions.
+    rejected = _run(data_root, tmp_path / "rejected", "--weights", ckpt, "--tracking", "icp",
+                    "--track-max-correction", "1e-12", "--track-max-rotation", "1e-12")
+    a, b = read_tum(plain / "trajectory.txt"), read_tum(rejected / "trajectory.txt")
+    np.testing.assert_allclose(np.asarray(b[1]), np.asarray(a[1]), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_gt_depth_tracking_cuts_the_drift_of_the_posenet_chain(tmp_path):
+    """With GT depth, the demo model's (GT-scaled) PoseNet poses on a held-out sequence at the
+    model's size: ICP tracking brings the trajectory closer to the GT one (the GT poses are the
+    independent reference); summary.json has the diagnostics."""
+    import json
+
+    from recon.synth import SynthConfig, generate
+
+    frames = 60  # over a dozen frames the chain is still within ICP's noise; drift needs length
+    generate(SynthConfig(frames=frames, width=160, height=128, seed=21), tmp_path / "synthetic" / "trk", progress=False)
+    runs = {}
+    for m in ("none", "icp"):
+        out = tmp_path / m
+        from recon.cli import main
+
+        assert main(["run", "--sequence", "synthetic/trk", "--data-root", str(tmp_path), "--out", str(out),
+                     "--no-progress", "--no-recording", "--depth-source", "gt", "--tracking", m]) == 0
+        runs[m] = json.loads((out / "summary.json").read_text())
+    ate = {m: s["evaluation"]["pose"]["ate_sim3"] for m, s in runs.items()}
+    tr = runs["icp"]["tracking"]
+    assert tr["method"] == "icp" and len(tr["per_frame"]["fitness"]) == frames
+    assert tr["tracked"] >= frames // 2, tr["status_counts"]
+    assert ate["icp"] < 0.5 * ate["none"], ate
