@@ -1,0 +1,99 @@
+"""Benchmark of ``recon run --tracking``: trajectory and mesh accuracy, and speed, per method.
+
+    .venv/bin/python benchmarks/tracking.py                    # 4 held-out sequences x {gt, net} x methods
+    .venv/bin/python benchmarks/tracking.py --frames 60 --size 160x128 --methods none icp
+
+Held-out synthetic sequences (``recon.synth.generate``): scenes abdomen and colon, lightings
+endoscope and severe, seeds 301-304 (not used for tuning: tuning used the demo sequence, seed 0,
+and the tests' seeds 5 and 21; the demo model was trained on seeds 11-16). For each sequence,
+depth source (``gt``: the tracker's own check; ``net``: the shipped demo model, median-scaled per
+frame to GT, the paper's protocol) and method, one ``recon run`` reports ATE after Sim(3),
+the reference's 5-frame snippet ATE, mesh accuracy / completeness (``summary.json``'s
+evaluation), frames/s and the tracking stage's time per frame. No full-width model is available
+on this machine, so only the demo model (ResNet-18 at width 0.25, 160x128) gives network depth.
+Timings on the shared 2-core machine are noisy. JSON to ``benchmarks/results/tracking.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+SEQUENCES = [("abdomen", "endoscope", 301), ("abdomen", "severe", 302), ("colon", "endoscope", 303),
+             ("colon", "severe", 304)]
+
+
+def _machine() -> dict:
+    import torch
+
+    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "python": platform.python_version(), "loadavg_at_start": [round(x, 2) for x in os.getloadavg()]}
+
+
+def _one(data_root: Path, name: str, size: tuple[int, int], depth: str, method: str, out: Path) -> dict:
+    from pipelines.reconstruct import RunConfig, reconstruct
+    from pipelines.run_config import TrackingConfig
+
+    cfg = RunConfig(sequence=f"synthetic/{name}", data_root=str(data_root), out=str(out), depth_source=depth,
+                    size=size, progress=False, verbose=False, tracking=TrackingConfig(method=method))
+    cfg.recording.enabled = False
+    s = reconstruct(cfg).to_dict()
+    ev, tr = s["evaluation"], s["tracking"]
+    return {"ate_sim3_mm": ev["pose"]["ate_sim3"], "ate_snippet_mm": ev["pose"]["ate_snippet"],
+            "mesh_accuracy_mm": ev["mesh"]["accuracy"], "mesh_completeness_mm": ev["mesh"]["completeness"],
+            "frames_per_s": s["frames_per_s"], "tracking_ms_per_frame": 1e3 * s["timings_s"].get("tracking", 0.0)
+            / s["frames"], "tracked": tr.get("tracked"), "fallbacks": tr.get("fallbacks"),
+            "skipped": tr.get("skipped"), "status_counts": tr.get("status_counts")}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--size", default="160x128", help="WxH (the demo model's size)")
+    ap.add_argument("--methods", nargs="+", default=["none", "icp"])
+    ap.add_argument("--depth", nargs="+", default=["gt", "net"], choices=["gt", "net"])
+    ap.add_argument("--data-root", default=None, help="where the sequences are generated (default: a temp dir)")
+    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "tracking.json"))
+    args = ap.parse_args()
+    import tempfile
+
+    from recon.synth import SynthConfig, generate, sequence_is_current
+
+    w, h = (int(x) for x in args.size.lower().split("x"))
+    tmp = tempfile.TemporaryDirectory()
+    root = Path(args.data_root or tmp.name)
+    results, t0 = [], time.perf_counter()
+    machine = _machine()
+    for scene, lighting, seed in SEQUENCES:
+        name = f"trk_{scene}_{lighting}_{seed}_{args.frames}"
+        folder = root / "synthetic" / name
+        if not sequence_is_current(folder, args.frames):
+            generate(SynthConfig(scene=scene, lighting=lighting, frames=args.frames, width=w, height=h, seed=seed),
+                     folder, progress=False, overwrite=True)
+        for depth in args.depth:
+            for method in args.methods:
+                r = _one(root, name, (w, h), depth, method, Path(tmp.name) / "out" / f"{name}_{depth}_{method}")
+                row = {"scene": scene, "lighting": lighting, "seed": seed, "depth": depth, "method": method, **r}
+                print(json.dumps(row), flush=True)
+                results.append(row)
+    doc = {"command": "python benchmarks/tracking.py " + " ".join(sys.argv[1:]), "machine": machine,
+           "frames": args.frames, "size": [w, h], "weights": "recon/assets/demo.ckpt (no full-width model "
+           "available)", "scale": "auto = per-frame median ratio to GT depth", "wall_s": time.perf_counter() - t0,
+           "note": "timings on a shared 2-core CPU: noisy", "results": results}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
