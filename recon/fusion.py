@@ -127,34 +127,39 @@ class TSDFVolume:
         return True
 
     def ray_cast(self, K: np.ndarray, T_world_cam: np.ndarray, size: tuple[int, int], depth_hint: np.ndarray,
-                 weight_threshold: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Render the surface seen from a camera: (vertex, normal), each (H, W, 3) float32 in that
-        camera's frame (zero where no surface was hit). K: (3, 3); T_world_cam: (4, 4);
-        size: (W, H); depth_hint: (H, W) a depth map near that view (its frustum's blocks bound the
-        search). Works at metre-like scales only (FACTS: Open3D finds no surface in mm units)."""
+                 weight_threshold: float = 1.0) -> np.ndarray:
+        """Render the surface's depth seen from a camera: (H, W) float32 in the grid's units, 0 where
+        no surface was hit. K: (3, 3); T_world_cam: (4, 4); size: (W, H); depth_hint: (H, W) a
+        depth map near that view (its frustum's blocks bound the search). Works at metre-like
+        scales only (FACTS: Open3D finds no surface in mm units).
+
+        Open3D's own depth is off the surface by up to a voxel (on a fronto-parallel plane 0.3 mm
+        from a voxel layer, 0.5 mm voxels, it rendered 0.6 mm: twice the offset); one correction
+        step with the trilinearly interpolated TSDF at the rendered point (depth + tsdf x
+        truncation, the projective distance the TSDF stores) puts it back on the surface."""
         o3d, o3c = self._o3d, self._o3c
         W, H = int(size[0]), int(size[1])
         K_t = o3c.Tensor(np.asarray(K, np.float64)[:3, :3])
-        T_cam_world = invert_transform_np(np.asarray(T_world_cam, np.float64))
+        T_cam_world = o3c.Tensor(invert_transform_np(np.asarray(T_world_cam, np.float64)))
         mult = self.truncation / self.voxel_size
         hint = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_hint, np.float32)).to(self.device))
         # The frustum's blocks, not the whole hash map: ray_cast over all keys can hang (Open3D #6821).
-        blocks = self._grid.compute_unique_block_coordinates(hint, K_t, o3c.Tensor(T_cam_world), 1.0,
-                                                             self.max_depth, mult)
-        zeros = np.zeros((H, W, 3), np.float32)
+        blocks = self._grid.compute_unique_block_coordinates(hint, K_t, T_cam_world, 1.0, self.max_depth, mult)
         if blocks.shape[0] == 0:
-            return zeros, zeros
+            return np.zeros((H, W), np.float32)
         expected = 0.5 * np.count_nonzero(np.asarray(depth_hint) > 0)
         for _ in range(2):
-            r = self._grid.ray_cast(blocks, K_t, o3c.Tensor(T_cam_world), W, H, ["vertex", "normal"], 1.0,
+            r = self._grid.ray_cast(blocks, K_t, T_cam_world, W, H, ["depth", "index", "interp_ratio"], 1.0,
                                     self.voxel_size, self.max_depth, weight_threshold, mult, 8)
-            vertex = r["vertex"].cpu().numpy().reshape(H, W, 3)
+            depth = r["depth"].cpu().numpy().reshape(H, W)
             # When Open3D's range-map buffer is too small it grows it but renders little or nothing
             # that time (it logs "Reallocating ... fragments"): cast again.
-            if np.count_nonzero(vertex[..., 2] > 0) >= expected:
+            if np.count_nonzero(depth > 0) >= expected:
                 break
-        normal = r["normal"].cpu().numpy().reshape(H, W, 3)
-        return vertex.astype(np.float32), normal.astype(np.float32)
+        tsdf = self._grid.attribute("tsdf").reshape((-1,))
+        phi = (tsdf[r["index"].reshape((-1,))].cpu().numpy().reshape(H, W, -1)
+               * r["interp_ratio"].cpu().numpy().reshape(H, W, -1)).sum(-1)
+        return np.where(depth > 0, depth + phi * self.truncation, 0.0).astype(np.float32)
 
     def extract_mesh(self, min_weight: float | None = None) -> Mesh:
         """Marching cubes on the zero level set, with vertex colours.

@@ -30,7 +30,7 @@ from typing import Iterator
 
 import numpy as np
 
-from recon.geometry import axis_angle_to_matrix_np, invert_transform_np, rotation_angle_np
+from recon.geometry import axis_angle_to_matrix_np, backproject_np, invert_transform_np, rotation_angle_np
 
 TRACK_MEDIAN_DEPTH = 0.075  # scene median depth in tracking units (metre-like: Open3D's ray cast works there)
 
@@ -63,6 +63,27 @@ def sample_points(depth: np.ndarray, K: np.ndarray, step: int) -> np.ndarray:
     z = d[v, u].astype(np.float64)
     u, v = u * step, v * step
     return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
+def vertex_normal_maps(depth: np.ndarray, K: np.ndarray, max_jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """depth (H, W) (0 = unknown) -> (vertex, normal), each (H, W, 3) float32 in the camera frame:
+    back-projected points and unit normals from central differences (zero at the border, next to
+    unknown pixels, and across depth jumps larger than ``max_jump``)."""
+    V = backproject_np(depth, K).astype(np.float32)
+    V[depth <= 0] = 0.0
+    N = np.zeros_like(V)
+    dx = V[1:-1, 2:] - V[1:-1, :-2]
+    dy = V[2:, 1:-1] - V[:-2, 1:-1]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    d = depth
+    ok = ((d[1:-1, 2:] > 0) & (d[1:-1, :-2] > 0) & (d[2:, 1:-1] > 0) & (d[:-2, 1:-1] > 0) & (d[1:-1, 1:-1] > 0)
+          & (np.abs(dx[..., 2]) < 2 * max_jump) & (np.abs(dy[..., 2]) < 2 * max_jump) & (norm[..., 0] > 0))
+    N[1:-1, 1:-1] = np.where(ok[..., None], n / np.maximum(norm, 1e-30), 0.0)
+    V[1:-1, 1:-1][~ok] = 0.0
+    V[[0, -1], :] = 0.0
+    V[:, [0, -1]] = 0.0
+    return V, N
 
 
 def _se3(xi: np.ndarray) -> np.ndarray:
@@ -237,7 +258,8 @@ class ModelTracker:
         if len(pts) < cfg.min_points:
             return pred, 0.0, float("nan"), 3
         pred_t = self._scaled(pred)
-        vertex, normal = self.model.ray_cast(self.K, pred_t, self.size, depth)
+        vertex, normal = vertex_normal_maps(self.model.ray_cast(self.K, pred_t, self.size, depth), self.K,
+                                            cfg.max_distance * self.model.voxel_size)
         voxel = self.model.voxel_size
         res = icp_point_to_plane(pts, vertex, normal, self.K, cfg.max_distance * voxel, voxel, cfg.iterations)
         residual = res.residual / self.to_track

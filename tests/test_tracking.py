@@ -23,8 +23,8 @@ def _rigid(rotvec_deg, t) -> np.ndarray:
     return T
 
 
-def _corner_view(T_world_cam: np.ndarray, K: np.ndarray, w: int, h: int):
-    """Rays of a camera into the corner of three orthogonal planes (x = 1, y = 1, z = 3, world
+def _corner_view(T_world_cam: np.ndarray, K: np.ndarray, w: int, h: int, walls=(1.0, 1.0, 3.0)):
+    """Rays of a camera into the corner of three orthogonal planes (x, y, z = ``walls``, world
     units), intersected in closed form: (depth (h, w), vertex (h, w, 3) and normal (h, w, 3) in the
     camera frame)."""
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -33,7 +33,7 @@ def _corner_view(T_world_cam: np.ndarray, K: np.ndarray, w: int, h: int):
     rays = rays_cam @ R.T
     best = np.full((h, w), np.inf)
     normal_w = np.zeros((h, w, 3))
-    for axis, offset in ((0, 1.0), (1, 1.0), (2, 3.0)):
+    for axis, offset in enumerate(walls):
         with np.errstate(divide="ignore", invalid="ignore"):
             s = (offset - c[axis]) / rays[..., axis]
         hit = (s > 0) & (s < best)
@@ -98,24 +98,24 @@ def _estimate(image, T_world_cam, depth, index=0):
                          depth=depth)
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: Open3D's ray cast of this corner model is biased "
-                   "(surfaces ~1 mm short of the fused depth, normals ~10 degrees off), so ICP cannot recover "
-                   "the motion to 0.1 mm; see the report of issue 12")
+@pytest.mark.xfail(strict=True, reason="known limitation: against the TSDF of a concave corner (1 mm voxels, "
+                   "1.3 mm pixels, edges rounded over the truncation band) ICP leaves ~0.55 mm of a 0.88 mm error "
+                   "(0.1 mm asked); on smooth tissue it does recover the motion (the GT-depth sequence test)")
 def test_tracking_recovers_a_known_small_rigid_motion_against_the_fused_model():
     """A sequence looking into a corner of three walls (closed-form depth, mm), camera rotated
     ~10 degrees from the world axes and moving: the model fuses frames 0-2 at their true poses;
     frame 3 is predicted with a PoseNet-sized error and tracking removes it."""
     K = np.array([[60.0, 0, 48], [0, 60.0, 32], [0, 0, 1]])
-    scale = 25.0  # corner units -> mm (walls at x = 25, y = 25, z = 75 mm)
+    scale = 25.0  # corner units -> mm (walls at x = 10, y = 7.5, z = 75 mm: all three in view)
     poses = [_rigid([4.0 + i, -6.0, 5.0], [-10.0 + 0.5 * i, -8.0, -5.0 + 0.3 * i]) for i in range(4)]
     depth = []
     for T in poses:
         T_unit = T.copy()
         T_unit[:3, 3] /= scale
-        depth.append(_corner_view(T_unit, K, W, H)[0] * scale)
+        depth.append(_corner_view(T_unit, K, W, H, walls=(0.4, 0.3, 3.0))[0] * scale)
     image = np.full((H, W, 3), 0.5, np.float32)
     tracker = ModelTracker(TrackingConfig(method="icp", iterations=20), K, (W, H), fusion=None)
-    tracker.start_model(voxel=0.5, truncation=2.5, max_depth=150.0, median_depth=float(np.median(depth[0])))
+    tracker.start_model(voxel=1.0, truncation=5.0, max_depth=150.0, median_depth=float(np.median(depth[0])))
     for T, d in zip(poses[:3], depth[:3]):
         tracker.fuse(d, image, T)
     delta = _rigid([0.6, -0.4, 0.3], [0.6, -0.5, 0.4])  # degrees and mm
