@@ -59,7 +59,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--size", default="160x128", help="WxH (the demo model's size)")
-    ap.add_argument("--methods", nargs="+", default=["none", "icp"])
+    ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior"])
     ap.add_argument("--depth", nargs="+", default=["gt", "net"], choices=["gt", "net"])
     ap.add_argument("--data-root", default=None, help="where the sequences are generated (default: a temp dir)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "tracking.json"))

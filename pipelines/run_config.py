@@ -74,9 +74,10 @@ class TrackingConfig:
     """Refining each frame's pose against the model fused so far (``recon.tracking``), starting from
     PoseNet's motion; a frame whose alignment is poor keeps the PoseNet motion (a counted fallback)."""
 
-    method: Literal["none", "icp"] = option(
+    method: Literal["none", "icp", "icp-prior"] = option(
         "none", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
-        "against the ray-cast TSDF, PoseNet's motion as the initial guess", flag="tracking")
+        "against the ray-cast TSDF, PoseNet's motion as the initial guess; icp-prior = the same with a prior "
+        "pulling towards PoseNet's motion (--track-prior-*: network depth biases ICP)", flag="tracking")
     iterations: int = option(10, "Gauss-Newton iterations per frame", flag="track-iterations")
     pixel_step: int | None = option(None, "use every N-th pixel of the frame's depth", flag="track-step",
                                     default_text="about 3,000 points a frame")
@@ -86,12 +87,17 @@ class TrackingConfig:
                                  flag="track-max-distance")
     min_fitness: float = option(0.3, "fall back when fewer than this fraction of the points are inliers",
                                 flag="track-min-fitness")
-    max_residual: float = option(1.0, "fall back when the inliers' RMS point-to-plane residual exceeds this "
+    max_residual: float = option(3.0, "fall back when the inliers' RMS point-to-plane residual exceeds this "
                                       "many voxels", flag="track-max-residual")
     max_correction: float = option(0.05, "fall back when ICP moves the camera by more than this fraction of "
                                          "the median scene depth", flag="track-max-correction")
     max_rotation: float = option(3.0, "fall back when ICP rotates the camera by more than this (degrees)",
                                  flag="track-max-rotation")
+    prior_rotation: float = option(0.2, "icp-prior: 1-sigma of PoseNet's per-frame rotation error (degrees)",
+                                   flag="track-prior-rotation")
+    prior_translation: float = option(0.005, "icp-prior: 1-sigma of PoseNet's per-frame translation error, as "
+                                             "a fraction of the median scene depth",
+                                      flag="track-prior-translation")
 
 
 @dataclass

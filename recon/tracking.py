@@ -6,7 +6,9 @@ accumulate. ``ModelTracker`` (KinectFusion-style) takes, for frame i,
     T_pred = T_refined(i-1) @ inv(T_raw(i-1)) @ T_raw(i)      (PoseNet's motion as the initial guess)
 
 ray-casts the model at ``T_pred`` (vertex and normal maps) and aligns the frame's depth to it by
-projective point-to-plane ICP (Gauss-Newton, Huber weights). When the alignment is poor (too few
+projective point-to-plane ICP (Gauss-Newton, Huber weights); ``icp-prior`` adds a Gaussian prior
+on the correction (PoseNet's motion is trusted to ``--track-prior-*``), because network depth
+(~6 % error) biases the geometric term. When the alignment is poor (too few
 inliers, large residual, a correction too large to be plausible, or a singular system) the frame
 keeps ``T_pred`` and the fallback is counted.
 
@@ -86,6 +88,15 @@ def vertex_normal_maps(depth: np.ndarray, K: np.ndarray, max_jump: float) -> tup
     return V, N
 
 
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> rotation vector (3,), rad."""
+    angle = float(rotation_angle_np(R))
+    if angle < 1e-12:
+        return np.zeros(3)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2.0 * np.sin(angle))
+    return axis * angle
+
+
 def _se3(xi: np.ndarray) -> np.ndarray:
     """Twist (6,) = (rotation vector, translation) -> (4, 4) (rotation exact, translation first order)."""
     T = np.eye(4)
@@ -96,14 +107,17 @@ def _se3(xi: np.ndarray) -> np.ndarray:
 
 def icp_point_to_plane(points: np.ndarray, vertex: np.ndarray, normal: np.ndarray, K: np.ndarray,
                        max_distance: float, huber: float, iterations: int = 10,
-                       T_init: np.ndarray | None = None) -> ICPResult:
+                       T_init: np.ndarray | None = None, prior: np.ndarray | None = None) -> ICPResult:
     """Projective point-to-plane ICP of source points onto a rendered target view.
 
     points: (M, 3) source camera frame; vertex, normal: (H, W, 3) the target view's surface points
     and unit normals in the target camera frame (zero where nothing was rendered); K: (3, 3) of the
     target view. Each source point, moved by the current estimate, is paired with the target pixel
     it projects to; pairs farther apart than ``max_distance`` are outliers; inliers are weighted
-    by Huber with ``huber``. Returns the correction T (source -> target camera).
+    by Huber with ``huber``. prior: (6,) information (1 / sigma^2 of rotation in rad and of
+    translation in the input units, per residual variance ``huber^2``) pulling the correction
+    towards the identity (the PoseNet prediction); None = no prior. Returns the correction T
+    (source -> target camera).
     """
     H, W = vertex.shape[:2]
     T = np.eye(4) if T_init is None else np.array(T_init, np.float64)
@@ -134,6 +148,11 @@ def icp_point_to_plane(points: np.ndarray, vertex: np.ndarray, normal: np.ndarra
         w = np.minimum(1.0, huber / np.maximum(np.abs(r), 1e-12))
         A = J.T @ (J * w[:, None])
         b = -J.T @ (w * r)
+        if prior is not None:  # Gauss-Newton on |r|^2 / huber^2 + xi_total^T diag(prior) xi_total
+            P = np.diag(prior) * huber ** 2
+            xi_total = np.concatenate([_rotvec(T[:3, :3]), T[:3, 3]])
+            A = A + P
+            b = b - P @ xi_total
         ev = np.linalg.eigvalsh(A)
         if ev[0] <= 1e-9 * max(ev[-1], 1e-30):
             singular = True
@@ -154,7 +173,9 @@ def validate(cfg) -> None:
               (cfg.min_points >= 6, f"--track-min-points {cfg.min_points}: must be >= 6 (six unknowns)"),
               (0.0 <= cfg.min_fitness <= 1.0, f"--track-min-fitness {cfg.min_fitness}: must be in 0-1")]
     for name, value in (("--track-max-distance", cfg.max_distance), ("--track-max-residual", cfg.max_residual),
-                        ("--track-max-correction", cfg.max_correction), ("--track-max-rotation", cfg.max_rotation)):
+                        ("--track-max-correction", cfg.max_correction), ("--track-max-rotation", cfg.max_rotation),
+                        ("--track-prior-rotation", cfg.prior_rotation),
+                        ("--track-prior-translation", cfg.prior_translation)):
         checks.append((np.isfinite(value) and value > 0, f"{name} {value}: must be a positive number"))
     for ok, msg in checks:
         if not ok:
@@ -261,7 +282,12 @@ class ModelTracker:
         vertex, normal = vertex_normal_maps(self.model.ray_cast(self.K, pred_t, self.size, depth), self.K,
                                             cfg.max_distance * self.model.voxel_size)
         voxel = self.model.voxel_size
-        res = icp_point_to_plane(pts, vertex, normal, self.K, cfg.max_distance * voxel, voxel, cfg.iterations)
+        prior = None
+        if cfg.method == "icp-prior":
+            sig_t = cfg.prior_translation * TRACK_MEDIAN_DEPTH
+            prior = np.array([1.0 / np.radians(cfg.prior_rotation) ** 2] * 3 + [1.0 / sig_t ** 2] * 3)
+        res = icp_point_to_plane(pts, vertex, normal, self.K, cfg.max_distance * voxel, voxel, cfg.iterations,
+                                 prior=prior)
         residual = res.residual / self.to_track
         status = self._check(res, voxel)
         if status:
@@ -297,6 +323,9 @@ class ModelTracker:
             "fallbacks": int((~tracked & ~skipped).sum()), "skipped": int(skipped.sum()), "status_counts": counts,
             "fitness_median": float(np.median(fit[tracked])) if tracked.any() else None,
             "residual_median": float(np.median(res[tracked])) if tracked.any() else None,
+            "prior_sigma": ({"rotation_deg": self.cfg.prior_rotation,
+                             "translation_of_median_depth": self.cfg.prior_translation}
+                            if self.cfg.method == "icp-prior" else None),
             "thresholds": {"min_fitness": self.cfg.min_fitness, "max_residual_voxels": self.cfg.max_residual,
                            "max_distance_voxels": self.cfg.max_distance,
                            "max_correction_of_median_depth": self.cfg.max_correction,
