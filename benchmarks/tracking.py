@@ -85,7 +85,8 @@ def main() -> int:
                 row = {"scene": scene, "lighting": lighting, "seed": seed, "depth": depth, "method": method, **r}
                 print(json.dumps(row), flush=True)
                 results.append(row)
-    doc = {"command": "python benchmarks/tracking.py " + " ".join(sys.argv[1:]), "machine": machine,
+    argv = ["DIR" if i and sys.argv[i] == args.data_root else a for i, a in enumerate(sys.argv)][1:]
+    doc = {"command": "python benchmarks/tracking.py " + " ".join(argv), "machine": machine,
            "frames": args.frames, "size": [w, h], "weights": "recon/assets/demo.ckpt (no full-width model "
            "available)", "scale": "auto = per-frame median ratio to GT depth", "wall_s": time.perf_counter() - t0,
            "note": "timings on a shared 2-core CPU: noisy", "results": results}
