@@ -84,6 +84,8 @@ def main() -> int:
     ap.add_argument("--modes", nargs="+", default=["net", "net-fast", "oracle"], choices=["net-fast", "net", "oracle"])
     ap.add_argument("--stride", type=int, default=4, help="keyframe stride of the fast path")
     ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--read-ahead", type=int, nargs="+", default=[0, 2],
+                    help="RunConfig.read_ahead values to run (e.g. 2 0: with and without the reader thread)")
     ap.add_argument("--data-root", default=None)
     ap.add_argument("--with-flow-nets", action="store_true",
                     help="include AFNet/OFNet, so keyframes also log appearance/optical flow to the recording")
@@ -115,36 +117,36 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = save_checkpoint(Path(tmp) / "random.ckpt",
                                Networks(NetConfig(use_af=args.with_flow_nets, use_of=args.with_flow_nets)), {"data": {"width": size[0], "height": size[1]}})
-        for mode in args.modes:
-            for n in args.lengths:
-                cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}"), "max_frames": n,
-                       "progress": False, "verbose": False, "evaluation": {"enabled": False},
-                       "batch_size": args.batch_size}
-                if mode == "oracle":
-                    cfg.update(depth_source="gt", pose_source="gt", fusion={"stride": args.stride})
-                else:
-                    # The scale mode of a user without GT: relative (the benchmark data has GT).
-                    cfg.update(weights=str(ckpt), size=list(size), scale={"mode": "relative"})
-                    if mode == "net-fast":
-                        cfg.update(fusion={"stride": args.stride}, depth_on_keyframes_only=True)
-                t0 = time.perf_counter()
-                proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], cwd=REPO,
-                                      capture_output=True, text=True)
-                wall = time.perf_counter() - t0
-                line = next((l for l in proc.stdout.splitlines() if l.startswith("RESULT ")), None)
-                if proc.returncode != 0 or line is None:
-                    print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
-                    raise SystemExit(f"{mode} {n}: run failed")
-                r = json.loads(line[len("RESULT "):])
-                r.update(mode=mode, settings={k: v for k, v in cfg.items() if k not in ("out", "sequence")},
-                         process_wall_s=round(wall, 2))
-                results["runs"].append(r)
-                print(f"{mode:9s} {n:5d} frames: {r['frames_per_s']:.2f} frames/s "
-                      f"({r['frames_per_s_after_setup']:.2f} after setup), peak RSS {r['peak_rss_mib']:.0f} MiB, "
-                      f"recording {r['recording_mb']:.1f} MB ({1e3 * r['recording_mb_per_keyframe']:.0f} kB per "
-                      f"keyframe), stages {r['timings_s']}", flush=True)
+        for mode, n, ahead in [(m, n, a) for m in args.modes for a in args.read_ahead for n in args.lengths]:
+            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}"), "max_frames": n,
+                   "progress": False, "verbose": False, "evaluation": {"enabled": False},
+                   "batch_size": args.batch_size, "read_ahead": ahead}
+            if mode == "oracle":
+                cfg.update(depth_source="gt", pose_source="gt", fusion={"stride": args.stride})
+            else:
+                # The scale mode of a user without GT: relative (the benchmark data has GT).
+                cfg.update(weights=str(ckpt), size=list(size), scale={"mode": "relative"})
+                if mode == "net-fast":
+                    cfg.update(fusion={"stride": args.stride}, depth_on_keyframes_only=True)
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], cwd=REPO,
+                                  capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            line = next((l for l in proc.stdout.splitlines() if l.startswith("RESULT ")), None)
+            if proc.returncode != 0 or line is None:
+                print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
+                raise SystemExit(f"{mode} {n}: run failed")
+            r = json.loads(line[len("RESULT "):])
+            r.update(mode=mode, settings={k: v for k, v in cfg.items() if k not in ("out", "sequence")},
+                     process_wall_s=round(wall, 2))
+            results["runs"].append(r)
+            print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}: {r['frames_per_s']:.2f} frames/s "
+                  f"({r['frames_per_s_after_setup']:.2f} after setup), peak RSS {r['peak_rss_mib']:.0f} MiB, "
+                  f"recording {r['recording_mb']:.1f} MB ({1e3 * r['recording_mb_per_keyframe']:.0f} kB per "
+                  f"keyframe), stages {r['timings_s']}", flush=True)
     for mode in args.modes:
-        rs = {r["frames"]: r for r in results["runs"] if r["mode"] == mode}
+        rs = {r["frames"]: r for r in results["runs"] if r["mode"] == mode
+              and r["settings"]["read_ahead"] == args.read_ahead[0]}
         if len(rs) >= 2:
             lo, hi = rs[min(rs)], rs[max(rs)]
             results.setdefault("memory_growth", {})[mode] = {

@@ -126,7 +126,9 @@ class RunConfig:
     fps: float | None = option(None, "frame rate for timestamps when the sequence has none",
                                default_text="the video's, else recon.trajectory.NOMINAL_FPS")
     batch_size: int = option(8, "frames per network batch")
-    read_ahead: int = option(2, "batches of frames read ahead in a background thread (0: read in turn)")
+    read_ahead: int | None = option(None, "batches of frames read ahead in a background thread (0: read in turn)",
+                                    default_text="2 when the networks run on a GPU or do not run, else 0: on "
+                                                 "a CPU the reader takes cores from the networks")
     depth_on_keyframes_only: bool = option(False, "fast path: run DepthNet on keyframes only")
     progress: bool = option(True, "show a progress bar")
     verbose: bool = option(True, "print what the run does", cli=False)

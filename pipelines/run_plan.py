@@ -100,6 +100,16 @@ class RunPlan:
         return self.seq.has_depth and (self.depth_source == "gt" or self.scale.per_frame
                                        or self.cfg.evaluation.enabled)
 
+    @property
+    def read_ahead(self) -> int:
+        """Batches read ahead in a thread (``RunConfig.read_ahead``; None: see its help). Measured
+        on 2 CPU cores (benchmarks/reconstruct.py): oracle 78 -> 99 frames/s with it, network mode
+        20.6 -> 18.1 (the reader competes with the networks' threads)."""
+        if self.cfg.read_ahead is not None:
+            return int(self.cfg.read_ahead)
+        on_gpu = self.predictor is not None and self.predictor.device.type == "cuda"
+        return 2 if (self.predictor is None or on_gpu) else 0
+
     def is_keyframe(self, i: int) -> bool:
         return i % self.cfg.fusion.stride == 0
 

@@ -195,7 +195,7 @@ def estimate_frames(plan: RunPlan, timer=None, factor_log: list[float] | None = 
         factors_of.measured = factor_log
     chain = _PoseChain()
     prev_image_np = None
-    chunks = read_ahead(read_chunks(plan), plan.cfg.read_ahead)
+    chunks = read_ahead(read_chunks(plan), plan.read_ahead)
     while True:
         t = timer.start() if timer else None
         chunk = next(chunks, None)
