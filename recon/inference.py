@@ -91,8 +91,7 @@ class _Fp32Head(nn.Module):
     """An output head run in fp32 on a low-precision trunk's features.
 
     A bf16 head + sigmoid quantises disparity to bf16's 8-bit mantissa: the depth maps come out
-    in a few dozen levels (terraces in the fused mesh). The head is a 3x3 conv to 1-3 channels,
-    so fp32 costs next to nothing here.
+    in a few dozen levels (terraces in the fused mesh).
     """
 
     def __init__(self, head: nn.Module):
@@ -103,16 +102,32 @@ class _Fp32Head(nn.Module):
         return self.head(x.float())
 
 
+class _UnusedHead(nn.Module):
+    """Stands in for the heads of scales 1-3, which inference never reads: (B, C, 1, 1) zeros.
+
+    On this CPU an fp32 head costs ~10x a bf16 one (no AMX for fp32); skipping the three coarse
+    heads pays for the fp32 head at scale 0 (measured: DepthNet batch 8 at the bf16 speed).
+    """
+
+    def __init__(self, out_channels: int):
+        super().__init__()
+        self.out_channels = int(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.new_zeros(x.shape[0], self.out_channels, 1, 1)
+
+
 def _fast_copy(module: nn.Module, dtype: torch.dtype, device: torch.device) -> nn.Module:
-    """Inference-only copy: BatchNorm folded, weights in ``dtype``, channels_last; the decoders'
-    output heads stay fp32 (``_Fp32Head``)."""
+    """Inference-only copy: BatchNorm folded, weights in ``dtype``, channels_last; of the
+    decoders' output heads only scale 0 is computed, in fp32 (``_Fp32Head``, ``_UnusedHead``):
+    the copy's outputs at scales 1-3 are placeholders."""
     fast = fold_batchnorm(copy.deepcopy(module).eval().float()).to(device=device, dtype=dtype)
     fast = fast.to(memory_format=torch.channels_last)
     for sub in fast.modules():
         heads = getattr(sub, "heads", None)
         if isinstance(heads, nn.ModuleList):
             for k, head in enumerate(heads):
-                heads[k] = _Fp32Head(head)
+                heads[k] = _Fp32Head(head) if k == 0 else _UnusedHead(head.out_channels)
     return fast
 
 
