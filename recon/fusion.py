@@ -1,12 +1,16 @@
 """TSDF fusion of depth maps into a coloured surface mesh, on Open3D's tensor ``VoxelBlockGrid``.
 
 (The legacy ``ScalableTSDFVolume`` returned empty meshes on this machine; the tensor grid works on
-CPU and CUDA.) Everything is in millimetres: depth is passed in mm with ``depth_scale = 1``,
-``depth_max`` in mm, voxel size and truncation in mm. Open3D wants the extrinsic as
-world-to-camera, so ``integrate`` takes the project's camera-to-world pose and inverts it here.
+CPU and CUDA.) Lengths are in the run's units, one unit for everything: millimetres (depth with
+``depth_scale = 1``, ``depth_max``, voxel size and truncation in mm), or relative units in
+``recon run``'s relative scale mode. Open3D wants the extrinsic as world-to-camera, so
+``integrate`` takes the project's camera-to-world pose and inverts it here. (Open3D's ray cast,
+unlike integration, finds no surface at mm scale: ``ray_cast`` callers rescale; see
+``recon.tracking``.)
 
-Defaults derived from the scene (``default_voxel_size``): voxel = clamp(median depth / 80,
-0.25, 4) mm (about 1 mm for SCARED's 50-100 mm working distance), truncation = 5 voxels.
+Defaults derived from the scene (``default_voxel_size``): voxel = median depth / 80, clamped to
+0.25-4 mm in mm (about 1 mm for SCARED's 50-100 mm working distance), truncation = 5 voxels.
+The settings of a run are ``pipelines.run_config.FusionConfig``.
 """
 
 from __future__ import annotations
@@ -19,18 +23,6 @@ from recon.errors import ReconError
 from recon.geometry import invert_transform_np
 
 BLOCK_RESOLUTION = 16  # voxels per block edge (Open3D's default)
-
-
-@dataclass
-class FusionConfig:
-    """TSDF settings; ``None`` means derived from the scene's depth (see ``default_voxel_size``)."""
-
-    voxel_size: float | None = None  # mm
-    truncation: float | None = None  # mm; default 5 voxels
-    block_count: int = 20000  # voxel budget in blocks of 16^3 voxels (~80 kB each)
-    max_depth: float = 150.0  # mm; depth beyond is not integrated
-    min_weight: float | None = None  # marching-cubes weight threshold; default min(3, keyframes)
-    device: str = "cpu"  # cpu | cuda | auto
 
 
 @dataclass
