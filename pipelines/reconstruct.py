@@ -140,61 +140,42 @@ def _say(cfg: RunConfig, msg: str) -> None:
         print(msg, flush=True)
 
 
-def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> RunSummary:
-    """Stream the estimates through the sinks, then write the outputs into ``staged``."""
-    from tqdm import tqdm
+@dataclass
+class _Sinks:
+    """The sinks of one run (``pipelines.run_sinks``); evaluation / recording may be off (None)."""
 
+    depth: Any
+    fusion: Any
+    trajectory: Any
+    evaluation: Any
+    recording: Any
+
+
+def _open_sinks(plan: RunPlan, staged) -> _Sinks:
     from pipelines.run_sinks import DepthSink, EvaluationSink, FusionSink, RecordingSink, TrajectorySink
-    from pipelines.run_stream import estimate_frames
 
     cfg = plan.cfg
-    depth_sink, fusion, trajectory = DepthSink(plan, staged), FusionSink(plan), TrajectorySink(plan)
-    evaluation = EvaluationSink(plan) if cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses) else None
-    recording = RecordingSink(plan, staged.path("recording.rrd")) if cfg.recording.enabled else None
-    bar = tqdm(total=plan.frames, desc=f"recon run {plan.name}", unit="frame", disable=not cfg.progress,
-               file=sys.stderr)
-    try:
-        factor_log: list[float] = []
-        stream, tracker = _tracked(plan, estimate_frames(plan, timer, factor_log), fusion, timer)
-        for est in stream:
-            t = timer.start()
-            depth_sink.consume(est)
-            trajectory.consume(est)
-            t = timer.lap("writing", t)
-            cloud = fusion.consume(est)
-            t = timer.lap("fusion", t)
-            if evaluation is not None:
-                evaluation.consume(est, fusion)
-                t = timer.lap("evaluation", t)
-            if recording is not None:
-                recording.consume(est, cloud, fusion, trajectory)
-                if tracker is not None:
-                    recording.log_tracking(est, tracker.last, fusion, trajectory)
-                timer.lap("recording", t)
-            bar.update(1)
-        bar.close()
-        t = timer.start()
-        mesh, cloud = fusion.finish()
-        t = timer.lap("fusion", t)
-        mesh_comments, units = _ply_comments(plan), plan.scale.units.name
-        from recon.pointcloud import write_ply
+    evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)
+    return _Sinks(DepthSink(plan, staged), FusionSink(plan), TrajectorySink(plan),
+                  EvaluationSink(plan) if evaluate else None,
+                  RecordingSink(plan, staged.path("recording.rrd")) if cfg.recording.enabled else None)
 
-        write_ply(staged.path("mesh.ply"), mesh.vertices, mesh.colors, mesh.faces, units=units, comments=mesh_comments)
-        write_ply(staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=mesh_comments)
-        trajectory.finish(staged.path("trajectory.txt"), plan.scale.units.metric)
-        depth_sink.finish(staged.path("depth.npz"))
-        t = timer.lap("writing", t)
-        metrics = evaluation.finish(mesh, trajectory) if evaluation is not None else {}
-        t = timer.lap("evaluation", t)
-        if recording is not None:
-            recording.finish(mesh, trajectory)
-            timer.lap("recording", t)
+
+def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> RunSummary:
+    """Stream the estimates through the sinks, then write the outputs into ``staged``."""
+    from pipelines.run_stream import estimate_frames
+
+    sinks = _open_sinks(plan, staged)
+    factor_log: list[float] = []
+    try:
+        stream, tracker = _tracked(plan, estimate_frames(plan, timer, factor_log), sinks.fusion, timer)
+        _consume(plan, stream, tracker, sinks, timer)
+        mesh, cloud, metrics = _finish(plan, staged, sinks, timer)
     finally:
-        bar.close()
-        depth_sink.close()
-        if recording is not None:
-            recording.close()
-    summary = _summary(plan, fusion, depth_sink, mesh, cloud, metrics, timer, t_start)
+        sinks.depth.close()
+        if sinks.recording is not None:
+            sinks.recording.close()
+    summary = _summary(plan, sinks.fusion, sinks.depth, mesh, cloud, metrics, timer, t_start)
     if factor_log:
         f = np.asarray(factor_log)
         summary.scale.update(per_frame_median=float(np.median(f)), per_frame_min=float(f.min()),
@@ -202,6 +183,51 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
     summary.tracking = tracker.summary() if tracker is not None else {"method": "none"}
     _write_settings(plan, staged, summary)
     return summary
+
+
+def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -> None:
+    """Every frame estimate through every sink, in order, with a progress bar."""
+    from tqdm import tqdm
+
+    with tqdm(total=plan.frames, desc=f"recon run {plan.name}", unit="frame", disable=not plan.cfg.progress,
+              file=sys.stderr) as bar:
+        for est in stream:
+            t = timer.start()
+            sinks.depth.consume(est)
+            sinks.trajectory.consume(est)
+            t = timer.lap("writing", t)
+            cloud = sinks.fusion.consume(est)
+            t = timer.lap("fusion", t)
+            if sinks.evaluation is not None:
+                sinks.evaluation.consume(est, sinks.fusion)
+                t = timer.lap("evaluation", t)
+            if sinks.recording is not None:
+                sinks.recording.consume(est, cloud, sinks.fusion, sinks.trajectory)
+                if tracker is not None:
+                    sinks.recording.log_tracking(est, tracker.last, sinks.fusion, sinks.trajectory)
+                timer.lap("recording", t)
+            bar.update(1)
+
+
+def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer):
+    """Extract the surface and write the outputs into ``staged``: (mesh, cloud, metrics)."""
+    from recon.pointcloud import write_ply
+
+    t = timer.start()
+    mesh, cloud = sinks.fusion.finish()
+    t = timer.lap("fusion", t)
+    comments, units = _ply_comments(plan), plan.scale.units.name
+    write_ply(staged.path("mesh.ply"), mesh.vertices, mesh.colors, mesh.faces, units=units, comments=comments)
+    write_ply(staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=comments)
+    sinks.trajectory.finish(staged.path("trajectory.txt"), plan.scale.units.metric)
+    sinks.depth.finish(staged.path("depth.npz"))
+    t = timer.lap("writing", t)
+    metrics = sinks.evaluation.finish(mesh, sinks.trajectory) if sinks.evaluation is not None else {}
+    t = timer.lap("evaluation", t)
+    if sinks.recording is not None:
+        sinks.recording.finish(mesh, sinks.trajectory)
+        timer.lap("recording", t)
+    return mesh, cloud, metrics
 
 
 def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
