@@ -255,8 +255,9 @@ def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, time
     units = plan.scale.units
     scale = {"mode": plan.scale.mode, "units": units.name, "factor": plan.scale.factor, **plan.scale.details}
     seq_info = plan.seq.summary()
-    input_info = {k: seq_info.get(k) for k in ("layout", "frames", "intrinsics", "undistortion", "gt_depth",
-                                               "gt_poses") if k in seq_info}
+    input_info = {k: seq_info[k] for k in ("layout", "frames", "size", "fps", "frame_numbers", "missing_frames",
+                                           "intrinsics", "intrinsics_source", "undistorted", "distortion",
+                                           "gt_depth", "gt_poses") if k in seq_info}
     input_info["K_working"] = plan.K.tolist()
     weights = plan.weights
     return RunSummary(

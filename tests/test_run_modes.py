@@ -283,3 +283,18 @@ def test_bad_video_and_intrinsics_inputs_exit_2_and_write_nothing(scene, tmp_pat
         assert code == 2, (extra, err)
         assert named in err and "Traceback" not in err and len(err.splitlines()) == 1, (extra, err)
         assert not out.exists() or not any(out.iterdir()), extra
+
+
+def test_undistortion_is_stated_in_the_summary(scene, tmp_path):
+    """A calibration with distortion: frames are undistorted and summary.json says so."""
+    K = np.loadtxt(scene["K"])
+    spec = json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "dist": [-0.1, 0.01, 0, 0],
+                       "width": 320, "height": 256})
+    (tmp_path / "calib.json").write_text(spec)
+    s = _run(["--sequence", str(scene["video"]), "--intrinsics", str(tmp_path / "calib.json"),
+              "--out", str(tmp_path / "o"), "--frames", "4", "--no-recording"])
+    assert s["input"]["undistorted"] is True and s["input"]["distortion"][:2] == [-0.1, 0.01]
+    assert s["input"]["intrinsics_source"] == "calib.json"
+    s = _run(["--sequence", str(scene["video"]), "--intrinsics", str(tmp_path / "calib.json"),
+              "--out", str(tmp_path / "p"), "--frames", "4", "--no-recording", "--no-undistort"])
+    assert s["input"]["undistorted"] is False
