@@ -233,14 +233,7 @@ def test_download_layout(seqs):
     dl = _gen(seqs["root"], "download", lighting="severe", frames=n, width=w, height=h, layout="scared-download")
     ex = _gen(seqs["root"], "extracted", lighting="severe", frames=n, width=w, height=h)
     assert {p.name for p in dl.iterdir()} == {"data", "endoscope_calibration.yaml", "gt_mesh.ply", "sequence.json"}
-    cap = cv2.VideoCapture(str(dl / "data" / "rgb.mp4"))
-    frames = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame)
-    cap.release()
+    frames, _ = _read_video(dl / "data" / "rgb.mp4")
     assert len(frames) == n and frames[0].shape == (2 * h, w, 3)
     for i, frame in enumerate(frames):
         left = cv2.imread(str(ex / "image_02/data" / f"{i + 1:010d}.png"))
