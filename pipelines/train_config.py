@@ -325,6 +325,66 @@ def stage_steps(stage: StageConfig) -> list[Step]:
     return [Step("main", stage.objective, tuple(stage.train))]
 
 
+@dataclass(frozen=True)
+class StagePlan:
+    """Everything one stage of a run needs, fixed before it starts (``stage_plans``); the training
+    loop reads it and never changes it.
+
+    index: the stage's position in ``cfg.stages`` (data order and checkpoints use it); name;
+    objective: ``flow`` | ``full``; train: the networks the stage updates, in config order;
+    method: the switches in force (``stage_method``, a copy); steps: the optimiser steps of one
+    iteration (``stage_steps``); epochs, max_steps: the stage's length (``total_steps``); optim:
+    Adam + StepLR settings, one optimiser per step (``step_param_groups``); find_unused_parameters:
+    whether DDP must look for parameters left without gradient; frozen_untrained_of: the stage
+    runs a frozen OFNet that no earlier stage trained (``train`` warns unless ``init.weights``).
+    """
+
+    index: int
+    name: str
+    objective: str
+    train: tuple[str, ...]
+    method: MethodConfig
+    steps: tuple[Step, ...]
+    epochs: int
+    max_steps: int | None
+    optim: OptimConfig
+    find_unused_parameters: bool
+    frozen_untrained_of: bool
+
+    def total_steps(self, batches_per_epoch: int) -> int:
+        """Iterations of the stage: its epochs of ``batches_per_epoch``, capped by ``max_steps``."""
+        total = batches_per_epoch * self.epochs
+        return total if self.max_steps is None else min(total, self.max_steps)
+
+
+def stage_plans(cfg: TrainConfig) -> tuple[StagePlan, ...]:
+    """The frozen plan of every stage of ``cfg`` (a resolved config: ``load_train_config``)."""
+    plans = []
+    for k, st in enumerate(cfg.stages):
+        method = dataclasses.replace(stage_method(cfg, st))
+        steps = tuple(stage_steps(st))
+        # parameters left without gradient: OFNet's coarse heads in a full objective, and in an
+        # alternating stage the networks each step freezes
+        find_unused = (cfg.ddp.find_unused_parameters or len(steps) > 1
+                       or (st.objective == "full" and "of" in st.train))
+        untrained_of = (st.objective == "full" and method.use_cm and "of" not in st.train
+                        and not any("of" in s.train for s in cfg.stages[:k]) and not cfg.init.weights)
+        plans.append(StagePlan(index=k, name=st.name, objective=st.objective, train=tuple(st.train), method=method,
+                               steps=steps, epochs=st.epochs, max_steps=st.max_steps, optim=cfg.optim,
+                               find_unused_parameters=find_unused, frozen_untrained_of=untrained_of))
+    return tuple(plans)
+
+
+def step_param_groups(optim: OptimConfig, step: Step) -> list[tuple[float, tuple[str, ...]]]:
+    """(initial learning rate, networks) per Adam parameter group of ``step``: one group per
+    distinct rate (``optim.lr`` or ``optim.network_lr[name]``), in the order of ``step.train``; a
+    single group when all share one rate (so optimiser states saved before ``network_lr`` still load)."""
+    groups: dict[float, list[str]] = {}
+    for name in step.train:
+        groups.setdefault(optim.network_lr.get(name, optim.lr), []).append(name)
+    return [(lr, tuple(names)) for lr, names in groups.items()]
+
+
 def needs_networks(cfg: TrainConfig) -> set[str]:
     """The networks a run builds: those its stages train or its objectives use."""
     names: set[str] = set()
