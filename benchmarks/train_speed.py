@@ -48,14 +48,13 @@ def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: i
     trainable = {"depth", "pose", "af"}
     _set_trainable(nets, trainable)
     fast = variant in ("fast", "fast_eager")
-    if variant == "fast":
-        from recon import losses as L
+    from recon import losses as L
 
-        L.use_compiled_losses(True)  # compiles in the warm-up step
+    phi = L.photometric_impl(variant == "fast")  # the compiled Phi compiles in the warm-up step
     if fast:
         nets.to(memory_format=torch.channels_last)
     autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if fast else None
-    model = TrainModel(nets, cfg.method, cfg.losses, autocast=autocast, channels_last=fast)
+    model = TrainModel(nets, cfg.method, cfg.losses, autocast=autocast, channels_last=fast, phi=phi)
     params = [p for n in trainable for p in getattr(nets, n).parameters()]
     opt = torch.optim.Adam(params, lr=1e-4, betas=(0.9, 0.99))
     g = torch.Generator().manual_seed(0)

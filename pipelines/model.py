@@ -108,17 +108,20 @@ class TrainModel(nn.Module):
 
     method: ``MethodConfig``; weights: ``recon.losses.LossWeights`` (both objectives).
     ``autocast``: a zero-argument callable returning the autocast context for the networks
-    (None = plain fp32). ``channels_last``: feed the networks NHWC tensors.
+    (None = plain fp32). ``channels_last``: feed the networks NHWC tensors. ``phi``: the
+    photometric error's implementation for every Phi term (``recon.losses.photometric_impl``;
+    None = eager). A model is built per stage (``pipelines.train``) and never reconfigured.
     """
 
     def __init__(self, networks: nn.Module, method, weights: L.LossWeights, autocast=None,
-                 channels_last: bool = False):
+                 channels_last: bool = False, phi: L.PhiFn | None = None):
         super().__init__()
         self.networks = networks
         self.method = method
         self.weights = weights
         self._autocast = autocast
         self.channels_last = channels_last
+        self.phi = phi
 
     # ------------------------------------------------------------------ helpers
     def _net(self, name: str, grad: bool, *inputs):
@@ -192,7 +195,8 @@ class TrainModel(nn.Module):
                 images = {"flow": L.upsample_to(flow[0], size), "registered": registered[0][0]}
         per_scale = []
         for s in range(NUM_SCALES):
-            terms = {"registration": L.registration_term(registered[s], targets[s] if dagger else tgt, w.ssim_alpha),
+            terms = {"registration": L.registration_term(registered[s], targets[s] if dagger else tgt, w.ssim_alpha,
+                                                         self.phi),
                      "of_smooth": smooth[s]}
             if dagger:
                 terms["rs"] = rs[s]
@@ -257,7 +261,8 @@ class TrainModel(nn.Module):
                 refined = self._appearance(align(registered[0]), tgt, V, "af" in trainable, size)[1]
             for s in range(NUM_SCALES):
                 # the refined target is a fixed goal here: only the registration moves
-                per_scale[s]["of_data"].append(L.data_term(align(registered[s]), refined[s].detach(), V, w.ssim_alpha))
+                per_scale[s]["of_data"].append(L.data_term(align(registered[s]), refined[s].detach(), V, w.ssim_alpha,
+                                                           self.phi))
                 per_scale[s]["of_es"].append(L.edge_aware_flow_smoothness(flow[s], downsample(tgt, s), s))
         return StepOutput(L.combine_scales(per_scale, w, extra_weights={"of_data": 1.0, "of_es": w.lambda_of}))
 
@@ -327,7 +332,7 @@ class TrainModel(nn.Module):
             pix, z = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
             warped = align(geometry.sample(src, pix, padding_mode="border"))
             V_data = V * in_view_mask(pix, z) if m.use_in_view_mask else V
-            terms[s]["data"] = L.data_term(warped, refined[s], V_data, w.ssim_alpha)
+            terms[s]["data"] = L.data_term(warped, refined[s], V_data, w.ssim_alpha, self.phi)
             if m.use_ax:
                 terms[s]["ax"] = L.auxiliary_term(reg_aligned, refined[s], V)
             if m.use_af and m.use_rs:

@@ -29,10 +29,20 @@ for stages where a step leaves trained parameters without gradient (OFNet traine
 full objective: its coarse heads feed only detached terms; alternating stages, whose steps
 freeze part of the stage's networks).
 
-Steps: each iteration runs the optimiser steps of ``pipelines.train_config.stage_steps`` (one for
-stage-wise and joint stages, OFNet then the others for alternating ones). Before each step's
-forward pass ``_set_trainable`` puts the networks it updates in train mode with gradients and
-every other network in eval mode without gradients: one mechanism for every schedule.
+Structure: a plan, a step function, and a loop that composes them.
+
+* ``pipelines.train_config.stage_plans(cfg)``: one frozen ``StagePlan`` per stage -- the networks it
+  trains, its objective and method switches, the optimiser steps of one iteration (``Step``: one
+  for stage-wise and joint stages, OFNet then the others for alternating ones), its length, the
+  optimiser settings and what DDP must know. Nothing in the loop changes a plan.
+* ``train_step(model, batch, step, optimizer, scaler, ...) -> StepResult``: one optimiser step;
+  ``_set_trainable`` puts the networks it updates in train mode with gradients and every other
+  network in eval mode without gradients (one mechanism for every schedule), then forward,
+  backward, update. ``train_iteration`` runs a plan's steps in order. The photometric error's
+  implementation (eager or compiled, ``device.compile_losses``) is built once per run and handed to
+  the stage's ``TrainModel``: no process-wide switch.
+* ``train``: sets the run up (``_open_session``), runs ``_run_stage`` per plan (a ``TrainModel``
+  per stage, epochs, per-iteration logging / checkpoints, epoch ends) and closes the run folder.
 """
 
 from __future__ import annotations
@@ -53,7 +63,8 @@ import numpy as np
 import torch
 
 from pipelines.model import TrainModel
-from pipelines.train_config import TrainConfig, load_train_config, stage_method, stage_steps
+from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, stage_plans,
+                                    step_param_groups)
 from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
@@ -359,7 +370,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
 def _set_trainable(networks, trainable: set[str]) -> None:
     """Trained networks: train mode, gradients; the others: eval mode (BatchNorm statistics
     frozen too), no gradients. Called per stage (before a DDP wrapper sees the parameters) and
-    before every optimiser step (``_iterate``). Frozen networks also drop gradients left from an
+    before every optimiser step (``train_step``). Frozen networks also drop gradients left from an
     earlier step or stage, so no stale gradient survives into a step that does not update them."""
     for name, module in networks.present().items():
         on = name in trainable
@@ -370,26 +381,17 @@ def _set_trainable(networks, trainable: set[str]) -> None:
                 p.grad = None
 
 
-def _param_groups(cfg: TrainConfig, networks, names: tuple[str, ...]) -> list[dict]:
-    """Adam parameter groups for the networks ``names``: one group per distinct initial learning
-    rate (``optim.lr``, or ``optim.network_lr[name]``), in the order of ``names``; a single group
-    when all share one rate (so optimiser states saved before ``network_lr`` existed still load)."""
-    groups: dict[float, list] = {}
-    for name in names:
-        lr = cfg.optim.network_lr.get(name, cfg.optim.lr)
-        groups.setdefault(lr, []).extend(getattr(networks, name).parameters())
-    return [{"params": params, "lr": lr} for lr, params in groups.items()]
-
-
-def _make_optimizers(cfg: TrainConfig, stage, networks):
-    """One Adam + StepLR per step of ``stage`` (``stage_steps``), keyed by the step's key."""
+def make_optimizers(plan: StagePlan, networks) -> tuple[dict, dict]:
+    """One Adam + StepLR per step of ``plan`` (``plan.steps``), keyed by the step's key; parameter
+    groups per ``step_param_groups`` (networks' parameters in the order of the step's names)."""
+    o = plan.optim
     optimizers, schedulers = {}, {}
-    for step in stage_steps(stage):
-        opt = torch.optim.Adam(_param_groups(cfg, networks, step.train), lr=cfg.optim.lr,
-                               betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay)
+    for step in plan.steps:
+        groups = [{"params": [p for name in names for p in getattr(networks, name).parameters()], "lr": lr}
+                  for lr, names in step_param_groups(o, step)]
+        opt = torch.optim.Adam(groups, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)
         optimizers[step.key] = opt
-        schedulers[step.key] = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.lr_step_epochs,
-                                                               gamma=cfg.optim.lr_gamma)
+        schedulers[step.key] = torch.optim.lr_scheduler.StepLR(opt, step_size=o.lr_step_epochs, gamma=o.lr_gamma)
     return optimizers, schedulers
 
 
@@ -575,203 +577,365 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
-def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, stop_after: int | None = None,
-          progress: bool | None = None) -> TrainResult:
-    """Run (or, with ``resume``, continue) the stages of ``cfg`` in ``run_dir``.
+# --------------------------------------------------------------------------- one iteration
+@dataclass
+class StepResult:
+    """losses: {term: scalar tensor} (an iteration's: the last step's terms, earlier steps' under
+    ``<step key>_step/<term>``); images: sample maps (``StepOutput.images``; empty unless asked);
+    value: the total loss averaged over ranks, NaN / inf when a step's is (no update was made)."""
 
-    stop_after: end after this many global iterations (as if killed right after the last
-    checkpoint; tests). Returns ``TrainResult``; raises ``ReconError`` on a non-finite loss
-    naming the step and the last good checkpoint.
-    """
-    t_start = time.time()
+    losses: dict[str, torch.Tensor]
+    images: dict[str, torch.Tensor]
+    value: float
+
+
+def train_step(model, batch, step: Step, optimizer, scaler, grad_clip: float | None = None,
+               with_images: bool = False, d: Dist = Dist()) -> StepResult:
+    """One optimiser step: ``step.train`` in train mode with gradients, every other network frozen
+    (``_set_trainable``); forward ``step.objective``; back-propagate and step ``optimizer``
+    unless the total is not finite. model: a ``TrainModel`` or its DDP wrapper; optimizer: the
+    one over ``step.train`` (``make_optimizers``). Reads and writes nothing but its arguments."""
+    _set_trainable(getattr(model, "module", model).networks, set(step.train))
+    optimizer.zero_grad(set_to_none=True)  # the other steps' networks are frozen: their grads are None
+    out = model(batch, objective=step.objective, trainable=step.train, with_images=with_images)
+    # the mean over ranks, so every rank sees a NaN and stops together (no rank left waiting)
+    value = float(_all_reduce_mean(out["losses"]["total"].detach(), d))
+    if math.isfinite(value):
+        _backward_and_step(out["losses"]["total"], optimizer, scaler, grad_clip)
+    return StepResult(out["losses"], out["images"], value)
+
+
+def train_iteration(model, batch, plan: StagePlan, optimizers: dict, scaler, with_images: bool = False,
+                    d: Dist = Dist()) -> StepResult:
+    """The steps of ``plan.steps`` in order (joint: one update of every trained network;
+    alternating: OFNet with its own objective, then the others), stopping at a non-finite total.
+    Sample maps come from the last step."""
+    losses: dict = {}
+    result = StepResult(losses, {}, float("nan"))
+    for i, step in enumerate(plan.steps):
+        last = i == len(plan.steps) - 1
+        r = train_step(model, batch, step, optimizers[step.key], scaler, plan.optim.grad_clip,
+                       with_images and last, d)
+        losses.update(r.losses if last else {f"{step.key}_step/{n}": v for n, v in r.losses.items()})
+        result = StepResult(losses, r.images, r.value)
+        if not math.isfinite(r.value):
+            break  # the caller stops with a message
+    return result
+
+
+def _backward_and_step(total: torch.Tensor, opt, scaler, grad_clip: float | None) -> None:
+    """Back-propagate ``total`` and step ``opt`` (gradient clipping per ``optim.grad_clip``)."""
+    scaler.scale(total).backward()
+    if grad_clip:
+        scaler.unscale_(opt)
+        params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    scaler.step(opt)
+    scaler.update()
+
+
+# --------------------------------------------------------------------------- the run
+RUN_LOCK = ".lock"
+
+
+class _RunFiles:
+    """Rank 0's run folder for one ``train`` call: locked (``_lock_run_dir``), stale temps removed,
+    ``config.yaml`` and ``data.json`` written, ``metrics.jsonl`` truncated to the resumed step (or
+    started afresh) and open for appending. ``close`` releases everything."""
+
+    def __init__(self, run_dir: Path, cfg: TrainConfig, report: dict, resume_step: int | None):
+        output_folder("--out", run_dir)
+        self.dir = run_dir
+        self.lock = _lock_run_dir(run_dir)
+        self.metrics = None
+        try:
+            remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
+            save_config(cfg, run_dir / "config.yaml")
+            write_json_atomic(run_dir / DATA_REPORT, report)
+            if resume_step is not None:
+                _truncate_metrics(run_dir / METRICS, resume_step)
+            else:  # records of a run killed before its first checkpoint: that run is being redone
+                (run_dir / METRICS).unlink(missing_ok=True)
+            self.metrics = open(run_dir / METRICS, "a")
+        except BaseException:
+            self.close()
+            raise
+
+    def log(self, record: dict) -> None:
+        self.metrics.write(json.dumps(record) + "\n")
+        self.metrics.flush()
+
+    def save(self, name: str, networks, cfg: TrainConfig, **extra) -> str:
+        return str(_save(self.dir / name, networks, cfg, **extra))
+
+    def close(self) -> None:
+        if self.metrics is not None:
+            self.metrics.close()
+        remove_stale_temps(self.dir)
+        (self.dir / RUN_LOCK).unlink(missing_ok=True)  # while still held (see _lock_run_dir)
+        self.lock.close()  # releases the flock
+
+
+@dataclass
+class _Session:
+    """What one ``train`` call sets up once and every stage uses (nothing process-wide)."""
+
+    cfg: TrainConfig
+    d: Dist
+    device: torch.device
+    autocast: object
+    """Zero-argument callable giving the networks' autocast context."""
+    phi: object
+    """The photometric error's implementation (``recon.losses.photometric_impl``)."""
+    networks: object
+    sampler: EpochBatches
+    loader: object
+    scaler: object
+    result: TrainResult
+    files: _RunFiles | None = None
+    progress: bool = False
+
+    def log(self, record: dict) -> None:
+        if self.files is not None:
+            self.files.log(record)
+
+
+@dataclass
+class _Position:
+    """Where the loop is: ``state`` (checkpointed), the checkpoint being resumed (until its stage
+    has loaded its optimisers), the last good checkpoint and the last validation."""
+
+    state: TrainState
+    ckpt: dict | None = None
+    last_good: str | None = None
+    last_val: dict | None = None
+
+
+def _autocast_factory(dtype: torch.dtype | None, device: torch.device):
+    def autocast():
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=dtype)
+
+    return autocast
+
+
+def _load_or_init_networks(cfg: TrainConfig, ckpt: dict | None, d: Dist):
+    """The networks a run starts from: the resumed checkpoint's (and its RNG state), or a fresh
+    seeded initialisation (``_init_networks``)."""
+    if ckpt is None:
+        return _init_networks(cfg, d)
+    from nets import Networks
+
+    networks = Networks(cfg.nets)
+    for name, module in networks.present().items():
+        module.load_state_dict(ckpt["networks"][name], strict=True)
+    _set_rng_state(ckpt["rng"])
+    return networks
+
+
+def _make_loader(dataset, cfg: TrainConfig, d: Dist, device: torch.device):
+    sampler = EpochBatches(len(dataset), cfg.data.batch_size, cfg.seed, d)
+    loader_kw = dict(batch_sampler=sampler, collate_fn=_collate, num_workers=cfg.data.num_workers,
+                     pin_memory=device.type == "cuda")
+    if cfg.data.num_workers > 0:
+        loader_kw.update(persistent_workers=True, prefetch_factor=2)
+    return sampler, torch.utils.data.DataLoader(dataset, **loader_kw)
+
+
+def _open_session(cfg: TrainConfig, run_dir: Path | None, resume: bool, progress: bool | None):
+    """Devices, process group, networks, data and run folder of a run -> (``_Session``, ``_Position``).
+    Order matters: a bad checkpoint or data path fails before anything slow or written."""
     device_kind = cfg.device.device
     d = init_distributed(cfg, "cuda" if (device_kind in ("auto", "cuda") and torch.cuda.is_available()) else "cpu")
     device = select_device(device_kind, d)
     if cfg.device.threads and device.type == "cpu":
         torch.set_num_threads(cfg.device.threads)
     dtype = select_precision(cfg.device.precision, device)
-    L.use_compiled_losses(cfg.device.compile_losses)
-
-    def autocast():
-        if dtype is None:
-            return contextlib.nullcontext()
-        return torch.autocast(device_type=device.type, dtype=dtype)
-
-    run_dir = Path(run_dir) if run_dir is not None else None
-    writes = d.main and run_dir is not None
-    state = TrainState()
-    ckpt = None
+    pos = _Position(TrainState())
     if resume:
         from recon.checkpoints import safe_load
 
-        ckpt = safe_load(run_dir / LATEST)
-        state = TrainState(**ckpt["train_state"])
+        pos.ckpt = safe_load(run_dir / LATEST)
+        pos.state = TrainState(**pos.ckpt["train_state"])
+        pos.last_good = str(run_dir / LATEST)
 
     dataset = build_train_dataset(cfg)  # before anything slow: bad data paths fail first
     _report_data(dataset.report, d.main)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
-    if ckpt is not None:
-        from nets import Networks
-
-        networks = Networks(cfg.nets)
-        for name, module in networks.present().items():
-            module.load_state_dict(ckpt["networks"][name], strict=True)
-        _set_rng_state(ckpt["rng"])
-    else:
-        networks = _init_networks(cfg, d)
+    networks = _load_or_init_networks(cfg, pos.ckpt, d)
     networks.to(device)
     if cfg.device.channels_last:
         networks.to(memory_format=torch.channels_last)
-
-    lock = None
-    if writes:
-        output_folder("--out", run_dir)
-        lock = _lock_run_dir(run_dir)
-        remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
-        save_config(cfg, run_dir / "config.yaml")
-        write_json_atomic(run_dir / DATA_REPORT, dataset.report)
-        if resume:
-            _truncate_metrics(run_dir / METRICS, state.global_step)
-        else:  # records of a run killed before its first checkpoint: that run is being redone
-            (run_dir / METRICS).unlink(missing_ok=True)
-    metrics_file = open(run_dir / METRICS, "a") if writes else None
-
-    sampler = EpochBatches(len(dataset), cfg.data.batch_size, cfg.seed, d)
-    loader_kw = dict(batch_sampler=sampler, collate_fn=_collate, num_workers=cfg.data.num_workers,
-                     pin_memory=device.type == "cuda")
-    if cfg.data.num_workers > 0:
-        loader_kw.update(persistent_workers=True, prefetch_factor=2)
-    loader = torch.utils.data.DataLoader(dataset, **loader_kw)
-
-    model = TrainModel(networks, cfg.method, cfg.losses, autocast=autocast,
-                       channels_last=cfg.device.channels_last)
+    files = None
+    if d.main and run_dir is not None:
+        files = _RunFiles(run_dir, cfg, dataset.report, pos.state.global_step if resume else None)
+    sampler, loader = _make_loader(dataset, cfg, d, device)
     scaler = torch.amp.GradScaler(device.type, enabled=(dtype == torch.float16 and device.type == "cuda"))
-    result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None, global_step=state.global_step,
-                         data=dataset.report)
-    last_good = str(run_dir / LATEST) if (resume and run_dir) else None
-    last_val = None
+    result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None,
+                         global_step=pos.state.global_step, data=dataset.report)
+    sess = _Session(cfg=cfg, d=d, device=device, autocast=_autocast_factory(dtype, device),
+                    phi=L.photometric_impl(cfg.device.compile_losses), networks=networks, sampler=sampler,
+                    loader=loader, scaler=scaler, result=result, files=files,
+                    progress=d.main and (cfg.log.progress if progress is None else progress))
+    return sess, pos
 
-    def log(record: dict) -> None:
-        if metrics_file is not None:
-            metrics_file.write(json.dumps(record) + "\n")
-            metrics_file.flush()
 
+def _close_session(sess: _Session) -> None:
+    if sess.files is not None:
+        sess.files.close()
+    sess.networks.eval()
+    sess.result.networks = sess.networks
+
+
+def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, stop_after: int | None = None,
+          progress: bool | None = None) -> TrainResult:
+    """Run (or, with ``resume``, continue) the stages of ``cfg`` in ``run_dir``.
+
+    The stages' frozen plans (``stage_plans``) drive the loop: ``_run_stage`` per stage, its
+    iterations by ``train_iteration``. stop_after: end after this many global iterations (as if
+    killed right after the last checkpoint; tests). Returns ``TrainResult``; raises
+    ``ReconError`` on a non-finite loss naming the step and the last good checkpoint.
+    """
+    t_start = time.time()
+    sess, pos = _open_session(cfg, Path(run_dir) if run_dir is not None else None, resume, progress)
     try:
-        for k in range(state.stage, len(cfg.stages)):
-            stage = cfg.stages[k]
-            trainable = set(stage.train)
-            _set_trainable(networks, trainable)
-            model.method = stage_method(cfg, stage)
-            if (d.main and stage.objective == "full" and model.method.use_cm and "of" not in trainable
-                    and not any("of" in s.train for s in cfg.stages[:k]) and not cfg.init.weights):
-                warnings.warn(f"stage '{stage.name}' uses a frozen OFNet that no earlier stage trained and "
-                              f"init.weights does not provide; set init.weights=<stage-1 run>/final.ckpt",
-                              stacklevel=2)
-            optimizers, schedulers = _make_optimizers(cfg, stage, networks)
-            if ckpt is not None and state.stage == k and ckpt.get("optimizers"):
-                _load_optimizers(ckpt, optimizers, schedulers, scaler)
-            step_model = _wrap_ddp(model, cfg, stage, device, d)
-            per_epoch = sampler.batches_per_epoch()
-            total = per_epoch * stage.epochs
-            if stage.max_steps is not None:
-                total = min(total, stage.max_steps)
-            bar = None
-            if d.main and (cfg.log.progress if progress is None else progress):
-                from tqdm import tqdm
-
-                bar = tqdm(total=total, initial=min(state.stage_step, total), desc=stage.name, unit="it",
-                           dynamic_ncols=True, file=sys.stderr)
-            stage_done = state.stage_step >= total
-            t_log, n_log = time.time(), 0
-            while not stage_done and state.epoch < stage.epochs:
-                sampler.set_position(k, state.epoch, state.batch)
-                for batch in loader:
-                    batch = batch.to(device, non_blocking=True)
-                    want_images = writes and _due(cfg.log.samples_every_steps, state.global_step + 1)
-                    losses, images, value = _iterate(step_model, networks, batch, stage, optimizers, scaler,
-                                                     cfg, want_images, d)
-                    state.batch += 1
-                    state.stage_step += 1
-                    state.global_step += 1
-                    n_log += len(batch)
-                    if not math.isfinite(value):
-                        where = last_good or "none written yet"
-                        raise ReconError(f"step {state.global_step} (stage {stage.name}, epoch {state.epoch + 1}): "
-                                         f"loss is {value}; last good checkpoint: {where}; resume from it with a "
-                                         f"lower optim.lr or device.precision=fp32")
-                    if bar is not None:
-                        rate = n_log * d.world / max(time.time() - t_log, 1e-9)
-                        bar.set_postfix(loss=f"{value:.4f}", samples_s=f"{rate:.2f}")
-                        bar.update(1)
-                    if _due(cfg.log.every_steps, state.global_step):
-                        terms = {n: float(_all_reduce_mean(v.detach(), d)) for n, v in losses.items()}
-                        rate = n_log * d.world / max(time.time() - t_log, 1e-9)
-                        log({"step": state.global_step, "stage": stage.name, "epoch": state.epoch + 1,
-                             "lr": optimizers[next(iter(optimizers))].param_groups[0]["lr"],
-                             "loss": value, "terms": terms, "samples_per_s": rate})
-                        result.last_losses = terms
-                        t_log, n_log = time.time(), 0
-                    if want_images and images:
-                        save_samples(images, run_dir / "samples", state.global_step)
-                    if cfg.log.val_every_steps and state.global_step % cfg.log.val_every_steps == 0:
-                        last_val = _validate_and_log(networks, cfg, device, autocast, trainable, d, log, state)
-                    stage_done = state.stage_step >= total
-                    stop = stop_after is not None and state.global_step >= stop_after
-                    if writes and (stop or (cfg.checkpoint.every_steps and
-                                            state.global_step % cfg.checkpoint.every_steps == 0)):
-                        _save(run_dir / LATEST, networks, cfg, **_full_state(state, optimizers, schedulers, scaler))
-                        last_good = str(run_dir / LATEST)
-                    if stop:
-                        result.stopped_early = True
-                        return _finish(result, state, last_val, t_start)
-                    if stage_done:
-                        break
-                if state.batch >= per_epoch:
-                    # a complete epoch: step the LR schedule, checkpoint, validate, samples
-                    for s in schedulers.values():
-                        s.step()
-                    epoch_done = state.epoch + 1
-                    state.epoch, state.batch = epoch_done, 0
-                    if cfg.log.val_every_steps == 0:
-                        last_val = _validate_and_log(networks, cfg, device, autocast, trainable, d, log, state)
-                    if writes:
-                        extra = _full_state(state, optimizers, schedulers, scaler)
-                        if cfg.checkpoint.per_epoch:
-                            _save(run_dir / f"{stage.name}-epoch{epoch_done:02d}.ckpt", networks, cfg, **extra)
-                        _save(run_dir / LATEST, networks, cfg, **extra)
-                        last_good = str(run_dir / LATEST)
-                    if state.epoch >= stage.epochs:
-                        stage_done = True
-            if bar is not None:
-                bar.close()
-            del step_model  # a DDP wrapper's hooks go with it; the next stage wraps its own networks
-            _broadcast_buffers(networks, d)
-            state = TrainState(stage=k + 1, epoch=0, batch=0, stage_step=0, global_step=state.global_step)
-            ckpt = None
-            if writes:
-                _save(run_dir / LATEST, networks, cfg, train_state=state.to_dict(), rng=_rng_state(),
-                      optimizers={}, schedulers={})
-                last_good = str(run_dir / LATEST)
-        if cfg.data.val and last_val is None:
-            last_val = _validate_and_log(networks, cfg, device, autocast, set(), d, log, state)
-        if writes:
-            final = _save(run_dir / FINAL, networks, cfg, train_state=state.to_dict())
-            result.final_checkpoint = str(final)
-        return _finish(result, state, last_val, t_start)
+        for plan in stage_plans(cfg)[pos.state.stage:]:
+            if _run_stage(sess, plan, pos, stop_after):
+                sess.result.stopped_early = True
+                return _finish(sess.result, pos, t_start)
+        if cfg.data.val and pos.last_val is None:
+            pos.last_val = _validate_and_log(sess, pos.state)
+        if sess.files is not None:
+            sess.result.final_checkpoint = sess.files.save(FINAL, sess.networks, cfg,
+                                                           train_state=pos.state.to_dict())
+        return _finish(sess.result, pos, t_start)
     finally:
-        if metrics_file is not None:
-            metrics_file.close()
-        if lock is not None:
-            remove_stale_temps(run_dir)
-            (run_dir / RUN_LOCK).unlink(missing_ok=True)  # while still held (see _lock_run_dir)
-            lock.close()  # releases the flock
-        networks.eval()
-        result.networks = networks
-        L.use_compiled_losses(False)
+        _close_session(sess)
 
 
-RUN_LOCK = ".lock"
+def _run_stage(sess: _Session, plan: StagePlan, pos: _Position, stop_after: int | None) -> bool:
+    """Train one stage from ``pos`` to its end (then ``pos`` is the next stage's start, checkpointed)
+    or to ``stop_after``. Returns True when stopped there."""
+    cfg, d, networks = sess.cfg, sess.d, sess.networks
+    _set_trainable(networks, set(plan.train))
+    if d.main and plan.frozen_untrained_of:
+        warnings.warn(f"stage '{plan.name}' uses a frozen OFNet that no earlier stage trained and "
+                      f"init.weights does not provide; set init.weights=<stage-1 run>/final.ckpt", stacklevel=3)
+    optimizers, schedulers = make_optimizers(plan, networks)
+    if pos.ckpt is not None and pos.state.stage == plan.index and pos.ckpt.get("optimizers"):
+        _load_optimizers(pos.ckpt, optimizers, schedulers, sess.scaler)
+    model = TrainModel(networks, plan.method, cfg.losses, autocast=sess.autocast,
+                       channels_last=cfg.device.channels_last, phi=sess.phi)
+    step_model = _wrap_ddp(model, plan, sess.device, d)
+    total = plan.total_steps(sess.sampler.batches_per_epoch())
+    bar = None
+    if sess.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=min(pos.state.stage_step, total), desc=plan.name, unit="it",
+                   dynamic_ncols=True, file=sys.stderr)
+    try:
+        if _run_epochs(sess, plan, step_model, optimizers, schedulers, total, pos, bar, stop_after):
+            return True
+    finally:
+        if bar is not None:
+            bar.close()
+    del step_model, model  # a DDP wrapper's hooks go with it; the next stage wraps its own networks
+    _broadcast_buffers(networks, d)
+    pos.state = TrainState(stage=plan.index + 1, epoch=0, batch=0, stage_step=0, global_step=pos.state.global_step)
+    pos.ckpt = None
+    if sess.files is not None:
+        pos.last_good = sess.files.save(LATEST, networks, cfg, train_state=pos.state.to_dict(), rng=_rng_state(),
+                                        optimizers={}, schedulers={})
+    return False
+
+
+@dataclass
+class _Rate:
+    """Samples seen since the last log record, for samples/s."""
+
+    since: float = field(default_factory=time.time)
+    samples: int = 0
+
+    def per_s(self, world: int) -> float:
+        return self.samples * world / max(time.time() - self.since, 1e-9)
+
+
+def _run_epochs(sess: _Session, plan: StagePlan, step_model, optimizers: dict, schedulers: dict, total: int,
+                pos: _Position, bar, stop_after: int | None) -> bool:
+    """The stage's epochs from ``pos.state`` until ``total`` iterations; True when ``stop_after``
+    ended the run. A complete epoch steps the LR schedule, validates and checkpoints."""
+    state, per_epoch = pos.state, sess.sampler.batches_per_epoch()
+    stage_done = state.stage_step >= total
+    rate = _Rate()
+    while not stage_done and state.epoch < plan.epochs:
+        sess.sampler.set_position(plan.index, state.epoch, state.batch)
+        for batch in sess.loader:
+            if _train_batch(sess, plan, step_model, optimizers, schedulers, batch, pos, rate, bar, stop_after):
+                return True
+            stage_done = state.stage_step >= total
+            if stage_done:
+                break
+        if state.batch >= per_epoch:
+            _end_epoch(sess, plan, optimizers, schedulers, pos)
+            if state.epoch >= plan.epochs:
+                stage_done = True
+    return False
+
+
+def _train_batch(sess: _Session, plan: StagePlan, step_model, optimizers: dict, schedulers: dict, batch,
+                 pos: _Position, rate: _Rate, bar, stop_after: int | None) -> bool:
+    """One iteration and what follows it: NaN stop, progress, log record, samples, validation and
+    checkpoint when due. Returns True when ``stop_after`` is reached (checkpointed)."""
+    cfg, d, state = sess.cfg, sess.d, pos.state
+    batch = batch.to(sess.device, non_blocking=True)
+    want_images = sess.files is not None and _due(cfg.log.samples_every_steps, state.global_step + 1)
+    out = train_iteration(step_model, batch, plan, optimizers, sess.scaler, want_images, d)
+    state.batch += 1
+    state.stage_step += 1
+    state.global_step += 1
+    rate.samples += len(batch)
+    if not math.isfinite(out.value):
+        raise ReconError(f"step {state.global_step} (stage {plan.name}, epoch {state.epoch + 1}): loss is "
+                         f"{out.value}; last good checkpoint: {pos.last_good or 'none written yet'}; resume from "
+                         f"it with a lower optim.lr or device.precision=fp32")
+    if bar is not None:
+        bar.set_postfix(loss=f"{out.value:.4f}", samples_s=f"{rate.per_s(d.world):.2f}")
+        bar.update(1)
+    if _due(cfg.log.every_steps, state.global_step):
+        terms = {n: float(_all_reduce_mean(v.detach(), d)) for n, v in out.losses.items()}
+        sess.log({"step": state.global_step, "stage": plan.name, "epoch": state.epoch + 1,
+                  "lr": optimizers[next(iter(optimizers))].param_groups[0]["lr"],
+                  "loss": out.value, "terms": terms, "samples_per_s": rate.per_s(d.world)})
+        sess.result.last_losses = terms
+        rate.since, rate.samples = time.time(), 0
+    if want_images and out.images:
+        save_samples(out.images, sess.files.dir / "samples", state.global_step)
+    if _due(cfg.log.val_every_steps, state.global_step):
+        pos.last_val = _validate_and_log(sess, state)
+    stop = stop_after is not None and state.global_step >= stop_after
+    if sess.files is not None and (stop or _due(cfg.checkpoint.every_steps, state.global_step)):
+        pos.last_good = sess.files.save(LATEST, sess.networks, cfg,
+                                        **_full_state(state, optimizers, schedulers, sess.scaler))
+    return stop
+
+
+def _end_epoch(sess: _Session, plan: StagePlan, optimizers: dict, schedulers: dict, pos: _Position) -> None:
+    """After a complete epoch: step the LR schedule, validate (``log.val_every_steps`` 0),
+    checkpoint (``latest.ckpt``, and ``<stage>-epoch<NN>.ckpt`` with ``checkpoint.per_epoch``)."""
+    cfg, state = sess.cfg, pos.state
+    for s in schedulers.values():
+        s.step()
+    state.epoch, state.batch = state.epoch + 1, 0
+    if cfg.log.val_every_steps == 0:
+        pos.last_val = _validate_and_log(sess, state)
+    if sess.files is not None:
+        extra = _full_state(state, optimizers, schedulers, sess.scaler)
+        if cfg.checkpoint.per_epoch:
+            sess.files.save(f"{plan.name}-epoch{state.epoch:02d}.ckpt", sess.networks, cfg, **extra)
+        pos.last_good = sess.files.save(LATEST, sess.networks, cfg, **extra)
 
 
 def _lock_run_dir(run_dir: Path):
@@ -805,9 +969,9 @@ def _lock_run_dir(run_dir: Path):
     return f
 
 
-def _finish(result: TrainResult, state: TrainState, last_val, t_start: float) -> TrainResult:
-    result.global_step = state.global_step
-    result.last_val = last_val
+def _finish(result: TrainResult, pos: _Position, t_start: float) -> TrainResult:
+    result.global_step = pos.state.global_step
+    result.last_val = pos.last_val
     result.seconds = time.time() - t_start
     return result
 
@@ -816,63 +980,22 @@ def _due(every: int, step: int) -> bool:
     return bool(every) and step % every == 0
 
 
-def _validate_and_log(networks, cfg, device, autocast, trainable, d: Dist, log, state: TrainState):
-    if not d.main or not cfg.data.val:
+def _validate_and_log(sess: _Session, state: TrainState) -> dict[str, float] | None:
+    """Rank 0 validates (``validate``) and logs the record; None elsewhere or without data.val."""
+    if not sess.d.main or not sess.cfg.data.val:
         return None
-    val = validate(networks, cfg, device, autocast)
+    val = validate(sess.networks, sess.cfg, sess.device, sess.autocast)
     if val is not None:
-        log({"step": state.global_step, "val": val})
+        sess.log({"step": state.global_step, "val": val})
     return val
 
 
-def _wrap_ddp(model, cfg: TrainConfig, stage, device: torch.device, d: Dist):
+def _wrap_ddp(model, plan: StagePlan, device: torch.device, d: Dist):
     """``model`` itself, or under torchrun a DistributedDataParallel wrapper for this stage (built
     after ``_set_trainable`` of the whole stage, so it knows every parameter any step trains)."""
     if not d.active:
         return model
     from torch.nn.parallel import DistributedDataParallel as DDP
 
-    # parameters left without gradient: OFNet's coarse heads in a full objective, and in an
-    # alternating stage the networks each step freezes
-    find_unused = (cfg.ddp.find_unused_parameters or len(stage_steps(stage)) > 1
-                   or (stage.objective == "full" and "of" in stage.train))
-    return DDP(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=find_unused)
-
-
-def _iterate(step_model, networks, batch, stage, optimizers: dict, scaler, cfg: TrainConfig,
-             want_images: bool, d: Dist):
-    """One training iteration: the steps of ``stage_steps(stage)`` in order (joint: one update of
-    every trained network; alternating: OFNet with its own objective, then the others). Each
-    step sets its train/eval modes and gradients (``_set_trainable``) before its forward pass.
-
-    Returns (losses, images, value): the last step's losses, plus those of earlier steps under
-    ``<step key>_step/<term>``; its sample maps; the last total (NaN as soon as a step's is)."""
-    steps = stage_steps(stage)
-    losses: dict = {}
-    images = None
-    value = float("nan")
-    for i, step in enumerate(steps):
-        _set_trainable(networks, set(step.train))
-        for o in optimizers.values():
-            o.zero_grad(set_to_none=True)
-        last = i == len(steps) - 1
-        out = step_model(batch, objective=step.objective, trainable=step.train, with_images=want_images and last)
-        step_losses, images = out["losses"], out["images"]
-        # the mean over ranks, so every rank sees a NaN and stops together (no rank left waiting)
-        value = float(_all_reduce_mean(step_losses["total"].detach(), d))
-        losses.update(step_losses if last else {f"{step.key}_step/{n}": v for n, v in step_losses.items()})
-        if not math.isfinite(value):
-            return losses, images, value  # the caller stops with a message; no update from a NaN
-        _backward_and_step(step_losses["total"], optimizers[step.key], scaler, cfg)
-    return losses, images, value
-
-
-def _backward_and_step(total: torch.Tensor, opt, scaler, cfg: TrainConfig) -> None:
-    """Back-propagate ``total`` and step ``opt`` (gradient clipping per ``optim.grad_clip``)."""
-    scaler.scale(total).backward()
-    if cfg.optim.grad_clip:
-        scaler.unscale_(opt)
-        params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
-        torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
-    scaler.step(opt)
-    scaler.update()
+    return DDP(model, device_ids=[device.index] if device.type == "cuda" else None,
+               find_unused_parameters=plan.find_unused_parameters)

@@ -47,7 +47,7 @@ which its README blames for degraded trajectories).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -165,15 +165,29 @@ def _phi(pred: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor
     return alpha * _ssim(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
 
 
-class _CompiledPhi:
-    """``torch.compile`` of Phi (SSIM + L1), falling back to eager, with one warning, where
-    compilation is impossible (no C++ compiler, an unsupported platform)."""
+PhiFn = Callable[[torch.Tensor, torch.Tensor, float], torch.Tensor]
+"""A Phi implementation: (pred (B,C,H,W), target (B,C,H,W), alpha) -> (B,1,H,W); ``_phi`` or a
+``CompiledPhi``. Passed explicitly (``phi=``) to the photometric terms: no process-wide switch."""
+
+
+class CompiledPhi:
+    """``torch.compile`` of Phi (SSIM + L1), same values as ``_phi``.
+
+    The SSIM's pooling and ~20 elementwise passes over full-resolution maps, forward and
+    backward, are most of a CPU training step; fused by inductor they run ~3x faster (measured:
+    ``benchmarks/train_speed.py``). The first call compiles (about a minute on a small CPU).
+    Where compilation is impossible (no C++ compiler, an unsupported platform) it warns once and
+    this instance computes eagerly from then on (``compiled`` turns False); other instances and
+    the default eager path are unaffected.
+    """
 
     def __init__(self):
         self._fn = torch.compile(_phi, dynamic=False)
+        self.compiled = True
 
-    def __call__(self, pred, target, alpha):
-        global _phi_impl
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor:
+        if not self.compiled:
+            return _phi(pred, target, alpha)
         try:
             return self._fn(pred, target, alpha)
         except Exception as e:  # torch._dynamo / inductor failures have many types
@@ -182,35 +196,28 @@ class _CompiledPhi:
             warnings.warn(f"torch.compile of the photometric loss failed ({type(e).__name__}: "
                           f"{str(e).splitlines()[0][:120] if str(e) else ''}); using the eager loss "
                           f"(set device.compile_losses=false to skip the attempt)", stacklevel=2)
-            _phi_impl = _phi
+            self.compiled = False
             return _phi(pred, target, alpha)
 
 
-_phi_impl = _phi
+def photometric_impl(compiled: bool) -> PhiFn:
+    """The Phi to pass as ``phi=`` to ``photometric_error`` / ``data_term`` / ``registration_term``:
+    a fresh ``CompiledPhi`` (``device.compile_losses``) or the eager ``_phi``."""
+    return CompiledPhi() if compiled else _phi
 
 
-def use_compiled_losses(enabled: bool) -> None:
-    """Run Phi (every photometric term: D, stage one, the oracle checks) through ``torch.compile``.
-
-    The SSIM's pooling and ~20 elementwise passes over full-resolution maps, forward and
-    backward, are most of a CPU training step; fused by inductor they run ~3x faster (measured:
-    ``benchmarks/train_speed.py``), with identical values. The first call compiles (about a
-    minute on a small CPU). Process-wide; ``pipelines.train`` switches it per run.
-    """
-    global _phi_impl
-    _phi_impl = _CompiledPhi() if enabled else _phi
-
-
-def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85,
+                      phi: PhiFn | None = None) -> torch.Tensor:
     """Phi (paper Eq. 3): alpha * SSIM-loss + (1 - alpha) * |pred - target|, averaged over channels.
 
-    pred, target: (B, C, H, W) in [0, 1]. Returns (B, 1, H, W).
+    pred, target: (B, C, H, W) in [0, 1]. phi: the implementation (``photometric_impl``; None =
+    eager). Returns (B, 1, H, W).
     """
     _same_size(pred=pred, target=target)
     if alpha == 0:
         return (pred - target).abs().mean(1, keepdim=True)
     _check_image("pred", pred)
-    return _phi_impl(pred, target, float(alpha))
+    return (phi if phi is not None else _phi)(pred, target, float(alpha))
 
 
 # --------------------------------------------------------------------------- visibility
@@ -268,15 +275,16 @@ def calibrate_brightness(target: torch.Tensor, appearance_flow: torch.Tensor,
 
 # --------------------------------------------------------------------------- loss terms
 def data_term(warped_source: torch.Tensor, refined_target: torch.Tensor, visibility: torch.Tensor,
-              alpha: float = 0.85) -> torch.Tensor:
+              alpha: float = 0.85, phi: PhiFn | None = None) -> torch.Tensor:
     """Data-fidelity term D (paper Eq. 16) for one source frame and scale -> scalar.
 
     warped_source I^{s->t}: (B, 3, H, W), the source warped by depth and pose; refined_target:
-    (B, 3, H, W), ``calibrate_brightness`` output; visibility: (B, 1, H, W) (detached).
+    (B, 3, H, W), ``calibrate_brightness`` output; visibility: (B, 1, H, W) (detached); phi: the
+    Phi implementation (``photometric_impl``; None = eager).
     Returns Sum(V * Phi) / Sum(V) (the reference's normalisation of the paper's sum).
     """
     _same_size(warped_source=warped_source, refined_target=refined_target, visibility=visibility)
-    return masked_mean(photometric_error(warped_source, refined_target, alpha), visibility.detach())
+    return masked_mean(photometric_error(warped_source, refined_target, alpha, phi), visibility.detach())
 
 
 def auxiliary_term(registered_source: torch.Tensor, refined_target: torch.Tensor,
@@ -335,12 +343,13 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, scale: int = 
 
 # --------------------------------------------------------------------------- stage one (OFNet)
 def registration_term(registered_sources: Sequence[torch.Tensor], target: torch.Tensor | Sequence[torch.Tensor],
-                      alpha: float = 0.85) -> torch.Tensor:
+                      alpha: float = 0.85, phi: PhiFn | None = None) -> torch.Tensor:
     """Stage-one photometric term for OFNet alone -> scalar.
 
     registered_sources: each (B, 3, H, W), one source frame warped by its forward optical flow;
     target: (B, 3, H, W), the raw (unaugmented) target at full resolution, or one target per
-    source (OFNet-dagger's brightness-calibrated targets). Returns mean over pixels of min over
+    source (OFNet-dagger's brightness-calibrated targets); phi: the Phi implementation
+    (``photometric_impl``; None = eager). Returns mean over pixels of min over
     sources of Phi. The paper says stage one uses "the data fidelity loss without the AF term";
     the reference's stage one uses this per-pixel minimum over the sources (no V), and so do we.
     """
@@ -351,7 +360,7 @@ def registration_term(registered_sources: Sequence[torch.Tensor], target: torch.
         raise ValueError(f"registration_term: {len(targets)} targets for {len(registered_sources)} sources")
     for i, (r, t) in enumerate(zip(registered_sources, targets)):
         _same_size(**{f"registered_sources[{i}]": r, f"target[{i}]": t})
-    errors = torch.cat([photometric_error(r, t, alpha) for r, t in zip(registered_sources, targets)], dim=1)
+    errors = torch.cat([photometric_error(r, t, alpha, phi) for r, t in zip(registered_sources, targets)], dim=1)
     return errors.min(dim=1).values.mean()
 
 

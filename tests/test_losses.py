@@ -295,15 +295,13 @@ def test_compiled_photometric_error_equals_eager():
     target = torch.rand(2, 3, 12, 16)
     eager = L.photometric_error(pred, target)
     (g_eager,) = torch.autograd.grad(eager.sum(), pred)
-    try:
-        L.use_compiled_losses(True)
-        compiled = L.photometric_error(pred, target)
-        (g_compiled,) = torch.autograd.grad(compiled.sum(), pred)
-        assert L._phi_impl is not L._phi  # still compiled: no silent fallback
-    finally:
-        L.use_compiled_losses(False)
+    phi = L.photometric_impl(True)
+    compiled = L.photometric_error(pred, target, phi=phi)
+    (g_compiled,) = torch.autograd.grad(compiled.sum(), pred)
+    assert phi.compiled  # still compiled: no silent fallback
     torch.testing.assert_close(compiled, eager, atol=1e-6, rtol=0)
     torch.testing.assert_close(g_compiled, g_eager, atol=1e-6, rtol=0)
+    assert L.photometric_impl(False) is L._phi
 
 
 def test_compile_failure_falls_back_to_eager_with_a_warning(monkeypatch):
@@ -311,13 +309,12 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(monkeypatch):
         raise RuntimeError("no compiler here")
 
     pred, target = torch.rand(1, 3, 6, 8), torch.rand(1, 3, 6, 8)
-    try:
-        L.use_compiled_losses(True)
-        monkeypatch.setattr(L._phi_impl, "_fn", broken)
-        with pytest.warns(UserWarning, match="torch.compile of the photometric loss failed"):
-            out = L.photometric_error(pred, target)
-        assert L._phi_impl is L._phi  # later calls go straight to eager
-    finally:
-        L.use_compiled_losses(False)
+    phi = L.photometric_impl(True)
+    monkeypatch.setattr(phi, "_fn", broken)
+    with pytest.warns(UserWarning, match="torch.compile of the photometric loss failed"):
+        out = L.data_term(pred, target, torch.ones(1, 1, 6, 8), phi=phi)
+    assert not phi.compiled  # later calls of this instance go straight to eager
+    other = L.photometric_impl(True)  # no process-wide state: a new instance compiles again
+    assert other.compiled and other is not phi
     hand = 0.85 * L.ssim_loss(pred, target).mean(1, keepdim=True) + 0.15 * (pred - target).abs().mean(1, keepdim=True)
-    torch.testing.assert_close(out, hand)
+    torch.testing.assert_close(out, hand.mean())

@@ -17,7 +17,7 @@ from torch import nn
 
 from pipelines import train as T
 from pipelines.model import TrainModel
-from pipelines.train_config import load_train_config, stage_method
+from pipelines.train_config import load_train_config, stage_plans
 from recon.errors import ReconError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -212,17 +212,17 @@ def test_every_step_of_every_schedule_trains_only_its_networks(seq_dir):
         nets = T._init_networks(cfg, T.Dist())
         rec = StepRecorder(nets)
         assert len(cfg.stages) == len(stages), name
-        for stage, expected in zip(cfg.stages, stages):
-            T._set_trainable(nets, set(stage.train))
-            model = TrainModel(nets, stage_method(cfg, stage), cfg.losses)
-            optimizers, _ = T._make_optimizers(cfg, stage, nets)
+        for plan, expected in zip(stage_plans(cfg), stages):
+            T._set_trainable(nets, set(plan.train))
+            model = TrainModel(nets, plan.method, cfg.losses)
+            optimizers, _ = T.make_optimizers(plan, nets)
             rec.watch(optimizers)
             rec.steps = []
             scaler = torch.amp.GradScaler("cpu", enabled=False)
-            T._iterate(model, nets, batch, stage, optimizers, scaler, cfg, False, T.Dist())
-            assert len(rec.steps) == len(expected), (name, stage.name)
+            T.train_iteration(model, batch, plan, optimizers, scaler)
+            assert len(rec.steps) == len(expected), (name, plan.name)
             for (calls, grads), (train, run) in zip(rec.steps, expected):
-                where = (name, stage.name, sorted(train))
+                where = (name, plan.name, sorted(train))
                 assert {c[0] for c in calls} == run, where
                 assert {c[0] for c in calls if c[1]} == train, where
                 frozen = [c for c in calls if c[0] not in train]
@@ -245,7 +245,7 @@ def test_alternating_run_logs_both_steps_and_updates_all_networks(seq_dir):
 def test_optimiser_betas_and_per_network_learning_rates(seq_dir):
     cfg = load_train_config(CONFIGS / "alternating.yaml", tiny(seq_dir, "optim.lr=5e-4"))
     nets = T._init_networks(cfg, T.Dist())
-    opts, _ = T._make_optimizers(cfg, cfg.stages[0], nets)
+    opts, _ = T.make_optimizers(stage_plans(cfg)[0], nets)
     assert set(opts) == {"of", "dpa"}
     (of_group,) = opts["of"].param_groups  # the reference's fixed OFNet rate, whatever optim.lr says
     assert (of_group["lr"], of_group["betas"]) == (1e-4, (0.9, 0.999))
@@ -256,7 +256,7 @@ def test_optimiser_betas_and_per_network_learning_rates(seq_dir):
                                                      for p in m.parameters()}
 
     joint = load_train_config(CONFIGS / "joint.yaml", tiny(seq_dir, "optim.network_lr={of: 2e-5}"))
-    (main,) = T._make_optimizers(joint, joint.stages[0], T._init_networks(joint, T.Dist()))[0].values()
+    (main,) = T.make_optimizers(stage_plans(joint)[0], T._init_networks(joint, T.Dist()))[0].values()
     assert [g["lr"] for g in main.param_groups] == [1e-4, 2e-5] and main.param_groups[0]["betas"] == (0.9, 0.99)
 
     paper = load_train_config(CONFIGS / "af_stagewise.yaml")  # the paper's values stay the default
@@ -268,3 +268,63 @@ def test_optimiser_betas_and_per_network_learning_rates(seq_dir):
             load_train_config(CONFIGS / "alternating.yaml", [bad])
     with pytest.raises(ReconError, match="update=alternating alternates"):
         load_train_config(None, ["stages=[{name: a, objective: flow, train: [of, af], update: alternating}]"])
+
+
+# --------------------------------------------------------------------------- the stage plans
+def test_stage_plans_are_frozen_and_say_what_each_stage_does(seq_dir):
+    """Hand-written from the presets' YAML and Table 7: networks, objectives, step keys, DDP's
+    unused-parameter search, the frozen-OFNet warning, length (epochs x batches, capped)."""
+    import dataclasses
+
+    from pipelines.train_config import Step
+
+    s1, s2 = stage_plans(load_train_config(CONFIGS / "af_stagewise.yaml", tiny(seq_dir, "stages.1.max_steps=7")))
+    assert (s1.index, s1.objective, s1.train, s1.steps) == (0, "flow", ("of",), (Step("main", "flow", ("of",)),))
+    assert (s2.index, s2.objective, set(s2.train)) == (1, "full", {"depth", "pose", "af"})
+    assert not s1.find_unused_parameters and not s2.find_unused_parameters
+    assert not s2.frozen_untrained_of  # stage 1 trained OFNet
+    assert (s1.total_steps(3), s2.total_steps(3), s2.total_steps(100)) == (60, 7, 7)  # 20 epochs x 3
+    (alt,) = stage_plans(load_train_config(CONFIGS / "alternating.yaml", tiny(seq_dir)))
+    assert [(s.key, s.objective, set(s.train)) for s in alt.steps] == [
+        ("of", "flow_refined", {"of"}), ("dpa", "full", {"depth", "pose", "af"})]
+    assert alt.find_unused_parameters and alt.optim.network_lr == {"of": 1e-4}
+    (joint,) = stage_plans(load_train_config(CONFIGS / "joint.yaml", tiny(seq_dir)))
+    assert joint.find_unused_parameters and len(joint.steps) == 1  # OFNet's coarse heads get no gradient
+    (frozen,) = stage_plans(load_train_config(CONFIGS / "stage2.yaml", tiny(seq_dir)))
+    assert frozen.frozen_untrained_of
+    cfg = load_train_config(CONFIGS / "af_stagewise.yaml", tiny(seq_dir))
+    plan = stage_plans(cfg)[1]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        plan.method = cfg.method
+    assert plan.method == cfg.method and plan.method is not cfg.method  # a copy: the run's config stays its own
+
+
+def test_step_param_groups_follow_network_lr():
+    from pipelines.train_config import OptimConfig, Step, step_param_groups
+
+    step = Step("main", "full", ("depth", "of", "pose"))
+    assert step_param_groups(OptimConfig(lr=1e-3), step) == [(1e-3, ("depth", "of", "pose"))]
+    assert step_param_groups(OptimConfig(lr=1e-3, network_lr={"of": 2e-5}), step) == [
+        (1e-3, ("depth", "pose")), (2e-5, ("of",))]
+
+
+def test_a_non_finite_step_updates_nothing(seq_dir):
+    """``train_step`` with a NaN total returns NaN and leaves every parameter as it was, with no
+    gradient (the forward pass in train mode still moves BatchNorm statistics; the run stops)."""
+    cfg = load_train_config(CONFIGS / "baseline.yaml", tiny(seq_dir))
+    (plan,) = stage_plans(cfg)
+    nets = T._init_networks(cfg, T.Dist())
+    optimizers, _ = T.make_optimizers(plan, nets)
+
+    class Poisoned(TrainModel):
+        def forward(self, *a, **k):
+            out = super().forward(*a, **k)
+            out["losses"]["total"] = out["losses"]["total"] * float("nan")
+            return out
+
+    before = {k: v.detach().clone() for k, v in nets.named_parameters()}
+    r = T.train_step(Poisoned(nets, plan.method, cfg.losses), _batch(cfg), plan.steps[0], optimizers["main"],
+                     torch.amp.GradScaler("cpu", enabled=False))
+    assert math.isnan(r.value)
+    assert all(torch.equal(before[k], v) for k, v in nets.named_parameters())
+    assert all(p.grad is None for p in nets.parameters())

@@ -18,7 +18,7 @@ import torch
 
 from pipelines import train as T
 from pipelines.model import TrainModel, match_mean_std
-from pipelines.train_config import load_train_config
+from pipelines.train_config import load_train_config, stage_plans
 from recon.errors import ReconError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -85,8 +85,9 @@ def test_stage_method_override_runs_a_baseline_warm_up(seq_dir):
     stages = ("stages=[{name: warmup, objective: full, train: [depth, pose], epochs: 1, max_steps: 2, method: "
               + BASELINE_SWITCHES + "}, {name: s2, objective: full, train: [depth, pose, af], epochs: 1, max_steps: 1}]")
     cfg = load_train_config(CONFIGS / "af_stagewise.yaml", tiny(seq_dir, stages, "init.weights=null"))
-    assert cfg.method.use_af and not T.stage_method(cfg, cfg.stages[0]).use_af
-    assert T.stage_method(cfg, cfg.stages[1]) == cfg.method
+    warmup, s2 = stage_plans(cfg)
+    assert cfg.method.use_af and not warmup.method.use_af
+    assert s2.method == cfg.method
     init = T._init_networks(cfg, T.Dist())
     before = {n: params(m) for n, m in init.present().items()}
     res = T.train(cfg, None, stop_after=2)  # the end of the warm-up
@@ -526,3 +527,60 @@ def test_in_view_mask_drops_pixels_warped_out_of_the_source():
     T = torch.eye(4)[None].clone()
     T[0, 2, 3] = -200.0  # the plane ends up behind the source camera
     assert in_view_mask(*geometry.project(geometry.transform_points(T, pts), K)).sum() == 0
+
+
+# --------------------------------------------------------------------------- plan + step + loop
+def test_train_equals_a_hand_written_loop(seq_dir):
+    """``train`` is its parts composed and nothing else: two epochs of the baseline match, bit for
+    bit, a plain loop written here (seeded init, the documented data order, Adam with the
+    paper's betas, the LR halved after epoch 1, as ``optim.lr_step_epochs=1 lr_gamma=0.5`` says)."""
+    cfg = load_train_config(CONFIGS / "baseline.yaml", tiny(
+        seq_dir, "stages.0.epochs=2", "optim.lr=1e-3", "optim.lr_step_epochs=1", "optim.lr_gamma=0.5",
+        "checkpoint.every_steps=0"))
+    trained = T.train(cfg, None).networks
+
+    nets = T._init_networks(cfg, T.Dist())
+    T._set_trainable(nets, {"depth", "pose"})
+    model = TrainModel(nets, cfg.method, cfg.losses)
+    opt = torch.optim.Adam([*nets.depth.parameters(), *nets.pose.parameters()], lr=1e-3, betas=(0.9, 0.99))
+    ds = T.build_train_dataset(cfg)
+    order = T.EpochBatches(len(ds), 2, cfg.seed, T.Dist())
+    steps = 0
+    for epoch in range(2):
+        order.set_position(0, epoch, 0)
+        for keys in order:
+            opt.zero_grad()
+            model(T._collate([ds[k] for k in keys]), objective="full", trainable=("depth", "pose"))["losses"]["total"].backward()
+            opt.step()
+            steps += 1
+        for group in opt.param_groups:
+            group["lr"] *= 0.5
+    assert steps == 8  # 8 snippets (2 of 10 targets lack a neighbour) / batch 2, two epochs
+    for k, v in nets.state_dict().items():
+        assert torch.equal(v, trained.state_dict()[k]), k
+
+
+def test_model_uses_the_photometric_error_it_is_given(seq_dir):
+    """Every Phi of every objective goes through ``TrainModel(phi=...)`` (no process-wide switch):
+    2 sources x 4 scales calls each, and the same values as the default eager Phi."""
+    from recon import losses as L
+
+    calls = []
+
+    def counting(pred, target, alpha):
+        calls.append(alpha)
+        return L._phi(pred, target, alpha)
+
+    batch = _tiny_batch(seq_dir)
+    for preset, objective, trainable in (("af_stagewise.yaml", "full", ("depth", "pose", "af")),
+                                         ("stage1.yaml", "flow", ("of",)),
+                                         ("alternating.yaml", "flow_refined", ("of",))):
+        cfg = load_train_config(CONFIGS / preset, tiny(seq_dir))
+        nets = T._init_networks(cfg, T.Dist()).eval()
+        with torch.no_grad():
+            plain = TrainModel(nets, cfg.method, cfg.losses)(batch, objective=objective, trainable=trainable)
+            calls.clear()
+            given = TrainModel(nets, cfg.method, cfg.losses, phi=counting)(batch, objective=objective,
+                                                                           trainable=trainable)
+        assert calls == [0.85] * 8, (preset, len(calls))
+        assert all(torch.equal(plain["losses"][k], v) for k, v in given["losses"].items()), preset
