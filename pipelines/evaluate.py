@@ -77,6 +77,7 @@ class DepthEvalConfig:
     pred_kind: str = "depth"  # depth | sigmoid (DepthNet's disparity) | disparity (scaled, the reference's saved file)
     compare: str | None = None  # a second prediction (same pred_kind) for paired tests
     data_root: str | None = None  # root for sequence specs
+    undistort: bool = True  # a sequence GT undistorted like recon's inputs (False: raw, as the reference)
 
     @property
     def protocol(self) -> DepthProtocol:
@@ -111,6 +112,7 @@ class PointCloudEvalConfig:
     crop_margin: float | None = DEFAULT_CROP_MARGIN_MM  # surface mode: GT cropped to pred's bbox + this (mm); None: no crop
     stride: int = 1  # depth mode: use every stride-th pixel (both clouds) for speed; 1 = all
     data_root: str | None = None
+    undistort: bool = True  # a sequence GT undistorted like recon's inputs (False: raw, as the reference)
 
     @property
     def protocol(self) -> DepthProtocol:
@@ -221,7 +223,7 @@ def load_pred_depth(path: str | Path, pred_kind: str = "depth") -> PredictedDept
     return PredictedDepth(stack, frames, str(path), kind)
 
 
-def _open_sequence(spec: str, data_root: str | None):
+def _open_sequence(spec: str, data_root: str | None, undistort: bool = True):
     if Path(spec).suffix.lower() in (".npy", ".npz", ".txt", ".tum", ".kitti", *MESH_SUFFIXES):
         raise ReconError(f"{spec}: file not found")
     try:
@@ -229,7 +231,7 @@ def _open_sequence(spec: str, data_root: str | None):
     except ImportError:
         raise ReconError(f"{spec}: reading sequences needs recon.data.open_sequence, which is not available "
                          "in this installation; pass a .npy/.npz stack instead") from None
-    return open_sequence(spec, data_root)
+    return open_sequence(spec, data_root, undistort=undistort)
 
 
 @dataclass
@@ -254,17 +256,19 @@ class _SeqDepth:
         return len(self.seq)
 
     def __getitem__(self, i: int) -> np.ndarray:
-        return self.seq.frame(i).depth
+        return self.seq.gt_depth(i)
 
 
-def load_gt_depth(spec: str | Path, data_root: str | None = None) -> GroundTruthDepth:
-    """GT depth from a .npy stack, an .npz (key ``data`` or ``arr_0``) or a sequence spec / folder."""
+def load_gt_depth(spec: str | Path, data_root: str | None = None, undistort: bool = True) -> GroundTruthDepth:
+    """GT depth from a .npy stack, an .npz (key ``data`` or ``arr_0``) or a sequence spec / folder
+    (``undistort``: as recon's predictions are made when the calibration has distortion; False:
+    the raw maps, as the reference evaluates)."""
     path = Path(spec)
     if path.is_file():
         if path.suffix not in (".npy", ".npz"):
             raise ReconError(f"{path}: unsupported GT file; pass a .npy stack, an .npz with key 'data' or a sequence")
         return GroundTruthDepth(_as_stack(_load_array(path, GT_DEPTH_KEYS)[0], path, "GT depth"), None, str(path))
-    seq = _open_sequence(str(spec), data_root)
+    seq = _open_sequence(str(spec), data_root, undistort)
     if not seq.has_depth:
         raise ReconError(f"{spec}: sequence has no GT depth; evaluate on a sequence with ground truth")
     return GroundTruthDepth(_SeqDepth(seq), seq.intrinsics.K, str(spec))
@@ -313,7 +317,7 @@ def evaluate_depth(cfg: DepthEvalConfig) -> dict:
     both (mean_diff = pred - compare); ``settings``: the config.
     """
     protocol = cfg.protocol
-    gt = load_gt_depth(cfg.gt, cfg.data_root)
+    gt = load_gt_depth(cfg.gt, cfg.data_root, cfg.undistort)
     ev = _evaluate_depth_stack(load_pred_depth(cfg.pred, cfg.pred_kind), gt, protocol, "pred")
     result = {**ev.result().to_dict(), "compare": None, "settings": asdict(cfg)}
     if cfg.compare:
@@ -368,7 +372,7 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
         return {"mode": "mesh", **r.to_dict(), "settings": asdict(cfg)}
 
     protocol = cfg.protocol
-    gt = load_gt_depth(cfg.gt, cfg.data_root)
+    gt = load_gt_depth(cfg.gt, cfg.data_root, cfg.undistort)
     pred = load_pred_depth(cfg.pred, cfg.pred_kind)
     H, W = np.asarray(gt.frames[0]).shape
     if cfg.intrinsics:
@@ -593,13 +597,13 @@ def _skipped_motions_notice(skipped: list[dict], total: int, why: str) -> list[s
             "spans more than one frame"]
 
 
-def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress: bool) -> dict:
+def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress: bool, undistort: bool = True) -> dict:
     """Depth stack, motions between consecutive frame numbers and the TUM poses of a sequence."""
     from tqdm import tqdm
 
     from recon.trajectory import motions_from_trajectory
 
-    seq = _open_sequence(sequence, data_root)
+    seq = _open_sequence(sequence, data_root, undistort)
     if not seq.has_depth:
         raise ReconError(f"{sequence}: sequence has no GT depth to export")
     if poses and not seq.has_poses:
@@ -618,7 +622,7 @@ def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress
     return out
 
 
-def _export_split(split: str, data_root, poses: bool, progress: bool) -> dict:
+def _export_split(split: str, data_root, poses: bool, progress: bool, undistort: bool = True) -> dict:
     """Depth of each split line in order; motions between consecutive lines that are consecutive
     frames of one keyframe (``recon.data.scared.open_split`` resolves the lines)."""
     from tqdm import tqdm
@@ -628,6 +632,7 @@ def _export_split(split: str, data_root, poses: bool, progress: bool) -> dict:
 
     samples = open_split(split, data_root)
     for s in samples:
+        s.seq.undistort = undistort
         e = s.entry
         if not s.seq.has_depth:
             raise ReconError(f"{split}:{e.line_no}: {s.seq.root}: {e.folder} ({e.side}) has no GT depth (SCARED GT is "
@@ -659,7 +664,8 @@ def _export_split(split: str, data_root, poses: bool, progress: bool) -> dict:
 
 
 def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: float = NOMINAL_FPS,
-              data_root: str | None = None, progress: bool = True, split: str | None = None) -> dict:
+              data_root: str | None = None, progress: bool = True, split: str | None = None,
+              undistort: bool = True) -> dict:
     """Write GT in the reference's layout: of a ``sequence``, or of exactly the lines of a ``split`` file.
 
     ``out`` (.npz): key ``data`` = GT depth (N, H, W) float32 mm at the native resolution, 0
@@ -677,6 +683,9 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
     (f - first) / fps seconds) for evo; a split export writes none (its lines may come from
     several keyframes, each with its own world frame).
 
+    ``undistort``: GT depth undistorted when the calibration has distortion coefficients, as recon
+    undistorts its inputs; False writes the raw maps, as the reference's export scripts do.
+
     Everything is computed before anything is written. A split line naming a missing folder or
     frame is a ReconError naming the line. Returns ``{"depth": path, "poses": path or None,
     "trajectory": path or None, "frames": N, "size": [W, H], "lines": N or None, "motions": M or
@@ -690,8 +699,8 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
     out = Path(out)
     if out.suffix != ".npz":
         raise ReconError(f"{out}: output must be an .npz file")
-    r = _export_sequence(sequence, data_root, poses, fps, progress) if split is None else \
-        _export_split(split, data_root, poses, progress)
+    r = _export_sequence(sequence, data_root, poses, fps, progress, undistort) if split is None else \
+        _export_split(split, data_root, poses, progress, undistort)
     pose_path = tum_path = None
     if poses:
         pose_path = out.with_name(out.stem + "_poses.npz")

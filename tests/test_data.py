@@ -374,3 +374,28 @@ def test_scared_distortion_is_read_and_undistorts(tmp_path):
         d["camera-calibration"]["DL"] = [-0.1, 0.01, 0, 0, 0]
         p.write_text(json.dumps(d))
     assert open_sequence(str(kf)).calibration.dist == (-0.1, 0.01, 0, 0, 0)
+
+
+def test_gt_export_and_eval_undistort_like_the_inputs_or_not_like_the_reference(tmp_path, capsys):
+    """With D1 in the calibration, export-gt / eval-depth compare against undistorted GT by
+    default (recon undistorts its inputs) and against the raw TIFF depth with --no-undistort
+    (the reference's protocol)."""
+    kf = write_scared(tmp_path / "kf", calib_K=np.array([[1024.0, 0, 640], [0, 1024, 480], [0, 0, 1]]))
+    fs = cv2.FileStorage(str(kf / "endoscope_calibration.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("M1", np.array([[1024.0, 0, 640], [0, 1024, 480], [0, 0, 1]]))
+    fs.write("D1", np.array([[0.3, 0.0, 0.0, 0.0, 0.0]]))
+    fs.release()
+    raw = np.stack([expected_depth(i) for i in range(4)])  # the TIFFs' Z, by the fixture's own formula
+    assert main(["export-gt", "--sequence", str(kf), "--out", str(tmp_path / "raw.npz"), "--no-undistort"]) == 0
+    assert main(["export-gt", "--sequence", str(kf), "--out", str(tmp_path / "und.npz")]) == 0
+    with np.load(tmp_path / "raw.npz") as a, np.load(tmp_path / "und.npz") as b:
+        np.testing.assert_allclose(a["data"], raw, atol=1e-5)
+        np.testing.assert_array_equal(b["data"], np.stack([open_sequence(str(kf)).gt_depth(i) for i in range(4)]))
+        assert not np.allclose(b["data"], raw)
+    np.save(tmp_path / "pred.npy", raw)  # the raw GT as a prediction: perfect only against the raw GT
+    for extra, perfect in (([], False), (["--no-undistort"], True)):
+        assert main(["eval-depth", "--pred", str(tmp_path / "pred.npy"), "--gt", str(kf), "--json",
+                     str(tmp_path / "e.json"), *extra]) == 0
+        abs_rel = json.loads((tmp_path / "e.json").read_text())["abs_rel"]["mean"]
+        assert (abs_rel < 1e-6) == perfect, (extra, abs_rel)
+    capsys.readouterr()

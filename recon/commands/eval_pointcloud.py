@@ -63,6 +63,9 @@ def add_arguments(parser) -> None:
     crop.add_argument("--no-crop", action="store_true", help="surface mode: use all of the GT")
     parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
+    parser.add_argument("--no-undistort", dest="undistort", action="store_false",
+                        help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
+                             "calibration has distortion coefficients, as recon predict / run undistort their frames")
 
 
 def run(args) -> int:
@@ -78,7 +81,7 @@ def run(args) -> int:
                                max_depth=args.max_depth, median_scaling=not args.no_median_scaling,
                                pred_kind=pred_kind(args), intrinsics=args.intrinsics, samples=args.samples,
                                seed=args.seed, crop_margin=None if args.no_crop else args.crop_margin,
-                               stride=args.stride, data_root=args.data_root)
+                               stride=args.stride, data_root=args.data_root, undistort=args.undistort)
     r = evaluate_pointcloud(cfg)
     if args.json:
         write_json_atomic(args.json, r)

@@ -19,6 +19,8 @@ DESCRIPTION = (
 
 
 def add_arguments(parser) -> None:
+    import argparse
+
     from recon.trajectory import NOMINAL_FPS
 
     which = parser.add_mutually_exclusive_group(required=True)
@@ -30,13 +32,16 @@ def add_arguments(parser) -> None:
                              "trajectory to <out stem>_trajectory.txt)")
     parser.add_argument("--fps", type=float, default=NOMINAL_FPS, help=f"frame rate of the TUM timestamps (default {NOMINAL_FPS:g})")
     parser.add_argument("--data-root", help="data root for sequence specs and split folders (default $RECON_DATA, else ./data)")
+    parser.add_argument("--no-undistort", dest="undistort", action="store_false", default=argparse.SUPPRESS,
+                        help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
+                             "calibration has distortion coefficients, as recon predict / run undistort their frames")
 
 
 def run(args) -> int:
     from pipelines.evaluate import export_gt
 
     r = export_gt(args.sequence, args.out, poses=args.poses, fps=args.fps, data_root=args.data_root,
-                  split=args.split)
+                  split=args.split, undistort=getattr(args, "undistort", True))
     for notice in r["notices"]:
         print(f"NOTICE: {notice}")
     what = f"{r['lines']} split lines" if r["lines"] is not None else f"{r['frames']} frames"
