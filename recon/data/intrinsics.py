@@ -183,11 +183,10 @@ def _node_matrix(node) -> np.ndarray | None:
     return node.mat()
 
 
-def read_opencv(path: str | os.PathLike, width: int, height: int, side: str = "l") -> Intrinsics:
-    """An OpenCV FileStorage calibration (YAML/XML): K, distortion and stated size of ``side``."""
+def _open_storage(path: Path):
+    """An open ``cv2.FileStorage`` for reading; ReconError naming the file when it is not one."""
     import cv2
 
-    path = Path(path)
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         ok = fs.isOpened()
@@ -196,6 +195,22 @@ def read_opencv(path: str | os.PathLike, width: int, height: int, side: str = "l
     if not ok:
         raise ReconError(f"{path}: malformed calibration file (not an OpenCV FileStorage YAML/XML); "
                          "fix or restore it")
+    return fs
+
+
+def opencv_nodes(path: str | os.PathLike, names: tuple[str, ...]) -> dict[str, np.ndarray | None]:
+    """The named matrix nodes of an OpenCV FileStorage file (None where a node is missing)."""
+    fs = _open_storage(Path(path))
+    try:
+        return {n: _node_matrix(fs.getNode(n)) for n in names}
+    finally:
+        fs.release()
+
+
+def read_opencv(path: str | os.PathLike, width: int, height: int, side: str = "l") -> Intrinsics:
+    """An OpenCV FileStorage calibration (YAML/XML): K, distortion and stated size of ``side``."""
+    path = Path(path)
+    fs = _open_storage(path)
     try:
         K = next((m for m in (_node_matrix(fs.getNode(n)) for n in _K_NODES[side]) if m is not None), None)
         dist = next((m for m in (_node_matrix(fs.getNode(n)) for n in _D_NODES[side]) if m is not None), None)

@@ -84,36 +84,20 @@ def read_calibration(path: Path, side: str, width: int, height: int) -> Intrinsi
     return read_opencv(path, width, height, side)
 
 
-def _read_matrices(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray | None]:
-    """The named matrix nodes of an OpenCV FileStorage file (None where a node is missing)."""
-    import cv2
-
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        ok = fs.isOpened()
-    except Exception:  # cv2.error, or SystemError from the OpenCV 5 bindings on parse errors
-        ok = False
-    if not ok:
-        raise ReconError(f"{path}: malformed calibration file (not an OpenCV FileStorage YAML); "
-                         "restore it from the SCARED download or delete it to use the normalised intrinsics")
-    try:
-        return {n: (None if fs.getNode(n).empty() else fs.getNode(n).mat()) for n in names}
-    finally:
-        fs.release()
-
-
 def read_stereo_rig(path: Path, width: int, height: int):
     """``recon.stereo.StereoRig`` at ``width x height`` from a calibration with M1/K1, M2/K2, R, T
     (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. The K's are
     rescaled like ``read_calibration``'s; T stays in mm."""
     from recon.stereo import StereoRig  # local: recon.stereo is only needed for stereo scale
 
-    m = _read_matrices(path, ("M2", "K2", "R", "T", "D1", "D2"))
+    from recon.data.intrinsics import opencv_nodes
+
+    m = opencv_nodes(path, ("M2", "K2", "R", "T"))
     if (m["M2"] is None and m["K2"] is None) or m["R"] is None or m["T"] is None:
         return None
     left = read_calibration(path, "l", width, height)
     right = read_calibration(path, "r", width, height)
-    return StereoRig(left.K, m["D1"], right.K, m["D2"], m["R"], m["T"], int(width), int(height),
+    return StereoRig(left.K, left.dist, right.K, right.dist, m["R"], m["T"], int(width), int(height),
                      source=str(path))
 
 
