@@ -83,28 +83,40 @@ def test_video_without_gt_is_in_relative_units(scene, video_run):
 
 @pytest.mark.slow
 def test_video_mesh_is_as_good_as_the_gt_scaled_run(scene, video_run, gt_scaled_run):
-    """After giving each run's trajectory the scale that best fits the hidden GT trajectory (both
-    anchored at the first camera), the relative-units mesh is about as accurate as the mesh of
-    the per-frame GT-scaled run on the same frames."""
+    """Aligned to the hidden GT through its trajectory only, the relative-units mesh is about as
+    accurate as the mesh of the per-frame GT-scaled run on the same frames. Three alignments: the
+    Sim(3) of the camera positions (Umeyama); the least-squares scale of the positions alone (both
+    worlds are the first camera); and frame 0's depth scale against its GT. (PoseNet's translations
+    come out ~1.8x shorter than its depth implies here, so the trajectory alignments shrink both
+    meshes' accuracy alike; the depth scale shows the shape itself.)"""
     import trimesh
 
     from recon.data import open_sequence
     from recon.evaluation import surface_metrics
+    from recon.metrics import umeyama_alignment
     from recon.trajectory import read_trajectory
 
     seq = open_sequence(str(scene["gt"]))
     gt_T = seq.poses()
-    acc = {}
+    acc: dict[tuple[str, str], float] = {}
     for name, out, file_units_per_run_unit in (("video", video_run, 1000.0), ("gt", gt_scaled_run, 1.0)):
         # A relative-units TUM file holds the units as they are; read_trajectory takes them for
         # metres (x1000), hence the factor back to the mesh's units.
         T = read_trajectory(out / "trajectory.txt").T_world_cam
-        s = _anchored_scale(T, gt_T) * file_units_per_run_unit
+        T[:, :3, 3] /= file_units_per_run_unit
         mesh = trimesh.load(out / "mesh.ply", process=False)
         assert len(mesh.faces) > 1000
-        acc[name] = surface_metrics((np.asarray(mesh.vertices) * s, mesh.faces), seq.gt_mesh_path,
-                                    n_samples=20000).accuracy
-    assert acc["video"] < 1.3 * acc["gt"] + 1.0, acc
+        v = np.asarray(mesh.vertices, np.float64)
+        s, R, t = umeyama_alignment(T[:, :3, 3], gt_T[:, :3, 3])
+        with np.load(out / "depth.npz") as z:  # frame 0's depth against its GT: the depth's own scale
+            d0, g0 = z["depth"][0], seq.frame(0, size=z["depth"].shape[1:][::-1]).depth
+        ok = (g0 > 0) & (d0 > 0)
+        s_depth = float(np.median(g0[ok]) / np.median(d0[ok]))
+        for how, aligned in (("sim3", s * v @ R.T + t), ("scale", v * _anchored_scale(T, gt_T)),
+                             ("depth", v * s_depth)):
+            acc[name, how] = surface_metrics((aligned, mesh.faces), seq.gt_mesh_path, n_samples=20000).accuracy
+    for how in ("sim3", "scale", "depth"):
+        assert acc["video", how] < 1.3 * acc["gt", how] + 1.0, acc
 
 
 def test_fixed_scale_multiplies_network_depth(scene, tmp_path):
