@@ -14,6 +14,7 @@ Run directory (only rank 0 writes):
 * ``data.json`` -- the training data: snippets, targets skipped for a missing neighbour frame
   (how many, why, examples; also printed once at the start), ``data.intrinsics`` and each
   sequence's intrinsics source;
+* ``provenance.json`` -- recon's version, the git commit, the date (and the init weights' SHA-256);
 * ``metrics.jsonl`` -- one JSON record per log step (losses, lr, samples/s) and per validation;
 * ``samples/`` -- PNGs of depth, appearance flow, optical flow, V and the refined target.
 
@@ -77,6 +78,7 @@ LATEST = "latest.ckpt"
 FINAL = "final.ckpt"
 METRICS = "metrics.jsonl"
 DATA_REPORT = "data.json"
+PROVENANCE = "provenance.json"
 
 
 # --------------------------------------------------------------------------- results / state
@@ -638,6 +640,15 @@ def _backward_and_step(total: torch.Tensor, opt, scaler, grad_clip: float | None
 RUN_LOCK = ".lock"
 
 
+def _provenance(cfg: TrainConfig, resume_step: int | None) -> dict:
+    """What wrote this run (``provenance.json``; rewritten on resume, with the step resumed from)."""
+    from recon.provenance import provenance
+
+    out = provenance(weights=cfg.init.weights) if cfg.init.weights else provenance()
+    out["resumed_from_step"] = resume_step
+    return out
+
+
 class _RunFiles:
     """Rank 0's run folder for one ``train`` call: locked (``_lock_run_dir``), stale temps removed,
     ``config.yaml`` and ``data.json`` written, ``metrics.jsonl`` truncated to the resumed step (or
@@ -652,6 +663,7 @@ class _RunFiles:
             remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
             save_config(cfg, run_dir / "config.yaml")
             write_json_atomic(run_dir / DATA_REPORT, report)
+            write_json_atomic(run_dir / PROVENANCE, _provenance(cfg, resume_step))
             if resume_step is not None:
                 _truncate_metrics(run_dir / METRICS, resume_step)
             else:  # records of a run killed before its first checkpoint: that run is being redone

@@ -271,6 +271,11 @@ def test_short_run_lowers_photometric_loss(seq_dir, tmp_path):
     data = [r["terms"]["data"] for r in recs if "terms" in r]
     assert len(data) == 40
     assert np.mean(data[-10:]) < 0.9 * np.mean(data[:10])
+    import recon
+
+    prov = json.loads((tmp_path / "run" / T.PROVENANCE).read_text())
+    assert prov["recon_version"] == recon.__version__ and prov["resumed_from_step"] is None
+    assert "date" in prov and "weights" not in prov  # no init weights in this run
 
 
 DEMO = Path(__file__).resolve().parents[1] / "recon" / "assets" / "demo.ckpt"
