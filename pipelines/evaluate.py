@@ -10,8 +10,8 @@ Predicted depth ``pred``: a ``.npy`` stack (N, h, w) (or (N, 1, h, w)), or an ``
 ``depth``, ``disp``, ``data`` or ``arr_0``; optional ``frames``); a ``recon predict`` output
 folder (``depth.npy``, or ``disp.npy`` with ``pred_kind="sigmoid"``); a ``recon run`` output
 folder (``depth.npz``: ``depth`` with the evaluated frame indices ``frames``, so keyframe-only
-runs are paired with their GT frames; else ``depth/*.png`` 16-bit in units of 0.01 mm, sorted
-by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
+runs are paired with their GT frames; else ``depth/*.png`` 16-bit in steps of the run's
+``summary.json`` ``units.depth_png_unit`` (0.01 mm, or 1e-4 relative units), sorted by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
 reference's ``--save_pred_disps`` file: scaled disparity, 1/depth); disparities are resized
 to the GT size as disparity and then inverted (the reference's order).
 
@@ -35,6 +35,8 @@ Outputs: ``DEPTH_JSON_KEYS``, ``POSE_JSON_KEYS``, ``POINTCLOUD_JSON_KEYS`` and
 
 from __future__ import annotations
 
+import json
+
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Iterator
@@ -49,7 +51,6 @@ from recon.stats import ci95, paired_tests
 from recon.trajectory import (DEFAULT_MAX_DIFF_S, NOMINAL_FPS, Trajectory, associate, check_poses, frame_timestamps,
                               read_trajectory)
 
-DEPTH_PNG_UNIT_MM = 0.01  # `recon run` writes depth/ PNGs as uint16 in 0.01 mm
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
                    "warnings", "protocol", "compare", "settings")
@@ -152,9 +153,21 @@ def _as_stack(a: np.ndarray, path: Path, what: str) -> np.ndarray:
     return a
 
 
+def _png_unit(folder: Path) -> float:
+    """Depth per PNG step of a `recon run` depth/ folder: its summary.json's ``units`` (0.01 mm,
+    or 1e-4 relative units in relative scale mode); 0.01 mm without a summary."""
+    from pipelines.run_plan import MM
+
+    try:
+        return float(json.loads((folder.parent / "summary.json").read_text())["units"]["depth_png_unit"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return MM.depth_png_unit
+
+
 def _read_depth_pngs(folder: Path) -> np.ndarray:
     import cv2
 
+    unit = _png_unit(folder)
     files = sorted(folder.glob("*.png"))
     if not files:
         raise ReconError(f"{folder}: no depth PNGs; pass a folder with depth.npz, depth.npy or depth/*.png")
@@ -163,7 +176,7 @@ def _read_depth_pngs(folder: Path) -> np.ndarray:
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         if img is None or img.ndim != 2 or img.dtype != np.uint16:
             raise ReconError(f"{f}: not a 16-bit single-channel depth PNG; re-run `recon run`")
-        out.append(img.astype(np.float32) * DEPTH_PNG_UNIT_MM)
+        out.append(img.astype(np.float32) * unit)
     return np.stack(out)
 
 

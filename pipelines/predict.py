@@ -40,7 +40,6 @@ import torch
 
 from recon.errors import ReconError
 
-DEFAULT_SIZE = (320, 256)  # kept for callers; the size rule lives in recon.checkpoints.load_weights
 OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png")  # + predict.json
 
 

@@ -310,3 +310,21 @@ def test_undistortion_is_stated_in_the_summary(scene, tmp_path):
     s = _run(["--sequence", str(scene["video"]), "--intrinsics", str(tmp_path / "calib.json"),
               "--out", str(tmp_path / "p"), "--frames", "4", "--no-recording", "--no-undistort"])
     assert s["input"]["undistorted"] is False
+
+
+def test_eval_reads_a_relative_runs_depth_pngs_in_its_units(scene, video_run, tmp_path):
+    """Without depth.npz, eval-depth reads depth/*.png in the step the run's summary states
+    (1e-4 relative units here, not 0.01 mm): unscaled metrics match those of depth.npz."""
+    import shutil
+
+    pngs_only = tmp_path / "run"
+    shutil.copytree(video_run / "depth", pngs_only / "depth")
+    shutil.copy(video_run / "summary.json", pngs_only / "summary.json")
+    got = {}
+    for name, pred in (("npz", video_run), ("png", pngs_only)):
+        out = tmp_path / f"{name}.json"
+        assert main(["eval-depth", "--pred", str(pred), "--gt", str(scene["gt"]), "--no-median-scaling",
+                     "--json", str(out)]) == 0
+        got[name] = json.loads(out.read_text())
+    for k in ("abs_rel", "rmse"):
+        assert got["png"][k]["mean"] == pytest.approx(got["npz"][k]["mean"], rel=1e-3), k

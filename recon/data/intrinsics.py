@@ -48,7 +48,6 @@ _D_NODES = {"l": ("D1", "distortion_coefficients", "dist_coeffs", "distCoeffs", 
 _SIZE_NODES = (("width", "height"), ("image_width", "image_height"))
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _INLINE = re.compile(rf"^\s*{_NUMBER}(?:\s*,\s*{_NUMBER})+\s*$")
-FILE_SUFFIXES = (".json", ".yaml", ".yml", ".xml", ".txt")
 
 
 # --------------------------------------------------------------------------- checks
