@@ -388,8 +388,9 @@ class EvaluationSink:
         gt_path = getattr(plan.seq, "gt_mesh_path", None)
         if gt_path is not None and Path(gt_path).is_file() and plan.scale.units.metric:
             res = ev.surface_metrics((mesh.vertices, mesh.faces), gt_path, n_samples=cfg.samples).to_dict()
-            if self.seen is not None and len(self.seen.cloud()):
-                seen = ev.surface_metrics((mesh.vertices, mesh.faces), self.seen.cloud().points,
+            seen_points = self.seen.cloud().points if self.seen is not None else np.zeros((0, 3))
+            if len(seen_points):
+                seen = ev.surface_metrics((mesh.vertices, mesh.faces), seen_points,
                                           n_samples=cfg.samples, crop_margin=None)
                 res["completeness_seen"] = seen.completeness
                 res["recall_seen"] = seen.recall

@@ -60,10 +60,10 @@ class _Factors:
     """Per-frame depth factors and the translation factor of each pair (the target frame's
     factor, or the latest one when the target has no depth of its own)."""
 
-    def __init__(self, plan: RunPlan):
+    def __init__(self, plan: RunPlan, measured: list[float] | None = None):
         self.plan = plan
         self.latest: float | None = plan.scale.factor
-        self.measured: list[float] = []  # per-frame GT ratios (gt mode; 8 bytes a frame)
+        self.measured = measured if measured is not None else []  # per-frame GT ratios (gt mode; 8 bytes a frame)
 
     def frame(self, net_depth: np.ndarray | None, gt_depth: np.ndarray | None) -> float | None:
         if net_depth is None:
@@ -190,9 +190,7 @@ def estimate_frames(plan: RunPlan, timer=None, factor_log: list[float] | None = 
 
     factor_log: a list that receives each per-frame GT ratio of the ``gt`` scale mode.
     """
-    factors_of = _Factors(plan)
-    if factor_log is not None:
-        factors_of.measured = factor_log
+    factors_of = _Factors(plan, factor_log)
     chain = _PoseChain()
     prev_image_np = None
     chunks = read_ahead(read_chunks(plan), plan.read_ahead)
