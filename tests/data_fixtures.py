@@ -108,3 +108,11 @@ def write_hamlyn(folder: Path, n: int = 3) -> Path:
         cv2.imwrite(str(folder / "depth" / f"{i:010d}.png"), d)
     np.savetxt(folder / "intrinsics.txt", np.array([[30.0, 0, 16, 0], [0, 29, 12, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
     return folder
+
+
+def tiny_train_overrides(seq_dir: Path, *extra: str, batch_size: int = 2) -> list[str]:
+    """`recon train` overrides for a seconds-long CPU run on a 64x64 synthetic sequence."""
+    return [f"data.train=[{seq_dir}]", "data.width=64", "data.height=64", f"data.batch_size={batch_size}",
+            "data.num_workers=0", "nets.width=0.25", "init.imagenet=none", "device.device=cpu",
+            "device.precision=fp32", "device.channels_last=false", "device.threads=1", "log.progress=false",
+            "log.every_steps=1", *extra]

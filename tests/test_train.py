@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+from data_fixtures import tiny_train_overrides
 from pipelines import train as T
 from pipelines.model import TrainModel, match_mean_std
 from pipelines.train_config import load_train_config, stage_plans
@@ -35,10 +36,7 @@ def seq_dir(tmp_path_factory) -> Path:
 
 
 def tiny(seq_dir: Path, *extra: str) -> list[str]:
-    return [f"data.train=[{seq_dir}]", "data.width=64", "data.height=64", "data.batch_size=2",
-            "data.num_workers=0", "nets.width=0.25", "init.imagenet=none", "device.device=cpu",
-            "device.precision=fp32", "device.channels_last=false", "device.threads=1", "log.progress=false",
-            "log.every_steps=1", *extra]
+    return tiny_train_overrides(seq_dir, *extra, batch_size=2)
 
 
 def params(module) -> dict[str, torch.Tensor]:
