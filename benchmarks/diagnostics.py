@@ -45,6 +45,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from recon import geometry, losses  # noqa: E402
+from recon.diagnostics import (appearance_scores, calibrations_of, flow_scores, read_pairs,  # noqa: E402,F401
+                               visibility_scores)  # one implementation, shared with pipelines.experiment
 from recon.io import write_json_atomic  # noqa: E402
 
 DEFAULT_SEED = 401  # held out: fixed before the first run, not tuned on
@@ -61,87 +63,7 @@ def machine() -> dict:
             "load_average_at_start": [round(x, 2) for x in os.getloadavg()]}
 
 
-# --------------------------------------------------------------------------- data
-def read_pairs(seq: Path) -> dict:
-    """All GT pairs of a generated sequence as tensors: images (P, 3, H, W) in [0, 1], GT depth
-    (P, 1, H, W) mm of the targets, flow (P, 2, H, W) px, visible (P, 1, H, W) float, brightness /
-    lighting (P, 3, H, W), T_src_tgt (P, 4, 4) and K (P, 3, 3)."""
-    import cv2
-
-    from recon.synth.intermediates import list_pairs, load_pair
-
-    d = seq / "image_02" / "data"
-    image = lambda i: cv2.imread(str(d / f"{i + 1:010d}.png"), cv2.IMREAD_COLOR)[..., ::-1] / 255.0  # noqa: E731
-    depth = lambda i: cv2.imread(str(d / "groundtruth" / f"scene_points{i:06d}.tiff"),  # noqa: E731
-                                 cv2.IMREAD_UNCHANGED)[..., 0]  # channel 0 of the [Z, Y, X] TIFF
-    pairs = list_pairs(seq)
-    gts = [load_pair(seq, t, s) for t, s in pairs]
-    f32 = lambda xs: torch.as_tensor(np.stack(xs), dtype=torch.float32)  # noqa: E731
-    return {"pairs": pairs,
-            "source": f32([image(s).transpose(2, 0, 1) for _, s in pairs]),
-            "target": f32([image(t).transpose(2, 0, 1) for t, _ in pairs]),
-            "depth": f32([depth(t)[None] for t, _ in pairs]),
-            "flow": f32([g.flow for g in gts]), "visible": f32([g.visible[None] for g in gts]),
-            "brightness": f32([g.brightness for g in gts]), "lighting": f32([g.lighting for g in gts]),
-            "T_src_tgt": torch.as_tensor(np.stack([g.T_src_tgt for g in gts])),
-            "K": torch.as_tensor(np.stack([g.K for g in gts]))}
-
-
 # --------------------------------------------------------------------------- per-pair scores
-def _per_pair_mean(x: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
-    """x (P, C, H, W), mask (P, 1, H, W) -> (P,) mean over masked pixels and channels."""
-    return np.array([losses.masked_mean(x[i:i + 1].mean(1, keepdim=True), mask[i:i + 1]).item()
-                     for i in range(x.shape[0])])
-
-
-def _iou(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
-    """(P, 1, H, W) bool -> (P,) intersection over union (1 when both are empty)."""
-    inter = (a & b).flatten(1).sum(1).double()
-    union = (a | b).flatten(1).sum(1).double()
-    return torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union)).numpy()
-
-
-def _corr(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
-    """Pearson correlation over masked pixels and channels, per pair: (P,)."""
-    out = []
-    for i in range(x.shape[0]):
-        m = mask[i].expand_as(x[i]).bool()
-        a, b = x[i][m].double(), y[i][m].double()
-        a, b = a - a.mean(), b - b.mean()
-        out.append(float((a * b).sum() / (a.norm() * b.norm()).clamp_min(1e-12)))
-    return np.array(out)
-
-
-def flow_scores(of: torch.Tensor, gt: dict) -> dict:
-    epe = torch.linalg.norm(of - gt["flow"], dim=1, keepdim=True)
-    zero = torch.linalg.norm(gt["flow"], dim=1, keepdim=True)
-    return {"of_epe_px": _per_pair_mean(epe, gt["visible"]), "zero_flow_epe_px": _per_pair_mean(zero, gt["visible"])}
-
-
-def visibility_scores(V: torch.Tensor, gt: dict) -> dict:
-    vis, est = gt["visible"] > 0.5, V > 0.5
-    return {"V_iou_visible": _iou(est, vis), "V_iou_hidden": _iou(~est, ~vis),
-            "all_ones_iou_visible": _iou(torch.ones_like(vis), vis),
-            "gt_hidden_fraction": (~vis).flatten(1).double().mean(1).numpy(),
-            "V_hidden_fraction": (~est).flatten(1).double().mean(1).numpy()}
-
-
-def appearance_scores(calibrations: dict, gt: dict) -> dict:
-    """calibrations: name -> (C (P, 3, H, W), V (P, 1, H, W)); C V is what calibration adds to the
-    target. Residuals |brightness + C V| in grey levels on GT-visible pixels."""
-    vis, out = gt["visible"], {}
-    perfect, lighting = -gt["brightness"], -gt["lighting"]
-    out["residual_none_grey"] = 255 * _per_pair_mean(gt["brightness"].abs(), vis)
-    out["residual_gt_lighting_grey"] = 255 * _per_pair_mean((gt["brightness"] - gt["lighting"]).abs(), vis)
-    for name in ("afnet", "afnet_gt_registration"):
-        C, V = calibrations[name]
-        cv = C * V
-        out[f"{name}_corr_with_perfect_C"] = _corr(cv, perfect, vis)
-        out[f"{name}_corr_with_lighting_C"] = _corr(cv, lighting, vis)
-        out[f"residual_{name}_grey"] = 255 * _per_pair_mean((gt["brightness"] + cv).abs(), vis)
-    return out
-
-
 def refined_targets(calibrations: dict, gt: dict) -> dict:
     """The target as the data term sees it under each calibration (``calibrate_brightness``)."""
     return {name: losses.calibrate_brightness(gt["target"], C, V) for name, (C, V) in calibrations.items()}
@@ -202,13 +124,8 @@ def pose_sweep(gt: dict, refined: dict, names: tuple[str, ...]) -> dict:
 def diagnose(seq: Path, weights, predictor) -> dict:
     gt = read_pairs(seq)
     app = predictor.appearance(gt["source"], gt["target"])
-    # AFNet on the GT registration: what it would output were OFNet perfect
-    registered_gt = geometry.warp_by_flow(gt["source"], gt["flow"])
-    af_gt = weights.networks.af(registered_gt, gt["target"]).flow[0].float()
     vis = gt["visible"]
-    calibrations = {"none": (torch.zeros_like(gt["target"]), vis), "afnet": (app.af, app.visibility),
-                    "afnet_gt_registration": (af_gt, vis), "gt_lighting": (-gt["lighting"], vis),
-                    "gt_full": (-gt["brightness"], vis)}
+    calibrations = calibrations_of(weights.networks.af, app, gt)
     refined = refined_targets(calibrations, gt)
     warped = geometry.warp_by_flow(gt["source"], gt["flow"])  # the source at GT depth and pose
     data = {f"data_term_{n}": np.array([losses.data_term(warped[i:i + 1], refined[n][i:i + 1], vis[i:i + 1]).item()

@@ -224,6 +224,18 @@ class Predictor:
         return torch.cat(mats).to(source.device)
 
     @torch.inference_mode()
+    def flow(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """source, target: (N, 3, H, W) -> OFNet's full-resolution flow (N, 2, H, W) float32, px
+        (du, dv): target pixel -> source, so ``geometry.warp_by_flow(source, flow)`` registers the
+        source onto the target. Needs OFNet only (a stage-1 checkpoint)."""
+        self._check(source, "source")
+        self._check(target, "target")
+        net = self._net("of")
+        out = [net(self._prep(source[s]), self._prep(target[s])).flow[0].float().contiguous()
+               for s in self._batches(source.shape[0])]
+        return torch.cat(out).to(source.device)
+
+    @torch.inference_mode()
     def appearance(self, source: torch.Tensor, target: torch.Tensor) -> AppearanceOutput:
         """source, target: (N, 3, H, W) -> AppearanceOutput at full resolution (float32)."""
         from recon.losses import calibrate_brightness, visibility_mask
