@@ -10,7 +10,9 @@ the stage (objective + trained networks). Per source frame ``o`` (offsets from t
   ``endosfm`` per-channel mean/std matching to the target (``match_mean_std``). Applied to the
   rigidly warped source and to the registered source (so also to AFNet's input: the cascade).
 * appearance (``use_af``): AFNet on [registered source, target] (raw frames) gives C at 4 scales,
-  upsampled; refined target = ``calibrate_brightness(target, C_s, V)``.
+  upsampled; refined target = ``calibrate_brightness(target, C_s, V)``. With ``appearance:
+  oracle`` C is the batch's GT ``appearance_gt[o]`` (full resolution, every scale), AFNet does
+  not run and there is no L_rs: the bound of what calibration can buy.
 * structure/motion: DepthNet on the target (4 scales, upsampled to full resolution), PoseNet per
   source on [source, target] for every offset, no inversion (AF-SfMLearner's order, unlike
   Monodepth2's temporal order + invert): its matrix is T_src_tgt, mapping target points into
@@ -98,6 +100,12 @@ def in_view_mask(pix: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     return inside.unsqueeze(1).to(pix.dtype).detach()
 
 
+def uses_oracle(method) -> bool:
+    """``use_af`` with ``appearance: oracle``: C is the batch's GT ``appearance_gt``, AFNet does not
+    run. (A method without the field, e.g. a namespace in a test, means AFNet.)"""
+    return method.use_af and getattr(method, "appearance", "afnet") == "oracle"
+
+
 def downsample(image: torch.Tensor, scale: int) -> torch.Tensor:
     """(B, C, H, W) -> (B, C, H/2^s, W/2^s) by area averaging (an anti-aliased resize)."""
     return image if scale == 0 else F.avg_pool2d(image, 2**scale)
@@ -139,7 +147,7 @@ class TrainModel(nn.Module):
         """Networks that must run with autograd: the trained ones and those a trained one feeds
         (OFNet's registration and the affine pre-alignment feed AFNet)."""
         grad = set(trainable)
-        if objective == "full" and method.use_af and ({"of", "affine"} & trainable):
+        if objective == "full" and method.use_af and not uses_oracle(method) and ({"of", "affine"} & trainable):
             grad.add("af")
         return grad
 
@@ -235,6 +243,18 @@ class TrainModel(nn.Module):
         af_up = [L.upsample_to(c, size) for c in C]
         return af_up, [L.calibrate_brightness(tgt, a, V) for a in af_up]
 
+    @staticmethod
+    def _oracle_appearance(batch: Batch, o: int, tgt, V):
+        """``appearance: oracle``: the batch's GT C of source ``o`` (B,3,H,W), full resolution, used
+        at every scale as AFNet's upsampled C is -> ([C] per scale, [calibrate_brightness(tgt, C, V)]
+        per scale). No network, no gradient."""
+        if batch.appearance_gt is None or o not in batch.appearance_gt:
+            raise ValueError("method.appearance=oracle needs batches with appearance_gt of every source "
+                             "(recon.data.dataset.SnippetDataset(appearance_gt=True))")
+        C = batch.appearance_gt[o].to(tgt.dtype)
+        refined = L.calibrate_brightness(tgt, C, V)
+        return [C] * NUM_SCALES, [refined] * NUM_SCALES
+
     # ------------------------------------------------------------------ end-to-end OF step
     def _flow_refined_objective(self, batch: Batch, trainable: set[str]) -> StepOutput:
         """The OF step of the alternating schedule (the reference end-to-end trainer's
@@ -257,7 +277,9 @@ class TrainModel(nn.Module):
                                                  "of" in trainable, NUM_SCALES, m.use_visibility)
             align = self._aligner(batch.images_aug[o], tgt_aug, tgt, "affine" in trainable)
             refined = [tgt] * NUM_SCALES
-            if m.use_af:
+            if uses_oracle(m):
+                refined = self._oracle_appearance(batch, o, tgt, V)[1]
+            elif m.use_af:
                 refined = self._appearance(align(registered[0]), tgt, V, "af" in trainable, size)[1]
             for s in range(NUM_SCALES):
                 # the refined target is a fixed goal here: only the registration moves
@@ -309,8 +331,9 @@ class TrainModel(nn.Module):
         # correspondence module: registration (all scales only where L_rs needs them) and V
         registered, V = [src] * NUM_SCALES, torch.ones_like(tgt[:, :1])
         flow = None
+        use_rs = m.use_af and m.use_rs and not uses_oracle(m)  # L_rs regularises AFNet alone
         if m.use_cm:
-            n = NUM_SCALES if (m.use_af and m.use_rs) else 1
+            n = NUM_SCALES if use_rs else 1
             flow, registered, V = self._register(src, src_aug, tgt_aug, size, "of" in grad, n, m.use_visibility)
         # the reference passes the registration detached unless OFNet is being trained (OFNet-dagger)
         reg_for_loss = registered[0] if "of" in trainable else registered[0].detach()
@@ -318,7 +341,9 @@ class TrainModel(nn.Module):
         align = self._aligner(src_aug, tgt_aug, tgt, "affine" in grad)
         refined, af_up = [tgt] * NUM_SCALES, [None] * NUM_SCALES
         reg_aligned = align(reg_for_loss)
-        if m.use_af:
+        if uses_oracle(m):
+            af_up, refined = self._oracle_appearance(batch, o, tgt, V)  # V multiplies C as it does AFNet's
+        elif m.use_af:
             # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
             af_up, refined = self._appearance(reg_aligned, tgt, V, "af" in grad, size)
 
@@ -335,7 +360,7 @@ class TrainModel(nn.Module):
             terms[s]["data"] = L.data_term(warped, refined[s], V_data, w.ssim_alpha, self.phi)
             if m.use_ax:
                 terms[s]["ax"] = L.auxiliary_term(reg_aligned, refined[s], V)
-            if m.use_af and m.use_rs:
+            if use_rs:
                 terms[s]["rs"] = L.appearance_flow_smoothness(af_up[s], tgt, registered[s], V)
             if with_images and s == 0:
                 images = {"warped": warped, "refined": refined[0], "visibility": V, "registered": registered[0]}

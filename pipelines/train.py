@@ -65,7 +65,7 @@ import torch
 
 from pipelines.model import TrainModel
 from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, stage_plans,
-                                    step_param_groups)
+                                    step_param_groups, uses_oracle_appearance)
 from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
@@ -270,7 +270,8 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
         raise ReconError("config: data.train is empty; give sequences or split files, e.g. "
                          "data.train=[synthetic/train1] (make them with `recon synth`)")
     kw = dict(size=(dc.width, dc.height), frame_offsets=tuple(dc.frame_offsets), num_scales=4,
-              augment=dc.augment, with_depth=False, seed=cfg.seed)
+              augment=dc.augment, with_depth=False, seed=cfg.seed,
+              appearance_gt=uses_oracle_appearance(cfg))  # method.appearance: oracle reads the GT C
     parts, sequences = [], []
     for entry in dc.train:
         if entry.endswith(".txt"):

@@ -11,6 +11,10 @@ Switches (``method``) and the Table 5 / 6 rows they reproduce:
 
 ====================  ===========================================================
 ``use_af``            appearance module: AFNet predicts C, the target is refined
+``appearance``        ``afnet`` (C from AFNet) | ``oracle``: C = minus the GT noise-free
+                      brightness change of ``recon synth --intermediates`` (needs
+                      ``use_af``; AFNet is not run nor trained, L_rs is off): the bound
+                      of what calibration can buy (``configs/oracle_af.yaml``)
 ``use_cm``            correspondence module: OFNet registers the source (AFNet input,
                       L_ax) and its backward flow gives the visibility mask V
 ``use_visibility``    mask the data term (and L_ax, L_rs) by V (Table 5 ID 8 off)
@@ -123,6 +127,14 @@ class MethodConfig:
     """Edge-aware disparity smoothness L_es."""
     brightness: Literal["none", "d3vo", "endosfm"] = "none"
     """Affine brightness transformer: ``d3vo`` (learned a, b) or ``endosfm`` (mean/std matching)."""
+    appearance: Literal["afnet", "oracle"] = "afnet"
+    """Where the appearance flow C of ``use_af`` comes from: ``afnet`` (the network) or ``oracle``:
+    C = -(exposure + specular + shading), the GT noise-free brightness change of target 0 vs each
+    source (``recon.synth.intermediates``, 0 where not GT-visible), at full resolution for every
+    scale, multiplied by OFNet's V as AFNet's C is. Needs ``use_af`` and training sequences written
+    by ``recon synth --intermediates``; AFNet is neither built for it nor trained, L_rs (which only
+    regularises AFNet) is skipped. Uses ground truth: an upper bound for experiments, never a model
+    to deploy."""
 
 
 @dataclass
@@ -394,7 +406,7 @@ def needs_networks(cfg: TrainConfig) -> set[str]:
             names.add("of")
         else:
             names.update({"depth", "pose"})
-            if m.use_af:
+            if uses_afnet(m):
                 names.add("af")
             if m.use_cm:
                 names.add("of")
@@ -404,8 +416,30 @@ def needs_networks(cfg: TrainConfig) -> set[str]:
     return names
 
 
+def uses_afnet(m: MethodConfig) -> bool:
+    """Whether the full objective of ``m`` runs AFNet (``use_af`` with ``appearance: afnet``)."""
+    return m.use_af and m.appearance == "afnet"
+
+
+def uses_oracle_appearance(cfg: TrainConfig) -> bool:
+    """Whether a stage of ``cfg`` calibrates with the GT brightness change (``appearance: oracle``):
+    its training data must then carry ``appearance_gt`` (``SnippetDataset(appearance_gt=True)``)."""
+    return any(stage_method(cfg, st).appearance == "oracle" for st in cfg.stages)  # resolve(): oracle => use_af
+
+
 def _check_method(m: MethodConfig, where: str = "") -> None:
     """ReconError for switches that contradict each other (``where`` names the stage)."""
+    if m.appearance not in ("afnet", "oracle"):
+        raise ReconError(f"config: method.appearance {m.appearance!r}: choose afnet or oracle{where}")
+    if m.appearance == "oracle" and not m.use_af:
+        raise ReconError("config: method.appearance=oracle replaces AFNet's C and needs method.use_af; "
+                         f"set method.use_af=true or method.appearance=afnet{where}")
+    if m.appearance == "oracle" and m.brightness != "none":
+        raise ReconError("config: method.appearance=oracle is the GT change against the raw source; an affine "
+                         f"brightness step on top would correct twice; set method.brightness=none{where}")
+    if m.appearance == "oracle" and m.use_rs:
+        raise ReconError("config: method.use_rs regularises AFNet's C, which method.appearance=oracle replaces; "
+                         f"set method.use_rs=false{where}")
     if m.use_visibility and not m.use_cm:
         raise ReconError("config: method.use_visibility needs method.use_cm (V comes from OFNet's backward flow); "
                          f"set method.use_visibility=false{where}")
@@ -435,7 +469,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         if not st.train:
             raise ReconError(f"config: stage '{st.name}' trains no network; list some in stages[].train")
         m = stage_method(cfg, st)
-        used_by_full = {"depth", "pose"} | ({"af"} if m.use_af else set()) | ({"of"} if m.use_cm else set()) \
+        if m.appearance == "oracle" and "af" in st.train:
+            raise ReconError(f"config: stage '{st.name}' trains 'af' but method.appearance=oracle replaces AFNet's "
+                             "output by the GT brightness change; drop 'af' from its train list")
+        used_by_full = {"depth", "pose"} | ({"af"} if uses_afnet(m) else set()) | ({"of"} if m.use_cm else set()) \
             | ({"affine"} if m.brightness == "d3vo" else set())
         used = ({"of"} | ({"af"} if m.use_af else set())) if st.objective == "flow" else used_by_full
         unused = [n for n in st.train if n not in used]

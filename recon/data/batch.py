@@ -19,6 +19,10 @@ class Sample:
     K: (S, 3, 3) intrinsics per pyramid scale s (resolution H/2^s x W/2^s).
     depth_gt: (1, H, W) mm, 0 where unknown, or None.
     index: position of the sample in its dataset.
+    appearance_gt: source offset -> (3, H, W) the oracle appearance flow C of target 0 vs that
+    source (minus the GT noise-free brightness change, RGB units in [-1, 1], 0 where the source
+    does not see the target pixel), flipped with the images; None unless the dataset was asked
+    for it (``SnippetDataset(appearance_gt=True)``, for ``method.appearance: oracle``).
     """
 
     images: dict[int, torch.Tensor]
@@ -26,6 +30,7 @@ class Sample:
     K: torch.Tensor
     depth_gt: torch.Tensor | None = None
     index: int = -1
+    appearance_gt: dict[int, torch.Tensor] | None = None
 
 
 @dataclass
@@ -33,7 +38,7 @@ class Batch:
     """A collated batch: like ``Sample`` with a leading batch dimension B.
 
     images / images_aug: offset -> (B, 3, H, W). K: (B, S, 3, 3). depth_gt: (B, 1, H, W) mm or None.
-    index: (B,) long.
+    index: (B,) long. appearance_gt: source offset -> (B, 3, H, W) oracle C, or None.
     """
 
     images: dict[int, torch.Tensor]
@@ -41,6 +46,7 @@ class Batch:
     K: torch.Tensor
     depth_gt: torch.Tensor | None = None
     index: torch.Tensor | None = None
+    appearance_gt: dict[int, torch.Tensor] | None = None
 
     @property
     def target(self) -> torch.Tensor:
@@ -70,6 +76,7 @@ class Batch:
             K=mv(self.K),
             depth_gt=mv(self.depth_gt),
             index=mv(self.index),
+            appearance_gt=None if self.appearance_gt is None else {k: mv(v) for k, v in self.appearance_gt.items()},
         )
 
 
@@ -79,10 +86,14 @@ def collate(samples: list[Sample]) -> Batch:
     depth = None
     if all(s.depth_gt is not None for s in samples):
         depth = torch.stack([s.depth_gt for s in samples])
+    appearance = None
+    if all(s.appearance_gt is not None for s in samples):
+        appearance = {k: torch.stack([s.appearance_gt[k] for s in samples]) for k in samples[0].appearance_gt}
     return Batch(
         images={k: torch.stack([s.images[k] for s in samples]) for k in offsets},
         images_aug={k: torch.stack([s.images_aug[k] for s in samples]) for k in offsets},
         K=torch.stack([s.K for s in samples]),
         depth_gt=depth,
         index=torch.tensor([s.index for s in samples], dtype=torch.long),
+        appearance_gt=appearance,
     )

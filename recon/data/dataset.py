@@ -18,6 +18,11 @@ An item is therefore the same whichever worker loads it and however many workers
 resuming training at epoch e only needs ``set_epoch(e)`` (and the DataLoader's own generator
 for the shuffling order). With ``seed=None`` the draws come from torch's global RNG instead,
 which DataLoader workers seed per worker.
+
+Oracle appearance flow (``appearance_gt=True``, for ``method.appearance: oracle``): each sample
+also carries, per source offset, C = -``PairGT.lighting`` of (target, source) from the sequence's
+GT intermediates (``recon synth --intermediates``; ``appearance_flow_gt``), resized with the
+frames' own filter and flipped with them. Ground truth: experiments only.
 """
 
 from __future__ import annotations
@@ -97,12 +102,15 @@ class SnippetDataset(torch.utils.data.Dataset):
     targets lacking any neighbour are skipped (``skipped_targets``: ``SkippedTarget`` each). size:
     (W, H) network resolution. num_scales: K pyramid depth. augment: colour jitter
     (``images_aug`` only) and flip (images, depth and K). with_depth: also load the target's GT
-    depth (mm, nearest-resized) where the sequence has it.
+    depth (mm, nearest-resized) where the sequence has it. appearance_gt: also load the oracle
+    appearance flow of every source (``Sample.appearance_gt``, ``appearance_flow_gt``); every
+    sequence must then have GT intermediates and the source offsets must be -1 / +1 (ReconError
+    naming the sequence otherwise, at construction).
     """
 
     def __init__(self, items: Iterable[tuple], size: tuple[int, int] = (320, 256),
                  frame_offsets: tuple[int, ...] = (0, -1, 1), num_scales: int = 4, augment: bool = False,
-                 with_depth: bool = False, seed: int | None = 0):
+                 with_depth: bool = False, seed: int | None = 0, appearance_gt: bool = False):
         if 0 not in frame_offsets:
             raise ReconError(f"frame_offsets {tuple(frame_offsets)}: must contain 0 (the target)")
         self.size = (int(size[0]), int(size[1]))
@@ -113,6 +121,11 @@ class SnippetDataset(torch.utils.data.Dataset):
         self.num_scales = int(num_scales)
         self.augment = bool(augment)
         self.with_depth = bool(with_depth)
+        self.appearance_gt = bool(appearance_gt)
+        self._intermediates: dict[int, Path] = {}  # id(sequence) -> its GT intermediates folder
+        if self.appearance_gt and any(abs(o) > 1 for o in self.frame_offsets):
+            raise ReconError(f"frame_offsets {self.frame_offsets}: the oracle appearance flow (method.appearance="
+                             "oracle) exists for adjacent frames only; use offsets 0, -1, 1")
         self.seed = seed
         self.epoch = 0
         self.items: list[tuple[Sequence, int]] = []
@@ -134,6 +147,8 @@ class SnippetDataset(torch.utils.data.Dataset):
         if not self.items:
             raise ReconError(f"no usable training snippets: {self.skip_notice() or 'no targets'}; use longer "
                              "sequences or fewer frame_offsets")
+        if self.appearance_gt:  # fail before training, naming the sequence, not in a worker mid-epoch
+            self._intermediates = {id(seq): intermediates_folder(seq) for seq in self.sequences}
 
     @classmethod
     def from_sequences(cls, sequences: Iterable[Sequence], **kwargs) -> "SnippetDataset":
@@ -218,7 +233,62 @@ class SnippetDataset(torch.utils.data.Dataset):
         images_aug = {o: jitter(v) for o, v in images.items()} if jitter else dict(images)
         K_full = torch.as_tensor(K.K, dtype=torch.float32)
         Ks = torch.stack(intrinsics_pyramid(K_full, self.num_scales))
-        return Sample(images=images, images_aug=images_aug, K=Ks, depth_gt=depth, index=index)
+        appearance = None
+        if self.appearance_gt:
+            folder, appearance = self._intermediates[id(seq)], {}
+            for o in (o for o in self.frame_offsets if o != 0):
+                C = torch.from_numpy(appearance_flow_gt(folder, seq, positions[0], positions[o], self.size))
+                appearance[o] = hflip(C) if do_flip else C  # a per-pixel image, not a flow: mirroring is all
+        return Sample(images=images, images_aug=images_aug, K=Ks, depth_gt=depth, index=index,
+                      appearance_gt=appearance)
+
+
+def intermediates_folder(seq: Sequence) -> Path:
+    """The GT intermediates folder of ``seq`` (``sequence.json``'s ``intermediates`` entry, as
+    ``recon synth --intermediates`` writes it), for the oracle appearance flow.
+
+    ReconError naming the sequence and the fix when it has none, or when its frames cannot match
+    the files (the right view, or frames undistorted by the loader).
+    """
+    from recon.synth.intermediates import FOLDER
+
+    meta = getattr(seq, "generator", None)
+    entry = meta.get("intermediates") if isinstance(meta, dict) else None
+    folder = Path(seq.root) / str(entry.get("folder", FOLDER)) if (entry and seq.root is not None) else None
+    if folder is None or not folder.is_dir():
+        raise ReconError(f"sequence {seq.name}: no GT intermediates for method.appearance=oracle; regenerate it "
+                         "with `recon synth --intermediates`, or train a variant without the oracle "
+                         "(method.appearance=afnet)")
+    if getattr(seq, "side", "l") != "l" or seq.undistorting:
+        raise ReconError(f"sequence {seq.name}: the GT intermediates describe the raw left view; train the oracle "
+                         "on the left view without undistortion")
+    return folder
+
+
+def appearance_flow_gt(folder: Path, seq: Sequence, target: int, source: int, size: tuple[int, int]) -> np.ndarray:
+    """Oracle appearance flow C = -lighting (``recon.synth.intermediates.PairGT.lighting``: exposure
+    + specular + shading, the noise-free brightness change, 0 where the source does not see the
+    pixel) of positions ``target`` vs ``source`` of ``seq``; ``calibrate_brightness(I_t, C, V)``
+    then removes the lighting change an ideal AFNet could learn (not the sensor noise).
+
+    folder: ``intermediates_folder(seq)``; size: (W, H). Returns (3, H, W) float32, RGB units.
+    The pair files number frames from 0, the synthetic trees' file names (``frame_ids``) from 1.
+    A network size other than the files' is resized with the frames' filter
+    (``recon.data.images.resize_image``: area when shrinking, else bilinear): a linear filter, so
+    the resized C is the resized frames' brightness change up to resampling.
+    """
+    from recon.data.images import resize_image
+    from recon.synth.intermediates import load_pair, pair_path
+
+    t, s = seq.frame_ids[target] - 1, seq.frame_ids[source] - 1
+    lighting = load_pair(folder, t, s).lighting
+    if lighting is None:
+        raise ReconError(f"{pair_path(folder, t, s)}: no exposure/specular/shading parts for the oracle appearance "
+                         "flow; regenerate the sequence with `recon synth --intermediates`")
+    C = -lighting
+    if (C.shape[2], C.shape[1]) != tuple(size):
+        C = resize_image(np.ascontiguousarray(C.transpose(1, 2, 0)), size).transpose(2, 0, 1)
+    return np.ascontiguousarray(C, dtype=np.float32)
 
 
 def skip_notice(report: dict) -> str | None:
