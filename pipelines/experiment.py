@@ -1,23 +1,53 @@
-"""The ablation experiment as a library: appearance flow vs the baseline and the affine brightness
-transformers on synthetic endoscopy (``benchmarks/ablation.py`` is its settings + CLI).
+"""The ablation experiment as a library: appearance flow vs the baseline, the affine brightness
+transformers and the oracle bound on synthetic endoscopy (``benchmarks/ablation.py`` is its
+settings + CLI; ``pipelines.experiment_report`` renders it).
 
 Per lighting set (``severe``, ``endoscope``: the claim; ``constant``: the control) it
 
-1. generates training and held-out sequences (``recon.synth``; ``Setting.scenes`` x seeds),
-2. trains every variant on the same budget through ``pipelines.train.train`` -- the path of
-   ``recon train`` -- from its preset ``configs/<variant>.yaml``, put on the budget with
-   ``dataclasses.replace`` (``variant_config``: only data, sizes, device and step budget change),
-3. evaluates depth (``recon.evaluation.DepthEvaluator``: Table 2 metrics, per-frame median scaling,
+1. generates training, held-out and flow-check sequences (``recon.synth``, every one with the GT
+   intermediates of ``recon synth --intermediates``: the oracle trains on them, the diagnostics
+   and the shared OFNet's stopping rule score against them); a folder written without them, or by
+   another generator version, is regenerated;
+2. trains the shared stages once: a **stage-one OFNet per lighting set** (preset
+   ``configs/stage1.yaml``, seed ``Setting.flow_seed``), checked every ``flow_check_every`` steps
+   on the flow-check pairs (OFNet EPE against the GT flow vs zero flow's, ``recon.diagnostics``)
+   and stopped when the EPE is at most ``flow_target_ratio`` x zero flow's or at
+   ``flow_max_steps`` (whether the target was reached is recorded, never assumed), and a
+   **DepthNet + PoseNet warm-up per (lighting, seed)** (the baseline preset, ``warmup_steps``);
+3. trains every variant once per training seed (``Setting.seeds``: initialisation, data order,
+   augmentation) through ``pipelines.train.train`` -- the path of ``recon train`` -- from its
+   preset ``configs/<variant>.yaml`` put on the budget with ``dataclasses.replace``
+   (``variant_config``). DepthNet + PoseNet start from the seed's warm-up; a variant whose preset
+   has an OFNet (``flow``) stage skips it and starts OFNet from the shared one: its init
+   checkpoint is composed from both (``compose_init``, ``recon.checkpoints``);
+4. evaluates depth (``recon.evaluation.DepthEvaluator``: Table 2 metrics, per-frame median scaling,
    GT capped at 150 mm) and pose (``recon.evaluation.pose_metrics``: the reference's snippet ATE,
-   ``ate_snippet``, mm) on the held-out frames with ``recon.inference.Predictor``, and
-4. compares every variant with the baseline on the same frames (``recon.stats.paired_tests``).
+   ``ate_snippet``, mm) on the held-out frames with ``recon.inference.Predictor``, and, for runs
+   with OFNet, the diagnostics on the held-out pairs (EPE, V's IoU, AFNet C's correlation with the
+   GT brightness change; ``recon.diagnostics.network_scores``);
+5. tabulates per variant the mean over seeds with a 95% t-interval over the seed means, and
+   compares every variant with the baseline by paired tests over (seed, held-out frame) pairs
+   (``recon.stats.paired_by_key``) and over seed means.
 
-Cache layout under ``out``: ``settings.json`` (the pinned ``Setting``), ``data/synthetic/<name>``,
-``runs/<lighting>/_warmup/train`` (shared warm-up), ``runs/<lighting>/<variant>/`` with ``train/``
-(``config.yaml``, ``latest.ckpt``, ``final.ckpt``), ``state.json``, ``eval.json`` and
-``sample.png``, and ``reference/<lighting>.json`` (the constant-depth floor). A run with an
-``eval.json`` is never retrained or re-evaluated; an interrupted training is resumed; the tables
-are always rebuilt from the ``eval.json`` files.
+Cache layout under ``out`` (every step resumable, nothing retrained once finished):
+``settings.json`` (the pinned ``Setting``); ``data/synthetic/<lighting>-<scene>-s<seed>``;
+``runs/<lighting>/_ofnet/`` (``train/``, ``ofnet.ckpt``, ``state.json``: the EPE curve, steps,
+seconds, whether the target was reached, the held-out EPE); ``runs/<lighting>/_warmup/seed<k>/``
+(``train/``, ``state.json``, ``init_with_shared_ofnet.ckpt``); ``runs/<lighting>/<variant>/seed<k>/``
+(``train/``, ``state.json``, ``eval.json``, ``sample.png``); ``reference/<lighting>.json`` (the
+constant-depth floor). The tables are rebuilt from the ``eval.json`` and ``state.json`` files
+alone (~40 kB per run): ``export_results`` copies exactly those into a folder that can be
+committed (``benchmarks/results/ablation_<setting>/``) and tabulated again with ``--cached-only``.
+
+Wall time of the ``cpu`` setting (``benchmarks/ablation.py``; 128x96, width 0.25, batch 4, 1 torch
+thread per process), estimated from steps timed on this 2-core machine under the other sessions'
+load: warm-up / baseline / affine steps ~0.2 s, OFNet (stage 1) ~0.18 s, AM only ~0.33 s, AM + CM
+~0.42 s, oracle ~0.45 s, full ~0.6 s per step; evaluation ~3 s per run. Per lighting set: shared
+OFNet <= 2,000 steps ~6.5 min, three 1,000-step warm-ups ~10 min, 7 variants x 3 seeds x 400 steps
+~52 min: ~70 min, so the whole table (3 lightings) is ~3.5 h of single-process time, and ~1.8 h of
+wall time with ``--jobs 2`` (two worker processes, one per core) when the machine is otherwise idle.
+The lead's subset ``--lighting severe constant --variants baseline full oracle_af --seeds 0 1 2`` is
+~1.5 h single-process, ~0.8 h with ``--jobs 2``.
 """
 
 from __future__ import annotations
@@ -26,6 +56,7 @@ import dataclasses
 import json
 import os
 import platform
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,26 +74,32 @@ VARIANTS: dict[str, tuple[str, str, str]] = {
     "full": ("full", "T5 ID 6", "AM + CM + L_rs + L_ax (full)"),
     "d3vo_affine": ("d3vo_affine", "T6 ID 2", "D3VO-style affine A(Y)"),
     "endosfm_affine": ("endosfm_affine", "T6 ID 3", "Endo-SfM-style affine A(O)"),
+    "oracle_af": ("oracle_af", "--", "Oracle AF (GT brightness change in place of AFNet)"),
 }
+KEY_VARIANTS = ("baseline", "full", "oracle_af")  # trained first: a partial table answers the claim
+FLOW_PRESET = "stage1"  # the shared OFNet's preset (its one stage: objective flow, trains of)
+WARMUP_PRESET = "baseline"
 LIGHTINGS = ("severe", "endoscope", "constant")
 SCENES = ("abdomen", "colon")
 MAX_DEPTH_MM = 150.0
 SNIPPET = SNIPPET_TRACK_LENGTH  # positions per pose window (the reference's track_length)
 CLAIM_REDUCTION = 0.15  # full's Abs Rel at least 15% below the baseline's under ``severe``
 ALPHA = 0.05
+OFNET_CKPT = "ofnet.ckpt"
+INIT_CKPT = "init_with_shared_ofnet.ckpt"
 
 
 @dataclass
 class Setting:
-    """The shared budget of every run (what ``settings.json`` pins)."""
+    """The shared budget of every run (what ``settings.json`` pins; ``seeds`` only as the default
+    selection: every run is per seed, so a folder can gain seeds over several sittings)."""
 
     name: str
     width: int  # network input and generated image width (px, multiple of 32)
     height: int  # (px, multiple of 32)
     net_width: float  # channel multiplier of every network (1.0 = the paper)
     batch_size: int
-    steps: int | None  # optimiser steps of the depth/pose stage (None = ``epochs``)
-    flow_steps: int | None  # steps of the OFNet stage (stage 1) where a variant has one
+    steps: int | None  # optimiser steps of a variant's depth/pose stage (None = ``epochs``)
     epochs: int  # epochs per stage (caps the steps)
     lr: float
     lr_step_epochs: int  # lr x 0.1 every this many epochs
@@ -70,31 +107,40 @@ class Setting:
     test_seeds: list[int]  # held-out seeds (each scene; disjoint from train_seeds)
     train_frames: int  # frames per training sequence
     test_frames: int  # frames per held-out sequence
-    seed: int = 0  # training seed (init, data order, augmentation)
+    seeds: list[int] = field(default_factory=lambda: [0])  # training seeds (init, data order, augmentation)
     checkpoint_every: int = 50  # latest.ckpt every this many steps (resumable)
     num_workers: int = 0  # DataLoader workers (0 on the 2-core CPU)
-    # Steps of a shared warm-up per lighting set: the baseline preset trains DepthNet + PoseNet
-    # once, and every variant (the baseline too) starts its DepthNet + PoseNet from it (0 = none).
-    # The CPU stand-in for the paper's ImageNet start: from scratch, a few hundred CPU steps leave
-    # OFNet without flow, and AFNet then hides the motion instead of calibrating brightness.
+    # Steps of the DepthNet + PoseNet warm-up per (lighting, seed): the baseline preset, from which
+    # every variant of that seed (the baseline too) starts its DepthNet + PoseNet (0 = none). The
+    # CPU stand-in for the paper's ImageNet start.
     warmup_steps: int = 0
     compile_losses: bool = False  # device.compile_losses (same values, ~1.5x faster CPU steps)
     # PoseNet output scale (nets.pose_scale; the paper's 0.001 = None). From scratch with 0.001 the
     # translation outputs need to be large for the synthetic ~2 mm/frame motion, and training
-    # shrinks the depth instead until the disparity sigmoid saturates (measured: a dead DepthNet
-    # under constant lighting, disparity 1.0 everywhere); 0.01 (Monodepth2's) keeps both O(1).
+    # shrinks the depth instead until the disparity sigmoid saturates; 0.01 (Monodepth2's) keeps both O(1).
     pose_scale: float | None = None
     scenes: list[str] = field(default_factory=lambda: list(SCENES))  # synthetic scenes (train and held-out)
+    # The shared stage-one OFNet of a lighting set: at most flow_max_steps (None = ``epochs``),
+    # checked every flow_check_every steps on the flow-check sequences, stopped once its EPE is at
+    # most flow_target_ratio x zero flow's (None: train to the cap). Trained once, with flow_seed.
+    flow_max_steps: int | None = None
+    flow_check_every: int = 250
+    flow_target_ratio: float | None = 0.5
+    flow_seed: int = 0
+    flow_check_seeds: list[int] = field(default_factory=lambda: [200])  # synth seeds (each scene), not trained on
+    flow_check_frames: int = 11
 
     def budget(self) -> str:
         steps = f"{self.steps} steps" if self.steps else f"{self.epochs} epochs"
-        flow = f"{self.flow_steps} steps" if self.flow_steps else f"{self.epochs} epochs"
-        warm = (f"; every variant starts from a shared {self.warmup_steps}-step baseline warm-up of DepthNet + PoseNet"
+        cap = f"{self.flow_max_steps} steps" if self.flow_max_steps else f"{self.epochs} epochs"
+        target = (f"stopped at EPE <= {self.flow_target_ratio:g} x zero flow's (checked every "
+                  f"{self.flow_check_every} steps) or" if self.flow_target_ratio else "trained to")
+        warm = (f"; DepthNet + PoseNet start from a {self.warmup_steps}-step baseline warm-up per (lighting, seed)"
                 if self.warmup_steps else "")
         scale = f", PoseNet output scale {self.pose_scale:g}" if self.pose_scale is not None else ""
         return (f"{self.width}x{self.height}, network width {self.net_width}{scale}, batch {self.batch_size}, "
-                f"lr {self.lr:g}, depth/pose stage {steps}, OFNet stage (stage 1, where used) {flow}, "
-                f"seed {self.seed}{warm}")
+                f"lr {self.lr:g}, depth/pose stage {steps}; a shared stage-one OFNet per lighting set {target} "
+                f"a cap of {cap} (seed {self.flow_seed}){warm}")
 
 
 # --------------------------------------------------------------------------- settings.json
@@ -108,20 +154,21 @@ def load_settings(out: Path, hint: str = "") -> Setting:
     known = {f.name for f in dataclasses.fields(Setting)}
     unknown = sorted(set(data) - known)
     if unknown:
-        raise ReconError(f"{path}: unknown setting(s) {', '.join(unknown)}; written by a newer version?")
+        raise ReconError(f"{path}: unknown setting(s) {', '.join(unknown)}: written by another version of the "
+                         f"experiment; use a new --out")
     return Setting(**data)
 
 
 def pin_settings(out: Path, setting: Setting) -> None:
-    """Refuse to mix budgets in one folder (the cache would compare unlike runs)."""
+    """Refuse to mix budgets in one folder (the cache would compare unlike runs); ``seeds`` may differ."""
     from recon.io import write_json_atomic
 
     path = out / "settings.json"
     want = dataclasses.asdict(setting)
     if path.is_file():
         have = dataclasses.asdict(load_settings(out))
-        if have != want:
-            diff = sorted(k for k in want if have.get(k) != want[k])
+        diff = sorted(k for k in want if k != "seeds" and have.get(k) != want[k])
+        if diff:
             raise ReconError(f"{path}: this folder holds runs with other settings ({', '.join(diff)} differ); "
                              f"use another --out or the same settings")
     else:
@@ -130,52 +177,90 @@ def pin_settings(out: Path, setting: Setting) -> None:
 
 
 # --------------------------------------------------------------------------- data
+@dataclass(frozen=True)
+class Specs:
+    """The sequence specs of one lighting set (``synthetic/<name>`` under ``out/data``)."""
+
+    train: list[str]
+    test: list[str]
+    check: list[str]  # the shared OFNet's flow-check sequences
+
+
 def sequence_name(lighting: str, scene: str, seed: int) -> str:
     return f"{lighting}-{scene}-s{seed}"
 
 
-def sequences(setting: Setting, lighting: str) -> tuple[list[str], list[str]]:
-    """(train names, held-out names) of one lighting set; the same seeds for every lighting."""
-    train = [sequence_name(lighting, sc, s) for sc in setting.scenes for s in setting.train_seeds]
-    test = [sequence_name(lighting, sc, s) for sc in setting.scenes for s in setting.test_seeds]
-    return train, test
+def specs_of(setting: Setting, lighting: str) -> Specs:
+    """The lighting set's specs; the same synth seeds for every lighting."""
+    names = lambda seeds: [f"synthetic/{sequence_name(lighting, sc, s)}" for sc in setting.scenes for s in seeds]  # noqa: E731
+    return Specs(names(setting.train_seeds), names(setting.test_seeds), names(setting.flow_check_seeds))
 
 
-def ensure_data(setting: Setting, lighting: str, data_root: Path) -> tuple[list[str], list[str]]:
-    """Generate the lighting set's sequences under ``data_root/synthetic`` (skips finished ones);
-    returns their (train, held-out) specs for ``recon.data.open_sequence``."""
+def _is_current(folder: Path, frames: int) -> bool:
+    """A finished sequence of this generator version with ``frames`` frames and the GT intermediates."""
+    from recon.synth import sequence_is_current
+
+    if not sequence_is_current(folder, frames):
+        return False
+    return "intermediates" in json.loads((folder / "sequence.json").read_text())
+
+
+def ensure_data(setting: Setting, lighting: str, data_root: Path) -> Specs:
+    """Generate the lighting set's sequences, with intermediates, under ``data_root/synthetic``;
+    a folder without them (or of another generator version or length) is regenerated."""
     from recon.synth import SynthConfig, generate
 
-    train, test = sequences(setting, lighting)
-    for name, frames in [(n, setting.train_frames) for n in train] + [(n, setting.test_frames) for n in test]:
-        out = data_root / "synthetic" / name
-        if (out / "sequence.json").is_file():
+    specs = specs_of(setting, lighting)
+    todo = ([(s, setting.train_frames) for s in specs.train] + [(s, setting.test_frames) for s in specs.test]
+            + [(s, setting.flow_check_frames) for s in specs.check])
+    for spec, frames in todo:
+        out = data_root / spec
+        if _is_current(out, frames):
             continue
-        _, scene, seed = name.split("-")
+        _, scene, seed = Path(spec).name.split("-")
         cfg = SynthConfig(scene=scene, lighting=lighting, frames=frames, width=setting.width,
                           height=setting.height, seed=int(seed[1:]))
-        generate(cfg, out, progress=False, overwrite=True)  # overwrite: a leftover without sequence.json
-    return [f"synthetic/{n}" for n in train], [f"synthetic/{n}" for n in test]
+        generate(cfg, out, progress=False, overwrite=True, intermediates=True)
+    return specs
 
 
 # --------------------------------------------------------------------------- training
-def load_preset(variant: str):
-    """The variant's preset ``TrainConfig`` (``configs/<preset>.yaml``, unchanged)."""
+@dataclass(frozen=True)
+class Init:
+    """The checkpoint a run starts from and the networks taken from it (``InitConfig``)."""
+
+    weights: Path
+    networks: tuple[str, ...]
+
+
+def load_preset(preset: str):
+    """The preset ``TrainConfig`` ``configs/<preset>.yaml``, unchanged."""
     from pipelines.train_config import load_train_config
 
-    preset = REPO / "configs" / f"{VARIANTS[variant][0]}.yaml"
-    if not preset.is_file():
-        raise ReconError(f"{preset}: preset of variant '{variant}' not found; the ablation needs the training "
-                         f"presets in configs/")
-    return load_train_config(preset)
+    path = REPO / "configs" / f"{preset}.yaml"
+    if not path.is_file():
+        raise ReconError(f"{path}: training preset not found; the ablation needs the presets in configs/")
+    return load_train_config(path)
+
+
+def has_flow_stage(cfg) -> bool:
+    """Whether the config trains OFNet in a stage of its own (objective ``flow``)."""
+    return any(st.objective == "flow" for st in cfg.stages)
+
+
+def flow_variants(variants) -> list[str]:
+    """The variants whose preset (where present in configs/) has an OFNet stage: they start from the shared OFNet."""
+    return [v for v in variants if (REPO / "configs" / f"{VARIANTS[v][0]}.yaml").is_file()
+            and has_flow_stage(load_preset(VARIANTS[v][0]))]
 
 
 def variant_config(preset, setting: Setting, train_specs: list[str], data_root: Path, device: str,
-                   threads: int | None, warm_start: Path | None = None):
+                   threads: int | None, seed: int, init: Init | None = None, shared_flow: bool = False,
+                   steps: int | None = None):
     """The preset ``TrainConfig`` on the shared budget: data, sizes, seed, optimiser, checkpoints,
     device and per-stage step budget replaced, everything the variant is about (method switches,
-    losses, stage objectives) kept. ``warm_start``: a checkpoint whose DepthNet + PoseNet every
-    run starts from."""
+    losses, stage objectives) kept. ``shared_flow``: the ``flow`` stages are dropped (OFNet comes
+    from ``init``); ``steps`` replaces the depth/pose budget (the warm-up's)."""
     from pipelines.train_config import resolve
 
     rep = dataclasses.replace
@@ -186,36 +271,168 @@ def variant_config(preset, setting: Setting, train_specs: list[str], data_root: 
                **({"pose_scale": setting.pose_scale} if setting.pose_scale is not None else {}))
     dev = rep(c.device, device=device, **({"threads": threads} if threads else {}),
               **({"compile_losses": True} if setting.compile_losses else {}))
-    init = rep(c.init, weights=str(warm_start), networks=["depth", "pose"]) if warm_start is not None else c.init
+    start = rep(c.init, weights=str(init.weights), networks=list(init.networks)) if init is not None else c.init
     stages = []
     for st in c.stages:
-        steps = setting.flow_steps if st.objective == "flow" else setting.steps
-        stages.append(rep(st, epochs=setting.epochs, **({"max_steps": steps} if steps is not None else {})))
-    cfg = rep(c, data=data, nets=nets, seed=setting.seed, device=dev, init=init, stages=stages,
+        if shared_flow and st.objective == "flow":
+            continue
+        n = setting.flow_max_steps if st.objective == "flow" else (steps if steps is not None else setting.steps)
+        stages.append(rep(st, epochs=setting.epochs, **({"max_steps": n} if n is not None else {})))
+    cfg = rep(c, data=data, nets=nets, seed=seed, device=dev, init=start, stages=stages,
               optim=rep(c.optim, lr=setting.lr, lr_step_epochs=setting.lr_step_epochs),
               checkpoint=rep(c.checkpoint, every_steps=setting.checkpoint_every, per_epoch=False),
               log=rep(c.log, samples_every_steps=0))
     return resolve(cfg)
 
 
-def run_training(variant: str, setting: Setting, train_specs: list[str], data_root: Path, run_dir: Path,
-                 device: str, threads: int | None, progress: bool, warm_start: Path | None = None,
-                 steps: int | None = None) -> dict:
-    """Train (or resume) one variant in ``run_dir/train``; returns {"seconds", "steps", "resumed",
-    "last_losses"}. ``steps`` replaces the setting's depth/pose budget (the warm-up's)."""
+def train_run(cfg, run_dir: Path, progress: bool, stop_after: int | None = None) -> dict:
+    """Train (or resume) ``cfg`` in ``run_dir/train`` until its end or global step ``stop_after``;
+    returns {"seconds", "steps", "resumed", "last_losses", "stopped_early"}."""
     from pipelines.train import FINAL, LATEST, train
 
-    if steps is not None:
-        setting = dataclasses.replace(setting, steps=steps)
-    cfg = variant_config(load_preset(variant), setting, train_specs, data_root, device, threads, warm_start)
     tdir = run_dir / "train"
     resume = (tdir / LATEST).is_file()
     t0 = time.time()
-    result = train(cfg, tdir, resume=resume, progress=progress)
-    if not (tdir / FINAL).is_file():
+    result = train(cfg, tdir, resume=resume, stop_after=stop_after, progress=progress)
+    if not result.stopped_early and not (tdir / FINAL).is_file():
         raise ReconError(f"{tdir}: training ended without {FINAL}; re-run the command to resume it")
     return {"seconds": time.time() - t0, "steps": result.global_step, "resumed": resume,
-            "last_losses": result.last_losses}
+            "last_losses": result.last_losses, "stopped_early": result.stopped_early}
+
+
+def _read_json(path: Path, default: dict) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else default
+
+
+# --------------------------------------------------------------------------- shared stages
+def warmup_dir(out: Path, lighting: str, seed: int) -> Path:
+    return out / "runs" / lighting / "_warmup" / f"seed{seed}"
+
+
+def ofnet_dir(out: Path, lighting: str) -> Path:
+    return out / "runs" / lighting / "_ofnet"
+
+
+def ensure_warmup(out: Path, lighting: str, seed: int, setting: Setting, specs: Specs, device: str,
+                  threads: int | None, progress: bool) -> Path | None:
+    """The (lighting, seed) warm-up's ``final.ckpt`` (trained or resumed first), or None without one."""
+    from recon.io import write_json_atomic
+
+    if not setting.warmup_steps:
+        return None
+    rd = warmup_dir(out, lighting, seed)
+    final = rd / "train" / "final.ckpt"
+    if not final.is_file():
+        rd.mkdir(parents=True, exist_ok=True)
+        state = _read_json(rd / "state.json", {"train_invocations": 0, "train_seconds": 0.0})
+        state["train_invocations"] += 1
+        cfg = variant_config(load_preset(WARMUP_PRESET), setting, specs.train, out / "data", device, threads, seed,
+                             steps=setting.warmup_steps)
+        info = train_run(cfg, rd, progress)
+        state.update(train_seconds=state["train_seconds"] + info["seconds"], steps=info["steps"], seed=seed)
+        write_json_atomic(rd / "state.json", state)
+    return final
+
+
+def flow_epe(weights: Path, pairs: list[dict], device: str) -> dict:
+    """OFNet EPE of ``weights`` against the GT flow of ``pairs`` (``recon.diagnostics.read_pairs``
+    dicts) and zero flow's, px, mean over every pair: {"epe_px", "zero_flow_epe_px", "ratio", "n_pairs"}."""
+    import numpy as np
+
+    from recon.checkpoints import load_networks
+    from recon.diagnostics import flow_scores
+    from recon.inference import Predictor
+
+    networks, _ = load_networks(weights)
+    pred = Predictor(networks, device=device, precision="fp32")
+    of, zero = [], []
+    for gt in pairs:
+        s = flow_scores(pred.flow(gt["source"], gt["target"]), gt)
+        of.append(s["of_epe_px"])
+        zero.append(s["zero_flow_epe_px"])
+    of_mean, zero_mean = float(np.concatenate(of).mean()), float(np.concatenate(zero).mean())
+    return {"epe_px": of_mean, "zero_flow_epe_px": zero_mean, "ratio": of_mean / max(zero_mean, 1e-12),
+            "n_pairs": int(sum(len(x) for x in of))}
+
+
+def _checkpoint_step(path: Path) -> int:
+    from recon.checkpoints import safe_load
+
+    return int(safe_load(path)["train_state"]["global_step"]) if path.is_file() else 0
+
+
+def ensure_ofnet(out: Path, lighting: str, setting: Setting, specs: Specs, device: str, threads: int | None,
+                 progress: bool) -> Path:
+    """The lighting set's shared stage-one OFNet (``_ofnet/ofnet.ckpt``), trained first if needed:
+    in chunks of ``flow_check_every`` steps (``train(stop_after=...)``, resumed exactly), its EPE on
+    the flow-check pairs after each, until ``flow_target_ratio`` is met or the stage ends at its cap.
+    ``state.json``: the curve, steps, seconds, whether the target was reached, the held-out EPE."""
+    from pipelines.train import FINAL, LATEST
+    from recon.checkpoints import load_networks, save_checkpoint
+    from recon.diagnostics import read_pairs
+    from recon.io import write_json_atomic
+
+    rd = ofnet_dir(out, lighting)
+    ckpt, state_path = rd / OFNET_CKPT, rd / "state.json"
+    state = _read_json(state_path, {"preset": f"configs/{FLOW_PRESET}.yaml", "seed": setting.flow_seed,
+                                    "train_invocations": 0, "train_seconds": 0.0, "curve": []})
+    if ckpt.is_file() and "held_out" in state:
+        return ckpt
+    rd.mkdir(parents=True, exist_ok=True)
+    data = out / "data"
+    if not ckpt.is_file():
+        state["train_invocations"] += 1
+        cfg = variant_config(load_preset(FLOW_PRESET), setting, specs.train, data, device, threads, setting.flow_seed)
+        checks = [read_pairs(data / s) for s in specs.check]
+        tdir, every, target = rd / "train", setting.flow_check_every, setting.flow_target_ratio
+        step = _checkpoint_step(tdir / LATEST)
+        while True:
+            info = train_run(cfg, rd, progress, stop_after=(step // every + 1) * every)
+            step = info["steps"]
+            state["train_seconds"] += info["seconds"]
+            weights = tdir / (LATEST if info["stopped_early"] else FINAL)
+            point = {"step": step, **flow_epe(weights, checks, device), "train_seconds": state["train_seconds"]}
+            if not state["curve"] or state["curve"][-1]["step"] != step:
+                state["curve"].append(point)
+            reached = target is not None and point["ratio"] <= target
+            state.update(steps=step, reached_target=reached, target_ratio=target, max_steps=setting.flow_max_steps,
+                         check_every=every, check_sequences=specs.check, mask="GT-visible pixels")
+            write_json_atomic(state_path, state)
+            if reached or not info["stopped_early"]:
+                break
+        networks, meta = load_networks(weights)
+        save_checkpoint(ckpt, networks, meta.get("config") or {}, step=step)
+    state["held_out"] = flow_epe(ckpt, [read_pairs(data / s) for s in specs.test], device)
+    write_json_atomic(state_path, state)
+    return ckpt
+
+
+def compose_init(warmup: Path, ofnet: Path, dst: Path) -> Path:
+    """One init checkpoint: DepthNet + PoseNet of ``warmup``, OFNet of ``ofnet`` (both project
+    checkpoints of the same network sizes), written atomically to ``dst``."""
+    from recon.checkpoints import load_networks, save_checkpoint
+
+    nets, _ = load_networks(ofnet)
+    warm, _ = load_networks(warmup)
+    for name in ("depth", "pose"):
+        getattr(nets, name).load_state_dict(getattr(warm, name).state_dict(), strict=True)
+    return save_checkpoint(dst, nets, {}, composed_from={"depth": warmup.name, "pose": warmup.name, "of": ofnet.name})
+
+
+def variant_init(out: Path, lighting: str, variant: str, seed: int, setting: Setting, specs: Specs, device: str,
+                 threads: int | None, progress: bool) -> Init | None:
+    """Where a variant's run starts: the seed's warm-up (DepthNet + PoseNet) and, for a preset with
+    an OFNet stage, the shared OFNet (composed into one checkpoint); None = the preset's own init."""
+    warm = ensure_warmup(out, lighting, seed, setting, specs, device, threads, progress)
+    if not has_flow_stage(load_preset(VARIANTS[variant][0])):
+        return Init(warm, ("depth", "pose")) if warm is not None else None
+    ofnet = ensure_ofnet(out, lighting, setting, specs, device, threads, progress)
+    if warm is None:
+        return Init(ofnet, ("of",))
+    dst = warmup_dir(out, lighting, seed) / INIT_CKPT
+    if not dst.is_file():
+        compose_init(warm, ofnet, dst)
+    return Init(dst, ("depth", "pose", "of"))
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -252,11 +469,29 @@ def _evaluate_sequence(pred, spec: str, seq, size: tuple[int, int]):
     return rows, excluded, snippets, images
 
 
+def intermediate_diagnostics(pred, folders: list[Path]) -> dict:
+    """Means over the held-out pairs of ``recon.diagnostics.network_scores`` (OFNet EPE and zero
+    flow's, V's IoU, AFNet C's correlation with the GT brightness change) plus ``n_pairs``; {} for a
+    run without OFNet."""
+    import numpy as np
+
+    from recon.diagnostics import network_scores, read_pairs
+
+    scores: dict[str, list] = {}
+    for folder in folders:
+        for k, v in network_scores(pred, read_pairs(folder)).items():
+            scores.setdefault(k, []).append(v)
+    if not scores:
+        return {}
+    cat = {k: np.concatenate(v) for k, v in scores.items()}
+    return {**{k: float(v.mean()) for k, v in cat.items()}, "n_pairs": int(len(next(iter(cat.values()))))}
+
+
 def evaluate_run(weights: Path, test_specs: list[str], data_root: Path, setting: Setting, device: str,
                  sample_png: Path | None = None) -> dict:
     """Depth and pose metrics of one trained run on the held-out sequences: summaries (mean, CI95)
     of the Table 2 metrics over frames and of ``ate_snippet`` (mm) / ``re_snippet`` (radians) over
-    the reference's pose windows, plus the per-frame and per-snippet rows."""
+    the reference's pose windows, the per-frame and per-snippet rows, and the ``diagnostics``."""
     from recon import metrics as M
     from recon.checkpoints import load_networks
     from recon.data import open_sequence
@@ -284,7 +519,8 @@ def evaluate_run(weights: Path, test_specs: list[str], data_root: Path, setting:
     pose_summary = {f"{k}_snippet": summarize([r[k] for r in per_snippet]) for k in ("ate", "re")}
     return {"depth": depth_summary, "pose": pose_summary, "n_frames": len(per_frame),
             "n_snippets": len(per_snippet), "excluded": excluded, "per_frame": per_frame,
-            "per_snippet": per_snippet}
+            "per_snippet": per_snippet,
+            "diagnostics": intermediate_diagnostics(pred, [data_root / s for s in test_specs])}
 
 
 def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict | None:
@@ -301,12 +537,12 @@ def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict
     cache = out / "reference" / f"{lighting}.json"
     if cache.is_file():
         return json.loads(cache.read_text())
-    _, test = sequences(setting, lighting)
-    if not all((out / "data" / "synthetic" / n / "sequence.json").is_file() for n in test):
+    test = specs_of(setting, lighting).test
+    if not all((out / "data" / s / "sequence.json").is_file() for s in test):
         return None
     ev = DepthEvaluator(DepthProtocol(max_depth=MAX_DEPTH_MM), label="constant depth")
-    for name in test:
-        seq = open_sequence(f"synthetic/{name}", out / "data")
+    for spec in test:
+        seq = open_sequence(spec, out / "data")
         for i in range(len(seq)):
             gt = seq.frame(i, size=(setting.width, setting.height)).depth
             ev.add(i, np.ones_like(gt), gt)  # frames without valid GT are skipped
@@ -318,122 +554,172 @@ def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict
 
 
 # --------------------------------------------------------------------------- one run, cached
-def run_dir_of(out: Path, lighting: str, variant: str) -> Path:
-    return out / "runs" / lighting / variant
+def run_dir_of(out: Path, lighting: str, variant: str, seed: int) -> Path:
+    return out / "runs" / lighting / variant / f"seed{seed}"
 
 
-def ensure_warmup(out: Path, lighting: str, setting: Setting, train_specs, device: str, threads: int | None,
-                  progress: bool) -> Path | None:
-    """The shared warm-up checkpoint of a lighting set (trained or resumed first), or None."""
-    if not setting.warmup_steps:
-        return None
-    rd = out / "runs" / lighting / "_warmup"
-    final = rd / "train" / "final.ckpt"
-    if not final.is_file():
-        rd.mkdir(parents=True, exist_ok=True)
-        run_training("baseline", setting, train_specs, out / "data", rd, device, threads, progress,
-                     steps=setting.warmup_steps)
-    return final
-
-
-def _train_cached(out: Path, rd: Path, lighting: str, variant: str, setting: Setting, train_specs, device: str,
-                  threads: int | None, progress: bool) -> dict:
-    """``rd/state.json`` after training/resuming the run unless its ``final.ckpt`` exists."""
+def _train_cached(out: Path, rd: Path, lighting: str, variant: str, seed: int, setting: Setting, specs: Specs,
+                  device: str, threads: int | None, progress: bool) -> tuple[dict, Init | None]:
+    """(``rd/state.json``, the run's init) after training/resuming the run unless its ``final.ckpt`` exists."""
     from recon.io import write_json_atomic
 
     state_path = rd / "state.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {"train_invocations": 0}
+    state = _read_json(state_path, {"train_invocations": 0})
+    init = variant_init(out, lighting, variant, seed, setting, specs, device, threads, progress)
     if not (rd / "train" / "final.ckpt").is_file():
         state["train_invocations"] += 1
         write_json_atomic(state_path, state)
-        warm = ensure_warmup(out, lighting, setting, train_specs, device, threads, progress)
-        info = run_training(variant, setting, train_specs, out / "data", rd, device, threads, progress, warm)
+        preset = load_preset(VARIANTS[variant][0])
+        cfg = variant_config(preset, setting, specs.train, out / "data", device, threads, seed, init,
+                             shared_flow=has_flow_stage(preset))
+        info = train_run(cfg, rd, progress)
         state.setdefault("train_seconds", 0.0)
         state["train_seconds"] += info["seconds"]
         state.update(steps=info["steps"], last_losses=info["last_losses"])
         write_json_atomic(state_path, state)
-    return state
+    return state, init
 
 
-def ensure_run(out: Path, lighting: str, variant: str, setting: Setting, train_specs, test_specs, device: str,
+def ensure_run(out: Path, lighting: str, variant: str, seed: int, setting: Setting, specs: Specs, device: str,
                threads: int | None, progress: bool) -> dict:
     """The cached ``eval.json`` of a run, training/resuming and evaluating it first if needed."""
     from recon.io import write_json_atomic
 
-    rd = run_dir_of(out, lighting, variant)
+    rd = run_dir_of(out, lighting, variant, seed)
     cache = rd / "eval.json"
     if cache.is_file():
         return json.loads(cache.read_text())
     rd.mkdir(parents=True, exist_ok=True)
-    state = _train_cached(out, rd, lighting, variant, setting, train_specs, device, threads, progress)
+    state, init = _train_cached(out, rd, lighting, variant, seed, setting, specs, device, threads, progress)
     t0 = time.time()
-    ev = evaluate_run(rd / "train" / "final.ckpt", test_specs, out / "data", setting, device,
+    ev = evaluate_run(rd / "train" / "final.ckpt", specs.test, out / "data", setting, device,
                       sample_png=rd / "sample.png")
-    record = {"lighting": lighting, "variant": variant, "preset": f"configs/{VARIANTS[variant][0]}.yaml",
-              "setting": setting.name, "train_invocations": state["train_invocations"],
+    start = None if init is None else {"weights": os.path.relpath(init.weights, out), "networks": list(init.networks)}
+    record = {"lighting": lighting, "variant": variant, "seed": seed, "preset": f"configs/{VARIANTS[variant][0]}.yaml",
+              "setting": setting.name, "init": start, "train_invocations": state["train_invocations"],
               "train_seconds": state.get("train_seconds"), "train_steps": state.get("steps"),
               "last_losses": state.get("last_losses"), "eval_seconds": time.time() - t0,
-              "evaluated_at": time.strftime("%Y-%m-%d %H:%M:%S"), "train_sequences": train_specs,
-              "test_sequences": test_specs, **ev}
+              "evaluated_at": time.strftime("%Y-%m-%d %H:%M:%S"), "train_sequences": specs.train,
+              "test_sequences": specs.test, **ev}
     write_json_atomic(cache, record)
     return record
 
 
-def run_order(lightings: list[str], variants: list[str]) -> list[tuple[str, str]]:
-    """Baseline and full model of every lighting set first (the claim and its control), then the
-    other variants: a partial table then already answers the main question."""
-    key = [v for v in ("baseline", "full") if v in variants]
-    first = [(lt, v) for lt in lightings for v in key]
-    return first + [(lt, v) for lt in lightings for v in variants if v not in key]
+def run_order(lightings: list[str], variants: list[str], seeds: list[int]) -> list[tuple[str, str, int]]:
+    """(lighting, variant, seed): baseline, full and oracle of every lighting set and seed first (the
+    claim, its control and its bound), then the other variants."""
+    key = [v for v in KEY_VARIANTS if v in variants]
+    first = [(lt, v, s) for lt in lightings for s in seeds for v in key]
+    return first + [(lt, v, s) for lt in lightings for s in seeds for v in variants if v not in key]
 
 
-def run_all(out: Path, setting: Setting, lightings: list[str], variants: list[str], device: str,
-            threads: int | None, progress: bool) -> None:
-    """Train and evaluate every missing (lighting, variant) run of the table, in ``run_order``."""
+def _task(task: tuple, out: Path, setting: Setting, device: str, threads: int | None, progress: bool) -> None:
+    """One unit of ``run_all``: ("ofnet", lighting), ("warmup", lighting, seed) or ("run", lighting, variant, seed)."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    kind, lighting, *rest = task
+    specs = specs_of(setting, lighting)
+    if kind == "ofnet":
+        ensure_ofnet(out, lighting, setting, specs, device, threads, progress)
+    elif kind == "warmup":
+        ensure_warmup(out, lighting, rest[0], setting, specs, device, threads, progress)
+    else:
+        ensure_run(out, lighting, rest[0], rest[1], setting, specs, device, threads, progress)
+
+
+def run_all(out: Path, setting: Setting, lightings: list[str], variants: list[str], seeds: list[int], device: str,
+            threads: int | None, progress: bool, jobs: int = 1) -> None:
+    """Train and evaluate every missing (lighting, variant, seed) run, in ``run_order``. ``jobs`` > 1:
+    that many worker processes (``threads`` torch threads each), the shared stages first, then the runs."""
     import sys
 
     from tqdm import tqdm
 
-    bar = tqdm(run_order(lightings, variants), desc="ablation runs", unit="run", disable=not progress,
-               file=sys.stderr)
-    specs = {}
-    for lighting, variant in bar:
-        bar.set_postfix_str(f"{lighting}/{variant}")
-        if lighting not in specs:
-            specs[lighting] = ensure_data(setting, lighting, out / "data")
-        train_specs, test_specs = specs[lighting]
-        ensure_run(out, lighting, variant, setting, train_specs, test_specs, device, threads, progress=progress)
+    for lighting in lightings:
+        ensure_data(setting, lighting, out / "data")
+    runs = [("run", lt, v, s) for lt, v, s in run_order(lightings, variants, seeds)]
+    if jobs <= 1:
+        bar = tqdm(runs, desc="ablation runs", unit="run", disable=not progress, file=sys.stderr)
+        for task in bar:
+            bar.set_postfix_str(f"{task[1]}/{task[2]}/seed{task[3]}")
+            _task(task, out, setting, device, threads, progress)
+        return
+    import functools
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    shared = ([("ofnet", lt) for lt in lightings] if flow_variants(variants) else []) + \
+        ([("warmup", lt, s) for lt in lightings for s in seeds] if setting.warmup_steps else [])
+    work = functools.partial(_task, out=out, setting=setting, device=device, threads=threads, progress=False)
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for phase, tasks in (("shared stages", shared), ("ablation runs", runs)):
+            futures = [pool.submit(work, t) for t in tasks]
+            for f in tqdm(futures, desc=phase, unit="task", disable=not progress, file=sys.stderr):
+                f.result()  # re-raises a worker's error (ReconError included)
+            if phase == "shared stages":  # compose the init checkpoints once, here (cheap, cached)
+                for lt in lightings:
+                    for s in seeds:
+                        for v in variants:
+                            variant_init(out, lt, v, s, setting, specs_of(setting, lt), device, threads, False)
 
 
 # --------------------------------------------------------------------------- tables
-def compare_to_baseline(runs: dict[str, dict]) -> dict[str, dict]:
-    """variant -> paired tests of its per-frame Abs Rel against the baseline's on the same frames."""
-    from recon.stats import paired_tests
+SEED_METRICS = (("depth", "abs_rel"), ("depth", "sq_rel"), ("depth", "rmse"), ("depth", "rmse_log"),
+                ("depth", "a1"), ("pose", "ate_snippet"))
+
+
+def seed_summary(by_seed: dict[int, dict]) -> dict:
+    """metric -> ``summarize`` of the runs' means over held-out frames (snippets for pose), one value
+    per seed (mean, and the 95% t-interval over seeds), plus ``per_seed`` {seed: mean}."""
+    from recon.stats import summarize
+
+    out = {}
+    for group, metric in SEED_METRICS:
+        per_seed = {s: rec[group][metric]["mean"] for s, rec in sorted(by_seed.items())}
+        out[metric] = {**summarize(list(per_seed.values())), "per_seed": per_seed}
+    return out
+
+
+def frame_values(by_seed: dict[int, dict], metric: str = "abs_rel") -> dict[tuple, float]:
+    """(seed, sequence, frame) -> the metric of that held-out frame in that seed's run."""
+    return {(s, r["sequence"], r["frame"]): r[metric] for s, rec in by_seed.items() for r in rec["per_frame"]}
+
+
+def compare_to_baseline(runs: dict[str, dict[int, dict]]) -> dict[str, dict]:
+    """variant -> its per-frame Abs Rel against the baseline's, paired by (seed, frame): the same
+    training seed and the same held-out frame (``recon.stats.paired_by_key``), and ``seed_t_test_p``:
+    the paired t-test of the seed means (seeds both have)."""
+    from recon.stats import paired_by_key, paired_tests
 
     base = runs.get("baseline")
-    if base is None:
+    if not base:
         return {}
-    b = {(r["sequence"], r["frame"]): r["abs_rel"] for r in base["per_frame"]}
+    b = frame_values(base)
     out = {}
-    for v, rec in runs.items():
-        if v == "baseline":
+    for v, by_seed in runs.items():
+        a = frame_values(by_seed)
+        if v == "baseline" or not set(a) & set(b):
             continue
-        pairs = [(r["abs_rel"], b[(r["sequence"], r["frame"])]) for r in rec["per_frame"]
-                 if (r["sequence"], r["frame"]) in b]
-        if not pairs:
-            continue
-        a, bb = zip(*pairs)
-        t = paired_tests(a, bb)
-        mean_b = sum(bb) / len(bb)
-        out[v] = {**t, "n_pairs": len(pairs), "rel_change": (sum(a) / len(a) - mean_b) / mean_b}
+        seeds = sorted(set(by_seed) & set(base))
+        seed_p = paired_tests([by_seed[s]["depth"]["abs_rel"]["mean"] for s in seeds],
+                              [base[s]["depth"]["abs_rel"]["mean"] for s in seeds])["t_test_p"]
+        out[v] = {**paired_by_key(a, b), "seed_t_test_p": seed_p, "seeds": seeds}
     return out
 
 
 def claim_verdict(tables: dict[str, dict]) -> dict:
-    """The issue's targets, judged from the measured numbers (None where a run is missing)."""
-    verdict: dict = {"severe": None, "endoscope": None, "constant": None}
+    """The issue's targets for the full model, and the oracle against the baseline, judged from the
+    measured numbers (None where a run is missing)."""
+    verdict: dict = {"severe": None, "endoscope": None, "constant": None, "oracle": {}}
     for lighting in LIGHTINGS:
-        cmp = tables.get(lighting, {}).get("compare", {}).get("full")
+        compare = tables.get(lighting, {}).get("compare", {})
+        oracle = compare.get("oracle_af")
+        if oracle is not None:
+            verdict["oracle"][lighting] = {"rel_change": oracle["rel_change"], "t_test_p": oracle["t_test_p"],
+                                           "beats_baseline": bool(oracle["rel_change"] < 0 and oracle["t_test_p"] < ALPHA)}
+        cmp = compare.get("full")
         if cmp is None:
             continue
         better = cmp["rel_change"] < 0 and cmp["t_test_p"] < ALPHA
@@ -445,9 +731,26 @@ def claim_verdict(tables: dict[str, dict]) -> dict:
         else:
             ok = not worse
         verdict[lighting] = {"holds": bool(ok), "rel_change": cmp["rel_change"], "t_test_p": cmp["t_test_p"],
-                             "wilcoxon_p": cmp["wilcoxon_p"], "significantly_better": bool(better),
-                             "significantly_worse": bool(worse)}
+                             "wilcoxon_p": cmp["wilcoxon_p"], "seed_t_test_p": cmp["seed_t_test_p"],
+                             "significantly_better": bool(better), "significantly_worse": bool(worse)}
     return verdict
+
+
+def gap_limit(table: dict, verdict: dict, lighting: str) -> str | None:
+    """Which part limits the full model's gain under ``lighting``, from the numbers: ``none`` (the
+    target holds), ``ofnet`` (the shared OFNet missed its EPE target: registration and V are noise),
+    ``benchmark`` (even the oracle calibration does not beat the baseline), ``afnet`` (the oracle
+    does, the full model does not), or None when a needed run is missing."""
+    v, oracle, ofnet = verdict.get(lighting), verdict["oracle"].get(lighting), table.get("ofnet")
+    if v is None:
+        return None
+    if v["holds"]:
+        return "none"
+    if ofnet is not None and not ofnet.get("reached_target", False):
+        return "ofnet"
+    if oracle is None:
+        return None
+    return "afnet" if oracle["beats_baseline"] else "benchmark"
 
 
 def load_eval(path: Path) -> dict:
@@ -460,43 +763,77 @@ def load_eval(path: Path) -> dict:
     return rec
 
 
-def build_tables(out: Path, lightings, variants, setting: Setting) -> dict:
-    """Everything the report needs, from the cached eval.json files only."""
+def build_tables(out: Path, lightings, variants, seeds, setting: Setting) -> dict:
+    """Everything the report needs, from the cached eval.json / state.json files only."""
     tables, missing = {}, []
     for lighting in lightings:
-        runs = {}
+        runs: dict[str, dict[int, dict]] = {}
         for v in variants:
-            cache = run_dir_of(out, lighting, v) / "eval.json"
-            if cache.is_file():
-                runs[v] = load_eval(cache)
-            else:
-                missing.append(f"{lighting}/{v}")
-        tables[lighting] = {"runs": runs, "compare": compare_to_baseline(runs),
+            for s in seeds:
+                cache = run_dir_of(out, lighting, v, s) / "eval.json"
+                if cache.is_file():
+                    runs.setdefault(v, {})[s] = load_eval(cache)
+                else:
+                    missing.append(f"{lighting}/{v}/seed{s}")
+        warm = {s: _read_json(warmup_dir(out, lighting, s) / "state.json", {}) for s in seeds}
+        ofnet_state = ofnet_dir(out, lighting) / "state.json"
+        tables[lighting] = {"runs": runs, "summary": {v: seed_summary(r) for v, r in runs.items()},
+                            "compare": compare_to_baseline(runs),
+                            "diagnostics": {v: {s: rec.get("diagnostics") or {} for s, rec in r.items()}
+                                            for v, r in runs.items()},
+                            "ofnet": json.loads(ofnet_state.read_text()) if ofnet_state.is_file() else None,
+                            "warmup": {s: w for s, w in warm.items() if w},
                             "reference": constant_depth_reference(out, lighting, setting)}
-    return {"tables": tables, "missing": missing, "verdict": claim_verdict(tables)}
+    verdict = claim_verdict(tables)
+    verdict["limits"] = {lt: gap_limit(tables[lt], verdict, lt) for lt in lightings}
+    return {"tables": tables, "missing": missing, "verdict": verdict, "seeds": list(seeds)}
 
 
 SUMMARY_RUN_KEYS = ("depth", "pose", "n_frames", "n_snippets", "train_seconds", "train_steps", "eval_seconds",
-                    "train_invocations")
+                    "train_invocations", "diagnostics", "init")
 
 
 def summary_json(result: dict, meta: dict) -> dict:
-    """The small committed summary: meta, missing runs, verdict and per-run summaries (no per-frame rows)."""
-    return {"meta": meta, "missing": result["missing"], "verdict": result["verdict"], "tables": {
-        lt: {"compare": t["compare"], "reference": t["reference"],
-             "runs": {v: {k: r[k] for k in SUMMARY_RUN_KEYS} for v, r in t["runs"].items()}}
-        for lt, t in result["tables"].items()}}
+    """The small committed summary: meta, missing runs, verdict, per-variant seed summaries, shared
+    stages and per-run summaries (no per-frame rows)."""
+    return {"meta": meta, "missing": result["missing"], "verdict": result["verdict"], "seeds": result["seeds"],
+            "tables": {lt: {"summary": t["summary"], "compare": t["compare"], "reference": t["reference"],
+                            "ofnet": t["ofnet"], "warmup": t["warmup"],
+                            "runs": {v: {s: {k: r.get(k) for k in SUMMARY_RUN_KEYS} for s, r in by_seed.items()}
+                                     for v, by_seed in t["runs"].items()}}
+                       for lt, t in result["tables"].items()}}
 
 
-def cached_times(out: Path, result: dict, lightings, variants) -> dict:
-    """Seconds of training and evaluation summed over the tabulated runs, and ``span_seconds``:
-    from the first ``settings.json`` write to the last ``eval.json`` (the wall time of the
-    sittings, data generation included)."""
-    runs = [r for t in result["tables"].values() for r in t["runs"].values()]
-    evals = [run_dir_of(out, lt, v) / "eval.json" for lt in lightings for v in variants]
-    stamps = [p.stat().st_mtime for p in evals if p.is_file()]
+def export_results(out: Path, dst: Path) -> list[Path]:
+    """Copy what the tables are built from (``settings.json``, ``reference/*.json`` and every run's
+    ``eval.json`` / ``state.json``, ~40 kB per run; no checkpoints, no data) into ``dst`` in the same
+    layout, so ``--out dst --cached-only`` rebuilds the report. Returns the copied files."""
+    if dst.resolve() == out.resolve():
+        raise ReconError(f"--export {dst}: that is the --out folder itself; export into another folder")
+    files = [out / "settings.json", *sorted((out / "reference").glob("*.json")),
+             *sorted((out / "runs").glob("*/*/state.json")), *sorted((out / "runs").glob("*/*/*/state.json")),
+             *sorted((out / "runs").glob("*/*/*/eval.json"))]
+    copied = []
+    for f in files:
+        target = dst / f.relative_to(out)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(f, target)
+        copied.append(target)
+    return copied
+
+
+def cached_times(out: Path, result: dict) -> dict:
+    """Seconds summed over the tabulated runs (training, evaluation) and the shared stages (OFNet
+    per lighting set, warm-ups per lighting and seed), and ``span_seconds``: from the
+    ``settings.json`` write to the last ``eval.json`` (the wall time of the sittings)."""
+    tabs = result["tables"].values()
+    runs = [r for t in tabs for by_seed in t["runs"].values() for r in by_seed.values()]
+    stamps = [run_dir_of(out, r["lighting"], r["variant"], r["seed"]) / "eval.json" for r in runs]
+    stamps = [p.stat().st_mtime for p in stamps if p.is_file()]
     return {"train_seconds": sum(r.get("train_seconds") or 0.0 for r in runs),
             "eval_seconds": sum(r.get("eval_seconds") or 0.0 for r in runs),
+            "ofnet_seconds": sum((t["ofnet"] or {}).get("train_seconds", 0.0) for t in tabs),
+            "warmup_seconds": sum(w.get("train_seconds", 0.0) for t in tabs for w in t["warmup"].values()),
             "span_seconds": (max(stamps) - (out / "settings.json").stat().st_mtime) if stamps else 0.0}
 
 

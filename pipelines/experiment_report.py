@@ -1,14 +1,15 @@
 """Rendering of the ablation experiment (``pipelines.experiment``): the sample sheet of one
 held-out frame (PNG) and the Markdown report (``docs/RESULTS.md``) with its tables, verdict and
 notes. Every number comes from the result of ``pipelines.experiment.build_tables``; nothing here
-trains, evaluates or reads a run folder."""
+trains or evaluates (``write_report`` only copies the runs' sample PNGs)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-from pipelines.experiment import ALPHA, CLAIM_REDUCTION, MAX_DEPTH_MM, SNIPPET, VARIANTS, Setting, run_dir_of
+from pipelines.experiment import (ALPHA, CLAIM_REDUCTION, MAX_DEPTH_MM, SNIPPET, VARIANTS, Setting, flow_variants,
+                                  run_dir_of)
 
 
 # --------------------------------------------------------------------------- sample sheet
@@ -96,43 +97,103 @@ def _p(p: float) -> str:
     return f"{p:.2g}" if p >= 1e-4 else f"{p:.1e}"
 
 
+def _num(x, fmt: str = "{:.3f}") -> str:
+    return "--" if x is None else fmt.format(x)
+
+
 def table_lines(result: dict, variants: list[str]) -> list[str]:
-    """The paper-format table of every lighting set (missing runs marked)."""
+    """The paper-format table of every lighting set (mean over seeds [95% CI over seeds]; missing
+    runs marked), then its diagnostics."""
     lines: list[str] = []
+    seeds = result["seeds"]
     for lighting, tab in result["tables"].items():
-        runs, cmp = tab["runs"], tab["compare"]
+        summary, cmp = tab["summary"], tab["compare"]
         role = "control: brightness constancy holds" if lighting == "constant" else "brightness changes"
         lines += [f"## Lighting `{lighting}` ({role})", "",
-                  "| ID | Variant | Abs Rel | Sq Rel | RMSE | RMSE log | δ<1.25 | ATE (mm) | Δ Abs Rel | p (t) | "
-                  "p (Wilcoxon) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| ID | Variant | seeds | Abs Rel | Abs Rel per seed | Sq Rel | RMSE | RMSE log | δ<1.25 | ATE (mm) | "
+                  "Δ Abs Rel | p (t) | p (Wilcoxon) | p (t, seed means) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for var, (_, row_id, label) in VARIANTS.items():
-            if var not in runs:
+            if var not in summary:
                 if var in variants:
-                    lines.append(f"| {row_id} | {label} | *missing* | | | | | | | | |")
+                    lines.append(f"| {row_id} | {label} | 0 | *missing* |" + " |" * 10)
                 continue
-            d, p = runs[var]["depth"], runs[var]["pose"]
-            c = cmp.get(var)
+            m, c = summary[var], cmp.get(var)
+            per_seed = " / ".join(f"{v:.3f}" for v in m["abs_rel"]["per_seed"].values())
             delta = f"{c['rel_change']:+.1%}" if c else "--"
-            pt = _p(c["t_test_p"]) if c else "--"
-            pw = _p(c["wilcoxon_p"]) if c else "--"
-            lines.append(f"| {row_id} | {label} | {_fmt(d['abs_rel'])} | {_fmt(d['sq_rel'])} | {_fmt(d['rmse'], 2)} | "
-                         f"{_fmt(d['rmse_log'])} | {_fmt(d['a1'])} | {_fmt(p['ate_snippet'], 2)} | {delta} | {pt} | {pw} |")
+            ps = (_p(c["t_test_p"]), _p(c["wilcoxon_p"]), _p(c["seed_t_test_p"])) if c else ("--",) * 3
+            lines.append(f"| {row_id} | {label} | {len(m['abs_rel']['per_seed'])} | {_fmt(m['abs_rel'])} | {per_seed} | "
+                         f"{_fmt(m['sq_rel'])} | {_fmt(m['rmse'], 2)} | {_fmt(m['rmse_log'])} | {_fmt(m['a1'])} | "
+                         f"{_fmt(m['ate_snippet'], 2)} | {delta} | {' | '.join(ps)} |")
         ref = tab.get("reference")
         if ref:
             d = ref["depth"]
-            lines.append(f"| -- | *constant depth, median-scaled (no network)* | {_fmt(d['abs_rel'])} | "
+            lines.append(f"| -- | *constant depth, median-scaled (no network)* | -- | {_fmt(d['abs_rel'])} | | "
                          f"{_fmt(d['sq_rel'])} | {_fmt(d['rmse'], 2)} | {_fmt(d['rmse_log'])} | {_fmt(d['a1'])} | "
-                         f"-- | | | |")
-        if runs:
-            any_run = next(iter(runs.values()))
-            lines += ["", f"{any_run['n_frames']} held-out frames, {any_run['n_snippets']} snippets per variant."]
-        lines.append("")
+                         f"-- | | | | |")
+        if tab["runs"]:
+            any_run = next(iter(next(iter(tab["runs"].values())).values()))
+            lines += ["", f"Training seeds {seeds}; {any_run['n_frames']} held-out frames and "
+                          f"{any_run['n_snippets']} pose snippets per run. The constant-depth row's CI is over frames."]
+        lines += [""] + diagnostics_lines(lighting, tab) + [""]
     return lines
 
 
+DIAG_COLUMNS = (  # (header, key in eval.json's diagnostics, format)
+    ("OFNet EPE (px)", "of_epe_px", "{:.2f}"), ("zero-flow EPE (px)", "zero_flow_epe_px", "{:.2f}"),
+    ("V IoU visible", "V_iou_visible", "{:.3f}"), ("V IoU hidden", "V_iou_hidden", "{:.3f}"),
+    ("C corr (perfect C)", "afnet_corr_with_perfect_C", "{:.2f}"),
+    ("C corr, GT registration", "afnet_gt_registration_corr_with_perfect_C", "{:.2f}"),
+    ("residual none (grey)", "residual_none_grey", "{:.2f}"), ("residual AFNet (grey)", "residual_afnet_grey", "{:.2f}"),
+)
+
+
+def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
+    """The shared OFNet's EPE against zero flow's, and per variant with OFNet (per seed, mean) the
+    intermediates against their GT on the held-out pairs."""
+    import numpy as np
+
+    lines = [f"### Diagnostics `{lighting}` (held-out pairs, GT-visible pixels)", ""]
+    of = tab.get("ofnet")
+    if of is None or "held_out" not in of:
+        lines.append("Shared OFNet: not trained yet.")
+    else:
+        h, last = of["held_out"], of["curve"][-1]
+        target = of.get("target_ratio")
+        status = ("no target (trained to the cap)" if target is None else
+                  f"target EPE <= {target:g} x zero flow's **{'reached' if of['reached_target'] else 'NOT reached'}** "
+                  f"on the flow-check pairs (ratio {last['ratio']:.2f} at step {last['step']})")
+        curve = ", ".join(f"{p['step']}: {p['ratio']:.2f}" for p in of["curve"])
+        lines += [f"Shared stage-one OFNet ({of['steps']} steps, {of['train_seconds'] / 60:.1f} min, seed {of['seed']}): "
+                  f"{status}. Held-out EPE {h['epe_px']:.2f} px vs zero flow's {h['zero_flow_epe_px']:.2f} px "
+                  f"(ratio {h['ratio']:.2f}, {h['n_pairs']} pairs). Flow-check ratio by step: {curve}.", ""]
+    diag = {v: d for v, d in tab.get("diagnostics", {}).items() if any(d.values())}
+    if not diag:
+        return lines
+    lines += ["| variant | seed | " + " | ".join(h for h, _, _ in DIAG_COLUMNS) + " |",
+              "|---|---|" + "---|" * len(DIAG_COLUMNS)]
+    for v, by_seed in diag.items():
+        rows = [(str(s), d) for s, d in sorted(by_seed.items()) if d]
+        mean = {k: float(np.mean([d[k] for _, d in rows])) for _, k, _ in DIAG_COLUMNS if all(k in d for _, d in rows)}
+        for name, d in rows + [("mean", mean)]:
+            lines.append(f"| {v} | {name} | " + " | ".join(_num(d.get(k), f) for _, k, f in DIAG_COLUMNS) + " |")
+    lines += ["", "C corr: Pearson correlation of C V with the perfect C = -(GT brightness change); with the GT "
+                  "registration AFNet sees the GT-warped source (what it would give were OFNet perfect). Residual: "
+                  "|brightness + C V| in grey levels (none: the change left uncalibrated)."]
+    return lines
+
+
+LIMITS = {
+    "none": "the target holds",
+    "ofnet": "the shared OFNet (its EPE target was not reached: registration and V feed noise into every AF variant)",
+    "afnet": "AFNet (the oracle calibration beats the baseline, the full model does not)",
+    "benchmark": "the benchmark itself (even the GT brightness change in place of AFNet does not beat the baseline)",
+}
+
+
 def verdict_lines(result: dict) -> list[str]:
-    """One bullet per lighting set: the target, held or not, and the measured numbers."""
+    """One bullet per lighting set (target held or not, with the numbers), the oracle's bound and
+    what limits the gap, all computed from ``result["verdict"]``."""
     targets = [  # (lighting, label when measured, label when missing)
         ("severe", f"**severe** (target: full model's Abs Rel >= {CLAIM_REDUCTION:.0%} below the baseline's, "
                    f"paired t-test p < {ALPHA})",
@@ -142,64 +203,78 @@ def verdict_lines(result: dict) -> list[str]:
         ("constant", "**constant** (control; target: full model not significantly worse than the baseline)",
          "**constant** (the control): not measured yet."),
     ]
+    v = result["verdict"]
     lines: list[str] = []
     for lighting, label, missing in targets:
-        r = result["verdict"].get(lighting)
+        r = v.get(lighting)
         if r is None:
-            lines.append(f"- {missing}")
+            if lighting in result["tables"]:
+                lines.append(f"- {missing}")
             continue
-        change = "measured change" if lighting == "severe" else "change"
-        lines.append(f"- {label}: **{'holds' if r['holds'] else 'does not hold'}** -- "
-                     f"{change} {r['rel_change']:+.1%}, t-test p = {_p(r['t_test_p'])}, "
-                     f"Wilcoxon p = {_p(r['wilcoxon_p'])}.")
+        lines.append(f"- {label}: **{'holds' if r['holds'] else 'does not hold'}** -- change {r['rel_change']:+.1%}, "
+                     f"t-test p = {_p(r['t_test_p'])}, Wilcoxon p = {_p(r['wilcoxon_p'])} (pairs of seed x frame); "
+                     f"t-test over seed means p = {_p(r['seed_t_test_p'])}.")
+    for lighting, o in v.get("oracle", {}).items():
+        if o["beats_baseline"]:
+            how = f"beats the baseline by {-o['rel_change']:.1%}"
+        elif o["rel_change"] > 0 and o["t_test_p"] < ALPHA:
+            how = f"is {o['rel_change']:.1%} worse than the baseline"
+        else:
+            how = f"does not beat the baseline significantly (change {o['rel_change']:+.1%})"
+        lines.append(f"- Under `{lighting}` the oracle {how} (p = {_p(o['t_test_p'])}).")
+    for lighting, limit in v.get("limits", {}).items():
+        if limit is not None:
+            lines.append(f"- What limits the full model under `{lighting}`: {LIMITS[limit]}.")
     return lines
 
 
-def render_report(result: dict, meta: dict, img_links: dict[str, str], extras: list[tuple[dict, dict]] = ()) -> str:
+def render_report(result: dict, meta: dict, img_links: dict[str, str]) -> str:
     """docs/RESULTS.md from the tables (every number from ``result``; nothing hard-coded)."""
     s = meta["setting"]
     scenes = s["scenes"]
-    lines = ["# Results: appearance flow vs baseline and affine brightness on synthetic endoscopy", "",
+    lines = ["# Results: appearance flow vs baseline, affine brightness and the oracle bound on synthetic endoscopy", "",
              f"Generated by `benchmarks/ablation.py` on {meta['generated_at']} from the cached runs in "
-             f"`{meta['out_name']}` (setting `{s['name']}`). Every number below is read from the runs' "
-             f"`eval.json` files; re-run the commands to regenerate them.", ""]
+             f"`{meta['out_name']}` (setting `{s['name']}`, training seeds {meta['seeds']}). Every number below is "
+             f"read from the runs' `eval.json` / `state.json` files; re-run the commands to regenerate them.", ""]
     lines += ["## Verdict", ""] + verdict_lines(result)
     if result["missing"]:
         lines += ["", f"**Incomplete table**: {len(result['missing'])} run(s) missing: "
                       f"{', '.join(result['missing'])}. Finish them with the run command below (it resumes)."]
+    shared = flow_variants(meta["variants"])
     lines += ["", "## Setup", "",
               f"- Budget (identical for every variant): {meta['budget']}.",
               f"- Training data per lighting set: {len(s['train_seeds']) * len(scenes)} sequences "
-              f"(scenes {', '.join(scenes)} x seeds {s['train_seeds']}, {s['train_frames']} frames each); held-out: "
-              f"scenes {', '.join(scenes)} x seeds {s['test_seeds']} ({s['test_frames']} frames each; other meshes, "
-              f"textures and trajectories). Same seeds for every lighting set.",
+              f"(scenes {', '.join(scenes)} x synth seeds {s['train_seeds']}, {s['train_frames']} frames each); held-out: "
+              f"scenes {', '.join(scenes)} x synth seeds {s['test_seeds']} ({s['test_frames']} frames each; other meshes, "
+              f"textures and trajectories); the shared OFNet is checked on synth seeds {s['flow_check_seeds']} "
+              f"({s['flow_check_frames']} frames). Every sequence carries the GT intermediates "
+              f"(`recon synth --intermediates`). Same seeds for every lighting set.",
               f"- Variants are the presets `configs/<variant>.yaml`, trained by `pipelines.train.train` (the path of "
-              f"`recon train`), only data, sizes and the step budget overridden. Variants with an OFNet stage "
-              f"(AM + CM, full) also get the stage-1 OFNet steps.",
-              f"- Depth: Table 2 metrics per frame, per-frame median scaling, GT valid in (0.001, {MAX_DEPTH_MM:g}) mm, "
-              f"mean with 95% t-interval over frames. Pose: the reference's snippet ATE (`ate_snippet` of "
+              f"`recon train`) once per training seed (initialisation, data order, augmentation), only data, sizes and "
+              f"the step budget overridden. Variants with an OFNet stage ({', '.join(shared) or 'none here'}) skip it "
+              f"and start from the lighting set's shared OFNet (`configs/stage1.yaml`, trained once, seed "
+              f"{s['flow_seed']}); DepthNet + PoseNet start from the seed's warm-up.",
+              f"- Depth: Table 2 metrics per frame, per-frame median scaling, GT valid in (0.001, {MAX_DEPTH_MM:g}) mm; "
+              f"a run's value is its mean over held-out frames, a table entry the mean over seeds with the 95% "
+              f"t-interval over seed means. Pose: the reference's snippet ATE (`ate_snippet` of "
               f"`recon.evaluation.pose_metrics`, mm: windows of up to {SNIPPET} positions, least-squares scale, "
-              f"sqrt(sum of squared errors) / positions) of the chained PoseNet motions, mean with 95% CI over snippets. "
+              f"sqrt(sum of squared errors) / positions) of the chained PoseNet motions, likewise over seeds. "
               f"p-values: paired two-sided t-test / Wilcoxon signed-rank of the per-frame Abs Rel against the "
-              f"baseline on the same frames.",
+              f"baseline, pairs = same training seed and same held-out frame (`recon.stats.paired_by_key`), and a "
+              f"paired t-test of the seed means.",
               f"- Machine: {meta['machine']['cpu']} ({meta['machine']['cpu_count']} cores, shared), "
               f"GPU: {meta['machine']['gpu'] or 'none'}; torch {meta['machine']['torch']}, "
-              f"{meta['threads'] or 'default'} torch thread(s).",
-              f"- Wall time: {meta['train_seconds'] / 60:.1f} min training + {meta['eval_seconds'] / 60:.1f} min "
-              f"evaluation summed over the cached runs; {meta['span_seconds'] / 60:.1f} min from the first run's start to "
-              f"the last evaluation (data generation included; longer if spread over sittings).", "",
+              f"{meta['threads'] or 'default'} torch thread(s) per process.",
+              f"- Compute: {meta['train_seconds'] / 60:.1f} min training + {meta['eval_seconds'] / 60:.1f} min "
+              f"evaluation summed over the tabulated runs; shared stages, reported separately: "
+              f"{meta['ofnet_seconds'] / 60:.1f} min of OFNet training (one per lighting set) and "
+              f"{meta['warmup_seconds'] / 60:.1f} min of warm-ups (one per lighting set and seed); "
+              f"{meta['span_seconds'] / 60:.1f} min from the folder's start to the last evaluation (longer if spread "
+              f"over sittings).", "",
               "Commands:", "", "```", meta["run_command"], meta["report_command"], "```", ""]
     lines += table_lines(result, meta["variants"])
-    for extra_result, extra_meta in extras:
-        lines += [f"## Additional run: {extra_meta['budget']}", "",
-                  f"Same data, variants {', '.join(extra_meta['variants'])}, from the cache in "
-                  f"`{extra_meta['out_name']}`; command: `{extra_meta['run_command']}`.", ""]
-        lines += verdict_lines(extra_result)
-        if extra_result["missing"]:
-            lines += ["", f"Missing: {', '.join(extra_result['missing'])} (re-run the command to finish them)."]
-        lines += [""] + [ln.replace("## Lighting", "### Lighting") for ln in table_lines(extra_result, extra_meta["variants"])]
     if img_links:
-        lines += ["## Sample outputs (one held-out frame)", "",
+        lines += ["## Sample outputs (one held-out frame, seed of the first tabulated run)", "",
                   "Target, disparity (magma, 1-99 percentile), appearance flow magnitude |C| (mean over channels, "
                   "scaled to its max) and visibility V (white = visible).", ""]
         for key, link in img_links.items():
@@ -210,58 +285,58 @@ def render_report(result: dict, meta: dict, img_links: dict[str, str], extras: l
 
 def closing_notes(result: dict, setting: Setting) -> str:
     v = result["verdict"]
+    n_seeds = len(result["seeds"])
     parts = []
     if setting.name != "paper":
         parts.append(f"This is the reduced `{setting.name}` setting ({setting.budget()}), far below the paper's "
                      f"budget (320x256, width 1.0, batch 12, 20 + 20 epochs, ImageNet encoders): the networks are "
-                     f"small and trained from scratch for about a thousand steps, so absolute errors are high and "
-                     f"differences between variants are partly training noise (one seed per variant). The `paper` setting runs the same "
-                     f"code at the paper's sizes on a GPU; its numbers are not part of this report.")
+                     f"small and trained from scratch for about a thousand steps, so absolute errors are high. "
+                     f"{n_seeds} training seed(s) per variant: the CI over seeds says how much of a difference is "
+                     f"run-to-run noise. The `paper` setting runs the same code at the paper's sizes on a GPU; its "
+                     f"numbers are not part of this report.")
     for lighting, tab in result["tables"].items():
-        ref, runs = tab.get("reference"), tab["runs"]
-        if not ref or not runs:
+        ref, summary = tab.get("reference"), tab["summary"]
+        if not ref or not summary:
             continue
         floor = ref["depth"]["abs_rel"]["mean"]
-        # "beats" = the variant's whole CI95 lies below the floor's mean (not just a lower mean)
-        below = [v for v, r in runs.items() if r["depth"]["abs_rel"]["ci95"][1] < floor]
+        # "beats" = the variant's CI95 over seeds lies below the floor's mean (not just a lower mean)
+        below = [var for var, m in summary.items() if m["abs_rel"]["ci95"][1] < floor]
         if not below:
-            why = (" Under constant lighting an image is the albedo alone, with no shading cue to depth, which a "
-                   "small from-scratch DepthNet does not get past at this budget." if lighting == "constant" else "")
-            parts.append(f"Under `{lighting}` no variant clearly beats (CI95 below) a median-scaled constant depth map (Abs Rel "
-                         f"{floor:.3f}): at this budget the DepthNets have not learned usable structure yet, so the "
-                         f"comparison says little about the method.{why}")
+            parts.append(f"Under `{lighting}` no variant clearly beats (CI95 below) a median-scaled constant depth map "
+                         f"(Abs Rel {floor:.3f}): at this budget the DepthNets have not learned usable structure, so "
+                         f"the comparison says little about the method.")
         else:
-            parts.append(f"Under `{lighting}` {len(below)} of {len(runs)} variants clearly beat (CI95 below) a median-scaled constant depth "
-                         f"map (Abs Rel {floor:.3f}): {', '.join(below)}.")
+            parts.append(f"Under `{lighting}` {len(below)} of {len(summary)} variants clearly beat (CI95 below) a "
+                         f"median-scaled constant depth map (Abs Rel {floor:.3f}): {', '.join(below)}.")
     sv = v.get("severe")
     if sv is not None and not sv["holds"]:
+        limit = v.get("limits", {}).get("severe")
+        why = {"ofnet": "give OFNet more stage-one steps (--flow-max-steps) until it reaches its EPE target",
+               "afnet": "AFNet's calibration is the gap: a longer stage two or a wider AFNet would be the next budget",
+               "benchmark": "the generator's brightness changes are not what limits depth here (SSIM may absorb "
+                            "them): the benchmark cannot show the claim until its brightness model or lighting "
+                            "presets change (for physical reasons, not tuned towards AF)"}.get(limit, "")
         parts.append(f"The severe-lighting target is missed with the measured change of {sv['rel_change']:+.1%} "
-                     f"(t-test p = {_p(sv['t_test_p'])}). Likely limits: the tiny budget (AFNet and OFNet have to "
-                     f"learn from scratch in the same steps the baseline spends on depth alone; OFNet learns almost "
-                     f"no flow in its stage-one steps, so registration and V are poor), the reduced width "
-                     f"and resolution, and the held-out set size (frames of a sequence are correlated, so the "
-                     f"p-values are optimistic).")
-    elif sv is not None:
-        parts.append("Frames of one sequence are correlated, so the per-frame p-values are optimistic.")
+                     f"(t-test p = {_p(sv['t_test_p'])})" + (f"; from the diagnostics: {why}." if why else "."))
+    parts.append("Frames of one sequence are correlated, so the per-frame p-values are optimistic; the t-test over "
+                 "seed means is the conservative one.")
     return " ".join(parts) or "-"
 
 
-
-
-def write_report(report: Path, img_dir: Path, out: Path, result: dict, meta: dict,
-                 extras: list[tuple[dict, dict]] = ()) -> None:
+def write_report(report: Path, img_dir: Path, out: Path, result: dict, meta: dict) -> None:
     """Write the Markdown report to ``report`` with the sample PNGs of one lighting set (``severe``
-    where measured) copied from the runs in ``out`` to ``img_dir`` and linked relatively."""
+    where measured) and the first tabulated seed copied from the runs in ``out`` to ``img_dir``
+    and linked relatively."""
     from recon.io import write_text_atomic
 
-    variants, lightings = meta["variants"], meta["lightings"]
+    variants, lightings, seed = meta["variants"], meta["lightings"], meta["seeds"][0]
     links = {}
     pick = "severe" if "severe" in lightings else lightings[0]
     for v in variants:
-        src = run_dir_of(out, pick, v) / "sample.png"
+        src = run_dir_of(out, pick, v, seed) / "sample.png"
         if src.is_file():
             img_dir.mkdir(parents=True, exist_ok=True)
             dst = img_dir / f"ablation_{pick}_{v}.png"
             copy_png(src, dst)
-            links[f"{pick} / {VARIANTS[v][2]}"] = os.path.relpath(dst, report.parent)
-    write_text_atomic(report, render_report(result, meta, links, extras))
+            links[f"{pick} / {VARIANTS[v][2]} (seed {seed})"] = os.path.relpath(dst, report.parent)
+    write_text_atomic(report, render_report(result, meta, links))

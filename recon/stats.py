@@ -2,11 +2,13 @@
 
 The paper reports each metric as the mean over frames with a 95% confidence interval and
 paired p-values between methods on the same frames; these are those computations (scipy.stats).
+``paired_by_key`` pairs two sets of per-item values by a key (frame, or seed and frame).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable, Mapping
 
 import numpy as np
 
@@ -63,3 +65,21 @@ def paired_tests(a, b) -> dict[str, float]:
     # zero_method="zsplit" keeps zero differences (split between ranks) instead of dropping them
     out["wilcoxon_p"] = float(stats.wilcoxon(a, b, zero_method="zsplit").pvalue)
     return out
+
+
+def paired_by_key(a: Mapping[Hashable, float], b: Mapping[Hashable, float]) -> dict:
+    """``paired_tests`` of ``a[k]`` vs ``b[k]`` over the keys both hold, in sorted key order.
+
+    a, b: key -> value, the key naming what is paired (e.g. ``(seed, sequence, frame)``: the same
+    training seed and the same held-out frame). Returns ``paired_tests``' entries plus ``n_pairs``,
+    ``mean_a``, ``mean_b`` and ``rel_change`` = (mean_a - mean_b) / mean_b over the paired values.
+    ValueError when no key is shared.
+    """
+    keys = sorted(set(a) & set(b))
+    if not keys:
+        raise ValueError("paired_by_key: the two sets share no key")
+    x = np.array([a[k] for k in keys], dtype=np.float64)
+    y = np.array([b[k] for k in keys], dtype=np.float64)
+    mean_b = float(y.mean())
+    return {**paired_tests(x, y), "n_pairs": len(keys), "mean_a": float(x.mean()), "mean_b": mean_b,
+            "rel_change": (float(x.mean()) - mean_b) / mean_b if mean_b else float("nan")}

@@ -1,8 +1,10 @@
-"""Smoke test of benchmarks/ablation.py: the documented command at --smoke size, end to end,
-its cache (a second invocation retrains nothing) and its statistics against scipy."""
+"""Smoke test of benchmarks/ablation.py: the documented command at --smoke size, end to end (shared
+OFNet and warm-up, per-seed run folders), its cache (a second invocation retrains nothing), the
+export of the committed results, and its statistics against scipy."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -11,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from scipy import stats
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,37 +33,89 @@ def smoke(tmp_path_factory):
             "--report", str(out / "RESULTS.md"), "--json", str(out / "ablation.json"), "--no-progress")
     first = _run(*args)
     assert first.returncode == 0, first.stderr[-3000:]
-    run_dirs = {v: out / "work" / "runs" / "severe" / v for v in ("baseline", "full")}
+    run_dirs = {v: out / "work" / "runs" / "severe" / v / "seed0" for v in ("baseline", "full")}
     stamps = {v: ((d / "eval.json").stat().st_mtime_ns, (d / "train" / "final.ckpt").stat().st_mtime_ns)
               for v, d in run_dirs.items()}
-    second = _run(*args)
-    return {"out": out, "args": args, "first": first, "second": second, "runs": run_dirs, "stamps": stamps}
+    ofnet_stamp = (out / "work" / "runs" / "severe" / "_ofnet" / "ofnet.ckpt").stat().st_mtime_ns
+    second = _run(*args, "--export", str(out / "export"))
+    return {"out": out, "args": args, "first": first, "second": second, "runs": run_dirs, "stamps": stamps,
+            "ofnet_stamp": ofnet_stamp}
+
+
+def _networks(path: Path) -> dict:
+    from recon.checkpoints import safe_load
+
+    return safe_load(path)["networks"]
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_end_to_end_writes_cache_and_report(smoke):
     out = smoke["out"]
     for v, d in smoke["runs"].items():
         rec = json.loads((d / "eval.json").read_text())
-        assert rec["variant"] == v and rec["lighting"] == "severe"
+        assert rec["variant"] == v and rec["lighting"] == "severe" and rec["seed"] == 0
         assert rec["n_frames"] == len(rec["per_frame"]) > 0
         assert (d / "sample.png").is_file()
+    full = json.loads((smoke["runs"]["full"] / "eval.json").read_text())
+    assert {"of_epe_px", "V_iou_visible", "afnet_corr_with_perfect_C"} <= set(full["diagnostics"])
     report = (out / "RESULTS.md").read_text()
     assert "| T5 ID 1 | Baseline" in report and "| T5 ID 6 | AM + CM + L_rs + L_ax (full)" in report
     assert "## Verdict" in report and "Abs Rel" in report and "ATE (mm)" in report
-    # the sample images are copied next to the report and linked relatively
+    assert "### Diagnostics `severe`" in report and "Shared stage-one OFNet" in report
     for link in ("img/ablation_severe_baseline.png", "img/ablation_severe_full.png"):
         assert f"({link})" in report and (out / link).is_file()
 
 
-def test_variants_start_from_the_shared_warm_up(smoke):
-    """Every variant's DepthNet + PoseNet start from the lighting set's one warm-up run."""
+def test_shared_ofnet_stops_at_the_cap_and_records_it(smoke):
+    """2-step cap, checked every step: the zero-initialised OFNet cannot halve zero flow's EPE in two
+    steps, so it stops at the cap and says so (state.json and the report)."""
+    state = json.loads((smoke["out"] / "work" / "runs" / "severe" / "_ofnet" / "state.json").read_text())
+    assert [p["step"] for p in state["curve"]] == [1, 2] and state["steps"] == 2
+    assert state["reached_target"] is False and state["curve"][-1]["ratio"] > 0.5
+    assert state["held_out"]["n_pairs"] > 0 and state["train_seconds"] > 0
+    assert "**NOT reached**" in (smoke["out"] / "RESULTS.md").read_text()
+
+
+def test_variants_start_from_the_shared_stages(smoke):
+    """The baseline starts DepthNet + PoseNet from the seed's warm-up; the full model skips its flow
+    stage and starts from a composed checkpoint: DepthNet + PoseNet of the warm-up, OFNet of the
+    shared one (tensors compared). OFNet stays frozen in stage two, so the full run's OFNet equals
+    the shared one at step 0 and still at the end."""
     import yaml
 
-    warm = smoke["out"] / "work" / "runs" / "severe" / "_warmup" / "train" / "final.ckpt"
-    assert warm.is_file()
-    for v, d in smoke["runs"].items():
-        cfg = yaml.safe_load((d / "train" / "config.yaml").read_text())
-        assert Path(cfg["init"]["weights"]) == warm and cfg["init"]["networks"] == ["depth", "pose"], v
+    runs = smoke["out"] / "work" / "runs" / "severe"
+    warm = runs / "_warmup" / "seed0" / "train" / "final.ckpt"
+    init = runs / "_warmup" / "seed0" / "init_with_shared_ofnet.ckpt"
+    base_cfg = yaml.safe_load((smoke["runs"]["baseline"] / "train" / "config.yaml").read_text())
+    assert Path(base_cfg["init"]["weights"]) == warm and base_cfg["init"]["networks"] == ["depth", "pose"]
+    full_cfg = yaml.safe_load((smoke["runs"]["full"] / "train" / "config.yaml").read_text())
+    assert Path(full_cfg["init"]["weights"]) == init and full_cfg["init"]["networks"] == ["depth", "pose", "of"]
+    assert [st["objective"] for st in full_cfg["stages"]] == ["full"]
+    shared, composed, warm_nets = _networks(runs / "_ofnet" / "ofnet.ckpt"), _networks(init), _networks(warm)
+    assert _same(composed["of"], shared["of"])
+    assert _same(composed["depth"], warm_nets["depth"]) and _same(composed["pose"], warm_nets["pose"])
+    assert _same(_networks(smoke["runs"]["full"] / "train" / "final.ckpt")["of"], shared["of"])
+    assert not _same(composed["depth"], _networks(runs / "_ofnet" / "ofnet.ckpt")["depth"])  # the check can fail
+
+
+def test_shared_ofnet_stops_at_the_target(smoke, tmp_path):
+    """With a target the first check meets (ratio <= 1.0), training stops there, before the cap."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import ablation
+
+    from pipelines import experiment as E
+
+    out = tmp_path / "t"
+    out.mkdir()
+    (out / "data").symlink_to(smoke["out"] / "work" / "data")
+    setting = dataclasses.replace(ablation.SETTINGS["smoke"], flow_target_ratio=1.0)
+    ckpt = E.ensure_ofnet(out, "severe", setting, E.specs_of(setting, "severe"), "cpu", 1, False)
+    state = json.loads((out / "runs" / "severe" / "_ofnet" / "state.json").read_text())
+    assert ckpt.is_file() and state["reached_target"] is True and state["steps"] == 1
+    assert [p["step"] for p in state["curve"]] == [1] and state["curve"][0]["ratio"] <= 1.0
 
 
 def test_rerun_reuses_cache(smoke):
@@ -70,10 +125,26 @@ def test_rerun_reuses_cache(smoke):
         assert (d / "eval.json").stat().st_mtime_ns == eval_mtime, f"{v} was re-evaluated"
         assert (d / "train" / "final.ckpt").stat().st_mtime_ns == ckpt_mtime, f"{v} was retrained"
         assert json.loads((d / "state.json").read_text())["train_invocations"] == 1
+    ofnet = smoke["out"] / "work" / "runs" / "severe" / "_ofnet"
+    assert (ofnet / "ofnet.ckpt").stat().st_mtime_ns == smoke["ofnet_stamp"]
+    assert json.loads((ofnet / "state.json").read_text())["train_invocations"] == 1
+
+
+def test_export_rebuilds_the_same_table(smoke):
+    """--export copies only small files; --cached-only on the export gives the same verdict."""
+    exp = smoke["out"] / "export"
+    files = [p for p in exp.rglob("*") if p.is_file()]
+    assert files and all(p.suffix == ".json" for p in files) and max(p.stat().st_size for p in files) < 200_000
+    res = _run("--out", str(exp), "--cached-only", "--variants", "baseline", "full", "--lighting", "severe",
+               "--json", str(smoke["out"] / "again.json"), "--no-progress", timeout=60)
+    assert res.returncode == 0, res.stderr[-3000:]
+    again = json.loads((smoke["out"] / "again.json").read_text())
+    assert again["verdict"] == json.loads((smoke["out"] / "ablation.json").read_text())["verdict"]
+    assert again["missing"] == []
 
 
 def test_statistics_match_scipy(smoke):
-    """The summary's CI95 and paired p-values, recomputed from the per-frame values with scipy."""
+    """The summary's paired p-values and the run's CI95 over frames, recomputed with scipy."""
     runs = {v: json.loads((d / "eval.json").read_text()) for v, d in smoke["runs"].items()}
     base = {(r["sequence"], r["frame"]): r["abs_rel"] for r in runs["baseline"]["per_frame"]}
     full = {(r["sequence"], r["frame"]): r["abs_rel"] for r in runs["full"]["per_frame"]}
@@ -83,17 +154,20 @@ def test_statistics_match_scipy(smoke):
     b = np.array([base[k] for k in keys])
     summary = json.loads((smoke["out"] / "ablation.json").read_text())
     cmp = summary["tables"]["severe"]["compare"]["full"]
-    d = a - b
-    if np.all(d == 0):
+    assert cmp["n_pairs"] == len(keys)
+    if np.all(a == b):
         assert cmp["t_test_p"] == 1.0
     else:
         assert cmp["t_test_p"] == pytest.approx(stats.ttest_rel(a, b).pvalue, rel=1e-9)
         assert cmp["wilcoxon_p"] == pytest.approx(stats.wilcoxon(a, b, zero_method="zsplit").pvalue, rel=1e-9)
     assert cmp["rel_change"] == pytest.approx((a.mean() - b.mean()) / b.mean(), rel=1e-9)
-    depth = summary["tables"]["severe"]["runs"]["full"]["depth"]["abs_rel"]
+    depth = runs["full"]["depth"]["abs_rel"]
     lo, hi = stats.t.interval(0.95, len(a) - 1, loc=a.mean(), scale=stats.sem(a))
     assert depth["mean"] == pytest.approx(a.mean(), rel=1e-12)
     assert depth["ci95"] == pytest.approx([lo, hi], rel=1e-9)
+    over_seeds = summary["tables"]["severe"]["summary"]["full"]["abs_rel"]
+    assert over_seeds["mean"] == pytest.approx(a.mean(), rel=1e-12)
+    assert over_seeds["ci95"] == pytest.approx([a.mean()] * 2, rel=1e-12)  # one seed: no spread over seeds
 
 
 def test_other_settings_in_same_folder_refused(smoke):

@@ -1,0 +1,97 @@
+"""pipelines.experiment's statistics on hand-built runs (pairing by seed and frame, the CI over
+seeds) and its data check (a sequence without GT intermediates is regenerated)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from pipelines import experiment as E
+from recon.stats import paired_by_key
+
+
+def _run(values: list[float], seq: str = "synthetic/t") -> dict:
+    """A minimal eval.json: per-frame Abs Rel of frames 0, 1, 2 and the run's mean."""
+    return {"per_frame": [{"sequence": seq, "frame": i, "abs_rel": v} for i, v in enumerate(values)],
+            "depth": {k: {"mean": float(np.mean(values))} for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")},
+            "pose": {"ate_snippet": {"mean": 1.0}}}
+
+
+# two seeds x three frames; the variant is better than the baseline within each seed, but seed 1's
+# baseline is much worse than seed 0's: pairing across seeds would compare unlike runs
+BASE = {0: [0.10, 0.20, 0.30], 1: [0.40, 0.50, 0.60]}
+VAR = {0: [0.09, 0.21, 0.27], 1: [0.38, 0.47, 0.59]}
+
+
+def test_compare_pairs_by_seed_and_frame():
+    runs = {"baseline": {s: _run(v) for s, v in BASE.items()}, "full": {s: _run(v) for s, v in VAR.items()}}
+    cmp = E.compare_to_baseline(runs)["full"]
+    a = np.array(VAR[0] + VAR[1])  # (seed, frame) order, by hand
+    b = np.array(BASE[0] + BASE[1])
+    assert cmp["n_pairs"] == 6 and cmp["seeds"] == [0, 1]
+    assert cmp["t_test_p"] == pytest.approx(stats.ttest_rel(a, b).pvalue, rel=1e-12)
+    assert cmp["wilcoxon_p"] == pytest.approx(stats.wilcoxon(a, b, zero_method="zsplit").pvalue, rel=1e-12)
+    assert cmp["mean_diff"] == pytest.approx(np.mean(a - b), rel=1e-12)
+    assert cmp["rel_change"] == pytest.approx((a.mean() - b.mean()) / b.mean(), rel=1e-12)
+    seed_means = [np.mean(VAR[0]), np.mean(VAR[1])], [np.mean(BASE[0]), np.mean(BASE[1])]
+    assert cmp["seed_t_test_p"] == pytest.approx(stats.ttest_rel(*seed_means).pvalue, rel=1e-12)
+    # the test can tell: pairing seed 0 of the variant with seed 1 of the baseline (and vice versa)
+    crossed = np.array(BASE[1] + BASE[0])
+    assert abs(stats.ttest_rel(a, crossed).pvalue - cmp["t_test_p"]) > 1e-3
+    # pairing by frame alone (the seed dropped from the key) keeps one seed per frame: 3 pairs, not 6
+    by_frame = paired_by_key({i: v for s in VAR for i, v in enumerate(VAR[s])},
+                             {i: v for s in BASE for i, v in enumerate(BASE[s])})
+    assert by_frame["n_pairs"] == 3
+
+
+def test_compare_uses_only_shared_seeds_and_frames():
+    """A seed the baseline lacks is not paired; nor is a frame one run excluded."""
+    var = {0: _run(VAR[0]), 1: _run(VAR[1]), 2: _run([0.5, 0.5, 0.5])}
+    base = {0: _run(BASE[0]), 1: _run(BASE[1])}
+    base[1]["per_frame"] = base[1]["per_frame"][:2]  # frame 2 of seed 1 excluded from the baseline
+    cmp = E.compare_to_baseline({"baseline": base, "full": var})["full"]
+    a, b = np.array(VAR[0] + VAR[1][:2]), np.array(BASE[0] + BASE[1][:2])
+    assert cmp["n_pairs"] == 5 and cmp["seeds"] == [0, 1]
+    assert cmp["t_test_p"] == pytest.approx(stats.ttest_rel(a, b).pvalue, rel=1e-12)
+
+
+def test_seed_summary_is_a_t_interval_over_seed_means():
+    by_seed = {s: _run(v) for s, v in {0: [0.1, 0.2], 3: [0.4, 0.4], 7: [0.2, 0.3]}.items()}
+    m = E.seed_summary(by_seed)["abs_rel"]
+    means = np.array([0.15, 0.4, 0.25])
+    lo, hi = stats.t.interval(0.95, 2, loc=means.mean(), scale=stats.sem(means))
+    assert m["mean"] == pytest.approx(means.mean(), rel=1e-12)
+    assert m["ci95"] == pytest.approx([lo, hi], rel=1e-9)
+    assert list(m["per_seed"]) == [0, 3, 7] and m["per_seed"][3] == pytest.approx(0.4)
+
+
+def test_verdict_has_the_oracle_and_the_limit():
+    """Oracle 20% better than the baseline (p < 0.05), full model no better: AFNet is the limit."""
+    frames = np.linspace(0.1, 0.3, 12)
+    rng = np.random.default_rng(0)
+    base = {0: _run(list(frames))}
+    oracle = {0: _run(list(frames * 0.8 + rng.normal(0, 1e-3, 12)))}
+    full = {0: _run(list(frames + rng.normal(0, 1e-3, 12)))}
+    compare = E.compare_to_baseline({"baseline": base, "full": full, "oracle_af": oracle})
+    tables = {"severe": {"compare": compare, "ofnet": {"reached_target": True}}}
+    v = E.claim_verdict(tables)
+    assert v["oracle"]["severe"]["beats_baseline"] and v["oracle"]["severe"]["rel_change"] == pytest.approx(-0.2, abs=0.01)
+    assert not v["severe"]["holds"]
+    assert E.gap_limit(tables["severe"], v, "severe") == "afnet"
+    tables["severe"]["ofnet"] = {"reached_target": False}
+    assert E.gap_limit(tables["severe"], v, "severe") == "ofnet"
+
+
+def test_sequences_without_intermediates_are_not_current(tmp_path):
+    from recon.synth import SynthConfig, generate
+
+    cfg = SynthConfig(frames=2, width=64, height=64, seed=3)
+    generate(cfg, tmp_path / "plain", progress=False)
+    generate(cfg, tmp_path / "with", progress=False, intermediates=True)
+    assert not E._is_current(tmp_path / "plain", 2)
+    assert E._is_current(tmp_path / "with", 2) and not E._is_current(tmp_path / "with", 3)
+    assert "intermediates" in json.loads((tmp_path / "with" / "sequence.json").read_text())
+    assert not E._is_current(tmp_path / "missing", 2)
