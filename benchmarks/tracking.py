@@ -61,6 +61,8 @@ def main() -> int:
     ap.add_argument("--size", default="160x128", help="WxH (the demo model's size)")
     ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior"])
     ap.add_argument("--depth", nargs="+", default=["gt", "net"], choices=["gt", "net"])
+    ap.add_argument("--sequences", nargs="+", default=None, metavar="SCENE:LIGHTING:SEED",
+                    help="instead of the held-out four, e.g. abdomen:endoscope:311 (for tuning)")
     ap.add_argument("--data-root", default=None, help="where the sequences are generated (default: a temp dir)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "tracking.json"))
     args = ap.parse_args()
@@ -73,7 +75,9 @@ def main() -> int:
     root = Path(args.data_root or tmp.name)
     results, t0 = [], time.perf_counter()
     machine = _machine()
-    for scene, lighting, seed in SEQUENCES:
+    sequences = SEQUENCES if not args.sequences else [(a, b, int(c)) for a, b, c in
+                                                       (x.split(":") for x in args.sequences)]
+    for scene, lighting, seed in sequences:
         name = f"trk_{scene}_{lighting}_{seed}_{args.frames}"
         folder = root / "synthetic" / name
         if not sequence_is_current(folder, args.frames):

@@ -74,10 +74,12 @@ class TrackingConfig:
     """Refining each frame's pose against the model fused so far (``recon.tracking``), starting from
     PoseNet's motion; a frame whose alignment is poor keeps the PoseNet motion (a counted fallback)."""
 
-    method: Literal["none", "icp", "icp-prior"] = option(
+    method: Literal["none", "icp", "icp-prior", "photo"] = option(
         "none", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
         "against the ray-cast TSDF, PoseNet's motion as the initial guess; icp-prior = the same with a prior "
-        "pulling towards PoseNet's motion (--track-prior-*: network depth biases ICP)", flag="tracking")
+        "pulling towards PoseNet's motion (--track-prior-*: network depth biases ICP); photo = direct "
+        "(photometric) alignment of each frame to the last keyframe with its depth, brightness gain/offset "
+        "and a depth-contrast correction estimated", flag="tracking")
     iterations: int = option(10, "Gauss-Newton iterations per frame", flag="track-iterations")
     pixel_step: int | None = option(None, "use every N-th pixel of the frame's depth", flag="track-step",
                                     default_text="about 3,000 points a frame")
@@ -89,8 +91,9 @@ class TrackingConfig:
                                 flag="track-min-fitness")
     max_residual: float = option(3.0, "fall back when the inliers' RMS point-to-plane residual exceeds this "
                                       "many voxels", flag="track-max-residual")
-    max_correction: float = option(0.05, "fall back when ICP moves the camera by more than this fraction of "
-                                         "the median scene depth", flag="track-max-correction")
+    max_correction: float | None = option(None, "fall back when the alignment moves the camera by more than "
+                                                "this fraction of the median scene depth",
+                                          flag="track-max-correction", default_text="0.05 (icp), 0.2 (photo)")
     max_rotation: float = option(3.0, "fall back when ICP rotates the camera by more than this (degrees)",
                                  flag="track-max-rotation")
     prior_rotation: float = option(0.2, "icp-prior: 1-sigma of PoseNet's per-frame rotation error (degrees)",
@@ -98,6 +101,12 @@ class TrackingConfig:
     prior_translation: float = option(0.005, "icp-prior: 1-sigma of PoseNet's per-frame translation error, as "
                                              "a fraction of the median scene depth",
                                       flag="track-prior-translation")
+    keyframe_distance: float = option(0.05, "photo: a new reference keyframe once the camera is this fraction of "
+                                            "the median depth away from the last one", flag="track-keyframe-distance")
+    keyframe_rotation: float = option(5.0, "photo: ... or has turned this much from it (degrees)",
+                                      flag="track-keyframe-rotation")
+    photo_points: int = option(3000, "photo: textured pixels per pyramid level of a keyframe",
+                               flag="track-photo-points")
 
 
 @dataclass

@@ -97,6 +97,15 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
     return axis * angle
 
 
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """(4, 4) with its rotation block projected onto SO(3) (SVD): composed small-step rotations
+    drift off orthonormality, and ``invert_transform_np`` (R^T) would then amplify it."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.array(T, np.float64)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
 def _se3(xi: np.ndarray) -> np.ndarray:
     """Twist (6,) = (rotation vector, translation) -> (4, 4) (rotation exact, translation first order)."""
     T = np.eye(4)
@@ -164,6 +173,247 @@ def icp_point_to_plane(points: np.ndarray, vertex: np.ndarray, normal: np.ndarra
     return ICPResult(T, fitness, residual, n_pts, it, singular)
 
 
+# -- photometric (direct) alignment -------------------------------------------------------------
+LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+# Direct alignment compares log-grey images high-passed by this Gaussian (pixels of each level): the light
+# moves with an endoscope, so shading (inverse-square falloff, vignetting fixed in the image, incidence) changes
+# smoothly between frames while the texture does not; raw grey levels biased the pose (0.37 mm against
+# 0.02-0.05 mm with this filter on one-frame pairs with GT depth, tuning seeds 311-312; sigma 1-3 alike).
+PHOTO_HIGHPASS_SIGMA = 2.0
+PHOTO_LOG_EPS = 0.02  # grey-level floor of the log (dark pixels would amplify noise)
+
+
+def gray_pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+    """image (H, W, 3) RGB [0, 1] -> ``levels`` (H_l, W_l) float32 images, full size first, each next
+    one half the size (Gaussian ``pyrDown`` of the luma), each then log(grey + eps) minus its Gaussian
+    blur (``PHOTO_HIGHPASS_SIGMA``): texture kept, smooth shading changes removed."""
+    import cv2
+
+    g = np.ascontiguousarray(np.asarray(image, np.float32) @ LUMA)
+    pyr = [g]
+    for _ in range(levels - 1):
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    out = []
+    for g in pyr:
+        L = np.log(g + np.float32(PHOTO_LOG_EPS))
+        out.append(L - cv2.GaussianBlur(L, (0, 0), PHOTO_HIGHPASS_SIGMA, borderType=cv2.BORDER_REPLICATE))
+    return out
+
+
+def _gradients(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Central differences (per pixel) of (H, W) float32: (d/du, d/dv)."""
+    import cv2
+
+    return (cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5),
+            cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5))
+
+
+def _level_K(K: np.ndarray, level: int) -> np.ndarray:
+    """Intrinsics (3, 3) of pyramid level ``level`` (pixel centres: u_l = (u + 0.5) / 2^l - 0.5)."""
+    s = 0.5 ** level
+    Kl = np.array(K, np.float64)
+    Kl[:2, :2] *= s
+    Kl[:2, 2] = (Kl[:2, 2] + 0.5) * s - 0.5
+    return Kl
+
+
+@dataclass
+class PhotoReference:
+    """A reference (key) frame for direct alignment. Per pyramid level (full size first): points
+    (M, 3) in its camera frame (the units of the depth it was built from) and their grey values (M,)."""
+
+    points: list[np.ndarray]
+    values: list[np.ndarray]
+
+
+def photo_reference(image: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int, max_points: int,
+                    min_level: int = 0) -> PhotoReference:
+    """Select textured pixels of a frame with depth for ``photometric_align``.
+
+    image: (H, W, 3) RGB [0, 1]; depth: (H, W) (0 / non-finite = unknown); K: (3, 3). On each level
+    >= ``min_level``, pixels with valid depth whose gradient magnitude is above the level's median,
+    away from the border and from saturated (specular) pixels, at most ``max_points`` spread evenly."""
+    import cv2
+
+    pyr = gray_pyramid(image, levels)
+    d0 = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    pts, vals = [], []
+    for lvl, g in enumerate(pyr):
+        if lvl < min_level:
+            pts.append(np.zeros((0, 3)))
+            vals.append(np.zeros(0, np.float32))
+            continue
+        h, w = g.shape
+        # depth at the level: nearest, and unknown where any full-size pixel of the cell is unknown
+        d = cv2.resize(d0, (w, h), interpolation=cv2.INTER_NEAREST)
+        known = cv2.resize((d0 > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.999
+        gu, gv = _gradients(g)
+        mag = np.hypot(gu, gv)
+        ok = known & (d > 0)
+        ok[:2], ok[-2:], ok[:, :2], ok[:, -2:] = False, False, False, False
+        if not ok.any():
+            pts.append(np.zeros((0, 3)))
+            vals.append(np.zeros(0, np.float32))
+            continue
+        ok &= mag >= np.median(mag[ok])
+        v, u = np.nonzero(ok)
+        if len(u) > max_points:
+            keep = np.linspace(0, len(u) - 1, max_points).astype(np.int64)
+            v, u = v[keep], u[keep]
+        Kl = _level_K(K, lvl)
+        z = d[v, u].astype(np.float64)
+        pts.append(np.stack([(u - Kl[0, 2]) / Kl[0, 0] * z, (v - Kl[1, 2]) / Kl[1, 1] * z, z], axis=1))
+        vals.append(g[v, u])
+    return PhotoReference(pts, vals)
+
+
+@dataclass
+class PhotoResult:
+    """T: (4, 4) reference camera -> current camera; fitness: fraction of the finest level's points
+    that land in the current image; residual: robust RMS grey-level residual there ([0, 1] units);
+    residual_init: the same at ``T_init`` (no brightness correction); brightness: (gain, offset) of
+    the reference's grey values; singular: an ill-conditioned system."""
+
+    T: np.ndarray
+    fitness: float
+    residual: float
+    residual_init: float
+    brightness: tuple[float, float]
+    singular: bool = False
+    contrast: float | None = None
+
+
+def _warp(points: np.ndarray, T: np.ndarray, Kl: np.ndarray, w: int, h: int):
+    q = points @ T[:3, :3].T + T[:3, 3]
+    z = q[:, 2]
+    ok = z > 1e-9
+    zs = np.where(ok, z, 1.0)
+    u = q[:, 0] / zs * Kl[0, 0] + Kl[0, 2]
+    v = q[:, 1] / zs * Kl[1, 1] + Kl[1, 2]
+    ok &= (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+    return q, u, v, ok
+
+
+def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.remap(img, u.astype(np.float32)[None], v.astype(np.float32)[None], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)[0]
+
+
+def _contrast_points(P: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points P (M, 3) (median depth ~1) with their inverse depth rho = 1 / z stretched about 1 by
+    (1 + c): rho' = 1 + (1 + c) (rho - 1), along their rays. Returns (points (M, 3), d points / d c)."""
+    rho = 1.0 / P[:, 2]
+    rho_c = np.maximum(1.0 + (1.0 + c) * (rho - 1.0), 0.05)
+    pts = P * (rho / rho_c)[:, None]
+    return pts, -P * (rho * (rho - 1.0) / rho_c ** 2)[:, None]
+
+
+def _robust_rms(r: np.ndarray) -> float:
+    """RMS of residuals clipped at 3 robust sigmas (MAD)."""
+    clip = 3 * 1.4826 * np.median(np.abs(r)) + 1e-12
+    return float(np.sqrt(np.mean(np.minimum(r ** 2, clip ** 2))))
+
+
+def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_init: np.ndarray | None = None,
+                      iterations: int = 8, min_level: int = 0, contrast: float | None = None) -> PhotoResult:
+    """Direct alignment of a frame to a reference: Gauss-Newton on SE(3) and an affine brightness
+    (gain, offset) of the reference's grey values, coarse to fine, Huber weights (threshold from the
+    residuals' MAD, so it adapts to noise and lighting).
+
+    ref: ``photo_reference`` of the reference frame; image: (H, W, 3) RGB [0, 1] of the current frame
+    (same size and K (3, 3) as the reference); T_init: (4, 4) initial reference -> current camera.
+    contrast: None, or the initial c of a correction of the reference's depth estimated with the
+    pose: inverse depth stretched about its median by (1 + c) (a monocular network's depth range is
+    often compressed or stretched; its median is fixed by the scale).
+    Residual per point: I_cur(pi(T p)) - ((1 + a) I_ref + b). Returns ``PhotoResult``."""
+    levels = len(ref.points)
+    pyr = gray_pyramid(image, levels)
+    T = np.eye(4) if T_init is None else np.array(T_init, np.float64)
+    if not any(len(p) for p in ref.points[min_level:]):
+        return PhotoResult(T, 0.0, float("inf"), float("inf"), (0.0, 0.0), True)
+    # work in units of the reference's median depth so that rotation and translation steps are alike
+    s = float(np.median(np.concatenate([p[:, 2] for p in ref.points if len(p)])))
+    T[:3, 3] /= s
+    T0 = T.copy()
+    n_par = 8 if contrast is None else 9
+    x_extra = np.zeros(n_par - 6)  # (a, b[, c])
+    if contrast is not None:
+        x_extra[2] = contrast
+    singular = False
+    for lvl in range(levels - 1, min_level - 1, -1):
+        if len(ref.points[lvl]) < 10:
+            continue
+        P = ref.points[lvl] / s
+        g = pyr[lvl]
+        h, w = g.shape
+        gu, gv = _gradients(g)
+        Kl = _level_K(K, lvl)
+        Iref = ref.values[lvl].astype(np.float64)
+        for _ in range(iterations):
+            Pc, dPc = _contrast_points(P, x_extra[2]) if contrast is not None else (P, None)
+            q, u, v, ok = _warp(Pc, T, Kl, w, h)
+            if ok.sum() < 10:
+                singular = True
+                break
+            qi, ui, vi, Ir = q[ok], u[ok], v[ok], Iref[ok]
+            r = _sample(g, ui, vi).astype(np.float64) - ((1.0 + x_extra[0]) * Ir + x_extra[1])
+            sigma = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-4
+            wgt = np.minimum(1.0, 1.345 * sigma / np.maximum(np.abs(r), 1e-12))
+            Gu = _sample(gu, ui, vi).astype(np.float64) * Kl[0, 0]
+            Gv = _sample(gv, ui, vi).astype(np.float64) * Kl[1, 1]
+            iz = 1.0 / qi[:, 2]
+            # d I / d q: (gu fx / z, gv fy / z, -(gu fx x + gv fy y) / z^2)
+            gq = np.stack([Gu * iz, Gv * iz, -(Gu * qi[:, 0] + Gv * qi[:, 1]) * iz * iz], axis=1)
+            cols = [np.cross(qi, gq), gq, -Ir[:, None], -np.ones((len(r), 1))]
+            if contrast is not None:
+                cols.append(np.einsum("ij,ij->i", gq, dPc[ok] @ T[:3, :3].T)[:, None])
+            J = np.concatenate(cols, axis=1)
+            A = J.T @ (J * wgt[:, None])
+            b = -J.T @ (wgt * r)
+            A[np.diag_indices(n_par)] *= 1.0 + 1e-6  # Levenberg damping against near-singular directions
+            ev = np.linalg.eigvalsh(A)
+            if ev[0] <= 1e-12 * max(ev[-1], 1e-30):
+                singular = True
+                break
+            dx = np.linalg.solve(A, b)
+            T = _se3(dx[:6]) @ T
+            x_extra += dx[6:]
+            if contrast is not None:
+                x_extra[2] = float(np.clip(x_extra[2], -0.8, 4.0))
+            if np.linalg.norm(dx[:3]) < 1e-5 and np.linalg.norm(dx[3:6]) < 1e-5:
+                break
+    # diagnostics on the finest level used, at the result and at T_init
+    g = pyr[min_level]
+    h, w = g.shape
+    Kl = _level_K(K, min_level)
+    P = ref.points[min_level] / s
+    Iref = ref.values[min_level].astype(np.float64)
+    Pc = _contrast_points(P, x_extra[2])[0] if contrast is not None else P
+    P0 = _contrast_points(P, contrast)[0] if contrast is not None else P
+    _, u, v, ok = _warp(Pc, T, Kl, w, h)
+    _, u0, v0, ok0 = _warp(P0, T0, Kl, w, h)
+    fitness = float(ok.mean()) if len(ok) else 0.0
+    res = _robust_rms(_sample(g, u[ok], v[ok]) - ((1.0 + x_extra[0]) * Iref[ok] + x_extra[1])) if ok.any() else np.inf
+    res0 = _robust_rms(_sample(g, u0[ok0], v0[ok0]) - Iref[ok0]) if ok0.any() else np.inf
+    T = _rigid(T)
+    T[:3, 3] *= s
+    return PhotoResult(T, fitness, res, res0, (float(x_extra[0]), float(x_extra[1])), singular,
+                       None if contrast is None else float(x_extra[2]))
+
+
+def max_correction(cfg) -> float:
+    """The largest plausible correction of PoseNet's motion, as a fraction of the median depth:
+    ``--track-max-correction``, else 0.05 for ICP and 0.2 for photo (PoseNet's per-frame error alone
+    reached 5 % of the median depth on colon sequences, where 0.05 rejected correct alignments)."""
+    if cfg.max_correction is not None:
+        return float(cfg.max_correction)
+    return 0.2 if cfg.method == "photo" else 0.05
+
+
 def validate(cfg) -> None:
     """One-line ``ReconError`` for tracking settings no data could make valid."""
     from recon.errors import ReconError
@@ -171,9 +421,12 @@ def validate(cfg) -> None:
     checks = [(cfg.iterations >= 1, f"--track-iterations {cfg.iterations}: must be >= 1"),
               (cfg.pixel_step is None or cfg.pixel_step >= 1, f"--track-step {cfg.pixel_step}: must be >= 1"),
               (cfg.min_points >= 6, f"--track-min-points {cfg.min_points}: must be >= 6 (six unknowns)"),
-              (0.0 <= cfg.min_fitness <= 1.0, f"--track-min-fitness {cfg.min_fitness}: must be in 0-1")]
+              (0.0 <= cfg.min_fitness <= 1.0, f"--track-min-fitness {cfg.min_fitness}: must be in 0-1"),
+              (cfg.photo_points >= 50, f"--track-photo-points {cfg.photo_points}: must be >= 50")]
     for name, value in (("--track-max-distance", cfg.max_distance), ("--track-max-residual", cfg.max_residual),
-                        ("--track-max-correction", cfg.max_correction), ("--track-max-rotation", cfg.max_rotation),
+                        ("--track-max-correction", max_correction(cfg)), ("--track-max-rotation", cfg.max_rotation),
+                        ("--track-keyframe-distance", cfg.keyframe_distance),
+                        ("--track-keyframe-rotation", cfg.keyframe_rotation),
                         ("--track-prior-rotation", cfg.prior_rotation),
                         ("--track-prior-translation", cfg.prior_translation)):
         checks.append((np.isfinite(value) and value > 0, f"{name} {value}: must be a positive number"))
@@ -214,11 +467,24 @@ class ModelTracker:
         self.log = TrackingLog()
         self.n_fallbacks = 0
         self.last: dict = {}
+        self.photo = cfg.method.startswith("photo")
+        self.ref: PhotoReference | None = None  # photo: the reference keyframe (points in run units)
+        self.ref_T: np.ndarray | None = None  # its refined T_world_cam, run units
+        self.ref_index = -1
+        self.ref_median = 1.0  # its median depth, run units
+        self.last_fitness = 1.0
+        self.contrast = 0.0  # photo: the depth-contrast correction (``photometric_align``), carried on
+        w = int(size[0])
+        self.photo_levels = max(1, int(np.floor(np.log2(max(w, 40) / 40.0))) + 1)  # coarsest level >= 40 px wide
+        self.photo_min_level = 0 if w <= 200 else 1  # above ~200 px wide, the finest level is half size
 
     # -- model --------------------------------------------------------------------------
     def integrate(self, est) -> None:
         """Fuse ``est`` into the tracking model if the FusionSink has just fused it (same
         keyframes, same depth, same refined pose)."""
+        if self.photo:
+            self._update_reference(est)
+            return
         fusion = self.fusion
         if not fusion.keyframes or fusion.keyframes[-1] != est.index:
             return
@@ -263,9 +529,54 @@ class ModelTracker:
                      "fallbacks": self.n_fallbacks}
         return dataclasses.replace(est, T_world_cam=T)
 
+    def _update_reference(self, est) -> None:
+        """photo: make ``est`` (refined, with depth) the reference keyframe when there is none, or the
+        camera has moved more than ``--track-keyframe-distance`` (fraction of the median depth) or
+        ``--track-keyframe-rotation`` from it, or too little of the reference is in view."""
+        cfg = self.cfg
+        if est.depth is None or not np.any(np.isfinite(est.depth) & (est.depth > 0)):
+            return
+        if self.ref is not None:
+            T_rel = invert_transform_np(self.ref_T) @ np.asarray(est.T_world_cam, np.float64)
+            far = np.linalg.norm(T_rel[:3, 3]) > cfg.keyframe_distance * self.ref_median
+            turned = np.degrees(rotation_angle_np(T_rel[:3, :3])) > cfg.keyframe_rotation
+            if not (far or turned or self.last_fitness < 0.7):
+                return
+        d = np.where(np.isfinite(est.depth), est.depth, 0.0)
+        self.ref = photo_reference(est.image, d, self.K, self.photo_levels, self.cfg.photo_points,
+                                   self.photo_min_level)
+        self.ref_T, self.ref_index = np.array(est.T_world_cam, np.float64), est.index
+        self.ref_median = float(np.median(d[d > 0]))
+
+    def _align_photo(self, est, pred: np.ndarray) -> tuple[np.ndarray, float, float, int]:
+        """photo: (pose, fitness, residual in grey levels, status index)."""
+        cfg = self.cfg
+        if self.ref is None:
+            return pred, 0.0, float("nan"), 1
+        T_init = invert_transform_np(pred) @ self.ref_T  # reference camera -> current camera
+        res = photometric_align(self.ref, est.image, self.K, T_init, cfg.iterations, self.photo_min_level,
+                                self.contrast)
+        self.last_fitness = res.fitness
+        if res.singular:
+            return pred, res.fitness, res.residual, 7
+        if res.fitness < cfg.min_fitness:
+            return pred, res.fitness, res.residual, 4
+        if not res.residual <= res.residual_init:  # the alignment made the frames less alike: diverged
+            return pred, res.fitness, res.residual, 5
+        T = _rigid(self.ref_T @ invert_transform_np(res.T))
+        corr = invert_transform_np(pred) @ T
+        if (np.linalg.norm(corr[:3, 3]) > max_correction(cfg) * self.ref_median
+                or np.degrees(rotation_angle_np(corr[:3, :3])) > cfg.max_rotation):
+            return pred, res.fitness, res.residual, 6
+        if res.contrast is not None:
+            self.contrast = res.contrast
+        return T, res.fitness, res.residual, 0
+
     def _align(self, est, pred: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """(pose, fitness, residual in run units, status index)."""
         cfg = self.cfg
+        if self.photo:
+            return self._align_photo(est, pred)
         if self.model is None or self.model.frames == 0:
             return pred, 0.0, float("nan"), 1
         if est.depth is None:
@@ -306,7 +617,7 @@ class ModelTracker:
             return 5
         shift = float(np.linalg.norm(res.T[:3, 3]))
         angle = float(np.degrees(rotation_angle_np(res.T[:3, :3])))
-        if shift > cfg.max_correction * TRACK_MEDIAN_DEPTH or angle > cfg.max_rotation:
+        if shift > max_correction(cfg) * TRACK_MEDIAN_DEPTH or angle > cfg.max_rotation:
             return 6
         return 0
 
@@ -328,7 +639,7 @@ class ModelTracker:
                             if self.cfg.method == "icp-prior" else None),
             "thresholds": {"min_fitness": self.cfg.min_fitness, "max_residual_voxels": self.cfg.max_residual,
                            "max_distance_voxels": self.cfg.max_distance,
-                           "max_correction_of_median_depth": self.cfg.max_correction,
+                           "max_correction_of_median_depth": max_correction(self.cfg),
                            "max_rotation_deg": self.cfg.max_rotation},
             "per_frame": {"fitness": [round(x, 4) for x in self.log.fitness],
                           "residual": [None if not np.isfinite(x) else float(f"{x:.4g}") for x in self.log.residual],
