@@ -38,7 +38,7 @@ SETTINGS: dict[str, E.Setting] = {
     # Sized on this 2-core CPU (1 thread per process; time estimate in pipelines/experiment.py).
     "cpu": E.Setting("cpu", 128, 96, 0.25, 4, steps=400, epochs=1000, lr=5e-4, lr_step_epochs=1000,
                      train_seeds=[0, 1], test_seeds=[100], train_frames=60, test_frames=30, seeds=[0, 1, 2],
-                     warmup_steps=1000, compile_losses=True, pose_scale=0.01, flow_max_steps=2000,
+                     warmup_steps=1000, compile_losses=True, pose_scale=0.01, flow_max_steps=3000,
                      flow_check_every=250, flow_target_ratio=0.5),
     # The paper's settings (320x256, width 1.0, batch 12, 20 + 20 epochs, lr 1e-4 x 0.1 after 10).
     "paper": E.Setting("paper", 320, 256, 1.0, 12, steps=None, epochs=20, lr=1e-4, lr_step_epochs=10,

@@ -43,14 +43,16 @@ Wall time of the ``cpu`` setting (``benchmarks/ablation.py``; 128x96, width 0.25
 thread per process), estimated from steps timed on this 2-core machine under the other sessions'
 load: warm-up / baseline / affine steps ~0.2 s, OFNet (stage 1) ~0.2 s (with its EPE checks), AM
 only ~0.33 s, AM + CM ~0.42 s, oracle ~0.45 s (a guess: full without AFNet), full ~0.6 s per step;
-evaluation ~3 s per run; data ~0.5 min per lighting set. Per lighting set: shared OFNet <= 2,000
-steps ~7 min, three 1,000-step warm-ups ~10 min, 7 variants x 3 seeds x 400 steps ~52 min: ~70 min,
+evaluation ~3 s per run; data ~0.5 min per lighting set. Per lighting set: shared OFNet <= 3,000
+steps ~10 min, three 1,000-step warm-ups ~10 min, 7 variants x 3 seeds x 400 steps ~52 min: ~70 min,
 so the whole table (3 lightings) is ~3.5 h of single-process time, and ~1.8 h of wall time with
 ``--jobs 2`` (two worker processes, one per core) when the machine is otherwise idle. The subset
 ``--lighting severe constant --variants baseline full oracle_af --seeds 0 1 2`` is ~1.5 h
 single-process, ~0.8 h with ``--jobs 2``. A probe of the shared OFNet (``severe``, cpu setting,
-600 steps) measured EPE / zero-flow EPE 0.83, 0.81, 0.87 at steps 200, 400, 600 (held-out 0.81):
-the 0.5 target may well not be met by the 2,000-step cap; the report then says so.
+600 steps) measured EPE / zero-flow EPE 0.83, 0.81, 0.87 at steps 200, 400, 600 (held-out 0.81);
+a longer one (same setting, 3,000 steps) 0.68 at 720, 0.55 at 1,340, 0.49 at 1,700 (noisy: 0.53
+at 1,760), 0.46 at 2,300 and 0.42 at 2,920 (held-out pairs), hence the 3,000-step cap; the
+report says so where the target is not reached.
 """
 
 from __future__ import annotations
