@@ -55,16 +55,54 @@ def _one(data_root: Path, name: str, size: tuple[int, int], depth: str, method: 
             "skipped": tr.get("skipped"), "status_counts": tr.get("status_counts")}
 
 
+def _speed(root: Path, frames: int, methods: list[str], out: Path) -> list[dict]:
+    """The fast path of ``benchmarks/reconstruct.py`` at 320x256 (full-width random-init networks,
+    DepthNet on every 4th frame, relative scale, no recording, no evaluation) with each tracking
+    method: frames/s and the tracking stage's ms per frame (speed does not depend on the weights)."""
+    from nets import NetConfig, Networks
+    from pipelines.reconstruct import RunConfig, reconstruct
+    from pipelines.run_config import TrackingConfig
+    from recon.checkpoints import save_checkpoint
+    from recon.synth import SynthConfig, generate, sequence_is_current
+
+    size = (320, 256)
+    name = f"trk_speed_{size[0]}x{size[1]}_{frames}"
+    if not sequence_is_current(root / "synthetic" / name, frames):
+        generate(SynthConfig(frames=frames, width=size[0], height=size[1], seed=0), root / "synthetic" / name,
+                 progress=False, overwrite=True)
+    ckpt = save_checkpoint(out / "random.ckpt", Networks(NetConfig(use_af=False, use_of=False)),
+                           {"data": {"width": size[0], "height": size[1]}})
+    rows = []
+    for method in methods:
+        cfg = RunConfig(sequence=f"synthetic/{name}", data_root=str(root), out=str(out / f"speed_{method}"),
+                        weights=str(ckpt), size=size, progress=False, verbose=False, depth_on_keyframes_only=True,
+                        tracking=TrackingConfig(method=method))
+        cfg.recording.enabled = False
+        cfg.evaluation.enabled = False
+        cfg.scale.mode = "relative"
+        cfg.fusion.stride = 4
+        s = reconstruct(cfg).to_dict()
+        row = {"size": list(size), "frames": s["frames"], "method": method, "frames_per_s": s["frames_per_s"],
+               "tracking_ms_per_frame": 1e3 * s["timings_s"].get("tracking", 0.0) / s["frames"],
+               "timings_s": s["timings_s"]}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--size", default="160x128", help="WxH (the demo model's size)")
-    ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior"])
+    ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior", "photo"])
     ap.add_argument("--depth", nargs="+", default=["gt", "net"], choices=["gt", "net"])
     ap.add_argument("--sequences", nargs="+", default=None, metavar="SCENE:LIGHTING:SEED",
                     help="instead of the held-out four, e.g. abdomen:endoscope:311 (for tuning)")
     ap.add_argument("--data-root", default=None, help="where the sequences are generated (default: a temp dir)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "tracking.json"))
+    ap.add_argument("--speed-frames", type=int, default=200,
+                    help="frames of the 320x256 fast-path speed run (0 = skip it)")
+    ap.add_argument("--speed-only", action="store_true", help="only the 320x256 fast-path speed run")
     args = ap.parse_args()
     import tempfile
 
@@ -77,7 +115,7 @@ def main() -> int:
     machine = _machine()
     sequences = SEQUENCES if not args.sequences else [(a, b, int(c)) for a, b, c in
                                                        (x.split(":") for x in args.sequences)]
-    for scene, lighting, seed in sequences:
+    for scene, lighting, seed in ([] if args.speed_only else sequences):
         name = f"trk_{scene}_{lighting}_{seed}_{args.frames}"
         folder = root / "synthetic" / name
         if not sequence_is_current(folder, args.frames):
@@ -89,11 +127,13 @@ def main() -> int:
                 row = {"scene": scene, "lighting": lighting, "seed": seed, "depth": depth, "method": method, **r}
                 print(json.dumps(row), flush=True)
                 results.append(row)
+    speed = _speed(root, args.speed_frames, args.methods, Path(tmp.name)) if args.speed_frames else []
     argv = ["DIR" if i and sys.argv[i] == args.data_root else a for i, a in enumerate(sys.argv)][1:]
     doc = {"command": "python benchmarks/tracking.py " + " ".join(argv), "machine": machine,
            "frames": args.frames, "size": [w, h], "weights": "recon/assets/demo.ckpt (no full-width model "
            "available)", "scale": "auto = per-frame median ratio to GT depth", "wall_s": time.perf_counter() - t0,
-           "note": "timings on a shared 2-core CPU: noisy", "results": results}
+           "note": "timings on a shared 2-core CPU: noisy", "results": results,
+           "fast_path_320x256": speed}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -105,7 +105,7 @@ class TrackingConfig:
                                             "the median depth away from the last one", flag="track-keyframe-distance")
     keyframe_rotation: float = option(5.0, "photo: ... or has turned this much from it (degrees)",
                                       flag="track-keyframe-rotation")
-    photo_points: int = option(3000, "photo: textured pixels per pyramid level of a keyframe",
+    photo_points: int = option(1500, "photo: textured pixels per pyramid level of a keyframe",
                                flag="track-photo-points")
 
 

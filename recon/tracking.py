@@ -182,6 +182,8 @@ LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 # smoothly between frames while the texture does not; raw grey levels biased the pose (0.37 mm against
 # 0.02-0.05 mm with this filter on one-frame pairs with GT depth, tuning seeds 311-312; sigma 1-3 alike).
 PHOTO_HIGHPASS_SIGMA = 2.0
+PHOTO_CONTRAST_SIGMA = 0.5  # prior 1-sigma of the depth-contrast correction c (``photometric_align``)
+PHOTO_CONTRAST_PRIOR = 10.0  # ... worth this many points' residuals (it only decides c when nothing else does)
 PHOTO_LOG_EPS = 0.02  # grey-level floor of the log (dark pixels would amplify noise)
 
 
@@ -375,6 +377,12 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
             A = J.T @ (J * wgt[:, None])
             b = -J.T @ (wgt * r)
             A[np.diag_indices(n_par)] *= 1.0 + 1e-6  # Levenberg damping against near-singular directions
+            if contrast is not None:
+                # c is unobservable without translation (depth moves points along their rays): a weak prior
+                # (sigma PHOTO_CONTRAST_SIGMA, worth PHOTO_CONTRAST_PRIOR points) towards its initial value
+                lam = PHOTO_CONTRAST_PRIOR * sigma ** 2 / PHOTO_CONTRAST_SIGMA ** 2
+                A[8, 8] += lam
+                b[8] -= lam * (x_extra[2] - contrast)
             ev = np.linalg.eigvalsh(A)
             if ev[0] <= 1e-12 * max(ev[-1], 1e-30):
                 singular = True

@@ -1,6 +1,7 @@
-"""Frame-to-model tracking (recon.tracking): ICP on closed-form geometry, recovery of a known
-rigid perturbation against a fused model of GT depth, fallback on untrackable frames, and
-``--tracking none`` = the plain PoseNet chain, byte for byte."""
+"""Tracking (recon.tracking): ICP on closed-form geometry, recovery of a known rigid perturbation
+against a fused model of GT depth, fallback on untrackable frames, ``--tracking none`` = the plain
+PoseNet chain, byte for byte; photometric alignment of closed-form textured surfaces under a known
+motion (with a brightness change, with a known depth-shape error) and photo tracking."""
 
 from __future__ import annotations
 
@@ -206,3 +207,96 @@ def test_gt_depth_tracking_cuts_the_drift_of_the_posenet_chain(tmp_path):
     assert tr["method"] == "icp" and len(tr["per_frame"]["fitness"]) == frames
     assert tr["tracked"] >= frames // 2, tr["status_counts"]
     assert ate["icp"] < 0.5 * ate["none"], ate
+
+
+# -- photometric (direct) alignment -----------------------------------------------------------
+def _textured_view(T_world_cam: np.ndarray, K: np.ndarray, w: int, h: int, gain: float = 1.0, offset: float = 0.0,
+                   bowl: float = 0.0):
+    """A camera looking at the world surface Z = 1 + 0.3 X + bowl (X^2 + Y^2) (a slanted plane, or a
+    bowl: not a plane, so a stretched depth is not another plane), textured by sinusoids of the world
+    X, Y, intersected in closed form (a quadratic in the ray parameter): (image (h, w, 3) [0, 1],
+    depth (h, w))."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    r = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ T_world_cam[:3, :3].T
+    c = T_world_cam[:3, 3]
+    qa = bowl * (r[..., 0] ** 2 + r[..., 1] ** 2)
+    qb = 2 * bowl * (c[0] * r[..., 0] + c[1] * r[..., 1]) + 0.3 * r[..., 0] - r[..., 2]
+    qc = bowl * (c[0] ** 2 + c[1] ** 2) + 0.3 * c[0] + 1.0 - c[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(np.abs(qa) > 1e-12, (-qb - np.sqrt(qb ** 2 - 4 * qa * qc)) / (2 * qa), -qc / qb)
+    X = c + r * s[..., None]  # the camera-frame rays have z = 1, so s is the depth
+    tex = 0.45 + 0.12 * np.sin(23 * X[..., 0]) * np.cos(17 * X[..., 1]) + 0.08 * np.sin(41 * X[..., 0] + 29 * X[..., 1])
+    img = np.clip(gain * tex + offset, 0, 1)
+    return np.repeat(img[..., None], 3, -1).astype(np.float32), s
+
+
+def _stretch_inverse_depth(depth: np.ndarray, c: float) -> np.ndarray:
+    """Inverse depth stretched about its median by (1 + c): a network's compressed depth range."""
+    rho, m = 1.0 / depth, 1.0 / np.median(depth)
+    return 1.0 / (m + (1.0 + c) * (rho - m))
+
+
+def test_photometric_alignment_recovers_a_known_motion_of_a_textured_plane_under_a_brightness_change():
+    from recon.tracking import photo_reference, photometric_align
+
+    w, h = 128, 96
+    K = np.array([[110.0, 0, 64], [0, 110.0, 48], [0, 0, 1]])
+    image_r, depth_r = _textured_view(np.eye(4), K, w, h)
+    T_cur = _rigid([0.8, -1.0, 0.5], [0.02, -0.015, 0.03])  # ~3 % of the depth, ~1.4 degrees
+    image_c, _ = _textured_view(T_cur, K, w, h, gain=1.15, offset=-0.03)
+    ref = photo_reference(image_r, depth_r, K, levels=3, max_points=2000)
+    res = photometric_align(ref, image_c, K, np.eye(4), iterations=10)
+    err = T_cur @ res.T  # res.T maps reference-camera points into the current camera: inv(T_cur)
+    assert not res.singular and res.fitness > 0.8
+    assert np.linalg.norm(err[:3, 3]) < 0.1 * np.linalg.norm(T_cur[:3, 3])
+    assert np.degrees(rotation_angle_np(err[:3, :3])) < 0.1
+    assert res.residual < 0.5 * res.residual_init
+
+
+def test_photometric_alignment_with_a_stretched_depth_recovers_the_motion_and_the_stretch():
+    """The reference depth's inverse depth is stretched by 1.6 about its median (a known depth-shape
+    error): without the contrast term the pose is biased; with it the motion and c ~ 1 / 1.6 - 1 come back."""
+    from recon.tracking import photo_reference, photometric_align
+
+    w, h = 128, 96
+    K = np.array([[110.0, 0, 64], [0, 110.0, 48], [0, 0, 1]])
+    image_r, depth_r = _textured_view(np.eye(4), K, w, h, bowl=-0.8)
+    T_cur = _rigid([0.5, -0.8, 0.3], [0.06, -0.04, 0.05])
+    image_c, _ = _textured_view(T_cur, K, w, h, bowl=-0.8)
+    ref = photo_reference(image_r, _stretch_inverse_depth(depth_r, 0.6), K, levels=3, max_points=2000)
+    errors = {}
+    for contrast in (None, 0.0):
+        res = photometric_align(ref, image_c, K, np.eye(4), iterations=15, contrast=contrast)
+        err = T_cur @ res.T
+        errors[contrast] = np.linalg.norm(err[:3, 3])
+    assert errors[0.0] < 0.05 * np.linalg.norm(T_cur[:3, 3]) < errors[None], errors
+    assert abs((1 + res.contrast) * 1.6 - 1) < 0.1, res.contrast
+
+
+def test_photo_tracking_removes_a_posenet_error_and_falls_back_on_a_blank_frame(data_root):
+    """GT depth and poses of the synthetic sequence: frames 0-2 tracked from their GT poses, frame
+    3 predicted with a PoseNet-sized error (~2 % of the median depth, 0.5 degrees) comes back
+    towards its GT pose (the independent reference: 4x less translation error, 2x less rotation at
+    96x64 px); a blank frame without depth keeps the PoseNet motion (a counted fallback)."""
+    from recon.data import open_sequence
+
+    seq = open_sequence("synthetic/trk", data_root)
+    f = [seq.frame(i) for i in range(5)]
+    tracker = ModelTracker(TrackingConfig(method="photo"), f[0].intrinsics.K, (W, H), fusion=None)
+    for i in range(3):
+        out = tracker.refine(_estimate(f[i].image, f[i].T_world_cam, f[i].depth, i))
+        tracker.integrate(out)
+    median = float(np.median(f[3].depth))
+    delta = _rigid([0.3, -0.3, 0.2], [0.012 * median, -0.01 * median, 0.008 * median])
+    raw3 = f[3].T_world_cam @ delta
+    out3 = tracker.refine(_estimate(f[3].image, raw3, f[3].depth, 3))
+    assert tracker.log.status[-1] == 0, STATUS[tracker.log.status[-1]]
+    err = invert_transform_np(f[3].T_world_cam) @ out3.T_world_cam
+    assert np.linalg.norm(err[:3, 3]) < 0.25 * np.linalg.norm(delta[:3, 3])
+    assert np.degrees(rotation_angle_np(err[:3, :3])) < 0.5 * np.degrees(rotation_angle_np(delta[:3, :3]))  # 96x64 px
+    tracker.integrate(out3)
+    raw4 = f[4].T_world_cam
+    out4 = tracker.refine(_estimate(np.full_like(f[4].image, 0.5), raw4, None, 4))  # blank, no depth
+    assert STATUS[tracker.log.status[-1]] in ("low_fitness", "high_residual", "large_correction", "singular")
+    np.testing.assert_allclose(out4.T_world_cam, out3.T_world_cam @ invert_transform_np(raw3) @ raw4, atol=1e-9)
+    assert tracker.summary()["fallbacks"] == 1
