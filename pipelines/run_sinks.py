@@ -102,49 +102,92 @@ def depth_to_png(depth: np.ndarray, unit: float) -> np.ndarray:
     return np.clip(np.rint(d), 0, 65535).astype(np.uint16)
 
 
+def write_depth_png(path: Path, steps: np.ndarray) -> None:
+    """Write (H, W) uint16 ``steps`` as a 16-bit PNG: the SUB filter and Huffman-only deflate, which
+    keep the pixels (PNG is lossless) in about half the CPU time of zlib level 1 with libpng's
+    adaptive filters, and 2-7 % smaller files on 320x256 network depth (benchmarks/run_profile.py)."""
+    import cv2
+
+    ok = cv2.imwrite(str(path), steps, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+                                        cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    if not ok:
+        raise ReconError(f"{path.parent}: could not write a depth PNG; check free space and permissions")
+
+
+def expected_depth_maps(plan: RunPlan) -> int:
+    """How many frames of the plan will carry depth: every frame with GT depth, else the frames
+    DepthNet runs on."""
+    if plan.depth_source == "gt":
+        return plan.frames
+    return sum(1 for i in range(plan.frames) if plan.runs_depth_on(i))
+
+
 class DepthSink:
-    """Per-frame depth to ``depth/%06d.png`` and a raw float32 stream that becomes ``depth.npz``
-    (``depth``: (M, H, W) float32 in run units, ``frames``: (M,) frame indices)."""
+    """Per-frame depth to ``depth/%06d.png`` and ``depth.npz`` (``depth``: (M, H, W) float32 in run
+    units, ``frames``: (M,) frame indices).
 
-    def __init__(self, plan: RunPlan, staged: StagedOutput):
-        import cv2
+    The maps are written once, straight into the ``depth.npy`` entry of the (uncompressed) npz,
+    whose header states the count ``expected_depth_maps`` predicts; were it wrong, ``finish``
+    rewrites the entry with the count seen (one extra copy, never a wrong file)."""
 
-        self._cv2 = cv2
+    def __init__(self, plan: RunPlan, staged: StagedOutput, expected: int | None = None):
         self.unit = plan.scale.units.depth_png_unit
         self.dir = staged.path("depth")
         self.dir.mkdir()
-        self.raw_path = staged.path("depth.f32")
-        self._raw = open(self.raw_path, "wb")
         self.frames: list[int] = []
         self.size = plan.size
+        self.expected = expected_depth_maps(plan) if expected is None else int(expected)
+        self.npz_path = staged.path("depth.npz")
+        self._zip = zipfile.ZipFile(self.npz_path, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
+        self._entry = self._zip.open("depth.npy", "w", force_zip64=True)
+        self._write_header(self._entry, self.expected)
+
+    def _write_header(self, f, count: int) -> None:
+        W, H = self.size
+        np.lib.format.write_array_header_2_0(f, {"descr": "<f4", "fortran_order": False, "shape": (count, H, W)})
 
     def consume(self, est: FrameEstimate) -> None:
         if est.depth is None:
             return
-        ok = self._cv2.imwrite(str(self.dir / f"{est.index:06d}.png"), depth_to_png(est.depth, self.unit),
-                               [self._cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if not ok:
-            raise ReconError(f"{self.dir}: could not write a depth PNG; check free space and permissions")
-        self._raw.write(np.ascontiguousarray(est.depth, np.float32).tobytes())
+        write_depth_png(self.dir / f"{est.index:06d}.png", depth_to_png(est.depth, self.unit))
+        W, H = self.size
+        d = np.ascontiguousarray(est.depth, "<f4")
+        if d.shape != (H, W):
+            raise ValueError(f"depth map {d.shape} for a run of {W}x{H}")
+        self._entry.write(d.tobytes())
         self.frames.append(est.index)
 
-    def finish(self, npz_path: Path) -> None:
-        """Stream the raw maps into an (uncompressed) .npz without loading them."""
-        self._raw.close()
-        W, H = self.size
-        with zipfile.ZipFile(npz_path, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-            with zf.open("depth.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array_header_2_0(
-                    f, {"descr": "<f4", "fortran_order": False, "shape": (len(self.frames), H, W)})
-                with open(self.raw_path, "rb") as src:
-                    shutil.copyfileobj(src, f, 16 << 20)
-            with zf.open("frames.npy", "w") as f:
-                np.lib.format.write_array(f, np.asarray(self.frames, np.int64))
-        self.raw_path.unlink()
+    def finish(self, npz_path: Path | None = None) -> None:
+        """Complete ``depth.npz`` (moved to ``npz_path`` when another path is given)."""
+        self._entry.close()
+        if len(self.frames) != self.expected:
+            self._zip.close()
+            self._recount()
+            self._zip = zipfile.ZipFile(self.npz_path, "a", compression=zipfile.ZIP_STORED, allowZip64=True)
+        with self._zip.open("frames.npy", "w") as f:
+            np.lib.format.write_array(f, np.asarray(self.frames, np.int64))
+        self._zip.close()
+        if npz_path is not None and Path(npz_path) != self.npz_path:
+            os.replace(self.npz_path, npz_path)
+
+    def _recount(self) -> None:
+        """Rewrite ``depth.npy`` with the header of the maps actually written."""
+        fixed = self.npz_path.with_name(self.npz_path.name + ".recount")
+        with zipfile.ZipFile(self.npz_path) as old, old.open("depth.npy") as src, \
+                zipfile.ZipFile(fixed, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf, \
+                zf.open("depth.npy", "w", force_zip64=True) as f:
+            np.lib.format.read_magic(src)
+            np.lib.format.read_array_header_2_0(src)
+            self._write_header(f, len(self.frames))
+            shutil.copyfileobj(src, f, 16 << 20)
+        os.replace(fixed, self.npz_path)
 
     def close(self) -> None:
-        if not self._raw.closed:
-            self._raw.close()
+        """Release the file (after an error: the staging folder, and this partial npz, is removed)."""
+        if not self._entry.closed:
+            self._entry.close()
+        if self._zip.fp is not None:
+            self._zip.close()
 
 
 # --------------------------------------------------------------------------- fusion

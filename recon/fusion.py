@@ -85,6 +85,12 @@ class TSDFVolume:
             voxel_size=self.voxel_size, block_resolution=BLOCK_RESOLUTION,
             block_count=min(self.block_count, 4096), device=self.device)
 
+    def _tensor(self, array: np.ndarray):
+        """A float32 numpy array as an Open3D tensor on the grid's device; on the CPU it shares the
+        array's memory (Open3D only reads it) instead of copying it each frame."""
+        a = np.ascontiguousarray(array, np.float32)
+        return self._o3c.Tensor.from_numpy(a).to(self.device)
+
     @property
     def active_blocks(self) -> int:
         return int(self._grid.hashmap().size())
@@ -101,9 +107,8 @@ class TSDFVolume:
             raise ValueError(f"image {image.shape} and depth {depth.shape} differ in size")
         if not np.any((depth > 0) & (depth <= self.max_depth)):
             return False  # Open3D aborts on a frame that touches no block
-        dev = self.device
-        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)).to(dev))
-        color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(image, np.float32)).to(dev))
+        depth_img = o3d.t.geometry.Image(self._tensor(depth))
+        color_img = o3d.t.geometry.Image(self._tensor(image))
         K_t = o3c.Tensor(np.asarray(K, np.float64)[:3, :3])
         T_cam_world = o3c.Tensor(invert_transform_np(np.asarray(T_world_cam, np.float64)))
         mult = self.truncation / self.voxel_size
@@ -134,7 +139,7 @@ class TSDFVolume:
         K_t = o3c.Tensor(np.asarray(K, np.float64)[:3, :3])
         T_cam_world = o3c.Tensor(invert_transform_np(np.asarray(T_world_cam, np.float64)))
         mult = self.truncation / self.voxel_size
-        hint = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_hint, np.float32)).to(self.device))
+        hint = o3d.t.geometry.Image(self._tensor(depth_hint))
         # The frustum's blocks, not the whole hash map: ray_cast over all keys can hang (Open3D #6821).
         blocks = self._grid.compute_unique_block_coordinates(hint, K_t, T_cam_world, 1.0, self.max_depth, mult)
         if blocks.shape[0] == 0:

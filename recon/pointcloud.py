@@ -72,11 +72,20 @@ def voxel_downsample(cloud: PointCloud, voxel_size: float) -> PointCloud:
         return cloud
     keys = _voxel_keys(cloud.points, voxel_size)
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    pts = np.zeros((len(counts), 3), np.float64)
-    col = np.zeros((len(counts), 3), np.float64)
-    np.add.at(pts, inverse, cloud.points)
-    np.add.at(col, inverse, cloud.colors)
+    pts = sum_by_group(inverse.reshape(-1), cloud.points, len(counts))
+    col = sum_by_group(inverse.reshape(-1), cloud.colors, len(counts))
     return PointCloud((pts / counts[:, None]).astype(np.float32), (col / counts[:, None]).astype(np.float32))
+
+
+def sum_by_group(group: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Per-group sums: group (M,) int in [0, n), values (M,) or (M, C) -> (n,) or (n, C) float64.
+
+    Rows are added in their order in float64, so the sums equal ``np.add.at``'s bit for bit;
+    ``np.bincount`` does it about 20x faster (np.add.at was most of the voxel merges' time)."""
+    values = np.asarray(values, np.float64)
+    if values.ndim == 1:
+        return np.bincount(group, weights=values, minlength=n)
+    return np.stack([np.bincount(group, weights=values[:, k], minlength=n) for k in range(values.shape[1])], axis=1)
 
 
 class VoxelCloudAccumulator:
@@ -111,13 +120,12 @@ class VoxelCloudAccumulator:
         self._pending, self._pending_n = [], 0
         keys = np.concatenate([self._keys, _voxel_keys(pts, self.voxel_size)])
         uniq, inverse = np.unique(keys, return_inverse=True)
-        sum_pts = np.zeros((len(uniq), 3))
-        sum_col = np.zeros((len(uniq), 3))
-        count = np.zeros(len(uniq), np.int64)
-        np.add.at(sum_pts, inverse, np.concatenate([self._sum_pts, pts]))
-        np.add.at(sum_col, inverse, np.concatenate([self._sum_col, col]))
-        np.add.at(count, inverse, np.concatenate([self._count, np.ones(len(pts), np.int64)]))
-        self._keys, self._sum_pts, self._sum_col, self._count = uniq, sum_pts, sum_col, count
+        inverse, n = inverse.reshape(-1), len(uniq)
+        sum_pts = sum_by_group(inverse, np.concatenate([self._sum_pts, pts]), n)
+        sum_col = sum_by_group(inverse, np.concatenate([self._sum_col, col]), n)
+        count = np.bincount(inverse, weights=np.concatenate([self._count, np.ones(len(pts), np.int64)]), minlength=n)
+        # (float64 sums of integer counts are exact far beyond any cloud's size)
+        self._keys, self._sum_pts, self._sum_col, self._count = uniq, sum_pts, sum_col, count.astype(np.int64)
 
     def cloud(self) -> PointCloud:
         """The fused cloud: (M, 3) mean point and colour per voxel."""
