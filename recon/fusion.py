@@ -63,6 +63,10 @@ def open3d_device(device: str):
 class TSDFVolume:
     """A growing TSDF (attributes tsdf, weight, color) over a sparse voxel-block hash map."""
 
+    # Blocks allocated at the start: 4096 took 0.19 s and 335 MB here before the first frame, while
+    # 320x256 runs use ~100-1,000 blocks (each is 16^3 voxels x 20 bytes = 80 kB).
+    INITIAL_BLOCKS = 512
+
     def __init__(self, voxel_size: float, truncation: float | None = None, block_count: int = 20000,
                  max_depth: float = 150.0, device: str = "cpu"):
         import open3d as o3d
@@ -79,11 +83,12 @@ class TSDFVolume:
         self.device = open3d_device(device)
         self.frames = 0
         self._o3d, self._o3c = o3d, o3c
-        # Start small and let the hash map grow; the budget is enforced in ``integrate``.
+        # Start small and let the hash map grow (the TSDF and mesh do not depend on the start: a
+        # test checks); the budget is enforced in ``integrate``.
         self._grid = o3d.t.geometry.VoxelBlockGrid(
             ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32), ((1), (1), (3)),
             voxel_size=self.voxel_size, block_resolution=BLOCK_RESOLUTION,
-            block_count=min(self.block_count, 4096), device=self.device)
+            block_count=min(self.block_count, self.INITIAL_BLOCKS), device=self.device)
 
     def _tensor(self, array: np.ndarray):
         """A float32 numpy array as an Open3D tensor on the grid's device; on the CPU it shares the

@@ -181,3 +181,34 @@ def test_tsdf_shared_memory_tensors_fuse_like_copied_ones():
     assert len(mesh.vertices) > 100
     assert np.array_equal(mesh.vertices, ref.vertices) and np.array_equal(mesh.faces, ref.faces)
     assert np.array_equal(mesh.colors, ref.colors)
+
+
+def test_tsdf_growing_from_few_blocks_gives_the_same_mesh(monkeypatch):
+    """A grid that starts with 8 blocks and grows (Open3D rehashes) fuses the mesh of one that
+    starts with room for all."""
+    from recon.fusion import TSDFVolume
+
+    H, W = 48, 64
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    yy, xx = np.mgrid[0:H, 0:W]
+    rng = np.random.default_rng(4)
+    views = []
+    for k in range(4):
+        depth = (40.0 + 4 * np.sin(xx / 7.0 + k) + 0.1 * yy).astype(np.float32)
+        T = np.eye(4)
+        T[0, 3] = 6.0 * k
+        views.append((depth, rng.random((H, W, 3), dtype=np.float32), T))
+
+    def fuse(initial: int):
+        monkeypatch.setattr(TSDFVolume, "INITIAL_BLOCKS", initial)
+        vol = TSDFVolume(0.5, 2.0, 5000, 150.0)
+        for depth, image, T in views:
+            assert vol.integrate(depth, image, K, T)
+        return vol
+
+    small, roomy = fuse(8), fuse(5000)
+    assert small.active_blocks == roomy.active_blocks > 8  # it had to grow
+    a, b = small.extract_mesh(), roomy.extract_mesh()
+    assert len(a.vertices) > 100
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+    assert np.array_equal(a.colors, b.colors)
