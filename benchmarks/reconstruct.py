@@ -137,7 +137,7 @@ def main() -> int:
                 print(proc.stdout[-2000:], proc.stderr[-4000:], file=sys.stderr)
                 raise SystemExit(f"{mode} {n}: run failed")
             r = json.loads(line[len("RESULT "):])
-            r.update(mode=mode, settings={k: v for k, v in cfg.items() if k not in ("out", "sequence")},
+            r.update(mode=mode, settings={k: v for k, v in cfg.items() if k not in ("out", "sequence", "weights")},
                      process_wall_s=round(wall, 2))
             results["runs"].append(r)
             print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}: {r['frames_per_s']:.2f} frames/s "
