@@ -741,9 +741,21 @@ def claim_verdict(tables: dict[str, dict]) -> dict:
     return verdict
 
 
+def ofnet_good_enough(state: dict) -> bool:
+    """The issue's bar for the shared OFNet: its *held-out* EPE at most ``target_ratio`` x zero
+    flow's. The stopping rule looks at the flow-check pairs only (the test set plays no part in
+    when training stops); this judges the result on the held-out pairs, as every other score.
+    Before the held-out EPE exists, whether the stopping rule's target was reached."""
+    target = state.get("target_ratio")
+    held = state.get("held_out")
+    if target is None or held is None:
+        return bool(state.get("reached_target", False))
+    return held["ratio"] <= target
+
+
 def gap_limit(table: dict, verdict: dict, lighting: str) -> str | None:
     """Which part limits the full model's gain under ``lighting``, from the numbers: ``none`` (the
-    target holds), ``ofnet`` (the shared OFNet missed its EPE target: registration and V are noise),
+    target holds), ``ofnet`` (the shared OFNet's held-out EPE missed its target, ``ofnet_good_enough``),
     ``benchmark`` (even the oracle calibration does not beat the baseline), ``afnet`` (the oracle
     does, the full model does not), or None when a needed run is missing."""
     v, oracle, ofnet = verdict.get(lighting), verdict["oracle"].get(lighting), table.get("ofnet")
@@ -751,7 +763,7 @@ def gap_limit(table: dict, verdict: dict, lighting: str) -> str | None:
         return None
     if v["holds"]:
         return "none"
-    if ofnet is not None and not ofnet.get("reached_target", False):
+    if ofnet is not None and not ofnet_good_enough(ofnet):
         return "ofnet"
     if oracle is None:
         return None

@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 
 from pipelines.experiment import (ALPHA, CLAIM_REDUCTION, MAX_DEPTH_MM, SNIPPET, VARIANTS, Setting, flow_variants,
-                                  run_dir_of)
+                                  ofnet_good_enough, run_dir_of)
 
 
 # --------------------------------------------------------------------------- sample sheet
@@ -166,7 +166,8 @@ def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
         curve = ", ".join(f"{p['step']}: {p['ratio']:.2f}" for p in of["curve"])
         lines += [f"Shared stage-one OFNet ({of['steps']} steps, {of['train_seconds'] / 60:.1f} min, seed {of['seed']}): "
                   f"{status}. Held-out EPE {h['epe_px']:.2f} px vs zero flow's {h['zero_flow_epe_px']:.2f} px "
-                  f"(ratio {h['ratio']:.2f}, {h['n_pairs']} pairs). Flow-check ratio by step: {curve}.", ""]
+                  f"(ratio {h['ratio']:.2f}, {h['n_pairs']} pairs: the held-out bar of <= {target or 0:g} x zero flow's "
+                  f"**{'met' if ofnet_good_enough(of) else 'NOT met'}**). Flow-check ratio by step: {curve}.", ""]
     diag = {v: d for v, d in tab.get("diagnostics", {}).items() if any(d.values())}
     if not diag:
         return lines
@@ -185,7 +186,7 @@ def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
 
 LIMITS = {
     "none": "the target holds",
-    "ofnet": "the shared OFNet (its EPE target was not reached: registration and V feed noise into every AF variant)",
+    "ofnet": "the shared OFNet (its held-out EPE is above the target: registration and V feed noise into every AF variant)",
     "afnet": "AFNet (the oracle calibration beats the baseline, the full model does not)",
     "benchmark": "the benchmark itself (even the GT brightness change in place of AFNet does not beat the baseline)",
 }

@@ -83,6 +83,11 @@ def test_verdict_has_the_oracle_and_the_limit():
     assert E.gap_limit(tables["severe"], v, "severe") == "afnet"
     tables["severe"]["ofnet"] = {"reached_target": False}
     assert E.gap_limit(tables["severe"], v, "severe") == "ofnet"
+    # once the held-out EPE exists it decides (the stopping rule saw only the flow-check pairs)
+    tables["severe"]["ofnet"] = {"reached_target": False, "target_ratio": 0.5, "held_out": {"ratio": 0.45}}
+    assert E.gap_limit(tables["severe"], v, "severe") == "afnet"
+    tables["severe"]["ofnet"] = {"reached_target": True, "target_ratio": 0.5, "held_out": {"ratio": 0.55}}
+    assert E.gap_limit(tables["severe"], v, "severe") == "ofnet"
 
 
 def test_sequences_without_intermediates_are_not_current(tmp_path):
