@@ -103,6 +103,7 @@ def main() -> int:
     ap.add_argument("--speed-frames", type=int, default=200,
                     help="frames of the 320x256 fast-path speed run (0 = skip it)")
     ap.add_argument("--speed-only", action="store_true", help="only the 320x256 fast-path speed run")
+    ap.add_argument("--speed-methods", nargs="+", default=["none", "photo"])
     args = ap.parse_args()
     import tempfile
 
@@ -127,7 +128,7 @@ def main() -> int:
                 row = {"scene": scene, "lighting": lighting, "seed": seed, "depth": depth, "method": method, **r}
                 print(json.dumps(row), flush=True)
                 results.append(row)
-    speed = _speed(root, args.speed_frames, args.methods, Path(tmp.name)) if args.speed_frames else []
+    speed = _speed(root, args.speed_frames, args.speed_methods, Path(tmp.name)) if args.speed_frames else []
     argv = ["DIR" if i and sys.argv[i] == args.data_root else a for i, a in enumerate(sys.argv)][1:]
     doc = {"command": "python benchmarks/tracking.py " + " ".join(argv), "machine": machine,
            "frames": args.frames, "size": [w, h], "weights": "recon/assets/demo.ckpt (no full-width model "

@@ -32,7 +32,7 @@ from typing import Iterator
 
 import numpy as np
 
-from recon.geometry import axis_angle_to_matrix_np, backproject_np, invert_transform_np, rotation_angle_np
+from recon.geometry import backproject_np, invert_transform_np, rotation_angle_np
 
 TRACK_MEDIAN_DEPTH = 0.075  # scene median depth in tracking units (metre-like: Open3D's ray cast works there)
 
@@ -109,7 +109,12 @@ def _rigid(T: np.ndarray) -> np.ndarray:
 def _se3(xi: np.ndarray) -> np.ndarray:
     """Twist (6,) = (rotation vector, translation) -> (4, 4) (rotation exact, translation first order)."""
     T = np.eye(4)
-    T[:3, :3] = axis_angle_to_matrix_np(xi[:3])
+    w = np.asarray(xi[:3], np.float64)
+    angle = float(np.linalg.norm(w))
+    if angle > 1e-15:  # Rodrigues in numpy: the torch round trip cost ~0.2 ms a step
+        k = w / angle
+        Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        T[:3, :3] += np.sin(angle) * Kx + (1.0 - np.cos(angle)) * (Kx @ Kx)
     T[:3, 3] = xi[3:]
     return T
 

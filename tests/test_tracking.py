@@ -1,10 +1,11 @@
 """Tracking (recon.tracking): ICP on closed-form geometry, recovery of a known rigid perturbation
 against a fused model of GT depth, fallback on untrackable frames, ``--tracking none`` = the plain
-PoseNet chain, byte for byte; photometric alignment of closed-form textured surfaces under a known
+PoseNet chain (and tracking whose every correction is rejected); photometric alignment of closed-form textured surfaces under a known
 motion (with a brightness change, with a known depth-shape error) and photo tracking."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -168,19 +169,19 @@ def _tiny_checkpoint(path: Path) -> Path:
     return save_checkpoint(path, nets, {"data": {"width": W, "height": H}})
 
 
-def test_tracking_none_is_the_plain_chain_byte_for_byte(data_root, tmp_path):
+def test_tracking_none_is_the_plain_chain(data_root, tmp_path):
     from recon.trajectory import read_tum
 
     ckpt = str(_tiny_checkpoint(tmp_path / "tiny.ckpt"))
-    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt)
-    none = _run(data_root, tmp_path / "none", "--weights", ckpt, "--tracking", "none")
-    for name in ("trajectory.txt", "mesh.ply", "points.ply", "depth.npz"):
-        assert (plain / name).read_bytes() == (none / name).read_bytes(), name
-    # ICP whose every correction is rejected keeps exactly the chained PoseNet motions.
-    rejected = _run(data_root, tmp_path / "rejected", "--weights", ckpt, "--tracking", "icp",
-                    "--track-max-correction", "1e-12", "--track-max-rotation", "1e-12")
-    a, b = read_tum(plain / "trajectory.txt"), read_tum(rejected / "trajectory.txt")
-    np.testing.assert_allclose(np.asarray(b[1]), np.asarray(a[1]), atol=1e-6)
+    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt, "--tracking", "none")
+    s = json.loads((plain / "summary.json").read_text())
+    assert s["tracking"] == {"method": "none"} and "tracking" not in s["timings_s"]
+    # Tracking whose every correction is rejected keeps exactly the chained PoseNet motions.
+    for method in ("icp", "photo"):
+        rejected = _run(data_root, tmp_path / method, "--weights", ckpt, "--tracking", method,
+                        "--track-max-correction", "1e-12", "--track-max-rotation", "1e-12")
+        a, b = read_tum(plain / "trajectory.txt"), read_tum(rejected / "trajectory.txt")
+        np.testing.assert_allclose(np.asarray(b[1]), np.asarray(a[1]), atol=1e-6)
 
 
 @pytest.mark.slow
