@@ -19,7 +19,10 @@ stem feature (econv1 at stride 2) and all convs except OFNet's heads use reflect
 
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
+from typing import Iterator
 
 import torch
 from torch import nn
@@ -162,21 +165,55 @@ class AffineBrightnessNet(nn.Module):
         return AffineOutput(a=a.view(-1, 1, 1, 1), b=b.view(-1, 1, 1, 1))
 
 
+_INIT_FILLS = ("uniform_", "normal_", "trunc_normal_", "constant_", "ones_", "zeros_", "eye_", "dirac_",
+               "xavier_uniform_", "xavier_normal_", "kaiming_uniform_", "kaiming_normal_", "orthogonal_", "sparse_")
+_init_lock = threading.Lock()
+
+
+@contextmanager
+def weights_left_unset() -> Iterator[None]:
+    """While modules are built in this thread, ``torch.nn.init``'s fills do nothing: parameters keep
+    ``torch.empty``'s contents (garbage) until a state dict overwrites them. Other threads still get
+    the real fills. The random init of the full-width DepthNet + PoseNet costs ~0.3 s of CPU (two
+    thirds of it uniform_/normal_ in ``reset_parameters``), wasted when a checkpoint follows."""
+    me = threading.get_ident()
+
+    def unless_here(fill):
+        def fill_elsewhere(tensor, *args, **kwargs):
+            return tensor if threading.get_ident() == me else fill(tensor, *args, **kwargs)
+        return fill_elsewhere
+
+    with _init_lock:  # one patcher at a time, so the originals are restored in order
+        saved = {name: getattr(nn.init, name) for name in _INIT_FILLS if hasattr(nn.init, name)}
+        try:
+            for name, fill in saved.items():
+                setattr(nn.init, name, unless_here(fill))
+            yield
+        finally:
+            for name, fill in saved.items():
+                setattr(nn.init, name, fill)
+
+
 class Networks(nn.Module):
     """All sub-networks of one model: ``depth``, ``pose`` and the optional ``af``, ``of``, ``affine``
-    (None when disabled in the config). Holds no state between calls."""
+    (None when disabled in the config). Holds no state between calls.
+
+    init_weights=False: parameters are left uninitialised (``weights_left_unset``), for a caller
+    that loads every sub-network's state dict strictly right after (``recon.checkpoints``).
+    """
 
     NAMES = ("depth", "pose", "af", "of", "affine")
 
-    def __init__(self, config: NetConfig | None = None):
+    def __init__(self, config: NetConfig | None = None, init_weights: bool = True):
         super().__init__()
         cfg = config or NetConfig()
         self.config = cfg
-        self.depth = DepthNet(cfg.num_layers, cfg.width, cfg.normalize_input)
-        self.pose = PoseNet(cfg.num_layers, cfg.width, cfg.pose_scale, cfg.normalize_input)
-        self.af = AppearanceFlowNet(cfg.flow_num_layers, cfg.width, cfg.normalize_input) if cfg.use_af else None
-        self.of = OpticalFlowNet(cfg.flow_num_layers, cfg.width, cfg.normalize_input) if cfg.use_of else None
-        self.affine = AffineBrightnessNet(cfg.width) if cfg.use_affine else None
+        with nullcontext() if init_weights else weights_left_unset():
+            self.depth = DepthNet(cfg.num_layers, cfg.width, cfg.normalize_input)
+            self.pose = PoseNet(cfg.num_layers, cfg.width, cfg.pose_scale, cfg.normalize_input)
+            self.af = AppearanceFlowNet(cfg.flow_num_layers, cfg.width, cfg.normalize_input) if cfg.use_af else None
+            self.of = OpticalFlowNet(cfg.flow_num_layers, cfg.width, cfg.normalize_input) if cfg.use_of else None
+            self.affine = AffineBrightnessNet(cfg.width) if cfg.use_affine else None
 
     def present(self) -> dict[str, nn.Module]:
         """name -> sub-network, for the ones that exist (in ``NAMES`` order)."""

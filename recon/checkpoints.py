@@ -245,7 +245,9 @@ def _load_reference_folder(folder: Path, overrides: dict) -> tuple[Any, dict]:
     cfg = NetConfig(num_layers=num_layers, width=width, use_af=present["af"], use_of=present["of"],
                     use_affine=False, flow_num_layers=flow_layers)
     cfg = _apply_overrides(cfg, overrides, str(folder))
-    networks = Networks(cfg)
+    # Every sub-network with a reference file is loaded strictly below: skip their random init
+    # (the affine net has no reference file, so it keeps its own).
+    networks = Networks(cfg, init_weights=cfg.use_affine)
     states = reference_to_project(files, networks)
     for net, state in states.items():
         getattr(networks, net).load_state_dict(state, strict=True)
@@ -310,7 +312,7 @@ def _load_project(path: Path, ckpt: dict, overrides: dict) -> tuple[Any, dict]:
         if not isinstance(ckpt.get(key), dict):
             raise ReconError(f"{path}: checkpoint has no '{key}' entry; the file is damaged")
     cfg = _apply_overrides(from_dict(NetConfig, ckpt["net_config"]), overrides, str(path))
-    networks = Networks(cfg)
+    networks = Networks(cfg, init_weights=False)  # every present sub-network is loaded strictly below
     stored = ckpt["networks"]
     present = networks.present()
     for name in present:
