@@ -74,6 +74,8 @@ class Probe:
     def wrap(self, owner, name: str, label: str) -> bool:
         """Replace ``owner.name`` (a function, method or bound method) with a timed version.
         Returns False (and does nothing) when the code being profiled has no such attribute."""
+        if owner is None:
+            return False
         if isinstance(owner, type):  # the class's own entry (or an inherited one's), not a bound method
             fn = next((c.__dict__[name] for c in owner.__mro__ if name in c.__dict__), None)
         else:
@@ -115,6 +117,10 @@ def _instrument(probe: Probe) -> None:
     """Wrap the functions of each sub-step (module-level names are looked up at call time)."""
     import pipelines.reconstruct as rc
     import pipelines.run_sinks as sinks
+    import pipelines.run_plan as run_plan
+    import pipelines.run_stream as stream
+    import nets.model as nets_model
+    import recon.checkpoints as checkpoints
     import recon.data.images as images
     import recon.data.intrinsics as intr
     import recon.fusion as fusion
@@ -124,6 +130,9 @@ def _instrument(probe: Probe) -> None:
 
     rc.StageTimer = _timer_class(probe)
     w = probe.wrap
+    w(checkpoints, "load_weights", "setup.load_weights")
+    w(nets_model.Networks, "__init__", "setup.load_weights.build_networks")
+    w(run_plan, "resolve_scale", "setup.scale")  # relative mode: DepthNet on frame 0 (its first call)
     w(images, "resize_image", "read.resize")
     w(intr.Undistorter, "image", "read.undistort")
     w(sinks.FusionSink, "_start", "fusion.start")
@@ -131,16 +140,19 @@ def _instrument(probe: Probe) -> None:
     w(fusion.TSDFVolume, "integrate", "fusion.tsdf_integrate")
     w(fusion.TSDFVolume, "extract_mesh", "fusion.extract_mesh")
     w(fusion, "canonical_mesh", "fusion.extract_mesh.canonical")
-    w(pc, "depth_to_world_points", "fusion.backproject")
+    w(pc, "depth_to_world_points", "fusion.backproject")  # older code
+    w(getattr(sinks, "PixelRays", None), "world_points", "fusion.backproject")  # newer: cached rays
     w(pc.VoxelCloudAccumulator, "add", "fusion.cloud_merge")
     w(pc.VoxelCloudAccumulator, "cloud", "fusion.cloud_final")
-    w(sinks, "depth_to_png", "writing.depth_to_uint16")
+    # newer code: converted once per frame in the stream module (shared by the PNG and the recording)
+    w(stream, "depth_to_png", "writing.depth_to_uint16") or w(sinks, "depth_to_png", "writing.depth_to_uint16")
     w(sinks, "write_depth_png", "writing.png_encode")  # newer code: encode + write of one PNG
     w(sinks.DepthSink, "consume", "writing.depth_sink")
     w(sinks.DepthSink, "finish", "writing.npz")
     w(pc, "write_ply", "writing.ply")
     w(sinks.TrajectorySink, "finish", "writing.trajectory")
     w(viz, "log_camera", "recording.log_camera")
+    w(viz, "log_pinhole", "recording.log_pinhole")  # newer code: once per run
     w(viz, "_rgb8", "recording.rgb8")
     w(rr.Image, "compress", "recording.jpeg")
     w(viz, "log_points", "recording.log_points")

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.run_plan import RunPlan
-from pipelines.run_stream import FrameEstimate
+from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (depth_to_png: re-exported)
 from recon.errors import ReconError
 
 STAGING_PREFIX = ".recon-partial-"
@@ -96,12 +96,6 @@ class StagedOutput:
 
 
 # --------------------------------------------------------------------------- depth
-def depth_to_png(depth: np.ndarray, unit: float) -> np.ndarray:
-    """(H, W) depth -> uint16 in steps of ``unit`` (0 = unknown, saturating at 65535 units)."""
-    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0) / unit
-    return np.clip(np.rint(d), 0, 65535).astype(np.uint16)
-
-
 def write_depth_png(path: Path, steps: np.ndarray) -> None:
     """Write (H, W) uint16 ``steps`` as a 16-bit PNG: the SUB filter and Huffman-only deflate, which
     keep the pixels (PNG is lossless) in about half the CPU time of zlib level 1 with libpng's
@@ -149,7 +143,7 @@ class DepthSink:
     def consume(self, est: FrameEstimate) -> None:
         if est.depth is None:
             return
-        write_depth_png(self.dir / f"{est.index:06d}.png", depth_to_png(est.depth, self.unit))
+        write_depth_png(self.dir / f"{est.index:06d}.png", est.depth_steps(self.unit))
         W, H = self.size
         d = np.ascontiguousarray(est.depth, "<f4")
         if d.shape != (H, W):
@@ -191,6 +185,44 @@ class DepthSink:
 
 
 # --------------------------------------------------------------------------- fusion
+class PixelRays:
+    """Camera rays K^-1 [u, v, 1] of every ``step``-th pixel, for back-projecting many frames of one
+    camera: ``recon.pointcloud.depth_to_world_points`` with the rays computed once.
+
+    rays: (H // step, W // step, 3) float64 (ceil), made by ``recon.geometry.backproject_np`` on a
+    depth of ones, so ray x depth is the same float64 product ``backproject`` forms: the points are
+    bit for bit ``depth_to_world_points``'s (tested), without its per-frame inverse of K, matrix
+    product and full-frame float64 copies (~half its CPU time at 320x256).
+    """
+
+    def __init__(self, K: np.ndarray, size: tuple[int, int], step: int = 1):
+        from recon.geometry import backproject_np
+
+        W, H = size
+        self.step, self.shape = int(step), (H, W)
+        K = np.asarray(K, np.float64)[:3, :3].copy()
+        K[:2, :3] /= self.step  # pixel u' = u / step (as depth_to_world_points)
+        h, w = len(range(0, H, self.step)), len(range(0, W, self.step))
+        self.rays = backproject_np(np.ones((h, w)), K)
+
+    def world_points(self, depth: np.ndarray, image: np.ndarray, T_world_cam: np.ndarray, max_depth: float,
+                     min_depth: float = 1e-3):
+        """depth: (H, W) run units (0 / NaN = unknown); image: (H, W, 3) [0, 1]; T_world_cam: (4, 4).
+        Pixels outside (min_depth, max_depth] are dropped. Returns a ``recon.pointcloud.PointCloud``
+        (float32) in the world frame."""
+        from recon.geometry import transform_points_np
+        from recon.pointcloud import PointCloud
+
+        if depth.shape != self.shape or image.shape[:2] != self.shape:
+            raise ValueError(f"depth {depth.shape} and image {image.shape} for rays of a {self.shape} camera")
+        s = self.step
+        d, im = depth[::s, ::s], image[::s, ::s]
+        valid = np.isfinite(d) & (d > min_depth) & (d <= max_depth)  # depth_to_world_points' rule
+        points_cam = self.rays[valid] * d[valid].astype(np.float64)[:, None]  # (M, 3)
+        return PointCloud(transform_points_np(T_world_cam, points_cam).astype(np.float32),
+                          np.asarray(im, np.float32)[valid])
+
+
 class FusionSink:
     """Integrates keyframes into a TSDF sized from the first keyframe with depth, and keeps a
     voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count)."""
@@ -203,6 +235,7 @@ class FusionSink:
         self.voxel: float | None = None
         self.step = 1
         self.points = None
+        self.rays: PixelRays | None = None
         self.keyframes: list[int] = []
         self.median_depth: float | None = None
 
@@ -222,6 +255,7 @@ class FusionSink:
         points_voxel = cfg.points_voxel or self.voxel
         self.step = pixel_step(points_voxel, self.median_depth, float(max(plan.K[0, 0], plan.K[1, 1])))
         self.points = VoxelCloudAccumulator(points_voxel, merge_every=self.POINTS_MERGE_EVERY)
+        self.rays = PixelRays(plan.K, plan.size, self.step)
         return True
 
     def fuse_depth(self, depth: np.ndarray) -> np.ndarray:
@@ -230,8 +264,6 @@ class FusionSink:
 
     def consume(self, est: FrameEstimate):
         """Fuse a keyframe; returns its world cloud (for the recording) or None."""
-        from recon.pointcloud import depth_to_world_points
-
         if not est.is_keyframe or est.depth is None:
             return None
         if self.tsdf is None and not self._start(est.depth):
@@ -239,7 +271,7 @@ class FusionSink:
         d = self.fuse_depth(est.depth)
         if self.tsdf.integrate(d, est.image, self.plan.K, est.T_world_cam):
             self.keyframes.append(est.index)
-        cloud = depth_to_world_points(d, est.image, self.plan.K, est.T_world_cam, self.plan.max_depth, step=self.step)
+        cloud = self.rays.world_points(d, est.image, est.T_world_cam, self.plan.max_depth)
         self.points.add(cloud)
         return cloud
 
@@ -324,6 +356,7 @@ class RecordingSink:
 
         self.viz, self.plan, self.cfg = viz, plan, plan.cfg.recording
         self.rec = viz.open_recording(path, spawn=self.cfg.spawn, application_id="recon")
+        viz.log_pinhole(self.rec, plan.K, plan.size)
         self.units_per_metre = 1000.0 if plan.scale.units.metric else 1.0
         self.logged = 0
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
@@ -335,9 +368,9 @@ class RecordingSink:
             return
         viz, rec, i = self.viz, self.rec, est.index
         viz.set_frame(rec, i)
-        viz.log_camera(rec, est.T_world_cam, self.plan.K, self.plan.size, est.image, est.depth,
-                       jpeg_quality=self.cfg.jpeg_quality, depth_unit=self.plan.scale.units.depth_png_unit,
-                       units_per_metre=self.units_per_metre)
+        unit = self.plan.scale.units.depth_png_unit
+        viz.log_camera(rec, est.T_world_cam, est.image, est.depth_steps(unit), jpeg_quality=self.cfg.jpeg_quality,
+                       depth_unit=unit, units_per_metre=self.units_per_metre)
         if self.logged % self.TRAJECTORY_EVERY == 0:
             viz.log_trajectory(rec, trajectory.T_world[: i + 1, :3, 3])
         small = voxel_downsample(cloud, 2.0 * fusion.voxel)

@@ -13,7 +13,7 @@ the sequence.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator
 
 import numpy as np
@@ -45,6 +45,29 @@ class FrameEstimate:
     gt_depth: np.ndarray | None = None
     gt_T_world_cam: np.ndarray | None = None
     source_image: np.ndarray | None = None
+    # (unit, uint16 steps) memo of ``depth_steps``; not an init field, so ``dataclasses.replace``
+    # (e.g. with another depth) starts a new one
+    _steps: tuple[float, np.ndarray] | None = field(default=None, init=False, repr=False, compare=False)
+
+    def depth_steps(self, unit: float) -> np.ndarray | None:
+        """The depth as (H, W) uint16 steps of ``unit`` (``depth_to_png``), None without depth.
+
+        Computed once per frame and shared, so the depth PNG and the recording's depth image hold
+        the same pixels."""
+        if self.depth is None:
+            return None
+        if self._steps is None or self._steps[0] != unit:
+            self._steps = (unit, depth_to_png(self.depth, unit))
+        return self._steps[1]
+
+
+def depth_to_png(depth: np.ndarray, unit: float) -> np.ndarray:
+    """(H, W) depth -> uint16 in steps of ``unit`` (0 = unknown, saturating at 65535 units).
+
+    The one conversion of run depth to steps (the depth PNGs, the recording): in float32 for
+    float32 depth, the type the run's depth has."""
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0) / unit
+    return np.clip(np.rint(d), 0, 65535).astype(np.uint16)
 
 
 def check_finite(values: np.ndarray, what: str, frames: list[int], name: str) -> None:

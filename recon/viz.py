@@ -4,9 +4,9 @@ Entity layout of a reconstruction recording (world = the first camera's frame, O
 RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline:
 
 * ``world/trajectory``             LineStrips3D, camera centres so far
-* ``world/camera``                 Transform3D (camera-to-world) + Pinhole (K, RDF)
+* ``world/camera``                 Transform3D (camera-to-world, rotation as a 3x3 matrix) + Pinhole (K, RDF; static)
 * ``world/camera/image``           EncodedImage (JPEG), the current frame
-* ``world/camera/depth``           DepthImage, uint16 steps of the run's depth unit (``meter`` set to match)
+* ``world/camera/depth``           DepthImage, uint16 steps of the run's depth unit (``meter`` set to match): the depth PNG's pixels
 * ``world/points/kf_NNNNNN``       Points3D, each keyframe's downsampled cloud (so the cloud grows)
 * ``world/mesh``                   Mesh3D, the final TSDF surface with vertex colours
 * ``metrics/scale_factor``         Scalars, the depth scale factor of each keyframe
@@ -22,8 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
-
-from recon.geometry import matrix_to_quaternion_xyzw_np
 
 
 def open_recording(path: str | Path | None, spawn: bool = False, application_id: str = "recon") -> rr.RecordingStream:
@@ -55,27 +53,34 @@ def _rgb8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(image, np.float32) * 255.0), 0, 255).astype(np.uint8)
 
 
-def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int],
-               image: np.ndarray | None = None, depth: np.ndarray | None = None, jpeg_quality: int | None = None,
-               depth_unit: float = 1.0, units_per_metre: float = 1000.0) -> None:
-    """Camera pose (4, 4) camera-to-world, K (3, 3), size (W, H); image (H, W, 3) [0, 1]; depth (H, W).
+def log_pinhole(rec: rr.RecordingStream, K: np.ndarray, size: tuple[int, int]) -> None:
+    """The camera model at ``world/camera``, static (a run's K and size do not change): K (3, 3)
+    at the working size, size (W, H), OpenCV axes (RDF)."""
+    rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(K, np.float64)[:3, :3],
+                                       resolution=[int(size[0]), int(size[1])], camera_xyz=rr.ViewCoordinates.RDF),
+            static=True)
 
-    jpeg_quality: store the image JPEG-encoded (None: raw RGB). depth is stored as uint16 in
-    steps of ``depth_unit`` (the run's depth PNG unit) with rerun's ``meter`` set so the viewer
-    shows lengths in the run's units (``units_per_metre``: 1000 for mm).
+
+def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, image: np.ndarray | None = None,
+               depth_steps: np.ndarray | None = None, jpeg_quality: int | None = None, depth_unit: float = 1.0,
+               units_per_metre: float = 1000.0) -> None:
+    """One frame's camera: pose (4, 4) camera-to-world (run units), image (H, W, 3) [0, 1], depth_steps
+    (H, W) uint16 in steps of ``depth_unit`` (0 = unknown: the depth PNG's pixels, converted by the
+    caller once per frame). The camera model is logged once, by ``log_pinhole``.
+
+    jpeg_quality: store the image JPEG-encoded (None: raw RGB). The depth image's ``meter`` is set
+    so the viewer shows lengths in the run's units (``units_per_metre``: 1000 for mm).
     """
     T = np.asarray(T_world_cam, np.float64)
-    rec.log("world/camera", rr.Transform3D(translation=T[:3, 3],
-                                           quaternion=rr.Quaternion(xyzw=matrix_to_quaternion_xyzw_np(T[:3, :3]))))
-    rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(K, np.float64)[:3, :3],
-                                       resolution=[int(size[0]), int(size[1])], camera_xyz=rr.ViewCoordinates.RDF))
+    # the rotation as a matrix: rerun takes it as is (a quaternion cost a torch round trip a frame)
+    rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
     if image is not None:
         img = rr.Image(_rgb8(image))
         rec.log("world/camera/image", img.compress(jpeg_quality=int(jpeg_quality)) if jpeg_quality else img)
-    if depth is not None:
-        d = np.asarray(depth, np.float64)
-        steps = np.clip(np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) / depth_unit), 0, 65535).astype(np.uint16)
-        rec.log("world/camera/depth", rr.DepthImage(steps, meter=float(units_per_metre / depth_unit)))
+    if depth_steps is not None:
+        if depth_steps.dtype != np.uint16 or depth_steps.ndim != 2:
+            raise ValueError(f"depth_steps must be (H, W) uint16, got {depth_steps.shape} {depth_steps.dtype}")
+        rec.log("world/camera/depth", rr.DepthImage(depth_steps, meter=float(units_per_metre / depth_unit)))
 
 
 def log_scalar(rec: rr.RecordingStream, name: str, value: float) -> None:

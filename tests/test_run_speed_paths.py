@@ -99,6 +99,13 @@ def _sink(tmp_path: Path, expected: int | None = None, frames: int = 4) -> Depth
     return DepthSink(plan, staged, expected)
 
 
+def _est(index: int, depth: np.ndarray | None):
+    from pipelines.run_stream import FrameEstimate
+
+    return FrameEstimate(index=index, timestamp=0.0, image=np.zeros((12, 16, 3), np.float32), T_world_cam=np.eye(4),
+                         is_keyframe=True, depth=depth)
+
+
 def _maps(n: int) -> list[np.ndarray]:
     rng = np.random.default_rng(3)
     return [rng.uniform(1, 100, (12, 16)).astype(np.float32) for _ in range(n)]
@@ -110,8 +117,8 @@ def test_depth_npz_streamed_equals_np_save(tmp_path, written):
     assert sink.expected == 2  # frames 0 and 2 of 4 run DepthNet
     maps = _maps(written)
     for i, d in enumerate(maps):
-        sink.consume(SimpleNamespace(index=10 + i, depth=d))
-    sink.consume(SimpleNamespace(index=99, depth=None))  # no depth: not written
+        sink.consume(_est(10 + i, d))
+    sink.consume(_est(99, None))  # no depth: not written
     sink.finish(tmp_path / "out.npz")
     assert not (tmp_path / "depth.npz").exists() and not list(tmp_path.glob("*.recount"))
     with zipfile.ZipFile(tmp_path / "out.npz") as zf:
@@ -127,9 +134,9 @@ def test_depth_npz_streamed_equals_np_save(tmp_path, written):
 
 def test_depth_sink_close_after_error_leaves_no_open_file(tmp_path):
     sink = _sink(tmp_path)
-    sink.consume(SimpleNamespace(index=0, depth=_maps(1)[0]))
+    sink.consume(_est(0, _maps(1)[0]))
     with pytest.raises(ValueError, match="depth map"):
-        sink.consume(SimpleNamespace(index=1, depth=np.zeros((3, 3), np.float32)))
+        sink.consume(_est(1, np.zeros((3, 3), np.float32)))
     sink.close()
     sink.close()  # idempotent
     assert sink._zip.fp is None
@@ -212,3 +219,198 @@ def test_tsdf_growing_from_few_blocks_gives_the_same_mesh(monkeypatch):
     assert len(a.vertices) > 100
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
     assert np.array_equal(a.colors, b.colors)
+
+
+# --------------------------------------------------------------------------- one depth conversion a frame
+def test_depth_steps_hand_computed_and_computed_once():
+    import dataclasses
+
+    from pipelines.run_stream import FrameEstimate
+
+    depth = np.array([[0.0, np.nan, np.inf, -1.0], [0.0123, 0.0149, 0.0151, 1e9]], np.float32)
+    est = FrameEstimate(index=0, timestamp=0.0, image=np.zeros((2, 4, 3), np.float32), T_world_cam=np.eye(4),
+                        is_keyframe=True, depth=depth)
+    steps = est.depth_steps(0.01)
+    assert steps.dtype == np.uint16
+    assert steps.tolist() == [[0, 0, 0, 0], [1, 1, 2, 65535]]  # unknown / negative -> 0, saturating
+    assert est.depth_steps(0.01) is steps  # once per frame: the PNG and the recording share it
+    assert est.depth_steps(0.001).tolist()[1][:3] == [12, 15, 15]
+    moved = dataclasses.replace(est, depth=depth * 2)  # a new depth is converted anew
+    assert moved.depth_steps(0.01).tolist()[1][:3] == [2, 3, 3]
+    assert dataclasses.replace(est, depth=None).depth_steps(0.01) is None
+
+
+def test_recording_holds_the_depth_pngs_pixels_and_one_static_pinhole(tmp_path):
+    """A tiny oracle run: every recorded depth image equals its depth PNG pixel for pixel; the
+    camera model is logged once, static, with the run's K; the camera poses equal the trajectory."""
+    import json
+
+    from rerun.chunk import RrdReader
+
+    from recon.cli import main
+    from recon.synth import SynthConfig, generate
+    from recon.trajectory import read_tum
+
+    W, H, N = 64, 48, 4
+    generate(SynthConfig(frames=N, width=W, height=H, seed=5), tmp_path / "data" / "synthetic" / "t", progress=False)
+    out = tmp_path / "out"
+    assert main(["run", "--sequence", "synthetic/t", "--data-root", str(tmp_path / "data"), "--out", str(out),
+                 "--depth-source", "gt", "--pose-source", "gt", "--voxel-size", "1", "--no-progress",
+                 "--no-eval"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    depth_rows, pinholes, poses = {}, [], {}
+    for chunk in RrdReader(str(out / "recording.rrd")).store().stream():
+        rb = chunk.to_record_batch().to_pydict()
+        if chunk.entity_path == "/world/camera/depth":
+            for f, buf, fmt in zip(rb["frame"], rb["DepthImage:buffer"], rb["DepthImage:format"]):
+                assert (fmt[0]["width"], fmt[0]["height"]) == (W, H)
+                depth_rows[f] = np.frombuffer(bytes(buf[0]), "<u2").reshape(H, W)
+        elif chunk.entity_path == "/world/camera" and "Pinhole:image_from_camera" in rb:
+            assert chunk.is_static
+            pinholes += rb["Pinhole:image_from_camera"]
+        elif chunk.entity_path == "/world/camera" and "Transform3D:mat3x3" in rb:
+            for f, m, t in zip(rb["frame"], rb["Transform3D:mat3x3"], rb["Transform3D:translation"]):
+                poses[f] = (np.asarray(m[0]).reshape(3, 3).T, np.asarray(t[0]))  # rerun: column-major
+    assert sorted(depth_rows) == list(range(N))
+    for f, steps in depth_rows.items():
+        png = cv2.imread(str(out / "depth" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert png.dtype == np.uint16 and np.count_nonzero(png) > 0.5 * png.size
+        assert np.array_equal(steps, png)
+    assert len(pinholes) == 1
+    np.testing.assert_allclose(np.asarray(pinholes[0]).reshape(3, 3).T, summary["K"], rtol=0, atol=1e-5)
+    _, T = read_tum(out / "trajectory.txt")  # mm
+    assert sorted(poses) == list(range(N))
+    for f, (R, t) in poses.items():
+        np.testing.assert_allclose(R, T[f, :3, :3], atol=1e-6)
+        np.testing.assert_allclose(t, T[f, :3, 3], atol=1e-3)
+
+
+# --------------------------------------------------------------------------- loading without random init
+def _tiny_nets(seed: int = 0, **kw):
+    import torch
+
+    from nets import NetConfig, Networks
+
+    torch.manual_seed(seed)
+    return Networks(NetConfig(width=0.25, **kw))
+
+
+def _same_networks(a, b) -> None:
+    import torch
+
+    sa, sb = a.state_dict(), b.state_dict()
+    assert list(sa) == list(sb)
+    assert all(torch.equal(sa[k], sb[k]) and sa[k].dtype == sb[k].dtype for k in sa)
+    torch.manual_seed(1)
+    x, y = torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        for da, db in zip(a.depth(x).disp, b.depth(x).disp):
+            assert torch.equal(da, db)
+        assert torch.equal(a.pose(x, y).axis_angle, b.pose(x, y).axis_angle)
+        assert torch.equal(a.of(x, y).flow[0], b.of(x, y).flow[0])
+
+
+def test_checkpoint_loads_like_a_randomly_initialised_copy(tmp_path):
+    """load_networks (no random init before the weights) against the plain way: an initialised
+    Networks given the saved state dicts with load_state_dict."""
+    import torch
+
+    from nets import Networks
+    from recon.checkpoints import load_networks, safe_load, save_checkpoint
+
+    src = _tiny_nets(use_af=False)
+    save_checkpoint(tmp_path / "w.ckpt", src, {})
+    loaded, _ = load_networks(tmp_path / "w.ckpt")
+    plain = Networks(src.config)
+    for name, state in safe_load(tmp_path / "w.ckpt")["networks"].items():
+        getattr(plain, name).load_state_dict(state, strict=True)
+    _same_networks(loaded.eval(), plain.eval())
+    _same_networks(loaded, src.eval())
+    assert not any(p.is_meta for p in loaded.parameters()) and all(p.requires_grad for p in loaded.parameters())
+    assert torch.nn.init.kaiming_normal_.__name__ == "kaiming_normal_"  # the fills are restored
+
+
+def test_reference_folder_loads_like_the_plain_way(tmp_path):
+    import torch
+
+    from recon.checkpoints import load_networks, project_to_reference
+
+    src = _tiny_nets(seed=2).eval()
+    states = {n: m.state_dict() for n, m in src.present().items()}
+    for fname, data in project_to_reference(states).items():
+        torch.save(data, tmp_path / fname)
+    loaded, info = load_networks(tmp_path)
+    assert info["source"] == "reference"
+    _same_networks(loaded, src)
+
+
+def test_weights_left_unset_only_in_the_building_thread():
+    import threading
+
+    import torch
+
+    from nets.model import weights_left_unset
+
+    seen = {}
+    with weights_left_unset():
+        here = torch.nn.init.ones_(torch.zeros(3))
+
+        def other():
+            seen["other"] = torch.nn.init.ones_(torch.zeros(3))
+
+        t = threading.Thread(target=other)
+        t.start()
+        t.join()
+    assert here.tolist() == [0.0, 0.0, 0.0]  # skipped here
+    assert seen["other"].tolist() == [1.0, 1.0, 1.0]  # another thread's init still runs
+    assert torch.nn.init.ones_(torch.zeros(2)).tolist() == [1.0, 1.0]  # restored after
+
+
+# --------------------------------------------------------------------------- back-projection with cached rays
+@pytest.mark.parametrize("step,size", [(1, (20, 14)), (3, (20, 14)), (4, (23, 17))])
+def test_pixel_rays_equal_depth_to_world_points_and_closed_form(step, size):
+    """PixelRays.world_points: bit for bit depth_to_world_points (hence geometry.backproject's
+    products), and within float32 rounding of the pinhole model written out by hand."""
+    from pipelines.run_sinks import PixelRays
+    from recon.geometry import axis_angle_to_matrix_np, backproject
+    from recon.pointcloud import depth_to_world_points
+
+    import torch
+
+    W, H = size
+    rng = np.random.default_rng(step)
+    depth = rng.uniform(5, 120, (H, W)).astype(np.float32)
+    depth[0, :3] = 0.0
+    depth[1, 0], depth[2, 0], depth[3, 0] = np.nan, 200.0, 1e-4  # unknown, beyond the cap, below min
+    image = rng.random((H, W, 3), dtype=np.float32)
+    K = np.array([[31.0, 0, 9.7], [0, 29.0, 6.2], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix_np(np.array([0.2, -0.1, 0.3]))
+    T[:3, 3] = [4.0, -2.0, 7.0]
+    got = PixelRays(K, (W, H), step).world_points(depth, image, T, 150.0)
+    ref = depth_to_world_points(depth, image, K, T, 150.0, step=step)
+    assert len(got) == len(ref) > 0
+    assert np.array_equal(got.points, ref.points) and np.array_equal(got.colors, ref.colors)
+
+    v, u = np.mgrid[0:H:step, 0:W:step]
+    z = depth[::step, ::step].astype(np.float64)
+    keep = np.isfinite(z) & (z > 1e-3) & (z <= 150.0)
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)[keep]
+    world = cam @ T[:3, :3].T + T[:3, 3]
+    # float32 output: within a few ulps of the float64 closed form (|p| < ~400 here -> 1e-4)
+    np.testing.assert_allclose(got.points, world, rtol=1e-6, atol=1e-4)
+    assert np.array_equal(got.colors, image[::step, ::step][keep])
+    if step == 1:  # the camera points are exactly geometry.backproject's
+        bp = backproject(torch.from_numpy(np.where(keep, z, 0.0))[None, None], torch.from_numpy(K)[None])
+        cam_t = bp[0].permute(1, 2, 0).numpy()[keep]
+        from recon.geometry import transform_points_np
+
+        assert np.array_equal(transform_points_np(T, cam_t).astype(np.float32), got.points)
+
+
+def test_pixel_rays_reject_another_size():
+    from pipelines.run_sinks import PixelRays
+
+    rays = PixelRays(np.eye(3), (8, 6), 2)
+    with pytest.raises(ValueError, match="rays of a"):
+        rays.world_points(np.ones((5, 8), np.float32), np.zeros((5, 8, 3), np.float32), np.eye(4), 10.0)
