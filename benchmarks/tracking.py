@@ -4,8 +4,9 @@
     .venv/bin/python benchmarks/tracking.py --frames 60 --size 160x128 --methods none icp
 
 Held-out synthetic sequences (``recon.synth.generate``): scenes abdomen and colon, lightings
-endoscope and severe, seeds 301-304 (not used for tuning: tuning used the demo sequence, seed 0,
-and the tests' seeds 5 and 21; the demo model was trained on seeds 11-16). For each sequence,
+endoscope and severe, seeds 301-304 (not used for tuning: ICP was tuned on the demo sequence, seed 0,
+and the tests' seeds 5 and 21, ``photo`` on seeds 311-314 via ``--sequences``; the demo model was
+trained on abdomen seeds 11-16). ``--speed-frames`` adds the 320x256 fast path's cost per method. For each sequence,
 depth source (``gt``: the tracker's own check; ``net``: the shipped demo model, median-scaled per
 frame to GT, the paper's protocol) and method, one ``recon run`` reports ATE after Sim(3),
 the reference's 5-frame snippet ATE, mesh accuracy / completeness (``summary.json``'s

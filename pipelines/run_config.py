@@ -75,7 +75,7 @@ class TrackingConfig:
     PoseNet's motion; a frame whose alignment is poor keeps the PoseNet motion (a counted fallback)."""
 
     method: Literal["none", "icp", "icp-prior", "photo"] = option(
-        "photo", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
+        "none", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
         "against the ray-cast TSDF, PoseNet's motion as the initial guess; icp-prior = the same with a prior "
         "pulling towards PoseNet's motion (--track-prior-*: network depth biases ICP); photo = direct "
         "(photometric) alignment of each frame to the last keyframe with its depth, brightness gain/offset "

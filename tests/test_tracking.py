@@ -169,11 +169,14 @@ def _tiny_checkpoint(path: Path) -> Path:
     return save_checkpoint(path, nets, {"data": {"width": W, "height": H}})
 
 
-def test_tracking_none_is_the_plain_chain(data_root, tmp_path):
+def test_tracking_none_is_the_plain_chain_byte_for_byte(data_root, tmp_path):
     from recon.trajectory import read_tum
 
     ckpt = str(_tiny_checkpoint(tmp_path / "tiny.ckpt"))
-    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt, "--tracking", "none")
+    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt)  # the default is none
+    none = _run(data_root, tmp_path / "none", "--weights", ckpt, "--tracking", "none")
+    for name in ("trajectory.txt", "mesh.ply", "points.ply", "depth.npz"):
+        assert (plain / name).read_bytes() == (none / name).read_bytes(), name
     s = json.loads((plain / "summary.json").read_text())
     assert s["tracking"] == {"method": "none"} and "tracking" not in s["timings_s"]
     # Tracking whose every correction is rejected keeps exactly the chained PoseNet motions.
