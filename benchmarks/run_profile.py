@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/run_profile.py                         # 120 frames, 320x256, default + fast
     .venv/bin/python benchmarks/run_profile.py --baseline-ref HEAD~3   # also the code of an earlier commit,
                                                                       # alternated with this tree's in one run
+    .venv/bin/python benchmarks/run_profile.py --baseline-ref A --current-ref B   # two commits
 
 The input is what a user without GT has: a synthetic video (``recon synth --format video``:
 ``clip.mp4`` + ``K.txt``), relative scale, evaluation off; the networks are the full-width
@@ -154,7 +155,8 @@ def _instrument(probe: Probe) -> None:
     w(viz, "log_camera", "recording.log_camera")
     w(viz, "log_pinhole", "recording.log_pinhole")  # newer code: once per run
     w(viz, "_rgb8", "recording.rgb8")
-    w(rr.Image, "compress", "recording.jpeg")
+    w(rr.Image, "compress", "recording.jpeg")  # older code
+    w(viz, "_image", "recording.jpeg")  # newer: Pillow straight from the uint8 frame
     w(viz, "log_points", "recording.log_points")
     w(pc, "voxel_downsample", "recording.downsample")
     w(viz, "log_trajectory", "recording.log_trajectory")
@@ -244,6 +246,11 @@ def compare_outputs(a: Path, b: Path) -> dict:
     return out
 
 
+def _short(ref: str) -> str:
+    return subprocess.run(["git", "rev-parse", "--short", ref], cwd=REPO, capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
 def _extract(ref: str, dest: Path) -> None:
     """The tree of commit ``ref`` into ``dest`` (read-only use of the repository: git archive)."""
     dest.mkdir(parents=True)
@@ -261,6 +268,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--baseline-ref", default=None,
                     help="also profile the code of this git commit, alternating with this tree's runs")
+    ap.add_argument("--current-ref", default=None,
+                    help="profile this git commit as 'current' instead of the working tree (whose other, "
+                         "uncommitted edits then stay out of the comparison)")
     ap.add_argument("--clip", default=None, help="folder with clip.mp4 + K.txt (default: rendered into a temp folder)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "run_profile.json"))
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -293,11 +303,15 @@ def main() -> int:
         ckpt = save_checkpoint(tmp / "random.ckpt", Networks(NetConfig(use_af=False, use_of=False)),
                                {"data": {"width": W, "height": H}})
         codes = {"current": REPO}
+        if args.current_ref:
+            cur = _short(args.current_ref)
+            _extract(cur, tmp / "current")
+            codes = {"current": tmp / "current"}
+            results["current_ref"] = cur
         if args.baseline_ref:
-            rev = subprocess.run(["git", "rev-parse", "--short", args.baseline_ref], cwd=REPO, capture_output=True,
-                                 text=True, check=True).stdout.strip()
+            rev = _short(args.baseline_ref)
             _extract(rev, tmp / "baseline")
-            codes = {f"baseline {rev}": tmp / "baseline", "current": REPO}
+            codes = {f"baseline {rev}": tmp / "baseline", **codes}
             results["baseline_ref"] = rev
         for rep in range(args.repeats):
             for mode in args.modes:

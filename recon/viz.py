@@ -18,6 +18,7 @@ RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline
 from __future__ import annotations
 
 import uuid
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +51,26 @@ def set_frame(rec: rr.RecordingStream, index: int) -> None:
 
 
 def _rgb8(image: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(np.asarray(image, np.float32) * 255.0), 0, 255).astype(np.uint8)
+    """(..., C) float [0, 1] -> uint8 (rounded half to even, clipped). In place in one float32
+    buffer: the values of ``clip(rint(x * 255), 0, 255)``, in a fifth of its CPU time."""
+    buf = np.multiply(np.asarray(image, np.float32), np.float32(255.0))
+    np.rint(buf, out=buf)
+    np.clip(buf, 0, 255, out=buf)
+    return buf.astype(np.uint8)
+
+
+def _image(rgb8: np.ndarray, jpeg_quality: int | None):
+    """(H, W, 3) or (H, W) uint8 -> rerun image: JPEG-encoded with ``jpeg_quality`` (None: raw).
+
+    Encoded with Pillow as rerun's ``Image.compress`` does (same call, same bytes), without first
+    building the raw rerun image that ``compress`` converts back (half its CPU time)."""
+    if not jpeg_quality:
+        return rr.Image(rgb8)
+    from PIL import Image
+
+    out = BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb8)).save(out, format="JPEG", quality=int(jpeg_quality))
+    return rr.EncodedImage(contents=out.getvalue(), media_type="image/jpeg")
 
 
 def log_pinhole(rec: rr.RecordingStream, K: np.ndarray, size: tuple[int, int]) -> None:
@@ -75,8 +95,7 @@ def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, image: np.ndarr
     # the rotation as a matrix: rerun takes it as is (a quaternion cost a torch round trip a frame)
     rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
     if image is not None:
-        img = rr.Image(_rgb8(image))
-        rec.log("world/camera/image", img.compress(jpeg_quality=int(jpeg_quality)) if jpeg_quality else img)
+        rec.log("world/camera/image", _image(_rgb8(image), jpeg_quality))
     if depth_steps is not None:
         if depth_steps.dtype != np.uint16 or depth_steps.ndim != 2:
             raise ValueError(f"depth_steps must be (H, W) uint16, got {depth_steps.shape} {depth_steps.dtype}")
@@ -139,8 +158,7 @@ def log_appearance(rec: rr.RecordingStream, appearance_flow: np.ndarray | None =
     """
 
     def image(rgb8: np.ndarray):
-        img = rr.Image(rgb8)
-        return img.compress(jpeg_quality=int(jpeg_quality)) if jpeg_quality else img
+        return _image(rgb8, jpeg_quality)
 
     if appearance_flow is not None:
         rec.log("flow/appearance", image(_rgb8(0.5 + 0.5 * np.asarray(appearance_flow))))

@@ -414,3 +414,35 @@ def test_pixel_rays_reject_another_size():
     rays = PixelRays(np.eye(3), (8, 6), 2)
     with pytest.raises(ValueError, match="rays of a"):
         rays.world_points(np.ones((5, 8), np.float32), np.zeros((5, 8, 3), np.float32), np.eye(4), 10.0)
+
+
+# --------------------------------------------------------------------------- recording images
+def test_rgb8_in_place_equals_the_plain_formula():
+    from recon.viz import _rgb8
+
+    rng = np.random.default_rng(6)
+    x = rng.uniform(-0.2, 1.2, (20, 30, 3)).astype(np.float32)
+    x.flat[:256] = (np.arange(256) + 0.5) / 255  # near-halfway cases
+    ref = np.clip(np.rint(x * np.float32(255.0)), 0, 255).astype(np.uint8)  # the previous code
+    got = _rgb8(x)
+    assert got.dtype == np.uint8 and np.array_equal(got, ref)
+    # by hand: the float32 product, Python's round (half to even), clipped
+    loop = [min(255, max(0, round(float(np.float32(v) * np.float32(255.0))))) for v in x.flat]
+    assert got.reshape(-1).tolist() == loop
+    assert _rgb8(np.array([[-1.0, 0.0, 1.0, 2.0]])).tolist() == [[0, 0, 255, 255]]
+
+
+def test_jpeg_bytes_equal_reruns_compress():
+    import rerun as rr
+
+    from recon.viz import _image
+
+    rng = np.random.default_rng(7)
+    yy, xx = np.mgrid[0:48, 0:64]
+    rgb = np.clip(np.stack([xx * 3, yy * 4, (xx + yy) * 2], -1) + rng.integers(0, 20, (48, 64, 3)), 0, 255)
+    rgb = rgb.astype(np.uint8)
+    for q in (75, 90):
+        ours, theirs = _image(rgb, q), rr.Image(rgb).compress(jpeg_quality=q)
+        assert isinstance(ours, rr.EncodedImage)
+        assert ours.blob.as_arrow_array().to_pylist() == theirs.blob.as_arrow_array().to_pylist()
+    assert isinstance(_image(rgb, None), rr.Image)  # raw when no quality is given
