@@ -271,6 +271,7 @@ def main() -> int:
     ap.add_argument("--current-ref", default=None,
                     help="profile this git commit as 'current' instead of the working tree (whose other, "
                          "uncommitted edits then stay out of the comparison)")
+    ap.add_argument("--tracking", default=None, help="tracking.method of every run (default: each code's own default)")
     ap.add_argument("--clip", default=None, help="folder with clip.mp4 + K.txt (default: rendered into a temp folder)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "run_profile.json"))
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -321,6 +322,8 @@ def main() -> int:
                            "max_frames": args.frames,
                            "size": [W, H], "progress": False, "verbose": False,
                            "evaluation": {"enabled": False}, "scale": {"mode": "relative"}}
+                    if args.tracking:
+                        cfg["tracking"] = {"method": args.tracking}
                     if mode == "fast":
                         cfg.update(fusion={"stride": args.stride}, depth_on_keyframes_only=True)
                     spec = {"code_root": str(root), "threads": args.threads, "cfg": cfg}
