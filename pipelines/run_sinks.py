@@ -24,6 +24,7 @@ import numpy as np
 from pipelines.run_plan import RunPlan
 from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (depth_to_png: re-exported)
 from recon.errors import ReconError
+from recon.pointcloud import PixelRays  # noqa: F401  (re-exported; the fusion sink's back-projection)
 
 STAGING_PREFIX = ".recon-partial-"
 # Everything a run may publish: a re-run into the same folder removes what it does not write again.
@@ -185,44 +186,6 @@ class DepthSink:
 
 
 # --------------------------------------------------------------------------- fusion
-class PixelRays:
-    """Camera rays K^-1 [u, v, 1] of every ``step``-th pixel, for back-projecting many frames of one
-    camera: ``recon.pointcloud.depth_to_world_points`` with the rays computed once.
-
-    rays: (H // step, W // step, 3) float64 (ceil), made by ``recon.geometry.backproject_np`` on a
-    depth of ones, so ray x depth is the same float64 product ``backproject`` forms: the points are
-    bit for bit ``depth_to_world_points``'s (tested), without its per-frame inverse of K, matrix
-    product and full-frame float64 copies (~half its CPU time at 320x256).
-    """
-
-    def __init__(self, K: np.ndarray, size: tuple[int, int], step: int = 1):
-        from recon.geometry import backproject_np
-
-        W, H = size
-        self.step, self.shape = int(step), (H, W)
-        K = np.asarray(K, np.float64)[:3, :3].copy()
-        K[:2, :3] /= self.step  # pixel u' = u / step (as depth_to_world_points)
-        h, w = len(range(0, H, self.step)), len(range(0, W, self.step))
-        self.rays = backproject_np(np.ones((h, w)), K)
-
-    def world_points(self, depth: np.ndarray, image: np.ndarray, T_world_cam: np.ndarray, max_depth: float,
-                     min_depth: float = 1e-3):
-        """depth: (H, W) run units (0 / NaN = unknown); image: (H, W, 3) [0, 1]; T_world_cam: (4, 4).
-        Pixels outside (min_depth, max_depth] are dropped. Returns a ``recon.pointcloud.PointCloud``
-        (float32) in the world frame."""
-        from recon.geometry import transform_points_np
-        from recon.pointcloud import PointCloud
-
-        if depth.shape != self.shape or image.shape[:2] != self.shape:
-            raise ValueError(f"depth {depth.shape} and image {image.shape} for rays of a {self.shape} camera")
-        s = self.step
-        d, im = depth[::s, ::s], image[::s, ::s]
-        valid = np.isfinite(d) & (d > min_depth) & (d <= max_depth)  # depth_to_world_points' rule
-        points_cam = self.rays[valid] * d[valid].astype(np.float64)[:, None]  # (M, 3)
-        return PointCloud(transform_points_np(T_world_cam, points_cam).astype(np.float32),
-                          np.asarray(im, np.float32)[valid])
-
-
 class FusionSink:
     """Integrates keyframes into a TSDF sized from the first keyframe with depth, and keeps a
     voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count)."""

@@ -40,18 +40,46 @@ def depth_to_world_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, T
     resolution; T_world_cam: (4, 4) camera-to-world, mm. Pixels outside (min_depth, max_depth]
     are dropped. ``step``: use every step-th pixel in u and v (pixel u' = u / step, so the
     intrinsics divide by step exactly; see ``pixel_step``). Returns a PointCloud in the world frame.
+    Many frames of one camera: ``PixelRays`` (the same points, rays computed once).
     """
     depth = np.asarray(depth)
     if depth.ndim != 2 or image.shape[:2] != depth.shape:
         raise ValueError(f"depth (H,W) and image (H,W,3) must match, got {depth.shape} and {image.shape}")
-    if step > 1:
-        depth, image = depth[::step, ::step], image[::step, ::step]
-        K = np.asarray(K, np.float64).copy()
-        K[:2, :3] /= step
-    valid = np.isfinite(depth) & (depth > min_depth) & (depth <= max_depth)
-    points_cam = backproject_np(np.where(valid, depth, 0.0), K)[valid]  # (M, 3)
-    points_world = transform_points_np(T_world_cam, points_cam)
-    return PointCloud(points_world.astype(np.float32), np.asarray(image, np.float32)[valid])
+    H, W = depth.shape
+    return PixelRays(K, (W, H), step).world_points(depth, image, T_world_cam, max_depth, min_depth)
+
+
+class PixelRays:
+    """Camera rays K^-1 [u, v, 1] of every ``step``-th pixel, for back-projecting many frames of one
+    camera with the rays computed once (``depth_to_world_points`` is one frame of it).
+
+    rays: (H // step, W // step, 3) float64 (ceil), made by ``recon.geometry.backproject_np`` on a
+    depth of ones, so ray x depth is the same float64 product ``backproject`` forms: the points are
+    bit for bit ``geometry.backproject``'s (tested), without a per-frame inverse of K, matrix
+    product and full-frame float64 copies (~half the CPU time at 320x256).
+    """
+
+    def __init__(self, K: np.ndarray, size: tuple[int, int], step: int = 1):
+        W, H = size
+        self.step, self.shape = int(step), (H, W)
+        K = np.asarray(K, np.float64)[:3, :3].copy()
+        K[:2, :3] /= self.step  # pixel u' = u / step (as depth_to_world_points)
+        h, w = len(range(0, H, self.step)), len(range(0, W, self.step))
+        self.rays = backproject_np(np.ones((h, w)), K)
+
+    def world_points(self, depth: np.ndarray, image: np.ndarray, T_world_cam: np.ndarray, max_depth: float,
+                     min_depth: float = 1e-3):
+        """depth: (H, W) run units (0 / NaN = unknown); image: (H, W, 3) [0, 1]; T_world_cam: (4, 4).
+        Pixels outside (min_depth, max_depth] are dropped. Returns a ``recon.pointcloud.PointCloud``
+        (float32) in the world frame."""
+        if depth.shape != self.shape or image.shape[:2] != self.shape:
+            raise ValueError(f"depth {depth.shape} and image {image.shape} for rays of a {self.shape} camera")
+        s = self.step
+        d, im = depth[::s, ::s], image[::s, ::s]
+        valid = np.isfinite(d) & (d > min_depth) & (d <= max_depth)  # the one valid-depth rule of back-projection
+        points_cam = self.rays[valid] * d[valid].astype(np.float64)[:, None]  # (M, 3)
+        return PointCloud(transform_points_np(T_world_cam, points_cam).astype(np.float32),
+                          np.asarray(im, np.float32)[valid])
 
 
 def pixel_step(voxel_size: float, depth: float, focal: float) -> int:
