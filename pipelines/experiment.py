@@ -80,6 +80,7 @@ VARIANTS: dict[str, tuple[str, str, str]] = {
     "d3vo_affine": ("d3vo_affine", "T6 ID 2", "D3VO-style affine A(Y)"),
     "endosfm_affine": ("endosfm_affine", "T6 ID 3", "Endo-SfM-style affine A(O)"),
     "oracle_af": ("oracle_af", "--", "Oracle AF (GT brightness change in place of AFNet)"),
+    "oracle_af_no_v": ("oracle_af_no_v", "--", "Oracle AF without OFNet's V (V = 1)"),
 }
 KEY_VARIANTS = ("baseline", "full", "oracle_af")  # trained first: a partial table answers the claim
 FLOW_PRESET = "stage1"  # the shared OFNet's preset (its one stage: objective flow, trains of)
