@@ -245,6 +245,7 @@ def test_recording_holds_the_depth_pngs_pixels_and_one_static_pinhole(tmp_path):
     camera model is logged once, static, with the run's K; the camera poses equal the trajectory."""
     import json
 
+    import pyarrow as pa
     from rerun.chunk import RrdReader
 
     from recon.cli import main
@@ -260,7 +261,10 @@ def test_recording_holds_the_depth_pngs_pixels_and_one_static_pinhole(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     depth_rows, pinholes, poses = {}, [], {}
     for chunk in RrdReader(str(out / "recording.rrd")).store().stream():
-        rb = chunk.to_record_batch().to_pydict()
+        batch = chunk.to_record_batch()
+        # the log-time column is a nanosecond timestamp that pyarrow converts only with pandas installed
+        rb = {n: batch.column(n).to_pylist() for n in batch.schema.names
+              if not pa.types.is_timestamp(batch.schema.field(n).type)}
         if chunk.entity_path == "/world/camera/depth":
             for f, buf, fmt in zip(rb["frame"], rb["DepthImage:buffer"], rb["DepthImage:format"]):
                 assert (fmt[0]["width"], fmt[0]["height"]) == (W, H)
