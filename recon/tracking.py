@@ -325,6 +325,25 @@ def _robust_rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.minimum(r ** 2, clip ** 2))))
 
 
+def _photo_scores(P: np.ndarray, values: np.ndarray, g: np.ndarray, Kl: np.ndarray, T: np.ndarray, T0: np.ndarray,
+                  x_extra: np.ndarray, contrast: float | None) -> tuple[float, float, float]:
+    """The alignment's diagnostics on one pyramid level: (fitness = fraction of the reference points
+    landing in the image, robust RMS residual at the result with its brightness (and contrast)
+    correction, the same at the initial pose without them). P: (M, 3) reference points in units of
+    the median depth; values: (M,) their grey values; g: (h, w) the current frame's level; Kl: (3, 3);
+    T, T0: (4, 4) result / initial pose (same units); x_extra: (a, b[, c])."""
+    h, w = g.shape
+    Iref = values.astype(np.float64)
+    Pc = _contrast_points(P, x_extra[2])[0] if contrast is not None else P
+    P0 = _contrast_points(P, contrast)[0] if contrast is not None else P
+    _, u, v, ok = _warp(Pc, T, Kl, w, h)
+    _, u0, v0, ok0 = _warp(P0, T0, Kl, w, h)
+    fitness = float(ok.mean()) if len(ok) else 0.0
+    res = _robust_rms(_sample(g, u[ok], v[ok]) - ((1.0 + x_extra[0]) * Iref[ok] + x_extra[1])) if ok.any() else np.inf
+    res0 = _robust_rms(_sample(g, u0[ok0], v0[ok0]) - Iref[ok0]) if ok0.any() else np.inf
+    return fitness, res, res0
+
+
 def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_init: np.ndarray | None = None,
                       iterations: int = 8, min_level: int = 0, contrast: float | None = None) -> PhotoResult:
     """Direct alignment of a frame to a reference: Gauss-Newton on SE(3) and an affine brightness
@@ -399,19 +418,8 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
                 x_extra[2] = float(np.clip(x_extra[2], -0.8, 4.0))
             if np.linalg.norm(dx[:3]) < 1e-5 and np.linalg.norm(dx[3:6]) < 1e-5:
                 break
-    # diagnostics on the finest level used, at the result and at T_init
-    g = pyr[min_level]
-    h, w = g.shape
-    Kl = _level_K(K, min_level)
-    P = ref.points[min_level] / s
-    Iref = ref.values[min_level].astype(np.float64)
-    Pc = _contrast_points(P, x_extra[2])[0] if contrast is not None else P
-    P0 = _contrast_points(P, contrast)[0] if contrast is not None else P
-    _, u, v, ok = _warp(Pc, T, Kl, w, h)
-    _, u0, v0, ok0 = _warp(P0, T0, Kl, w, h)
-    fitness = float(ok.mean()) if len(ok) else 0.0
-    res = _robust_rms(_sample(g, u[ok], v[ok]) - ((1.0 + x_extra[0]) * Iref[ok] + x_extra[1])) if ok.any() else np.inf
-    res0 = _robust_rms(_sample(g, u0[ok0], v0[ok0]) - Iref[ok0]) if ok0.any() else np.inf
+    fitness, res, res0 = _photo_scores(ref.points[min_level] / s, ref.values[min_level], pyr[min_level],
+                                       _level_K(K, min_level), T, T0, x_extra, contrast)
     T = _rigid(T)
     T[:3, 3] *= s
     return PhotoResult(T, fitness, res, res0, (float(x_extra[0]), float(x_extra[1])), singular,
