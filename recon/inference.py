@@ -11,11 +11,13 @@ in float32 cost ~20% speed for little accuracy). "fp32" runs the networks as the
 from __future__ import annotations
 
 import copy
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from recon import geometry
@@ -131,6 +133,75 @@ def _fast_copy(module: nn.Module, dtype: torch.dtype, device: torch.device) -> n
     return fast
 
 
+# --------------------------------------------------------------------------- torch.compile
+class _CatPadConvBlock(nn.Module):
+    """A decoder ``ConvBlock`` for torch.compile: concatenation and reflection padding as plain
+    ``cat`` + ``F.pad``, which inductor fuses with the ELU / upsampling before them into one
+    kernel writing the next convolution's input. (Eager keeps ``reflect_pad_cat``'s copies, faster
+    there; traced, those in-place copies compiled to kernels ~4x slower than these.)"""
+
+    def __init__(self, block: nn.Module):
+        super().__init__()
+        self.conv, self.nonlin = block.conv, block.nonlin
+
+    def forward(self, x: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
+        parts = x if isinstance(x, list) else [x]
+        x = torch.cat(parts, 1) if len(parts) > 1 else parts[0]
+        return self.nonlin(self.conv(F.pad(x, (1, 1, 1, 1), mode="reflect")))
+
+
+class _PadHead(nn.Module):
+    """A decoder ``Head`` for torch.compile (reflection padding as ``F.pad``, like ``_CatPadConvBlock``)."""
+
+    def __init__(self, head: nn.Conv2d):
+        super().__init__()
+        self.conv, self.reflect = head, bool(getattr(head, "reflect", False))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.reflect:
+            x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+        return F.conv2d(x, self.conv.weight, self.conv.bias, self.conv.stride, self.conv.padding)
+
+
+def _compile_ready(fast: nn.Module) -> nn.Module:
+    """A copy of a ``_fast_copy`` with the decoders' blocks swapped for their compile-friendly
+    twins (same arithmetic)."""
+    from nets.decoders import ConvBlock, Head
+
+    ready = copy.deepcopy(fast)
+    for parent in list(ready.modules()):
+        for name, child in parent.named_children():
+            if isinstance(child, ConvBlock):
+                setattr(parent, name, _CatPadConvBlock(child))
+            elif isinstance(child, Head):
+                setattr(parent, name, _PadHead(child))
+    return ready
+
+
+class _Outputs(nn.Module):
+    """What inference reads of a network, as plain tensors (what torch.compile traces):
+    depth -> scale-0 disparity; pose -> (axis_angle, translation); of / af -> scale-0 flow."""
+
+    def __init__(self, name: str, net: nn.Module):
+        super().__init__()
+        self.name, self.net = name, net
+
+    def forward(self, *x: torch.Tensor):
+        out = self.net(*x)
+        if self.name == "depth":
+            return out.disp[0]
+        if self.name == "pose":
+            return out.axis_angle, out.translation
+        return out.flow[0]
+
+
+def compile_outputs(outputs: nn.Module) -> Callable:
+    """torch.compile (inductor, static shapes) with weight freezing: BatchNorm-folded weights
+    become constants that inductor prepacks for oneDNN. Compiles lazily, at the first call of each
+    input shape."""
+    return torch.compile(outputs, dynamic=False, options={"freezing": True})
+
+
 @dataclass
 class AppearanceOutput:
     """Full-resolution appearance outputs for pairs (source -> target).
@@ -154,18 +225,35 @@ class Predictor:
 
     device: "auto" | "cpu" | "cuda" (| torch.device); precision: "auto" | "fp32" | "bf16" |
     "fp16" (see ``resolve_precision``); batch_size: images per forward pass.
+
+    compile: False (default) | True | "auto". True runs full batches (exactly ``batch_size``
+    images) through ``torch.compile`` (inductor, static shapes, weight freezing) of the same
+    inference copies; partial batches and single images run eager (they never pay a compile).
+    "auto" compiles only where that was measured to pay: CPU with the bf16 fast path. Each network
+    and image size compiles once, at its first full batch. If compilation fails (no C++ compiler,
+    an unsupported op, ...) the Predictor warns once and runs eager from then on.
+    Measured on the 2-core AVX-512/AMX CPU: see benchmarks/results/inference.json (320x256,
+    batch 8, compiled vs eager fast path in one run). The default stays eager because a run pays
+    the compile before its first batch.
     """
 
     def __init__(self, networks, device: str | torch.device = "auto", precision: Precision = "auto",
-                 batch_size: int = 8):
+                 batch_size: int = 8, compile: bool | Literal["auto"] = False):
         if batch_size < 1:
             raise ReconError(f"--batch-size {batch_size}: must be at least 1")
+        if compile not in (True, False, "auto"):
+            raise ReconError(f"compile {compile!r}: unknown; use True, False or \"auto\"")
         self.networks = networks.eval()
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
         self.dtype = PRECISION_DTYPES[self.precision]
         self.batch_size = batch_size
+        self.compile = bool(compile is True or (compile == "auto" and self.device.type == "cpu"
+                                                 and self.precision == "bf16"))
         self._nets: dict[str, nn.Module] = {}
+        self._eager: dict[str, nn.Module] = {}
+        self._compiled: dict[str, Callable] = {}
+        self.compile_error: str | None = None  # set when compilation failed and eager took over
 
     def _net(self, name: str) -> nn.Module:
         if name not in self._nets:
@@ -178,6 +266,23 @@ class Predictor:
             else:
                 self._nets[name] = _fast_copy(module, self.dtype, self.device)
         return self._nets[name]
+
+    def _run(self, name: str, *inputs: torch.Tensor):
+        """The network's inference outputs (see ``_Outputs``) for one batch of prepared inputs:
+        compiled for full batches when ``compile`` is on, else eager."""
+        if name not in self._eager:
+            self._eager[name] = _Outputs(name, self._net(name))
+        if self.compile and self.compile_error is None and inputs[0].shape[0] == self.batch_size:
+            try:
+                if name not in self._compiled:
+                    self._compiled[name] = compile_outputs(_Outputs(name, _compile_ready(self._net(name))))
+                return self._compiled[name](*inputs)
+            except Exception as e:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
+                self.compile_error = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"
+                self._compiled.clear()
+                warnings.warn(f"torch.compile failed ({self.compile_error[:300]}); running the networks eager",
+                              RuntimeWarning, stacklevel=3)
+        return self._eager[name](*inputs)
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(self.device, non_blocking=True)
@@ -201,8 +306,7 @@ class Predictor:
     def disparity(self, images: torch.Tensor) -> torch.Tensor:
         """images: (N, 3, H, W) RGB [0, 1] -> scale-0 sigmoid disparity (N, 1, H, W) float32."""
         self._check(images)
-        net = self._net("depth")
-        out = [net(self._prep(images[s])).disp[0].float().contiguous() for s in self._batches(images.shape[0])]
+        out = [self._run("depth", self._prep(images[s])).float().contiguous() for s in self._batches(images.shape[0])]
         return torch.cat(out).to(images.device)
 
     def depth(self, images: torch.Tensor, min_depth: float = geometry.MIN_DEPTH,
@@ -216,11 +320,10 @@ class Predictor:
         into the source camera: the convention AF-SfMLearner trains with, not inverted)."""
         self._check(source, "source")
         self._check(target, "target")
-        net = self._net("pose")
         mats = []
         for s in self._batches(source.shape[0]):
-            out = net(self._prep(source[s]), self._prep(target[s]))
-            mats.append(geometry.pose_vec_to_matrix(out.axis_angle.double(), out.translation.double()))
+            axis_angle, translation = self._run("pose", self._prep(source[s]), self._prep(target[s]))
+            mats.append(geometry.pose_vec_to_matrix(axis_angle.double(), translation.double()))
         return torch.cat(mats).to(source.device)
 
     @torch.inference_mode()
@@ -230,8 +333,7 @@ class Predictor:
         source onto the target. Needs OFNet only (a stage-1 checkpoint)."""
         self._check(source, "source")
         self._check(target, "target")
-        net = self._net("of")
-        out = [net(self._prep(source[s]), self._prep(target[s])).flow[0].float().contiguous()
+        out = [self._run("of", self._prep(source[s]), self._prep(target[s])).float().contiguous()
                for s in self._batches(source.shape[0])]
         return torch.cat(out).to(source.device)
 
@@ -242,15 +344,15 @@ class Predictor:
 
         self._check(source, "source")
         self._check(target, "target")
-        of_net, af_net = self._net("of"), self._net("af")
+        self._net("of"), self._net("af")  # both present before any work
         parts: list[AppearanceOutput] = []
         for s in self._batches(source.shape[0]):
             src, tgt = source[s].to(self.device).float(), target[s].to(self.device).float()
-            flow = of_net(self._prep(src), self._prep(tgt)).flow[0].float()
-            backward = of_net(self._prep(tgt), self._prep(src)).flow[0].float()
+            flow = self._run("of", self._prep(src), self._prep(tgt)).float()
+            backward = self._run("of", self._prep(tgt), self._prep(src)).float()
             registered = geometry.warp_by_flow(src, flow)
             vis = visibility_mask(backward)
-            af = af_net(self._prep(registered), self._prep(tgt)).flow[0].float()
+            af = self._run("af", self._prep(registered), self._prep(tgt)).float()
             parts.append(AppearanceOutput(af, flow, vis, calibrate_brightness(tgt, af, vis), registered))
         cat = lambda name: torch.cat([getattr(p, name).contiguous() for p in parts]).to(source.device)  # noqa: E731
         return AppearanceOutput(cat("af"), cat("of"), cat("visibility"), cat("refined"), cat("registered"))
