@@ -267,3 +267,136 @@ def test_diagnostics_pose_sweep_finds_the_gt_pose(seqs):
     assert np.abs(sweep["gt_full"]["translation_mm"]).max() < 0.05
     assert np.abs(sweep["gt_full"]["rotation_deg"]).max() < 0.05
     assert (sweep["gt_full"]["rise"] > 0).all() and not sweep["none"]["at_edge"].any()
+
+
+# ----------------------------------------------------------------------------- the wet preset
+def _plane_renderer(Z=50.0, size=(64, 48)):
+    """A fronto-parallel plane z = Z (normals towards the camera at the origin)."""
+    from recon.synth.render import Renderer
+    from recon.synth.scene import Mesh
+    from recon.synth.texture import PALETTES, SolidTexture
+
+    xs = np.linspace(-200.0, 200.0, 21)
+    X, Y = np.meshgrid(xs, xs)
+    verts = np.stack([X, Y, np.full_like(X, Z)], -1).reshape(-1, 3)
+    idx = np.arange(verts.shape[0]).reshape(X.shape)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    K = _K(*size)
+    return Renderer(Mesh(verts, faces), SolidTexture(0, PALETTES["abdomen"]), K, *size), K
+
+
+def test_film_lobe_closed_form():
+    """No widening: the plain Blinn-Phong lobe; a normal variance v widens it to
+    n_eff = 1 / (1/n + v) and scales its peak by (n_eff + 8) / (n + 8) (energy kept)."""
+    from recon.synth.render import film_lobe
+
+    cos = np.array([1.0, 0.999, 0.99, 0.5], np.float32)
+    np.testing.assert_allclose(film_lobe(cos, 40.0, 0.3, np.zeros(4, np.float32)), 0.3 * cos.astype(float) ** 40,
+                               rtol=1e-5)
+    # n = 100, v = 0.01: n_eff = 50, peak 0.3 * 58 / 108
+    got = film_lobe(cos, 100.0, 0.3, np.full(4, 0.01, np.float32))
+    np.testing.assert_allclose(got, 0.3 * 58 / 108 * cos.astype(float) ** 50, rtol=1e-4)
+
+
+def test_relief_single_wave_closed_form():
+    """One plane wave along x of wavelength L: h = a cos(k x), grad h = -a k sin(k x) x_hat with
+    a k = slope sqrt(3); a pixel filter of sigma attenuates it by exp(-(k sigma)^2 / 2) and
+    returns slope^2 (1 - att^2) as the removed variance; the film's drift shifts it."""
+    from recon.synth.render import Lighting
+
+    r, _ = _plane_renderer()
+    r.relief_dirs = np.array([[1.0, 0.0, 0.0]], np.float32)
+    r.relief_phase = np.zeros(1, np.float32)
+    r.relief_octave = np.zeros(1, np.float32)  # wavelength = relief_mm
+    L, slope = 2.0, 0.2
+    light = Lighting(falloff=True, specular=1.0, shininess=100.0, ambient=0.0, auto_exposure=False,
+                     relief_slope=slope, relief_mm=L, film_f0=0.02, film_drift=(0.3, 0.0, 0.0))
+    x = np.array([0.0, 0.1, 0.37, 1.5], np.float32)
+    pts = np.stack([x, np.full(4, 3.0), np.full(4, 50.0)], 1).astype(np.float32)
+    k = 2 * np.pi / L
+    grad, removed = r.relief_gradient(pts, light)
+    np.testing.assert_allclose(grad[:, 0], -slope * np.sqrt(3) * np.sin(k * x), atol=1e-5)
+    np.testing.assert_allclose(grad[:, 1:], 0.0, atol=1e-7)
+    assert (removed == 0).all()
+    sigma = np.full(4, 0.25, np.float32)
+    att = np.exp(-0.5 * (k * 0.25) ** 2)
+    grad, removed = r.relief_gradient(pts, light, sigma)
+    np.testing.assert_allclose(grad[:, 0], -slope * np.sqrt(3) * np.sin(k * x) * att, atol=1e-5)
+    np.testing.assert_allclose(removed, slope**2 * (1 - att**2), rtol=1e-4)
+    grad, _ = r.relief_gradient(pts, light, frame=2)  # the film has flowed 0.6 mm along +x
+    np.testing.assert_allclose(grad[:, 0], -slope * np.sqrt(3) * np.sin(k * (x - 0.6)), atol=1e-5)
+
+
+def test_film_specular_without_relief_is_blinn_phong():
+    """Zero relief on a fronto-parallel plane: the film's specular is the ordinary Blinn-Phong
+    term (as under ``endoscope``) but for the pixel's spread of n - v, which on a plane is the
+    ray's change per pixel, 1/fx and 1/fy at the centre: a hand-computed glint there of
+    specular (n_eff + 8)/(n + 8) with n_eff = 1 / (1/n + (1/fx^2 + 1/fy^2) / 24)."""
+    from recon.synth.render import LIGHTINGS, Lighting
+
+    r, K = _plane_renderer()
+    hit = r.cast(np.eye(4))
+    ref = 50.0
+    endo = LIGHTINGS["endoscope"]
+    film = Lighting(falloff=True, specular=endo.specular, shininess=endo.shininess, ambient=0.0, auto_exposure=False,
+                    film_f0=1e-9)
+    # the pixel spread (~5e-5 rad^2) barely widens a lobe of shininess 40 (1/n = 0.025): < 1 %
+    np.testing.assert_allclose(r.specular_radiance(hit, film, ref), r.specular_radiance(hit, endo, ref), rtol=1e-2)
+    n, spec = 20000.0, 50.0
+    glint = Lighting(falloff=True, specular=spec, shininess=n, ambient=0.0, auto_exposure=False, film_f0=0.02)
+    s = r.film_specular(hit, glint).reshape(48, 64)
+    # pixel (32, 24) is the principal point: its ray is the view axis, cos = 1
+    n_eff = 1 / (1 / n + (1 / K[0, 0] ** 2 + 1 / K[1, 1] ** 2) / 24)
+    np.testing.assert_allclose(s[24, 32], spec * (n_eff + 8) / (n + 8), rtol=2e-3)
+    assert s[24, 32] > 10 * s[24, 36] and s.argmax() == 24 * 64 + 32  # a sharp glint at the centre
+
+
+def test_film_transmission_closed_form():
+    from recon.synth.render import film_transmission
+
+    cos = np.array([1.0, 0.5, 0.0], np.float32)
+    F = 0.02 + 0.98 * (1 - cos.astype(float)) ** 5
+    np.testing.assert_allclose(film_transmission(cos, 0.02), (1 - F) ** 2, rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def wet(tmp_path_factory):
+    cfg = SynthConfig(lighting="wet", frames=SEQ_N, width=SEQ_W, height=SEQ_H, seed=SEED)
+    return generate(cfg, tmp_path_factory.mktemp("wet") / "wet", progress=False, intermediates=True)
+
+
+def test_wet_parts_explain_the_change(wet):
+    """Under ``wet`` the parts still telescope: brightness - (exposure + specular + shading) is
+    sensor noise only, and the film's glints make a specular change of several grey levels."""
+    for t, s in list_pairs(wet):
+        gt = load_pair(wet, t, s)
+        vis = gt.visible
+        noise = 255 * gt.noise[:, vis]
+        assert noise.std() < 2.5 and abs(noise.mean()) < 0.3, (t, s, noise.std(), noise.mean())
+        assert 255 * np.abs(gt.specular[:, vis]).max() > 20  # glints appear / disappear / move
+
+
+def test_existing_presets_unchanged():
+    """The wet film's parameters are off for the other presets, and a tiny render of each
+    matches the one made before the wet preset existed (per-frame means and pixels, seed 7,
+    64x48, 3 frames, measured with the previous commit's code)."""
+    from recon.synth import SyntheticScene
+    from recon.synth.render import LIGHTINGS
+
+    for name in ("constant", "endoscope", "severe"):
+        lt = LIGHTINGS[name]
+        assert (lt.relief_slope, lt.film_f0, tuple(lt.film_drift)) == (0.0, 0.0, (0.0, 0.0, 0.0))
+    before = {  # (scene, lighting): (per-frame mean grey levels, pixel (24, 32) of frame 2)
+        ("abdomen", "constant"): ([121.35, 121.67, 121.92], [171, 84, 77]),
+        ("abdomen", "endoscope"): ([95.27, 93.99, 91.33], [166, 103, 96]),
+        ("abdomen", "severe"): ([96.53, 88.83, 94.67], [141, 90, 85]),
+        ("colon", "constant"): ([136.38, 136.11, 135.43], [196, 118, 96]),
+        ("colon", "endoscope"): ([84.78, 87.52, 89.79], [29, 18, 15]),
+        ("colon", "severe"): ([91.44, 88.88, 98.22], [50, 32, 27]),
+    }
+    for (scene, lighting), (means, pixel) in before.items():
+        cfg = SynthConfig(scene=scene, lighting=lighting, frames=3, width=64, height=48, seed=7)
+        frames = list(SyntheticScene(cfg).frames())
+        np.testing.assert_allclose([f.left.astype(np.float64).mean() for f in frames], means, atol=0.05)
+        np.testing.assert_allclose(frames[2].left[24, 32], pixel, atol=1)

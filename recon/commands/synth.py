@@ -12,7 +12,7 @@ DESCRIPTION = (
 
 # the valid names (validated, with a one-line error, by recon.synth.SynthConfig.validate)
 SCENES = ("abdomen", "colon")
-LIGHTINGS = ("constant", "endoscope", "severe")
+LIGHTINGS = ("constant", "endoscope", "severe", "wet")
 LAYOUTS = ("scared", "scared-download")
 FORMATS = ("tree", "video")
 
@@ -26,7 +26,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--lighting", default="endoscope", metavar="{" + ",".join(LIGHTINGS) + "}",
                         help="constant: albedo only, brightness constancy holds exactly; endoscope: light at the "
                              "camera with inverse-square falloff, Lambert + specular, vignetting; severe: plus "
-                             "auto-exposure changes, stronger speculars and interreflection-like ambient light")
+                             "auto-exposure changes, stronger speculars and interreflection-like ambient light; wet: as "
+                             "severe with a water film's sharp, saturating glints that flow over the tissue")
     parser.add_argument("--frames", type=int, default=60, help="number of frames")
     parser.add_argument("--size", default="320x256", metavar="WxH", help="image size in pixels (even, 32-4096)")
     parser.add_argument("--seed", type=int, default=0, help="seed of scene, texture, trajectory and noise")

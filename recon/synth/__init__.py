@@ -29,7 +29,7 @@ import numpy as np
 from recon.errors import ReconError
 
 Scene = Literal["abdomen", "colon"]
-LightingName = Literal["constant", "endoscope", "severe"]
+LightingName = Literal["constant", "endoscope", "severe", "wet"]
 Layout = Literal["scared", "scared-download"]
 OutputFormat = Literal["tree", "video"]
 SCENES: tuple[str, ...] = get_args(Scene)
@@ -46,7 +46,7 @@ class SynthConfig:
     """What to generate."""
 
     scene: Scene = "abdomen"  # abdomen: tissue surface seen from 40-110 mm; colon: tube traversed from inside
-    lighting: LightingName = "endoscope"  # constant | endoscope | severe (see recon.synth.render)
+    lighting: LightingName = "endoscope"  # constant | endoscope | severe | wet (see recon.synth.render)
     frames: int = 60  # number of frames
     width: int = 320  # image width in pixels (even, 32-4096)
     height: int = 256  # image height in pixels (even, 32-4096)
@@ -205,7 +205,8 @@ class SyntheticScene:
         from recon.synth.texture import PALETTES, SolidTexture
 
         cfg = self.cfg
-        renderer = Renderer(self.mesh, SolidTexture(cfg.seed, PALETTES[cfg.scene]), cfg.K, cfg.width, cfg.height)
+        renderer = Renderer(self.mesh, SolidTexture(cfg.seed, PALETTES[cfg.scene]), cfg.K, cfg.width, cfg.height,
+                            relief_seed=cfg.seed)
         lighting = LIGHTINGS[cfg.lighting]
         ref = SCENE_DEFAULTS[cfg.scene]["ref_distance"]
         T_cam_right = np.eye(4)
@@ -215,7 +216,7 @@ class SyntheticScene:
         ae_rng = np.random.default_rng([int(cfg.seed), 0xAE])
         for i in tqdm(range(cfg.frames), desc="recon synth", unit="frame", disable=not progress):
             hit = renderer.cast(self.poses[i])
-            rad = optical_blur(renderer.radiance(hit, lighting, ref))
+            rad = optical_blur(renderer.radiance(hit, lighting, ref, i))
             if lighting.falloff:
                 ideal = exposure_for(median_level(rad, hit.valid))
                 if exposure is None:
@@ -229,12 +230,12 @@ class SyntheticScene:
             right = None
             if right_view:  # the same sensor settings, its own noise
                 hit_r = renderer.cast(self.poses[i] @ T_cam_right)
-                right = sensor(tone_map(optical_blur(renderer.radiance(hit_r, lighting, ref)), exposure), lighting,
+                right = sensor(tone_map(optical_blur(renderer.radiance(hit_r, lighting, ref, i)), exposure), lighting,
                                np.random.default_rng([int(cfg.seed), i, 1, 0x5E]), hit_r.valid)
             if not layers:
                 yield RenderedFrame(i, left, right, hit, self.poses[i])
                 continue
-            spec = optical_blur(renderer.specular_radiance(hit, lighting, ref))
+            spec = optical_blur(renderer.specular_radiance(hit, lighting, ref, i))
             yield RenderedFrame(i, left, right, hit, self.poses[i], rad, spec, exposure)
 
 
