@@ -71,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
       help="working folder: generated data, one folder per run, caches (default runs/ablation-SETTING)")
     a("--variants", nargs="+", choices=tuple(E.VARIANTS), default=list(E.VARIANTS),
       help="variants to run (default all; the baseline is needed for the p-values)")
-    a("--lighting", nargs="+", choices=E.LIGHTINGS, default=list(E.LIGHTINGS),
-      help="lighting sets (default: severe endoscope constant)")
+    a("--lighting", nargs="+", choices=E.LIGHTINGS + E.EXTRA_LIGHTINGS, default=list(E.LIGHTINGS),
+      help="lighting sets (default: severe endoscope constant; wet on request)")
     a("--seeds", nargs="+", type=int, default=None, metavar="K",
       help="training seeds to run / tabulate (default: the setting's, cpu: 0 1 2)")
     a("--scenes", nargs="+", choices=E.SCENES, default=None, help="synthetic scenes (default: abdomen colon)")

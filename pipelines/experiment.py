@@ -85,7 +85,10 @@ VARIANTS: dict[str, tuple[str, str, str]] = {
 KEY_VARIANTS = ("baseline", "full", "oracle_af")  # trained first: a partial table answers the claim
 FLOW_PRESET = "stage1"  # the shared OFNet's preset (its one stage: objective flow, trains of)
 WARMUP_PRESET = "baseline"
-LIGHTINGS = ("severe", "endoscope", "constant")
+LIGHTINGS = ("severe", "endoscope", "constant")  # the default table
+# ``wet`` (a flowing water film's glints, recon.synth.render) is run on request: it is judged by the
+# severe target, being severe's lighting with a film's specular in place of the dry one
+EXTRA_LIGHTINGS = ("wet",)
 SCENES = ("abdomen", "colon")
 MAX_DEPTH_MM = 150.0
 SNIPPET = SNIPPET_TRACK_LENGTH  # positions per pose window (the reference's track_length)
@@ -719,7 +722,7 @@ def claim_verdict(tables: dict[str, dict]) -> dict:
     """The issue's targets for the full model, and the oracle against the baseline, judged from the
     measured numbers (None where a run is missing)."""
     verdict: dict = {"severe": None, "endoscope": None, "constant": None, "oracle": {}}
-    for lighting in LIGHTINGS:
+    for lighting in LIGHTINGS + tuple(lt for lt in EXTRA_LIGHTINGS if lt in tables):
         compare = tables.get(lighting, {}).get("compare", {})
         oracle = compare.get("oracle_af")
         if oracle is not None:
@@ -730,7 +733,7 @@ def claim_verdict(tables: dict[str, dict]) -> dict:
             continue
         better = cmp["rel_change"] < 0 and cmp["t_test_p"] < ALPHA
         worse = cmp["rel_change"] > 0 and cmp["t_test_p"] < ALPHA
-        if lighting == "severe":
+        if lighting in ("severe", "wet"):
             ok = cmp["rel_change"] <= -CLAIM_REDUCTION and cmp["t_test_p"] < ALPHA
         elif lighting == "endoscope":
             ok = better
