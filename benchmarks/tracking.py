@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
@@ -40,17 +42,41 @@ def _machine() -> dict:
             "python": platform.python_version(), "loadavg_at_start": [round(x, 2) for x in os.getloadavg()]}
 
 
-def _one(data_root: Path, name: str, size: tuple[int, int], depth: str, method: str, out: Path) -> dict:
+def _sim3_mesh_metrics(out: Path, sequence: str, data_root: Path) -> dict:
+    """A relative-units run's mesh against the GT mesh after the Sim(3) that aligns its camera
+    positions to the GT ones (the run's own evaluation skips the mesh without metric units)."""
+    import trimesh
+
+    from recon.data import open_sequence
+    from recon.evaluation import surface_metrics
+    from recon.metrics import umeyama_alignment
+    from recon.trajectory import read_trajectory
+
+    seq = open_sequence(sequence, data_root=str(data_root))
+    T = read_trajectory(out / "trajectory.txt").T_world_cam
+    T[:, :3, 3] /= 1000.0  # a relative-units TUM file holds the units as they are; the reader took them for metres
+    s, R, t = umeyama_alignment(T[:, :3, 3], seq.poses()[:, :3, 3])
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    r = surface_metrics((s * np.asarray(mesh.vertices) @ R.T + t, mesh.faces), seq.gt_mesh_path, n_samples=20000)
+    return {"accuracy": r.accuracy, "completeness": r.completeness}
+
+
+def _one(data_root: Path, name: str, size: tuple[int, int], depth: str, method: str, out: Path,
+         scale_mode: str = "auto") -> dict:
     from pipelines.reconstruct import RunConfig, reconstruct
     from pipelines.run_config import TrackingConfig
 
     cfg = RunConfig(sequence=f"synthetic/{name}", data_root=str(data_root), out=str(out), depth_source=depth,
-                    size=size, progress=False, verbose=False, tracking=TrackingConfig(method=method))
+                    size=size, progress=False, verbose=False,
+                    tracking=TrackingConfig(method=method))
     cfg.recording.enabled = False
+    cfg.scale.mode = scale_mode
     s = reconstruct(cfg).to_dict()
     ev, tr = s["evaluation"], s["tracking"]
+    mesh = ev["mesh"] if "mesh" in ev else _sim3_mesh_metrics(out, f"synthetic/{name}", data_root)
     return {"ate_sim3_mm": ev["pose"]["ate_sim3"], "ate_snippet_mm": ev["pose"]["ate_snippet"],
-            "mesh_accuracy_mm": ev["mesh"]["accuracy"], "mesh_completeness_mm": ev["mesh"]["completeness"],
+            "mesh_accuracy_mm": mesh["accuracy"], "mesh_completeness_mm": mesh["completeness"],
+            "mesh_frame": "anchored at frame 0" if "mesh" in ev else "Sim(3) of the trajectory to GT",
             "frames_per_s": s["frames_per_s"], "tracking_ms_per_frame": 1e3 * s["timings_s"].get("tracking", 0.0)
             / s["frames"], "tracked": tr.get("tracked"), "fallbacks": tr.get("fallbacks"),
             "skipped": tr.get("skipped"), "status_counts": tr.get("status_counts")}
@@ -91,12 +117,21 @@ def _speed(root: Path, frames: int, methods: list[str], out: Path) -> list[dict]
     return rows
 
 
+def _combinations(args) -> list[tuple[str, str, str]]:
+    """(depth source, scale mode, method) runs per sequence: relative units only with network depth."""
+    return [(depth, mode, method) for depth in args.depth
+            for mode in (args.scale_modes if depth == "net" else ["auto"]) for method in args.methods]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--size", default="160x128", help="WxH (the demo model's size)")
     ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior", "photo"])
     ap.add_argument("--depth", nargs="+", default=["gt", "net"], choices=["gt", "net"])
+    ap.add_argument("--scale-modes", nargs="+", default=["auto", "relative"], choices=["auto", "relative"],
+                    help="network depth: auto (per-frame GT median, the paper's protocol) and/or relative units (no "
+                         "GT at use time; the mesh is then evaluated after the Sim(3) of the trajectory)")
     ap.add_argument("--sequences", nargs="+", default=None, metavar="SCENE:LIGHTING:SEED",
                     help="instead of the held-out four, e.g. abdomen:endoscope:311 (for tuning)")
     ap.add_argument("--data-root", default=None, help="where the sequences are generated (default: a temp dir)")
@@ -123,17 +158,18 @@ def main() -> int:
         if not sequence_is_current(folder, args.frames):
             generate(SynthConfig(scene=scene, lighting=lighting, frames=args.frames, width=w, height=h, seed=seed),
                      folder, progress=False, overwrite=True)
-        for depth in args.depth:
-            for method in args.methods:
-                r = _one(root, name, (w, h), depth, method, Path(tmp.name) / "out" / f"{name}_{depth}_{method}")
-                row = {"scene": scene, "lighting": lighting, "seed": seed, "depth": depth, "method": method, **r}
-                print(json.dumps(row), flush=True)
-                results.append(row)
+        for depth, mode, method in _combinations(args):
+            tag = f"{name}_{depth}_{mode}_{method}"
+            r = _one(root, name, (w, h), depth, method, Path(tmp.name) / "out" / tag, mode)
+            row = {"scene": scene, "lighting": lighting, "seed": seed, "depth": depth, "scale_mode": mode,
+                   "method": method, **r}
+            print(json.dumps(row), flush=True)
+            results.append(row)
     speed = _speed(root, args.speed_frames, args.speed_methods, Path(tmp.name)) if args.speed_frames else []
     argv = ["DIR" if i and sys.argv[i] == args.data_root else a for i, a in enumerate(sys.argv)][1:]
     doc = {"command": "python benchmarks/tracking.py " + " ".join(argv), "machine": machine,
            "frames": args.frames, "size": [w, h], "weights": "recon/assets/demo.ckpt (no full-width model "
-           "available)", "scale": "auto = per-frame median ratio to GT depth", "wall_s": time.perf_counter() - t0,
+           "available)", "scale": "auto = per-frame median ratio to GT depth; relative = one factor (median depth of frame 0 = 1)", "wall_s": time.perf_counter() - t0,
            "note": "timings on a shared 2-core CPU: noisy", "results": results,
            "fast_path_320x256": speed}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -75,11 +75,12 @@ class TrackingConfig:
     PoseNet's motion; a frame whose alignment is poor keeps the PoseNet motion (a counted fallback)."""
 
     method: Literal["none", "icp", "icp-prior", "photo"] = option(
-        "none", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
+        "photo", "none = PoseNet's motions chained (no refinement); icp = frame-to-model point-to-plane ICP "
         "against the ray-cast TSDF, PoseNet's motion as the initial guess; icp-prior = the same with a prior "
         "pulling towards PoseNet's motion (--track-prior-*: network depth biases ICP); photo = direct "
         "(photometric) alignment of each frame to the last keyframe with its depth, brightness gain/offset "
-        "and a depth-contrast correction estimated", flag="tracking")
+        "and a depth-contrast correction estimated (the default: the best measured, benchmarks/tracking.py)",
+        flag="tracking")
     iterations: int = option(10, "Gauss-Newton iterations per frame", flag="track-iterations")
     pixel_step: int | None = option(None, "use every N-th pixel of the frame's depth", flag="track-step",
                                     default_text="about 3,000 points a frame")

@@ -86,9 +86,10 @@ def test_video_mesh_is_as_good_as_the_gt_scaled_run(scene, video_run, gt_scaled_
     """Aligned to the hidden GT through its trajectory only, the relative-units mesh is about as
     accurate as the mesh of the per-frame GT-scaled run on the same frames. Three alignments: the
     Sim(3) of the camera positions (Umeyama); the least-squares scale of the positions alone (both
-    worlds are the first camera); and frame 0's depth scale against its GT. (PoseNet's translations
-    come out ~1.8x shorter than its depth implies here, so the trajectory alignments shrink both
-    meshes' accuracy alike; the depth scale shows the shape itself.)"""
+    worlds are the first camera); and the depth's scale against its GT. (With ``--tracking none``,
+    PoseNet's translations come out ~1.8x shorter than its depth implies here and the trajectory
+    alignments put both meshes ~31 mm off; photo tracking, the default, makes the trajectory agree
+    with the depth.)"""
     import trimesh
 
     from recon.data import open_sequence
@@ -108,10 +109,15 @@ def test_video_mesh_is_as_good_as_the_gt_scaled_run(scene, video_run, gt_scaled_
         assert len(mesh.faces) > 1000
         v = np.asarray(mesh.vertices, np.float64)
         s, R, t = umeyama_alignment(T[:, :3, 3], gt_T[:, :3, 3])
-        with np.load(out / "depth.npz") as z:  # frame 0's depth against its GT: the depth's own scale
-            d0, g0 = z["depth"][0], seq.frame(0, size=z["depth"].shape[1:][::-1]).depth
-        ok = (g0 > 0) & (d0 > 0)
-        s_depth = float(np.median(g0[ok]) / np.median(d0[ok]))
+        # the depth's own scale: the median over frames of each frame's GT / depth median ratio (one
+        # frame's ratio is not it: the network's scale on frame 0 was 8 % off its mean here)
+        with np.load(out / "depth.npz") as z:
+            ratios = []
+            for i, d in enumerate(z["depth"]):
+                g = seq.frame(i, size=d.shape[::-1]).depth
+                ok = (g > 0) & (d > 0)
+                ratios.append(np.median(g[ok]) / np.median(d[ok]))
+        s_depth = float(np.median(ratios))
         for how, aligned in (("sim3", s * v @ R.T + t), ("scale", v * _anchored_scale(T, gt_T)),
                              ("depth", v * s_depth)):
             acc[name, how] = surface_metrics((aligned, mesh.faces), seq.gt_mesh_path, n_samples=20000).accuracy

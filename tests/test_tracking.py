@@ -1,6 +1,6 @@
 """Tracking (recon.tracking): ICP on closed-form geometry, recovery of a known rigid perturbation
 against a fused model of GT depth, fallback on untrackable frames, ``--tracking none`` = the plain
-PoseNet chain (and tracking whose every correction is rejected); photometric alignment of closed-form textured surfaces under a known
+PoseNet chain (``photo`` is the default) (and tracking whose every correction is rejected); photometric alignment of closed-form textured surfaces under a known
 motion (with a brightness change, with a known depth-shape error) and photo tracking."""
 
 from __future__ import annotations
@@ -169,17 +169,23 @@ def _tiny_checkpoint(path: Path) -> Path:
     return save_checkpoint(path, nets, {"data": {"width": W, "height": H}})
 
 
-def test_tracking_none_is_the_plain_chain_byte_for_byte(data_root, tmp_path):
+def test_tracking_none_is_the_plain_chain(data_root, tmp_path):
+    """``--tracking none`` writes the poses of the untracked estimate stream (PoseNet's motions
+    chained, ``pipelines.run_stream``); tracking whose every correction is rejected keeps them too."""
+    from pipelines.run_config import RunConfig
+    from pipelines.run_plan import make_plan
+    from pipelines.run_stream import estimate_frames
     from recon.trajectory import read_tum
 
     ckpt = str(_tiny_checkpoint(tmp_path / "tiny.ckpt"))
-    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt)  # the default is none
-    none = _run(data_root, tmp_path / "none", "--weights", ckpt, "--tracking", "none")
-    for name in ("trajectory.txt", "mesh.ply", "points.ply", "depth.npz"):
-        assert (plain / name).read_bytes() == (none / name).read_bytes(), name
+    plain = _run(data_root, tmp_path / "plain", "--weights", ckpt, "--tracking", "none")
+    cfg = RunConfig(sequence="synthetic/trk", data_root=str(data_root), weights=ckpt, progress=False, verbose=False)
+    chained = np.stack([est.T_world_cam for est in estimate_frames(make_plan(cfg))])
+    np.testing.assert_allclose(read_tum(plain / "trajectory.txt")[1], chained, atol=1e-6)
     s = json.loads((plain / "summary.json").read_text())
     assert s["tracking"] == {"method": "none"} and "tracking" not in s["timings_s"]
-    # Tracking whose every correction is rejected keeps exactly the chained PoseNet motions.
+    default = _run(data_root, tmp_path / "default", "--weights", ckpt)
+    assert json.loads((default / "summary.json").read_text())["tracking"]["method"] == "photo"
     for method in ("icp", "photo"):
         rejected = _run(data_root, tmp_path / method, "--weights", ckpt, "--tracking", method,
                         "--track-max-correction", "1e-12", "--track-max-rotation", "1e-12")
