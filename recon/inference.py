@@ -196,10 +196,18 @@ class _Outputs(nn.Module):
 
 
 def compile_outputs(outputs: nn.Module) -> Callable:
-    """torch.compile (inductor, static shapes) with weight freezing: BatchNorm-folded weights
-    become constants that inductor prepacks for oneDNN. Compiles lazily, at the first call of each
-    input shape."""
-    return torch.compile(outputs, dynamic=False, options={"freezing": True})
+    """torch.compile (inductor, static shapes) with weight freezing: the weights become constants
+    that inductor prepacks for oneDNN and fuses with the following ReLU/add. Compiles lazily, at the
+    first call of each input shape. (``torch.compile(options={"freezing": True})`` did not freeze
+    here, torch 2.13: the convolutions stayed aten's; the global setting, patched around each call,
+    does.)"""
+    compiled = torch.compile(outputs, dynamic=False)
+
+    def run(*x: torch.Tensor):
+        with torch._inductor.config.patch(freezing=True):
+            return compiled(*x)
+
+    return run
 
 
 @dataclass
