@@ -192,18 +192,19 @@ PHOTO_CONTRAST_PRIOR = 10.0  # ... worth this many points' residuals (it only de
 PHOTO_LOG_EPS = 0.02  # grey-level floor of the log (dark pixels would amplify noise)
 
 
-def gray_pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+def gray_pyramid(image: np.ndarray, levels: int, min_level: int = 0) -> list[np.ndarray | None]:
     """image (H, W, 3) RGB [0, 1] -> ``levels`` (H_l, W_l) float32 images, full size first, each next
     one half the size (Gaussian ``pyrDown`` of the luma), each then log(grey + eps) minus its Gaussian
-    blur (``PHOTO_HIGHPASS_SIGMA``): texture kept, smooth shading changes removed."""
+    blur (``PHOTO_HIGHPASS_SIGMA``): texture kept, smooth shading changes removed. Levels below
+    ``min_level`` are not filtered (None: the alignment does not use them)."""
     import cv2
 
     g = np.ascontiguousarray(np.asarray(image, np.float32) @ LUMA)
     pyr = [g]
     for _ in range(levels - 1):
         pyr.append(cv2.pyrDown(pyr[-1]))
-    out = []
-    for g in pyr:
+    out: list[np.ndarray | None] = [None] * min(min_level, levels)
+    for g in pyr[len(out):]:
         L = np.log(g + np.float32(PHOTO_LOG_EPS))
         out.append(L - cv2.GaussianBlur(L, (0, 0), PHOTO_HIGHPASS_SIGMA, borderType=cv2.BORDER_REPLICATE))
     return out
@@ -244,7 +245,7 @@ def photo_reference(image: np.ndarray, depth: np.ndarray, K: np.ndarray, levels:
     away from the border and from saturated (specular) pixels, at most ``max_points`` spread evenly."""
     import cv2
 
-    pyr = gray_pyramid(image, levels)
+    pyr = gray_pyramid(image, levels, min_level)
     d0 = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     pts, vals = [], []
     for lvl, g in enumerate(pyr):
@@ -357,7 +358,7 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
     often compressed or stretched; its median is fixed by the scale).
     Residual per point: I_cur(pi(T p)) - ((1 + a) I_ref + b). Returns ``PhotoResult``."""
     levels = len(ref.points)
-    pyr = gray_pyramid(image, levels)
+    pyr = gray_pyramid(image, levels, min_level)
     T = np.eye(4) if T_init is None else np.array(T_init, np.float64)
     if not any(len(p) for p in ref.points[min_level:]):
         return PhotoResult(T, 0.0, float("inf"), float("inf"), (0.0, 0.0), True)
