@@ -180,13 +180,17 @@ def _compile_ready(fast: nn.Module) -> nn.Module:
 
 class _Outputs(nn.Module):
     """What inference reads of a network, as plain tensors (what torch.compile traces):
-    depth -> scale-0 disparity; pose -> (axis_angle, translation); of / af -> scale-0 flow."""
+    depth -> scale-0 disparity; pose -> (axis_angle, translation); of / af -> scale-0 flow.
+    With ``dtype`` the inputs are first cast to it, channels_last (inside the compiled graph, the
+    cast fuses with PoseNet's input concatenation)."""
 
-    def __init__(self, name: str, net: nn.Module):
+    def __init__(self, name: str, net: nn.Module, dtype: torch.dtype | None = None):
         super().__init__()
-        self.name, self.net = name, net
+        self.name, self.net, self.dtype = name, net, dtype
 
     def forward(self, *x: torch.Tensor):
+        if self.dtype is not None:
+            x = tuple(t.to(self.dtype).contiguous(memory_format=torch.channels_last) for t in x)
         out = self.net(*x)
         if self.name == "depth":
             return out.disp[0]
@@ -276,21 +280,24 @@ class Predictor:
         return self._nets[name]
 
     def _run(self, name: str, *inputs: torch.Tensor):
-        """The network's inference outputs (see ``_Outputs``) for one batch of prepared inputs:
-        compiled for full batches when ``compile`` is on, else eager."""
+        """The network's inference outputs (see ``_Outputs``) for one batch of inputs (images
+        as given, any device): compiled for full batches when ``compile`` is on, else eager."""
         if name not in self._eager:
             self._eager[name] = _Outputs(name, self._net(name))
         if self.compile and self.compile_error is None and inputs[0].shape[0] == self.batch_size:
             try:
                 if name not in self._compiled:
-                    self._compiled[name] = compile_outputs(_Outputs(name, _compile_ready(self._net(name))))
+                    dtype = None if self.precision == "fp32" else self.dtype  # fp32: inputs as _prep gives them
+                    self._compiled[name] = compile_outputs(_Outputs(name, _compile_ready(self._net(name)), dtype))
+                inputs = tuple(self._prep(x) if self.precision == "fp32" else x.to(self.device, non_blocking=True)
+                               for x in inputs)
                 return self._compiled[name](*inputs)
             except Exception as e:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
                 self.compile_error = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"
                 self._compiled.clear()
                 warnings.warn(f"torch.compile failed ({self.compile_error[:300]}); running the networks eager",
                               RuntimeWarning, stacklevel=3)
-        return self._eager[name](*inputs)
+        return self._eager[name](*(self._prep(x) for x in inputs))
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(self.device, non_blocking=True)
@@ -314,7 +321,7 @@ class Predictor:
     def disparity(self, images: torch.Tensor) -> torch.Tensor:
         """images: (N, 3, H, W) RGB [0, 1] -> scale-0 sigmoid disparity (N, 1, H, W) float32."""
         self._check(images)
-        out = [self._run("depth", self._prep(images[s])).float().contiguous() for s in self._batches(images.shape[0])]
+        out = [self._run("depth", images[s]).float().contiguous() for s in self._batches(images.shape[0])]
         return torch.cat(out).to(images.device)
 
     def depth(self, images: torch.Tensor, min_depth: float = geometry.MIN_DEPTH,
@@ -330,7 +337,7 @@ class Predictor:
         self._check(target, "target")
         mats = []
         for s in self._batches(source.shape[0]):
-            axis_angle, translation = self._run("pose", self._prep(source[s]), self._prep(target[s]))
+            axis_angle, translation = self._run("pose", source[s], target[s])
             mats.append(geometry.pose_vec_to_matrix(axis_angle.double(), translation.double()))
         return torch.cat(mats).to(source.device)
 
@@ -341,7 +348,7 @@ class Predictor:
         source onto the target. Needs OFNet only (a stage-1 checkpoint)."""
         self._check(source, "source")
         self._check(target, "target")
-        out = [self._run("of", self._prep(source[s]), self._prep(target[s])).float().contiguous()
+        out = [self._run("of", source[s], target[s]).float().contiguous()
                for s in self._batches(source.shape[0])]
         return torch.cat(out).to(source.device)
 
@@ -356,11 +363,11 @@ class Predictor:
         parts: list[AppearanceOutput] = []
         for s in self._batches(source.shape[0]):
             src, tgt = source[s].to(self.device).float(), target[s].to(self.device).float()
-            flow = self._run("of", self._prep(src), self._prep(tgt)).float()
-            backward = self._run("of", self._prep(tgt), self._prep(src)).float()
+            flow = self._run("of", src, tgt).float()
+            backward = self._run("of", tgt, src).float()
             registered = geometry.warp_by_flow(src, flow)
             vis = visibility_mask(backward)
-            af = self._run("af", self._prep(registered), self._prep(tgt)).float()
+            af = self._run("af", registered, tgt).float()
             parts.append(AppearanceOutput(af, flow, vis, calibrate_brightness(tgt, af, vis), registered))
         cat = lambda name: torch.cat([getattr(p, name).contiguous() for p in parts]).to(source.device)  # noqa: E731
         return AppearanceOutput(cat("af"), cat("of"), cat("visibility"), cat("refined"), cat("registered"))
