@@ -165,6 +165,8 @@ def main(argv=None) -> int:
         **extra,
         "reference_fp32_batch1": REFERENCE_FP32_BATCH1,
         "best_fast_vs_reference": {k: round(best[k] / REFERENCE_FP32_BATCH1[k], 2) for k in best},
+        **({"best_compiled_vs_reference": {k: round(max(r[f"compiled_{k}"] for r in results) / v, 2)
+                                           for k, v in REFERENCE_FP32_BATCH1.items()}} if "compiled" in predictors else {}),
         "note": "shared 2-core machine: compare numbers within one run (fp32, fast and compiled measured "
                 "interleaved, round by round)",
     }
