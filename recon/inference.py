@@ -6,6 +6,7 @@ each network with BatchNorm folded into the preceding convolutions, weights and 
 in the reduced precision and channels_last memory layout (casting the whole network measured
 faster here than ``torch.autocast``, which re-casts the weights on every call; keeping the heads
 in float32 cost ~20% speed for little accuracy). "fp32" runs the networks as they are. Every output is float32 (poses float64) on the input's device.
+``Predictor(compile=True)`` additionally runs full batches through ``torch.compile`` (see there).
 """
 
 from __future__ import annotations
@@ -244,9 +245,15 @@ class Predictor:
     "auto" compiles only where that was measured to pay: CPU with the bf16 fast path. Each network
     and image size compiles once, at its first full batch. If compilation fails (no C++ compiler,
     an unsupported op, ...) the Predictor warns once and runs eager from then on.
-    Measured on the 2-core AVX-512/AMX CPU: see benchmarks/results/inference.json (320x256,
-    batch 8, compiled vs eager fast path in one run). The default stays eager because a run pays
-    the compile before its first batch.
+    Measured on the 2-core AVX-512/AMX CPU (bf16, full-width ResNet-18, 320x256, batch 8, compiled
+    and eager alternated in one process): with the machine otherwise idle 96-102 vs 56-66 f/s for
+    the DepthNet forward pass (1.6x); in ``benchmarks/inference.py`` runs under load 4.5-6 from
+    other jobs, 1.7-2.6x (DepthNet) and 1.7-2.1x (PoseNet) the eager fast path. Depth Abs Rel vs
+    fp32 0.361 % (eager fast path: 0.361 %; compiled vs eager fast 0.005 %). Compile time with an
+    empty inductor cache: DepthNet 30-36 s for the first shape in a process (~19 s per further
+    batch size), PoseNet ~4 s; inductor's on-disk cache makes later runs faster. The default stays
+    eager because a run pays that before its first batch: at ~45 vs ~90 f/s the compile pays off
+    only after ~3000 frames (the SCARED test trajectories have 410 and 833).
     """
 
     def __init__(self, networks, device: str | torch.device = "auto", precision: Precision = "auto",
