@@ -42,10 +42,11 @@ s = reconstruct(cfg)
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
 rrd = os.path.join(cfg.out, "recording.rrd")
 rrd_mb = os.path.getsize(rrd) / 1e6 if os.path.exists(rrd) else None
-after_setup = s.frames / max(s.total_s - s.timings_s["setup"], 1e-9)
+after_setup = s.frames / max(s.total_s - s.timings_s["setup"] - s.compile.get("seconds", 0.0), 1e-9)
 print("RESULT " + json.dumps({"frames": s.frames, "keyframes": s.keyframes, "total_s": s.total_s,
                              "frames_per_s": s.frames_per_s, "frames_per_s_after_setup": after_setup,
-                             "timings_s": s.timings_s, "peak_rss_mib": hwm / 1024.0, "recording_mb": rrd_mb,
+                             "timings_s": s.timings_s, "compile": s.compile, "peak_rss_mib": hwm / 1024.0,
+                             "recording_mb": rrd_mb,
                              "recording_mb_per_keyframe": rrd_mb / s.keyframes if rrd_mb else None}))
 """
 
@@ -87,6 +88,10 @@ def main() -> int:
     ap.add_argument("--read-ahead", type=int, nargs="+", default=[0, 2],
                     help="RunConfig.read_ahead values to run (e.g. 2 0: with and without the reader thread)")
     ap.add_argument("--data-root", default=None)
+    ap.add_argument("--compile", nargs="+", choices=["off", "on"], default=["off"],
+                    help="network modes: RunConfig.compile values to run (torch.compile of full batches; the "
+                         "compile, ~30-40 s, is inside the run's depth/pose stages)")
+    ap.add_argument("--tracking", default=None, help="RunConfig.tracking.method (default: the run's default)")
     ap.add_argument("--with-flow-nets", action="store_true",
                     help="include AFNet/OFNet, so keyframes also log appearance/optical flow to the recording")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "reconstruct.json"))
@@ -117,10 +122,16 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = save_checkpoint(Path(tmp) / "random.ckpt",
                                Networks(NetConfig(use_af=args.with_flow_nets, use_of=args.with_flow_nets)), {"data": {"width": size[0], "height": size[1]}})
-        for mode, n, ahead in [(m, n, a) for m in args.modes for a in args.read_ahead for n in args.lengths]:
-            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}"), "max_frames": n,
+        runs = [(m, n, a, c) for m in args.modes for a in args.read_ahead for n in args.lengths
+                for c in (["off"] if m == "oracle" else args.compile)]
+        for mode, n, ahead, comp in runs:
+            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}-{comp}"), "max_frames": n,
                    "progress": False, "verbose": False, "evaluation": {"enabled": False},
                    "batch_size": args.batch_size, "read_ahead": ahead}
+            if args.tracking:
+                cfg["tracking"] = {"method": args.tracking}
+            if mode != "oracle":
+                cfg["compile"] = comp == "on"
             if mode == "oracle":
                 cfg.update(depth_source="gt", pose_source="gt", fusion={"stride": args.stride})
             else:
@@ -140,13 +151,13 @@ def main() -> int:
             r.update(mode=mode, settings={k: v for k, v in cfg.items() if k not in ("out", "sequence", "weights")},
                      process_wall_s=round(wall, 2))
             results["runs"].append(r)
-            print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}: {r['frames_per_s']:.2f} frames/s "
-                  f"({r['frames_per_s_after_setup']:.2f} after setup), peak RSS {r['peak_rss_mib']:.0f} MiB, "
+            print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}, compile {comp}: {r['frames_per_s']:.2f} frames/s "
+                  f"({r['frames_per_s_after_setup']:.2f} after setup and compiling), peak RSS {r['peak_rss_mib']:.0f} MiB, "
                   f"recording {r['recording_mb']:.1f} MB ({1e3 * r['recording_mb_per_keyframe']:.0f} kB per "
                   f"keyframe), stages {r['timings_s']}", flush=True)
     for mode in args.modes:
         rs = {r["frames"]: r for r in results["runs"] if r["mode"] == mode
-              and r["settings"]["read_ahead"] == args.read_ahead[0]}
+              and r["settings"]["read_ahead"] == args.read_ahead[0] and not r["settings"].get("compile")}
         if len(rs) >= 2:
             lo, hi = rs[min(rs)], rs[max(rs)]
             results.setdefault("memory_growth", {})[mode] = {

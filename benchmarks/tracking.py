@@ -117,6 +117,28 @@ def _speed(root: Path, frames: int, methods: list[str], out: Path) -> list[dict]
     return rows
 
 
+def markdown_table(results: list[dict]) -> str:
+    """The README's table: one row per sequence, ATE after Sim(3) / mesh accuracy (mm) per
+    (depth, scale mode, method) column, the best network-depth column of each mode in bold."""
+    cols = list(dict.fromkeys((r["depth"], r["scale_mode"], r["method"]) for r in results))
+    seqs = list(dict.fromkeys((r["scene"], r["lighting"], r["seed"]) for r in results))
+    cell = {((r["scene"], r["lighting"], r["seed"]), (r["depth"], r["scale_mode"], r["method"])): r for r in results}
+    name = lambda c: f"{c[0]}{'' if c[1] == 'auto' else ', ' + c[1]}: {c[2]}"  # noqa: E731
+    lines = ["| sequence | " + " | ".join(name(c) for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for q in seqs:
+        row = []
+        for c in cols:
+            r = cell.get((q, c))
+            if r is None:
+                row.append("")
+                continue
+            text = f"{r['ate_sim3_mm']:.2f} / {r['mesh_accuracy_mm']:.2f}"
+            rivals = [cell[(q, d)]["ate_sim3_mm"] for d in cols if d[:2] == c[:2] and (q, d) in cell]
+            row.append(f"**{text}**" if c[0] == "net" and r["ate_sim3_mm"] == min(rivals) else text)
+        lines.append(f"| {q[0]}, {q[1]} ({q[2]}) | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 def _combinations(args) -> list[tuple[str, str, str]]:
     """(depth source, scale mode, method) runs per sequence: relative units only with network depth."""
     return [(depth, mode, method) for depth in args.depth
@@ -139,8 +161,12 @@ def main() -> int:
     ap.add_argument("--speed-frames", type=int, default=200,
                     help="frames of the 320x256 fast-path speed run (0 = skip it)")
     ap.add_argument("--speed-only", action="store_true", help="only the 320x256 fast-path speed run")
+    ap.add_argument("--table", metavar="JSON", help="print the README's markdown table of a results file and exit")
     ap.add_argument("--speed-methods", nargs="+", default=["none", "photo"])
     args = ap.parse_args()
+    if args.table:
+        print(markdown_table(json.loads(Path(args.table).read_text())["results"]))
+        return 0
     import tempfile
 
     from recon.synth import SynthConfig, generate, sequence_is_current

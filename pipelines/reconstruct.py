@@ -87,6 +87,7 @@ class RunSummary:
     settings: dict
     notices: list[str] = field(default_factory=list)
     tracking: dict = field(default_factory=dict)  # recon.tracking.ModelTracker.summary(); {"method": "none"} off
+    compile: dict = field(default_factory=dict)  # --compile: {"seconds": compiling (inside depth/pose), "error"}
     outputs: dict[str, str] = field(default_factory=dict)  # name -> path relative to the working folder
     mesh: Any = None  # recon.fusion.Mesh (vertices, faces, colors), not serialised
 
@@ -270,7 +271,14 @@ def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, time
         timings_s={k: round(v, 4) for k, v in timer.seconds.items()}, total_s=round(elapsed, 4),
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
         provenance=provenance(weights.path, weights.sha256()) if weights is not None else provenance(),
-        settings=_relative_paths(to_dict(plan.cfg)), notices=list(plan.notices), mesh=mesh)
+        settings=_relative_paths(to_dict(plan.cfg)), notices=list(plan.notices), mesh=mesh,
+        compile=_compile_info(plan.predictor))
+
+
+def _compile_info(predictor) -> dict:
+    if predictor is None or not predictor.compile:
+        return {}
+    return {"seconds": round(predictor.compile_seconds, 3), "error": predictor.compile_error}
 
 
 def _relative_paths(settings: dict) -> dict:

@@ -12,6 +12,7 @@ in float32 cost ~20% speed for little accuracy). "fp32" runs the networks as the
 from __future__ import annotations
 
 import copy
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -273,6 +274,8 @@ class Predictor:
         self._eager: dict[str, nn.Module] = {}
         self._compiled: dict[str, Callable] = {}
         self.compile_error: str | None = None  # set when compilation failed and eager took over
+        self.compile_seconds = 0.0  # wall time of the first (compiling) call of each compiled network and shape
+        self._compiled_shapes: set = set()
 
     def _net(self, name: str) -> nn.Module:
         if name not in self._nets:
@@ -298,7 +301,14 @@ class Predictor:
                     self._compiled[name] = compile_outputs(_Outputs(name, _compile_ready(self._net(name)), dtype))
                 inputs = tuple(self._prep(x) if self.precision == "fp32" else x.to(self.device, non_blocking=True)
                                for x in inputs)
-                return self._compiled[name](*inputs)
+                key = (name, tuple(inputs[0].shape))
+                if key in self._compiled_shapes:
+                    return self._compiled[name](*inputs)
+                t0 = time.perf_counter()  # the first call of a shape compiles it
+                out = self._compiled[name](*inputs)
+                self._compiled_shapes.add(key)
+                self.compile_seconds += time.perf_counter() - t0
+                return out
             except Exception as e:  # noqa: BLE001 - any compiler failure: fall back, once, loudly
                 self.compile_error = f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}"
                 self._compiled.clear()

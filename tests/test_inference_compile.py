@@ -3,6 +3,7 @@ failure falls back to eager with one warning."""
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -82,3 +83,42 @@ def test_compile_option_values():
     assert Predictor(nets, "cpu", "fp32", compile=True).compile is True
     with pytest.raises(ReconError, match="compile 'yes'"):
         Predictor(nets, "cpu", "fp32", compile="yes")
+
+
+def test_run_compile_flag_reaches_the_predictor_and_the_summary(monkeypatch, tmp_path):
+    """``recon run --compile``: full batches go through ``compile_outputs`` (here an identity
+    "compiler" that takes a known time), the summary reports the compiling time, and the outputs
+    agree with the eager run's."""
+    import json
+    import time
+
+    from recon.checkpoints import save_checkpoint
+    from recon.cli import main
+    from recon.synth import SynthConfig, generate
+
+    calls = []
+
+    def identity(outputs):
+        def run(*x):
+            calls.append(tuple(x[0].shape))
+            if len(calls) == 1:
+                time.sleep(0.3)
+            return outputs(*x)
+        return run
+
+    monkeypatch.setattr(inference, "compile_outputs", identity)
+    generate(SynthConfig(frames=6, width=96, height=64, seed=3), tmp_path / "synthetic" / "c", progress=False)
+    ckpt = save_checkpoint(tmp_path / "tiny.ckpt", _nets(5), {"data": {"width": 96, "height": 64}})
+    outs = {}
+    for name, extra in (("eager", []), ("compiled", ["--compile"])):
+        outs[name] = tmp_path / name
+        assert main(["run", "--sequence", "synthetic/c", "--data-root", str(tmp_path), "--weights", str(ckpt),
+                     "--out", str(outs[name]), "--precision", "fp32", "--batch-size", "3", "--no-progress",
+                     "--no-recording", "--tracking", "none", *extra]) == 0
+    s = json.loads((outs["compiled"] / "summary.json").read_text())
+    assert calls and all(shape[0] == 3 for shape in calls)  # only full batches
+    assert s["compile"]["error"] is None and 0.3 <= s["compile"]["seconds"] < 30
+    assert json.loads((outs["eager"] / "summary.json").read_text())["compile"] == {}
+    a = np.load(outs["eager"] / "depth.npz")["depth"]
+    b = np.load(outs["compiled"] / "depth.npz")["depth"]
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
