@@ -73,10 +73,19 @@ def _one(data_root: Path, name: str, size: tuple[int, int], depth: str, method: 
     cfg.scale.mode = scale_mode
     s = reconstruct(cfg).to_dict()
     ev, tr = s["evaluation"], s["tracking"]
-    mesh = ev["mesh"] if "mesh" in ev else _sim3_mesh_metrics(out, f"synthetic/{name}", data_root)
+    if "mesh" in ev:
+        mesh = ev["mesh"]
+    else:
+        from recon.errors import ReconError
+
+        try:
+            mesh = _sim3_mesh_metrics(out, f"synthetic/{name}", data_root)
+        except ReconError as e:  # e.g. a collapsed trajectory: the aligned mesh lands nowhere near the GT
+            mesh = {"accuracy": None, "completeness": None, "error": str(e).split(":", 1)[-1].strip()}
     return {"ate_sim3_mm": ev["pose"]["ate_sim3"], "ate_snippet_mm": ev["pose"]["ate_snippet"],
             "mesh_accuracy_mm": mesh["accuracy"], "mesh_completeness_mm": mesh["completeness"],
             "mesh_frame": "anchored at frame 0" if "mesh" in ev else "Sim(3) of the trajectory to GT",
+            "mesh_error": mesh.get("error"),
             "frames_per_s": s["frames_per_s"], "tracking_ms_per_frame": 1e3 * s["timings_s"].get("tracking", 0.0)
             / s["frames"], "tracked": tr.get("tracked"), "fallbacks": tr.get("fallbacks"),
             "skipped": tr.get("skipped"), "status_counts": tr.get("status_counts")}
@@ -132,7 +141,8 @@ def markdown_table(results: list[dict]) -> str:
             if r is None:
                 row.append("")
                 continue
-            text = f"{r['ate_sim3_mm']:.2f} / {r['mesh_accuracy_mm']:.2f}"
+            acc = r["mesh_accuracy_mm"]
+            text = f"{r['ate_sim3_mm']:.2f} / " + ("n/a" if acc is None else f"{acc:.2f}")
             rivals = [cell[(q, d)]["ate_sim3_mm"] for d in cols if d[:2] == c[:2] and (q, d) in cell]
             row.append(f"**{text}**" if c[0] == "net" and r["ate_sim3_mm"] == min(rivals) else text)
         lines.append(f"| {q[0]}, {q[1]} ({q[2]}) | " + " | ".join(row) + " |")
