@@ -840,22 +840,37 @@ def export_results(out: Path, dst: Path) -> list[Path]:
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(f, target)
         copied.append(target)
-    return copied
+    # copies carry no useful times: keep this folder's wall time, one entry per exported sitting
+    lightings = " ".join(sorted(p.name for p in (out / "runs").iterdir() if p.is_dir()))
+    wall = json.loads((dst / WALL_JSON).read_text()) if (dst / WALL_JSON).is_file() else {}
+    wall[lightings] = _span_seconds(out)
+    (dst / WALL_JSON).write_text(json.dumps(wall, indent=1) + "\n")
+    return copied + [dst / WALL_JSON]
+
+
+WALL_JSON = "wall.json"  # an export's sittings: lightings -> seconds from settings.json to the last eval.json
+
+
+def _span_seconds(out: Path) -> float:
+    """Wall time of the runs in ``out``: from the ``settings.json`` write to the last ``eval.json``, or
+    the sum of the sittings recorded in an export's ``wall.json``."""
+    if (out / WALL_JSON).is_file():
+        return float(sum(json.loads((out / WALL_JSON).read_text()).values()))
+    stamps = [p.stat().st_mtime for p in (out / "runs").glob("*/*/*/eval.json")]
+    return (max(stamps) - (out / "settings.json").stat().st_mtime) if stamps else 0.0
 
 
 def cached_times(out: Path, result: dict) -> dict:
     """Seconds summed over the tabulated runs (training, evaluation) and the shared stages (OFNet
-    per lighting set, warm-ups per lighting and seed), and ``span_seconds``: from the
-    ``settings.json`` write to the last ``eval.json`` (the wall time of the sittings)."""
+    per lighting set, warm-ups per lighting and seed), and ``span_seconds`` (``_span_seconds``: the
+    wall time of the sittings)."""
     tabs = result["tables"].values()
     runs = [r for t in tabs for by_seed in t["runs"].values() for r in by_seed.values()]
-    stamps = [run_dir_of(out, r["lighting"], r["variant"], r["seed"]) / "eval.json" for r in runs]
-    stamps = [p.stat().st_mtime for p in stamps if p.is_file()]
     return {"train_seconds": sum(r.get("train_seconds") or 0.0 for r in runs),
             "eval_seconds": sum(r.get("eval_seconds") or 0.0 for r in runs),
             "ofnet_seconds": sum((t["ofnet"] or {}).get("train_seconds", 0.0) for t in tabs),
             "warmup_seconds": sum(w.get("train_seconds", 0.0) for t in tabs for w in t["warmup"].values()),
-            "span_seconds": (max(stamps) - (out / "settings.json").stat().st_mtime) if stamps else 0.0}
+            "span_seconds": _span_seconds(out)}
 
 
 def machine_info() -> dict:

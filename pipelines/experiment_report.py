@@ -203,6 +203,9 @@ def verdict_lines(result: dict) -> list[str]:
          "**endoscope**: not measured yet."),
         ("constant", "**constant** (control; target: full model not significantly worse than the baseline)",
          "**constant** (the control): not measured yet."),
+        ("wet", f"**wet** (severe with a flowing water film's glints; severe's target: Abs Rel >= "
+                f"{CLAIM_REDUCTION:.0%} below the baseline's, p < {ALPHA})",
+         "**wet**: not measured yet."),
     ]
     v = result["verdict"]
     lines: list[str] = []
@@ -270,8 +273,8 @@ def render_report(result: dict, meta: dict, img_links: dict[str, str]) -> str:
               f"evaluation summed over the tabulated runs; shared stages, reported separately: "
               f"{meta['ofnet_seconds'] / 60:.1f} min of OFNet training (one per lighting set) and "
               f"{meta['warmup_seconds'] / 60:.1f} min of warm-ups (one per lighting set and seed); "
-              f"{meta['span_seconds'] / 60:.1f} min from the folder's start to the last evaluation (longer if spread "
-              f"over sittings).", "",
+              f"{meta['span_seconds'] / 60:.1f} min of wall time from each sitting's start to its last evaluation, "
+              f"summed over sittings.", "",
               "Commands:", "", "```", meta["run_command"], meta["report_command"], "```", ""]
     lines += table_lines(result, meta["variants"])
     if img_links:
@@ -335,9 +338,10 @@ def write_report(report: Path, img_dir: Path, out: Path, result: dict, meta: dic
     pick = "severe" if "severe" in lightings else lightings[0]
     for v in variants:
         src = run_dir_of(out, pick, v, seed) / "sample.png"
+        dst = img_dir / f"ablation_{pick}_{v}.png"
         if src.is_file():
             img_dir.mkdir(parents=True, exist_ok=True)
-            dst = img_dir / f"ablation_{pick}_{v}.png"
             copy_png(src, dst)
+        if src.is_file() or dst.is_file():  # an export holds no PNGs: keep the ones already rendered
             links[f"{pick} / {VARIANTS[v][2]} (seed {seed})"] = os.path.relpath(dst, report.parent)
     write_text_atomic(report, render_report(result, meta, links))

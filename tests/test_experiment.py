@@ -100,3 +100,31 @@ def test_sequences_without_intermediates_are_not_current(tmp_path):
     assert E._is_current(tmp_path / "with", 2) and not E._is_current(tmp_path / "with", 3)
     assert "intermediates" in json.loads((tmp_path / "with" / "sequence.json").read_text())
     assert not E._is_current(tmp_path / "missing", 2)
+
+
+def test_export_keeps_each_sittings_wall_time(tmp_path):
+    """Copies carry no useful mtimes: ``export_results`` records each exported folder's wall time
+    (settings.json write -> last eval.json) in ``wall.json``, and ``_span_seconds`` of the export
+    is their sum."""
+    import os
+
+    from pipelines import experiment as E
+
+    def folder(name: str, lighting: str, seconds: float):
+        out = tmp_path / name
+        run = out / "runs" / lighting / "baseline" / "seed0"
+        run.mkdir(parents=True)
+        (out / "settings.json").write_text("{}")
+        (run / "eval.json").write_text("{}")
+        (run / "state.json").write_text("{}")
+        t0 = 1_000_000.0
+        os.utime(out / "settings.json", (t0, t0))
+        os.utime(run / "eval.json", (t0 + seconds, t0 + seconds))
+        return out
+
+    dst = tmp_path / "export"
+    E.export_results(folder("a", "severe", 600.0), dst)
+    E.export_results(folder("b", "wet", 90.0), dst)
+    assert json.loads((dst / "wall.json").read_text()) == {"severe": 600.0, "wet": 90.0}
+    assert E._span_seconds(dst) == 690.0
+    assert (dst / "runs" / "wet" / "baseline" / "seed0" / "eval.json").is_file()
