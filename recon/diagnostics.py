@@ -28,7 +28,7 @@ def read_pairs(seq: str | Path) -> dict:
     Returns ``pairs`` [(target, source)], images ``source`` / ``target`` (P, 3, H, W) in [0, 1],
     ``depth`` (P, 1, H, W) mm GT of the targets, ``flow`` (P, 2, H, W) px (target pixel -> source),
     ``visible`` (P, 1, H, W) float {0, 1}, ``brightness`` / ``lighting`` (P, 3, H, W) (I_t - I_{s->t};
-    its noise-free part), ``T_src_tgt`` (P, 4, 4) mm and ``K`` (P, 3, 3). ReconError (from
+    its noise-free part), ``specular`` (P, 3, H, W) (the specular share of ``lighting``), ``T_src_tgt`` (P, 4, 4) mm and ``K`` (P, 3, 3). ReconError (from
     ``recon.synth.intermediates``) when the sequence has no intermediates.
     """
     import cv2
@@ -49,6 +49,7 @@ def read_pairs(seq: str | Path) -> dict:
             "depth": f32([depth(t)[None] for t, _ in pairs]),
             "flow": f32([g.flow for g in gts]), "visible": f32([g.visible[None] for g in gts]),
             "brightness": f32([g.brightness for g in gts]), "lighting": f32([g.lighting for g in gts]),
+            "specular": f32([g.specular for g in gts]),
             "T_src_tgt": torch.as_tensor(np.stack([g.T_src_tgt for g in gts])),
             "K": torch.as_tensor(np.stack([g.K for g in gts]))}
 
@@ -144,3 +145,155 @@ def network_scores(predictor, gt: dict) -> dict:
     app = predictor.appearance(gt["source"], gt["target"])
     return {**flow_scores(app.of, gt), **visibility_scores(app.visibility, gt),
             **appearance_scores(calibrations_of(nets.af, app, gt), gt)}
+
+
+# --------------------------------------------------------------------------- depth sweep
+DEPTH_OFFSETS = np.round(np.arange(-20, 21) * 0.01, 3)  # relative depth errors e: depth x (1 + e)
+WITHIN = 0.02  # |argmin e| <= this counts as "at the truth"
+
+
+def depth_sweep(source: torch.Tensor, refined: dict, depth: torch.Tensor, T_src_tgt: torch.Tensor, K: torch.Tensor,
+                offsets=DEPTH_OFFSETS, alpha: float = 0.85) -> dict:
+    """Per-pixel photometric error Phi of the source warped at depth x (1 + e), for every e.
+
+    source (1, 3, H, W); refined: name -> (1, 3, H, W), the target as each calibration makes it
+    (``losses.calibrate_brightness``); depth (1, 1, H, W) the target's GT depth; T_src_tgt (1, 4, 4)
+    the GT motion; K (1, 3, 3). The whole map is scaled (so Phi's 3x3 SSIM window sees neighbours
+    with the same relative error: a locally uniform depth error), the warp is training's
+    (``geometry.rigid_flow_pixels`` in float64, ``geometry.sample`` with border padding) and Phi is
+    ``losses.photometric_error`` (the per-pixel map ``data_term`` averages). Returns name -> (E, H, W)
+    float64 curves, E = len(offsets).
+    """
+    e = torch.as_tensor(np.asarray(offsets, np.float64)).view(-1, 1, 1, 1)
+    E = e.shape[0]
+    d = depth.double() * (1 + e)
+    pix, _ = geometry.rigid_flow_pixels(d, T_src_tgt.double().expand(E, -1, -1), K.double().expand(E, -1, -1))
+    warped = geometry.sample(source.float().expand(E, -1, -1, -1), pix.float(), padding_mode="border")
+    return {n: losses.photometric_error(warped, r.float().expand(E, -1, -1, -1), alpha)[:, 0].double()
+            for n, r in refined.items()}
+
+
+def per_pixel_minimum(offsets, curves: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The minimum of each pixel's sampled curve ``curves`` (E, H, W) over ``offsets`` (E,), equally
+    spaced: (argmin (H, W) refined by the parabola through the lowest sample and its neighbours,
+    curvature (H, W) = the second difference there / step^2 (the sharpness of the minimum, Phi per
+    unit e^2; 0 at the grid's edge), at_edge (H, W) bool: the lowest sample is the first or last)."""
+    off = torch.as_tensor(np.asarray(offsets, np.float64))
+    step = float(off[1] - off[0])
+    E = curves.shape[0]
+    k = curves.argmin(0)
+    at_edge = (k == 0) | (k == E - 1)
+    kc = k.clamp(1, E - 2)
+    y0, y1, y2 = (curves.gather(0, (kc + j)[None])[0] for j in (-1, 0, 1))
+    den = y0 - 2 * y1 + y2
+    shift = torch.where(den > 0, 0.5 * step * (y0 - y2) / den.clamp_min(1e-300), torch.zeros_like(den))
+    argmin = torch.where(at_edge, off[k], off[kc] + shift)
+    curvature = torch.where(at_edge, torch.zeros_like(den), den / step**2)
+    return argmin, curvature, at_edge
+
+
+def fill_outside(C: torch.Tensor, visible: torch.Tensor, rings: int = 2) -> torch.Tensor:
+    """C (B, 3, H, W) extended ``rings`` pixels beyond the visible area (B, 1, H, W) {0, 1} by the
+    mean of its visible 3x3 neighbours, ring by ring (a feathered C: no step from C to 0 inside
+    the SSIM window of a visible pixel); 0 farther out, C unchanged where visible."""
+    known = (visible > 0.5).to(C.dtype)
+    out = C * known
+    for _ in range(rings):
+        num = torch.nn.functional.avg_pool2d(out * known, 3, 1, 1, count_include_pad=False)
+        cnt = torch.nn.functional.avg_pool2d(known, 3, 1, 1, count_include_pad=False)
+        new = (cnt > 0) & (known < 0.5)
+        out = torch.where(new, num / cnt.clamp_min(1e-12), out)
+        known = torch.maximum(known, new.to(C.dtype))
+    return out
+
+
+def near(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    """(H, W) bool: within ``radius`` px (Chebyshev) of a True pixel of ``mask`` (H, W) bool."""
+    m = mask.double()[None, None]
+    return torch.nn.functional.max_pool2d(m, 2 * radius + 1, 1, radius)[0, 0] > 0
+
+
+def depth_regions(visible: torch.Tensor, V: torch.Tensor, specular: torch.Tensor, depth: torch.Tensor,
+                  band: int = 2, specular_threshold: float = 2 / 255) -> dict:
+    """Pixel classes of one pair for the depth sweep, (H, W) bool each, all within ``valid`` (GT
+    visible and GT depth > 0: the truth is defined and a correspondence exists):
+
+    ``border`` within ``band`` px of the image edge; ``vis_edge`` not border, within ``band`` px of
+    a pixel hidden by the GT visibility or by V (the estimated one): where C = 0 outside the
+    visible area enters the SSIM window; ``interior`` the rest; ``specular`` mean_c |specular part
+    of the GT brightness change| > ``specular_threshold``, ``non_specular`` the other valid pixels.
+    visible, V, depth (H, W); specular (3, H, W).
+    """
+    H, W = visible.shape
+    valid = (visible > 0.5) & (depth > 0)
+    edge = torch.zeros(H, W, dtype=torch.bool)
+    edge[:band], edge[-band:], edge[:, :band], edge[:, -band:] = True, True, True, True
+    hidden = near((visible < 0.5) | (V < 0.5) | (depth <= 0), band)
+    spec = specular.abs().mean(0) > specular_threshold
+    return {"all": valid, "border": valid & edge, "vis_edge": valid & ~edge & hidden,
+            "interior": valid & ~edge & ~hidden, "specular": valid & spec, "non_specular": valid & ~spec}
+
+
+def restoring_slope(offsets, curves: torch.Tensor, probe: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """How the per-pixel curves (E, H, W) pull a depth that is ``probe`` (relative) off back to the
+    truth: the slopes dPhi/de (central differences) at e = -probe and +probe, oriented so that
+    positive means gradient descent moves e towards 0. Returns (their mean (H, W), the fraction
+    (H, W) of the two that are positive: 1 = both sides restore, 0.5 = one, 0 = none)."""
+    off = np.asarray(offsets, np.float64)
+    step = float(off[1] - off[0])
+    out = []
+    for sign in (-1, 1):
+        k = int(np.argmin(np.abs(off - sign * probe)))
+        if k == 0 or k == len(off) - 1:
+            raise ValueError(f"probe {probe} needs offsets beyond it on both sides (offsets end at {off[0]}, {off[-1]})")
+        out.append(sign * (curves[k + 1] - curves[k - 1]) / (2 * step))
+    slope = torch.stack(out)
+    return slope.mean(0), (slope > 0).double().mean(0)
+
+
+def summarise_minimum(argmin: np.ndarray, curvature: np.ndarray, at_edge: np.ndarray, loss0: np.ndarray,
+                      within: float = WITHIN, **extra: np.ndarray) -> dict:
+    """Pooled pixels (N,) of one region -> {n, within (fraction |argmin| <= within), median_abs,
+    median (signed: a bias), p90_abs, at_edge (fraction at the sweep's end), curvature_mean /
+    curvature_median (sharpness; pixels at the edge excluded), loss_at_truth (mean Phi at e = 0),
+    and the mean of every ``extra`` array (N,) under its name}; None values where the region is empty."""
+    n = int(argmin.size)
+    if n == 0:
+        return {"n": 0, "within": None, "median_abs": None, "median": None, "p90_abs": None, "at_edge": None,
+                "curvature_mean": None, "curvature_median": None, "loss_at_truth": None, **{k: None for k in extra}}
+    a = np.abs(argmin)
+    inner = curvature[~at_edge]
+    return {"n": n, "within": float(np.mean(a <= within)), "median_abs": float(np.median(a)),
+            "median": float(np.median(argmin)), "p90_abs": float(np.percentile(a, 90)),
+            "at_edge": float(np.mean(at_edge)),
+            "curvature_mean": float(inner.mean()) if inner.size else None,
+            "curvature_median": float(np.median(inner)) if inner.size else None,
+            "loss_at_truth": float(loss0.mean()), **{k: float(np.mean(v)) for k, v in extra.items()}}
+
+
+def block_minimum(offsets, curves: torch.Tensor, mask: torch.Tensor, block: int = 16,
+                  min_fill: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """The minimum of the masked per-pixel curves summed over ``block`` x ``block`` tiles: what a
+    depth that is smooth over a tile (a network with a smoothness prior) can be pulled to.
+
+    curves (E, H, W); mask (H, W) bool. Tiles with under ``min_fill`` of their pixels in the mask
+    are dropped. Returns (argmin (N,) parabola-refined, at_edge (N,) bool) of the N kept tiles.
+    """
+    E, H, W = curves.shape
+    m = mask.double()
+    hb, wb = H // block, W // block
+    c = (curves[:, : hb * block, : wb * block] * m[: hb * block, : wb * block])
+    summed = c.reshape(E, hb, block, wb, block).sum((2, 4))
+    fill = m[: hb * block, : wb * block].reshape(hb, block, wb, block).mean((1, 3))
+    argmin, _, edge = per_pixel_minimum(offsets, summed)
+    keep = fill >= min_fill
+    return argmin[keep].numpy(), edge[keep].numpy()
+
+
+def image_minimum(offsets, curves: torch.Tensor, mask: torch.Tensor) -> tuple[float, bool]:
+    """The minimum over e of the masked mean of the per-pixel curves (E, H, W), mask (H, W) bool:
+    the depth scale the data term picks for the whole image. Returns (argmin, at_edge)."""
+    m = mask.double()
+    mean = (curves * m).sum((1, 2)) / m.sum().clamp_min(1)
+    argmin, _, edge = per_pixel_minimum(offsets, mean.view(-1, 1, 1))
+    return float(argmin.item()), bool(edge.item())
