@@ -136,9 +136,9 @@ class RunConfig:
     fps: float | None = option(None, "frame rate for timestamps when the sequence has none",
                                default_text="the video's, else recon.trajectory.NOMINAL_FPS")
     batch_size: int = option(8, "frames per network batch")
-    compile: bool = option(False, "torch.compile the networks for full batches (~1.6x DepthNet, ~2x PoseNet on a "
-                                  "CPU with bf16, same depth; 30-40 s of compiling first: pays off over a few "
-                                  "thousand frames)")
+    compile: bool = option(False, "torch.compile the networks for full batches (measured on a 2-core bf16 CPU: "
+                                  "1.4x DepthNet, 1.5x PoseNet, same depth; 15-35 s of compiling first, so it "
+                                  "pays off over a few thousand frames)")
     read_ahead: int | None = option(None, "batches of frames read ahead in a background thread (0: read in turn)",
                                     default_text="2 when the networks run on a GPU or do not run, else 0: on "
                                                  "a CPU the reader takes cores from the networks")
