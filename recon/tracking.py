@@ -237,15 +237,16 @@ class PhotoReference:
 
 
 def photo_reference(image: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int, max_points: int,
-                    min_level: int = 0) -> PhotoReference:
+                    min_level: int = 0, pyramid: list | None = None) -> PhotoReference:
     """Select textured pixels of a frame with depth for ``photometric_align``.
 
     image: (H, W, 3) RGB [0, 1]; depth: (H, W) (0 / non-finite = unknown); K: (3, 3). On each level
     >= ``min_level``, pixels with valid depth whose gradient magnitude is above the level's median,
-    away from the border and from saturated (specular) pixels, at most ``max_points`` spread evenly."""
+    away from the border and from saturated (specular) pixels, at most ``max_points`` spread evenly.
+    pyramid: ``gray_pyramid(image, levels, min_level)`` when already computed."""
     import cv2
 
-    pyr = gray_pyramid(image, levels, min_level)
+    pyr = gray_pyramid(image, levels, min_level) if pyramid is None else pyramid
     d0 = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     pts, vals = [], []
     for lvl, g in enumerate(pyr):
@@ -346,7 +347,8 @@ def _photo_scores(P: np.ndarray, values: np.ndarray, g: np.ndarray, Kl: np.ndarr
 
 
 def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_init: np.ndarray | None = None,
-                      iterations: int = 8, min_level: int = 0, contrast: float | None = None) -> PhotoResult:
+                      iterations: int = 8, min_level: int = 0, contrast: float | None = None,
+                      pyramid: list | None = None) -> PhotoResult:
     """Direct alignment of a frame to a reference: Gauss-Newton on SE(3) and an affine brightness
     (gain, offset) of the reference's grey values, coarse to fine, Huber weights (threshold from the
     residuals' MAD, so it adapts to noise and lighting).
@@ -356,9 +358,10 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
     contrast: None, or the initial c of a correction of the reference's depth estimated with the
     pose: inverse depth stretched about its median by (1 + c) (a monocular network's depth range is
     often compressed or stretched; its median is fixed by the scale).
-    Residual per point: I_cur(pi(T p)) - ((1 + a) I_ref + b). Returns ``PhotoResult``."""
+    Residual per point: I_cur(pi(T p)) - ((1 + a) I_ref + b); pyramid: the image's ``gray_pyramid``
+    when already computed. Returns ``PhotoResult``."""
     levels = len(ref.points)
-    pyr = gray_pyramid(image, levels, min_level)
+    pyr = gray_pyramid(image, levels, min_level) if pyramid is None else pyramid
     T = np.eye(4) if T_init is None else np.array(T_init, np.float64)
     if not any(len(p) for p in ref.points[min_level:]):
         return PhotoResult(T, 0.0, float("inf"), float("inf"), (0.0, 0.0), True)
@@ -499,6 +502,7 @@ class ModelTracker:
         w = int(size[0])
         self.photo_levels = max(1, int(np.floor(np.log2(max(w, 40) / 40.0))) + 1)  # coarsest level >= 40 px wide
         self.photo_min_level = 0 if w <= 200 else 1  # above ~200 px wide, the finest level is half size
+        self._last_pyramid: tuple[int, list | None] = (-1, None)
 
     # -- model --------------------------------------------------------------------------
     def integrate(self, est) -> None:
@@ -566,9 +570,16 @@ class ModelTracker:
                 return
         d = np.where(np.isfinite(est.depth), est.depth, 0.0)
         self.ref = photo_reference(est.image, d, self.K, self.photo_levels, self.cfg.photo_points,
-                                   self.photo_min_level)
+                                   self.photo_min_level, self._pyramid(est))
         self.ref_T, self.ref_index = np.array(est.T_world_cam, np.float64), est.index
         self.ref_median = float(np.median(d[d > 0]))
+
+    def _pyramid(self, est) -> list:
+        """photo: the frame's ``gray_pyramid``, kept for its index: a frame that becomes the next
+        reference right after its alignment needs it again."""
+        if self._last_pyramid[0] != est.index:
+            self._last_pyramid = (est.index, gray_pyramid(est.image, self.photo_levels, self.photo_min_level))
+        return self._last_pyramid[1]
 
     def _align_photo(self, est, pred: np.ndarray) -> tuple[np.ndarray, float, float, int]:
         """photo: (pose, fitness, residual in grey levels, status index)."""
@@ -577,7 +588,7 @@ class ModelTracker:
             return pred, 0.0, float("nan"), 1
         T_init = invert_transform_np(pred) @ self.ref_T  # reference camera -> current camera
         res = photometric_align(self.ref, est.image, self.K, T_init, cfg.iterations, self.photo_min_level,
-                                self.contrast)
+                                self.contrast, self._pyramid(est))
         self.last_fitness = res.fitness
         if res.singular:
             return pred, res.fitness, res.residual, 7
