@@ -137,8 +137,18 @@ def setting_flags(setting: E.Setting, seeds: list[int] | None = None) -> str:
     return out
 
 
-def _meta(argv, out: Path, setting: E.Setting, result: dict, variants, lightings, seeds, threads, t_start) -> dict:
-    """What the report and the summary JSON say about this invocation (commands, machine, times)."""
+def _repo_path(path, default: str) -> str:
+    """A path for a printed command: relative to the repository when inside it."""
+    if not path:
+        return default
+    p = Path(path).resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
+
+
+def _meta(argv, out: Path, setting: E.Setting, result: dict, variants, lightings, seeds, threads, t_start,
+          args=None) -> dict:
+    """What the report and the summary JSON say about this invocation (commands, machine, times);
+    the report command names this invocation's --report / --json / --export paths where given."""
     cmd_base = "python benchmarks/ablation.py " + ("--smoke" if setting.name == "smoke" else f"--setting {setting.name}")
     sel = setting_flags(setting, seeds)
     if variants != list(E.VARIANTS):
@@ -151,9 +161,10 @@ def _meta(argv, out: Path, setting: E.Setting, result: dict, variants, lightings
         "generated_at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": E.machine_info(),
         "command": "python benchmarks/ablation.py " + " ".join(shlex.quote(a) for a in argv),
         "run_command": f"{cmd_base} --out OUT{sel} --jobs 2",
-        "report_command": f"{cmd_base} --out OUT{sel} --cached-only --report docs/RESULTS.md "
-                          f"--json benchmarks/results/ablation_{setting.name}.json "
-                          f"--export benchmarks/results/ablation_{setting.name}",
+        "report_command": f"{cmd_base} --out OUT{sel} --cached-only "
+                          f"--report {_repo_path(getattr(args, 'report', None), 'docs/RESULTS.md')} "
+                          f"--json {_repo_path(getattr(args, 'json', None), f'benchmarks/results/ablation_{setting.name}.json')} "
+                          f"--export {_repo_path(getattr(args, 'export', None), f'benchmarks/results/ablation_{setting.name}')}",
         **E.cached_times(out, result), "wall_seconds": time.time() - t_start,
     }
 
@@ -185,7 +196,7 @@ def _main(args, argv: list[str]) -> int:
         E.run_all(out, setting, lightings, variants, seeds, args.device, threads, progress=not args.no_progress,
                   jobs=args.jobs)
     result = E.build_tables(out, lightings, variants, seeds, setting)
-    meta = _meta(argv, out, setting, result, variants, lightings, seeds, threads, t_start)
+    meta = _meta(argv, out, setting, result, variants, lightings, seeds, threads, t_start, args)
     meta["notes"] = closing_notes(result, setting)
     json_path = args.json or (out / f"ablation_{setting.name}.json")
     write_json_atomic(json_path, E.summary_json(result, meta))
