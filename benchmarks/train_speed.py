@@ -1,6 +1,8 @@
 """Stage-2 training speed and peak memory on CPU: fp32 vs the fast path (bf16 autocast +
-channels_last + the compiled photometric loss, ``device.compile_losses``), and the fast path
-without the compiled loss (``fast_eager``) to show what each part buys.
+channels_last + the compiled photometric loss, ``device.compile_losses``), the fast path
+without the compiled loss (``fast_eager``) to show what each part buys, and the fast path with
+the networks compiled too (``compiled``: ``device.compile_networks``; its one-off compile time,
+the warm-up steps', is reported as ``compile_s``).
 
     .venv/bin/python benchmarks/train_speed.py [--steps 3] [--warmup 1] [--batch 4] [--size 320x256]
 
@@ -26,14 +28,14 @@ import time
 from pathlib import Path
 
 REFERENCE_SAMPLES_PER_S = 0.49  # the reference's stage-two step on this machine (issue 5)
-VARIANTS = ("fp32", "fast_eager", "fast")
+VARIANTS = ("fp32", "fast_eager", "fast", "compiled")
 
 
 def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: int, threads: int | None) -> dict:
     import torch
 
     from nets import Networks
-    from pipelines.model import TrainModel
+    from pipelines.model import CompiledNetworks, TrainModel
     from pipelines.train import _set_trainable
     from pipelines.train_config import load_train_config
     from recon.data.batch import Batch
@@ -47,14 +49,16 @@ def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: i
     nets = Networks(cfg.nets)
     trainable = {"depth", "pose", "af"}
     _set_trainable(nets, trainable)
-    fast = variant in ("fast", "fast_eager")
+    fast = variant in ("fast", "fast_eager", "compiled")
     from recon import losses as L
 
-    phi = L.photometric_impl(variant == "fast")  # the compiled Phi compiles in the warm-up step
+    phi = L.photometric_impl(variant in ("fast", "compiled"))  # compiled ones compile in the warm-up step
+    compiled = CompiledNetworks(nets) if variant == "compiled" else None
     if fast:
         nets.to(memory_format=torch.channels_last)
     autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if fast else None
-    model = TrainModel(nets, cfg.method, cfg.losses, autocast=autocast, channels_last=fast, phi=phi)
+    model = TrainModel(nets, cfg.method, cfg.losses, autocast=autocast, channels_last=fast, phi=phi,
+                       compiled=compiled)
     params = [p for n in trainable for p in getattr(nets, n).parameters()]
     opt = torch.optim.Adam(params, lr=1e-4, betas=(0.9, 0.99))
     g = torch.Generator().manual_seed(0)
@@ -62,7 +66,7 @@ def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: i
     K = torch.tensor([[0.82 * width, 0, 0.5 * width], [0, 1.02 * height, 0.5 * height], [0, 0, 1.0]])
     Ks = torch.stack(intrinsics_pyramid(K, 4))[None].repeat(batch, 1, 1, 1)
     b = Batch(images=imgs, images_aug=imgs, K=Ks)
-    times = []
+    times, warm = [], []
     for i in range(warmup + steps):
         t = time.perf_counter()
         opt.zero_grad(set_to_none=True)
@@ -70,12 +74,14 @@ def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: i
         loss.backward()
         opt.step()
         dt = time.perf_counter() - t
-        if i >= warmup:
-            times.append(dt)
+        (times if i >= warmup else warm).append(dt)
     med = statistics.median(times)
+    fell_back = (compiled is not None and not compiled.compiled) or not getattr(phi, "compiled", True)
     return {"variant": variant, "step_s": times, "median_step_s": med, "samples_per_s": batch / med,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "threads": torch.get_num_threads(), "loss": float(loss)}
+            "threads": torch.get_num_threads(), "loss": float(loss), "warmup_s": warm,
+            # first step minus a steady one: the one-off compilation (0 for eager variants, roughly)
+            "compile_s": max(0.0, warm[0] - med) if warm else None, "fell_back_to_eager": fell_back}
 
 
 def main() -> None:
@@ -112,11 +118,15 @@ def main() -> None:
         "batch": a.batch, "size": [w, h], "networks": "ResNet-18, width 1.0",
         "results": results,
         "variants": {"fp32": "fp32, NCHW, eager loss", "fast_eager": "bf16 autocast + channels_last, eager loss",
-                     "fast": "bf16 autocast + channels_last + torch.compile'd Phi (device.compile_losses)"},
+                     "fast": "bf16 autocast + channels_last + torch.compile'd Phi (device.compile_losses)",
+                     "compiled": "fast + torch.compile'd networks (device.compile_networks)"},
         "speedup_fast_vs_fp32": results["fp32"]["median_step_s"] / results["fast"]["median_step_s"],
         "speedup_fast_eager_vs_fp32": results["fp32"]["median_step_s"] / results["fast_eager"]["median_step_s"],
         "reference": {"samples_per_s": REFERENCE_SAMPLES_PER_S, "source": "issue 5: reference stage-two step ~8.2 s at batch 4 here"},
         "speedup_fast_vs_reference": results["fast"]["samples_per_s"] / REFERENCE_SAMPLES_PER_S,
+        "speedup_compiled_vs_fp32": results["fp32"]["median_step_s"] / results["compiled"]["median_step_s"],
+        "speedup_compiled_vs_reference": results["compiled"]["samples_per_s"] / REFERENCE_SAMPLES_PER_S,
+        "peak_rss_compiled_over_fp32": results["compiled"]["peak_rss_mb"] / results["fp32"]["peak_rss_mb"],
     }
     from recon.io import write_json_atomic
 

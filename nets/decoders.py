@@ -29,8 +29,13 @@ def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
     reflection_pad2d and cat were a third of a decoder's time (~5x slower than these copies).
     Under autograd the copies' backward (a full-buffer clone per in-place copy) is the slower
     one, so there torch's own cat + pad run instead (measured: stage-2 training step 1.13-1.23 vs
-    0.93-0.98 samples/s with the copies).
+    0.93-0.98 samples/s with the copies). Traced by ``torch.compile`` (the training option
+    ``device.compile_networks``) the padding is a concatenation of edge slices instead
+    (``_reflect_pad1``): the same values, and a backward of slice additions that inductor fuses
+    (with ``F.pad`` there the compiled stage-2 step's backward took 2.6 s against 2.0 s, one thread).
     """
+    if torch.compiler.is_compiling():
+        return _reflect_pad1(torch.cat(parts, 1) if len(parts) > 1 else parts[0])
     if torch.is_grad_enabled() and any(p.requires_grad for p in parts):
         return F.pad(torch.cat(parts, 1) if len(parts) > 1 else parts[0], (1, 1, 1, 1), mode="reflect")
     x0 = parts[0]
@@ -48,6 +53,13 @@ def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
     out[:, :, :, 0] = out[:, :, :, 2]
     out[:, :, :, -1] = out[:, :, :, -3]
     return out
+
+
+def _reflect_pad1(x: torch.Tensor) -> torch.Tensor:
+    """Reflection padding by 1 of (B, C, H, W), H, W >= 2, as concatenated edge slices: row -1
+    mirrors row 1, row H mirrors row H-2 (likewise columns) -> (B, C, H + 2, W + 2)."""
+    x = torch.cat([x[..., 1:2, :], x, x[..., -2:-1, :]], dim=-2)
+    return torch.cat([x[..., :, 1:2], x, x[..., :, -2:-1]], dim=-1)
 
 
 class ConvBlock(nn.Module):

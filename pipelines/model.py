@@ -111,6 +111,37 @@ def downsample(image: torch.Tensor, scale: int) -> torch.Tensor:
     return image if scale == 0 else F.avg_pool2d(image, 2**scale)
 
 
+class CompiledNetworks:
+    """``torch.compile``'d forwards of the sub-networks (``device.compile_networks``), built once per
+    run and shared by every stage's ``TrainModel``. The networks themselves are unchanged (their
+    state-dict keys, train/eval modes and ``requires_grad`` flags, which the compiled code is
+    guarded on: a stage that changes them recompiles once). Inductor fuses the BatchNorm / ReLU /
+    ELU / padding / concatenation passes around the convolutions, forward and backward; values
+    match eager to bf16 / float rounding. Each network compiles on its first call (minutes on a
+    small CPU). Where compilation fails it warns once and every network runs eagerly from then on
+    (``compiled`` turns False).
+    """
+
+    def __init__(self, networks: nn.Module, names: tuple[str, ...] = ("depth", "pose", "af", "of")):
+        self._fns = {n: torch.compile(getattr(networks, n), dynamic=False)
+                     for n in names if getattr(networks, n, None) is not None}
+        self.compiled = True
+
+    def __call__(self, name: str, module: nn.Module, *inputs):
+        """``module(*inputs)`` through the compiled forward of network ``name`` (eager if none)."""
+        if self.compiled and name in self._fns:
+            try:
+                return self._fns[name](*inputs)
+            except Exception as e:  # torch._dynamo / inductor failures have many types
+                import warnings
+
+                warnings.warn(f"torch.compile of the networks failed ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:120] if str(e) else ''}); running them eagerly "
+                              f"(set device.compile_networks=false to skip the attempt)", stacklevel=3)
+                self.compiled = False
+        return module(*inputs)
+
+
 class TrainModel(nn.Module):
     """Wraps ``nets.Networks`` so one forward computes the losses (and DDP can wrap it).
 
@@ -118,11 +149,13 @@ class TrainModel(nn.Module):
     ``autocast``: a zero-argument callable returning the autocast context for the networks
     (None = plain fp32). ``channels_last``: feed the networks NHWC tensors. ``phi``: the
     photometric error's implementation for every Phi term (``recon.losses.photometric_impl``;
-    None = eager). A model is built per stage (``pipelines.train``) and never reconfigured.
+    None = eager). ``compiled``: a ``CompiledNetworks`` of ``networks`` to run them through (None =
+    eager). A model is built per stage (``pipelines.train``) and never reconfigured.
     """
 
     def __init__(self, networks: nn.Module, method, weights: L.LossWeights, autocast=None,
-                 channels_last: bool = False, phi: L.PhiFn | None = None):
+                 channels_last: bool = False, phi: L.PhiFn | None = None,
+                 compiled: CompiledNetworks | None = None):
         super().__init__()
         self.networks = networks
         self.method = method
@@ -130,6 +163,7 @@ class TrainModel(nn.Module):
         self._autocast = autocast
         self.channels_last = channels_last
         self.phi = phi
+        self._compiled = compiled
 
     # ------------------------------------------------------------------ helpers
     def _net(self, name: str, grad: bool, *inputs):
@@ -139,7 +173,7 @@ class TrainModel(nn.Module):
             inputs = tuple(x.contiguous(memory_format=torch.channels_last) for x in inputs)
         ctx = self._autocast() if self._autocast is not None else contextlib.nullcontext()
         with torch.set_grad_enabled(grad and torch.is_grad_enabled()), ctx:
-            out = module(*inputs)
+            out = module(*inputs) if self._compiled is None else self._compiled(name, module, *inputs)
         return out.to(torch.float32)
 
     @staticmethod

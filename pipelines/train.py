@@ -40,8 +40,9 @@ Structure: a plan, a step function, and a loop that composes them.
   ``_set_trainable`` puts the networks it updates in train mode with gradients and every other
   network in eval mode without gradients (one mechanism for every schedule), then forward,
   backward, update. ``train_iteration`` runs a plan's steps in order. The photometric error's
-  implementation (eager or compiled, ``device.compile_losses``) is built once per run and handed to
-  the stage's ``TrainModel``: no process-wide switch.
+  implementation (eager or compiled, ``device.compile_losses``) and the networks' compiled forwards
+  (``device.compile_networks``) are built once per run and handed to the stage's ``TrainModel``:
+  no process-wide switch.
 * ``train``: sets the run up (``_open_session``), runs ``_run_stage`` per plan (a ``TrainModel``
   per stage, epochs, per-iteration logging / checkpoints, epoch ends) and closes the run folder.
 """
@@ -63,7 +64,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipelines.model import TrainModel
+from pipelines.model import CompiledNetworks, TrainModel
 from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, stage_plans,
                                     step_param_groups, uses_oracle_appearance)
 from recon import losses as L
@@ -707,6 +708,8 @@ class _Session:
     result: TrainResult
     files: _RunFiles | None = None
     progress: bool = False
+    compiled: object = None
+    """The networks' compiled forwards (``pipelines.model.CompiledNetworks``, ``device.compile_networks``) or None."""
 
     def log(self, record: dict) -> None:
         if self.files is not None:
@@ -791,7 +794,8 @@ def _open_session(cfg: TrainConfig, run_dir: Path | None, resume: bool, progress
     sess = _Session(cfg=cfg, d=d, device=device, autocast=_autocast_factory(dtype, device),
                     phi=L.photometric_impl(cfg.device.compile_losses), networks=networks, sampler=sampler,
                     loader=loader, scaler=scaler, result=result, files=files,
-                    progress=d.main and (cfg.log.progress if progress is None else progress))
+                    progress=d.main and (cfg.log.progress if progress is None else progress),
+                    compiled=CompiledNetworks(networks) if cfg.device.compile_networks else None)
     return sess, pos
 
 
@@ -840,7 +844,7 @@ def _run_stage(sess: _Session, plan: StagePlan, pos: _Position, stop_after: int 
     if pos.ckpt is not None and pos.state.stage == plan.index and pos.ckpt.get("optimizers"):
         _load_optimizers(pos.ckpt, optimizers, schedulers, sess.scaler)
     model = TrainModel(networks, plan.method, cfg.losses, autocast=sess.autocast,
-                       channels_last=cfg.device.channels_last, phi=sess.phi)
+                       channels_last=cfg.device.channels_last, phi=sess.phi, compiled=sess.compiled)
     step_model = _wrap_ddp(model, plan, sess.device, d)
     total = plan.total_steps(sess.sampler.batches_per_epoch())
     bar = None

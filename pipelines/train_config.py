@@ -240,6 +240,12 @@ class DeviceConfig:
     """``torch.compile`` the photometric loss Phi (SSIM + L1): same values, ~3x faster loss on CPU
     (needs a C++ compiler; the first step compiles for about a minute; falls back to eager
     with a warning where compilation fails)."""
+    compile_networks: bool = False
+    """``torch.compile`` the sub-networks' forwards (and so their backward) in training
+    (``pipelines.model.CompiledNetworks``): same values to rounding, inductor fuses the
+    BatchNorm / activation / padding passes (needs a C++ compiler; the first step of each network
+    compiles for minutes on a small CPU; falls back to eager with a warning where compilation
+    fails). Validation and the saved networks stay eager."""
 
 
 @dataclass

@@ -165,13 +165,49 @@ def _phi(pred: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor
     return alpha * _ssim(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
 
 
+def _reflect_pad1(x: torch.Tensor) -> torch.Tensor:
+    """``F.pad(x, (1, 1, 1, 1), mode="reflect")`` as concatenated edge slices (same values)."""
+    x = torch.cat([x[..., 1:2, :], x, x[..., -2:-1, :]], dim=-2)
+    return torch.cat([x[..., :, 1:2], x, x[..., :, -2:-1]], dim=-1)
+
+
+def _box3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 mean of (B, C, H + 2, W + 2) -> (B, C, H, W) as a sum of the 9 shifted slices, added in
+    ``avg_pool2d(x, 3, 1)``'s order (row by row, left to right) and then divided by 9, so the
+    forward values are aten's (a row-sums-first order moved Phi's gradient by ~20 ulps)."""
+    H, W = x.shape[-2] - 2, x.shape[-1] - 2
+    total = x[..., 0:H, 0:W]
+    for i, j in ((0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)):
+        total = total + x[..., i:i + H, j:j + W]
+    return total / 9
+
+
+def _phi_fusable(pred: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor:
+    """``_phi`` written for inductor (what ``CompiledPhi`` compiles): the reflection padding and the
+    3x3 pooling as slices, whose backward is slice additions inductor fuses (aten's pooling and
+    padding backward compiled to slower kernels: one full-resolution batch-4 call, one thread, took
+    8 ms forward + 34 ms backward compiled from ``_phi``, 10 + 23 ms from this form). Forward values
+    equal ``_phi``'s; gradients to a few float ulps."""
+    x, y = _reflect_pad1(pred), _reflect_pad1(target)
+    mu_x, mu_y = _box3(x), _box3(y)
+    sigma_x = _box3(x * x) - mu_x**2
+    sigma_y = _box3(y * y) - mu_y**2
+    sigma_xy = _box3(x * y) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    ssim = ((1 - num / den) / 2).clamp(0, 1)
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    return alpha * ssim.mean(1, keepdim=True) + (1 - alpha) * l1
+
+
 PhiFn = Callable[[torch.Tensor, torch.Tensor, float], torch.Tensor]
 """A Phi implementation: (pred (B,C,H,W), target (B,C,H,W), alpha) -> (B,1,H,W); ``_phi`` or a
 ``CompiledPhi``. Passed explicitly (``phi=``) to the photometric terms: no process-wide switch."""
 
 
 class CompiledPhi:
-    """``torch.compile`` of Phi (SSIM + L1), same values as ``_phi``.
+    """``torch.compile`` of Phi (SSIM + L1; of its inductor-friendly form ``_phi_fusable``), same
+    values as ``_phi``.
 
     The SSIM's pooling and ~20 elementwise passes over full-resolution maps, forward and
     backward, are most of a CPU training step; fused by inductor they run ~3x faster (measured:
@@ -182,7 +218,7 @@ class CompiledPhi:
     """
 
     def __init__(self):
-        self._fn = torch.compile(_phi, dynamic=False)
+        self._fn = torch.compile(_phi_fusable, dynamic=False)
         self.compiled = True
 
     def __call__(self, pred: torch.Tensor, target: torch.Tensor, alpha: float) -> torch.Tensor:
