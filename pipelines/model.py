@@ -117,9 +117,12 @@ class CompiledNetworks:
     state-dict keys, train/eval modes and ``requires_grad`` flags, which the compiled code is
     guarded on: a stage that changes them recompiles once). Inductor fuses the BatchNorm / ReLU /
     ELU / padding / concatenation passes around the convolutions, forward and backward; values
-    match eager to bf16 / float rounding. Each network compiles on its first call (minutes on a
-    small CPU). Where compilation fails it warns once and every network runs eagerly from then on
-    (``compiled`` turns False).
+    match eager to bf16 / float rounding. What it buys on the 2-core CPU
+    (``benchmarks/train_speed.py``, stage 2, batch 4, 320x256, bf16): less memory (peak RSS
+    2.55 GB against the eager fast path's 3.11 GB and fp32's 3.84 GB), not speed (1.99 samples/s
+    both; the forward is faster, the compiled backward slower). Each network compiles on its first
+    call (~2 min there). Where compilation fails it warns once and every network runs eagerly from
+    then on (``compiled`` turns False).
     """
 
     def __init__(self, networks: nn.Module, names: tuple[str, ...] = ("depth", "pose", "af", "of")):

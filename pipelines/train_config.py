@@ -242,10 +242,10 @@ class DeviceConfig:
     with a warning where compilation fails)."""
     compile_networks: bool = False
     """``torch.compile`` the sub-networks' forwards (and so their backward) in training
-    (``pipelines.model.CompiledNetworks``): same values to rounding, inductor fuses the
-    BatchNorm / activation / padding passes (needs a C++ compiler; the first step of each network
-    compiles for minutes on a small CPU; falls back to eager with a warning where compilation
-    fails). Validation and the saved networks stay eager."""
+    (``pipelines.model.CompiledNetworks``): same values to rounding; on a 2-core CPU it cut the
+    stage-2 step's peak memory by ~18 % at the same speed (``benchmarks/results/train_speed.json``).
+    Needs a C++ compiler; the first step compiles for minutes on a small CPU; falls back to eager
+    with a warning where compilation fails. Validation and the saved networks stay eager."""
 
 
 @dataclass
