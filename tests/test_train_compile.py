@@ -7,6 +7,7 @@ routes the networks through the compiled forwards when asked.
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
@@ -77,7 +78,11 @@ def test_phi_fusable_matches_phi_by_hand_on_a_constant_image():
 
 
 # --------------------------------------------------------------------------- compiled == eager
-@pytest.mark.slow  # compiles 4 small networks forward + backward: ~1-3 min on 2 shared cores
+# A cold inductor cache makes this compile of 4 small networks forward + backward take ~4 min on
+# 2 cores (256 s measured; 14 s warm), which alone would be half the suite's budget: it runs on request.
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("RECON_COMPILE_TESTS"),
+                    reason="set RECON_COMPILE_TESTS=1 (cold compile ~4 min on 2 cores)")
 def test_compiled_networks_and_phi_match_eager_losses_and_gradients(seq_dir):
     cfg, nets, batch = _setup(seq_dir)
     compiled = CompiledNetworks(nets)
