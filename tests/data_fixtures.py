@@ -116,3 +116,12 @@ def tiny_train_overrides(seq_dir: Path, *extra: str, batch_size: int = 2) -> lis
             "data.num_workers=0", "nets.width=0.25", "init.imagenet=none", "device.device=cpu",
             "device.precision=fp32", "device.channels_last=false", "device.threads=1", "log.progress=false",
             "log.every_steps=1", *extra]
+
+
+def tiny_train_sequence(tmp_path_factory, frames: int, seed: int) -> Path:
+    """A 64x64 synthetic `endoscope` sequence of ``frames`` frames for ``tiny_train_overrides``."""
+    from recon.synth import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("synth") / "seq"
+    generate(SynthConfig(frames=frames, width=64, height=64, seed=seed, lighting="endoscope"), out, progress=False)
+    return out

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from data_fixtures import tiny_train_overrides
+from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from pipelines import train as T
 from pipelines.model import TrainModel
 from pipelines.train_config import load_train_config, stage_plans
@@ -27,11 +27,7 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory) -> Path:
-    from recon.synth import SynthConfig, generate
-
-    out = tmp_path_factory.mktemp("synth") / "seq"
-    generate(SynthConfig(frames=6, width=64, height=64, seed=3, lighting="endoscope"), out, progress=False)
-    return out
+    return tiny_train_sequence(tmp_path_factory, frames=6, seed=3)
 
 
 def tiny(seq_dir: Path, *extra: str) -> list[str]:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from data_fixtures import tiny_train_overrides
+from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from pipelines import train as T
 from pipelines.model import TrainModel, match_mean_std
 from pipelines.train_config import load_train_config, stage_plans
@@ -28,11 +28,7 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory) -> Path:
-    from recon.synth import SynthConfig, generate
-
-    out = tmp_path_factory.mktemp("synth") / "seq"
-    generate(SynthConfig(frames=10, width=64, height=64, seed=3, lighting="endoscope"), out, progress=False)
-    return out
+    return tiny_train_sequence(tmp_path_factory, frames=10, seed=3)
 
 
 def tiny(seq_dir: Path, *extra: str) -> list[str]:

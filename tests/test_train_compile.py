@@ -15,7 +15,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from data_fixtures import tiny_train_overrides
+from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from nets import decoders as D
 from pipelines import train as T
 from pipelines.model import CompiledNetworks, TrainModel
@@ -29,11 +29,7 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory) -> Path:
-    from recon.synth import SynthConfig, generate
-
-    out = tmp_path_factory.mktemp("synth") / "seq"
-    generate(SynthConfig(frames=6, width=64, height=64, seed=11, lighting="endoscope"), out, progress=False)
-    return out
+    return tiny_train_sequence(tmp_path_factory, frames=6, seed=11)
 
 
 def _setup(seq_dir: Path, *extra: str):
