@@ -322,9 +322,18 @@ def ofnet_dir(out: Path, lighting: str) -> Path:
     return out / "runs" / lighting / "_ofnet"
 
 
+def warmup_config(out: Path, setting: Setting, specs: Specs, device: str, threads: int | None, seed: int):
+    """The (lighting, seed) warm-up's ``TrainConfig``: the baseline preset for ``warmup_steps``."""
+    return variant_config(load_preset(WARMUP_PRESET), setting, specs.train, out / "data", device, threads, seed,
+                          steps=setting.warmup_steps)
+
+
 def ensure_warmup(out: Path, lighting: str, seed: int, setting: Setting, specs: Specs, device: str,
-                  threads: int | None, progress: bool) -> Path | None:
-    """The (lighting, seed) warm-up's ``final.ckpt`` (trained or resumed first), or None without one."""
+                  threads: int | None, progress: bool, stop_after: int | None = None) -> Path | None:
+    """The (lighting, seed) warm-up's ``final.ckpt`` (trained or resumed first), or None without one.
+    ``stop_after``: train (resume) only to that step and return ``latest.ckpt`` if the warm-up is not
+    finished there (``benchmarks/convergence.py`` evaluates the warm-up in chunks)."""
+    from pipelines.train import LATEST
     from recon.io import write_json_atomic
 
     if not setting.warmup_steps:
@@ -335,11 +344,14 @@ def ensure_warmup(out: Path, lighting: str, seed: int, setting: Setting, specs: 
         rd.mkdir(parents=True, exist_ok=True)
         state = _read_json(rd / "state.json", {"train_invocations": 0, "train_seconds": 0.0})
         state["train_invocations"] += 1
-        cfg = variant_config(load_preset(WARMUP_PRESET), setting, specs.train, out / "data", device, threads, seed,
-                             steps=setting.warmup_steps)
-        info = train_run(cfg, rd, progress)
+        cfg = warmup_config(out, setting, specs, device, threads, seed)
+        if stop_after is not None and stop_after >= setting.warmup_steps:
+            stop_after = None  # to the end: final.ckpt
+        info = train_run(cfg, rd, progress, stop_after=stop_after)
         state.update(train_seconds=state["train_seconds"] + info["seconds"], steps=info["steps"], seed=seed)
         write_json_atomic(rd / "state.json", state)
+        if info["stopped_early"]:
+            return rd / "train" / LATEST
     return final
 
 
@@ -567,6 +579,14 @@ def run_dir_of(out: Path, lighting: str, variant: str, seed: int) -> Path:
     return out / "runs" / lighting / variant / f"seed{seed}"
 
 
+def run_config(out: Path, variant: str, seed: int, setting: Setting, specs: Specs, device: str,
+               threads: int | None, init: Init | None):
+    """A variant's ``TrainConfig`` for one seed, starting from ``init`` (``variant_init``)."""
+    preset = load_preset(VARIANTS[variant][0])
+    return variant_config(preset, setting, specs.train, out / "data", device, threads, seed, init,
+                          shared_flow=has_flow_stage(preset))
+
+
 def _train_cached(out: Path, rd: Path, lighting: str, variant: str, seed: int, setting: Setting, specs: Specs,
                   device: str, threads: int | None, progress: bool) -> tuple[dict, Init | None]:
     """(``rd/state.json``, the run's init) after training/resuming the run unless its ``final.ckpt`` exists."""
@@ -578,9 +598,7 @@ def _train_cached(out: Path, rd: Path, lighting: str, variant: str, seed: int, s
     if not (rd / "train" / "final.ckpt").is_file():
         state["train_invocations"] += 1
         write_json_atomic(state_path, state)
-        preset = load_preset(VARIANTS[variant][0])
-        cfg = variant_config(preset, setting, specs.train, out / "data", device, threads, seed, init,
-                             shared_flow=has_flow_stage(preset))
+        cfg = run_config(out, variant, seed, setting, specs, device, threads, init)
         info = train_run(cfg, rd, progress)
         state.setdefault("train_seconds", 0.0)
         state["train_seconds"] += info["seconds"]
