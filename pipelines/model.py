@@ -45,7 +45,13 @@ used for every scale, as in the reference); the registered source at scales 1-3 
 needs it; no depth/pose/AF and no V at all in the flow objective.
 
 Networks run under autocast (``precision``) and channels_last when asked; geometry, warping and
-losses always run in float32.
+losses always run in float32. Under autocast each weight is cast once per forward, not once per
+network call: one forward is one ``autocast_cache_scope`` (autocast's cast cache of trainable
+weights lives until it ends), and a frozen network runs on a low-precision copy of its conv /
+linear weights kept across steps (``FrozenWeightCasts``). Both give the values of a fresh
+autocast region per call (the same casts); the one difference is that a trainable weight used by
+several calls (PoseNet, AFNet: once per source) sums its calls' gradients in bf16 before the
+cast back, as autocast does for any weight used twice in one region.
 """
 
 from __future__ import annotations
@@ -104,6 +110,62 @@ def uses_oracle(method) -> bool:
     """``use_af`` with ``appearance: oracle``: C is the batch's GT ``appearance_gt``, AFNet does not
     run. (A method without the field, e.g. a namespace in a test, means AFNet.)"""
     return method.use_af and getattr(method, "appearance", "afnet") == "oracle"
+
+
+@contextlib.contextmanager
+def autocast_cache_scope():
+    """Keep autocast's cast cache across the autocast regions opened inside this block.
+
+    PyTorch caches the low-precision cast of a leaf weight that requires grad, but clears the
+    cache when the outermost autocast region exits; a fresh ``torch.autocast`` per network call
+    therefore re-casts every weight at every call. This block holds the nesting count autocast
+    keys the clearing on (what an enclosing ``torch.autocast`` would do) without enabling or
+    disabling autocast, so the code between the network calls (geometry, losses) runs as before.
+    """
+    torch.autocast_increment_nesting()
+    try:
+        yield
+    finally:
+        if torch.autocast_decrement_nesting() == 0:
+            torch.clear_autocast_cache()
+
+
+# modules whose parameters autocast casts to the low-precision type (convolutions, linear layers;
+# BatchNorm runs on its fp32 parameters)
+_AUTOCAST_CAST_MODULES = (nn.modules.conv._ConvNd, nn.Linear)
+
+
+class FrozenWeightCasts:
+    """Low-precision copies of frozen networks' conv / linear weights, kept across calls and steps.
+
+    Autocast caches no cast of a parameter without ``requires_grad``, so a frozen network (OFNet
+    in stage two, run four times a step) is re-cast at every call. ``get`` returns the copies
+    (``{parameter name: tensor}``, for ``torch.func.functional_call``) when autocast is on and no
+    parameter of ``module`` requires grad, else None. A copy is ``p.to(dtype)``, the cast autocast
+    would make (memory format kept), so outputs are bit-identical; it is rebuilt when a weight
+    changes (in-place update, ``load_state_dict``, ``.to``: version counter or storage).
+    """
+
+    def __init__(self):
+        self._copies: dict[str, tuple[tuple, dict[str, torch.Tensor]]] = {}
+
+    def get(self, name: str, module: nn.Module, device_type: str) -> dict[str, torch.Tensor] | None:
+        if not torch.is_autocast_enabled(device_type):
+            return None
+        if any(p.requires_grad for p in module.parameters()):
+            self._copies.pop(name, None)
+            return None
+        dtype = torch.get_autocast_dtype(device_type)
+        weights = {f"{mn}.{pn}" if mn else pn: p for mn, m in module.named_modules()
+                   if isinstance(m, _AUTOCAST_CAST_MODULES) for pn, p in m.named_parameters(recurse=False)}
+        weights = {k: p for k, p in weights.items() if p.is_floating_point() and p.device.type == device_type}
+        key = (dtype, tuple((k, id(p), p.data_ptr(), p._version) for k, p in weights.items()))
+        held = self._copies.get(name)
+        if held is None or held[0] != key:
+            with torch.no_grad():
+                held = (key, {k: p.to(dtype) for k, p in weights.items()})
+            self._copies[name] = held
+        return held[1]
 
 
 def downsample(image: torch.Tensor, scale: int) -> torch.Tensor:
@@ -167,6 +229,7 @@ class TrainModel(nn.Module):
         self.channels_last = channels_last
         self.phi = phi
         self._compiled = compiled
+        self._frozen_casts = FrozenWeightCasts()
 
     # ------------------------------------------------------------------ helpers
     def _net(self, name: str, grad: bool, *inputs):
@@ -176,8 +239,16 @@ class TrainModel(nn.Module):
             inputs = tuple(x.contiguous(memory_format=torch.channels_last) for x in inputs)
         ctx = self._autocast() if self._autocast is not None else contextlib.nullcontext()
         with torch.set_grad_enabled(grad and torch.is_grad_enabled()), ctx:
-            out = module(*inputs) if self._compiled is None else self._compiled(name, module, *inputs)
+            if self._compiled is not None:
+                out = self._compiled(name, module, *inputs)
+            else:  # a frozen network under autocast runs on its kept low-precision weights
+                casts = self._frozen_casts.get(name, module, inputs[0].device.type)
+                out = module(*inputs) if casts is None else torch.func.functional_call(module, casts, inputs)
         return out.to(torch.float32)
+
+    def _cast_scope(self):
+        """The block one forward runs in: ``autocast_cache_scope`` under autocast, else nothing."""
+        return autocast_cache_scope() if self._autocast is not None else contextlib.nullcontext()
 
     @staticmethod
     def grad_networks(objective: str, trainable: set[str], method) -> set[str]:
@@ -195,14 +266,15 @@ class TrainModel(nn.Module):
         step; see the module docstring). Returns ``StepOutput`` fields as a dict (``losses``,
         ``images``) so DDP can traverse it."""
         trainable = set(trainable)
-        if objective == "flow":
-            out = self._flow_objective(batch, trainable, with_images)
-        elif objective == "flow_refined":
-            out = self._flow_refined_objective(batch, trainable)
-        elif objective == "full":
-            out = self._full_objective(batch, trainable, with_images)
-        else:
+        if objective not in ("flow", "flow_refined", "full"):
             raise ValueError(f"unknown objective {objective!r}")
+        with self._cast_scope():  # each weight cast once per forward (module docstring)
+            if objective == "flow":
+                out = self._flow_objective(batch, trainable, with_images)
+            elif objective == "flow_refined":
+                out = self._flow_refined_objective(batch, trainable)
+            else:
+                out = self._full_objective(batch, trainable, with_images)
         return {"losses": out.losses, "images": out.images}
 
     def _visibility(self, src_aug, tgt_aug, size) -> torch.Tensor:
