@@ -32,6 +32,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a plain script from anywhere
     sys.path.insert(0, str(REPO))
@@ -131,8 +133,26 @@ def chunk_loss(tdir: Path, after: int, upto: int) -> dict:
 def score(ev: dict) -> dict:
     """The curve's numbers of an ``evaluate_run`` result."""
     d = ev["depth"]
+    seqs = sorted({r["sequence"] for r in ev["per_frame"]})
+    per_seq = {s: float(np.mean([r["abs_rel"] for r in ev["per_frame"] if r["sequence"] == s])) for s in seqs}
     return {"abs_rel": d["abs_rel"]["mean"], "abs_rel_ci95": d["abs_rel"]["ci95"], "rmse": d["rmse"]["mean"],
-            "a1": d["a1"]["mean"], "ate_snippet": ev["pose"]["ate_snippet"]["mean"], "n_frames": ev["n_frames"]}
+            "a1": d["a1"]["mean"], "ate_snippet": ev["pose"]["ate_snippet"]["mean"], "n_frames": ev["n_frames"],
+            "abs_rel_per_sequence": per_seq}
+
+
+def constant_depth_per_sequence(specs: list[str], data: Path, setting: E.Setting) -> dict[str, float]:
+    """Mean Abs Rel of a constant depth map (median-scaled per frame, the experiment's protocol) per sequence."""
+    from recon.data import open_sequence
+    from recon.evaluation import DepthEvaluator, DepthProtocol
+
+    out = {}
+    for spec in specs:
+        ev, seq = DepthEvaluator(DepthProtocol(max_depth=E.MAX_DEPTH_MM), label=spec), open_sequence(spec, data)
+        for i in range(len(seq)):
+            gt = seq.frame(i, size=(setting.width, setting.height)).depth
+            ev.add(i, np.ones_like(gt), gt)
+        out[spec] = float(np.mean([r.metrics["abs_rel"] for r in ev.rows]))
+    return out
 
 
 def train_eval_specs(specs: E.Specs, setting: E.Setting) -> list[str]:
@@ -211,6 +231,8 @@ def learning_curve(out: Path, lighting: str, seed: int, setting: E.Setting, tota
     curve["points"] = [p for p in curve["points"] if p["step"] <= total]
     curve["reference"] = E.constant_depth_reference(out, lighting, setting)
     curve["train_eval_sequences"], curve["test_sequences"] = train_eval_specs(specs, setting), specs.test
+    curve["constant_depth_per_sequence"] = constant_depth_per_sequence(
+        specs.test + train_eval_specs(specs, setting), data, setting)
     return curve
 
 
@@ -231,6 +253,7 @@ def _main(args, argv: list[str]) -> int:
               "total_steps": args.steps, "every": args.every, "lr_step_steps": args.lr_step_steps,
               "run_lr_step_epochs": curve.get("run_lr_step_epochs"), "variant": VARIANT,
               "lighting": args.lighting, "seed": args.seed, "constant_depth_abs_rel": ref,
+              "constant_depth_per_sequence": curve["constant_depth_per_sequence"],
               "train_eval_sequences": curve["train_eval_sequences"], "test_sequences": curve["test_sequences"],
               "points": curve["points"], "generated_at": time.strftime("%Y-%m-%d %H:%M:%S"),
               "wall_seconds": time.time() - t_start}

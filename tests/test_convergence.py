@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,6 +44,13 @@ def test_curve_has_the_requested_points(curve):
         assert 0 < p["held_out"]["abs_rel"] < 1 and 0 < p["train_frames"]["abs_rel"] < 1
         assert p["loss"] is not None and p["loss"] > 0
     assert rec["constant_depth_abs_rel"] > 0
+    assert sorted(rec["constant_depth_per_sequence"]) == sorted(rec["test_sequences"] + rec["train_eval_sequences"])
+    ref = rec["constant_depth_per_sequence"]  # equal-length held-out sequences: the overall mean is their mean
+    assert np.mean([ref[s] for s in rec["test_sequences"]]) == pytest.approx(rec["constant_depth_abs_rel"], rel=1e-9)
+    for p in rec["points"]:
+        per = p["held_out"]["abs_rel_per_sequence"]
+        assert sorted(per) == sorted(rec["test_sequences"])
+        assert np.mean(list(per.values())) == pytest.approx(p["held_out"]["abs_rel"], rel=1e-9)
     assert rec["train_eval_sequences"] == ["synthetic/severe-abdomen-s0", "synthetic/severe-colon-s0"]
 
 
