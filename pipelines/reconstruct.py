@@ -44,7 +44,10 @@ __all__ = ["RunConfig", "RunSummary", "reconstruct", "ensure_demo_sequence", "DE
 class StageTimer:
     """Wall time per named stage (``start`` / ``lap``)."""
 
-    STAGES = ("setup", "read", "depth", "pose", "fusion", "writing", "recording", "evaluation")
+    # With the sinks on their own thread (``RunPlan.sink_queue``), fusion / writing / recording /
+    # evaluation are that thread's time, overlapping the others; ``sink_wait`` is the time the
+    # stream waited for it (a full queue, and the end of the run).
+    STAGES = ("setup", "read", "depth", "pose", "fusion", "writing", "recording", "evaluation", "sink_wait")
 
     def __init__(self):
         self.seconds = {k: 0.0 for k in self.STAGES}
@@ -187,27 +190,53 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
 
 
 def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -> None:
-    """Every frame estimate through every sink, in order, with a progress bar."""
+    """Every frame estimate through every sink, in order, with a progress bar; on a background
+    thread (``SinkThread``) ``plan.sink_queue`` frames behind the stream unless that is 0."""
     from tqdm import tqdm
+
+    from pipelines.run_sinks import SinkThread
 
     with tqdm(total=plan.frames, desc=f"recon run {plan.name}", unit="frame", disable=not plan.cfg.progress,
               file=sys.stderr) as bar:
-        for est in stream:
-            t = timer.start()
-            sinks.depth.consume(est)
-            sinks.trajectory.consume(est)
-            t = timer.lap("writing", t)
-            cloud = sinks.fusion.consume(est)
-            t = timer.lap("fusion", t)
-            if sinks.evaluation is not None:
-                sinks.evaluation.consume(est, sinks.fusion)
-                t = timer.lap("evaluation", t)
-            if sinks.recording is not None:
-                sinks.recording.consume(est, cloud, sinks.fusion, sinks.trajectory)
-                if tracker is not None:
-                    sinks.recording.log_tracking(est, tracker.last, sinks.fusion, sinks.trajectory)
-                timer.lap("recording", t)
+        def feed(item) -> None:
+            _feed_sinks(sinks, *item, timer)
             bar.update(1)
+
+        # The tracker's last diagnostics are copied with the frame: the stream refines the next
+        # frames while the sinks are still behind.
+        items = ((est, dict(tracker.last) if tracker is not None else None) for est in stream)
+        if plan.sink_queue == 0:
+            for item in items:
+                feed(item)
+            return
+        worker = SinkThread(feed, plan.sink_queue)
+        try:
+            for item in items:
+                worker.put(item)
+            worker.close()
+        except BaseException:
+            worker.abort()
+            raise
+        finally:
+            timer.seconds["sink_wait"] += worker.waited_s
+
+
+def _feed_sinks(sinks: _Sinks, est, tracking: dict | None, timer: StageTimer) -> None:
+    """One frame estimate through every sink (``tracking``: the tracker's diagnostics of it)."""
+    t = timer.start()
+    sinks.depth.consume(est)
+    sinks.trajectory.consume(est)
+    t = timer.lap("writing", t)
+    cloud = sinks.fusion.consume(est)
+    t = timer.lap("fusion", t)
+    if sinks.evaluation is not None:
+        sinks.evaluation.consume(est, sinks.fusion)
+        t = timer.lap("evaluation", t)
+    if sinks.recording is not None:
+        sinks.recording.consume(est, cloud, sinks.fusion, sinks.trajectory)
+        if tracking is not None:
+            sinks.recording.log_tracking(est, tracking, sinks.fusion, sinks.trajectory)
+        timer.lap("recording", t)
 
 
 def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer):

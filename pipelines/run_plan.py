@@ -110,6 +110,20 @@ class RunPlan:
         on_gpu = self.predictor is not None and self.predictor.device.type == "cuda"
         return 2 if (self.predictor is None or on_gpu) else 0
 
+    @property
+    def sink_queue(self) -> int:
+        """Frames the sinks may lag the stream on their thread (``RunConfig.sink_queue``; None: two
+        batches, or 0 where the tracking reads the fused model: ICP aligns frame i to the TSDF of
+        the frames before it, so fusion must keep step)."""
+        if self.cfg.sink_queue is not None:
+            return int(self.cfg.sink_queue)
+        return 0 if self.reads_fused_model else 2 * self.cfg.batch_size
+
+    @property
+    def reads_fused_model(self) -> bool:
+        """The tracking aligns to the fused TSDF (ICP), which the sinks build frame by frame."""
+        return self.cfg.tracking.method.startswith("icp") and self.pose_source != "gt"
+
     def is_keyframe(self, i: int) -> bool:
         return i % self.cfg.fusion.stride == 0
 
@@ -127,8 +141,12 @@ def validate(cfg: RunConfig) -> None:
                                  ("--appearance-every", cfg.recording.appearance_every, 1),
                                  ("--stereo-frames", cfg.scale.stereo_frames, 1),
                                  ("--eval-samples", cfg.evaluation.samples, 1),
-                                 ("--read-ahead", cfg.read_ahead, 0)):
+                                 ("--read-ahead", cfg.read_ahead, 0), ("--sink-queue", cfg.sink_queue, 0)):
         V.at_least(flag, value, minimum)
+    if cfg.sink_queue and cfg.tracking.method.startswith("icp") and cfg.pose_source != "gt":
+        raise ReconError(f"--sink-queue {cfg.sink_queue} with --tracking {cfg.tracking.method}: ICP aligns each "
+                         "frame to the model fused so far, so the sinks cannot run behind; leave --sink-queue "
+                         "out (or 0), or use --tracking photo")
     V.in_range("--jpeg-quality", cfg.recording.jpeg_quality, 1, 100)
     for flag, value in (("--scale", cfg.scale.factor), ("--max-depth", cfg.fusion.max_depth),
                         ("--voxel-size", cfg.fusion.voxel_size), ("--truncation", cfg.fusion.truncation),

@@ -9,12 +9,17 @@ so a killed or failing run leaves no partial file under a final name.
 * ``TrajectorySink`` camera-to-world poses -> trajectory.txt (TUM: metres, seconds)
 * ``RecordingSink``  recording.rrd (rerun), JPEG-compressed frames
 * ``EvaluationSink`` depth / pose / mesh metrics against GT, when the sequence has GT
+
+``SinkThread`` runs the sinks on a background thread, a bounded number of frames behind the
+stream, so that fusion, writing and recording overlap the networks and the tracking.
 """
 
 from __future__ import annotations
 
 import os
+import queue
 import shutil
+import threading
 import time
 import zipfile
 from pathlib import Path
@@ -31,6 +36,85 @@ STAGING_PREFIX = ".recon-partial-"
 OUTPUT_NAMES = ("depth.npz", "points.ply", "trajectory.txt", "recording.rrd", "mesh.ply", "config.yaml",
                 "summary.json")
 OUTPUT_DIRS = ("depth",)
+
+
+# --------------------------------------------------------------------------- overlap
+class SinkThread:
+    """``feed(item)`` for every ``put`` item, in order, on one background thread at most
+    ``depth`` items behind the producer (``put`` blocks while the queue is full).
+
+    The sinks release the GIL in their heavy parts (Open3D's integration, zlib, JPEG, rerun), so
+    on a CPU they run while the main thread computes the networks and the tracking. The first
+    error raised by ``feed`` stops the thread and is re-raised in the producer by the next
+    ``put`` or by ``close``; ``abort`` stops it without finishing the queue (the producer failed).
+    ``waited_s``: how long ``put`` and ``close`` blocked the producer.
+    """
+
+    _STOP = object()
+
+    def __init__(self, feed, depth: int):
+        if depth < 1:
+            raise ValueError(f"SinkThread depth must be >= 1, got {depth}")
+        self._feed, self._queue = feed, queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._abort = threading.Event()
+        self.waited_s = 0.0
+        self._thread = threading.Thread(target=self._work, name="recon-sinks", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._STOP or self._abort.is_set():
+                return
+            try:
+                self._feed(item)
+            except BaseException as exc:  # handed to the producer
+                self._error = exc
+                self._abort.set()
+                self._drain()
+                return
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                return
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def put(self, item) -> None:
+        t0 = time.perf_counter()
+        while True:
+            self._raise_error()
+            try:
+                self._queue.put(item, timeout=0.05)
+                break
+            except queue.Full:
+                continue
+        self.waited_s += time.perf_counter() - t0
+
+    def close(self) -> None:
+        """Wait until every item is fed; re-raise the thread's error."""
+        t0 = time.perf_counter()
+        if not self._abort.is_set():
+            self._queue.put(self._STOP)
+        self._thread.join()
+        self.waited_s += time.perf_counter() - t0
+        self._raise_error()
+
+    def abort(self) -> None:
+        """Stop after the item being fed, dropping the rest (the producer failed)."""
+        self._abort.set()
+        self._drain()
+        try:
+            self._queue.put_nowait(self._STOP)
+        except queue.Full:
+            pass
+        self._thread.join()
 
 
 # --------------------------------------------------------------------------- staging
