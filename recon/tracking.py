@@ -350,6 +350,33 @@ def _photo_scores(P: np.ndarray, values: np.ndarray, g: np.ndarray, Kl: np.ndarr
     return fitness, res, res0
 
 
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a 1-D array (the same value), without its overhead (~4x faster at ~1,500 values)."""
+    n = a.size
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k)[k]
+    p = np.partition(a, (k - 1, k))
+    return (p[k - 1] + p[k]) / 2
+
+
+def _photo_jacobian(q: np.ndarray, Gu: np.ndarray, Gv: np.ndarray, Iref: np.ndarray, n_par: int) -> np.ndarray:
+    """(M, n_par) Jacobian of the residual I_cur(pi(q)) - ((1 + a) I_ref + b) with respect to a
+    left se(3) increment (rotation, translation), a and b (column 8, the contrast, is left for the
+    caller). q: (M, 3) points in the current camera; Gu, Gv: (M,) image gradients times fx, fy."""
+    iz = 1.0 / q[:, 2]
+    J = np.empty((len(q), n_par))
+    # d I / d q: (gu fx / z, gv fy / z, -(gu fx x + gv fy y) / z^2)
+    g0, g1, g2 = Gu * iz, Gv * iz, -(Gu * q[:, 0] + Gv * q[:, 1]) * iz * iz
+    J[:, 0] = q[:, 1] * g2 - q[:, 2] * g1  # q x dI/dq: the rotation part
+    J[:, 1] = q[:, 2] * g0 - q[:, 0] * g2
+    J[:, 2] = q[:, 0] * g1 - q[:, 1] * g0
+    J[:, 3], J[:, 4], J[:, 5] = g0, g1, g2
+    J[:, 6] = -Iref
+    J[:, 7] = -1.0
+    return J
+
+
 def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_init: np.ndarray | None = None,
                       iterations: int = 8, min_level: int = 0, contrast: float | None = None,
                       pyramid: list | None = None) -> PhotoResult:
@@ -384,7 +411,9 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
         P = ref.points[lvl] / s
         g = pyr[lvl]
         h, w = g.shape
-        gu, gv = _gradients(g)
+        # grey level and its gradients as one 3-channel image: one bilinear lookup per iteration
+        # (per channel the same values as three single-channel lookups)
+        stack = np.dstack([g, *_gradients(g)])
         Kl = _level_K(K, lvl)
         Iref = ref.values[lvl].astype(np.float64)
         for _ in range(iterations):
@@ -394,18 +423,14 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
                 singular = True
                 break
             qi, ui, vi, Ir = q[ok], u[ok], v[ok], Iref[ok]
-            r = _sample(g, ui, vi).astype(np.float64) - ((1.0 + x_extra[0]) * Ir + x_extra[1])
-            sigma = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-4
+            looked_up = _sample(stack, ui, vi).astype(np.float64)
+            r = looked_up[:, 0] - ((1.0 + x_extra[0]) * Ir + x_extra[1])
+            sigma = 1.4826 * _median(np.abs(r - _median(r))) + 1e-4
             wgt = np.minimum(1.0, 1.345 * sigma / np.maximum(np.abs(r), 1e-12))
-            Gu = _sample(gu, ui, vi).astype(np.float64) * Kl[0, 0]
-            Gv = _sample(gv, ui, vi).astype(np.float64) * Kl[1, 1]
-            iz = 1.0 / qi[:, 2]
-            # d I / d q: (gu fx / z, gv fy / z, -(gu fx x + gv fy y) / z^2)
-            gq = np.stack([Gu * iz, Gv * iz, -(Gu * qi[:, 0] + Gv * qi[:, 1]) * iz * iz], axis=1)
-            cols = [np.cross(qi, gq), gq, -Ir[:, None], -np.ones((len(r), 1))]
+            J = _photo_jacobian(qi, looked_up[:, 1] * Kl[0, 0], looked_up[:, 2] * Kl[1, 1], Ir, n_par)
             if contrast is not None:
-                cols.append(np.einsum("ij,ij->i", gq, dPc[ok] @ T[:3, :3].T)[:, None])
-            J = np.concatenate(cols, axis=1)
+                gq = J[:, 3:6]
+                J[:, 8] = np.einsum("ij,ij->i", gq, dPc[ok] @ T[:3, :3].T)
             A = J.T @ (J * wgt[:, None])
             b = -J.T @ (wgt * r)
             A[np.diag_indices(n_par)] *= 1.0 + 1e-6  # Levenberg damping against near-singular directions
