@@ -100,6 +100,7 @@ def main() -> None:
     if a.variant:  # child process
         print(json.dumps(one(a.variant, a.steps, a.warmup, a.batch, w, h, a.threads)))
         return
+    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None  # the machine is shared: say how busy
     results = {}
     for variant in VARIANTS:
         cmd = [sys.executable, __file__, "--variant", variant, "--steps", str(a.steps), "--warmup", str(a.warmup),
@@ -114,10 +115,13 @@ def main() -> None:
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
                     "torch": torch.__version__,
+                    "load_average_before": load_before,
                     "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None},
         "batch": a.batch, "size": [w, h], "networks": "ResNet-18, width 1.0",
         "results": results,
-        "variants": {"fp32": "fp32, NCHW, eager loss", "fast_eager": "bf16 autocast + channels_last, eager loss",
+        "variants": {"fp32": "fp32, NCHW, eager loss",
+                     "fast_eager": "bf16 autocast + channels_last, eager loss (each weight cast once per step, "
+                                   "frozen OFNet on kept bf16 weights: pipelines.model)",
                      "fast": "bf16 autocast + channels_last + torch.compile'd Phi (device.compile_losses)",
                      "compiled": "fast + torch.compile'd networks (device.compile_networks)"},
         "speedup_fast_vs_fp32": results["fp32"]["median_step_s"] / results["fast"]["median_step_s"],
