@@ -3,7 +3,7 @@
     python benchmarks/convergence.py --lighting severe --seed 0 --steps 3000 --every 250 \\
         --out runs/conv-cpu --json benchmarks/results/convergence_cpu.json
     python benchmarks/convergence.py ... --train-seeds 0 1 2 3 --out runs/conv-4seq   # more data
-    python benchmarks/convergence.py ... --lr-step-steps 1100 --out runs/conv-decay  # lr x0.1 in the run
+    python benchmarks/convergence.py ... --lr-step-steps 1100 --out runs/conv-cpu    # lr x0.1 in the run
 
 The run is the experiment's (``pipelines.experiment``; the ``cpu`` setting of
 ``benchmarks/ablation.py`` with this command line's changes): the (lighting, seed) DepthNet +
@@ -17,7 +17,8 @@ the warm-up's steps too (total = warm-up + baseline run).
 
 Cached and resumable: ``OUT/settings.json`` pins the setting (the experiment's layout, so the
 warm-up under ``OUT/runs/<lighting>/_warmup`` is the one the ablation would train), the curve
-lives in ``OUT/convergence/<lighting>/seed<k>/curve.json`` and the run in ``.../train``; an
+lives in ``OUT/convergence/<lighting>/seed<k>[-lrstep<N>]/curve.json`` and the run in ``.../train``
+(curves of one setting share its data and warm-up: give them one ``--out``); an
 interrupted invocation continues where it stopped, finished points are never recomputed.
 Threads: 1 (``--threads``) on the small shared CPU.
 """
@@ -184,7 +185,8 @@ def learning_curve(out: Path, lighting: str, seed: int, setting: E.Setting, tota
     E.pin_settings(out, setting)
     specs = E.ensure_data(setting, lighting, out / "data")
     data, warmup = out / "data", setting.warmup_steps
-    rd = out / "convergence" / lighting / f"seed{seed}"
+    # one curve per (lighting, seed, run schedule); curves of one setting share its data and warm-up
+    rd = out / "convergence" / lighting / (f"seed{seed}" + (f"-lrstep{lr_step_steps}" if lr_step_steps else ""))
     rd.mkdir(parents=True, exist_ok=True)
     path = rd / "curve.json"
     options = {"lighting": lighting, "seed": seed, "lr_step_steps": lr_step_steps}

@@ -59,7 +59,7 @@ def test_points_equal_the_experiments_evaluation(curve):
     setting = E.load_settings(out)
     specs = E.specs_of(setting, "severe")
     checks = {10: E.warmup_dir(out, "severe", 0) / "train" / "final.ckpt",
-              30: out / "convergence" / "severe" / "seed0" / "train" / "final.ckpt"}
+              30: out / "convergence" / "severe" / "seed0-lrstep4" / "train" / "final.ckpt"}
     for step, weights in checks.items():
         point = next(p for p in rec["points"] if p["step"] == step)
         ev = E.evaluate_run(weights, specs.test, out / "data", setting, "cpu")
@@ -81,7 +81,7 @@ def test_run_lr_decays_warmup_does_not(curve):
 
 def test_rerun_is_cached(curve):
     out, rec = curve
-    final = out / "convergence" / "severe" / "seed0" / "train" / "final.ckpt"
+    final = out / "convergence" / "severe" / "seed0-lrstep4" / "train" / "final.ckpt"
     mtime = final.stat().st_mtime_ns
     assert C.main([*ARGS, "--out", str(out), "--json", str(out / "again.json")]) == 0
     again = json.loads((out / "again.json").read_text())
