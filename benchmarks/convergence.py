@@ -177,6 +177,15 @@ def run_cfg(out: Path, lighting: str, seed: int, setting: E.Setting, specs: E.Sp
     return resolve(dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, lr_step_epochs=epochs))), epochs
 
 
+def _warmup_point(folder: Path, seed: int, step: int) -> dict | None:
+    """The warm-up point at ``step`` from another curve of this (lighting, seed): the warm-up is shared."""
+    for path in sorted([*folder.glob(f"seed{seed}/curve.json"), *folder.glob(f"seed{seed}-*/curve.json")]):
+        for p in json.loads(path.read_text())["points"]:
+            if p["step"] == step and p["phase"] == "warmup":
+                return {**p, "copied_from": path.parent.name}
+    return None
+
+
 def learning_curve(out: Path, lighting: str, seed: int, setting: E.Setting, total: int, every: int,
                    lr_step_steps: int | None, device: str, threads: int, progress: bool, log=print) -> dict:
     """Train (resuming) and evaluate the curve's missing points; returns the cached curve record."""
@@ -200,6 +209,16 @@ def learning_curve(out: Path, lighting: str, seed: int, setting: E.Setting, tota
         if t in done:
             continue
         t0 = time.time()
+        if t < warmup and (wdir / "final.ckpt").is_file():  # a finished warm-up: its earlier checkpoints are gone
+            shared = _warmup_point(rd.parent, seed, t)
+            if shared is None:
+                log(f"step {t:5d} (warmup): skipped, the warm-up finished before this curve and no curve here has it")
+            else:
+                curve["points"].append(shared)
+                curve["points"].sort(key=lambda p: p["step"])
+                done.add(t)
+                write_json_atomic(path, curve)
+            continue
         if t <= warmup:
             at, weights = _checkpoint_at(wdir)
             if at != t:

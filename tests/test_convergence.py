@@ -17,7 +17,7 @@ sys.path.insert(0, str(REPO))
 from benchmarks import convergence as C  # noqa: E402
 from pipelines import experiment as E  # noqa: E402
 
-ARGS = ["--smoke", "--lighting", "severe", "--seed", "0", "--steps", "30", "--every", "10", "--warmup-steps", "10",
+ARGS = ["--smoke", "--lighting", "severe", "--seed", "0", "--steps", "40", "--every", "10", "--warmup-steps", "20",
         "--lr-step-steps", "4"]
 
 
@@ -37,9 +37,9 @@ def test_grid():
 
 def test_curve_has_the_requested_points(curve):
     _, rec = curve
-    assert [p["step"] for p in rec["points"]] == [10, 20, 30]
-    assert [p["phase"] for p in rec["points"]] == ["warmup", "run", "run"]
-    assert rec["setting"]["steps"] == 20 and rec["setting"]["warmup_steps"] == 10
+    assert [p["step"] for p in rec["points"]] == [10, 20, 30, 40]
+    assert [p["phase"] for p in rec["points"]] == ["warmup", "warmup", "run", "run"]
+    assert rec["setting"]["steps"] == 20 and rec["setting"]["warmup_steps"] == 20
     for p in rec["points"]:
         assert 0 < p["held_out"]["abs_rel"] < 1 and 0 < p["train_frames"]["abs_rel"] < 1
         assert p["loss"] is not None and p["loss"] > 0
@@ -58,8 +58,8 @@ def test_points_equal_the_experiments_evaluation(curve):
     out, rec = curve
     setting = E.load_settings(out)
     specs = E.specs_of(setting, "severe")
-    checks = {10: E.warmup_dir(out, "severe", 0) / "train" / "final.ckpt",
-              30: out / "convergence" / "severe" / "seed0-lrstep4" / "train" / "final.ckpt"}
+    checks = {20: E.warmup_dir(out, "severe", 0) / "train" / "final.ckpt",
+              40: out / "convergence" / "severe" / "seed0-lrstep4" / "train" / "final.ckpt"}
     for step, weights in checks.items():
         point = next(p for p in rec["points"] if p["step"] == step)
         ev = E.evaluate_run(weights, specs.test, out / "data", setting, "cpu")
@@ -68,13 +68,14 @@ def test_points_equal_the_experiments_evaluation(curve):
         seen = E.evaluate_run(weights, C.train_eval_specs(specs, setting), out / "data", setting, "cpu")
         assert point["train_frames"]["abs_rel"] == pytest.approx(seen["depth"]["abs_rel"]["mean"], rel=1e-9, abs=0)
     # the points are different checkpoints: training moved the weights between them
-    assert len({p["held_out"]["abs_rel"] for p in rec["points"]}) == 3
+    assert len({p["held_out"]["abs_rel"] for p in rec["points"]}) == 4
 
 
 def test_run_lr_decays_warmup_does_not(curve):
     _, rec = curve
-    warm, *run = rec["points"]
-    assert warm["lr"] == pytest.approx(rec["setting"]["lr"])
+    warm = [p for p in rec["points"] if p["phase"] == "warmup"]
+    run = [p for p in rec["points"] if p["phase"] == "run"]
+    assert all(p["lr"] == pytest.approx(rec["setting"]["lr"]) for p in warm)
     assert rec["run_lr_step_epochs"] == 1  # 8 snippets / batch 2 = 4 steps an epoch
     assert all(p["lr"] < rec["setting"]["lr"] * 0.1 for p in run)
 
@@ -87,6 +88,20 @@ def test_rerun_is_cached(curve):
     again = json.loads((out / "again.json").read_text())
     assert final.stat().st_mtime_ns == mtime
     assert again["points"] == rec["points"]
+
+
+def test_second_curve_shares_the_warmup(curve):
+    out, rec = curve
+    warm = E.warmup_dir(out, "severe", 0) / "train" / "final.ckpt"
+    mtime = warm.stat().st_mtime_ns
+    args = [a for a in ARGS if a not in ("--lr-step-steps", "4")]
+    assert C.main([*args, "--out", str(out), "--json", str(out / "constant.json")]) == 0
+    other = json.loads((out / "constant.json").read_text())
+    assert warm.stat().st_mtime_ns == mtime
+    assert [p["step"] for p in other["points"]] == [10, 20, 30, 40]  # 10: the warm-up had finished
+    assert other["points"][0]["copied_from"] == "seed0-lrstep4"
+    assert other["points"][0]["held_out"] == rec["points"][0]["held_out"]
+    assert all(p["lr"] == pytest.approx(rec["setting"]["lr"]) for p in other["points"])
 
 
 @pytest.mark.parametrize("bad", [["--every", "0"], ["--steps", "5"], ["--lr", "-1"], ["--train-seeds", "100"],
