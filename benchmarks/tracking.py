@@ -61,14 +61,20 @@ def _sim3_mesh_metrics(out: Path, sequence: str, data_root: Path) -> dict:
     return {"accuracy": r.accuracy, "completeness": r.completeness}
 
 
+def _tracking(spec: str):
+    """A method spec -> TrackingConfig: "photo", or "photo:motion" for ``--track-init motion``."""
+    from pipelines.run_config import TrackingConfig
+
+    method, _, init = spec.partition(":")
+    return TrackingConfig(method=method, init=init or "posenet")
+
+
 def _one(data_root: Path, name: str, size: tuple[int, int], depth: str, method: str, out: Path,
          scale_mode: str = "auto") -> dict:
     from pipelines.reconstruct import RunConfig, reconstruct
-    from pipelines.run_config import TrackingConfig
 
     cfg = RunConfig(sequence=f"synthetic/{name}", data_root=str(data_root), out=str(out), depth_source=depth,
-                    size=size, progress=False, verbose=False,
-                    tracking=TrackingConfig(method=method))
+                    size=size, progress=False, verbose=False, tracking=_tracking(method))
     cfg.recording.enabled = False
     cfg.scale.mode = scale_mode
     s = reconstruct(cfg).to_dict()
@@ -97,7 +103,6 @@ def _speed(root: Path, frames: int, methods: list[str], out: Path) -> list[dict]
     method: frames/s and the tracking stage's ms per frame (speed does not depend on the weights)."""
     from nets import NetConfig, Networks
     from pipelines.reconstruct import RunConfig, reconstruct
-    from pipelines.run_config import TrackingConfig
     from recon.checkpoints import save_checkpoint
     from recon.synth import SynthConfig, generate, sequence_is_current
 
@@ -110,9 +115,9 @@ def _speed(root: Path, frames: int, methods: list[str], out: Path) -> list[dict]
                            {"data": {"width": size[0], "height": size[1]}})
     rows = []
     for method in methods:
-        cfg = RunConfig(sequence=f"synthetic/{name}", data_root=str(root), out=str(out / f"speed_{method}"),
-                        weights=str(ckpt), size=size, progress=False, verbose=False, depth_on_keyframes_only=True,
-                        tracking=TrackingConfig(method=method))
+        cfg = RunConfig(sequence=f"synthetic/{name}", data_root=str(root),
+                        out=str(out / f"speed_{method.replace(':', '_')}"), weights=str(ckpt), size=size,
+                        progress=False, verbose=False, depth_on_keyframes_only=True, tracking=_tracking(method))
         cfg.recording.enabled = False
         cfg.evaluation.enabled = False
         cfg.scale.mode = "relative"
@@ -159,7 +164,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--size", default="160x128", help="WxH (the demo model's size)")
-    ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior", "photo"])
+    ap.add_argument("--methods", nargs="+", default=["none", "icp", "icp-prior", "photo"],
+                    help="tracking methods; photo:motion = photo with --track-init motion")
     ap.add_argument("--depth", nargs="+", default=["gt", "net"], choices=["gt", "net"])
     ap.add_argument("--scale-modes", nargs="+", default=["auto", "relative"], choices=["auto", "relative"],
                     help="network depth: auto (per-frame GT median, the paper's protocol) and/or relative units (no "

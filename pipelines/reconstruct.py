@@ -267,7 +267,13 @@ def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
         return stream, None
     from recon.tracking import ModelTracker, track_frames
 
-    tracker = ModelTracker(plan.cfg.tracking, plan.K, plan.size, fusion, plan.cfg.device)
+    posenet = None
+    if plan.posenet_on_demand:
+        from pipelines.run_stream import posenet_motion
+
+        def posenet(est, factor):
+            return posenet_motion(plan, est.index, est.image, est.source_image, factor)
+    tracker = ModelTracker(plan.cfg.tracking, plan.K, plan.size, fusion, plan.cfg.device, posenet)
     return track_frames(stream, tracker, timer), tracker
 
 

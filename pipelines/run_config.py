@@ -81,6 +81,11 @@ class TrackingConfig:
         "(photometric) alignment of each frame to the last keyframe with its depth, brightness gain/offset "
         "and a depth-contrast correction estimated (the default: the best measured, benchmarks/tracking.py)",
         flag="tracking")
+    init: Literal["posenet", "motion"] = option(
+        "motion", "photo (other methods start from PoseNet): each frame's initial guess: motion = the last tracked motion repeated, PoseNet run "
+        "only for the second frame and where the alignment falls back (the default: as accurate on the "
+        "held-out sequences of benchmarks/tracking.py, without PoseNet's time on most frames); posenet = "
+        "PoseNet's motion (PoseNet runs on every pair)", flag="track-init")
     iterations: int = option(10, "Gauss-Newton iterations per frame", flag="track-iterations")
     pixel_step: int | None = option(None, "use every N-th pixel of the frame's depth", flag="track-step",
                                     default_text="about 3,000 points a frame")

@@ -120,6 +120,13 @@ class RunPlan:
         return 0 if self.reads_fused_model else 2 * self.cfg.batch_size
 
     @property
+    def posenet_on_demand(self) -> bool:
+        """PoseNet runs only where the tracker asks for it (``--tracking photo --track-init motion``):
+        the stream then carries no chained poses (``FrameEstimate.T_world_cam`` None)."""
+        t = self.cfg.tracking
+        return self.pose_source == "net" and t.method == "photo" and t.init == "motion"
+
+    @property
     def reads_fused_model(self) -> bool:
         """The tracking aligns to the fused TSDF (ICP), which the sinks build frame by frame."""
         return self.cfg.tracking.method.startswith("icp") and self.pose_source != "gt"

@@ -28,7 +28,8 @@ class FrameEstimate:
     """One frame's estimates, in the run's units (``plan.scale.units``).
 
     image: (H, W, 3) float32 RGB [0, 1] at the working size; depth: (H, W) float32 (0 = unknown)
-    or None when no depth was estimated for this frame; T_world_cam: (4, 4) camera-to-world;
+    or None when no depth was estimated for this frame; T_world_cam: (4, 4) camera-to-world (None
+    out of ``estimate_frames`` when PoseNet runs on demand: the tracker sets it);
     factor: network units -> run units used for this frame's depth (None without network depth);
     net_depth: (H, W) network units; gt_depth: (H, W) mm; gt_T_world_cam: (4, 4) mm;
     source_image: the previous frame's image (for the appearance outputs), None for frame 0.
@@ -37,7 +38,7 @@ class FrameEstimate:
     index: int
     timestamp: float
     image: np.ndarray
-    T_world_cam: np.ndarray
+    T_world_cam: np.ndarray | None  # None: left to the tracker (``RunPlan.posenet_on_demand``)
     is_keyframe: bool
     depth: np.ndarray | None = None
     factor: float | None = None
@@ -135,6 +136,23 @@ class _PoseChain:
             out = np.concatenate([out, chained]) if len(out) else chained
         self.last_T, self.last_image = out[-1], images[-1]
         return out
+
+
+def posenet_motion(plan: RunPlan, index: int, image: np.ndarray, previous: np.ndarray,
+                   factor: float | None) -> np.ndarray:
+    """PoseNet's motion of one frame pair, as the stream chains it: (4, 4) camera-i-to-camera-(i-1)
+    (``T_world(i) = T_world(i-1) @ motion``), translation x ``factor`` (the previous frame's network
+    units -> run units; 1 when None). image, previous: (H, W, 3) float32 RGB of frames ``index`` (i)
+    and i-1."""
+    import torch
+
+    from recon.geometry import invert_transform_np
+
+    as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None]  # noqa: E731
+    T = plan.predictor.relative_poses(as_t(image), as_t(previous)).cpu().numpy().astype(np.float64)
+    check_finite(T, "pose", [index], plan.name)
+    T[0, :3, 3] *= factor if factor is not None else 1.0
+    return invert_transform_np(T[0])
 
 
 def _carry(factors: list[float | None], previous: float | None) -> list[float | None]:
@@ -237,6 +255,8 @@ def estimate_frames(plan: RunPlan, timer=None, factor_log: list[float] | None = 
             T_world = np.stack([f.T_world_cam for f in frames])
             if not np.all(np.isfinite(T_world)):
                 raise ReconError(f"{plan.name}: NaN/inf in the GT poses of frames {idx[0]}-{idx[-1]}; check the pose files")
+        elif plan.posenet_on_demand:
+            T_world = [None] * len(frames)
         else:
             T_world = chain.extend(plan, images, idx, carried)
         chain.last_factor = carried[-1]

@@ -511,8 +511,16 @@ class ModelTracker:
     device: the TSDF device.
     """
 
-    def __init__(self, cfg, K: np.ndarray, size: tuple[int, int], fusion, device: str = "cpu"):
+    def __init__(self, cfg, K: np.ndarray, size: tuple[int, int], fusion, device: str = "cpu",
+                 posenet=None):
         validate(cfg)
+        # posenet: None (each estimate's T_world_cam chains PoseNet's motions), or, with ``init``
+        # "motion", a callable (est, factor) -> PoseNet's motion (4, 4) camera i -> camera i-1, run
+        # units, called for the second frame and on fallbacks only
+        self.posenet = posenet
+        self.posenet_pairs = 0
+        self.factor: float | None = None  # the latest depth factor seen (PoseNet translations -> run units)
+        self.prev_prev_refined: np.ndarray | None = None
         self.cfg, self.K, self.size, self.fusion, self.device = cfg, np.asarray(K, np.float64), size, fusion, device
         self.model = None  # recon.fusion.TSDFVolume in tracking units
         self.to_track = 1.0  # run units -> tracking units
@@ -570,19 +578,39 @@ class ModelTracker:
     # -- tracking -------------------------------------------------------------------------
     def refine(self, est):
         """The estimate with its pose refined (or predicted from PoseNet's motion on fallback)."""
-        raw = np.asarray(est.T_world_cam, np.float64)
-        if self.prev_raw is None:
-            pred = raw
+        if self.posenet is None:
+            raw = np.asarray(est.T_world_cam, np.float64)
+            pred = raw if self.prev_raw is None else self.prev_refined @ invert_transform_np(self.prev_raw) @ raw
         else:
-            pred = self.prev_refined @ invert_transform_np(self.prev_raw) @ raw
+            raw, pred = None, self._predict_motion(est)
         T, fitness, residual, status = self._align(est, pred)
+        fell_back = status not in SKIPS and status != 0
+        if fell_back and self.posenet is not None and self.prev_refined is not None:
+            T = self.prev_refined @ self._posenet(est)
+        self.prev_prev_refined = self.prev_refined
         self.prev_raw, self.prev_refined = raw, T
+        if est.factor is not None:
+            self.factor = est.factor
         self.log.add(fitness, residual, status)
-        if status not in SKIPS and status != 0:
+        if fell_back:
             self.n_fallbacks += 1
         self.last = {"index": est.index, "fitness": fitness, "residual": residual, "status": STATUS[status],
                      "fallbacks": self.n_fallbacks}
         return dataclasses.replace(est, T_world_cam=T)
+
+    def _predict_motion(self, est) -> np.ndarray:
+        """init "motion": frame 0 at the origin; frame 1 from PoseNet's motion; then the last tracked
+        motion repeated (a constant-velocity guess)."""
+        if self.prev_refined is None:
+            return np.eye(4)
+        if self.prev_prev_refined is None:
+            return self.prev_refined @ self._posenet(est)
+        return self.prev_refined @ (invert_transform_np(self.prev_prev_refined) @ self.prev_refined)
+
+    def _posenet(self, est) -> np.ndarray:
+        self.posenet_pairs += 1
+        factor = self.factor if self.factor is not None else est.factor
+        return np.asarray(self.posenet(est, factor), np.float64)
 
     def _update_reference(self, est) -> None:
         """photo: make ``est`` (refined, with depth) the reference keyframe when there is none, or the
@@ -692,7 +720,9 @@ class ModelTracker:
         counts = {name: int(np.sum(st == k)) for k, name in enumerate(STATUS) if np.any(st == k)}
         res = np.asarray(self.log.residual, np.float64)
         return {
-            "method": self.cfg.method, "frames": int(len(st)), "tracked": int(tracked.sum()),
+            "method": self.cfg.method, "init": self.cfg.init if self.photo else "posenet",
+            "posenet_pairs": self.posenet_pairs if self.posenet is not None else None,
+            "frames": int(len(st)), "tracked": int(tracked.sum()),
             "fallbacks": int((~tracked & ~skipped).sum()), "skipped": int(skipped.sum()), "status_counts": counts,
             "fitness_median": float(np.median(fit[tracked])) if tracked.any() else None,
             "residual_median": float(np.median(res[tracked])) if tracked.any() else None,

@@ -171,7 +171,8 @@ def _tiny_checkpoint(path: Path) -> Path:
 
 def test_tracking_none_is_the_plain_chain(data_root, tmp_path):
     """``--tracking none`` writes the poses of the untracked estimate stream (PoseNet's motions
-    chained, ``pipelines.run_stream``); tracking whose every correction is rejected keeps them too."""
+    chained, ``pipelines.run_stream``); tracking whose every correction is rejected keeps them too
+    (photo with the default motion init: every frame falls back to PoseNet's motion)."""
     from pipelines.run_config import RunConfig
     from pipelines.run_plan import make_plan
     from pipelines.run_stream import estimate_frames
@@ -179,7 +180,8 @@ def test_tracking_none_is_the_plain_chain(data_root, tmp_path):
 
     ckpt = str(_tiny_checkpoint(tmp_path / "tiny.ckpt"))
     plain = _run(data_root, tmp_path / "plain", "--weights", ckpt, "--tracking", "none")
-    cfg = RunConfig(sequence="synthetic/trk", data_root=str(data_root), weights=ckpt, progress=False, verbose=False)
+    cfg = RunConfig(sequence="synthetic/trk", data_root=str(data_root), weights=ckpt, progress=False, verbose=False,
+                    tracking=TrackingConfig(method="none"))
     chained = np.stack([est.T_world_cam for est in estimate_frames(make_plan(cfg))])
     np.testing.assert_allclose(read_tum(plain / "trajectory.txt")[1], chained, atol=1e-6)
     s = json.loads((plain / "summary.json").read_text())
@@ -310,3 +312,104 @@ def test_photo_tracking_removes_a_posenet_error_and_falls_back_on_a_blank_frame(
     assert STATUS[tracker.log.status[-1]] in ("low_fitness", "high_residual", "large_correction", "singular")
     np.testing.assert_allclose(out4.T_world_cam, out3.T_world_cam @ invert_transform_np(raw3) @ raw4, atol=1e-9)
     assert tracker.summary()["fallbacks"] == 1
+
+
+class _PoseNetStub:
+    """Stands in for PoseNet on demand: a fixed motion, and a record of every call's (frame, factor)."""
+
+    def __init__(self, motion: np.ndarray):
+        self.motion, self.calls = motion, []
+
+    def __call__(self, est, factor):
+        self.calls.append((est.index, factor))
+        return self.motion
+
+
+def test_motion_init_repeats_the_last_tracked_motion_and_asks_posenet_once():
+    """Frames with nothing to align to keep their prediction, so the poses are the predictions
+    themselves: frame 0 the origin, frame 1 PoseNet's motion M, then constant velocity: M^k
+    (closed form, ``matrix_power``). PoseNet is asked once, with the latest depth factor."""
+    M = _rigid([0.4, -0.2, 0.3], [0.5, -0.2, 1.0])
+    stub = _PoseNetStub(M)
+    tracker = ModelTracker(TrackingConfig(method="photo", init="motion"), np.eye(3), (W, H), fusion=None,
+                           posenet=stub)
+    img = np.zeros((H, W, 3), np.float32)
+    from pipelines.run_stream import FrameEstimate
+
+    poses = []
+    for k in range(6):  # no depth anywhere: no reference keyframe, every frame is a skip
+        est = FrameEstimate(index=k, timestamp=0.0, image=img, T_world_cam=None, is_keyframe=False,
+                            factor=2.5 if k == 0 else None)
+        poses.append(tracker.refine(est).T_world_cam)
+        tracker.integrate(est)
+    for k, T in enumerate(poses):
+        np.testing.assert_allclose(T, np.linalg.matrix_power(M, k), atol=1e-9)
+    assert stub.calls == [(1, 2.5)]
+    s = tracker.summary()
+    assert s["init"] == "motion" and s["posenet_pairs"] == 1 and s["skipped"] == 6
+
+
+def test_motion_init_falls_back_to_posenet_where_the_alignment_fails(data_root):
+    """Photo tracking from GT frames 0-2 with the motion init; a blank frame 3 fails the
+    alignment and gets PoseNet's motion from frame 2 (not the constant-velocity guess)."""
+    from recon.data import open_sequence
+
+    seq = open_sequence("synthetic/trk", data_root)
+    f = [seq.frame(i) for i in range(4)]
+    M = invert_transform_np(f[0].T_world_cam) @ f[1].T_world_cam  # PoseNet "knows" the first motion
+    stub = _PoseNetStub(M)
+    tracker = ModelTracker(TrackingConfig(method="photo", init="motion"), f[0].intrinsics.K, (W, H), fusion=None,
+                           posenet=stub)
+    outs = []
+    for i in range(3):
+        outs.append(tracker.refine(_estimate(f[i].image, None, f[i].depth, i)))
+        tracker.integrate(outs[-1])
+    assert [c[0] for c in stub.calls] == [1]
+    err = invert_transform_np(f[2].T_world_cam) @ outs[2].T_world_cam  # tracked, from the velocity guess
+    assert np.linalg.norm(err[:3, 3]) < 0.05 * float(np.median(f[2].depth))
+    out3 = tracker.refine(_estimate(np.full_like(f[3].image, 0.5), None, None, 3))  # blank
+    assert STATUS[tracker.log.status[-1]] in ("low_fitness", "high_residual", "large_correction", "singular")
+    np.testing.assert_allclose(out3.T_world_cam, outs[2].T_world_cam @ M, atol=1e-9)
+    assert [c[0] for c in stub.calls] == [1, 3] and tracker.summary()["posenet_pairs"] == 2
+
+
+def test_run_with_motion_init_runs_posenet_on_demand_only(data_root, tmp_path, monkeypatch):
+    """End to end: PoseNet runs for the second frame and the fallbacks only (counted at the
+    predictor), the summary says so, and with GT depth the trajectory is as good as with PoseNet's
+    motion as the initial guess (ATE within 20 % + 0.05 mm of it)."""
+    from recon.inference import Predictor
+
+    calls = []
+    real = Predictor.relative_poses
+
+    def counting(self, source, target):
+        calls.append(source.shape[0])
+        return real(self, source, target)
+
+    monkeypatch.setattr(Predictor, "relative_poses", counting)
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.ckpt")
+    motion = json.loads((_run(data_root, tmp_path / "m", "--weights", str(ckpt), "--depth-source", "gt")
+                         / "summary.json").read_text())  # the default init
+    tr = motion["tracking"]
+    assert tr["init"] == "motion" and sum(calls) == tr["posenet_pairs"] == 1 + tr["fallbacks"]
+    assert motion["timings_s"]["pose"] < 0.05
+    calls.clear()
+    posenet = json.loads((_run(data_root, tmp_path / "p", "--weights", str(ckpt), "--depth-source", "gt",
+                               "--track-init", "posenet") / "summary.json").read_text())
+    assert sum(calls) == N - 1 and posenet["tracking"]["init"] == "posenet"
+    a, b = motion["evaluation"]["pose"]["ate_sim3"], posenet["evaluation"]["pose"]["ate_sim3"]
+    assert a <= 1.2 * b + 0.05, (a, b)
+
+
+def test_only_photo_tracking_takes_posenet_on_demand(data_root):
+    """The motion init is photo's: without photo (none, ICP) or with GT poses PoseNet runs on every pair."""
+    from pipelines.run_config import RunConfig
+    from pipelines.run_plan import make_plan
+
+    def plan(method, **kw):
+        return make_plan(RunConfig(sequence="synthetic/trk", data_root=str(data_root), verbose=False,
+                                   depth_source="gt", tracking=TrackingConfig(method=method, init="motion"), **kw))
+
+    assert plan("photo").posenet_on_demand
+    assert not plan("none").posenet_on_demand and not plan("icp").posenet_on_demand
+    assert not plan("photo", pose_source="gt").posenet_on_demand
