@@ -92,6 +92,10 @@ def main() -> int:
                     help="network modes: RunConfig.compile values to run (torch.compile of full batches; the "
                          "compile, ~30-40 s, is inside the run's depth/pose stages)")
     ap.add_argument("--tracking", default=None, help="RunConfig.tracking.method (default: the run's default)")
+    ap.add_argument("--track-init", nargs="+", default=["default"], choices=["default", "motion", "posenet"],
+                    help="network modes: RunConfig.tracking.init values to run (photo's initial guess)")
+    ap.add_argument("--sink-queue", nargs="+", default=["default"],
+                    help="RunConfig.sink_queue values to run ('default', or frames; 0 = sinks in turn)")
     ap.add_argument("--with-flow-nets", action="store_true",
                     help="include AFNet/OFNet, so keyframes also log appearance/optical flow to the recording")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "reconstruct.json"))
@@ -122,14 +126,20 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = save_checkpoint(Path(tmp) / "random.ckpt",
                                Networks(NetConfig(use_af=args.with_flow_nets, use_of=args.with_flow_nets)), {"data": {"width": size[0], "height": size[1]}})
-        runs = [(m, n, a, c) for m in args.modes for a in args.read_ahead for n in args.lengths
-                for c in (["off"] if m == "oracle" else args.compile)]
-        for mode, n, ahead, comp in runs:
-            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}-{comp}"), "max_frames": n,
-                   "progress": False, "verbose": False, "evaluation": {"enabled": False},
+        runs = [(m, n, a, c, i, q) for m in args.modes for a in args.read_ahead for n in args.lengths
+                for c in (["off"] if m == "oracle" else args.compile)
+                for i in (["default"] if m == "oracle" else args.track_init) for q in args.sink_queue]
+        for mode, n, ahead, comp, init, sinkq in runs:
+            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}-{comp}-{init}-{sinkq}"),
+                   "max_frames": n, "progress": False, "verbose": False, "evaluation": {"enabled": False},
                    "batch_size": args.batch_size, "read_ahead": ahead}
-            if args.tracking:
-                cfg["tracking"] = {"method": args.tracking}
+            tracking = {"method": args.tracking} if args.tracking else {}
+            if init != "default":
+                tracking["init"] = init
+            if tracking:
+                cfg["tracking"] = tracking
+            if sinkq != "default":
+                cfg["sink_queue"] = int(sinkq)
             if mode != "oracle":
                 cfg["compile"] = comp == "on"
             if mode == "oracle":
@@ -151,13 +161,15 @@ def main() -> int:
             r.update(mode=mode, settings={k: v for k, v in cfg.items() if k not in ("out", "sequence", "weights")},
                      process_wall_s=round(wall, 2))
             results["runs"].append(r)
-            print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}, compile {comp}: {r['frames_per_s']:.2f} frames/s "
+            print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}, compile {comp}, track-init {init}, sink-queue "
+                  f"{sinkq}: {r['frames_per_s']:.2f} frames/s "
                   f"({r['frames_per_s_after_setup']:.2f} after setup and compiling), peak RSS {r['peak_rss_mib']:.0f} MiB, "
                   f"recording {r['recording_mb']:.1f} MB ({1e3 * r['recording_mb_per_keyframe']:.0f} kB per "
                   f"keyframe), stages {r['timings_s']}", flush=True)
     for mode in args.modes:
         rs = {r["frames"]: r for r in results["runs"] if r["mode"] == mode
-              and r["settings"]["read_ahead"] == args.read_ahead[0] and not r["settings"].get("compile")}
+              and r["settings"]["read_ahead"] == args.read_ahead[0] and not r["settings"].get("compile")
+              and "sink_queue" not in r["settings"] and "init" not in r["settings"].get("tracking", {})}
         if len(rs) >= 2:
             lo, hi = rs[min(rs)], rs[max(rs)]
             results.setdefault("memory_growth", {})[mode] = {
