@@ -51,7 +51,8 @@ SETTINGS: dict[str, E.Setting] = {
                        warmup_steps=1, flow_max_steps=2, flow_check_every=1, flow_check_frames=3),
 }
 # Setting fields the command line changes -> their flag (also how commands in the report are written)
-FLAGS = {"scenes": "--scenes", "train_seeds": "--train-seeds", "test_seeds": "--test-seeds", "steps": "--steps",
+FLAGS = {"scenes": "--scenes", "train_seeds": "--train-seeds", "test_seeds": "--test-seeds",
+         "train_frames": "--train-frames", "steps": "--steps",
          "warmup_steps": "--warmup-steps", "flow_max_steps": "--flow-max-steps",
          "flow_target_ratio": "--flow-target"}
 
@@ -78,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--scenes", nargs="+", choices=E.SCENES, default=None, help="synthetic scenes (default: abdomen colon)")
     a("--train-seeds", nargs="+", type=int, default=None, metavar="N", help="synth seeds of the training sequences")
     a("--test-seeds", nargs="+", type=int, default=None, metavar="N", help="synth seeds of the held-out sequences")
+    a("--train-frames", type=int, default=None, metavar="N",
+      help="frames per training sequence (cpu default 60; benchmarks/convergence.py: the baseline keeps "
+           "improving with 4 train seeds x 100 frames)")
     a("--steps", type=int, default=None, help="override a variant's depth/pose stage steps")
     a("--warmup-steps", type=int, default=None, help="override the warm-up's steps (0 = no warm-up)")
     a("--flow-max-steps", type=int, default=None, help="override the shared OFNet's step cap")
@@ -103,7 +107,8 @@ def resolve_setting(args) -> E.Setting:
     """The named budget with the command line's changes; ReconError for unusable values."""
     s = SETTINGS["smoke" if args.smoke else args.setting]
     kw = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
-    for k, least in (("steps", 1), ("flow_max_steps", 1), ("warmup_steps", 0), ("flow_target_ratio", 0)):
+    for k, least in (("steps", 1), ("flow_max_steps", 1), ("warmup_steps", 0), ("flow_target_ratio", 0),
+                     ("train_frames", 3)):
         if k in kw and kw[k] < least:
             raise ReconError(f"{FLAGS[k]} {kw[k]}: must be at least {least}")
     if kw.get("flow_target_ratio") == 0:
