@@ -149,8 +149,10 @@ class RunConfig:
                                                  "a CPU the reader takes cores from the networks")
     sink_queue: int | None = option(None, "frames the sinks (fusion, writing, recording, evaluation) may run "
                                           "behind the networks on a background thread (0: in turn)",
-                                    default_text="2 x --batch-size; 0 with --tracking icp / icp-prior, "
-                                                 "which align each frame to the model fused so far")
+                                    default_text="2 x --batch-size when the networks run on a GPU or do "
+                                                 "not run, else 0 (on a CPU the thread takes the networks' "
+                                                 "cores: measured no faster); always 0 with --tracking icp / "
+                                                 "icp-prior, which align each frame to the model fused so far")
     depth_on_keyframes_only: bool = option(False, "fast path: run DepthNet on keyframes only")
     progress: bool = option(True, "show a progress bar")
     verbose: bool = option(True, "print what the run does", cli=False)

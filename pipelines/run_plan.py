@@ -113,11 +113,18 @@ class RunPlan:
     @property
     def sink_queue(self) -> int:
         """Frames the sinks may lag the stream on their thread (``RunConfig.sink_queue``; None: two
-        batches, or 0 where the tracking reads the fused model: ICP aligns frame i to the TSDF of
-        the frames before it, so fusion must keep step)."""
+        batches when the networks run on a GPU, else 0, and always 0 where the tracking reads the
+        fused model: ICP aligns frame i to the TSDF of the frames before it, so fusion must keep
+        step). Measured on 2 CPU cores (benchmarks/results/reconstruct_overlap.json, 400 frames,
+        320x256, twice in turn): network mode 19.0 / 20.2 frames/s with the thread against 20.5 /
+        20.4 without, fast path 38.0 / 37.7 against 39.4 / 39.7 (the thread takes the cores the
+        networks' threads use), oracle 108.6 / 117.3 against 89.5 / 93.2."""
         if self.cfg.sink_queue is not None:
             return int(self.cfg.sink_queue)
-        return 0 if self.reads_fused_model else 2 * self.cfg.batch_size
+        if self.reads_fused_model:
+            return 0
+        on_gpu = self.predictor is not None and self.predictor.device.type == "cuda"
+        return 2 * self.cfg.batch_size if (self.predictor is None or on_gpu) else 0
 
     @property
     def posenet_on_demand(self) -> bool:

@@ -147,8 +147,12 @@ def test_icp_tracking_keeps_the_sinks_in_step(short_demo, tmp_path):
     icp = TrackingConfig(method="icp")
     cfg = RunConfig(sequence="synthetic/short", data_root=str(short_demo), tracking=icp, verbose=False)
     assert make_plan(cfg).sink_queue == 0  # ICP aligns to the TSDF fused so far
-    assert make_plan(RunConfig(sequence="synthetic/short", data_root=str(short_demo), verbose=False,
-                               batch_size=4)).sink_queue == 8
+    on_cpu = make_plan(RunConfig(sequence="synthetic/short", data_root=str(short_demo), verbose=False,
+                                 batch_size=4, device="cpu"))
+    assert on_cpu.sink_queue == 0  # the thread would take the networks' cores
+    oracle = make_plan(RunConfig(sequence="synthetic/short", data_root=str(short_demo), verbose=False,
+                                 batch_size=4, depth_source="gt", pose_source="gt"))
+    assert oracle.sink_queue == 8  # no networks: two batches
     with pytest.raises(ReconError, match="--sink-queue 2 with --tracking icp"):
         make_plan(RunConfig(sequence="synthetic/short", data_root=str(short_demo), verbose=False,
                             tracking=icp, sink_queue=2))
