@@ -37,7 +37,12 @@ def reflect_pad_cat(parts: list[torch.Tensor]) -> torch.Tensor:
     if torch.compiler.is_compiling():
         return _reflect_pad1(torch.cat(parts, 1) if len(parts) > 1 else parts[0])
     if torch.is_grad_enabled() and any(p.requires_grad for p in parts):
-        return F.pad(torch.cat(parts, 1) if len(parts) > 1 else parts[0], (1, 1, 1, 1), mode="reflect")
+        x = torch.cat(parts, 1) if len(parts) > 1 else parts[0]
+        # CPU autocast runs reflection_pad2d in float32: a bf16 activation would be cast up, padded
+        # and cast back down by the convolution (the casts' backward was ~0.5 s of a stage-2 step).
+        # Padding only copies values, so it runs in the activation's own dtype; the same values.
+        with torch.autocast(x.device.type, enabled=False):
+            return F.pad(x, (1, 1, 1, 1), mode="reflect")
     x0 = parts[0]
     B, _, H, W = x0.shape
     nhwc = x0.is_contiguous(memory_format=torch.channels_last) and not x0.is_contiguous()
