@@ -556,20 +556,27 @@ def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict
     from recon.stats import summarize
 
     cache = out / "reference" / f"{lighting}.json"
-    if cache.is_file():
-        return json.loads(cache.read_text())
     test = specs_of(setting, lighting).test
-    if not all((out / "data" / s / "sequence.json").is_file() for s in test):
+    have_data = all((out / "data" / s / "sequence.json").is_file() for s in test)
+    if cache.is_file():
+        ref = json.loads(cache.read_text())
+        if "per_scene" in ref or not have_data:  # older caches lack the per-scene means
+            return ref
+    if not have_data:
         return None
     ev = DepthEvaluator(DepthProtocol(max_depth=MAX_DEPTH_MM), label="constant depth")
+    abs_rel_by_scene: dict[str, list[float]] = {}
     for spec in test:
         seq = open_sequence(spec, out / "data")
+        n0 = len(ev.rows)
         for i in range(len(seq)):
             gt = seq.frame(i, size=(setting.width, setting.height)).depth
             ev.add(i, np.ones_like(gt), gt)  # frames without valid GT are skipped
+        abs_rel_by_scene.setdefault(scene_of(spec), []).extend(r.metrics["abs_rel"] for r in ev.rows[n0:])
     if not ev.rows:
         return None
-    ref = {"depth": {k: summarize([r.metrics[k] for r in ev.rows]) for k in M.DEPTH_METRICS}, "n_frames": ev.n_frames}
+    ref = {"depth": {k: summarize([r.metrics[k] for r in ev.rows]) for k in M.DEPTH_METRICS}, "n_frames": ev.n_frames,
+           "per_scene": {sc: float(np.mean(v)) for sc, v in abs_rel_by_scene.items()}}
     write_json_atomic(cache, ref)
     return ref
 
@@ -736,6 +743,46 @@ def compare_to_baseline(runs: dict[str, dict[int, dict]]) -> dict[str, dict]:
     return out
 
 
+def scene_of(sequence: str) -> str:
+    """The scene of a held-out sequence spec (``sequence_name``: ``synthetic/<lighting>-<scene>-s<seed>``)."""
+    return Path(sequence).name.split("-")[1]
+
+
+def scene_breakdown(runs: dict[str, dict[int, dict]], reference: dict | None) -> dict[str, dict]:
+    """scene -> {"variants": {variant: Abs Rel over that scene's held-out frames: ``mean`` over
+    seeds of each seed's mean, ``per_seed``, and against the baseline (pairs = same seed and frame,
+    ``recon.stats.paired_by_key``) ``rel_change`` / ``t_test_p`` / ``wilcoxon_p``}, "constant": the
+    constant depth map's mean there (None if the reference has no per-scene entry)}.
+
+    The scenes differ several-fold in difficulty (e.g. colon vs abdomen), so the pooled mean can
+    hide a change that holds in one scene: this is the same comparison within each."""
+    import numpy as np
+
+    from recon.stats import paired_by_key
+
+    def scene_values(by_seed: dict[int, dict], scene: str) -> dict[tuple, float]:
+        return {k: v for k, v in frame_values(by_seed).items() if scene_of(k[1]) == scene}
+
+    scenes = sorted({scene_of(r["sequence"]) for by_seed in runs.values() for rec in by_seed.values()
+                     for r in rec["per_frame"]})
+    out = {}
+    for scene in scenes:
+        base = scene_values(runs["baseline"], scene) if "baseline" in runs else {}
+        variants = {}
+        for v, by_seed in runs.items():
+            vals = scene_values(by_seed, scene)
+            per_seed = {s: float(np.mean([x for k, x in vals.items() if k[0] == s]))
+                        for s in sorted(by_seed) if any(k[0] == s for k in vals)}
+            row = {"mean": float(np.mean(list(per_seed.values()))), "per_seed": per_seed, "n_frames": len(vals)}
+            if v != "baseline" and set(vals) & set(base):
+                c = paired_by_key(vals, base)
+                row.update(rel_change=c["rel_change"], t_test_p=c["t_test_p"], wilcoxon_p=c["wilcoxon_p"])
+            variants[v] = row
+        const = ((reference or {}).get("per_scene") or {}).get(scene)
+        out[scene] = {"variants": variants, "constant": const}
+    return out
+
+
 def claim_verdict(tables: dict[str, dict]) -> dict:
     """The issue's targets for the full model, and the oracle against the baseline, judged from the
     measured numbers (None where a run is missing)."""
@@ -823,6 +870,7 @@ def build_tables(out: Path, lightings, variants, seeds, setting: Setting) -> dic
                             "ofnet": json.loads(ofnet_state.read_text()) if ofnet_state.is_file() else None,
                             "warmup": {s: w for s, w in warm.items() if w},
                             "reference": constant_depth_reference(out, lighting, setting)}
+        tables[lighting]["scenes"] = scene_breakdown(runs, tables[lighting]["reference"]) if runs else {}
     verdict = claim_verdict(tables)
     verdict["limits"] = {lt: gap_limit(tables[lt], verdict, lt) for lt in lightings}
     return {"tables": tables, "missing": missing, "verdict": verdict, "seeds": list(seeds)}
@@ -837,6 +885,7 @@ def summary_json(result: dict, meta: dict) -> dict:
     stages and per-run summaries (no per-frame rows)."""
     return {"meta": meta, "missing": result["missing"], "verdict": result["verdict"], "seeds": result["seeds"],
             "tables": {lt: {"summary": t["summary"], "compare": t["compare"], "reference": t["reference"],
+                            "scenes": t.get("scenes", {}),
                             "ofnet": t["ofnet"], "warmup": t["warmup"],
                             "runs": {v: {s: {k: r.get(k) for k in SUMMARY_RUN_KEYS} for s, r in by_seed.items()}
                                      for v, by_seed in t["runs"].items()}}

@@ -131,11 +131,42 @@ def table_lines(result: dict, variants: list[str]) -> list[str]:
             lines.append(f"| -- | *constant depth, median-scaled (no network)* | -- | {_fmt(d['abs_rel'])} | | "
                          f"{_fmt(d['sq_rel'])} | {_fmt(d['rmse'], 2)} | {_fmt(d['rmse_log'])} | {_fmt(d['a1'])} | "
                          f"-- | | | | |")
+        lines += scene_lines(tab.get("scenes") or {})
         if tab["runs"]:
             any_run = next(iter(next(iter(tab["runs"].values())).values()))
             lines += ["", f"Training seeds {seeds}; {any_run['n_frames']} held-out frames and "
                           f"{any_run['n_snippets']} pose snippets per run. The constant-depth row's CI is over frames."]
         lines += [""] + diagnostics_lines(lighting, tab) + [""]
+    return lines
+
+
+def scene_lines(scenes: dict) -> list[str]:
+    """Abs Rel per scene (``experiment.scene_breakdown``): mean over seeds, change against the
+    baseline and its paired p (seed x frame) within the scene, and the constant depth map there."""
+    if not scenes:
+        return []
+    names = list(scenes)
+    variants = list(dict.fromkeys(v for sc in scenes.values() for v in sc["variants"]))
+    lines = ["", "Per scene (Abs Rel, mean over seeds; change against the baseline, p over seed x frame pairs "
+                 "within the scene):", "",
+             "| Variant | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for v in variants:
+        label = VARIANTS[v][2] if v in VARIANTS else v
+        cells = []
+        for sc in names:
+            row = scenes[sc]["variants"].get(v)
+            if row is None:
+                cells.append("")
+                continue
+            text = f"{row['mean']:.3f}"
+            if "rel_change" in row:
+                text += f": {row['rel_change']:+.1%} (p {_p(row['t_test_p'])})"
+            cells.append(text)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    consts = [scenes[sc].get("constant") for sc in names]
+    if any(c is not None for c in consts):
+        lines.append("| *constant depth, median-scaled* | " +
+                     " | ".join("" if c is None else f"{c:.3f}" for c in consts) + " |")
     return lines
 
 

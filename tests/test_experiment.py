@@ -128,3 +128,33 @@ def test_export_keeps_each_sittings_wall_time(tmp_path):
     assert json.loads((dst / "wall.json").read_text()) == {"severe": 600.0, "wet": 90.0}
     assert E._span_seconds(dst) == 690.0
     assert (dst / "runs" / "wet" / "baseline" / "seed0" / "eval.json").is_file()
+
+
+def test_scene_breakdown_compares_within_each_scene():
+    """Hand-built per-frame rows: two seeds, two scenes. The variant is 10 % better than the baseline
+    on every abdomen frame and equal on the colon; the per-scene means are the means of the seeds'
+    means over that scene's frames, computed here by hand."""
+    from pipelines.experiment import scene_breakdown, scene_of
+
+    assert scene_of("synthetic/severe-abdomen-s100") == "abdomen"
+
+    def rec(values: dict[str, list[float]]) -> dict:
+        return {"per_frame": [{"sequence": f"synthetic/severe-{sc}-s100", "frame": i, "abs_rel": v}
+                              for sc, vals in values.items() for i, v in enumerate(vals)]}
+
+    base = {0: rec({"abdomen": [0.10, 0.20, 0.30], "colon": [0.5, 0.7]}),
+            1: rec({"abdomen": [0.20, 0.20, 0.20], "colon": [0.6, 0.6]})}
+    var = {s: rec({"abdomen": [0.9 * r["abs_rel"] for r in b["per_frame"] if "abdomen" in r["sequence"]],
+                   "colon": [r["abs_rel"] for r in b["per_frame"] if "colon" in r["sequence"]]})
+           for s, b in base.items()}
+    out = scene_breakdown({"baseline": base, "full": var}, {"per_scene": {"abdomen": 0.25}})
+    assert set(out) == {"abdomen", "colon"}
+    ab, co = out["abdomen"], out["colon"]
+    assert ab["variants"]["baseline"]["mean"] == pytest.approx((0.2 + 0.2) / 2)
+    assert ab["variants"]["full"]["per_seed"] == pytest.approx({0: 0.18, 1: 0.18})
+    assert ab["variants"]["full"]["rel_change"] == pytest.approx(-0.10)
+    assert ab["variants"]["full"]["t_test_p"] < 0.05 and ab["variants"]["full"]["n_frames"] == 6
+    assert co["variants"]["full"]["rel_change"] == pytest.approx(0.0)
+    assert co["variants"]["baseline"]["mean"] == pytest.approx(0.6)
+    assert "rel_change" not in ab["variants"]["baseline"]
+    assert ab["constant"] == 0.25 and co["constant"] is None
