@@ -57,6 +57,17 @@ FLAGS = {"scenes": "--scenes", "train_seeds": "--train-seeds", "test_seeds": "--
          "flow_target_ratio": "--flow-target"}
 
 
+def _out_as_placeholder(argv: list[str]) -> list[str]:
+    """The invocation with the working folder's path as OUT (no machine paths in the results)."""
+    out = list(argv)
+    for i, a in enumerate(out):
+        if a == "--out" and i + 1 < len(out):
+            out[i + 1] = "OUT"
+        elif a.startswith("--out="):
+            out[i] = "--out=OUT"
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="benchmarks/ablation.py",
@@ -164,7 +175,7 @@ def _meta(argv, out: Path, setting: E.Setting, result: dict, variants, lightings
         "setting": dataclasses.asdict(setting), "budget": setting.budget(), "out_name": out.name,
         "variants": variants, "lightings": lightings, "seeds": seeds, "threads": threads,
         "generated_at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": E.machine_info(),
-        "command": "python benchmarks/ablation.py " + " ".join(shlex.quote(a) for a in argv),
+        "command": "python benchmarks/ablation.py " + " ".join(shlex.quote(a) for a in _out_as_placeholder(argv)),
         "run_command": f"{cmd_base} --out OUT{sel} --jobs 2",
         "report_command": f"{cmd_base} --out OUT{sel} --cached-only "
                           f"--report {_repo_path(getattr(args, 'report', None), 'docs/RESULTS.md')} "
