@@ -235,13 +235,14 @@ def test_predict_leaves_out_the_motion_across_a_missing_frame(tmp_path, capsys):
 
 
 def test_run_plan_reports_gaps_and_times_frames_by_number(tmp_path):
-    from pipelines.run_config import RunConfig
+    from pipelines.run_config import RunConfig, TrackingConfig
     from pipelines.run_plan import make_plan
     from pipelines.run_stream import estimate_frames
 
     kf = gapped_keyframe(tmp_path / "kf")
+    # the stream's own PoseNet chain (the default photo tracking asks PoseNet on demand instead)
     plan = make_plan(RunConfig(sequence=str(kf), device="cpu", precision="fp32", fps=10.0, size=(64, 64),
-                               progress=False, verbose=False))
+                               progress=False, verbose=False, tracking=TrackingConfig(method="none")))
     assert any("1 gap(s) in the frame numbers" in n and "frame 3 is followed by 5" in n for n in plan.notices)
     np.testing.assert_allclose(plan.timestamps, [0.0, 0.1, 0.2, 0.4, 0.5])
     frames = list(estimate_frames(plan))
