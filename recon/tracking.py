@@ -7,6 +7,10 @@ accumulate. ``ModelTracker`` takes, for frame i,
 
     T_pred = T_refined(i-1) @ inv(T_raw(i-1)) @ T_raw(i)      (PoseNet's motion as the initial guess)
 
+or, for ``photo`` with ``init`` "motion" (the default), the last tracked motion repeated,
+T_refined(i-1) @ inv(T_refined(i-2)) @ T_refined(i-1), with PoseNet asked on demand (frame 1, and
+a fallback's motion) instead of on every pair;
+
 and, for ``photo``, aligns the frame's image to the reference keyframe's textured points with
 their depth (``photometric_align``); for ``icp`` (KinectFusion-style) it ray-casts the model at
 ``T_pred`` (vertex and normal maps) and aligns the frame's depth to it by projective
@@ -521,6 +525,7 @@ class ModelTracker:
         self.posenet_pairs = 0
         self.factor: float | None = None  # the latest depth factor seen (PoseNet translations -> run units)
         self.prev_prev_refined: np.ndarray | None = None
+        self._posenet_last: tuple[int, np.ndarray | None] = (-1, None)
         self.cfg, self.K, self.size, self.fusion, self.device = cfg, np.asarray(K, np.float64), size, fusion, device
         self.model = None  # recon.fusion.TSDFVolume in tracking units
         self.to_track = 1.0  # run units -> tracking units
@@ -608,9 +613,12 @@ class ModelTracker:
         return self.prev_refined @ (invert_transform_np(self.prev_prev_refined) @ self.prev_refined)
 
     def _posenet(self, est) -> np.ndarray:
-        self.posenet_pairs += 1
-        factor = self.factor if self.factor is not None else est.factor
-        return np.asarray(self.posenet(est, factor), np.float64)
+        """PoseNet's motion for ``est`` (asked once per frame: a second frame that falls back reuses it)."""
+        if self._posenet_last[0] != est.index:
+            self.posenet_pairs += 1
+            factor = self.factor if self.factor is not None else est.factor
+            self._posenet_last = (est.index, np.asarray(self.posenet(est, factor), np.float64))
+        return self._posenet_last[1]
 
     def _update_reference(self, est) -> None:
         """photo: make ``est`` (refined, with depth) the reference keyframe when there is none, or the

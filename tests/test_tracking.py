@@ -391,7 +391,9 @@ def test_run_with_motion_init_runs_posenet_on_demand_only(data_root, tmp_path, m
     motion = json.loads((_run(data_root, tmp_path / "m", "--weights", str(ckpt), "--depth-source", "gt")
                          / "summary.json").read_text())  # the default init
     tr = motion["tracking"]
-    assert tr["init"] == "motion" and sum(calls) == tr["posenet_pairs"] == 1 + tr["fallbacks"]
+    # frame 1's PoseNet motion, and one per fallback (frame 1 falling back reuses its own)
+    assert tr["init"] == "motion" and sum(calls) == tr["posenet_pairs"]
+    assert tr["fallbacks"] <= tr["posenet_pairs"] <= 1 + tr["fallbacks"]
     assert motion["timings_s"]["pose"] < 0.05
     calls.clear()
     posenet = json.loads((_run(data_root, tmp_path / "p", "--weights", str(ckpt), "--depth-source", "gt",
