@@ -77,6 +77,7 @@ VARIANTS: dict[str, tuple[str, str, str]] = {
     "am_only": ("am_only", "T5 ID 2", "AM only"),
     "am_cm": ("am_cm", "T5 ID 3", "AM + CM"),
     "full": ("full", "T5 ID 6", "AM + CM + L_rs + L_ax (full)"),
+    "no_visibility": ("no_visibility", "T5 ID 8", "Full without V (V = 1)"),
     "d3vo_affine": ("d3vo_affine", "T6 ID 2", "D3VO-style affine A(Y)"),
     "endosfm_affine": ("endosfm_affine", "T6 ID 3", "Endo-SfM-style affine A(O)"),
     "oracle_af": ("oracle_af", "--", "Oracle AF (GT brightness change in place of AFNet)"),
