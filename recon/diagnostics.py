@@ -297,3 +297,59 @@ def image_minimum(offsets, curves: torch.Tensor, mask: torch.Tensor) -> tuple[fl
     mean = (curves * m).sum((1, 2)) / m.sum().clamp_min(1)
     argmin, _, edge = per_pixel_minimum(offsets, mean.view(-1, 1, 1))
     return float(argmin.item()), bool(edge.item())
+
+
+# --------------------------------------------------------------------------- the objective at each geometry
+GEOMETRIES = ("trained", "gt", "gt_depth_net_pose", "net_depth_gt_pose")
+CALIBRATIONS = ("none", "oracle", "gt_full")
+
+
+def warped_data_term(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, T_src_tgt: torch.Tensor,
+                     K: torch.Tensor, alpha: float = 0.85) -> np.ndarray:
+    """Training's data term D of each pair with V = 1 (the baseline's: every pixel, border padding).
+
+    source / target (P, 3, H, W) in [0, 1] (target already calibrated); depth (P, 1, H, W) and
+    T_src_tgt (P, 4, 4) in one length unit (mm or network units: only their ratio moves the warp);
+    K (P, 3, 3). The warp is ``geometry.rigid_flow_pixels`` in float64 then ``geometry.sample``, Phi
+    is ``losses.photometric_error``. Returns (P,) float64: mean Phi over pixels and channels.
+    """
+    pix, _ = geometry.rigid_flow_pixels(depth.double(), T_src_tgt.double(), K.double())
+    warped = geometry.sample(source.float(), pix.float(), padding_mode="border")
+    return losses.photometric_error(warped, target.float(), alpha).double().mean((1, 2, 3)).numpy()
+
+
+def with_translation_scale(T: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """T (P, 4, 4) with its translation multiplied by ``scale`` (P,): the same motion in other units."""
+    out = T.clone()
+    out[:, :3, 3] = out[:, :3, 3] * scale.to(T.dtype)[:, None]
+    return out
+
+
+@torch.inference_mode()
+def objective_at_geometries(predictor, gt: dict, alpha: float = 0.85) -> dict:
+    """Does training's objective prefer the true geometry to the one the networks found?
+
+    For every GT pair (``read_pairs``) the data term D (``warped_data_term``) at four geometries:
+    ``trained`` (DepthNet's depth and PoseNet's motion, in network units), ``gt`` (GT depth and
+    motion, mm), ``gt_depth_net_pose`` and ``net_depth_gt_pose`` (one network swapped for the
+    truth; the network's quantity converted to mm by the pair's median depth ratio GT / DepthNet,
+    which leaves the warp of the other unchanged), each with three targets: ``none`` (raw),
+    ``oracle`` (the oracle AF's, target - lighting, V = 1) and ``gt_full`` (target - brightness: at
+    the GT geometry only the sensor noise is left out, a check). D at ``trained`` below D at ``gt``
+    means the objective rewards a wrong geometry; above, that training has not reached the
+    objective's optimum. Returns calibration -> geometry -> (P,) float64.
+    """
+    src, tgt, K = gt["source"], gt["target"], gt["K"]
+    depth_net = predictor.depth(tgt).double().cpu()
+    T_net = predictor.relative_poses(src, tgt).double().cpu()
+    gt_depth, T_gt = gt["depth"].double(), gt["T_src_tgt"].double()
+    valid = gt_depth > 0
+    ratio = torch.stack([gt_depth[i][valid[i]].median() / depth_net[i][valid[i]].median()
+                         for i in range(gt_depth.shape[0])])
+    geometries = {"trained": (depth_net, T_net), "gt": (gt_depth, T_gt),
+                  "gt_depth_net_pose": (gt_depth, with_translation_scale(T_net, ratio)),
+                  "net_depth_gt_pose": (depth_net * ratio.view(-1, 1, 1, 1), T_gt)}
+    targets = {"none": tgt, "oracle": (tgt - gt["lighting"]).clamp(0, 1),
+               "gt_full": (tgt - gt["brightness"]).clamp(0, 1)}
+    return {c: {g: warped_data_term(src, t, d, T, K, alpha) for g, (d, T) in geometries.items()}
+            for c, t in targets.items()}

@@ -1,0 +1,78 @@
+"""Closed-form checks of ``recon.diagnostics.objective_at_geometries`` (issue 14): the data term at
+the trained and at the true geometry, on a fronto-parallel textured plane seen after a sideways
+translation (the target is the source shifted by FX * TX / Z = 4 px)."""
+
+import numpy as np
+import torch
+
+from recon import losses
+from recon.diagnostics import objective_at_geometries, warped_data_term
+
+H, W, Z, FX, TX = 24, 40, 50.0, 100.0, 2.0
+SHIFT = int(FX * TX / Z)
+
+
+def _pair(offset=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    src = rng.uniform(0.2, 0.7, size=(3, H, W))
+    tgt = np.repeat(src[:, :, -1:], W, axis=2)  # columns whose source point is out of view: border padding
+    tgt[:, :, : W - SHIFT] = src[:, :, SHIFT:]
+    tgt = tgt + offset  # a uniform brightness change (the "lighting")
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)[None]  # noqa: E731
+    K = torch.tensor([[FX, 0, W / 2], [0, FX, H / 2], [0, 0, 1]], dtype=torch.float64)[None]
+    T = torch.eye(4, dtype=torch.float64)[None]
+    T[0, 0, 3] = TX
+    change = torch.full((1, 3, H, W), offset)
+    return {"source": f(src), "target": f(tgt), "depth": torch.full((1, 1, H, W), Z), "T_src_tgt": T, "K": K,
+            "lighting": change, "brightness": change}
+
+
+class FakePredictor:
+    """A DepthNet of constant depth and a PoseNet of a fixed sideways motion, in network units."""
+
+    def __init__(self, depth, tx):
+        self.d, self.tx = depth, tx
+
+    def depth(self, images):
+        return torch.full((images.shape[0], 1, H, W), self.d)
+
+    def relative_poses(self, source, target):
+        T = torch.eye(4, dtype=torch.float64).repeat(source.shape[0], 1, 1)
+        T[:, 0, 3] = self.tx
+        return T
+
+
+def test_data_term_is_the_mean_of_phi_of_the_hand_warped_source():
+    gt = _pair()
+    d = warped_data_term(gt["source"], gt["target"], gt["depth"], gt["T_src_tgt"], gt["K"])
+    # the true warp is an integer shift with border padding: the warped source is the target itself
+    assert d.shape == (1,) and d[0] < 1e-6
+    shifted = torch.cat([gt["source"][..., 1:], gt["source"][..., -1:]], -1)  # a 1 px shift: depth 4/1 x Z
+    expected = losses.photometric_error(shifted, gt["target"]).mean().item()
+    got = warped_data_term(gt["source"], gt["target"], gt["depth"] * 4.0, gt["T_src_tgt"], gt["K"])[0]
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+
+
+def test_right_geometry_in_network_units_scores_as_the_truth():
+    gt = _pair()
+    # depth and motion both twice the truth: the same warp; the swaps convert through the depth ratio
+    res = objective_at_geometries(FakePredictor(2 * Z, 2 * TX), gt)["none"]
+    for g in ("trained", "gt", "gt_depth_net_pose", "net_depth_gt_pose"):
+        assert res[g][0] < 1e-6, g
+
+
+def test_a_wrong_motion_is_seen_and_blamed_on_posenet():
+    gt = _pair()
+    # DepthNet right up to scale (2 x Z), PoseNet's motion twice too long for that scale
+    res = objective_at_geometries(FakePredictor(2 * Z, 4 * TX), gt)["none"]
+    assert res["gt"][0] < 1e-6
+    assert res["trained"][0] > 0.01
+    assert res["net_depth_gt_pose"][0] < 1e-6  # the network's depth in mm (x 0.5) with the true motion
+    assert res["gt_depth_net_pose"][0] > 0.01  # the network's motion in mm (x 0.5) is 2 TX: wrong
+
+
+def test_oracle_target_removes_a_uniform_brightness_change():
+    gt = _pair(offset=0.1)
+    res = objective_at_geometries(FakePredictor(Z, TX), gt)
+    assert res["none"]["gt"][0] > 0.01  # the change alone costs the true geometry
+    assert res["oracle"]["gt"][0] < 1e-5 and res["gt_full"]["gt"][0] < 1e-5
