@@ -82,6 +82,10 @@ VARIANTS: dict[str, tuple[str, str, str]] = {
     "endosfm_affine": ("endosfm_affine", "T6 ID 3", "Endo-SfM-style affine A(O)"),
     "oracle_af": ("oracle_af", "--", "Oracle AF (GT brightness change in place of AFNet)"),
     "oracle_af_no_v": ("oracle_af_no_v", "--", "Oracle AF without OFNet's V (V = 1)"),
+    # GT camera motion in place of PoseNet's (method.motion: oracle): is depth limited by PoseNet?
+    "baseline_gt_motion": ("baseline_gt_motion", "--", "Baseline, GT motion (no PoseNet)"),
+    "full_gt_motion": ("full_gt_motion", "--", "Full, GT motion (no PoseNet)"),
+    "oracle_af_no_v_gt_motion": ("oracle_af_no_v_gt_motion", "--", "Oracle AF (V = 1), GT motion (no PoseNet)"),
 }
 KEY_VARIANTS = ("baseline", "full", "oracle_af")  # trained first: a partial table answers the claim
 FLOW_PRESET = "stage1"  # the shared OFNet's preset (its one stage: objective flow, trains of)

@@ -14,7 +14,8 @@ the stage (objective + trained networks). Per source frame ``o`` (offsets from t
   oracle`` C is the batch's GT ``appearance_gt[o]`` (full resolution, every scale), AFNet does
   not run and there is no L_rs: the bound of what calibration can buy.
 * structure/motion: DepthNet on the target (4 scales, upsampled to full resolution), PoseNet per
-  source on [source, target] for every offset, no inversion (AF-SfMLearner's order, unlike
+  source on [source, target] for every offset (``motion: oracle``: the batch's GT motion instead,
+  PoseNet not run), no inversion (AF-SfMLearner's order, unlike
   Monodepth2's temporal order + invert): its matrix is T_src_tgt, mapping target points into
   the source view. Released AF-SfMLearner weights, ``recon predict`` and ``Predictor`` share
   this convention, so a model trained here and a released one are interchangeable.
@@ -352,6 +353,20 @@ class TrainModel(nn.Module):
         af_up = [L.upsample_to(c, size) for c in C]
         return af_up, [L.calibrate_brightness(tgt, a, V) for a in af_up]
 
+    def _motion(self, batch: Batch, o: int, src_aug, tgt_aug, grad: bool) -> torch.Tensor:
+        """T_src_tgt (B, 4, 4) float32 of source ``o``: PoseNet on [source, target] (see module
+        docstring), or with ``method.motion: oracle`` the batch's GT motion, its translation in
+        units of ``motion_unit_mm`` (PoseNet does not run)."""
+        if self.method.motion == "oracle":
+            if batch.motion_gt is None or o not in batch.motion_gt:
+                raise ValueError("method.motion=oracle needs batches with motion_gt of every source "
+                                 "(recon.data.dataset.SnippetDataset(motion_gt=True))")
+            T = batch.motion_gt[o].to(torch.float32).clone()
+            T[:, :3, 3] /= float(self.method.motion_unit_mm)
+            return T
+        pose = self._net("pose", grad, src_aug, tgt_aug)
+        return geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
+
     @staticmethod
     def _oracle_appearance(batch: Batch, o: int, tgt, V):
         """``appearance: oracle``: the batch's GT C of source ``o`` (B,3,H,W), full resolution, used
@@ -456,9 +471,7 @@ class TrainModel(nn.Module):
             # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
             af_up, refined = self._appearance(reg_aligned, tgt, V, "af" in grad, size)
 
-        # motion module: [source, target] -> T_src_tgt (see module docstring)
-        pose = self._net("pose", "pose" in grad, src_aug, tgt_aug)
-        T_src_tgt = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
+        T_src_tgt = self._motion(batch, o, src_aug, tgt_aug, "pose" in grad)
 
         terms: list[dict[str, torch.Tensor]] = [{} for _ in range(NUM_SCALES)]
         images: dict[str, torch.Tensor] = {}

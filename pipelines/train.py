@@ -66,7 +66,7 @@ import torch
 
 from pipelines.model import CompiledNetworks, TrainModel
 from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, stage_plans,
-                                    step_param_groups, uses_oracle_appearance)
+                                    step_param_groups, uses_oracle_appearance, uses_oracle_motion)
 from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
@@ -272,7 +272,8 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
                          "data.train=[synthetic/train1] (make them with `recon synth`)")
     kw = dict(size=(dc.width, dc.height), frame_offsets=tuple(dc.frame_offsets), num_scales=4,
               augment=dc.augment, with_depth=False, seed=cfg.seed,
-              appearance_gt=uses_oracle_appearance(cfg))  # method.appearance: oracle reads the GT C
+              appearance_gt=uses_oracle_appearance(cfg),  # method.appearance: oracle reads the GT C
+              motion_gt=uses_oracle_motion(cfg))  # method.motion: oracle, the GT T_src_tgt
     parts, sequences = [], []
     for entry in dc.train:
         if entry.endswith(".txt"):

@@ -135,6 +135,15 @@ class MethodConfig:
     by ``recon synth --intermediates``; AFNet is neither built for it nor trained, L_rs (which only
     regularises AFNet) is skipped. Uses ground truth: an upper bound for experiments, never a model
     to deploy."""
+    motion: Literal["posenet", "oracle"] = "posenet"
+    """Where the motion T_src_tgt of the data term comes from: ``posenet`` (the network) or
+    ``oracle``: the GT camera motion of the training sequences (``recon.data.dataset.gt_motion``),
+    its translation divided by ``motion_unit_mm``; PoseNet is then not run and cannot be trained.
+    It takes PoseNet out of the question (is depth learning limited by the pose or by the
+    objective?). Ground truth again: experiments only."""
+    motion_unit_mm: float = 400.0
+    """mm per network length unit of the oracle motion: DepthNet's depth comes out in these units
+    (the default keeps the scale the ablation's warm-ups settle at, depth ~0.19 for ~75 mm)."""
 
 
 @dataclass
@@ -433,8 +442,18 @@ def uses_oracle_appearance(cfg: TrainConfig) -> bool:
     return any(stage_method(cfg, st).appearance == "oracle" for st in cfg.stages)  # resolve(): oracle => use_af
 
 
+def uses_oracle_motion(cfg: TrainConfig) -> bool:
+    """Whether a stage of ``cfg`` warps with the GT motion (``motion: oracle``): its training data
+    must then carry ``motion_gt`` (``SnippetDataset(motion_gt=True)``)."""
+    return any(stage_method(cfg, st).motion == "oracle" for st in cfg.stages)
+
+
 def _check_method(m: MethodConfig, where: str = "") -> None:
     """ReconError for switches that contradict each other (``where`` names the stage)."""
+    if m.motion not in ("posenet", "oracle"):
+        raise ReconError(f"config: method.motion {m.motion!r}: choose posenet or oracle{where}")
+    if not m.motion_unit_mm > 0:
+        raise ReconError(f"config: method.motion_unit_mm {m.motion_unit_mm}: must be positive, e.g. 400{where}")
     if m.appearance not in ("afnet", "oracle"):
         raise ReconError(f"config: method.appearance {m.appearance!r}: choose afnet or oracle{where}")
     if m.appearance == "oracle" and not m.use_af:
@@ -478,6 +497,9 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         if m.appearance == "oracle" and "af" in st.train:
             raise ReconError(f"config: stage '{st.name}' trains 'af' but method.appearance=oracle replaces AFNet's "
                              "output by the GT brightness change; drop 'af' from its train list")
+        if m.motion == "oracle" and "pose" in st.train:
+            raise ReconError(f"config: stage '{st.name}' trains 'pose' but method.motion=oracle warps with the GT "
+                             "motion; drop 'pose' from its train list")
         used_by_full = {"depth", "pose"} | ({"af"} if uses_afnet(m) else set()) | ({"of"} if m.use_cm else set()) \
             | ({"affine"} if m.brightness == "d3vo" else set())
         used = ({"of"} | ({"af"} if m.use_af else set())) if st.objective == "flow" else used_by_full

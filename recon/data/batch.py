@@ -23,6 +23,9 @@ class Sample:
     source (minus the GT noise-free brightness change, RGB units in [-1, 1], 0 where the source
     does not see the target pixel), flipped with the images; None unless the dataset was asked
     for it (``SnippetDataset(appearance_gt=True)``, for ``method.appearance: oracle``).
+    motion_gt: source offset -> (4, 4) float64 the GT motion T_src_tgt (target-camera points into
+    that source's camera, mm), mirrored with the images; None unless asked for
+    (``SnippetDataset(motion_gt=True)``, for ``method.motion: oracle``).
     """
 
     images: dict[int, torch.Tensor]
@@ -31,6 +34,7 @@ class Sample:
     depth_gt: torch.Tensor | None = None
     index: int = -1
     appearance_gt: dict[int, torch.Tensor] | None = None
+    motion_gt: dict[int, torch.Tensor] | None = None
 
 
 @dataclass
@@ -38,7 +42,8 @@ class Batch:
     """A collated batch: like ``Sample`` with a leading batch dimension B.
 
     images / images_aug: offset -> (B, 3, H, W). K: (B, S, 3, 3). depth_gt: (B, 1, H, W) mm or None.
-    index: (B,) long. appearance_gt: source offset -> (B, 3, H, W) oracle C, or None.
+    index: (B,) long. appearance_gt: source offset -> (B, 3, H, W) oracle C, or None. motion_gt:
+    source offset -> (B, 4, 4) GT T_src_tgt (mm), or None.
     """
 
     images: dict[int, torch.Tensor]
@@ -47,6 +52,7 @@ class Batch:
     depth_gt: torch.Tensor | None = None
     index: torch.Tensor | None = None
     appearance_gt: dict[int, torch.Tensor] | None = None
+    motion_gt: dict[int, torch.Tensor] | None = None
 
     @property
     def target(self) -> torch.Tensor:
@@ -77,6 +83,7 @@ class Batch:
             depth_gt=mv(self.depth_gt),
             index=mv(self.index),
             appearance_gt=None if self.appearance_gt is None else {k: mv(v) for k, v in self.appearance_gt.items()},
+            motion_gt=None if self.motion_gt is None else {k: mv(v) for k, v in self.motion_gt.items()},
         )
 
 
@@ -86,9 +93,7 @@ def collate(samples: list[Sample]) -> Batch:
     depth = None
     if all(s.depth_gt is not None for s in samples):
         depth = torch.stack([s.depth_gt for s in samples])
-    appearance = None
-    if all(s.appearance_gt is not None for s in samples):
-        appearance = {k: torch.stack([s.appearance_gt[k] for s in samples]) for k in samples[0].appearance_gt}
+    appearance = _stack_per_offset([s.appearance_gt for s in samples])
     return Batch(
         images={k: torch.stack([s.images[k] for s in samples]) for k in offsets},
         images_aug={k: torch.stack([s.images_aug[k] for s in samples]) for k in offsets},
@@ -96,4 +101,12 @@ def collate(samples: list[Sample]) -> Batch:
         depth_gt=depth,
         index=torch.tensor([s.index for s in samples], dtype=torch.long),
         appearance_gt=appearance,
+        motion_gt=_stack_per_offset([s.motion_gt for s in samples]),
     )
+
+
+def _stack_per_offset(per_sample: list[dict[int, torch.Tensor] | None]) -> dict[int, torch.Tensor] | None:
+    """offset -> tensor of every sample -> offset -> stacked (B, ...); None unless all samples have it."""
+    if not per_sample or any(x is None for x in per_sample):
+        return None
+    return {k: torch.stack([x[k] for x in per_sample]) for k in per_sample[0]}

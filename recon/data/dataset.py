@@ -105,12 +105,14 @@ class SnippetDataset(torch.utils.data.Dataset):
     depth (mm, nearest-resized) where the sequence has it. appearance_gt: also load the oracle
     appearance flow of every source (``Sample.appearance_gt``, ``appearance_flow_gt``); every
     sequence must then have GT intermediates and the source offsets must be -1 / +1 (ReconError
-    naming the sequence otherwise, at construction).
+    naming the sequence otherwise, at construction). motion_gt: also give the GT motion T_src_tgt
+    of every source (``Sample.motion_gt``, ``gt_motion``); every sequence must have GT poses.
     """
 
     def __init__(self, items: Iterable[tuple], size: tuple[int, int] = (320, 256),
                  frame_offsets: tuple[int, ...] = (0, -1, 1), num_scales: int = 4, augment: bool = False,
-                 with_depth: bool = False, seed: int | None = 0, appearance_gt: bool = False):
+                 with_depth: bool = False, seed: int | None = 0, appearance_gt: bool = False,
+                 motion_gt: bool = False):
         if 0 not in frame_offsets:
             raise ReconError(f"frame_offsets {tuple(frame_offsets)}: must contain 0 (the target)")
         self.size = (int(size[0]), int(size[1]))
@@ -122,7 +124,9 @@ class SnippetDataset(torch.utils.data.Dataset):
         self.augment = bool(augment)
         self.with_depth = bool(with_depth)
         self.appearance_gt = bool(appearance_gt)
+        self.motion_gt = bool(motion_gt)
         self._intermediates: dict[int, Path] = {}  # id(sequence) -> its GT intermediates folder
+        self._poses: dict[int, np.ndarray] = {}  # id(sequence) -> its GT camera-to-world poses (N, 4, 4)
         if self.appearance_gt and any(abs(o) > 1 for o in self.frame_offsets):
             raise ReconError(f"frame_offsets {self.frame_offsets}: the oracle appearance flow (method.appearance="
                              "oracle) exists for adjacent frames only; use offsets 0, -1, 1")
@@ -149,6 +153,8 @@ class SnippetDataset(torch.utils.data.Dataset):
                              "sequences or fewer frame_offsets")
         if self.appearance_gt:  # fail before training, naming the sequence, not in a worker mid-epoch
             self._intermediates = {id(seq): intermediates_folder(seq) for seq in self.sequences}
+        if self.motion_gt:
+            self._poses = {id(seq): gt_poses(seq) for seq in self.sequences}
 
     @classmethod
     def from_sequences(cls, sequences: Iterable[Sequence], **kwargs) -> "SnippetDataset":
@@ -239,8 +245,34 @@ class SnippetDataset(torch.utils.data.Dataset):
             for o in (o for o in self.frame_offsets if o != 0):
                 C = torch.from_numpy(appearance_flow_gt(folder, seq, positions[0], positions[o], self.size))
                 appearance[o] = hflip(C) if do_flip else C  # a per-pixel image, not a flow: mirroring is all
+        motion = None
+        if self.motion_gt:
+            poses = self._poses[id(seq)]
+            motion = {o: torch.from_numpy(gt_motion(poses[positions[0]], poses[positions[o]], do_flip))
+                      for o in self.frame_offsets if o != 0}
         return Sample(images=images, images_aug=images_aug, K=Ks, depth_gt=depth, index=index,
-                      appearance_gt=appearance)
+                      appearance_gt=appearance, motion_gt=motion)
+
+
+MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+def gt_motion(T_world_target: np.ndarray, T_world_source: np.ndarray, flipped: bool = False) -> np.ndarray:
+    """T_src_tgt = inv(T_world_source) T_world_target (4, 4) float64, the motion PoseNet estimates
+    (target-camera points into the source camera), from camera-to-world poses. flipped: the frames
+    were mirrored left-right (``hflip``), which mirrors the cameras' x axis: M T M, M = diag(-1, 1, 1, 1)."""
+    T = np.linalg.inv(np.asarray(T_world_source, np.float64)) @ np.asarray(T_world_target, np.float64)
+    return MIRROR_X @ T @ MIRROR_X if flipped else T
+
+
+def gt_poses(seq: Sequence) -> np.ndarray:
+    """The GT camera-to-world poses (N, 4, 4) mm of ``seq`` for ``method.motion: oracle``; ReconError
+    naming the sequence and the fix when it has none."""
+    poses = seq.poses() if getattr(seq, "has_poses", False) else None
+    if poses is None:
+        raise ReconError(f"sequence {seq.name}: no GT poses for method.motion=oracle; train it on sequences "
+                         "with poses (recon synth, SCARED keyframes) or with method.motion=posenet")
+    return poses
 
 
 def intermediates_folder(seq: Sequence) -> Path:

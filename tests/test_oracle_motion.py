@@ -1,0 +1,145 @@
+"""The GT-motion variant (``method.motion: oracle``, ``configs/*_gt_motion.yaml``): the GT camera
+motion in place of PoseNet's, to ask whether depth learning is limited by PoseNet.
+
+Expected motions are read from the pair files the generator writes (``T_src_tgt``, computed there
+from its own trajectory), the mirrored case is checked geometrically (the flipped sample's warp is
+the mirror of the unflipped one), and the model's loss is compared with the same GT geometry fed
+through stub networks in mm, so the checks do not follow the code under test.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from data_fixtures import tiny_train_overrides
+from pipelines import train as T
+from pipelines.model import TrainModel
+from pipelines.train_config import MethodConfig, load_train_config
+from recon import geometry
+from recon.data import open_sequence
+from recon.data.batch import collate
+from recon.data.dataset import SnippetDataset
+from recon.errors import ReconError
+from recon.losses import LossWeights
+
+from test_oracle_af import _GTDepth, _GTPose  # the GT-geometry stub networks
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+SIZE = 64
+UNIT = 400.0
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory) -> Path:
+    from recon.synth import SynthConfig, generate
+
+    root = tmp_path_factory.mktemp("gt_motion")
+    return generate(SynthConfig(frames=5, width=SIZE, height=SIZE, seed=3, lighting="severe"), root / "s",
+                    progress=False, intermediates=True)
+
+
+def dataset(seq_dir: Path, **kw) -> SnippetDataset:
+    return SnippetDataset.from_sequences([open_sequence(str(seq_dir))], size=(SIZE, SIZE), motion_gt=True, **kw)
+
+
+def pair_motion(seq_dir: Path, target: int, source: int) -> np.ndarray:
+    with np.load(seq_dir / "intermediates" / f"pair_{target:06d}_{source:06d}.npz") as z:
+        return z["T_src_tgt"].astype(np.float64)
+
+
+def test_dataset_gives_the_generators_motion(seq_dir):
+    ds = dataset(seq_dir)
+    for i, (_, pos) in enumerate(ds.items):
+        sample = ds[i]
+        assert set(sample.motion_gt) == {-1, 1}
+        for o in (-1, 1):
+            np.testing.assert_allclose(sample.motion_gt[o].numpy(), pair_motion(seq_dir, pos, pos + o), atol=1e-9)
+    assert np.linalg.norm(sample.motion_gt[1][:3, 3].numpy()) > 0.5  # mm: a real motion
+    batch = collate([ds[0], ds[1]])
+    assert batch.motion_gt[-1].shape == (2, 4, 4) and batch.motion_gt[-1].dtype == torch.float64
+    assert torch.equal(batch.to("cpu").motion_gt[1][1], ds[1].motion_gt[1])
+
+
+def test_mirrored_sample_warps_as_the_mirror_of_the_unflipped_one(seq_dir):
+    plain, aug = dataset(seq_dir), dataset(seq_dir, augment=True, seed=7)
+    seq = plain.items[0][0]
+    seen = set()
+    for epoch in range(4):
+        aug.set_epoch(epoch)
+        for i, (_, pos) in enumerate(aug.items):
+            sample, ref = aug[i], plain[i]
+            flipped = torch.equal(sample.images[0], ref.images[0].flip(-1))
+            seen.add(flipped)
+            depth = torch.from_numpy(seq.frame(pos, size=(SIZE, SIZE)).depth)[None, None].double()
+            pix, _ = geometry.rigid_flow_pixels(depth, ref.motion_gt[1][None], ref.K[0][None].double())
+            want = pix
+            if flipped:  # mirror the map: pixel u of the flipped target is pixel W-1-u of the plain one
+                depth = depth.flip(-1)
+                want = pix.flip(2).clone()
+                want[..., 0] = (SIZE - 1) - want[..., 0]
+            got, _ = geometry.rigid_flow_pixels(depth, sample.motion_gt[1][None], sample.K[0][None].double())
+            np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-6)
+    assert seen == {True, False}
+
+
+def test_model_warps_with_the_gt_motion_and_never_runs_posenet(seq_dir):
+    ds = dataset(seq_dir)
+    k, pos = 1, ds.items[1][1]
+    batch = collate([ds[k]])
+    seq = ds.items[k][0]
+    depth_mm = torch.from_numpy(seq.frame(pos, size=(SIZE, SIZE)).depth)[None, None]
+    plain = dict(use_af=False, use_cm=False, use_visibility=False, use_ax=False, use_rs=False, use_es=False)
+    # reference: GT depth and motion in mm through stub networks (PoseNet path)
+    nets = nn.Module()
+    nets.depth = _GTDepth(depth_mm)
+    nets.pose = _GTPose([(batch.images_aug[o], pair_motion(seq_dir, pos, pos + o)) for o in (-1, 1)])
+    want = TrainModel(nets, MethodConfig(**plain), LossWeights())(batch, "full", ("depth", "pose"))["losses"]
+
+    def refuse(*args):
+        raise AssertionError("PoseNet ran")
+
+    # oracle motion: depth in units of UNIT mm, the GT translation divided by UNIT -> the same warp
+    nets.depth, nets.pose.forward = _GTDepth(depth_mm / UNIT), refuse
+    got = TrainModel(nets, MethodConfig(motion="oracle", motion_unit_mm=UNIT, **plain), LossWeights())(
+        batch, "full", ("depth",))["losses"]
+    assert float(want["data"]) > 1e-3  # severe lighting: not trivially zero
+    # GT depth below MIN_DEPTH x UNIT would clamp; the synthetic depth (~40-110 mm) is far from it
+    np.testing.assert_allclose(float(got["data"]), float(want["data"]), rtol=2e-4)
+
+
+def test_batches_without_motion_are_refused(seq_dir):
+    ds = SnippetDataset.from_sequences([open_sequence(str(seq_dir))], size=(SIZE, SIZE))
+    nets = nn.Module()
+    nets.depth = _GTDepth(torch.full((1, 1, SIZE, SIZE), 0.2))
+    model = TrainModel(nets, MethodConfig(use_af=False, use_cm=False, use_visibility=False, use_ax=False,
+                                          use_rs=False, motion="oracle"), LossWeights())
+    with pytest.raises(ValueError, match="motion_gt"):
+        model(collate([ds[0]]), "full", ("depth",))
+
+
+def test_config_switches():
+    cfg = load_train_config(CONFIGS / "full_gt_motion.yaml")
+    assert cfg.method.motion == "oracle" and [st.train for st in cfg.stages] == [["of"], ["depth", "af"]]
+    for bad, match in ((["stages.1.train=[depth,pose,af]"], "drop 'pose'"),
+                       (["method.motion=gt"], "one of posenet, oracle"),
+                       (["method.motion_unit_mm=0"], "must be positive")):
+        with pytest.raises(ReconError, match=match):
+            load_train_config(CONFIGS / "full_gt_motion.yaml", bad)
+
+
+def test_gt_motion_preset_trains_depth_only(seq_dir, tmp_path):
+    cfg = load_train_config(CONFIGS / "baseline_gt_motion.yaml",
+                            tiny_train_overrides(seq_dir, "stages.0.max_steps=2"))
+    init = T._init_networks(cfg, T.Dist())
+    before = {k: v.clone() for k, v in init.state_dict().items()}
+    res = T.train(cfg, tmp_path / "run")
+    assert res.global_step == 2
+    states = T.load_network_states(res.final_checkpoint)
+    assert any(not torch.equal(before[k], v) for k, v in states.items() if k.startswith("depth."))
+    assert all(torch.equal(before[k], v) for k, v in states.items() if k.startswith("pose."))
