@@ -87,6 +87,9 @@ VARIANTS: dict[str, tuple[str, str, str]] = {
     "full_gt_motion": ("full_gt_motion", "--", "Full, GT motion (no PoseNet)"),
     "oracle_af_no_v_gt_motion": ("oracle_af_no_v_gt_motion", "--", "Oracle AF (V = 1), GT motion (no PoseNet)"),
 }
+# what a variant is compared with (default: the baseline): the GT-motion rows with their own baseline,
+# so a change says what the method buys once PoseNet is out of the question
+REFERENCES = {"full_gt_motion": "baseline_gt_motion", "oracle_af_no_v_gt_motion": "baseline_gt_motion"}
 KEY_VARIANTS = ("baseline", "full", "oracle_af")  # trained first: a partial table answers the claim
 FLOW_PRESET = "stage1"  # the shared OFNet's preset (its one stage: objective flow, trains of)
 WARMUP_PRESET = "baseline"
@@ -726,25 +729,31 @@ def frame_values(by_seed: dict[int, dict], metric: str = "abs_rel") -> dict[tupl
     return {(s, r["sequence"], r["frame"]): r[metric] for s, rec in by_seed.items() for r in rec["per_frame"]}
 
 
+def reference_of(variant: str) -> str:
+    """The variant a row is compared with (``REFERENCES``; the baseline by default)."""
+    return REFERENCES.get(variant, "baseline")
+
+
 def compare_to_baseline(runs: dict[str, dict[int, dict]]) -> dict[str, dict]:
-    """variant -> its per-frame Abs Rel against the baseline's, paired by (seed, frame): the same
-    training seed and the same held-out frame (``recon.stats.paired_by_key``), and ``seed_t_test_p``:
-    the paired t-test of the seed means (seeds both have)."""
+    """variant -> its per-frame Abs Rel against its reference's (``reference_of``: the baseline, or
+    for a GT-motion row the GT-motion baseline), paired by (seed, frame): the same training seed and
+    the same held-out frame (``recon.stats.paired_by_key``), ``seed_t_test_p``: the paired t-test of
+    the seed means (seeds both have), and ``against``: the reference's name."""
     from recon.stats import paired_by_key, paired_tests
 
-    base = runs.get("baseline")
-    if not base:
-        return {}
-    b = frame_values(base)
     out = {}
     for v, by_seed in runs.items():
-        a = frame_values(by_seed)
-        if v == "baseline" or not set(a) & set(b):
+        ref = reference_of(v)
+        base = runs.get(ref)
+        if v == ref or not base:
+            continue
+        a, b = frame_values(by_seed), frame_values(base)
+        if not set(a) & set(b):
             continue
         seeds = sorted(set(by_seed) & set(base))
         seed_p = paired_tests([by_seed[s]["depth"]["abs_rel"]["mean"] for s in seeds],
                               [base[s]["depth"]["abs_rel"]["mean"] for s in seeds])["t_test_p"]
-        out[v] = {**paired_by_key(a, b), "seed_t_test_p": seed_p, "seeds": seeds}
+        out[v] = {**paired_by_key(a, b), "seed_t_test_p": seed_p, "seeds": seeds, "against": ref}
     return out
 
 
@@ -772,14 +781,15 @@ def scene_breakdown(runs: dict[str, dict[int, dict]], reference: dict | None) ->
                      for r in rec["per_frame"]})
     out = {}
     for scene in scenes:
-        base = scene_values(runs["baseline"], scene) if "baseline" in runs else {}
         variants = {}
         for v, by_seed in runs.items():
+            ref = reference_of(v)
+            base = scene_values(runs[ref], scene) if ref in runs else {}
             vals = scene_values(by_seed, scene)
             per_seed = {s: float(np.mean([x for k, x in vals.items() if k[0] == s]))
                         for s in sorted(by_seed) if any(k[0] == s for k in vals)}
             row = {"mean": float(np.mean(list(per_seed.values()))), "per_seed": per_seed, "n_frames": len(vals)}
-            if v != "baseline" and set(vals) & set(base):
+            if v != ref and set(vals) & set(base):
                 c = paired_by_key(vals, base)
                 row.update(rel_change=c["rel_change"], t_test_p=c["t_test_p"], wilcoxon_p=c["wilcoxon_p"])
             variants[v] = row

@@ -121,6 +121,8 @@ def table_lines(result: dict, variants: list[str]) -> list[str]:
             m, c = summary[var], cmp.get(var)
             per_seed = " / ".join(f"{v:.3f}" for v in m["abs_rel"]["per_seed"].values())
             delta = f"{c['rel_change']:+.1%}" if c else "--"
+            if c and c.get("against", "baseline") != "baseline":
+                delta += f" vs {c['against']}"
             ps = (_p(c["t_test_p"]), _p(c["wilcoxon_p"]), _p(c["seed_t_test_p"])) if c else ("--",) * 3
             lines.append(f"| {row_id} | {label} | {len(m['abs_rel']['per_seed'])} | {_fmt(m['abs_rel'])} | {per_seed} | "
                          f"{_fmt(m['sq_rel'])} | {_fmt(m['rmse'], 2)} | {_fmt(m['rmse_log'])} | {_fmt(m['a1'])} | "
@@ -147,8 +149,8 @@ def scene_lines(scenes: dict) -> list[str]:
         return []
     names = list(scenes)
     variants = list(dict.fromkeys(v for sc in scenes.values() for v in sc["variants"]))
-    lines = ["", "Per scene (Abs Rel, mean over seeds; change against the baseline, p over seed x frame pairs "
-                 "within the scene):", "",
+    lines = ["", "Per scene (Abs Rel, mean over seeds; change against the baseline (GT-motion rows: against "
+                 "the GT-motion baseline), p over seed x frame pairs within the scene):", "",
              "| Variant | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for v in variants:
         label = VARIANTS[v][2] if v in VARIANTS else v
@@ -288,7 +290,11 @@ def render_report(result: dict, meta: dict, img_links: dict[str, str]) -> str:
               f"`recon train`) once per training seed (initialisation, data order, augmentation), only data, sizes and "
               f"the step budget overridden. Variants with an OFNet stage ({', '.join(shared) or 'none here'}) skip it "
               f"and start from the lighting set's shared OFNet (`configs/stage1.yaml`, trained once, seed "
-              f"{s['flow_seed']}); DepthNet + PoseNet start from the seed's warm-up.",
+              f"{s['flow_seed']}); DepthNet + PoseNet start from the seed's warm-up."
+              + (" GT-motion rows (`*_gt_motion`, `method.motion: oracle`) warp with the GT camera motion in "
+                 "place of PoseNet's and train no PoseNet; they are compared with the GT-motion baseline, and "
+                 "their ATE is the warm-up's PoseNet." if any(v.endswith("_gt_motion") for v in meta["variants"])
+                 else ""),
               f"- Depth: Table 2 metrics per frame, per-frame median scaling, GT valid in (0.001, {MAX_DEPTH_MM:g}) mm; "
               f"a run's value is its mean over held-out frames, a table entry the mean over seeds with the 95% "
               f"t-interval over seed means. Pose: the reference's snippet ATE (`ate_snippet` of "

@@ -158,3 +158,18 @@ def test_scene_breakdown_compares_within_each_scene():
     assert co["variants"]["baseline"]["mean"] == pytest.approx(0.6)
     assert "rel_change" not in ab["variants"]["baseline"]
     assert ab["constant"] == 0.25 and co["constant"] is None
+
+
+def test_gt_motion_rows_are_compared_with_the_gt_motion_baseline():
+    gt_base = {0: [0.2, 0.2, 0.2], 1: [0.3, 0.3, 0.3]}
+    seq = "synthetic/severe-abdomen-s100"
+    runs = {"baseline": {s: _run(v, seq) for s, v in BASE.items()},
+            "baseline_gt_motion": {s: _run(v, seq) for s, v in gt_base.items()},
+            "full_gt_motion": {s: _run(v, seq) for s, v in VAR.items()}}
+    cmp = E.compare_to_baseline(runs)
+    assert cmp["full_gt_motion"]["against"] == "baseline_gt_motion"
+    assert cmp["baseline_gt_motion"]["against"] == "baseline"  # GT motion vs PoseNet, same objective
+    a, b = np.array(VAR[0] + VAR[1]), np.array(gt_base[0] + gt_base[1])
+    assert cmp["full_gt_motion"]["rel_change"] == pytest.approx((a.mean() - b.mean()) / b.mean(), rel=1e-12)
+    scenes = E.scene_breakdown(runs, None)["abdomen"]["variants"]
+    assert scenes["full_gt_motion"]["rel_change"] == pytest.approx(cmp["full_gt_motion"]["rel_change"], rel=1e-12)
