@@ -54,9 +54,11 @@ def score_run(ckpt: Path, folders: dict[str, list[Path]]) -> dict:
     for split, seqs in folders.items():
         parts = [objective_at_geometries(pred, read_pairs(f)) for f in seqs]
         cat = {c: {g: np.concatenate([p[c][g] for p in parts]) for g in parts[0][c]} for c in parts[0]}
+        motion = cat.pop("motion")
         result[split] = {c: {g: float(v.mean()) for g, v in geo.items()} for c, geo in cat.items()}
         result[split]["n_pairs"] = int(len(cat["none"]["gt"]))
         result[split]["trained_below_gt"] = {c: float(np.mean(geo["trained"] < geo["gt"])) for c, geo in cat.items()}
+        result[split]["motion_median"] = {k: float(np.median(v)) for k, v in motion.items()}
     return result
 
 
@@ -74,6 +76,21 @@ def table(results: dict, split: str) -> str:
                 below = np.mean([r["trained_below_gt"][c] for r in runs])
                 lines.append(f"| {lighting} | {variant} | {c} | " + " | ".join(f"{v:.2f}" for v in vals)
                              + f" | {below:.0%} |")
+    return "\n".join(lines)
+
+
+MOTION_COLUMNS = ("rotation_error_deg", "rotation_net_deg", "rotation_gt_deg", "translation_direction_error_deg",
+                  "translation_length_ratio")
+
+
+def motion_table(results: dict, split: str) -> str:
+    """Markdown: PoseNet's motion errors (medians over pairs, mean over seeds) per (lighting, variant)."""
+    lines = ["| lighting | variant | " + " | ".join(MOTION_COLUMNS) + " |", "|" + "---|" * (len(MOTION_COLUMNS) + 2)]
+    for lighting, variants in results.items():
+        for variant, seeds in variants.items():
+            runs = [r[split]["motion_median"] for r in seeds.values()]
+            lines.append(f"| {lighting} | {variant} | " + " | ".join(f"{np.mean([r[k] for r in runs]):.3f}"
+                                                                    for k in MOTION_COLUMNS) + " |")
     return "\n".join(lines)
 
 
@@ -126,6 +143,7 @@ def _run(args) -> int:
         raise ReconError(f"{args.out}: no trained run of the selection; train them with benchmarks/ablation.py")
     for split in ("train", "held_out"):
         print(f"\nD x 1000, {split} pairs (mean over seeds):\n" + table(results, split))
+        print(f"\nPoseNet's motion, {split} pairs (medians over pairs, mean over seeds):\n" + motion_table(results, split))
     if args.json:
         doc = {"what": "training's data term at the networks' and at the GT geometry (issue 14)",
                "command": "python benchmarks/objective_gap.py --out OUT " + " ".join(_argv_tail(args)),

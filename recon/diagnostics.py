@@ -325,6 +325,25 @@ def with_translation_scale(T: torch.Tensor, scale: torch.Tensor) -> torch.Tensor
     return out
 
 
+def motion_errors(T_net: torch.Tensor, T_gt: torch.Tensor, unit_mm: torch.Tensor) -> dict:
+    """PoseNet's motion T_src_tgt (P, 4, 4, network units) against the GT one (P, 4, 4, mm), per pair.
+
+    unit_mm (P,): mm per network unit (e.g. the pair's median depth ratio GT / DepthNet). Returns
+    (P,) float64 arrays: ``rotation_error_deg`` (angle of R_net^T R_gt), ``rotation_net_deg`` and
+    ``rotation_gt_deg`` (the angles themselves: an error as large as the GT angle with a small net
+    angle means PoseNet barely rotates), ``translation_direction_error_deg`` and
+    ``translation_length_ratio`` (|t_net| unit_mm / |t_gt|).
+    """
+    R_net, R_gt = T_net[:, :3, :3].double(), T_gt[:, :3, :3].double()
+    deg = lambda R: torch.rad2deg(geometry.rotation_angle(R)).numpy()  # noqa: E731
+    t_net, t_gt = T_net[:, :3, 3].double() * unit_mm.double()[:, None], T_gt[:, :3, 3].double()
+    cos = (t_net * t_gt).sum(-1) / (t_net.norm(dim=-1) * t_gt.norm(dim=-1)).clamp_min(1e-12)
+    return {"rotation_error_deg": deg(R_net.transpose(1, 2) @ R_gt), "rotation_net_deg": deg(R_net),
+            "rotation_gt_deg": deg(R_gt),
+            "translation_direction_error_deg": torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy(),
+            "translation_length_ratio": (t_net.norm(dim=-1) / t_gt.norm(dim=-1).clamp_min(1e-12)).numpy()}
+
+
 @torch.inference_mode()
 def objective_at_geometries(predictor, gt: dict, alpha: float = 0.85) -> dict:
     """Does training's objective prefer the true geometry to the one the networks found?
@@ -337,7 +356,8 @@ def objective_at_geometries(predictor, gt: dict, alpha: float = 0.85) -> dict:
     ``oracle`` (the oracle AF's, target - lighting, V = 1) and ``gt_full`` (target - brightness: at
     the GT geometry only the sensor noise is left out, a check). D at ``trained`` below D at ``gt``
     means the objective rewards a wrong geometry; above, that training has not reached the
-    objective's optimum. Returns calibration -> geometry -> (P,) float64.
+    objective's optimum. Returns calibration -> geometry -> (P,) float64, and ``motion``:
+    PoseNet's errors (``motion_errors``, network units converted by the same depth ratio).
     """
     src, tgt, K = gt["source"], gt["target"], gt["K"]
     depth_net = predictor.depth(tgt).double().cpu()
@@ -351,5 +371,7 @@ def objective_at_geometries(predictor, gt: dict, alpha: float = 0.85) -> dict:
                   "net_depth_gt_pose": (depth_net * ratio.view(-1, 1, 1, 1), T_gt)}
     targets = {"none": tgt, "oracle": (tgt - gt["lighting"]).clamp(0, 1),
                "gt_full": (tgt - gt["brightness"]).clamp(0, 1)}
-    return {c: {g: warped_data_term(src, t, d, T, K, alpha) for g, (d, T) in geometries.items()}
-            for c, t in targets.items()}
+    out = {c: {g: warped_data_term(src, t, d, T, K, alpha) for g, (d, T) in geometries.items()}
+           for c, t in targets.items()}
+    out["motion"] = motion_errors(T_net, T_gt, ratio)
+    return out

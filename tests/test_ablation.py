@@ -181,3 +181,28 @@ def test_cached_only_without_runs_is_an_error(tmp_path):
     res = _run("--out", str(tmp_path / "empty"), "--cached-only", "--no-progress", timeout=60)
     assert res.returncode == 2
     assert "settings.json missing" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_objective_gap_runs_on_the_smoke_folder(smoke, tmp_path):
+    """benchmarks/objective_gap.py on the smoke runs: every selected run scored on both splits, the
+    JSON names the command without the machine's paths, and a folder that is not an ablation's is
+    refused with exit status 2."""
+    script = REPO / "benchmarks" / "objective_gap.py"
+    out_json = tmp_path / "gap.json"
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    res = subprocess.run([sys.executable, str(script), "--out", str(smoke["out"] / "work"), "--lighting", "severe",
+                          "--variants", "baseline", "full", "--seeds", "0", "--json", str(out_json)],
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(out_json.read_text())
+    assert str(smoke["out"]) not in doc["command"] and doc["command"].startswith("python benchmarks/objective_gap.py --out OUT")
+    for v in ("baseline", "full"):
+        run = doc["results"]["severe"][v]["0"]
+        for split in ("train", "held_out"):
+            assert run[split]["n_pairs"] > 0
+            gt, trained = run[split]["gt_full"]["gt"], run[split]["gt_full"]["trained"]
+            assert gt < trained  # only sensor noise is left at the true geometry; a 2-step model is far off
+            assert 0 <= run[split]["motion_median"]["rotation_error_deg"] < 180
+    bad = subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "not an ablation folder" in bad.stderr and "Traceback" not in bad.stderr

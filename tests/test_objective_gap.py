@@ -76,3 +76,23 @@ def test_oracle_target_removes_a_uniform_brightness_change():
     res = objective_at_geometries(FakePredictor(Z, TX), gt)
     assert res["none"]["gt"][0] > 0.01  # the change alone costs the true geometry
     assert res["oracle"]["gt"][0] < 1e-5 and res["gt_full"]["gt"][0] < 1e-5
+
+
+def test_motion_errors_closed_form():
+    from recon.diagnostics import motion_errors
+
+    def T(angle_deg, t):
+        a = np.deg2rad(angle_deg)
+        M = np.eye(4)
+        M[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]  # about y
+        M[:3, 3] = t
+        return M
+
+    net = torch.tensor(np.stack([T(0.1, [0.01, 0, 0]), T(1.0, [0, 0.02, 0])]))
+    gt = torch.tensor(np.stack([T(1.0, [2.0, 0, 0]), T(1.0, [2.0, 0, 0])]))
+    e = motion_errors(net, gt, torch.tensor([100.0, 100.0]))
+    np.testing.assert_allclose(e["rotation_error_deg"], [0.9, 0.0], atol=1e-9)
+    np.testing.assert_allclose(e["rotation_net_deg"], [0.1, 1.0], atol=1e-9)
+    np.testing.assert_allclose(e["rotation_gt_deg"], [1.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(e["translation_direction_error_deg"], [0.0, 90.0], atol=1e-6)
+    np.testing.assert_allclose(e["translation_length_ratio"], [0.5, 1.0], atol=1e-12)
