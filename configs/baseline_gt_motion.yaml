@@ -1,4 +1,4 @@
-# The baseline (baseline.yaml) with the GT camera motion in place of PoseNet's (method.motion:
+# The baseline (baseline.yaml) with the GT camera motion, up to scale, in place of PoseNet's (method.motion:
 # oracle): DepthNet alone is trained. With full_gt_motion and oracle_af_no_v_gt_motion it asks
 # whether depth learning is limited by PoseNet or by the objective, and what calibration buys once
 # the motion is right (benchmarks/objective_gap.py found PoseNet's rotations ~10x too small in the

@@ -107,6 +107,16 @@ def in_view_mask(pix: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     return inside.unsqueeze(1).to(pix.dtype).detach()
 
 
+def depth_scale(depth: torch.Tensor, depth_gt: torch.Tensor) -> torch.Tensor:
+    """(B,) median(depth) / median(depth_gt) over each sample's pixels with GT (depth_gt > 0):
+    the factor taking mm into the units of ``depth`` (B,1,H,W) (1.0 where a sample has no GT)."""
+    out = []
+    for d, g in zip(depth.float(), depth_gt.to(depth.device).float()):
+        valid = g > 0
+        out.append(d[valid].median() / g[valid].median() if bool(valid.any()) else d.new_tensor(1.0))
+    return torch.stack(out)
+
+
 def uses_oracle(method) -> bool:
     """``use_af`` with ``appearance: oracle``: C is the batch's GT ``appearance_gt``, AFNet does not
     run. (A method without the field, e.g. a namespace in a test, means AFNet.)"""
@@ -353,16 +363,18 @@ class TrainModel(nn.Module):
         af_up = [L.upsample_to(c, size) for c in C]
         return af_up, [L.calibrate_brightness(tgt, a, V) for a in af_up]
 
-    def _motion(self, batch: Batch, o: int, src_aug, tgt_aug, grad: bool) -> torch.Tensor:
+    def _motion(self, batch: Batch, o: int, src_aug, tgt_aug, grad: bool, depth0: torch.Tensor | None) -> torch.Tensor:
         """T_src_tgt (B, 4, 4) float32 of source ``o``: PoseNet on [source, target] (see module
-        docstring), or with ``method.motion: oracle`` the batch's GT motion, its translation in
-        units of ``motion_unit_mm`` (PoseNet does not run)."""
+        docstring), or with ``method.motion: oracle`` the batch's GT motion with its translation in
+        the units of DepthNet's depth ``depth0`` (B,1,H,W): times median(depth0) / median(GT depth)
+        over each target's GT-valid pixels, detached (PoseNet does not run). Monocular depth has no
+        scale of its own, and the evaluation's median scaling ignores it: so does this oracle."""
         if self.method.motion == "oracle":
-            if batch.motion_gt is None or o not in batch.motion_gt:
-                raise ValueError("method.motion=oracle needs batches with motion_gt of every source "
-                                 "(recon.data.dataset.SnippetDataset(motion_gt=True))")
+            if batch.motion_gt is None or o not in batch.motion_gt or batch.depth_gt is None or depth0 is None:
+                raise ValueError("method.motion=oracle needs batches with motion_gt of every source and depth_gt "
+                                 "(recon.data.dataset.SnippetDataset(motion_gt=True, with_depth=True))")
             T = batch.motion_gt[o].to(torch.float32).clone()
-            T[:, :3, 3] /= float(self.method.motion_unit_mm)
+            T[:, :3, 3] *= depth_scale(depth0.detach(), batch.depth_gt)[:, None]
             return T
         pose = self._net("pose", grad, src_aug, tgt_aug)
         return geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
@@ -429,7 +441,8 @@ class TrainModel(nn.Module):
         per_scale: list[dict[str, list[torch.Tensor]]] = [{} for _ in range(NUM_SCALES)]
         images: dict[str, torch.Tensor] = {}
         for i, o in enumerate(batch.source_offsets):
-            terms, maps = self._source_terms(batch, o, points, K, grad, trainable, with_images and i == 0)
+            terms, maps = self._source_terms(batch, o, points, K, grad, trainable, with_images and i == 0,
+                                             depth_full[0])
             for s, named in enumerate(terms):
                 for name, value in named.items():
                     per_scale[s].setdefault(name, []).append(value)
@@ -443,10 +456,12 @@ class TrainModel(nn.Module):
         return StepOutput(losses, {k: v.detach() for k, v in images.items()})
 
     def _source_terms(self, batch: Batch, o: int, points, K, grad: set[str], trainable: set[str],
-                      with_images: bool) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+                      with_images: bool, depth0: torch.Tensor | None = None
+                      ) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
         """The full objective's terms of source ``o``: per scale {data, ax, rs} (as switched on),
         and the sample maps of scale 0 when ``with_images``. points: per scale (B,3,H*W) or as
-        ``geometry.backproject`` returns them; K: (B,3,3)."""
+        ``geometry.backproject`` returns them; K: (B,3,3); depth0: DepthNet's full-resolution depth
+        of scale 0 (B,1,H,W), which scales the oracle motion."""
         m, w = self.method, self.weights
         tgt, tgt_aug = batch.images[0], batch.images_aug[0]
         src, src_aug = batch.images[o], batch.images_aug[o]
@@ -471,7 +486,7 @@ class TrainModel(nn.Module):
             # cascade: with a brightness transformer, AFNet sees the pre-aligned registered source
             af_up, refined = self._appearance(reg_aligned, tgt, V, "af" in grad, size)
 
-        T_src_tgt = self._motion(batch, o, src_aug, tgt_aug, "pose" in grad)
+        T_src_tgt = self._motion(batch, o, src_aug, tgt_aug, "pose" in grad, depth0)
 
         terms: list[dict[str, torch.Tensor]] = [{} for _ in range(NUM_SCALES)]
         images: dict[str, torch.Tensor] = {}

@@ -271,7 +271,7 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
         raise ReconError("config: data.train is empty; give sequences or split files, e.g. "
                          "data.train=[synthetic/train1] (make them with `recon synth`)")
     kw = dict(size=(dc.width, dc.height), frame_offsets=tuple(dc.frame_offsets), num_scales=4,
-              augment=dc.augment, with_depth=False, seed=cfg.seed,
+              augment=dc.augment, with_depth=uses_oracle_motion(cfg), seed=cfg.seed,  # the oracle motion's scale
               appearance_gt=uses_oracle_appearance(cfg),  # method.appearance: oracle reads the GT C
               motion_gt=uses_oracle_motion(cfg))  # method.motion: oracle, the GT T_src_tgt
     parts, sequences = [], []

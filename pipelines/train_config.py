@@ -137,13 +137,12 @@ class MethodConfig:
     to deploy."""
     motion: Literal["posenet", "oracle"] = "posenet"
     """Where the motion T_src_tgt of the data term comes from: ``posenet`` (the network) or
-    ``oracle``: the GT camera motion of the training sequences (``recon.data.dataset.gt_motion``),
-    its translation divided by ``motion_unit_mm``; PoseNet is then not run and cannot be trained.
-    It takes PoseNet out of the question (is depth learning limited by the pose or by the
-    objective?). Ground truth again: experiments only."""
-    motion_unit_mm: float = 400.0
-    """mm per network length unit of the oracle motion: DepthNet's depth comes out in these units
-    (the default keeps the scale the ablation's warm-ups settle at, depth ~0.19 for ~75 mm)."""
+    ``oracle``: the GT camera motion of the training sequences (``recon.data.dataset.gt_motion``)
+    up to scale -- its translation brought to DepthNet's units per sample by the median depth
+    ratio (``pipelines.model.depth_scale``; a metric motion would ask one network to know each
+    scene's absolute scale from one image). PoseNet is then not run and cannot be trained. It takes
+    PoseNet out of the question (is depth learning limited by the pose or by the objective?).
+    Ground truth again (motion and the depth's median): experiments only."""
 
 
 @dataclass
@@ -452,8 +451,6 @@ def _check_method(m: MethodConfig, where: str = "") -> None:
     """ReconError for switches that contradict each other (``where`` names the stage)."""
     if m.motion not in ("posenet", "oracle"):
         raise ReconError(f"config: method.motion {m.motion!r}: choose posenet or oracle{where}")
-    if not m.motion_unit_mm > 0:
-        raise ReconError(f"config: method.motion_unit_mm {m.motion_unit_mm}: must be positive, e.g. 400{where}")
     if m.appearance not in ("afnet", "oracle"):
         raise ReconError(f"config: method.appearance {m.appearance!r}: choose afnet or oracle{where}")
     if m.appearance == "oracle" and not m.use_af:

@@ -31,7 +31,7 @@ from test_oracle_af import _GTDepth, _GTPose  # the GT-geometry stub networks
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SIZE = 64
-UNIT = 400.0
+UNIT = 400.0  # mm per DepthNet unit in the ablation's warm-ups
 torch.set_num_threads(1)
 
 
@@ -88,8 +88,8 @@ def test_mirrored_sample_warps_as_the_mirror_of_the_unflipped_one(seq_dir):
     assert seen == {True, False}
 
 
-def test_model_warps_with_the_gt_motion_and_never_runs_posenet(seq_dir):
-    ds = dataset(seq_dir)
+def test_model_warps_with_the_gt_motion_up_to_scale_and_never_runs_posenet(seq_dir):
+    ds = dataset(seq_dir, with_depth=True)
     k, pos = 1, ds.items[1][1]
     batch = collate([ds[k]])
     seq = ds.items[k][0]
@@ -100,35 +100,52 @@ def test_model_warps_with_the_gt_motion_and_never_runs_posenet(seq_dir):
     nets.depth = _GTDepth(depth_mm)
     nets.pose = _GTPose([(batch.images_aug[o], pair_motion(seq_dir, pos, pos + o)) for o in (-1, 1)])
     want = TrainModel(nets, MethodConfig(**plain), LossWeights())(batch, "full", ("depth", "pose"))["losses"]
+    assert float(want["data"]) > 1e-3  # severe lighting: not trivially zero
 
     def refuse(*args):
         raise AssertionError("PoseNet ran")
 
-    # oracle motion: depth in units of UNIT mm, the GT translation divided by UNIT -> the same warp
-    nets.depth, nets.pose.forward = _GTDepth(depth_mm / UNIT), refuse
-    got = TrainModel(nets, MethodConfig(motion="oracle", motion_unit_mm=UNIT, **plain), LossWeights())(
-        batch, "full", ("depth",))["losses"]
-    assert float(want["data"]) > 1e-3  # severe lighting: not trivially zero
-    # GT depth below MIN_DEPTH x UNIT would clamp; the synthetic depth (~40-110 mm) is far from it
-    np.testing.assert_allclose(float(got["data"]), float(want["data"]), rtol=2e-4)
+    # oracle motion: the GT depth in any unit gives the same warp (the translation follows its
+    # median); units kept inside DepthNet's (0.1, 150) range so the stub's sigmoid does not clamp
+    nets.pose.forward = refuse
+    model = TrainModel(nets, MethodConfig(motion="oracle", **plain), LossWeights())
+    for unit_mm in (1.0, UNIT, 250.0):
+        nets.depth = _GTDepth(depth_mm / unit_mm)
+        got = model(batch, "full", ("depth",))["losses"]
+        np.testing.assert_allclose(float(got["data"]), float(want["data"]), rtol=2e-4)
+    # a depth of the wrong shape (relief exaggerated: depth^3, median kept) is worse: the scale is
+    # taken from the GT, the shape is not
+    m = depth_mm[depth_mm > 0].median()
+    nets.depth = _GTDepth((depth_mm / m) ** 3 * m / UNIT)
+    assert float(model(batch, "full", ("depth",))["losses"]["data"]) > 1.2 * float(want["data"])
 
 
-def test_batches_without_motion_are_refused(seq_dir):
-    ds = SnippetDataset.from_sequences([open_sequence(str(seq_dir))], size=(SIZE, SIZE))
+def test_depth_scale_is_the_median_ratio_on_gt_pixels():
+    from pipelines.model import depth_scale
+
+    gt = torch.tensor([[[[0.0, 10.0], [20.0, 30.0]]], [[[0.0, 0.0], [0.0, 0.0]]]])
+    depth = torch.tensor([[[[99.0, 1.0], [2.0, 4.0]]], [[[1.0, 1.0], [1.0, 1.0]]]])
+    # sample 0: median of (1, 2, 4) = 2 over median of (10, 20, 30) = 20 (the unknown pixel ignored)
+    np.testing.assert_allclose(depth_scale(depth, gt).numpy(), [0.1, 1.0])
+
+
+def test_batches_without_motion_or_depth_are_refused(seq_dir):
     nets = nn.Module()
     nets.depth = _GTDepth(torch.full((1, 1, SIZE, SIZE), 0.2))
     model = TrainModel(nets, MethodConfig(use_af=False, use_cm=False, use_visibility=False, use_ax=False,
                                           use_rs=False, motion="oracle"), LossWeights())
-    with pytest.raises(ValueError, match="motion_gt"):
-        model(collate([ds[0]]), "full", ("depth",))
+    plain = SnippetDataset.from_sequences([open_sequence(str(seq_dir))], size=(SIZE, SIZE))
+    no_depth = dataset(seq_dir)
+    for ds in (plain, no_depth):
+        with pytest.raises(ValueError, match="motion_gt of every source and depth_gt"):
+            model(collate([ds[0]]), "full", ("depth",))
 
 
 def test_config_switches():
     cfg = load_train_config(CONFIGS / "full_gt_motion.yaml")
     assert cfg.method.motion == "oracle" and [st.train for st in cfg.stages] == [["of"], ["depth", "af"]]
     for bad, match in ((["stages.1.train=[depth,pose,af]"], "drop 'pose'"),
-                       (["method.motion=gt"], "one of posenet, oracle"),
-                       (["method.motion_unit_mm=0"], "must be positive")):
+                       (["method.motion=gt"], "one of posenet, oracle")):
         with pytest.raises(ReconError, match=match):
             load_train_config(CONFIGS / "full_gt_motion.yaml", bad)
 

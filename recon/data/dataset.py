@@ -155,6 +155,10 @@ class SnippetDataset(torch.utils.data.Dataset):
             self._intermediates = {id(seq): intermediates_folder(seq) for seq in self.sequences}
         if self.motion_gt:
             self._poses = {id(seq): gt_poses(seq) for seq in self.sequences}
+            no_depth = [seq.name for seq in self.sequences if self.with_depth and not seq.has_depth]
+            if no_depth:  # the oracle motion takes its scale from the GT depth's median
+                raise ReconError(f"sequence {no_depth[0]}: no GT depth for method.motion=oracle; train it on "
+                                 "sequences with depth (recon synth) or with method.motion=posenet")
 
     @classmethod
     def from_sequences(cls, sequences: Iterable[Sequence], **kwargs) -> "SnippetDataset":
