@@ -367,15 +367,17 @@ class TrainModel(nn.Module):
         """T_src_tgt (B, 4, 4) float32 of source ``o``: PoseNet on [source, target] (see module
         docstring), or with ``method.motion: oracle`` the batch's GT motion with its translation in
         the units of DepthNet's depth ``depth0`` (B,1,H,W): times median(depth0) / median(GT depth)
-        over each target's GT-valid pixels, detached (PoseNet does not run). Monocular depth has no
-        scale of its own, and the evaluation's median scaling ignores it: so does this oracle."""
+        over each target's GT-valid pixels (PoseNet does not run). Monocular depth has no scale of
+        its own, and the evaluation's median scaling ignores it: so does this oracle. The factor is
+        not detached, so the warp is exactly invariant to DepthNet's scale and the data term cannot
+        move it: detached, the scale drifted to the disparity sigmoid's far end in a first run."""
         if self.method.motion == "oracle":
             if batch.motion_gt is None or o not in batch.motion_gt or batch.depth_gt is None or depth0 is None:
                 raise ValueError("method.motion=oracle needs batches with motion_gt of every source and depth_gt "
                                  "(recon.data.dataset.SnippetDataset(motion_gt=True, with_depth=True))")
-            T = batch.motion_gt[o].to(torch.float32).clone()
-            T[:, :3, 3] *= depth_scale(depth0.detach(), batch.depth_gt)[:, None]
-            return T
+            M = batch.motion_gt[o].to(torch.float32)
+            t = M[:, :3, 3:] * depth_scale(depth0, batch.depth_gt)[:, None, None]
+            return torch.cat([torch.cat([M[:, :3, :3], t], dim=2), M[:, 3:]], dim=1)
         pose = self._net("pose", grad, src_aug, tgt_aug)
         return geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
 

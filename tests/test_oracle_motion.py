@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from data_fixtures import tiny_train_overrides
+from nets.outputs import DepthOutput
 from pipelines import train as T
 from pipelines.model import TrainModel
 from pipelines.train_config import MethodConfig, load_train_config
@@ -160,3 +161,35 @@ def test_gt_motion_preset_trains_depth_only(seq_dir, tmp_path):
     states = T.load_network_states(res.final_checkpoint)
     assert any(not torch.equal(before[k], v) for k, v in states.items() if k.startswith("depth."))
     assert all(torch.equal(before[k], v) for k, v in states.items() if k.startswith("pose."))
+
+
+class _ParamDepth(nn.Module):
+    """DepthNet stand-in with two parameters: depth = c * m * (gt / m) ** (1 + k) / UNIT (c: scale, k: shape)."""
+
+    def __init__(self, depth_mm: torch.Tensor):
+        super().__init__()
+        self.gt, self.m = depth_mm.clamp_min(1.0), depth_mm[depth_mm > 0].median()
+        self.c, self.k = nn.Parameter(torch.tensor(1.0)), nn.Parameter(torch.tensor(0.0))
+
+    def forward(self, image):
+        depth = self.c * self.m * (self.gt / self.m) ** (1 + self.k) / UNIT
+        lo, hi = 1 / geometry.MAX_DEPTH, 1 / geometry.MIN_DEPTH
+        return DepthOutput([(1 / depth - lo) / (hi - lo)] * 4)
+
+
+def test_the_data_term_cannot_move_depthnets_scale(seq_dir):
+    """The oracle translation follows DepthNet's median with its gradient, so the data term is flat
+    along the depth's scale (no drift) and still pulls on its shape."""
+    ds = dataset(seq_dir, with_depth=True)
+    batch = collate([ds[1]])
+    seq, pos = ds.items[1]
+    nets = nn.Module()
+    nets.depth = _ParamDepth(torch.from_numpy(seq.frame(pos, size=(SIZE, SIZE)).depth)[None, None])
+    model = TrainModel(nets, MethodConfig(use_af=False, use_cm=False, use_visibility=False, use_ax=False,
+                                          use_rs=False, use_es=False, motion="oracle"), LossWeights())
+    with torch.no_grad():
+        nets.depth.k.fill_(0.3)  # a wrong shape, so the data term has something to pull on
+    model(batch, "full", ("depth",))["losses"]["data"].backward()
+    g_scale, g_shape = float(nets.depth.c.grad), float(nets.depth.k.grad)
+    assert abs(g_shape) > 1e-3
+    assert abs(g_scale) < 1e-3 * abs(g_shape)
