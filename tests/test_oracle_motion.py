@@ -193,3 +193,19 @@ def test_the_data_term_cannot_move_depthnets_scale(seq_dir):
     g_scale, g_shape = float(nets.depth.c.grad), float(nets.depth.k.grad)
     assert abs(g_shape) > 1e-3
     assert abs(g_scale) < 1e-3 * abs(g_shape)
+
+
+def test_frames_without_gt_are_refused_naming_the_sequence(seq_dir, tmp_path):
+    """A user's own frames (a folder + intrinsics, no poses, no depth) cannot feed the GT motion: a
+    ReconError names the sequence and the fix at construction, not mid-training."""
+    import shutil
+
+    folder = tmp_path / "own_frames"
+    folder.mkdir()
+    for png in sorted((seq_dir / "image_02" / "data").glob("*.png")):
+        shutil.copy(png, folder / png.name)
+    np.savetxt(folder / "K.txt", np.array([[0.82 * SIZE, 0, SIZE / 2], [0, 1.02 * SIZE, SIZE / 2], [0, 0, 1]]))
+    seq = open_sequence(str(folder))
+    SnippetDataset.from_sequences([seq], size=(SIZE, SIZE))  # fine without the oracle
+    with pytest.raises(ReconError, match=r"own_frames: no GT poses for method.motion=oracle.*method.motion=posenet"):
+        SnippetDataset.from_sequences([seq], size=(SIZE, SIZE), motion_gt=True)
