@@ -107,16 +107,6 @@ def in_view_mask(pix: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     return inside.unsqueeze(1).to(pix.dtype).detach()
 
 
-def depth_scale(depth: torch.Tensor, depth_gt: torch.Tensor) -> torch.Tensor:
-    """(B,) median(depth) / median(depth_gt) over each sample's pixels with GT (depth_gt > 0):
-    the factor taking mm into the units of ``depth`` (B,1,H,W) (1.0 where a sample has no GT)."""
-    out = []
-    for d, g in zip(depth.float(), depth_gt.to(depth.device).float()):
-        valid = g > 0
-        out.append(d[valid].median() / g[valid].median() if bool(valid.any()) else d.new_tensor(1.0))
-    return torch.stack(out)
-
-
 def uses_oracle(method) -> bool:
     """``use_af`` with ``appearance: oracle``: C is the batch's GT ``appearance_gt``, AFNet does not
     run. (A method without the field, e.g. a namespace in a test, means AFNet.)"""
@@ -376,7 +366,7 @@ class TrainModel(nn.Module):
                 raise ValueError("method.motion=oracle needs batches with motion_gt of every source and depth_gt "
                                  "(recon.data.dataset.SnippetDataset(motion_gt=True, with_depth=True))")
             M = batch.motion_gt[o].to(torch.float32)
-            t = M[:, :3, 3:] * depth_scale(depth0, batch.depth_gt)[:, None, None]
+            t = M[:, :3, 3:] * geometry.median_depth_ratio(depth0, batch.depth_gt)[:, None, None]
             return torch.cat([torch.cat([M[:, :3, :3], t], dim=2), M[:, 3:]], dim=1)
         pose = self._net("pose", grad, src_aug, tgt_aug)
         return geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)

@@ -139,7 +139,7 @@ class MethodConfig:
     """Where the motion T_src_tgt of the data term comes from: ``posenet`` (the network) or
     ``oracle``: the GT camera motion of the training sequences (``recon.data.dataset.gt_motion``)
     up to scale -- its translation brought to DepthNet's units per sample by the median depth
-    ratio (``pipelines.model.depth_scale``, differentiated: the warp is invariant to DepthNet's
+    ratio (``recon.geometry.median_depth_ratio``, differentiated: the warp is invariant to DepthNet's
     scale; a metric motion would ask one network to know each scene's absolute scale from one
     image). PoseNet is then not run and cannot be trained. It takes
     PoseNet out of the question (is depth learning limited by the pose or by the objective?).

@@ -363,9 +363,7 @@ def objective_at_geometries(predictor, gt: dict, alpha: float = 0.85) -> dict:
     depth_net = predictor.depth(tgt).double().cpu()
     T_net = predictor.relative_poses(src, tgt).double().cpu()
     gt_depth, T_gt = gt["depth"].double(), gt["T_src_tgt"].double()
-    valid = gt_depth > 0
-    ratio = torch.stack([gt_depth[i][valid[i]].median() / depth_net[i][valid[i]].median()
-                         for i in range(gt_depth.shape[0])])
+    ratio = 1.0 / geometry.median_depth_ratio(depth_net, gt_depth).double()  # mm per network unit
     geometries = {"trained": (depth_net, T_net), "gt": (gt_depth, T_gt),
                   "gt_depth_net_pose": (gt_depth, with_translation_scale(T_net, ratio)),
                   "net_depth_gt_pose": (depth_net * ratio.view(-1, 1, 1, 1), T_gt)}

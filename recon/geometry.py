@@ -33,6 +33,20 @@ MAX_DEPTH = 150.0
 
 
 # --------------------------------------------------------------------------- intrinsics
+def median_depth_ratio(depth: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """(B,) median(depth) / median(reference) over each sample's pixels where reference > 0.
+
+    depth, reference: (B, 1, H, W) in any units (reference 0 = unknown). The factor that takes the
+    reference's units into ``depth``'s (1.0 for a sample with no known pixel); differentiable in
+    ``depth`` (through the median element).
+    """
+    out = []
+    for d, r in zip(depth.float(), reference.to(depth.device).float()):
+        valid = r > 0
+        out.append(d[valid].median() / r[valid].median() if bool(valid.any()) else d.new_tensor(1.0))
+    return torch.stack(out)
+
+
 def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     """Rescale intrinsics for an image resized by ``(sx, sy)``.
 

@@ -121,13 +121,13 @@ def test_model_warps_with_the_gt_motion_up_to_scale_and_never_runs_posenet(seq_d
     assert float(model(batch, "full", ("depth",))["losses"]["data"]) > 1.2 * float(want["data"])
 
 
-def test_depth_scale_is_the_median_ratio_on_gt_pixels():
-    from pipelines.model import depth_scale
+def test_median_depth_ratio_on_gt_pixels():
+    from recon.geometry import median_depth_ratio
 
     gt = torch.tensor([[[[0.0, 10.0], [20.0, 30.0]]], [[[0.0, 0.0], [0.0, 0.0]]]])
     depth = torch.tensor([[[[99.0, 1.0], [2.0, 4.0]]], [[[1.0, 1.0], [1.0, 1.0]]]])
     # sample 0: median of (1, 2, 4) = 2 over median of (10, 20, 30) = 20 (the unknown pixel ignored)
-    np.testing.assert_allclose(depth_scale(depth, gt).numpy(), [0.1, 1.0])
+    np.testing.assert_allclose(median_depth_ratio(depth, gt).numpy(), [0.1, 1.0])
 
 
 def test_batches_without_motion_or_depth_are_refused(seq_dir):
