@@ -671,6 +671,20 @@ def _task(task: tuple, out: Path, setting: Setting, device: str, threads: int | 
         ensure_run(out, lighting, rest[0], rest[1], setting, specs, device, threads, progress)
 
 
+def exit_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """Worker initializer: a daemon thread ends this process once ``parent_pid`` is no longer its
+    parent. A killed ``benchmarks/ablation.py`` (SIGTERM/SIGKILL run no cleanup) otherwise leaves
+    its workers training on into the run folders, unseen."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
 def run_all(out: Path, setting: Setting, lightings: list[str], variants: list[str], seeds: list[int], device: str,
             threads: int | None, progress: bool, jobs: int = 1) -> None:
     """Train and evaluate every missing (lighting, variant, seed) run, in ``run_order``. ``jobs`` > 1:
@@ -695,7 +709,8 @@ def run_all(out: Path, setting: Setting, lightings: list[str], variants: list[st
     shared = ([("ofnet", lt) for lt in lightings] if flow_variants(variants) else []) + \
         ([("warmup", lt, s) for lt in lightings for s in seeds] if setting.warmup_steps else [])
     work = functools.partial(_task, out=out, setting=setting, device=device, threads=threads, progress=False)
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         for phase, tasks in (("shared stages", shared), ("ablation runs", runs)):
             futures = [pool.submit(work, t) for t in tasks]
             for f in tqdm(futures, desc=phase, unit="task", disable=not progress, file=sys.stderr):

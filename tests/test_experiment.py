@@ -173,3 +173,57 @@ def test_gt_motion_rows_are_compared_with_the_gt_motion_baseline():
     assert cmp["full_gt_motion"]["rel_change"] == pytest.approx((a.mean() - b.mean()) / b.mean(), rel=1e-12)
     scenes = E.scene_breakdown(runs, None)["abdomen"]["variants"]
     assert scenes["full_gt_motion"]["rel_change"] == pytest.approx(cmp["full_gt_motion"]["rel_change"], rel=1e-12)
+
+
+def test_pool_workers_end_with_a_killed_parent(tmp_path):
+    """A worker of run_all's pool (initializer ``exit_with_parent``) exits by itself when its parent
+    is killed (SIGKILL: no cleanup runs), instead of training on unseen."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pid_file = tmp_path / "worker.pid"
+    parent = f"""
+import multiprocessing, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+sys.path.insert(0, {str(E.REPO)!r})
+from pipelines.experiment import exit_with_parent
+
+def work(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(60)
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=exit_with_parent,
+                             initargs=(os.getpid(), 0.1)) as pool:
+        pool.submit(work, {str(pid_file)!r}).result()
+"""
+    script = tmp_path / "parent.py"  # a file: spawn re-imports the main module to find ``work``
+    script.write_text(parent)
+    proc = subprocess.Popen([sys.executable, str(script)])
+    deadline = time.time() + 60
+    while not (pid_file.is_file() and pid_file.read_text()) and time.time() < deadline:
+        time.sleep(0.1)
+    worker = int(pid_file.read_text())
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        try:  # a zombie (exited, not yet reaped) counts as gone
+            return open(f"/proc/{pid}/stat").read().split()[2] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.time() + 20
+    while alive(worker) and time.time() < deadline:
+        time.sleep(0.1)
+    gone = not alive(worker)
+    if not gone:
+        os.kill(worker, signal.SIGKILL)
+    assert gone, "the worker outlived its killed parent"
