@@ -41,18 +41,19 @@ def run_checkpoint(out: Path, lighting: str, variant: str, seed: int) -> Path | 
     return ckpt if ckpt.is_file() else None
 
 
-def score_run(ckpt: Path, folders: dict[str, list[Path]]) -> dict:
+def score_run(ckpt: Path, pairs: dict[str, list[dict]]) -> dict:
     """split -> calibration -> geometry -> mean D over the split's pairs, plus ``n_pairs`` and
-    ``trained_below_gt`` (the share of pairs where the networks' D is below the truth's)."""
+    ``trained_below_gt`` (the share of pairs where the networks' D is below the truth's).
+    pairs: split -> the ``recon.diagnostics.read_pairs`` of each of its sequences."""
     from recon.checkpoints import load_networks
-    from recon.diagnostics import objective_at_geometries, read_pairs
+    from recon.diagnostics import objective_at_geometries
     from recon.inference import Predictor
 
     networks, _ = load_networks(ckpt)
     pred = Predictor(networks, device="cpu", precision="fp32")
     result = {}
-    for split, seqs in folders.items():
-        parts = [objective_at_geometries(pred, read_pairs(f)) for f in seqs]
+    for split, gts in pairs.items():
+        parts = [objective_at_geometries(pred, gt) for gt in gts]
         cat = {c: {g: np.concatenate([p[c][g] for p in parts]) for g in parts[0][c]} for c in parts[0]}
         motion = cat.pop("motion")
         result[split] = {c: {g: float(v.mean()) for g, v in geo.items()} for c, geo in cat.items()}
@@ -113,11 +114,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    import torch
-
     import dataclasses
 
+    import torch
+
     from pipelines.experiment import Setting, machine_info, specs_of
+    from recon.diagnostics import read_pairs
 
     settings = args.out / "settings.json"
     if not settings.is_file():
@@ -129,8 +131,8 @@ def _run(args) -> int:
     for lighting in args.lighting:
         train_seeds = setting.train_seeds[:args.train_sequences]
         specs = specs_of(dataclasses.replace(setting, train_seeds=train_seeds), lighting)
-        folders = {"train": [args.out / "data" / s for s in specs.train],
-                   "held_out": [args.out / "data" / s for s in specs.test]}
+        folders = {"train": specs.train, "held_out": specs.test}
+        pairs = None  # read once per lighting set, on the first trained run: every run scores the same pairs
         for variant in args.variants:
             for seed in args.seeds:
                 ckpt = run_checkpoint(args.out, lighting, variant, seed)
@@ -138,7 +140,9 @@ def _run(args) -> int:
                     print(f"skip {lighting}/{variant}/seed{seed}: not trained yet", file=sys.stderr)
                     continue
                 print(f"{lighting}/{variant}/seed{seed}", file=sys.stderr, flush=True)
-                results.setdefault(lighting, {}).setdefault(variant, {})[str(seed)] = score_run(ckpt, folders)
+                if pairs is None:
+                    pairs = {k: [read_pairs(args.out / "data" / s) for s in v] for k, v in folders.items()}
+                results.setdefault(lighting, {}).setdefault(variant, {})[str(seed)] = score_run(ckpt, pairs)
     if not results:
         raise ReconError(f"{args.out}: no trained run of the selection; train them with benchmarks/ablation.py")
     for split in ("train", "held_out"):
