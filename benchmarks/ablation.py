@@ -54,7 +54,7 @@ SETTINGS: dict[str, E.Setting] = {
 FLAGS = {"scenes": "--scenes", "train_seeds": "--train-seeds", "test_seeds": "--test-seeds",
          "train_frames": "--train-frames", "steps": "--steps",
          "warmup_steps": "--warmup-steps", "flow_max_steps": "--flow-max-steps",
-         "flow_target_ratio": "--flow-target"}
+         "flow_target_ratio": "--flow-target", "pose_rotation_scale": "--pose-rotation-scale"}
 
 
 def _out_as_placeholder(argv: list[str]) -> list[str]:
@@ -98,12 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
     a("--flow-max-steps", type=int, default=None, help="override the shared OFNet's step cap")
     a("--flow-target", dest="flow_target_ratio", type=float, default=None, metavar="R",
       help="stop the shared OFNet at EPE <= R x zero flow's (0 = train to the cap; default 0.5)")
+    a("--pose-rotation-scale", type=float, default=None, metavar="S",
+      help="PoseNet's axis-angle output multiplier alone (default: the setting's PoseNet scale, cpu 0.01, as the "
+           "references); a departure, for whether PoseNet's missing rotation is its output scale")
     a("--jobs", type=int, default=1, help="worker processes (each --threads torch threads); default 1")
     a("--cached-only", action="store_true",
       help="train and evaluate nothing: build the table from the cached runs (lists the missing ones)")
     a("--report", nargs="?", const=str(REPO / "docs" / "RESULTS.md"), default=None, metavar="PATH",
       help="write the Markdown report (default PATH: docs/RESULTS.md); sample images go to --img-dir")
-    a("--img-dir", type=Path, default=None, help="folder for the report's sample PNGs (default: img/ next to the report)")
+    a("--img-dir", type=Path, default=None, help="folder for the report's sample PNGs (default: img/<report name>/ next to the report, e.g. docs/img/RESULTS/)")
     a("--json", type=Path, default=None, help="write the summary JSON here (default OUT/ablation_SETTING.json)")
     a("--export", type=Path, default=None, metavar="DIR",
       help="copy the per-run results (eval.json, state.json, settings.json; ~40 kB a run) into DIR for committing")
@@ -118,7 +121,7 @@ def resolve_setting(args) -> E.Setting:
     """The named budget with the command line's changes; ReconError for unusable values."""
     s = SETTINGS["smoke" if args.smoke else args.setting]
     kw = {k: getattr(args, k) for k in FLAGS if getattr(args, k) is not None}
-    for k, least in (("steps", 1), ("flow_max_steps", 1), ("warmup_steps", 0), ("flow_target_ratio", 0),
+    for k, least in (("pose_rotation_scale", 1e-9), ("steps", 1), ("flow_max_steps", 1), ("warmup_steps", 0), ("flow_target_ratio", 0),
                      ("train_frames", 3)):
         if k in kw and kw[k] < least:
             raise ReconError(f"{FLAGS[k]} {kw[k]}: must be at least {least}")
@@ -220,7 +223,7 @@ def _main(args, argv: list[str]) -> int:
         print(f"exported {len(E.export_results(out, args.export.resolve()))} files to {args.export}", file=sys.stderr)
     if args.report:
         report = Path(args.report).resolve()
-        write_report(report, (args.img_dir or report.parent / "img").resolve(), out, result, meta)
+        write_report(report, args.img_dir.resolve() if args.img_dir else None, out, result, meta)
         print(f"report: {report}", file=sys.stderr)
     print(json.dumps({"json": str(json_path), "missing": result["missing"], "verdict": result["verdict"]}, indent=1))
     return 0

@@ -364,11 +364,14 @@ def closing_notes(result: dict, setting: Setting) -> str:
     return " ".join(parts) or "-"
 
 
-def write_report(report: Path, img_dir: Path, out: Path, result: dict, meta: dict) -> None:
+def write_report(report: Path, img_dir: Path | None, out: Path, result: dict, meta: dict) -> None:
     """Write the Markdown report to ``report`` with the sample PNGs of one lighting set (``severe``
     where measured) and the first tabulated seed copied from the runs in ``out`` to ``img_dir``
-    and linked relatively."""
+    and linked relatively. ``img_dir`` None: ``img/<report's stem>/`` next to the report, so
+    reports of different settings in one folder keep their own images (same file names)."""
     from recon.io import write_text_atomic
+
+    img_dir = Path(img_dir) if img_dir is not None else report.parent / "img" / report.stem
 
     variants, lightings, seed = meta["variants"], meta["lightings"], meta["seeds"][0]
     links = {}

@@ -65,7 +65,8 @@ def test_end_to_end_writes_cache_and_report(smoke):
     assert "| T5 ID 1 | Baseline" in report and "| T5 ID 6 | AM + CM + L_rs + L_ax (full)" in report
     assert "## Verdict" in report and "Abs Rel" in report and "ATE (mm)" in report
     assert "### Diagnostics `severe`" in report and "Shared stage-one OFNet" in report
-    for link in ("img/ablation_severe_baseline.png", "img/ablation_severe_full.png"):
+    # images under img/<report stem>/: reports of other settings next to it keep theirs
+    for link in ("img/RESULTS/ablation_severe_baseline.png", "img/RESULTS/ablation_severe_full.png"):
         assert f"({link})" in report and (out / link).is_file()
 
 
