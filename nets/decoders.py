@@ -141,13 +141,18 @@ class PoseDecoder(nn.Module):
     ``squeeze`` 1x1 C->256, ReLU, ``conv1`` 3x3 256->256, ReLU, ``conv2`` 3x3 256->256, ReLU,
     ``head`` 1x1 256->12, mean over space, times ``scale``; viewed as (B, 2, 1, 6) like the
     reference, of which only frame 0 is used: returns (B, 6) = (axis-angle 3, translation 3).
-    scale: 0.001 for AF-SfMLearner weights, 0.01 for Monodepth2's.
+    scale: 0.001 for AF-SfMLearner weights, 0.01 for Monodepth2's. rotation_scale: the axis-angle's
+    own multiplier (None: ``scale``, as in both references). The translation's unit follows the
+    depth's, which training is free to choose, but the rotation is in radians: a separate scale
+    lets the raw outputs of both be O(1) for a given motion (a departure, for experiments).
     """
 
-    def __init__(self, in_channels: int, width: float = 1.0, scale: float = 0.001):
+    def __init__(self, in_channels: int, width: float = 1.0, scale: float = 0.001,
+                 rotation_scale: float | None = None):
         super().__init__()
         ch = scaled(256, width)
         self.scale = scale
+        self.rotation_scale = rotation_scale
         self.squeeze = nn.Conv2d(in_channels, ch, 1)
         self.conv1 = nn.Conv2d(ch, ch, 3, 1, 1)
         self.conv2 = nn.Conv2d(ch, ch, 3, 1, 1)
@@ -159,4 +164,8 @@ class PoseDecoder(nn.Module):
         x = self.relu(self.conv1(x))
         x = self.relu(self.conv2(x))
         x = self.head(x).mean(dim=(2, 3))
-        return (self.scale * x).view(-1, 2, 6)[:, 0]
+        vec = (self.scale * x).view(-1, 2, 6)[:, 0]
+        if self.rotation_scale is None:
+            return vec
+        rot = (self.rotation_scale * x).view(-1, 2, 6)[:, 0, :3]
+        return torch.cat([rot, vec[:, 3:]], dim=1)

@@ -50,6 +50,10 @@ class NetConfig:
     """ResNet depth of the AFNet/OFNet encoders (the reference uses 18)."""
     pose_scale: float = 0.001
     """PoseNet output multiplier: 0.001 for AF-SfMLearner weights, 0.01 for Monodepth2's."""
+    pose_rotation_scale: float | None = None
+    """Multiplier of PoseNet's axis-angle outputs alone (None: ``pose_scale``, as both references).
+    A departure for experiments: the rotation is in radians while the translation's unit follows
+    the depth's, so one scale can leave the rotation's raw outputs far larger than the translation's."""
     normalize_input: bool = False
     """Normalise inputs as (x - 0.45) / 0.225 inside the encoders (Monodepth2's own weights
     expect this; AF-SfMLearner's take RGB in [0, 1] as is)."""
@@ -88,10 +92,11 @@ class DepthNet(nn.Module):
 class PoseNet(nn.Module):
     """forward(source, target: (B, 3, H, W)) -> PoseOutput of T_src_tgt (channels [source, target])."""
 
-    def __init__(self, num_layers: int = 18, width: float = 1.0, scale: float = 0.001, normalize_input: bool = False):
+    def __init__(self, num_layers: int = 18, width: float = 1.0, scale: float = 0.001, normalize_input: bool = False,
+                 rotation_scale: float | None = None):
         super().__init__()
         self.encoder = _Encoder(num_layers, 2, width, normalize_input)
-        self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], width, scale)
+        self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], width, scale, rotation_scale)
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> PoseOutput:
         _check_pair(source, target)
@@ -210,7 +215,8 @@ class Networks(nn.Module):
         self.config = cfg
         with nullcontext() if init_weights else weights_left_unset():
             self.depth = DepthNet(cfg.num_layers, cfg.width, cfg.normalize_input)
-            self.pose = PoseNet(cfg.num_layers, cfg.width, cfg.pose_scale, cfg.normalize_input)
+            self.pose = PoseNet(cfg.num_layers, cfg.width, cfg.pose_scale, cfg.normalize_input,
+                                cfg.pose_rotation_scale)
             self.af = AppearanceFlowNet(cfg.flow_num_layers, cfg.width, cfg.normalize_input) if cfg.use_af else None
             self.of = OpticalFlowNet(cfg.flow_num_layers, cfg.width, cfg.normalize_input) if cfg.use_of else None
             self.affine = AffineBrightnessNet(cfg.width) if cfg.use_affine else None

@@ -136,6 +136,9 @@ class Setting:
     # translation outputs need to be large for the synthetic ~2 mm/frame motion, and training
     # shrinks the depth instead until the disparity sigmoid saturates; 0.01 (Monodepth2's) keeps both O(1).
     pose_scale: float | None = None
+    # PoseNet's axis-angle multiplier alone (nets.pose_rotation_scale; None = pose_scale, as the
+    # references): a departure, for the question whether PoseNet's missing rotation is its output scale
+    pose_rotation_scale: float | None = None
     scenes: list[str] = field(default_factory=lambda: list(SCENES))  # synthetic scenes (train and held-out)
     # The shared stage-one OFNet of a lighting set: at most flow_max_steps (None = ``epochs``),
     # checked every flow_check_every steps on the flow-check sequences, stopped once its EPE is at
@@ -155,6 +158,8 @@ class Setting:
         warm = (f"; DepthNet + PoseNet start from a {self.warmup_steps}-step baseline warm-up per (lighting, seed)"
                 if self.warmup_steps else "")
         scale = f", PoseNet output scale {self.pose_scale:g}" if self.pose_scale is not None else ""
+        if self.pose_rotation_scale is not None:
+            scale += f" (rotation {self.pose_rotation_scale:g})"
         return (f"{self.width}x{self.height}, network width {self.net_width}{scale}, batch {self.batch_size}, "
                 f"lr {self.lr:g}, depth/pose stage {steps}; a shared stage-one OFNet per lighting set {target} "
                 f"a cap of {cap} (seed {self.flow_seed}){warm}")
@@ -284,8 +289,8 @@ def variant_config(preset, setting: Setting, train_specs: list[str], data_root: 
     c = preset
     data = rep(c.data, train=list(train_specs), data_root=str(data_root), val=[], width=setting.width,
                height=setting.height, batch_size=setting.batch_size, num_workers=setting.num_workers)
-    nets = rep(c.nets, width=setting.net_width,
-               **({"pose_scale": setting.pose_scale} if setting.pose_scale is not None else {}))
+    pose = {k: getattr(setting, k) for k in ("pose_scale", "pose_rotation_scale") if getattr(setting, k) is not None}
+    nets = rep(c.nets, width=setting.net_width, **pose)
     dev = rep(c.device, device=device, **({"threads": threads} if threads else {}),
               **({"compile_losses": True} if setting.compile_losses else {}))
     start = rep(c.init, weights=str(init.weights), networks=list(init.networks)) if init is not None else c.init

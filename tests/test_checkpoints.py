@@ -258,6 +258,22 @@ def test_project_checkpoint_roundtrip(tmp_path):
         assert torch.equal(loaded.affine(x, x).a, nets.affine(x, x).a)
 
 
+def test_pose_rotation_scale_is_kept_by_checkpoints_and_absent_in_old_ones(tmp_path):
+    nets = random_networks(NetConfig(width=0.25, use_af=False, use_of=False, pose_scale=0.01,
+                                     pose_rotation_scale=0.1))
+    path = save_checkpoint(tmp_path / "a.ckpt", nets, {})
+    loaded, info = load_networks(path)
+    assert info["net_config"]["pose_rotation_scale"] == 0.1 and loaded.pose.decoder.rotation_scale == 0.1
+    x, y = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(loaded.pose(x, y).axis_angle, nets.pose(x, y).axis_angle)
+    ckpt = safe_load(path)  # a checkpoint from before the field existed: the references' one scale
+    del ckpt["net_config"]["pose_rotation_scale"]
+    torch.save(ckpt, tmp_path / "old.ckpt")
+    old, _ = load_networks(tmp_path / "old.ckpt")
+    assert old.pose.decoder.rotation_scale is None
+
+
 def test_project_checkpoint_mismatch_is_named(tmp_path):
     nets = random_networks(NetConfig(width=0.25, use_af=False, use_of=False))
     path = save_checkpoint(tmp_path / "a.ckpt", nets, {})

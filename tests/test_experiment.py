@@ -227,3 +227,22 @@ if __name__ == "__main__":
     if not gone:
         os.kill(worker, signal.SIGKILL)
     assert gone, "the worker outlived its killed parent"
+
+
+def test_pose_rotation_scale_reaches_every_run_and_the_command(tmp_path):
+    """--pose-rotation-scale is a setting: warm-up and variants get it as nets.pose_rotation_scale
+    (the translation keeps pose_scale), and the printed rerun command carries the flag."""
+    import dataclasses
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablation_script", E.REPO / "benchmarks" / "ablation.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    setting = dataclasses.replace(script.SETTINGS["cpu"], pose_rotation_scale=0.1)
+    for preset in ("baseline", "full"):
+        cfg = E.variant_config(E.load_preset(preset), setting, ["synthetic/x"], tmp_path, "cpu", 1, 0)
+        assert cfg.nets.pose_scale == 0.01 and cfg.nets.pose_rotation_scale == 0.1
+    plain = E.variant_config(E.load_preset("baseline"), script.SETTINGS["cpu"], ["synthetic/x"], tmp_path, "cpu", 1, 0)
+    assert plain.nets.pose_rotation_scale is None
+    assert "--pose-rotation-scale 0.1" in script.setting_flags(setting)
+    assert "rotation 0.1" in setting.budget()

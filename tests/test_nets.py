@@ -94,6 +94,19 @@ def test_pose_decoder_scale_and_frame_zero():
     assert torch.allclose(dec(feat), 10 * expected, atol=1e-8)
 
 
+def test_pose_decoder_rotation_scale_scales_the_axis_angle_alone():
+    torch.manual_seed(0)
+    dec = PoseDecoder(8, width=0.125, scale=0.01, rotation_scale=0.25)
+    feat = torch.rand(3, 8, 2, 3)
+    x = torch.relu(dec.conv2(torch.relu(dec.conv1(torch.relu(dec.squeeze(feat))))))
+    raw = dec.head(x).mean(3).mean(2).view(3, 2, 1, 6)[:, 0, 0]  # the head before any scale
+    out = dec(feat)
+    assert torch.allclose(out[:, :3], 0.25 * raw[:, :3], atol=1e-9)
+    assert torch.allclose(out[:, 3:], 0.01 * raw[:, 3:], atol=1e-9)
+    nets = Networks(NetConfig(width=0.125, use_af=False, use_of=False, pose_scale=0.01, pose_rotation_scale=0.25))
+    assert nets.pose.decoder.rotation_scale == 0.25 and nets.pose.decoder.scale == 0.01
+
+
 def test_no_state_between_calls():
     torch.manual_seed(0)
     nets = Networks(SMALL).eval()
