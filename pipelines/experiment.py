@@ -503,17 +503,17 @@ def _evaluate_sequence(pred, spec: str, seq, size: tuple[int, int]):
     return rows, excluded, snippets, images
 
 
-def intermediate_diagnostics(pred, folders: list[Path]) -> dict:
-    """Means over the held-out pairs of ``recon.diagnostics.network_scores`` (OFNet EPE and zero
-    flow's, V's IoU, AFNet C's correlation with the GT brightness change) plus ``n_pairs``; {} for a
-    run without OFNet."""
+def intermediate_diagnostics(pred, folders: list[Path], motion: bool = True) -> dict:
+    """Means over the held-out pairs of ``recon.diagnostics.network_scores`` (PoseNet's rotation and
+    translation against the GT motion unless ``motion`` is False; OFNet EPE and zero flow's, V's
+    IoU, AFNet C's correlation with the GT brightness change) plus ``n_pairs``; {} with nothing to score."""
     import numpy as np
 
     from recon.diagnostics import network_scores, read_pairs
 
     scores: dict[str, list] = {}
     for folder in folders:
-        for k, v in network_scores(pred, read_pairs(folder)).items():
+        for k, v in network_scores(pred, read_pairs(folder), motion=motion).items():
             scores.setdefault(k, []).append(v)
     if not scores:
         return {}
@@ -522,10 +522,11 @@ def intermediate_diagnostics(pred, folders: list[Path]) -> dict:
 
 
 def evaluate_run(weights: Path, test_specs: list[str], data_root: Path, setting: Setting, device: str,
-                 sample_png: Path | None = None) -> dict:
+                 sample_png: Path | None = None, posenet_trained: bool = True) -> dict:
     """Depth and pose metrics of one trained run on the held-out sequences: summaries (mean, CI95)
     of the Table 2 metrics over frames and of ``ate_snippet`` (mm) / ``re_snippet`` (radians) over
-    the reference's pose windows, the per-frame and per-snippet rows, and the ``diagnostics``."""
+    the reference's pose windows, the per-frame and per-snippet rows, and the ``diagnostics``
+    (PoseNet's among them only where ``posenet_trained``: a GT-motion run's is the warm-up's)."""
     from recon import metrics as M
     from recon.checkpoints import load_networks
     from recon.data import open_sequence
@@ -554,7 +555,7 @@ def evaluate_run(weights: Path, test_specs: list[str], data_root: Path, setting:
     return {"depth": depth_summary, "pose": pose_summary, "n_frames": len(per_frame),
             "n_snippets": len(per_snippet), "excluded": excluded, "per_frame": per_frame,
             "per_snippet": per_snippet,
-            "diagnostics": intermediate_diagnostics(pred, [data_root / s for s in test_specs])}
+            "diagnostics": intermediate_diagnostics(pred, [data_root / s for s in test_specs], motion=posenet_trained)}
 
 
 def constant_depth_reference(out: Path, lighting: str, setting: Setting) -> dict | None:
@@ -640,7 +641,8 @@ def ensure_run(out: Path, lighting: str, variant: str, seed: int, setting: Setti
     state, init = _train_cached(out, rd, lighting, variant, seed, setting, specs, device, threads, progress)
     t0 = time.time()
     ev = evaluate_run(rd / "train" / "final.ckpt", specs.test, out / "data", setting, device,
-                      sample_png=rd / "sample.png")
+                      sample_png=rd / "sample.png",
+                      posenet_trained=load_preset(VARIANTS[variant][0]).method.motion != "oracle")
     start = None if init is None else {"weights": os.path.relpath(init.weights, out), "networks": list(init.networks)}
     record = {"lighting": lighting, "variant": variant, "seed": seed, "preset": f"configs/{VARIANTS[variant][0]}.yaml",
               "setting": setting.name, "init": start, "train_invocations": state["train_invocations"],
@@ -821,13 +823,16 @@ def scene_breakdown(runs: dict[str, dict[int, dict]], reference: dict | None) ->
 def claim_verdict(tables: dict[str, dict]) -> dict:
     """The issue's targets for the full model, and the oracle against the baseline, judged from the
     measured numbers (None where a run is missing)."""
-    verdict: dict = {"severe": None, "endoscope": None, "constant": None, "oracle": {}}
+    verdict: dict = {"severe": None, "endoscope": None, "constant": None, "oracle": {}, "oracle_gt_motion": {}}
     for lighting in LIGHTINGS + tuple(lt for lt in EXTRA_LIGHTINGS if lt in tables):
         compare = tables.get(lighting, {}).get("compare", {})
-        oracle = compare.get("oracle_af")
-        if oracle is not None:
-            verdict["oracle"][lighting] = {"rel_change": oracle["rel_change"], "t_test_p": oracle["t_test_p"],
-                                           "beats_baseline": bool(oracle["rel_change"] < 0 and oracle["t_test_p"] < ALPHA)}
+        # the oracle next to PoseNet (against the baseline), and with the GT motion (against the
+        # GT-motion baseline): the calibration's bound once the motion is right
+        for key, variant in (("oracle", "oracle_af"), ("oracle_gt_motion", "oracle_af_no_v_gt_motion")):
+            oracle = compare.get(variant)
+            if oracle is not None:
+                verdict[key][lighting] = {"rel_change": oracle["rel_change"], "t_test_p": oracle["t_test_p"],
+                                          "beats_baseline": bool(oracle["rel_change"] < 0 and oracle["t_test_p"] < ALPHA)}
         cmp = compare.get("full")
         if cmp is None:
             continue
@@ -860,7 +865,8 @@ def ofnet_good_enough(state: dict) -> bool:
 def gap_limit(table: dict, verdict: dict, lighting: str) -> str | None:
     """Which part limits the full model's gain under ``lighting``, from the numbers: ``none`` (the
     target holds), ``ofnet`` (the shared OFNet's held-out EPE missed its target, ``ofnet_good_enough``),
-    ``benchmark`` (even the oracle calibration does not beat the baseline), ``afnet`` (the oracle
+    ``posenet`` (the GT motion in place of PoseNet's lowers the baseline's Abs Rel by more than the
+    claimed gain, significantly: depth error is then mostly PoseNet's), ``benchmark`` (even the oracle calibration does not beat the baseline), ``afnet`` (the oracle
     does, the full model does not), or None when a needed run is missing."""
     v, oracle, ofnet = verdict.get(lighting), verdict["oracle"].get(lighting), table.get("ofnet")
     if v is None:
@@ -869,6 +875,9 @@ def gap_limit(table: dict, verdict: dict, lighting: str) -> str | None:
         return "none"
     if ofnet is not None and not ofnet_good_enough(ofnet):
         return "ofnet"
+    motion = table.get("compare", {}).get("baseline_gt_motion")
+    if motion is not None and motion["rel_change"] <= -CLAIM_REDUCTION and motion["t_test_p"] < ALPHA:
+        return "posenet"
     if oracle is None:
         return None
     return "afnet" if oracle["beats_baseline"] else "benchmark"

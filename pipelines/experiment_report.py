@@ -181,11 +181,36 @@ DIAG_COLUMNS = (  # (header, key in eval.json's diagnostics, format)
 )
 
 
+POSE_COLUMNS = (
+    ("PoseNet rotation (deg)", "pose_rotation_deg", "{:.3f}"), ("GT rotation (deg)", "gt_rotation_deg", "{:.3f}"),
+    ("rotation along GT", "pose_rotation_along_gt", "{:.2f}"), ("rotation error (deg)", "pose_rotation_error_deg", "{:.3f}"),
+    ("translation direction error (deg)", "pose_translation_direction_error_deg", "{:.1f}"),
+    ("translation length ratio", "pose_translation_length_ratio", "{:.2f}"),
+)
+
+
+def diag_table(diag: dict, columns) -> list[str]:
+    """A Markdown table of ``columns`` (header, key, format) over variant -> seed -> diagnostics,
+    per seed and the mean over seeds; only variants with any of the keys ([] when none has)."""
+    import numpy as np
+
+    keys = [k for _, k, _ in columns]
+    rows_of = {v: [(str(s), d) for s, d in sorted(by_seed.items()) if d and any(k in d for k in keys)]
+               for v, by_seed in diag.items()}
+    rows_of = {v: r for v, r in rows_of.items() if r}
+    if not rows_of:
+        return []
+    lines = ["| variant | seed | " + " | ".join(h for h, _, _ in columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for v, rows in rows_of.items():
+        mean = {k: float(np.mean([d[k] for _, d in rows])) for k in keys if all(k in d for _, d in rows)}
+        for name, d in rows + [("mean", mean)]:
+            lines.append(f"| {v} | {name} | " + " | ".join(_num(d.get(k), f) for _, k, f in columns) + " |")
+    return lines
+
+
 def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
     """The shared OFNet's EPE against zero flow's, and per variant with OFNet (per seed, mean) the
     intermediates against their GT on the held-out pairs."""
-    import numpy as np
-
     lines = [f"### Diagnostics `{lighting}` (held-out pairs, GT-visible pixels)", ""]
     of = tab.get("ofnet")
     if of is None or "held_out" not in of:
@@ -201,9 +226,19 @@ def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
                   f"{status}. Held-out EPE {h['epe_px']:.2f} px vs zero flow's {h['zero_flow_epe_px']:.2f} px "
                   f"(ratio {h['ratio']:.2f}, {h['n_pairs']} pairs: the held-out bar of <= {target or 0:g} x zero flow's "
                   f"**{'met' if ofnet_good_enough(of) else 'NOT met'}**). Flow-check ratio by step: {curve}.", ""]
-    diag = {v: d for v, d in tab.get("diagnostics", {}).items() if any(d.values())}
-    if not diag:
-        return lines
+    diag = tab.get("diagnostics", {})
+    table = diag_table(diag, DIAG_COLUMNS)
+    if table:
+        lines += table + ["", "C corr: Pearson correlation of C V with the perfect C = -(GT brightness change); with the GT "
+                              "registration AFNet sees the GT-warped source (what it would give were OFNet perfect). "
+                              "Residual: |brightness + C V| in grey levels (none: the change left uncalibrated).", ""]
+    table = diag_table(diag, POSE_COLUMNS)
+    if table:
+        lines += table + ["", "PoseNet on the held-out pairs against the GT motion (rows that train with the GT motion "
+                              "have none): its rotation and the true one per frame; along GT: the share of the true "
+                              "rotation it turns (projection of its axis-angle on the true one; 1 = all, 0 = none); "
+                              "translation in mm by each pair's median depth ratio GT / DepthNet."]
+    return lines
     lines += ["| variant | seed | " + " | ".join(h for h, _, _ in DIAG_COLUMNS) + " |",
               "|---|---|" + "---|" * len(DIAG_COLUMNS)]
     for v, by_seed in diag.items():
@@ -220,6 +255,8 @@ def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
 LIMITS = {
     "none": "the target holds",
     "ofnet": "the shared OFNet (its held-out EPE is above the target: registration and V feed noise into every AF variant)",
+    "posenet": "PoseNet (the GT motion in place of its own lowers the baseline's Abs Rel by more than the claimed "
+               "gain; its rotation against the true one is in the diagnostics)",
     "afnet": "AFNet (the oracle calibration beats the baseline, the full model does not)",
     "benchmark": "the benchmark itself (even the GT brightness change in place of AFNet does not beat the baseline)",
 }
@@ -259,6 +296,10 @@ def verdict_lines(result: dict) -> list[str]:
         else:
             how = f"does not beat the baseline significantly (change {o['rel_change']:+.1%})"
         lines.append(f"- Under `{lighting}` the oracle {how} (p = {_p(o['t_test_p'])}).")
+    for lighting, o in v.get("oracle_gt_motion", {}).items():
+        lines.append(f"- Under `{lighting}` with the GT motion in place of PoseNet's, the oracle calibration (V = 1) "
+                     f"changes Abs Rel by {o['rel_change']:+.1%} against the GT-motion baseline (p = {_p(o['t_test_p'])}): "
+                     f"what calibration can buy once the motion is right.")
     for lighting, limit in v.get("limits", {}).items():
         if limit is not None:
             lines.append(f"- What limits the full model under `{lighting}`: {LIMITS[limit]}.")
@@ -353,6 +394,9 @@ def closing_notes(result: dict, setting: Setting) -> str:
     if sv is not None and not sv["holds"]:
         limit = v.get("limits", {}).get("severe")
         why = {"ofnet": "give OFNet more stage-one steps (--flow-max-steps) until it reaches its EPE target",
+               "posenet": "PoseNet's motion error outweighs what calibration can buy; the GT-motion rows bound the "
+                          "calibration's gain without it, and a PoseNet that follows the camera's rotation is the "
+                          "next budget",
                "afnet": "AFNet's calibration is the gap: a longer stage two or a wider AFNet would be the next budget",
                "benchmark": "the generator's brightness changes are not what limits depth here (SSIM may absorb "
                             "them): the benchmark cannot show the claim until its brightness model or lighting "

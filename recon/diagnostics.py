@@ -132,18 +132,47 @@ def calibrations_of(af_net, app, gt: dict) -> dict:
             "gt_full": (-gt["brightness"], vis)}
 
 
-def network_scores(predictor, gt: dict) -> dict:
-    """Per-pair scores of the networks a ``recon.inference.Predictor`` has: OFNet's flow EPE (and
-    zero flow's) and V's IoU when it has OFNet, AFNet's C when it has both. name -> (P,)."""
+def rotation_along_gt(T_net: torch.Tensor, T_gt: torch.Tensor) -> np.ndarray:
+    """How much of the true rotation PoseNet turns, per pair: the projection of its axis-angle on
+    the GT one over the GT one's squared length, (P,) float64. 1: the true rotation; 0: none, or
+    one about a perpendicular axis; negative: the opposite way. T_net, T_gt (P, 4, 4)."""
+    a_net = geometry.matrix_to_axis_angle(T_net[:, :3, :3].double())
+    a_gt = geometry.matrix_to_axis_angle(T_gt[:, :3, :3].double())
+    return ((a_net * a_gt).sum(-1) / (a_gt * a_gt).sum(-1).clamp_min(1e-18)).numpy()
+
+
+@torch.inference_mode()
+def motion_scores(predictor, gt: dict) -> dict:
+    """PoseNet's motion on GT pairs against the GT one, per pair (``motion_errors``, its translation
+    brought to mm by the pair's median depth ratio GT / DepthNet): ``pose_rotation_deg``,
+    ``gt_rotation_deg``, ``pose_rotation_error_deg``, ``pose_rotation_along_gt``
+    (``rotation_along_gt``), ``pose_translation_direction_error_deg`` and
+    ``pose_translation_length_ratio``. name -> (P,) float64."""
+    T_net = predictor.relative_poses(gt["source"], gt["target"]).double().cpu()
+    depth = predictor.depth(gt["target"]).double().cpu()
+    T_gt = gt["T_src_tgt"].double()
+    e = motion_errors(T_net, T_gt, 1.0 / geometry.median_depth_ratio(depth, gt["depth"].double()).double())
+    return {"pose_rotation_deg": e["rotation_net_deg"], "gt_rotation_deg": e["rotation_gt_deg"],
+            "pose_rotation_error_deg": e["rotation_error_deg"], "pose_rotation_along_gt": rotation_along_gt(T_net, T_gt),
+            "pose_translation_direction_error_deg": e["translation_direction_error_deg"],
+            "pose_translation_length_ratio": e["translation_length_ratio"]}
+
+
+def network_scores(predictor, gt: dict, motion: bool = True) -> dict:
+    """Per-pair scores of the networks a ``recon.inference.Predictor`` has: PoseNet's motion
+    (``motion_scores``; unless ``motion`` is False, e.g. for a run that trained with the GT motion),
+    OFNet's flow EPE (and zero flow's) and V's IoU when it has OFNet, AFNet's C when it has both.
+    name -> (P,)."""
     nets = predictor.networks
+    out = motion_scores(predictor, gt) if motion and getattr(nets, "pose", None) is not None else {}
     if getattr(nets, "of", None) is None:
-        return {}
+        return out
     if getattr(nets, "af", None) is None:
         of = predictor.flow(gt["source"], gt["target"])
         backward = predictor.flow(gt["target"], gt["source"])
-        return {**flow_scores(of, gt), **visibility_scores(losses.visibility_mask(backward), gt)}
+        return {**out, **flow_scores(of, gt), **visibility_scores(losses.visibility_mask(backward), gt)}
     app = predictor.appearance(gt["source"], gt["target"])
-    return {**flow_scores(app.of, gt), **visibility_scores(app.visibility, gt),
+    return {**out, **flow_scores(app.of, gt), **visibility_scores(app.visibility, gt),
             **appearance_scores(calibrations_of(nets.af, app, gt), gt)}
 
 

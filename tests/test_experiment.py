@@ -4,6 +4,7 @@ seeds) and its data check (a sequence without GT intermediates is regenerated)."
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -246,3 +247,28 @@ def test_pose_rotation_scale_reaches_every_run_and_the_command(tmp_path):
     assert plain.nets.pose_rotation_scale is None
     assert "--pose-rotation-scale 0.1" in script.setting_flags(setting)
     assert "rotation 0.1" in setting.budget()
+
+
+def test_posenet_is_the_limit_when_the_gt_motion_outgains_the_claim():
+    """The GT motion lowers the baseline's Abs Rel by 40 % (more than the claimed 15 %), the full
+    model gains 2 %: PoseNet limits; the GT-motion oracle's gain is reported against its own baseline."""
+    from pipelines.experiment_report import verdict_lines
+
+    frames = np.linspace(0.1, 0.3, 12)
+    rng = np.random.default_rng(0)
+    noise = lambda: rng.normal(0, 1e-3, 12)  # noqa: E731
+    runs = {"baseline": {0: _run(list(frames))}, "full": {0: _run(list(frames * 0.98 + noise()))},
+            "baseline_gt_motion": {0: _run(list(frames * 0.6 + noise()))},
+            "oracle_af_no_v_gt_motion": {0: _run(list(frames * 0.6 * 0.9 + noise()))}}
+    tables = {"severe": {"compare": E.compare_to_baseline(runs), "ofnet": {"reached_target": True}}}
+    v = E.claim_verdict(tables)
+    assert E.gap_limit(tables["severe"], v, "severe") == "posenet"
+    assert v["oracle_gt_motion"]["severe"]["rel_change"] == pytest.approx(-0.1, abs=0.01)
+    v["limits"] = {"severe": "posenet"}
+    text = "\n".join(verdict_lines({"verdict": v, "tables": tables}))
+    assert re.search(r"oracle calibration \(V = 1\) changes Abs Rel by -(9\.9|10\.0|10\.1)% against the GT-motion "
+                     r"baseline", text) and "limits the full model under `severe`: PoseNet" in text
+    # a GT motion that buys less than the claim leaves the decision to the oracle next to PoseNet
+    runs["baseline_gt_motion"] = {0: _run(list(frames * 0.95 + noise()))}
+    tables["severe"]["compare"] = E.compare_to_baseline(runs)
+    assert E.gap_limit(tables["severe"], E.claim_verdict(tables), "severe") is None  # no oracle_af run

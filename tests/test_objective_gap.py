@@ -96,3 +96,53 @@ def test_motion_errors_closed_form():
     np.testing.assert_allclose(e["rotation_gt_deg"], [1.0, 1.0], atol=1e-9)
     np.testing.assert_allclose(e["translation_direction_error_deg"], [0.0, 90.0], atol=1e-6)
     np.testing.assert_allclose(e["translation_length_ratio"], [0.5, 1.0], atol=1e-12)
+
+
+def _rot(axis, angle_deg, t=(0.0, 0.0, 0.0)):
+    """4x4 with the rotation of ``angle_deg`` about the unit ``axis`` (Rodrigues by hand) and ``t``."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.deg2rad(angle_deg)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    M = np.eye(4)
+    M[:3, :3] = np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+    M[:3, 3] = t
+    return M
+
+
+def test_rotation_along_gt_is_the_share_of_the_true_rotation_turned():
+    from recon.diagnostics import rotation_along_gt
+
+    gt = torch.tensor(np.stack([_rot([0, 1, 0], 1.0)] * 4))
+    net = torch.tensor(np.stack([_rot([0, 1, 0], 0.5), _rot([0, 1, 0], -1.0), _rot([1, 0, 0], 1.0),
+                                 _rot([1, 1, 0], 2 ** 0.5)]))
+    # half the angle; the opposite way; a perpendicular axis; sqrt(2) deg about the diagonal = 1 deg about y + 1 about x
+    np.testing.assert_allclose(rotation_along_gt(net, gt), [0.5, -1.0, 0.0, 1.0], atol=1e-9)
+
+
+class RotatingPredictor:
+    """PoseNet: a fixed rotation about y and a translation (network units); DepthNet: GT / 4."""
+
+    def __init__(self, angle_deg, t, gt_depth):
+        self.T, self.d = torch.tensor(_rot([0, 1, 0], angle_deg, t))[None], gt_depth
+
+    def depth(self, images):
+        return self.d / 4
+
+    def relative_poses(self, source, target):
+        return self.T.repeat(source.shape[0], 1, 1)
+
+
+def test_motion_scores_of_a_posenet_that_turns_a_tenth():
+    """The GT pair turns 1 deg about y and moves 2 mm along x; the PoseNet turns 0.1 deg and moves
+    0.25 network units along x, i.e. 1 mm at DepthNet's scale of 1/4 (GT = 4 x DepthNet)."""
+    from recon.diagnostics import motion_scores
+
+    gt = _pair()
+    gt["T_src_tgt"] = torch.tensor(_rot([0, 1, 0], 1.0, (2.0, 0, 0)))[None]
+    s = motion_scores(RotatingPredictor(0.1, (0.25, 0, 0), gt["depth"]), gt)
+    np.testing.assert_allclose(s["pose_rotation_deg"], [0.1], atol=1e-9)
+    np.testing.assert_allclose(s["gt_rotation_deg"], [1.0], atol=1e-9)
+    np.testing.assert_allclose(s["pose_rotation_error_deg"], [0.9], atol=1e-9)
+    np.testing.assert_allclose(s["pose_rotation_along_gt"], [0.1], atol=1e-9)
+    np.testing.assert_allclose(s["pose_translation_direction_error_deg"], [0.0], atol=1e-6)
+    np.testing.assert_allclose(s["pose_translation_length_ratio"], [0.5], atol=1e-6)
