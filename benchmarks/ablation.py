@@ -57,14 +57,20 @@ FLAGS = {"scenes": "--scenes", "train_seeds": "--train-seeds", "test_seeds": "--
          "flow_target_ratio": "--flow-target", "pose_rotation_scale": "--pose-rotation-scale"}
 
 
+PATH_FLAGS = ("--report", "--json", "--export", "--img-dir")  # paths shown as _repo_path shows them
+
+
 def _out_as_placeholder(argv: list[str]) -> list[str]:
-    """The invocation with the working folder's path as OUT (no machine paths in the results)."""
+    """The invocation with the working folder's path as OUT and the other paths as ``_repo_path``
+    shows them (no machine paths in the results)."""
     out = list(argv)
     for i, a in enumerate(out):
         if a == "--out" and i + 1 < len(out):
             out[i + 1] = "OUT"
         elif a.startswith("--out="):
             out[i] = "--out=OUT"
+        elif a in PATH_FLAGS and i + 1 < len(out) and not out[i + 1].startswith("--"):
+            out[i + 1] = _repo_path(out[i + 1], out[i + 1])
     return out
 
 
@@ -157,11 +163,16 @@ def setting_flags(setting: E.Setting, seeds: list[int] | None = None) -> str:
 
 
 def _repo_path(path, default: str) -> str:
-    """A path for a printed command: relative to the repository when inside it."""
+    """A path for a printed command: relative to the repository (or to the working directory) when
+    inside it, else its name alone -- never a machine path. (Run from a git worktree the repository
+    is the worktree, so the main checkout's paths are outside it.)"""
     if not path:
         return default
     p = Path(path).resolve()
-    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
+    for root in (REPO, Path.cwd().resolve()):
+        if p.is_relative_to(root):
+            return str(p.relative_to(root))
+    return p.name
 
 
 def _meta(argv, out: Path, setting: E.Setting, result: dict, variants, lightings, seeds, threads, t_start,

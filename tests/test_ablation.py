@@ -207,3 +207,18 @@ def test_objective_gap_runs_on_the_smoke_folder(smoke, tmp_path):
     bad = subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], cwd=REPO, env=env,
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "not an ablation folder" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_recorded_commands_hold_no_machine_paths(tmp_path, monkeypatch):
+    """Paths inside the repository print relative to it, others by name only; --out is OUT."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablation_script", SCRIPT)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.chdir(tmp_path)
+    outside = tmp_path.parent / "elsewhere" / "R.md"
+    argv = ["--out", str(tmp_path / "w"), "--report", str(REPO / "docs" / "RESULTS.md"), "--json", str(outside),
+            "--export", str(tmp_path / "exp"), "--cached-only"]
+    shown = script._out_as_placeholder(argv)
+    assert shown == ["--out", "OUT", "--report", "docs/RESULTS.md", "--json", "R.md", "--export", "exp", "--cached-only"]
