@@ -189,6 +189,7 @@ def _meta(argv, out: Path, setting: E.Setting, result: dict, variants, lightings
         "setting": dataclasses.asdict(setting), "budget": setting.budget(), "out_name": out.name,
         "variants": variants, "lightings": lightings, "seeds": seeds, "threads": threads,
         "generated_at": time.strftime("%Y-%m-%d %H:%M:%S"), "machine": E.machine_info(),
+        "trained_on": E.trained_on(result),
         "command": "python benchmarks/ablation.py " + " ".join(shlex.quote(a) for a in _out_as_placeholder(argv)),
         "run_command": f"{cmd_base} --out OUT{sel} --jobs 2",
         "report_command": f"{cmd_base} --out OUT{sel} --cached-only "

@@ -623,7 +623,8 @@ def _train_cached(out: Path, rd: Path, lighting: str, variant: str, seed: int, s
         info = train_run(cfg, rd, progress)
         state.setdefault("train_seconds", 0.0)
         state["train_seconds"] += info["seconds"]
-        state.update(steps=info["steps"], last_losses=info["last_losses"])
+        state.update(steps=info["steps"], last_losses=info["last_losses"],
+                     trained_on=sorted({*state.get("trained_on", []), machine_label()}))
         write_json_atomic(state_path, state)
     return state, init
 
@@ -647,6 +648,7 @@ def ensure_run(out: Path, lighting: str, variant: str, seed: int, setting: Setti
     record = {"lighting": lighting, "variant": variant, "seed": seed, "preset": f"configs/{VARIANTS[variant][0]}.yaml",
               "setting": setting.name, "init": start, "train_invocations": state["train_invocations"],
               "train_seconds": state.get("train_seconds"), "train_steps": state.get("steps"),
+              "trained_on": state.get("trained_on"),
               "last_losses": state.get("last_losses"), "eval_seconds": time.time() - t0,
               "evaluated_at": time.strftime("%Y-%m-%d %H:%M:%S"), "train_sequences": specs.train,
               "test_sequences": specs.test, **ev}
@@ -921,7 +923,7 @@ def build_tables(out: Path, lightings, variants, seeds, setting: Setting) -> dic
 
 
 SUMMARY_RUN_KEYS = ("depth", "pose", "n_frames", "n_snippets", "train_seconds", "train_steps", "eval_seconds",
-                    "train_invocations", "diagnostics", "init")
+                    "train_invocations", "diagnostics", "init", "trained_on")
 
 
 def summary_json(result: dict, meta: dict) -> dict:
@@ -982,6 +984,20 @@ def cached_times(out: Path, result: dict) -> dict:
             "ofnet_seconds": sum((t["ofnet"] or {}).get("train_seconds", 0.0) for t in tabs),
             "warmup_seconds": sum(w.get("train_seconds", 0.0) for t in tabs for w in t["warmup"].values()),
             "span_seconds": _span_seconds(out)}
+
+
+def machine_label() -> str:
+    """'<CPU model> (<n> cores)[, GPU <name>]': where a run trained (its state.json keeps every one,
+    so a report built later, from an export or on another machine, names them)."""
+    m = machine_info()
+    return f"{m['cpu']} ({m['cpu_count']} cores)" + (f", GPU {m['gpu']}" if m["gpu"] else "")
+
+
+def trained_on(result: dict) -> list[str]:
+    """Every machine the tabulated runs recorded (``trained_on`` of their eval.json); [] for runs
+    from before it was recorded."""
+    return sorted({m for t in result["tables"].values() for by_seed in t["runs"].values()
+                   for rec in by_seed.values() for m in (rec.get("trained_on") or [])})
 
 
 def machine_info() -> dict:

@@ -344,9 +344,11 @@ def render_report(result: dict, meta: dict, img_links: dict[str, str]) -> str:
               f"p-values: paired two-sided t-test / Wilcoxon signed-rank of the per-frame Abs Rel against the "
               f"baseline, pairs = same training seed and same held-out frame (`recon.stats.paired_by_key`), and a "
               f"paired t-test of the seed means.",
-              f"- Machine: {meta['machine']['cpu']} ({meta['machine']['cpu_count']} cores, shared), "
+              f"- Machine: runs trained on {'; '.join(meta.get('trained_on') or []) or 'a machine they did not record'}; "
+              f"this report built on {meta['machine']['cpu']} ({meta['machine']['cpu_count']} cores, shared), "
               f"GPU: {meta['machine']['gpu'] or 'none'}; torch {meta['machine']['torch']}, "
-              f"{meta['threads'] or 'default'} torch thread(s) per process.",
+              f"{meta['threads'] or 'default'} torch thread(s) per process. Compare runs trained on one machine: "
+              f"floating-point results differ between CPUs and thread counts.",
               f"- Compute: {meta['train_seconds'] / 60:.1f} min training + {meta['eval_seconds'] / 60:.1f} min "
               f"evaluation summed over the tabulated runs; shared stages, reported separately: "
               f"{meta['ofnet_seconds'] / 60:.1f} min of OFNet training (one per lighting set) and "

@@ -59,11 +59,15 @@ def test_end_to_end_writes_cache_and_report(smoke):
         assert rec["variant"] == v and rec["lighting"] == "severe" and rec["seed"] == 0
         assert rec["n_frames"] == len(rec["per_frame"]) > 0
         assert (d / "sample.png").is_file()
+        assert rec["trained_on"] and "cores" in rec["trained_on"][0]  # where it trained, for later reports
     full = json.loads((smoke["runs"]["full"] / "eval.json").read_text())
     assert {"of_epe_px", "V_iou_visible", "afnet_corr_with_perfect_C"} <= set(full["diagnostics"])
+    base = json.loads((smoke["runs"]["baseline"] / "eval.json").read_text())["diagnostics"]
+    assert {"pose_rotation_deg", "gt_rotation_deg", "pose_rotation_along_gt"} <= set(base)  # PoseNet in every run
     report = (out / "RESULTS.md").read_text()
     assert "| T5 ID 1 | Baseline" in report and "| T5 ID 6 | AM + CM + L_rs + L_ax (full)" in report
     assert "## Verdict" in report and "Abs Rel" in report and "ATE (mm)" in report
+    assert f"runs trained on {rec['trained_on'][0]}" in report and "| PoseNet rotation (deg) |" in report
     assert "### Diagnostics `severe`" in report and "Shared stage-one OFNet" in report
     # images under img/<report stem>/: reports of other settings next to it keep theirs
     for link in ("img/RESULTS/ablation_severe_baseline.png", "img/RESULTS/ablation_severe_full.png"):
