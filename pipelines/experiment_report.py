@@ -231,10 +231,10 @@ def diagnostics_lines(lighting: str, tab: dict) -> list[str]:
     if table:
         lines += table + ["", "C corr: Pearson correlation of C V with the perfect C = -(GT brightness change); with the GT "
                               "registration AFNet sees the GT-warped source (what it would give were OFNet perfect). "
-                              "Residual: |brightness + C V| in grey levels (none: the change left uncalibrated).", ""]
+                              "Residual: |brightness + C V| in grey levels (none: the change left uncalibrated)."]
     table = diag_table(diag, POSE_COLUMNS)
     if table:
-        lines += table + ["", "PoseNet on the held-out pairs against the GT motion (rows that train with the GT motion "
+        lines += ([""] if lines[-1] else []) + table + ["", "PoseNet on the held-out pairs against the GT motion (rows that train with the GT motion "
                               "have none): its rotation and the true one per frame; along GT: the share of the true "
                               "rotation it turns (projection of its axis-angle on the true one; 1 = all, 0 = none); "
                               "translation in mm by each pair's median depth ratio GT / DepthNet."]
