@@ -333,18 +333,54 @@ GEOMETRIES = ("trained", "gt", "gt_depth_net_pose", "net_depth_gt_pose")
 CALIBRATIONS = ("none", "oracle", "gt_full")
 
 
-def warped_data_term(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, T_src_tgt: torch.Tensor,
-                     K: torch.Tensor, alpha: float = 0.85) -> np.ndarray:
-    """Training's data term D of each pair with V = 1 (the baseline's: every pixel, border padding).
+def pair_data_term(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, T_src_tgt: torch.Tensor,
+              K: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """Training's data term D of each pair with V = 1 (the baseline's: every pixel, border padding),
+    differentiable in every input: (P,) float32.
 
     source / target (P, 3, H, W) in [0, 1] (target already calibrated); depth (P, 1, H, W) and
     T_src_tgt (P, 4, 4) in one length unit (mm or network units: only their ratio moves the warp);
     K (P, 3, 3). The warp is ``geometry.rigid_flow_pixels`` in float64 then ``geometry.sample``, Phi
-    is ``losses.photometric_error``. Returns (P,) float64: mean Phi over pixels and channels.
+    is ``losses.photometric_error``, averaged over pixels and channels.
     """
     pix, _ = geometry.rigid_flow_pixels(depth.double(), T_src_tgt.double(), K.double())
     warped = geometry.sample(source.float(), pix.float(), padding_mode="border")
-    return losses.photometric_error(warped, target.float(), alpha).double().mean((1, 2, 3)).numpy()
+    return losses.photometric_error(warped, target.float(), alpha).mean((1, 2, 3))
+
+
+def warped_data_term(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, T_src_tgt: torch.Tensor,
+                     K: torch.Tensor, alpha: float = 0.85) -> np.ndarray:
+    """``pair_data_term`` as (P,) float64 numpy, for the tables."""
+    return pair_data_term(source, target, depth, T_src_tgt, K, alpha).detach().double().numpy()
+
+
+# The fit starts a hair away from zero rotation: Rodrigues' formula as training evaluates it
+# (``geometry.axis_angle_to_matrix``) has a zero gradient at exactly zero, where a network never sits.
+FIT_START_ROTATION = 1e-4  # rad per axis
+
+
+def fit_motion(source: torch.Tensor, target: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
+               T_init: torch.Tensor, rotation: bool = True, steps: int = 400, lr: float = 0.02,
+               alpha: float = 0.85) -> torch.Tensor:
+    """The motion T_src_tgt (P, 4, 4) float64 that minimises each pair's ``pair_data_term`` at the given
+    depth: Adam on the axis-angle (rad) and translation (depth's unit) from ``T_init`` (P, 4, 4), as
+    training's gradient would move a PoseNet output; ``rotation`` False keeps T_init's rotation (the
+    best a PoseNet that cannot rotate can do). Shapes as ``pair_data_term``. Local: it finds the minimum
+    the objective's slope leads to from T_init, which is the question (can the objective tell a
+    rotation from a sideways translation?)."""
+    T0 = T_init.double()
+    aa = geometry.matrix_to_axis_angle(T0[:, :3, :3]).float()
+    aa = torch.where(aa.abs() < FIT_START_ROTATION, torch.full_like(aa, FIT_START_ROTATION), aa)
+    t = T0[:, :3, 3].float().clone()
+    aa.requires_grad_(rotation)
+    t.requires_grad_(True)
+    opt = torch.optim.Adam([t] + ([aa] if rotation else []), lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        pair_data_term(source, target, depth, geometry.pose_vec_to_matrix(aa, t), K, alpha).sum().backward()
+        opt.step()
+    with torch.no_grad():
+        return geometry.pose_vec_to_matrix(aa.double(), t.double())
 
 
 def with_translation_scale(T: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

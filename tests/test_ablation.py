@@ -213,6 +213,28 @@ def test_objective_gap_runs_on_the_smoke_folder(smoke, tmp_path):
     assert bad.returncode == 2 and "not an ablation folder" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_motion_fit_runs_on_the_smoke_folder(smoke, tmp_path):
+    """benchmarks/motion_fit.py on the smoke folder: each held-out scene fitted at the GT depth and
+    the trained baseline's, D at the truth no larger than at the no-rotation fit, exit 2 elsewhere."""
+    script = REPO / "benchmarks" / "motion_fit.py"
+    out_json = tmp_path / "fit.json"
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    res = subprocess.run([sys.executable, str(script), "--out", str(smoke["out"] / "work"), "--lighting", "severe",
+                          "--variants", "baseline", "--seeds", "0", "--steps", "3", "--json", str(out_json)],
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(out_json.read_text())
+    assert doc["command"].startswith("python benchmarks/motion_fit.py --out OUT") and str(tmp_path) not in doc["command"]
+    scenes = doc["results"]["severe"]
+    assert scenes and all(set(depths) == {"GT", "baseline seed 0"} for depths in scenes.values())
+    for depths in scenes.values():
+        r = depths["GT"]
+        assert r["n_pairs"] > 0 and r["gt_rotation_deg"] > 0 and r["D_truth"] <= r["no_rotation_D"]
+    bad = subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no ablation runs here" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_recorded_commands_hold_no_machine_paths(tmp_path, monkeypatch):
     """Paths inside the repository print relative to it, others by name only; --out is OUT."""
     import importlib.util

@@ -3,6 +3,7 @@ the trained and at the true geometry, on a fronto-parallel textured plane seen a
 translation (the target is the source shifted by FX * TX / Z = 4 px)."""
 
 import numpy as np
+import pytest
 import torch
 
 from recon import losses
@@ -146,3 +147,38 @@ def test_motion_scores_of_a_posenet_that_turns_a_tenth():
     np.testing.assert_allclose(s["pose_rotation_along_gt"], [0.1], atol=1e-9)
     np.testing.assert_allclose(s["pose_translation_direction_error_deg"], [0.0], atol=1e-6)
     np.testing.assert_allclose(s["pose_translation_length_ratio"], [0.5], atol=1e-6)
+
+
+def _slanted_pair(angle_deg=1.0, h=48, w=64, f=60.0):
+    """A smooth texture on a surface whose depth runs from 30 mm (top row) to 90 (bottom), seen
+    after a pure turn of ``angle_deg`` about the camera's y axis: target = source sampled at the
+    rotation's pixels. A sideways translation shifts near rows more than far ones, so it cannot
+    stand in for the turn here (on a fronto-parallel plane it nearly could)."""
+    import torch.nn.functional as F
+
+    from recon import geometry
+
+    g = torch.Generator().manual_seed(0)
+    src = F.avg_pool2d(torch.rand(1, 3, h + 8, w + 8, generator=g), 5, 1)[..., :h, :w] * 0.6 + 0.2
+    depth = torch.linspace(30, 90, h).view(1, 1, h, 1).expand(1, 1, h, w).contiguous()
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]], dtype=torch.float64)[None]
+    T = torch.tensor(_rot([0, 1, 0], angle_deg))[None]
+    pix, _ = geometry.rigid_flow_pixels(depth.double(), T, K)
+    tgt = geometry.sample(src, pix.float(), padding_mode="border")
+    return src, tgt, depth, K, T
+
+
+def test_fit_motion_recovers_a_turn_the_objective_can_tell_from_a_translation():
+    from recon.diagnostics import fit_motion, motion_errors, warped_data_term
+
+    src, tgt, depth, K, T = _slanted_pair(1.0)
+    start = torch.eye(4, dtype=torch.float64)[None]
+    fit = fit_motion(src, tgt, depth, K, start, steps=150, lr=0.02)
+    e = motion_errors(fit, T, torch.ones(1))
+    assert e["rotation_net_deg"][0] == pytest.approx(1.0, abs=0.05)
+    assert e["rotation_error_deg"][0] < 0.05 and fit[0, :3, 3].norm() < 0.05  # mm: no translation needed
+    # without rotation the best translation is left with a larger data term than the true turn's
+    flat = fit_motion(src, tgt, depth, K, start, rotation=False, steps=150, lr=0.02)
+    assert motion_errors(flat, T, torch.ones(1))["rotation_net_deg"][0] < 0.01
+    d_true, d_flat = warped_data_term(src, tgt, depth, T, K)[0], warped_data_term(src, tgt, depth, flat, K)[0]
+    assert d_flat > 2 * d_true + 1e-3
