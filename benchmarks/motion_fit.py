@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     import torch
 
-    from pipelines.experiment import load_settings, machine_info, run_dir_of, scene_of, specs_of
+    from pipelines.experiment import load_settings, machine_info, scene_of, specs_of, trained_checkpoint
     from recon.diagnostics import read_pairs
 
     if args.steps < 1 or not args.lr > 0:
@@ -141,8 +141,8 @@ def _run(args) -> int:
             depths = {"GT": gt["depth"]}
             for v in args.variants:
                 for s in args.seeds:
-                    ckpt = run_dir_of(args.out, lighting, v, s) / "train" / "final.ckpt"
-                    if ckpt.is_file():
+                    ckpt = trained_checkpoint(args.out, lighting, v, s)
+                    if ckpt is not None:
                         depths[f"{v} seed {s}"] = network_depth_mm(ckpt, gt)
             for name, depth in depths.items():
                 print(f"{lighting} {spec} depth {name}", file=sys.stderr, flush=True)

@@ -34,13 +34,6 @@ if str(REPO) not in sys.path:  # run as a plain script from anywhere
 from recon.errors import ReconError  # noqa: E402
 
 
-def run_checkpoint(out: Path, lighting: str, variant: str, seed: int) -> Path | None:
-    from pipelines.experiment import run_dir_of
-
-    ckpt = run_dir_of(out, lighting, variant, seed) / "train" / "final.ckpt"
-    return ckpt if ckpt.is_file() else None
-
-
 def score_run(ckpt: Path, pairs: dict[str, list[dict]]) -> dict:
     """split -> calibration -> geometry -> mean D over the split's pairs, plus ``n_pairs`` and
     ``trained_below_gt`` (the share of pairs where the networks' D is below the truth's).
@@ -118,7 +111,7 @@ def _run(args) -> int:
 
     import torch
 
-    from pipelines.experiment import Setting, machine_info, specs_of
+    from pipelines.experiment import Setting, machine_info, specs_of, trained_checkpoint
     from recon.diagnostics import read_pairs
 
     settings = args.out / "settings.json"
@@ -135,7 +128,7 @@ def _run(args) -> int:
         pairs = None  # read once per lighting set, on the first trained run: every run scores the same pairs
         for variant in args.variants:
             for seed in args.seeds:
-                ckpt = run_checkpoint(args.out, lighting, variant, seed)
+                ckpt = trained_checkpoint(args.out, lighting, variant, seed)
                 if ckpt is None:
                     print(f"skip {lighting}/{variant}/seed{seed}: not trained yet", file=sys.stderr)
                     continue

@@ -352,7 +352,7 @@ def ensure_warmup(out: Path, lighting: str, seed: int, setting: Setting, specs: 
     if not setting.warmup_steps:
         return None
     rd = warmup_dir(out, lighting, seed)
-    final = rd / "train" / "final.ckpt"
+    final = final_checkpoint(rd)
     if not final.is_file():
         rd.mkdir(parents=True, exist_ok=True)
         state = _read_json(rd / "state.json", {"train_invocations": 0, "train_seconds": 0.0})
@@ -600,6 +600,17 @@ def run_dir_of(out: Path, lighting: str, variant: str, seed: int) -> Path:
     return out / "runs" / lighting / variant / f"seed{seed}"
 
 
+def final_checkpoint(run_dir: Path) -> Path:
+    """A run's (or warm-up's) trained networks: there once its training finished."""
+    return run_dir / "train" / "final.ckpt"
+
+
+def trained_checkpoint(out: Path, lighting: str, variant: str, seed: int) -> Path | None:
+    """The run's ``final_checkpoint``, or None while it is not trained."""
+    ckpt = final_checkpoint(run_dir_of(out, lighting, variant, seed))
+    return ckpt if ckpt.is_file() else None
+
+
 def run_config(out: Path, variant: str, seed: int, setting: Setting, specs: Specs, device: str,
                threads: int | None, init: Init | None):
     """A variant's ``TrainConfig`` for one seed, starting from ``init`` (``variant_init``)."""
@@ -616,7 +627,7 @@ def _train_cached(out: Path, rd: Path, lighting: str, variant: str, seed: int, s
     state_path = rd / "state.json"
     state = _read_json(state_path, {"train_invocations": 0})
     init = variant_init(out, lighting, variant, seed, setting, specs, device, threads, progress)
-    if not (rd / "train" / "final.ckpt").is_file():
+    if not final_checkpoint(rd).is_file():
         state["train_invocations"] += 1
         write_json_atomic(state_path, state)
         cfg = run_config(out, variant, seed, setting, specs, device, threads, init)
@@ -641,7 +652,7 @@ def ensure_run(out: Path, lighting: str, variant: str, seed: int, setting: Setti
     rd.mkdir(parents=True, exist_ok=True)
     state, init = _train_cached(out, rd, lighting, variant, seed, setting, specs, device, threads, progress)
     t0 = time.time()
-    ev = evaluate_run(rd / "train" / "final.ckpt", specs.test, out / "data", setting, device,
+    ev = evaluate_run(final_checkpoint(rd), specs.test, out / "data", setting, device,
                       sample_png=rd / "sample.png",
                       posenet_trained=load_preset(VARIANTS[variant][0]).method.motion != "oracle")
     start = None if init is None else {"weights": os.path.relpath(init.weights, out), "networks": list(init.networks)}
