@@ -400,3 +400,17 @@ def test_existing_presets_unchanged():
         frames = list(SyntheticScene(cfg).frames())
         np.testing.assert_allclose([f.left.astype(np.float64).mean() for f in frames], means, atol=0.05)
         np.testing.assert_allclose(frames[2].left[24, 32], pixel, atol=1)
+
+
+def test_a_landing_on_the_border_counts_as_inside_whatever_the_rounding():
+    """Row 0 under a motion without vertical part lands on v = 0; rounding puts it at +-1e-15 px
+    depending on the CPU. Within 1e-6 px it is inside; 0.01 px outside it is not."""
+    from recon.synth.intermediates import visibility
+
+    h, w = 6, 8
+    depth = np.full((h, w), 50.0)
+    flow = np.zeros((2, h, w))
+    flow[1, 0] = -5e-15  # row 0 rounded just above the image
+    flow[1, 1] = -1.01  # row 1 lands 0.01 px above row 0
+    vis = visibility(flow, depth, np.ones((h, w), bool), depth)
+    assert vis[0].all() and not vis[1].any() and vis[2:].all()

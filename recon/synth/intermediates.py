@@ -151,6 +151,12 @@ def rigid_flow(depth: np.ndarray, T_src_tgt: np.ndarray, K: np.ndarray) -> tuple
     return np.where(valid, flow, 0.0), np.where(valid, z, 0.0), valid
 
 
+# Landing points this close outside the image count as on its border: the float64 projection of a
+# pixel that lands exactly on the border (a motion with no vertical part, row 0) came out at
+# -5e-15 px on one CPU and at 0 on another. Border sampling reads the border pixel there anyway.
+INSIDE_EPS_PX = 1e-6
+
+
 def visibility(flow: np.ndarray, z_source: np.ndarray, flow_valid: np.ndarray, source_depth: np.ndarray,
                tolerance: float = DEPTH_TOLERANCE) -> np.ndarray:
     """Target pixels seen by the source camera: (H, W) bool.
@@ -162,7 +168,8 @@ def visibility(flow: np.ndarray, z_source: np.ndarray, flow_valid: np.ndarray, s
     H, W = source_depth.shape
     u = np.arange(W)[None, :] + flow[0]
     v = np.arange(H)[:, None] + flow[1]
-    inside = flow_valid & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    e = INSIDE_EPS_PX  # a landing on the border itself comes out +-1e-15 px off it, by CPU
+    inside = flow_valid & (u >= -e) & (u <= W - 1 + e) & (v >= -e) & (v <= H - 1 + e)
     hit = (source_depth > 0).astype(np.float32)
     stack = np.stack([hit, source_depth.astype(np.float32)], axis=-1)
     sampled = warp_np(stack, flow)
