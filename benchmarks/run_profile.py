@@ -124,6 +124,7 @@ def _instrument(probe: Probe) -> None:
     import recon.checkpoints as checkpoints
     import recon.data.images as images
     import recon.data.intrinsics as intr
+    import recon.data.types as types
     import recon.fusion as fusion
     import recon.pointcloud as pc
     import recon.viz as viz
@@ -135,7 +136,7 @@ def _instrument(probe: Probe) -> None:
     w(nets_model.Networks, "__init__", "setup.load_weights.build_networks")
     w(run_plan, "resolve_scale", "setup.scale")  # relative mode: DepthNet on frame 0 (its first call)
     w(images, "resize_image", "read.resize")
-    w(intr.Undistorter, "image", "read.undistort")
+    w(getattr(intr, "Undistorter", None) or types.Undistorter, "image", "read.undistort")  # older commits: intrinsics
     w(sinks.FusionSink, "_start", "fusion.start")
     w(sinks.FusionSink, "fuse_depth", "fusion.mask_depth")
     w(fusion.TSDFVolume, "integrate", "fusion.tsdf_integrate")

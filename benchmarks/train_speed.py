@@ -35,10 +35,10 @@ def one(variant: str, steps: int, warmup: int, batch: int, width: int, height: i
     import torch
 
     from nets import Networks
-    from pipelines.model import CompiledNetworks, TrainModel
+    from pipelines.objective import CompiledNetworks, TrainModel
     from pipelines.train import _set_trainable
     from pipelines.train_config import load_train_config
-    from recon.data.batch import Batch
+    from recon.training.batch import Batch
     from recon.geometry import intrinsics_pyramid
 
     if threads:
@@ -121,7 +121,7 @@ def main() -> None:
         "results": results,
         "variants": {"fp32": "fp32, NCHW, eager loss",
                      "fast_eager": "bf16 autocast + channels_last, eager loss (each weight cast once per step, "
-                                   "frozen OFNet on kept bf16 weights: pipelines.model)",
+                                   "frozen OFNet on kept bf16 weights: pipelines.objective)",
                      "fast": "bf16 autocast + channels_last + torch.compile'd Phi (device.compile_losses)",
                      "compiled": "fast + torch.compile'd networks (device.compile_networks)"},
         "speedup_fast_vs_fp32": results["fp32"]["median_step_s"] / results["fast"]["median_step_s"],

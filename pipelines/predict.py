@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from recon import geometry
 from recon.errors import ReconError
 
 OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png")  # + predict.json
@@ -222,11 +223,10 @@ def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[s
 def predict(cfg: PredictConfig) -> dict:
     """Run DepthNet (every frame) and PoseNet (consecutive pairs) and write the outputs; returns
     the summary also written to ``predict.json``."""
+    from recon import validate as V
     from recon.inference import Predictor, resolve_device
     from recon.io import write_json_atomic
     from recon.provenance import display_path, provenance
-
-    from recon import validate as V
 
     V.at_least("--batch-size", cfg.batch_size, 1)
     V.positive("--pose-scale", cfg.pose_scale)
@@ -281,7 +281,7 @@ def predict(cfg: PredictConfig) -> dict:
         "fps": getattr(seq, "fps", None),
         "pose_convention": "poses[j] = T_next_prev for pose_frames[j] = (a, a+1): maps camera-a points into "
                            "camera a+1 (PoseNet on source = frame a+1, target = frame a; Monodepth2 M = T R)",
-        "depth_range": [0.1, 150.0],
+        "depth_range": [geometry.MIN_DEPTH, geometry.MAX_DEPTH],
         "seconds": round(seconds, 3),
         "frames_per_second": round(n / max(seconds, 1e-9), 2),
         "outputs": written,

@@ -22,16 +22,16 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipelines.run_config import DEMO_SEQUENCE, RunConfig
+from pipelines.run_config import RunConfig
+from recon.checkpoints import DEMO_WEIGHTS
 from recon.errors import ReconError
+from recon.geometry import DEPTH_CAP_MM
 
-DEMO_WEIGHTS = Path(__file__).resolve().parent.parent / "recon" / "assets" / "demo.ckpt"
-METRIC_MAX_DEPTH_MM = 150.0  # the evaluation cap (FACTS: SCARED / Hamlyn), also fusion's default
+METRIC_MAX_DEPTH_MM = DEPTH_CAP_MM
 
 
 @dataclass(frozen=True)

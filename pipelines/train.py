@@ -64,9 +64,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipelines.model import CompiledNetworks, TrainModel
+from pipelines.objective import CompiledNetworks, TrainModel
 from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, stage_plans,
-                                    step_param_groups, uses_oracle_appearance, uses_oracle_motion)
+                                    step_param_groups, training_extras, needs_training_depth)
 from recon import losses as L
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
@@ -262,18 +262,17 @@ class _EpochItems(torch.utils.data.Dataset):
 
 def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
     """The training snippets of ``cfg.data`` (camera: ``data.intrinsics``); ``.report`` is the
-    account of targets and skipped targets (``recon.data.dataset.data_report``)."""
+    account of targets and skipped targets (``recon.training.dataset.data_report``)."""
     from recon.data import open_sequence
-    from recon.data.dataset import SnippetDataset, data_report, use_training_intrinsics
+    from recon.training.dataset import SnippetDataset, data_report, use_training_intrinsics
 
     dc = cfg.data
     if not dc.train:
         raise ReconError("config: data.train is empty; give sequences or split files, e.g. "
                          "data.train=[synthetic/train1] (make them with `recon synth`)")
     kw = dict(size=(dc.width, dc.height), frame_offsets=tuple(dc.frame_offsets), num_scales=4,
-              augment=dc.augment, with_depth=uses_oracle_motion(cfg), seed=cfg.seed,  # the oracle motion's scale
-              appearance_gt=uses_oracle_appearance(cfg),  # method.appearance: oracle reads the GT C
-              motion_gt=uses_oracle_motion(cfg))  # method.motion: oracle, the GT T_src_tgt
+              augment=dc.augment, with_depth=needs_training_depth(cfg), seed=cfg.seed,
+              extras=training_extras(cfg))  # what registered appearance / motion sources read
     parts, sequences = [], []
     for entry in dc.train:
         if entry.endswith(".txt"):
@@ -295,7 +294,7 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
 
 def _report_data(report: dict, main: bool) -> None:
     """Say once per run (rank 0, stderr) how many training targets were skipped and why."""
-    from recon.data.dataset import skip_notice
+    from recon.training.dataset import skip_notice
 
     notice = skip_notice(report)
     if main and notice:
@@ -303,7 +302,7 @@ def _report_data(report: dict, main: bool) -> None:
 
 
 def _collate(samples):
-    from recon.data.batch import collate
+    from recon.training.batch import collate
 
     return collate(samples)
 
@@ -710,7 +709,7 @@ class _Session:
     files: _RunFiles | None = None
     progress: bool = False
     compiled: object = None
-    """The networks' compiled forwards (``pipelines.model.CompiledNetworks``, ``device.compile_networks``) or None."""
+    """The networks' compiled forwards (``pipelines.objective.CompiledNetworks``, ``device.compile_networks``) or None."""
 
     def log(self, record: dict) -> None:
         if self.files is not None:

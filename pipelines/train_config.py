@@ -11,10 +11,10 @@ Switches (``method``) and the Table 5 / 6 rows they reproduce:
 
 ====================  ===========================================================
 ``use_af``            appearance module: AFNet predicts C, the target is refined
-``appearance``        ``afnet`` (C from AFNet) | ``oracle``: C = minus the GT noise-free
-                      brightness change of ``recon synth --intermediates`` (needs
-                      ``use_af``; AFNet is not run nor trained, L_rs is off): the bound
-                      of what calibration can buy (``configs/oracle_af.yaml``)
+``appearance``        ``afnet`` (C from AFNet) or the name of a source registered in
+                      ``pipelines.sources`` by a module the config's ``plugins`` lists
+                      (needs ``use_af``; AFNet is then neither run nor trained, L_rs is off)
+``motion``            ``posenet`` or a registered motion source (PoseNet not run nor trained)
 ``use_cm``            correspondence module: OFNet registers the source (AFNet input,
                       L_ax) and its backward flow gives the visibility mask V
 ``use_visibility``    mask the data term (and L_ax, L_rs) by V (Table 5 ID 8 off)
@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from nets import NetConfig
+from pipelines import sources
 from recon.config import apply_overrides, from_dict, load_yaml, to_dict
 from recon.errors import ReconError
 from recon.losses import LossWeights
@@ -102,7 +103,7 @@ class DataConfig:
     """Camera of the training snippets: ``calibration`` = each sequence's own (SCARED:
     ``endoscope_calibration.yaml`` M1, else frame_data ``camera-calibration``; an error where a
     keyframe has neither), ``normalised`` = the reference's fx = 0.82 W, fy = 1.02 H, centre
-    principal point, frames not undistorted (the paper presets). ``recon.data.dataset``."""
+    principal point, frames not undistorted (the paper presets). ``recon.training.dataset``."""
 
 
 @dataclass
@@ -127,23 +128,15 @@ class MethodConfig:
     """Edge-aware disparity smoothness L_es."""
     brightness: Literal["none", "d3vo", "endosfm"] = "none"
     """Affine brightness transformer: ``d3vo`` (learned a, b) or ``endosfm`` (mean/std matching)."""
-    appearance: Literal["afnet", "oracle"] = "afnet"
-    """Where the appearance flow C of ``use_af`` comes from: ``afnet`` (the network) or ``oracle``:
-    C = -(exposure + specular + shading), the GT noise-free brightness change of target 0 vs each
-    source (``recon.synth.intermediates``, 0 where not GT-visible), at full resolution for every
-    scale, multiplied by OFNet's V as AFNet's C is. Needs ``use_af`` and training sequences written
-    by ``recon synth --intermediates``; AFNet is neither built for it nor trained, L_rs (which only
-    regularises AFNet) is skipped. Uses ground truth: an upper bound for experiments, never a model
-    to deploy."""
-    motion: Literal["posenet", "oracle"] = "posenet"
-    """Where the motion T_src_tgt of the data term comes from: ``posenet`` (the network) or
-    ``oracle``: the GT camera motion of the training sequences (``recon.data.dataset.gt_motion``)
-    up to scale -- its translation brought to DepthNet's units per sample by the median depth
-    ratio (``recon.geometry.median_depth_ratio``, differentiated: the warp is invariant to DepthNet's
-    scale; a metric motion would ask one network to know each scene's absolute scale from one
-    image). PoseNet is then not run and cannot be trained. It takes
-    PoseNet out of the question (is depth learning limited by the pose or by the objective?).
-    Ground truth again (motion and the depth's median): experiments only."""
+    appearance: str = "afnet"
+    """Where the appearance flow C of ``use_af`` comes from: ``afnet`` (the network) or a source
+    registered in ``pipelines.sources`` (``AppearanceSource``) by a module of ``plugins``. Needs
+    ``use_af`` and no ``brightness`` step; AFNet is neither built for it nor trained, and L_rs
+    (which only regularises AFNet) is skipped."""
+    motion: str = "posenet"
+    """Where the motion T_src_tgt of the data term comes from: ``posenet`` (the network) or a
+    source registered in ``pipelines.sources`` (``MotionSource``) by a module of ``plugins``;
+    PoseNet is then not run and cannot be trained."""
 
 
 @dataclass
@@ -251,7 +244,7 @@ class DeviceConfig:
     with a warning where compilation fails)."""
     compile_networks: bool = False
     """``torch.compile`` the sub-networks' forwards (and so their backward) in training
-    (``pipelines.model.CompiledNetworks``): same values to rounding; on a 2-core CPU it cut the
+    (``pipelines.objective.CompiledNetworks``): same values to rounding; on a 2-core CPU it cut the
     stage-2 step's peak memory by ~18 % at the same speed (``benchmarks/results/train_speed.json``).
     Needs a C++ compiler; the first step compiles for minutes on a small CPU; falls back to eager
     with a warning where compilation fails. Validation and the saved networks stay eager."""
@@ -274,6 +267,9 @@ class TrainConfig:
     """A whole training run."""
 
     name: str = "train"
+    plugins: list[str] = field(default_factory=list)
+    """Modules imported before the config is checked, so that the appearance / motion sources they
+    register (``pipelines.sources``) can be named in ``method``."""
     seed: int = 0
     """Seeds initialisation, data order (a permutation per epoch) and augmentation."""
     data: DataConfig = field(default_factory=DataConfig)
@@ -433,36 +429,45 @@ def needs_networks(cfg: TrainConfig) -> set[str]:
 
 def uses_afnet(m: MethodConfig) -> bool:
     """Whether the full objective of ``m`` runs AFNet (``use_af`` with ``appearance: afnet``)."""
-    return m.use_af and m.appearance == "afnet"
+    return m.use_af and m.appearance == sources.NETWORK_APPEARANCE
 
 
-def uses_oracle_appearance(cfg: TrainConfig) -> bool:
-    """Whether a stage of ``cfg`` calibrates with the GT brightness change (``appearance: oracle``):
-    its training data must then carry ``appearance_gt`` (``SnippetDataset(appearance_gt=True)``)."""
-    return any(stage_method(cfg, st).appearance == "oracle" for st in cfg.stages)  # resolve(): oracle => use_af
+def training_extras(cfg: TrainConfig) -> tuple:
+    """The ``SampleExtra``s that the registered sources of ``cfg``'s stages read from the training
+    data (none with the networks alone)."""
+    extras = {}
+    for source in _replacing_sources(cfg):
+        extras.update({e.name: e for e in source.extras})
+    return tuple(extras.values())
 
 
-def uses_oracle_motion(cfg: TrainConfig) -> bool:
-    """Whether a stage of ``cfg`` warps with the GT motion (``motion: oracle``): its training data
-    must then carry ``motion_gt`` (``SnippetDataset(motion_gt=True)``)."""
-    return any(stage_method(cfg, st).motion == "oracle" for st in cfg.stages)
+def needs_training_depth(cfg: TrainConfig) -> bool:
+    """Whether a registered source of ``cfg``'s stages needs the targets' GT depth."""
+    return any(source.needs_depth for source in _replacing_sources(cfg))
+
+
+def _replacing_sources(cfg: TrainConfig) -> list:
+    out = []
+    for st in cfg.stages:
+        m = stage_method(cfg, st)
+        out += [s for s in (sources.appearance_source(m.appearance), sources.motion_source(m.motion)) if s is not None]
+    return out
 
 
 def _check_method(m: MethodConfig, where: str = "") -> None:
     """ReconError for switches that contradict each other (``where`` names the stage)."""
-    if m.motion not in ("posenet", "oracle"):
-        raise ReconError(f"config: method.motion {m.motion!r}: choose posenet or oracle{where}")
-    if m.appearance not in ("afnet", "oracle"):
-        raise ReconError(f"config: method.appearance {m.appearance!r}: choose afnet or oracle{where}")
-    if m.appearance == "oracle" and not m.use_af:
-        raise ReconError("config: method.appearance=oracle replaces AFNet's C and needs method.use_af; "
-                         f"set method.use_af=true or method.appearance=afnet{where}")
-    if m.appearance == "oracle" and m.brightness != "none":
-        raise ReconError("config: method.appearance=oracle is the GT change against the raw source; an affine "
-                         f"brightness step on top would correct twice; set method.brightness=none{where}")
-    if m.appearance == "oracle" and m.use_rs:
-        raise ReconError("config: method.use_rs regularises AFNet's C, which method.appearance=oracle replaces; "
-                         f"set method.use_rs=false{where}")
+    sources.motion_source(m.motion)  # ReconError naming the choices for an unknown name
+    if sources.appearance_source(m.appearance) is not None:
+        a = f"method.appearance={m.appearance}"
+        if not m.use_af:
+            raise ReconError(f"config: {a} replaces AFNet's C and needs method.use_af; "
+                             f"set method.use_af=true or method.appearance=afnet{where}")
+        if m.brightness != "none":
+            raise ReconError(f"config: {a} replaces the calibration against the raw source; an affine "
+                             f"brightness step on top would correct twice; set method.brightness=none{where}")
+        if m.use_rs:
+            raise ReconError(f"config: method.use_rs regularises AFNet's C, which {a} replaces; "
+                             f"set method.use_rs=false{where}")
     if m.use_visibility and not m.use_cm:
         raise ReconError("config: method.use_visibility needs method.use_cm (V comes from OFNet's backward flow); "
                          f"set method.use_visibility=false{where}")
@@ -482,6 +487,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ReconError("config: 'stages' is empty; give at least one stage (see configs/af_stagewise.yaml)")
     if 0 not in cfg.data.frame_offsets or cfg.data.frame_offsets[0] != 0 or len(cfg.data.frame_offsets) < 2:
         raise ReconError(f"config: data.frame_offsets must start with 0 and name a source, got {cfg.data.frame_offsets}")
+    sources.load_plugins(cfg.plugins)
     for st in cfg.stages:
         _check_method(stage_method(cfg, st), "" if not st.method else f" (in stage '{st.name}')")
     for st in cfg.stages:
@@ -492,12 +498,12 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         if not st.train:
             raise ReconError(f"config: stage '{st.name}' trains no network; list some in stages[].train")
         m = stage_method(cfg, st)
-        if m.appearance == "oracle" and "af" in st.train:
-            raise ReconError(f"config: stage '{st.name}' trains 'af' but method.appearance=oracle replaces AFNet's "
-                             "output by the GT brightness change; drop 'af' from its train list")
-        if m.motion == "oracle" and "pose" in st.train:
-            raise ReconError(f"config: stage '{st.name}' trains 'pose' but method.motion=oracle warps with the GT "
-                             "motion; drop 'pose' from its train list")
+        if m.appearance != sources.NETWORK_APPEARANCE and "af" in st.train:
+            raise ReconError(f"config: stage '{st.name}' trains 'af' but method.appearance={m.appearance} replaces "
+                             "AFNet's output; drop 'af' from its train list")
+        if m.motion != sources.NETWORK_MOTION and "pose" in st.train:
+            raise ReconError(f"config: stage '{st.name}' trains 'pose' but method.motion={m.motion} replaces "
+                             "PoseNet's motion; drop 'pose' from its train list")
         used_by_full = {"depth", "pose"} | ({"af"} if uses_afnet(m) else set()) | ({"of"} if m.use_cm else set()) \
             | ({"affine"} if m.brightness == "d3vo" else set())
         used = ({"of"} | ({"af"} if m.use_af else set())) if st.objective == "flow" else used_by_full

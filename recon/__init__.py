@@ -5,7 +5,7 @@
     summary = recon.reconstruct("clip.mp4", intrinsics="K.txt")
 """
 
-__version__ = "0.1.0"
+from recon.version import __version__  # noqa: F401
 
 
 def predict_depth(*args, **kwargs):

@@ -33,7 +33,7 @@ def _predictor(weights: str, device: str, precision: str):
 
 
 def _default_weights() -> str:
-    from pipelines.run_plan import DEMO_WEIGHTS
+    from recon.checkpoints import DEMO_WEIGHTS
 
     return str(DEMO_WEIGHTS)
 

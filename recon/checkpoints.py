@@ -30,6 +30,7 @@ from recon.io import atomic_path
 
 FORMAT = "recon-checkpoint"
 VERSION = 1
+DEMO_WEIGHTS = Path(__file__).resolve().parent / "assets" / "demo.ckpt"  # the shipped demo model
 
 # sub-network -> (encoder file, decoder file, decoder kind)
 REFERENCE_FILES: dict[str, tuple[str, str, str]] = {

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from recon.errors import ReconError
-from recon.geometry import invert_transform_np
+from recon.geometry import DEPTH_CAP_MM, invert_transform_np
 
 BLOCK_RESOLUTION = 16  # voxels per block edge (Open3D's default)
 
@@ -68,7 +68,7 @@ class TSDFVolume:
     INITIAL_BLOCKS = 512
 
     def __init__(self, voxel_size: float, truncation: float | None = None, block_count: int = 20000,
-                 max_depth: float = 150.0, device: str = "cpu"):
+                 max_depth: float = DEPTH_CAP_MM, device: str = "cpu"):
         import open3d as o3d
         import open3d.core as o3c
 

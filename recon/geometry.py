@@ -28,8 +28,9 @@ import torch
 import torch.nn.functional as F
 
 ALIGN_CORNERS = True
-MIN_DEPTH = 0.1
+MIN_DEPTH = 0.1  # DepthNet's depth range (network units): disp_to_depth
 MAX_DEPTH = 150.0
+DEPTH_CAP_MM = 150.0  # the evaluation's GT cap on SCARED / Hamlyn (FACTS), also fusion's default depth limit
 
 
 # --------------------------------------------------------------------------- intrinsics

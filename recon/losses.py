@@ -35,7 +35,7 @@ reference upsamples flows bilinearly *without* rescaling their values (so its OF
 full-resolution pixel flow at every scale); ``upsample_to`` does the same, ``upsample_flow``
 is there for flows that really are in pixels of their own scale.
 
-Stage one (OFNet alone; ``pipelines.model``'s ``flow`` objective) is the reference's
+Stage one (OFNet alone; ``pipelines.objective``'s ``flow`` objective) is the reference's
 (``trainer_stage_one.py``): per scale ``registration_term`` (per-pixel minimum of Phi over the
 sources, no V; the reference's only minimum reprojection) + ``lambda_of`` x ``flow_smoothness``
 averaged over the sources. Monodepth2's auto-masking is

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from recon.geometry import DEPTH_CAP_MM
+
 DEPTH_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 CLOUD_METRICS: tuple[str, ...] = ("accuracy", "completeness", "chamfer", "fscore", "precision", "recall")
 POINTCLOUD_METRICS: tuple[str, ...] = ("accuracy", "sq_rel", "rmse_log", "completeness", "chamfer", "fscore")
@@ -54,7 +56,7 @@ class DepthProtocol:
     """
 
     min_depth: float = 1e-3  # mm
-    max_depth: float = 150.0  # mm
+    max_depth: float = DEPTH_CAP_MM  # mm
     median_scaling: bool = True  # per-frame median(gt) / median(pred) over the evaluated pixels
 
     def __post_init__(self):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.geometry import backproject_np, transform_points_np
+from recon.geometry import DEPTH_CAP_MM, backproject_np, transform_points_np
 from recon.io import write_atomic
 
 
@@ -33,7 +33,7 @@ class PointCloud:
 
 
 def depth_to_world_points(depth: np.ndarray, image: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                          max_depth: float = 150.0, min_depth: float = 1e-3, step: int = 1) -> PointCloud:
+                          max_depth: float = DEPTH_CAP_MM, min_depth: float = 1e-3, step: int = 1) -> PointCloud:
     """Back-project one frame into coloured world points.
 
     depth: (H, W) mm (0 / NaN = unknown); image: (H, W, 3) float RGB [0, 1]; K: (3, 3) at that

@@ -18,7 +18,7 @@ _REPO = Path(__file__).resolve().parent.parent
 
 
 def version() -> str:
-    from recon import __version__
+    from recon.version import __version__
 
     return __version__
 

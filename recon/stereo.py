@@ -23,97 +23,18 @@ needs no z-buffer (no two rays of a rotation meet).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence as Seq
 
 import numpy as np
 
+from recon.data.rig import StereoRig, checked_matrix
 from recon.errors import ReconError
 
 MIN_DEPTH_MM, MAX_DEPTH_MM = 20.0, 300.0  # plausible endoscopic working range -> disparity search range
 SPECULAR_LEVEL = 250  # 8-bit grey level from which a pixel is treated as a specular highlight
 MIN_VALID_FRACTION = 0.02  # a frame needs this share of jointly valid pixels to give a factor
 MIN_VALID_PIXELS = 100
-
-
-# --------------------------------------------------------------------------- the rig
-def _matrix(a, shape: tuple[int, ...], name: str, source: str) -> np.ndarray:
-    try:
-        m = np.asarray(a, dtype=np.float64).reshape(shape)
-    except (ValueError, TypeError):
-        raise ReconError(f"{source}: {name} must hold {int(np.prod(shape))} numbers; fix the calibration") from None
-    if not np.isfinite(m).all():
-        raise ReconError(f"{source}: {name} has NaN/inf entries; fix the calibration")
-    return m
-
-
-def _distortion(d, name: str, source: str) -> np.ndarray:
-    d = np.zeros(0) if d is None else np.asarray(d, dtype=np.float64).ravel()
-    if d.size not in (0, 4, 5, 8, 12, 14) or not np.isfinite(d).all():
-        raise ReconError(f"{source}: {name} must be 4, 5, 8, 12 or 14 finite OpenCV distortion coefficients "
-                         f"(got {d.size}); fix the calibration")
-    return np.zeros(5) if d.size == 0 else d
-
-
-@dataclass(frozen=True, eq=False)
-class StereoRig:
-    """A calibrated stereo pair at ``width x height`` pixels (the resolution the K's are for).
-
-    K_left, K_right: (3, 3) pinhole matrices (pixel-centre coordinates). D_left, D_right: OpenCV
-    distortion vectors (4-14 values; zeros or empty for none). R: (3, 3) and T: (3,) mm, the
-    right-from-left extrinsics: ``X_right = R @ X_left + T``. ``source`` names where the rig came
-    from, for error messages. Invalid values raise ReconError on construction.
-    """
-
-    K_left: np.ndarray
-    D_left: np.ndarray
-    K_right: np.ndarray
-    D_right: np.ndarray
-    R: np.ndarray
-    T: np.ndarray
-    width: int
-    height: int
-    source: str = field(default="stereo rig", compare=False)
-
-    def __post_init__(self):
-        src = self.source
-        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen dataclass)
-        for name in ("K_left", "K_right"):
-            K = _matrix(getattr(self, name), (3, 3), name, src)
-            if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-                raise ReconError(f"{src}: {name} is not a pinhole matrix with fx, fy > 0; fix the calibration")
-            put(name, K)
-        put("D_left", _distortion(self.D_left, "D_left", src))
-        put("D_right", _distortion(self.D_right, "D_right", src))
-        R = _matrix(self.R, (3, 3), "R", src)
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) <= 0:
-            raise ReconError(f"{src}: R is not a rotation matrix (orthonormal, det +1); fix the calibration")
-        put("R", R)
-        T = _matrix(self.T, (3,), "T", src)
-        if np.linalg.norm(T) < 1e-6:
-            raise ReconError(f"{src}: T is zero (no stereo baseline); fix the calibration")
-        put("T", T)
-        if not all(isinstance(v, (int, np.integer)) and v > 0 for v in (self.width, self.height)):
-            raise ReconError(f"{src}: image size {self.width}x{self.height} must be positive integers")
-        put("width", int(self.width))
-        put("height", int(self.height))
-
-    @property
-    def baseline_mm(self) -> float:
-        """Distance between the two camera centres, mm."""
-        return float(np.linalg.norm(self.T))
-
-    @property
-    def size(self) -> tuple[int, int]:
-        """(width, height)."""
-        return self.width, self.height
-
-    def scaled(self, width: int, height: int) -> "StereoRig":
-        """The same rig for images resized to ``width x height``: K's scaled multiplicatively (as
-        ``Intrinsics.scaled``); distortion (normalised coordinates) and extrinsics unchanged."""
-        S = np.diag([width / self.width, height / self.height, 1.0])
-        return StereoRig(S @ self.K_left, self.D_left, S @ self.K_right, self.D_right, self.R, self.T,
-                         int(width), int(height), self.source)
 
 
 # --------------------------------------------------------------------------- rectification
@@ -267,7 +188,7 @@ def stereo_depth(left_rgb: np.ndarray, right_rgb: np.ndarray, rig: StereoRig, *,
     rect = rectification if rectification is not None else rectify(rig)
     if rect.rig is not rig:
         raise ReconError("stereo_depth: the rectification was computed for another rig; pass rectify(rig)")
-    K_out = rig.K_left if K_out is None else _matrix(K_out, (3, 3), "K_out", "stereo_depth")
+    K_out = rig.K_left if K_out is None else checked_matrix(K_out, (3, 3), "K_out", "stereo_depth")
     w, h = rig.size if out_size is None else (int(out_size[0]), int(out_size[1]))
     disp = rectified_disparity(left_rgb, right_rgb, rect)
     # every output pixel's ray (z = 1 in the left camera) in the rectified frame, and where it lands there

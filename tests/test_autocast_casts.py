@@ -1,4 +1,4 @@
-"""Weight casts under autocast (``pipelines.model``): one ``autocast_cache_scope`` per forward and
+"""Weight casts under autocast (``pipelines.objective``): one ``autocast_cache_scope`` per forward and
 kept low-precision copies of frozen networks' weights give the values of the old path, a fresh
 ``torch.autocast`` per network call, while casting each weight once per forward (trainable) or
 once per weight update (frozen). fp32 is unchanged bit for bit.
@@ -18,7 +18,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from pipelines import train as T
-from pipelines.model import TrainModel, autocast_cache_scope
+from pipelines.objective import TrainModel, autocast_cache_scope
 from pipelines.train_config import load_train_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

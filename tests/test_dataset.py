@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from recon.data import open_sequence
-from recon.data.augment import (ColorJitter, adjust_brightness, adjust_contrast, adjust_hue, adjust_saturation,
+from recon.training.augment import (ColorJitter, adjust_brightness, adjust_contrast, adjust_hue, adjust_saturation,
                                 hsv_to_rgb, rgb_to_hsv)
-from recon.data.batch import collate
-from recon.data.dataset import SnippetDataset
+from recon.training.batch import collate
+from recon.training.dataset import SnippetDataset
 from recon.data.splits import SplitEntry, read_split, write_split
 from recon.errors import ReconError
 from data_fixtures import H, W, expected_depth, frame_bgr, write_scared

@@ -18,7 +18,7 @@ import tifffile
 from data_fixtures import H, W, camera_pose, expected_depth, frame_bgr, write_download, write_hamlyn, write_scared
 from recon.cli import main
 from recon.data import open_sequence
-from recon.data.dataset import MISSING_FRAME, SEQUENCE_END, SnippetDataset, use_training_intrinsics
+from recon.training.dataset import MISSING_FRAME, SEQUENCE_END, SnippetDataset, use_training_intrinsics
 from recon.errors import ReconError
 
 NET = (64, 48)

@@ -17,7 +17,7 @@ from torch import nn
 
 from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from pipelines import train as T
-from pipelines.model import TrainModel
+from pipelines.objective import TrainModel
 from pipelines.train_config import load_train_config, stage_plans
 from recon.errors import ReconError
 
@@ -94,7 +94,7 @@ def test_of_step_objective_is_the_reference_compute_losses_0():
     / 2^s; mean over scales. V by hand: a backward flow of +1 px leaves the first column (row)
     unreached. Values and the gradients reaching the flows must agree; AFNet gets none."""
     from nets.outputs import FlowOutput
-    from recon.data.batch import Batch
+    from recon.training.batch import Batch
     from recon.losses import LossWeights
 
     g = torch.Generator().manual_seed(0)

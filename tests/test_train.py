@@ -18,7 +18,7 @@ import torch
 
 from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from pipelines import train as T
-from pipelines.model import TrainModel, match_mean_std
+from pipelines.objective import TrainModel, match_mean_std
 from pipelines.train_config import load_train_config, stage_plans
 from recon.errors import ReconError
 
@@ -182,7 +182,7 @@ def test_flow_objective_is_the_reference_stage_one_hand_computed():
     from types import SimpleNamespace
 
     from nets.outputs import FlowOutput
-    from recon.data.batch import Batch
+    from recon.training.batch import Batch
     from recon.losses import LossWeights
 
     def img(cols):  # (1, 3, 2, 3): every channel and both rows equal to ``cols``
@@ -467,7 +467,7 @@ def test_pose_convention_source_target_gives_T_src_tgt(tmp_path):
     from nets.outputs import DepthOutput, PoseOutput
     from recon import geometry
     from recon.data import open_sequence
-    from recon.data.batch import Sample, collate
+    from recon.training.batch import Sample, collate
     from recon.synth import SynthConfig, generate
 
     seq = open_sequence(str(generate(SynthConfig(frames=3, width=64, height=64, seed=5, lighting="constant"),
@@ -512,7 +512,7 @@ def test_in_view_mask_drops_pixels_warped_out_of_the_source():
     """Closed form: a fronto-parallel plane at depth 100 seen by a source camera 10 units to the
     right (x_src = x_tgt - 10) moves every pixel left by fx * 10 / 100 = 5 px, so the 5 leftmost
     columns land outside the source; identity motion keeps every pixel; behind the camera is out."""
-    from pipelines.model import in_view_mask
+    from pipelines.objective import in_view_mask
     from recon import geometry
 
     K = torch.tensor([[[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]]])

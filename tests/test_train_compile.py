@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from nets import decoders as D
 from pipelines import train as T
-from pipelines.model import CompiledNetworks, TrainModel
+from pipelines.objective import CompiledNetworks, TrainModel
 from pipelines.train_config import load_train_config
 from recon import losses as L
 

@@ -32,7 +32,6 @@ from __future__ import annotations
 import json
 import os
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -304,56 +303,3 @@ def describe(intrinsics: Intrinsics | None) -> str:
     k = intrinsics
     text = f"fx={k.fx:.6g} fy={k.fy:.6g} cx={k.cx:.6g} cy={k.cy:.6g} ({k.width}x{k.height})"
     return text + (f", dist=({', '.join(f'{d:.6g}' for d in k.dist)})" if k.has_distortion else "")
-
-
-# --------------------------------------------------------------------------- undistortion
-@dataclass
-class Undistorter:
-    """One remap table for frames of ``intrinsics.size``: raw (distorted) -> pinhole, same K.
-
-    Built once per sequence and output size (``Sequence.frame`` caches them).
-    """
-
-    intrinsics: Intrinsics  # with the distortion coefficients, at the output size
-    _maps: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
-
-    def __post_init__(self):
-        import cv2
-
-        if not self.intrinsics.has_distortion:
-            raise ValueError("Undistorter needs non-zero distortion coefficients")
-        K = self.intrinsics.K
-        dist = np.asarray(self.intrinsics.dist, np.float64)
-        # float maps: exact nearest-neighbour lookup for depth (fixed-point maps would floor)
-        self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, self.intrinsics.size, cv2.CV_32FC1)
-
-    @property
-    def output_intrinsics(self) -> Intrinsics:
-        """Pinhole intrinsics of the undistorted frames (``dist=None``)."""
-        return self.intrinsics.pinhole
-
-    def image(self, image: np.ndarray) -> np.ndarray:
-        """(H, W, C) raw frame -> undistorted (H, W, C), bilinear; pixels with no source are 0."""
-        import cv2
-
-        self._check(image)
-        out = cv2.remap(image, *self._maps, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        return out.reshape(image.shape)  # cv2 drops a trailing channel axis of size 1
-
-    def depth(self, depth: np.ndarray) -> np.ndarray:
-        """(H, W) GT depth (mm, 0 = unknown) -> undistorted, nearest-neighbour (Z is unchanged by the
-        remap: the pixel moves, the 3D point does not); pixels with no source are 0."""
-        import cv2
-
-        self._check(depth)
-        return cv2.remap(depth, *self._maps, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
-
-    def _check(self, array: np.ndarray) -> None:
-        if (array.shape[1], array.shape[0]) != self.intrinsics.size:
-            raise ValueError(f"array of {array.shape[1]}x{array.shape[0]} for an undistortion table of "
-                             f"{self.intrinsics.width}x{self.intrinsics.height}")
-
-    def summary(self) -> dict:
-        return {"method": "cv2.initUndistortRectifyMap, new K = calibration K (same size)",
-                "dist": list(self.intrinsics.dist)}

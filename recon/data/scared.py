@@ -50,7 +50,7 @@ import numpy as np
 
 from recon.data.folder import ImageFileSequence
 from recon.data.images import check_depth_values
-from recon.data.intrinsics import SCARED_VIEW_SIZE, assumed_size, check_dist, check_K, read_opencv
+from recon.data.intrinsics import assumed_size, check_dist, check_K, read_opencv
 from recon.data.splits import SplitEntry, read_split
 from recon.data.types import Intrinsics, Sequence
 from recon.data.video import VideoFrames, bgr_to_rgb_float
@@ -88,7 +88,7 @@ def read_stereo_rig(path: Path, width: int, height: int):
     """``recon.stereo.StereoRig`` at ``width x height`` from a calibration with M1/K1, M2/K2, R, T
     (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. The K's are
     rescaled like ``read_calibration``'s; T stays in mm."""
-    from recon.stereo import StereoRig  # local: recon.stereo is only needed for stereo scale
+    from recon.data.rig import StereoRig
 
     from recon.data.intrinsics import opencv_nodes
 

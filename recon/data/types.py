@@ -121,7 +121,7 @@ class Sequence(abc.ABC):
     Camera: subclasses assign ``self.intrinsics = <calibration at the native resolution>``; that
     value, possibly with distortion coefficients, is kept as ``calibration``. When it has non-zero
     coefficients and ``undistort`` is on, ``frame()`` undistorts images and GT depth with one remap
-    table per output size (``recon.data.intrinsics.Undistorter``: same K, same size) and
+    table per output size (``Undistorter``: same K, same size) and
     ``intrinsics`` reads back the pinhole K (``dist=None``) of the frames ``frame()`` returns.
     ``_load_image`` / ``_load_depth`` stay raw. ``calibration`` is None only for sequences opened
     without intrinsics (``require_intrinsics=False``, for ``recon predict``).
@@ -158,8 +158,6 @@ class Sequence(abc.ABC):
 
     def _undistorter(self, size: tuple[int, int]):
         """The cached remap table for frames of ``size = (W, H)``."""
-        from recon.data.intrinsics import Undistorter
-
         cache = self.__dict__.setdefault("_undistorters", {})
         key = (self.calibration, tuple(size))
         if key not in cache:
@@ -229,8 +227,8 @@ class Sequence(abc.ABC):
         """(4, 4) camera-to-world in mm, or None without GT."""
         return None
 
-    def stereo_rig(self) -> "StereoRig | None":  # noqa: F821 (recon.stereo is imported only where needed)
-        """The calibrated stereo rig (``recon.stereo.StereoRig``) at the native resolution, when
+    def stereo_rig(self) -> "StereoRig | None":  # noqa: F821 (recon.data.rig)
+        """The calibrated stereo rig (``recon.data.rig.StereoRig``) at the native resolution, when
         the sequence has both a right view and its calibration; else None."""
         return None
 
@@ -318,3 +316,56 @@ class Sequence(abc.ABC):
             "gt_poses": self.has_poses,
             "gt_mesh": display_path(self.gt_mesh_path),
         }
+
+
+# --------------------------------------------------------------------------- undistortion
+@dataclass
+class Undistorter:
+    """One remap table for frames of ``intrinsics.size``: raw (distorted) -> pinhole, same K.
+
+    Built once per sequence and output size (``Sequence.frame`` caches them).
+    """
+
+    intrinsics: Intrinsics  # with the distortion coefficients, at the output size
+    _maps: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        import cv2
+
+        if not self.intrinsics.has_distortion:
+            raise ValueError("Undistorter needs non-zero distortion coefficients")
+        K = self.intrinsics.K
+        dist = np.asarray(self.intrinsics.dist, np.float64)
+        # float maps: exact nearest-neighbour lookup for depth (fixed-point maps would floor)
+        self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, self.intrinsics.size, cv2.CV_32FC1)
+
+    @property
+    def output_intrinsics(self) -> Intrinsics:
+        """Pinhole intrinsics of the undistorted frames (``dist=None``)."""
+        return self.intrinsics.pinhole
+
+    def image(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, C) raw frame -> undistorted (H, W, C), bilinear; pixels with no source are 0."""
+        import cv2
+
+        self._check(image)
+        out = cv2.remap(image, *self._maps, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return out.reshape(image.shape)  # cv2 drops a trailing channel axis of size 1
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) GT depth (mm, 0 = unknown) -> undistorted, nearest-neighbour (Z is unchanged by the
+        remap: the pixel moves, the 3D point does not); pixels with no source are 0."""
+        import cv2
+
+        self._check(depth)
+        return cv2.remap(depth, *self._maps, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0)
+
+    def _check(self, array: np.ndarray) -> None:
+        if (array.shape[1], array.shape[0]) != self.intrinsics.size:
+            raise ValueError(f"array of {array.shape[1]}x{array.shape[0]} for an undistortion table of "
+                             f"{self.intrinsics.width}x{self.intrinsics.height}")
+
+    def summary(self) -> dict:
+        return {"method": "cv2.initUndistortRectifyMap, new K = calibration K (same size)",
+                "dist": list(self.intrinsics.dist)}

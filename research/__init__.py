@@ -1,0 +1,1 @@
+"""Research on top of recon (not installed): the ablation experiment, oracles, diagnostics. See README.md."""
