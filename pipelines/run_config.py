@@ -79,7 +79,7 @@ class TrackingConfig:
         "against the ray-cast TSDF, PoseNet's motion as the initial guess; icp-prior = the same with a prior "
         "pulling towards PoseNet's motion (--track-prior-*: network depth biases ICP); photo = direct "
         "(photometric) alignment of each frame to the last keyframe with its depth, brightness gain/offset "
-        "and a depth-contrast correction estimated (the default: the best measured, benchmarks/tracking.py)",
+        "and a depth-contrast correction estimated (best in benchmarks/tracking.py)",
         flag="tracking")
     init: Literal["posenet", "motion"] = option(
         "motion", "photo (other methods start from PoseNet): each frame's initial guess: motion = the last tracked motion repeated, PoseNet run "

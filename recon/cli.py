@@ -29,9 +29,39 @@ COMMANDS: dict[str, str] = {
 
 
 def _version() -> str:
-    from recon import __version__
+    """``0.1.0 (commit abc1234)``, ``... modified`` for a dirty checkout; the bare version when
+    recon is not a git checkout (an installed wheel)."""
+    from recon.provenance import git_commit
+    from recon.version import __version__
 
-    return __version__
+    commit = git_commit()
+    if not commit:
+        return __version__
+    return f"{__version__} (commit {commit.split('+')[0][:12]}{', modified' if commit.endswith('+dirty') else ''})"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: the commit is looked up when asked, not on every start."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"recon {_version()}")
+        parser.exit(0)
+
+
+class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds ``(default: X)`` only where it says something: not to a help that already states its
+    default, a required option, a flag (store_true/false) or an option whose default is None."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text.lower() or action.required or action.default in (None, argparse.SUPPRESS)
+                or isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction,
+                                       argparse.BooleanOptionalAction))):
+            return text
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(AF-SfMLearner). Run `recon COMMAND --help` for the options of a command.",
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
-    parser.add_argument("--version", action="version", version=f"recon {_version()}")
+    parser.add_argument("--version", action=_VersionAction, help="print recon's version and git commit, then exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(module_name)
@@ -57,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
             name,
             help=module.HELP,
             description=getattr(module, "DESCRIPTION", module.HELP),
-            formatter_class=getattr(module, "FORMATTER", argparse.ArgumentDefaultsHelpFormatter),
+            formatter_class=getattr(module, "FORMATTER", _DefaultsFormatter),
         )
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show full tracebacks on errors")
