@@ -40,6 +40,7 @@ import torch
 
 from recon import geometry
 from recon.errors import ReconError
+from recon.lock import output_lock
 
 OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png")  # + predict.json
 
@@ -241,6 +242,7 @@ def predict(cfg: PredictConfig) -> dict:
     gaps = seq.gaps()
     timestamps = seq.timestamps()
 
+    lock = output_lock(out, "recon predict").acquire()  # one writer per --out
     start = time.perf_counter()
     outputs = _Outputs(out, n, size, cfg.png)
     try:
@@ -256,6 +258,8 @@ def predict(cfg: PredictConfig) -> dict:
     except BaseException:
         outputs.discard()
         raise
+    finally:
+        lock.release()
 
     settings = {**asdict(cfg), "size": list(size)}
     for key in ("weights", "input", "out", "intrinsics"):

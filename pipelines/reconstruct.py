@@ -131,6 +131,8 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
     import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
 
     with StagedOutput(output_folder(cfg, plan)) as staged:
+        if staged.lock.notice():
+            _say(cfg, "NOTICE: " + staged.lock.notice())
         timer.lap("setup", t_start)
         summary = _run_stages(plan, staged, timer, t_start)
         published = staged.publish()

@@ -29,6 +29,7 @@ import numpy as np
 from pipelines.run_plan import RunPlan
 from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (depth_to_png: re-exported)
 from recon.errors import ReconError
+from recon.lock import FolderLock
 from recon.pointcloud import PixelRays  # noqa: F401  (re-exported; the fusion sink's back-projection)
 
 STAGING_PREFIX = ".recon-partial-"
@@ -130,6 +131,7 @@ class StagedOutput:
 
         self.created = not Path(out).exists()
         self.out = output_folder("--out", out)  # a file, under a file, unwritable: one-line errors
+        self.lock = FolderLock(self.out, "recon run").acquire()  # one writer per --out
         self._clean_stale()
         self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}-{int(time.time() * 1000) % 10**9}"
         self.dir.mkdir()
@@ -173,6 +175,7 @@ class StagedOutput:
 
     def __exit__(self, exc_type, *exc) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)
+        self.lock.release()
         if exc_type is not None and self.created:  # a failed run leaves no folder it made itself
             try:
                 self.out.rmdir()

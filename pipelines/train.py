@@ -73,6 +73,7 @@ from recon.errors import ReconError
 from recon.inference import PRECISION_DTYPES, resolve_precision
 from recon import validate as V
 from recon.io import remove_stale_temps, write_json_atomic
+from recon.lock import FolderLock
 from recon.validate import output_folder
 
 LATEST = "latest.ckpt"
@@ -639,7 +640,6 @@ def _backward_and_step(total: torch.Tensor, opt, scaler, grad_clip: float | None
 
 
 # --------------------------------------------------------------------------- the run
-RUN_LOCK = ".lock"
 
 
 def _provenance(cfg: TrainConfig, resume_step: int | None) -> dict:
@@ -652,14 +652,16 @@ def _provenance(cfg: TrainConfig, resume_step: int | None) -> dict:
 
 
 class _RunFiles:
-    """Rank 0's run folder for one ``train`` call: locked (``_lock_run_dir``), stale temps removed,
+    """Rank 0's run folder for one ``train`` call: locked (``recon.lock.FolderLock``), stale temps removed,
     ``config.yaml`` and ``data.json`` written, ``metrics.jsonl`` truncated to the resumed step (or
     started afresh) and open for appending. ``close`` releases everything."""
 
     def __init__(self, run_dir: Path, cfg: TrainConfig, report: dict, resume_step: int | None):
         output_folder("--out", run_dir)
         self.dir = run_dir
-        self.lock = _lock_run_dir(run_dir)
+        self.lock = FolderLock(run_dir, "recon train").acquire()
+        if self.lock.notice():
+            print("NOTICE: " + self.lock.notice(), file=sys.stderr, flush=True)
         self.metrics = None
         try:
             remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
@@ -686,8 +688,7 @@ class _RunFiles:
         if self.metrics is not None:
             self.metrics.close()
         remove_stale_temps(self.dir)
-        (self.dir / RUN_LOCK).unlink(missing_ok=True)  # while still held (see _lock_run_dir)
-        self.lock.close()  # releases the flock
+        self.lock.release()
 
 
 @dataclass
@@ -953,37 +954,6 @@ def _end_epoch(sess: _Session, plan: StagePlan, optimizers: dict, schedulers: di
         if cfg.checkpoint.per_epoch:
             sess.files.save(f"{plan.name}-epoch{state.epoch:02d}.ckpt", sess.networks, cfg, **extra)
         pos.last_good = sess.files.save(LATEST, sess.networks, cfg, **extra)
-
-
-def _lock_run_dir(run_dir: Path):
-    """An exclusive ``flock`` on ``run_dir/.lock`` for the whole run (released when the process
-    ends, however it ends), so two ``recon train`` never write one run folder. Returns the open
-    lock file; ReconError when another process holds it. The file is removed at the end of the
-    run, before the lock is released; a killed run leaves an unlocked file that the next one reuses."""
-    import fcntl
-
-    path = run_dir / RUN_LOCK
-    while True:
-        f = open(path, "a+")
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.seek(0)
-            holder = f.read().strip() or "?"
-            f.close()
-            raise ReconError(f"{run_dir}: another recon train (pid {holder}) is writing into this run folder; "
-                             "wait for it to end or choose another --out") from None
-        try:
-            if os.fstat(f.fileno()).st_ino == os.stat(path).st_ino:
-                break  # locked the file that is there (not one a finishing run just removed)
-        except FileNotFoundError:
-            pass
-        f.close()
-    f.seek(0)
-    f.truncate()
-    f.write(f"{os.getpid()}\n")
-    f.flush()
-    return f
 
 
 def _finish(result: TrainResult, pos: _Position, t_start: float) -> TrainResult:

@@ -329,7 +329,7 @@ def test_second_training_in_one_run_folder_is_refused(env, tmp_path, capfd):
 
     with open(run / ".lock", "w") as held:  # another live `recon train` holds the run folder
         fcntl.flock(held, fcntl.LOCK_EX)
-        held.write("4242\n")
+        held.write("4242 recon train\n")
         held.flush()
         code = main(tiny_train(env, "stages.0.max_steps=1", "--out", str(run)))
     err = capfd.readouterr().err

@@ -27,6 +27,7 @@ from typing import Iterator, Literal, get_args
 import numpy as np
 
 from recon.errors import ReconError
+from recon.lock import output_lock
 
 Scene = Literal["abdomen", "colon"]
 LightingName = Literal["constant", "endoscope", "severe", "wet"]
@@ -200,8 +201,17 @@ class SyntheticScene:
         (``RenderedFrame.radiance``/``specular``/``exposure``; the images are the same either way)."""
         from tqdm import tqdm
 
-        from recon.synth.render import (AE_JITTER, AE_RATE, LIGHTINGS, Renderer, exposure_for, median_level,
-                                        optical_blur, sensor, tone_map)
+        from recon.synth.render import (
+            AE_JITTER,
+            AE_RATE,
+            LIGHTINGS,
+            Renderer,
+            exposure_for,
+            median_level,
+            optical_blur,
+            sensor,
+            tone_map,
+        )
         from recon.synth.texture import PALETTES, SolidTexture
 
         cfg = self.cfg
@@ -332,8 +342,11 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
     dests = [d for d in (video_dir, tree_dir) if d is not None]
     for d in dests:
         _prepare_destination(d, overwrite)
+    locks = [output_lock(d, "recon synth") for d in dests]  # one writer per destination
     tmps: dict[Path, Path] = {}
     try:
+        for lock in locks:
+            lock.acquire()
         for d in dests:
             d.parent.mkdir(parents=True, exist_ok=True)
             tmps[d] = Path(tempfile.mkdtemp(prefix=f".{d.name}.tmp-", dir=d.parent))
@@ -370,4 +383,6 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
         for tmp in tmps.values():
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+        for lock in locks:
+            lock.release()
     return out_dir
