@@ -36,7 +36,6 @@ Outputs: ``DEPTH_JSON_KEYS``, ``POSE_JSON_KEYS``, ``POINTCLOUD_JSON_KEYS`` and
 from __future__ import annotations
 
 import json
-
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Iterator
@@ -45,13 +44,27 @@ import numpy as np
 
 from recon import metrics as M
 from recon.errors import ReconError
-from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, SNIPPET_TRACK_LENGTH, DepthEvaluator,
-                              DepthProtocol, PoseEvalResult, SurfaceEvalResult, pose_metrics, surface_metrics)
+from recon.evaluation import (
+    DEFAULT_CROP_MARGIN_MM,
+    DEFAULT_SURFACE_SAMPLES,
+    SNIPPET_TRACK_LENGTH,
+    DepthEvaluator,
+    DepthProtocol,
+    PoseEvalResult,
+    SurfaceEvalResult,
+    pose_metrics,
+    surface_metrics,
+)
 from recon.plots import draw_trajectories, write_png
 from recon.stats import ci95, paired_tests
-from recon.trajectory import (DEFAULT_MAX_DIFF_S, NOMINAL_FPS, Trajectory, associate, check_poses, frame_timestamps,
-                              read_trajectory)
-
+from recon.trajectory import (
+    DEFAULT_MAX_DIFF_S,
+    Trajectory,
+    associate,
+    check_poses,
+    read_trajectory,
+    sequence_timestamps,
+)
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
                    "warnings", "protocol", "compare", "settings")
@@ -90,11 +103,12 @@ class DepthEvalConfig:
 class PoseEvalConfig:
     pred: str  # predicted trajectory
     gt: str  # GT trajectory or sequence spec
-    snippet: int = SNIPPET_TRACK_LENGTH  # positions per full window of the snippet metrics (the reference's track_length)
+    snippet: int | None = None  # positions per full window of the snippet metrics; None: the reference's track_length (5)
     relative: bool = False  # pred is relative motions (recon predict's poses.npy)
     gt_relative: bool = False  # GT array is relative motions (the reference's / export-gt's pose export)
     t_max_diff: float = DEFAULT_MAX_DIFF_S  # association by timestamp: max difference, seconds (evo's default)
-    fps: float = NOMINAL_FPS  # clock of a sequence's GT frames (frame i at i / fps s)
+    fps: float | None = None  # clock of a sequence's GT frames; None: the sequence's own (recon.trajectory.sequence_timestamps)
+    allow_subset: bool = False  # accept an association that pairs fewer than MIN_ASSOCIATED of the poses
     plot: str | None = None  # write a PNG of the aligned trajectories here
     data_root: str | None = None
 
@@ -434,7 +448,7 @@ class _LoadedTrajectory:
 
 
 def load_trajectory(spec: str | Path, relative: bool = False, data_root: str | None = None,
-                    fps: float = NOMINAL_FPS) -> _LoadedTrajectory:
+                    fps: float | None = None) -> _LoadedTrajectory:
     """Camera-to-world poses (N, 4, 4) mm from any supported trajectory input (see module doc),
     with timestamps in seconds where known."""
     path = Path(spec)
@@ -451,13 +465,13 @@ def load_trajectory(spec: str | Path, relative: bool = False, data_root: str | N
     return _LoadedTrajectory(t, t.timestamps is not None)
 
 
-def _sequence_trajectory(spec: str, data_root: str | None, fps: float, why: str) -> _LoadedTrajectory:
+def _sequence_trajectory(spec: str, data_root: str | None, fps: float | None, why: str) -> _LoadedTrajectory:
     seq = _open_sequence(spec, data_root)
     if not seq.has_poses:
         raise ReconError(f"{spec}: {why}")
     T = check_poses(seq.poses(), spec)
-    # frame-number clock, as `recon run` and export-gt time frames (a missing frame leaves a gap)
-    return _LoadedTrajectory(Trajectory(T, frame_timestamps(seq.frame_steps(), fps), spec), False)
+    # the sequence's clock, as `recon run` and export-gt time its frames
+    return _LoadedTrajectory(Trajectory(T, sequence_timestamps(seq, fps=fps)[0], spec), False)
 
 
 def pair_trajectories(pred: _LoadedTrajectory, gt: _LoadedTrajectory, max_diff: float) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -482,6 +496,21 @@ def pair_trajectories(pred: _LoadedTrajectory, gt: _LoadedTrajectory, max_diff: 
     return p.T_world_cam, g.T_world_cam, info
 
 
+MIN_ASSOCIATED = 0.9  # share of the longer trajectory's poses an evaluation must pair (else refused)
+
+
+def check_association(info: dict, pred: str, gt: str, allow_subset: bool) -> None:
+    """ReconError naming both files and the counts when fewer than ``MIN_ASSOCIATED`` of the longer
+    trajectory's poses were paired (a clock or frame-rate mismatch evaluates a silent subset),
+    unless ``allow_subset``."""
+    longer = max(info["n_pred"], info["n_gt"])
+    if allow_subset or info["n_matched"] >= MIN_ASSOCIATED * longer:
+        return
+    raise ReconError(f"{pred} ({info['n_pred']} poses) and {gt} ({info['n_gt']} poses): only {info['n_matched']} "
+                     f"associated ({info['method']}); check that both use one clock (the same fps), or pass "
+                     "--allow-subset to evaluate the associated poses alone")
+
+
 def evaluate_pose(cfg: PoseEvalConfig) -> dict:
     """Ego-motion evaluation (``recon.evaluation.pose_metrics``). Returns exactly ``POSE_JSON_KEYS``:
     the fields of ``PoseEvalResult`` (``ate_sim3``, ``sim3_scale``, ``ate_snippet`` (+ ``_std``,
@@ -492,9 +521,11 @@ def evaluate_pose(cfg: PoseEvalConfig) -> dict:
     """
     from recon import validate as V
 
-    V.at_least("--snippet", cfg.snippet, 2)
+    if cfg.snippet is not None:
+        V.at_least("--snippet", cfg.snippet, 2)
     V.positive("--t-max-diff", cfg.t_max_diff, unit="s")
-    V.positive("--fps", cfg.fps)
+    if cfg.fps is not None:
+        V.positive("--fps", cfg.fps)
     if cfg.plot:
         V.writable_file("--plot", cfg.plot, (".png", ".jpg", ".jpeg"), example="trajectory.png")
     pred = load_trajectory(cfg.pred, cfg.relative, cfg.data_root, cfg.fps)
@@ -502,7 +533,11 @@ def evaluate_pose(cfg: PoseEvalConfig) -> dict:
     P, G, info = pair_trajectories(pred, gt, cfg.t_max_diff)
     if len(G) < 3:
         raise ReconError(f"{cfg.gt}: {len(G)} poses; the pose evaluation needs at least 3")
-    res = pose_metrics(P, G, cfg.snippet)
+    check_association(info, cfg.pred, cfg.gt, cfg.allow_subset)
+    if cfg.snippet is not None and cfg.snippet > len(G):  # the default's windows shorten, as the reference's do
+        raise ReconError(f"--snippet {cfg.snippet}: longer than the {len(G)} associated poses; use --snippet "
+                         f"{min(SNIPPET_TRACK_LENGTH, len(G))} or longer trajectories")
+    res = pose_metrics(P, G, cfg.snippet or SNIPPET_TRACK_LENGTH)
     plot = None
     if cfg.plot:
         from recon.io import write_atomic
@@ -534,7 +569,7 @@ def _skipped_motions_notice(skipped: list[dict], total: int, why: str) -> list[s
             "spans more than one frame"]
 
 
-def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress: bool, undistort: bool = True) -> dict:
+def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, progress: bool, undistort: bool = True) -> dict:
     """Depth stack, motions between consecutive frame numbers and the TUM poses of a sequence."""
     from tqdm import tqdm
 
@@ -554,7 +589,7 @@ def _export_sequence(sequence: str, data_root, poses: bool, fps: float, progress
         skipped = [{"from": a, "to": b} for a, b in seq.gaps()]
         out.update(motions=motions_from_trajectory(T)[keep],
                    motion_frames=np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2),
-                   skipped=skipped, T=T, timestamps=frame_timestamps(seq.frame_steps(), fps),
+                   skipped=skipped, T=T, timestamps=sequence_timestamps(seq, fps=fps)[0],
                    notices=_skipped_motions_notice(skipped, len(ids) - 1, "a frame is missing between them"))
     return out
 
@@ -600,7 +635,7 @@ def _export_split(split: str, data_root, poses: bool, progress: bool, undistort:
     return out
 
 
-def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: float = NOMINAL_FPS,
+def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: float | None = None,
               data_root: str | None = None, progress: bool = True, split: str | None = None,
               undistort: bool = True) -> dict:
     """Write GT in the reference's layout: of a ``sequence``, or of exactly the lines of a ``split`` file.

@@ -212,14 +212,9 @@ def _sources(cfg: RunConfig, seq) -> tuple[str, str, str | None, list[str]]:
 
 
 def _timestamps(cfg: RunConfig, seq, n: int) -> tuple[np.ndarray, str]:
-    own = seq.timestamps() if hasattr(seq, "timestamps") else None
-    if own is not None and len(own) >= n:
-        return np.asarray(own[:n], np.float64), "the sequence's own timestamps"
-    from recon.trajectory import NOMINAL_FPS, frame_timestamps
+    from recon.trajectory import sequence_timestamps
 
-    fps = float(cfg.fps or getattr(seq, "fps", None) or NOMINAL_FPS)
-    # by frame number, so a missing frame leaves a gap in time too (TUM association with GT)
-    return frame_timestamps(seq.frame_steps(n), fps), f"frame number / {fps:g} fps"
+    return sequence_timestamps(seq, n, cfg.fps)
 
 
 def _gap_notices(seq, n: int, pose_source: str) -> list[str]:

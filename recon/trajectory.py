@@ -27,7 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from recon.errors import ReconError
-from recon.geometry import chain_relative_poses_np, matrix_to_quaternion_xyzw_np, quaternion_xyzw_to_matrix_np
+from recon.geometry import (
+    chain_relative_poses_np,
+    matrix_to_quaternion_xyzw_np,
+    quaternion_xyzw_to_matrix_np,
+)
 from recon.io import write_text_atomic
 
 MM_PER_M = 1000.0
@@ -77,6 +81,20 @@ def frame_timestamps(frame_indices, fps: float = NOMINAL_FPS) -> np.ndarray:
     if not fps > 0:
         raise ReconError(f"--fps {fps}: must be positive")
     return np.asarray(frame_indices, dtype=np.float64) / float(fps)
+
+
+def sequence_timestamps(seq, n: int | None = None, fps: float | None = None) -> tuple[np.ndarray, str]:
+    """The one clock of a sequence's frames, (n,) seconds and where it came from: the sequence's own
+    timestamps (a video's) where it has them for every frame, else frame number / fps, with fps the
+    caller's, else the sequence's own (``seq.fps``: a video's, a synthetic tree's), else
+    ``NOMINAL_FPS``. By frame number, so a missing frame leaves a gap in time too. ``recon run``,
+    ``export-gt`` and ``eval-pose`` all time frames with it, so their TUM files associate."""
+    n = len(seq) if n is None else int(n)
+    own = seq.timestamps() if hasattr(seq, "timestamps") else None
+    if own is not None and len(own) >= n:
+        return np.asarray(own[:n], np.float64), "the sequence's own timestamps"
+    rate = float(fps or getattr(seq, "fps", None) or NOMINAL_FPS)
+    return frame_timestamps(seq.frame_steps(n), rate), f"frame number / {rate:g} fps"
 
 
 # --------------------------------------------------------------------------- TUM / KITTI text

@@ -65,8 +65,8 @@ def pred_kind(args) -> str:
 def run(args) -> int:
     from pipelines.evaluate import DepthEvalConfig, evaluate_depth, markdown_table
     from recon.io import write_json_atomic
-    from recon.validate import writable_file
     from recon.metrics import DEPTH_METRICS
+    from recon.validate import writable_file
 
     if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
         writable_file("--json", args.json)

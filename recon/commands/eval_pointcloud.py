@@ -69,11 +69,15 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from pipelines.evaluate import PointCloudEvalConfig, evaluate_pointcloud, markdown_table
+    from pipelines.evaluate import (
+        PointCloudEvalConfig,
+        evaluate_pointcloud,
+        markdown_table,
+    )
     from recon.commands.eval_depth import pred_kind
     from recon.io import write_json_atomic
-    from recon.validate import writable_file
     from recon.metrics import CLOUD_METRICS, POINTCLOUD_METRICS
+    from recon.validate import writable_file
 
     if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
         writable_file("--json", args.json)

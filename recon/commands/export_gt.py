@@ -30,7 +30,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--poses", action="store_true",
                         help="also write relative GT poses to <out stem>_poses.npz (and, for --sequence, a TUM "
                              "trajectory to <out stem>_trajectory.txt)")
-    parser.add_argument("--fps", type=float, default=NOMINAL_FPS, help=f"frame rate of the TUM timestamps (default {NOMINAL_FPS:g})")
+    parser.add_argument("--fps", type=float, default=None,
+                        help=f"frame rate of the TUM timestamps (default: the sequence's own: a video's, a synthetic "
+                             f"tree's, else {NOMINAL_FPS:g}; the clock recon run uses)")
     parser.add_argument("--data-root", help="data root for sequence specs and split folders (default $RECON_DATA, else ./data)")
     parser.add_argument("--no-undistort", dest="undistort", action="store_false", default=argparse.SUPPRESS,
                         help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "

@@ -207,6 +207,9 @@ def _finish(seq, root: Path) -> None:
             seq.generator = json.loads(meta.read_text())
         except ValueError:
             raise ReconError(f"{meta}: malformed JSON; regenerate the sequence with `recon synth`") from None
+        fps = seq.generator.get("fps") if isinstance(seq.generator, dict) else None
+        if isinstance(fps, (int, float)) and fps > 0:
+            seq.fps = float(fps)  # the frame rate its video was written at (recon synth): one clock for both
 
 
 # --------------------------------------------------------------------------- extracted layout

@@ -28,6 +28,7 @@ import numpy as np
 
 from recon.errors import ReconError
 from recon.lock import output_lock
+from recon.synth.writer import VIDEO_FPS
 
 Scene = Literal["abdomen", "colon"]
 LightingName = Literal["constant", "endoscope", "severe", "wet"]
@@ -276,7 +277,7 @@ def _write_tree_files(root: Path, cfg: SynthConfig, synthetic: SyntheticScene, s
     write_calibration(root / "endoscope_calibration.yaml", K, STEREO_BASELINE_MM)
     write_mesh_ply(root / "gt_mesh.ply", synthetic.mesh)
     trans, rot = motion_per_frame(synthetic.poses)
-    meta = {"generator": "recon.synth", "version": GENERATOR_VERSION, "scene": cfg.scene,
+    meta = {"generator": "recon.synth", "version": GENERATOR_VERSION, "fps": VIDEO_FPS, "scene": cfg.scene,
             "lighting": cfg.lighting, "seed": int(cfg.seed), "frames": int(cfg.frames),
             "width": int(cfg.width), "height": int(cfg.height), "K": K.tolist(), "layout": cfg.layout,
             "units": "mm", "world_frame": "first left camera (OpenCV axes)",
