@@ -3,20 +3,27 @@
     import recon
     depth = recon.predict_depth(image)                         # see recon.api
     summary = recon.reconstruct("clip.mp4", intrinsics="K.txt")
+
+``predict_depth`` and ``reconstruct`` are ``recon.api``'s functions, imported on first use so
+that ``import recon`` stays light (``help(recon.predict_depth)`` shows their own signature and
+docstring).
 """
 
-from recon.version import __version__  # noqa: F401
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from recon.version import __version__
+
+__all__ = ["__version__", "predict_depth", "reconstruct"]
+
+if TYPE_CHECKING:  # for IDEs and type checkers: the real signatures
+    from recon.api import predict_depth, reconstruct
 
 
-def predict_depth(*args, **kwargs):
-    """See ``recon.api.predict_depth`` (imported on first use: ``import recon`` stays light)."""
-    from recon.api import predict_depth as _f
+def __getattr__(name: str):
+    if name in ("predict_depth", "reconstruct"):
+        from recon import api
 
-    return _f(*args, **kwargs)
-
-
-def reconstruct(*args, **kwargs):
-    """See ``recon.api.reconstruct``."""
-    from recon.api import reconstruct as _f
-
-    return _f(*args, **kwargs)
+        return getattr(api, name)
+    raise AttributeError(f"module 'recon' has no attribute {name!r}")

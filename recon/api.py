@@ -38,11 +38,31 @@ def _default_weights() -> str:
     return str(DEMO_WEIGHTS)
 
 
+def as_unit_rgb(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8, uint16 or float in [0, 1] -> float32 in [0, 1]. A float image that looks
+    like 0-255 (its maximum above 1.5) is refused rather than clipped to white."""
+    a = np.asarray(image)
+    if a.dtype == np.uint8:
+        return a.astype(np.float32) / 255.0
+    if a.dtype == np.uint16:
+        return a.astype(np.float32) / 65535.0
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ReconError(f"image of dtype {a.dtype}: pass uint8 RGB or float RGB in [0, 1]")
+    a = a.astype(np.float32)
+    if not np.isfinite(a).all():
+        raise ReconError("image has NaN/inf pixels: pass finite RGB values")
+    top = float(a.max()) if a.size else 0.0
+    if top > 1.5:
+        raise ReconError(f"float image with values up to {top:g}: it looks like 0-255; pass image / 255 "
+                         "(float RGB in [0, 1]) or the uint8 image")
+    return np.clip(a, 0.0, 1.0)
+
+
 def predict_depth(image: np.ndarray, weights: str | Path | None = None, scale: float | None = None,
                   device: str = "auto", precision: str = "auto") -> np.ndarray:
     """DepthNet's depth for one RGB image, at the image's own size.
 
-    image: (H, W, 3) RGB, uint8 or float in [0, 1]. The image is resized to the size the weights
+    image: (H, W, 3) RGB, uint8 or float in [0, 1] (a float image in 0-255 is refused). The image is resized to the size the weights
     were trained at; the network's disparity is resized back to (H, W) bilinearly and then
     inverted (the reference's order). Returns (H, W) float32 depth in network units (up to
     scale, within the network's range 0.1-150), or in mm when ``scale`` (network units -> mm,
@@ -57,7 +77,7 @@ def predict_depth(image: np.ndarray, weights: str | Path | None = None, scale: f
     a = np.asarray(image)
     if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 2 or a.shape[1] < 2:
         raise ReconError(f"image of shape {a.shape}: expected an (H, W, 3) RGB image")
-    a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else np.clip(a.astype(np.float32), 0.0, 1.0)
+    a = as_unit_rgb(a)
     loaded, predictor = _predictor(str(weights or _default_weights()), device, precision)
     W, H = loaded.input_size
     x = torch.from_numpy(np.ascontiguousarray(resize_image(a, (W, H)))).permute(2, 0, 1)[None].contiguous()
