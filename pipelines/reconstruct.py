@@ -21,7 +21,8 @@ Outputs in ``out`` (default ``outputs/<sequence name>``): ``mesh.ply``, ``points
 ``depth/%06d.png`` (uint16 in steps of ``summary.units.depth_png_unit``: 0.01 mm, or 1e-4
 relative units; 0 = unknown), ``depth.npz`` (``depth`` (M, H, W) float32 in the run's units,
 ``frames`` (M,)), ``config.yaml`` (the settings; ``recon run --config`` re-runs them),
-``summary.json`` and ``recording.rrd``.
+``summary.json``, ``mask.png`` (the field of view at the working size: 255 = valid, 0 = masked,
+no depth there) and ``recording.rrd``.
 """
 
 from __future__ import annotations
@@ -91,6 +92,8 @@ class RunSummary:
     notices: list[str] = field(default_factory=list)
     tracking: dict = field(default_factory=dict)  # recon.tracking.ModelTracker.summary(); {"method": "none"} off
     compile: dict = field(default_factory=dict)  # --compile: {"seconds": compiling (inside depth/pose), "error"}
+    fov: dict = field(default_factory=dict)  # the field of view (--mask): mode, source, shape, masked shares
+    view: dict = field(default_factory=dict)  # native frame -> working size: fit, crop box, size, K_working
     outputs: dict[str, str] = field(default_factory=dict)  # name -> path relative to the working folder
     mesh: Any = None  # recon.fusion.Mesh (vertices, faces, colors), not serialised
 
@@ -241,6 +244,7 @@ def _feed_sinks(sinks: _Sinks, est, tracking: dict | None, timer: StageTimer) ->
 
 def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer):
     """Extract the surface and write the outputs into ``staged``: (mesh, cloud, metrics)."""
+    from recon.fov import write_mask_png
     from recon.pointcloud import write_ply
 
     t = timer.start()
@@ -251,6 +255,7 @@ def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer):
     write_ply(staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=comments)
     sinks.trajectory.finish(staged.path("trajectory.txt"), plan.scale.units.metric)
     sinks.depth.finish(staged.path("depth.npz"))
+    write_mask_png(staged.path("mask.png"), plan.mask if plan.mask is not None else np.ones(plan.size[::-1], bool))
     t = timer.lap("writing", t)
     metrics = sinks.evaluation.finish(mesh, sinks.trajectory) if sinks.evaluation is not None else {}
     t = timer.lap("evaluation", t)
@@ -307,7 +312,24 @@ def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, time
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
         provenance=provenance(weights.path, weights.sha256()) if weights is not None else provenance(),
         settings=_relative_paths(to_dict(plan.cfg)), notices=list(plan.notices), mesh=mesh,
-        compile=_compile_info(plan.predictor))
+        compile=_compile_info(plan.predictor), fov=_fov_info(plan), view=_view_info(plan))
+
+
+def _fov_info(plan: RunPlan) -> dict:
+    """``summary.json["fov"]``: --mask mode, how the field of view was found, and the share of the
+    view masked at the native size and at the working size (``mask.png``)."""
+    if plan.fov is None:
+        return {}
+    working = 0.0 if plan.mask is None else float(1.0 - plan.mask.mean())
+    return {"mode": plan.cfg.mask if plan.cfg.mask in ("auto", "none") else "file", **plan.fov.summary(),
+            "masked_share_working": round(working, 6), "mask_png": "mask.png"}
+
+
+def _view_info(plan: RunPlan) -> dict:
+    """``summary.json["view"]``: how native frames became the working images, and K_working."""
+    if plan.view is None:
+        return {}
+    return {**plan.view.summary(), "K_working": plan.K.tolist()}
 
 
 def _compile_info(predictor) -> dict:

@@ -85,6 +85,38 @@ class RunPlan:
     scale: ScalePlan
     max_depth: float  # run units
     notices: tuple[str, ...] = ()
+    fov: Any | None = None  # recon.fov.FieldOfView at the frames' native size (--mask)
+    view: Any | None = None  # recon.data.intrinsics.WorkingView: native frame -> working size
+    mask: np.ndarray | None = None  # (H, W) bool at the working size, True = valid; None: every pixel valid
+
+    def frame(self, i: int, with_depth: bool = True):
+        """Frame ``i`` at the working size (``recon.data.types.Frame``): cut to the working view's box
+        and resized, GT depth set to 0 (unknown) outside the field of view."""
+        if self.view is None or self.view.is_whole_frame:
+            f = self.seq.frame(i, size=self.size, with_depth=with_depth)
+        else:
+            f = self.seq.frame(i, with_depth=with_depth)
+            K = self.view.intrinsics(f.intrinsics) if f.intrinsics is not None else None
+            f = dataclasses.replace(f, image=self.view.image(f.image), intrinsics=K,
+                                    depth=self.view.depth(f.depth) if f.depth is not None else None)
+        if self.mask is not None and f.depth is not None:
+            f = dataclasses.replace(f, depth=masked(f.depth, self.mask))
+        return f
+
+    def gt_depth_native(self, i: int) -> np.ndarray | None:
+        """GT depth (h, w) mm of frame ``i`` at its native resolution inside the working view's box
+        (the GT the depth metrics use), 0 outside the field of view; None without GT."""
+        d = self.seq.gt_depth(i)
+        if d is None or self.view is None or (self.view.is_whole_frame and self.mask is None):
+            return d
+        if (d.shape[1], d.shape[0]) != tuple(self.view.frame_size):  # GT at another size than the frames
+            from recon.data.images import resize_depth
+
+            d = resize_depth(d, self.view.frame_size)
+        d = self.view.cut(d, 0)
+        if self.fov is not None and not self.fov.all_valid:
+            d = masked(d, self.view.cut(self.fov.mask, False))
+        return d
 
     @property
     def uses_net(self) -> bool:
@@ -143,6 +175,14 @@ class RunPlan:
 
     def runs_depth_on(self, i: int) -> bool:
         return self.need_net_depth and (self.is_keyframe(i) or not self.cfg.depth_on_keyframes_only)
+
+
+def masked(depth: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """(H, W) depth with 0 (unknown) where the (H, W) bool ``mask`` is False; a new array (the
+    input itself when ``mask`` is None)."""
+    if mask is None:
+        return depth
+    return np.where(mask, depth, np.zeros((), depth.dtype))
 
 
 def validate(cfg: RunConfig) -> None:
@@ -258,17 +298,50 @@ def make_plan(cfg: RunConfig) -> RunPlan:
         size = weights.input_size
     else:
         size = tuple(seq.intrinsics.size)
-    K = seq.intrinsics.scaled(*size).K if tuple(size) != tuple(seq.intrinsics.size) else seq.intrinsics.K
+    fov, view, K, mask = working_camera(cfg, seq, n, size)
+    notices += view_notices(fov, view)
     timestamps, ts_source = _timestamps(cfg, seq, n)
-    plan = RunPlan(cfg=cfg, seq=seq, name=str(seq.name), frames=n, size=size, K=K, timestamps=timestamps,
-                   timestamps_source=ts_source, depth_source=depth_source, pose_source=pose_source,
-                   weights=weights, predictor=predictor, scale=ScalePlan("oracle", MM, 1.0),
-                   max_depth=METRIC_MAX_DEPTH_MM, notices=tuple(notices))
+    plan = RunPlan(cfg=cfg, seq=seq, name=str(seq.name), frames=n, size=tuple(view.size), K=K,
+                   timestamps=timestamps, timestamps_source=ts_source, depth_source=depth_source,
+                   pose_source=pose_source, weights=weights, predictor=predictor, scale=ScalePlan("oracle", MM, 1.0),
+                   max_depth=METRIC_MAX_DEPTH_MM, notices=tuple(notices), fov=fov, view=view, mask=mask)
     scale, more = resolve_scale(plan)
     max_depth = cfg.fusion.max_depth
     if max_depth is None:
         max_depth = METRIC_MAX_DEPTH_MM if scale.units.metric else float("inf")
     return dataclasses.replace(plan, scale=scale, max_depth=float(max_depth), notices=plan.notices + tuple(more))
+
+
+# --------------------------------------------------------------------------- field of view, working view
+def working_camera(cfg: RunConfig, seq, n: int, size: tuple[int, int]):
+    """(field of view at the native size, working view, K_working (3, 3), working mask or None):
+    the one place a run decides which pixels it uses and its working camera.
+
+    ``--mask`` gives the field of view (``recon.fov.resolve_fov``); ``working_view`` the box of the
+    frame that becomes the ``size`` working image (crop to the working aspect, centred on the field
+    of view, or ``--fit pad``); ``WorkingView.intrinsics`` the camera. The mask is None when every
+    working pixel is valid (no border, no overlay, no padding)."""
+    from recon.data.intrinsics import working_view
+    from recon.fov import resolve_fov
+
+    fov = resolve_fov(cfg.mask, seq, n)
+    native = seq.intrinsics
+    view = working_view(tuple(native.size), size, fov.box, fit=cfg.fit)
+    if view.is_whole_frame and tuple(size) == tuple(native.size):
+        K = native.K
+    else:
+        K = view.intrinsics(native).K
+    mask = view.mask(fov.mask)
+    return fov, view, K, (None if mask.all() else mask)
+
+
+def view_notices(fov, view) -> list[str]:
+    """What the run states about its field of view and working view (CLI notices, summary)."""
+    out = [f"field of view (--mask): {fov.describe()}"] if not fov.all_valid or fov.shape == "file" else []
+    if not view.is_whole_frame:
+        out.append(view.describe() + ": the frame's aspect differs from the working size's, so it is "
+                   f"{'cropped' if view.fit == 'crop' else 'padded'} instead of squashed")
+    return out
 
 
 # --------------------------------------------------------------------------- scale
@@ -329,14 +402,15 @@ def resolve_scale(plan: RunPlan) -> tuple[ScalePlan, list[str]]:
 def _net_depth(plan: RunPlan, index: int) -> np.ndarray:
     import torch
 
-    frame = plan.seq.frame(index, size=plan.size, with_depth=False)
+    frame = plan.frame(index, with_depth=False)
     images = torch.from_numpy(frame.image).permute(2, 0, 1)[None].contiguous()
     return plan.predictor.depth(images)[0, 0].cpu().numpy()
 
 
 def _relative_scale(plan: RunPlan) -> ScalePlan:
     d = _net_depth(plan, 0)
-    valid = d[np.isfinite(d) & (d > 0)]
+    inside = plan.mask if plan.mask is not None else True
+    valid = d[np.isfinite(d) & (d > 0) & inside]
     if not valid.size:
         raise ReconError(f"{plan.name} frame 0: the network predicted no valid depth; check the weights")
     median = float(np.median(valid))

@@ -34,7 +34,7 @@ from recon.pointcloud import PixelRays  # noqa: F401  (re-exported; the fusion s
 STAGING_PREFIX = ".recon-partial-"
 # Everything a run may publish: a re-run into the same folder removes what it does not write again.
 OUTPUT_NAMES = ("depth.npz", "points.ply", "trajectory.txt", "recording.rrd", "mesh.ply", "config.yaml",
-                "summary.json")
+                "summary.json", "mask.png")
 OUTPUT_DIRS = ("depth",)
 
 
@@ -404,6 +404,8 @@ class RecordingSink:
         self.viz, self.plan, self.cfg = viz, plan, plan.cfg.recording
         self.rec = viz.open_recording(path, spawn=self.cfg.spawn, application_id="recon")
         viz.log_pinhole(self.rec, plan.K, plan.size)
+        if plan.mask is not None:
+            viz.log_mask(self.rec, plan.mask)
         self.units_per_metre = 1000.0 if plan.scale.units.metric else 1.0
         self.logged = 0
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
@@ -489,7 +491,7 @@ class EvaluationSink:
         from recon.pointcloud import VoxelCloudAccumulator, depth_to_world_points
 
         if est.net_depth is not None and self.plan.seq.has_depth:
-            native = self.plan.seq.gt_depth(est.index)  # the GT at its own size
+            native = self.plan.gt_depth_native(est.index)  # the GT at its own size (working box, field of view)
             self.depth.add(est.index, est.net_depth, native)
         if self.gt_T is not None:
             self.gt_T[est.index] = est.gt_T_world_cam

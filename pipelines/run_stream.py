@@ -18,7 +18,7 @@ from typing import Iterator
 
 import numpy as np
 
-from pipelines.run_plan import RunPlan
+from pipelines.run_plan import RunPlan, masked
 from recon.errors import ReconError
 from recon.evaluation import median_ratio  # the evaluated pixels of the depth protocol
 
@@ -27,11 +27,11 @@ from recon.evaluation import median_ratio  # the evaluated pixels of the depth p
 class FrameEstimate:
     """One frame's estimates, in the run's units (``plan.scale.units``).
 
-    image: (H, W, 3) float32 RGB [0, 1] at the working size; depth: (H, W) float32 (0 = unknown)
-    or None when no depth was estimated for this frame; T_world_cam: (4, 4) camera-to-world (None
+    image: (H, W, 3) float32 RGB [0, 1] at the working size; depth: (H, W) float32 (0 = unknown,
+    also everywhere outside the field of view ``plan.mask``: never fused, tracked or written) or None when no depth was estimated for this frame; T_world_cam: (4, 4) camera-to-world (None
     out of ``estimate_frames`` when PoseNet runs on demand: the tracker sets it);
     factor: network units -> run units used for this frame's depth (None without network depth);
-    net_depth: (H, W) network units; gt_depth: (H, W) mm; gt_T_world_cam: (4, 4) mm;
+    net_depth: (H, W) network units (unmasked); gt_depth: (H, W) mm (0 outside the field of view); gt_T_world_cam: (4, 4) mm;
     source_image: the previous frame's image (for the appearance outputs), None for frame 0.
     """
 
@@ -172,7 +172,7 @@ def read_chunks(plan: RunPlan) -> Iterator[tuple[list[int], list, "torch.Tensor"
     step = plan.cfg.batch_size
     for c0 in range(0, plan.frames, step):
         idx = list(range(c0, min(plan.frames, c0 + step)))
-        frames = [plan.seq.frame(i, size=plan.size, with_depth=plan.need_gt_depth) for i in idx]
+        frames = [plan.frame(i, with_depth=plan.need_gt_depth) for i in idx]
         images = torch.from_numpy(np.stack([f.image for f in frames])).permute(0, 3, 1, 2).contiguous()
         yield idx, frames, images
 
@@ -265,9 +265,9 @@ def estimate_frames(plan: RunPlan, timer=None, factor_log: list[float] | None = 
         for j, f in enumerate(frames):
             nd = net_depth.get(j)
             if plan.depth_source == "gt":
-                depth = f.depth.astype(np.float32)
+                depth = f.depth.astype(np.float32)  # already 0 outside the field of view (``RunPlan.frame``)
             else:
-                depth = (nd * factors[j]).astype(np.float32) if nd is not None else None
+                depth = masked((nd * factors[j]).astype(np.float32), plan.mask) if nd is not None else None
             yield FrameEstimate(index=idx[j], timestamp=float(plan.timestamps[idx[j]]), image=f.image,
                                 T_world_cam=T_world[j], is_keyframe=plan.is_keyframe(idx[j]), depth=depth,
                                 factor=factors[j], net_depth=nd, gt_depth=f.depth, gt_T_world_cam=f.T_world_cam,

@@ -6,6 +6,7 @@ RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline
 * ``world/trajectory``             LineStrips3D, camera centres so far
 * ``world/camera``                 Transform3D (camera-to-world, rotation as a 3x3 matrix) + Pinhole (K, RDF; static)
 * ``world/camera/image``           EncodedImage (JPEG), the current frame
+* ``world/camera/mask``            SegmentationImage (static), the field of view at the working size: 1 = valid
 * ``world/camera/depth``           DepthImage, uint16 steps of the run's depth unit (``meter`` set to match): the depth PNG's pixels
 * ``world/points/kf_NNNNNN``       Points3D, each keyframe's downsampled cloud (so the cloud grows)
 * ``world/mesh``                   Mesh3D, the final TSDF surface with vertex colours
@@ -79,6 +80,17 @@ def log_pinhole(rec: rr.RecordingStream, K: np.ndarray, size: tuple[int, int]) -
     rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(K, np.float64)[:3, :3],
                                        resolution=[int(size[0]), int(size[1])], camera_xyz=rr.ViewCoordinates.RDF),
             static=True)
+
+
+def log_mask(rec: rr.RecordingStream, mask: np.ndarray) -> None:
+    """The run's field of view at ``world/camera/mask``, static: (H, W) bool at the working size,
+    True = valid, as a segmentation image (1 = field of view, 0 = masked)."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be (H, W), got {mask.shape}")
+    rec.log("world/camera/mask", rr.SegmentationImage(mask.astype(np.uint8)), static=True)
+    rec.log("world/camera/mask", rr.AnnotationContext([(0, "masked", (0, 0, 0, 160)),
+                                                        (1, "field of view", (0, 0, 0, 0))]), static=True)
 
 
 def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, image: np.ndarray | None = None,

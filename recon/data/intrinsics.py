@@ -357,3 +357,119 @@ class Undistorter:
     def summary(self) -> dict:
         return {"method": "cv2.initUndistortRectifyMap, new K = calibration K (same size)",
                 "dist": list(self.intrinsics.dist)}
+
+
+# --------------------------------------------------------------------------- working view
+FitMode = str  # "resize" (same aspect) | "crop" | "pad"
+
+
+@dataclass(frozen=True)
+class WorkingView:
+    """How frames of ``frame_size`` become the networks' working images of ``size`` (both (W, H)):
+    the pixel box ``box = (x0, y0, w, h)`` of the frame is cut out, then resized to ``size``. The
+    box may reach beyond the frame (``fit = "pad"``): those pixels are 0 (black, unknown depth,
+    outside the field of view).
+
+    The one formula of the working camera (``K``): a crop shifts the principal point by the box's
+    corner, a resize scales focal length and principal point by ``size / box`` (the project's
+    multiplicative convention, ``Intrinsics.scaled``): ``fx' = fx * sx``, ``cx' = (cx - x0) * sx``,
+    ``sx = W' / w`` (and the same in y). The box has the working aspect up to the rounding of its
+    integer sides, so ``sx`` and ``sy`` differ by less than a pixel's worth: the image is not
+    squashed (before, a 16:9 frame went to 5:4 as is, fx and fy scaled by 0.167 and 0.237).
+    """
+
+    frame_size: tuple[int, int]
+    box: tuple[int, int, int, int]
+    size: tuple[int, int]
+    fit: FitMode
+
+    @property
+    def is_whole_frame(self) -> bool:
+        """The box is the whole frame: a plain resize (the path of same-aspect inputs)."""
+        return self.box == (0, 0, self.frame_size[0], self.frame_size[1])
+
+    @property
+    def scale(self) -> tuple[float, float]:
+        """(sx, sy) working px per frame px."""
+        return self.size[0] / self.box[2], self.size[1] / self.box[3]
+
+    def intrinsics(self, native: Intrinsics) -> Intrinsics:
+        """The working camera of ``native`` (the frames' pinhole intrinsics at ``frame_size``)."""
+        if tuple(native.size) != tuple(self.frame_size):
+            native = native.scaled(*self.frame_size)
+        if self.is_whole_frame:
+            return native.scaled(*self.size)
+        x0, y0 = self.box[:2]
+        sx, sy = self.scale
+        return Intrinsics(native.fx * sx, native.fy * sy, (native.cx - x0) * sx, (native.cy - y0) * sy,
+                          int(self.size[0]), int(self.size[1]), native.dist)
+
+    def cut(self, array: np.ndarray, fill=0) -> np.ndarray:
+        """(H, W, ...) at ``frame_size`` -> the box's pixels (h, w, ...), ``fill`` outside the frame."""
+        x0, y0, w, h = self.box
+        H, W = array.shape[:2]
+        if (W, H) != tuple(self.frame_size):
+            raise ValueError(f"array of {W}x{H} for a working view of {self.frame_size[0]}x{self.frame_size[1]} frames")
+        out = np.full((h, w) + array.shape[2:], fill, dtype=array.dtype)
+        sx0, sy0, sx1, sy1 = max(0, x0), max(0, y0), min(W, x0 + w), min(H, y0 + h)
+        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = array[sy0:sy1, sx0:sx1]
+        return out
+
+    def image(self, image: np.ndarray) -> np.ndarray:
+        """(H, W, 3) float32 frame -> (size[1], size[0], 3) working image."""
+        from recon.data.images import resize_image
+
+        return resize_image(self.cut(image), self.size)
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth (0 = unknown) -> working size, nearest (unknown stays unknown)."""
+        from recon.data.images import resize_depth
+
+        return resize_depth(self.cut(depth, 0), self.size)
+
+    def mask(self, mask: np.ndarray) -> np.ndarray:
+        """(H, W) bool valid mask at ``frame_size`` -> working size (outside the frame: invalid)."""
+        from recon.fov import resize_mask
+
+        return resize_mask(self.cut(mask.astype(bool), False), self.size)
+
+    def summary(self) -> dict:
+        x0, y0, w, h = self.box
+        return {"frame_size": list(self.frame_size), "size": list(self.size), "fit": self.fit,
+                "box": {"x0": x0, "y0": y0, "width": w, "height": h}}
+
+    def describe(self) -> str:
+        x0, y0, w, h = self.box
+        what = {"resize": "resized", "crop": "cropped", "pad": "padded"}[self.fit]
+        return (f"working view {self.size[0]}x{self.size[1]}: {self.frame_size[0]}x{self.frame_size[1]} frames "
+                f"{what} to the box x {x0}..{x0 + w}, y {y0}..{y0 + h} ({w}x{h}) and resized")
+
+
+def working_view(frame_size: tuple[int, int], size: tuple[int, int], view_box: tuple[int, int, int, int] | None = None,
+                 fit: str = "auto", min_kept: float = 0.0, kept_by_crop: float | None = None) -> WorkingView:
+    """The ``WorkingView`` of frames of ``frame_size`` for networks of ``size`` (both (W, H)).
+
+    Same aspect (the box of the working aspect is the whole frame after rounding): a plain
+    resize, as before. Otherwise ``crop``: the largest box of the working aspect inside the frame,
+    centred on ``view_box`` (x0, y0, x1, y1: the field of view's bounding box; default the frame)
+    and shifted to stay inside; ``pad``: the smallest box of the working aspect around the whole
+    frame, centred. ``auto`` crops unless the crop keeps less than ``min_kept`` of the field of
+    view (``kept_by_crop``: that share, computed by the caller), and pads then.
+    """
+    W, H = int(frame_size[0]), int(frame_size[1])
+    a = size[0] / size[1]
+    cw, ch = min(W, int(round(H * a))), min(H, int(round(W / a)))
+    if (cw, ch) == (W, H) or (abs(W / H / a - 1) < 1e-9):
+        return WorkingView((W, H), (0, 0, W, H), tuple(size), "resize")
+    if fit == "auto":
+        fit = "pad" if (kept_by_crop is not None and kept_by_crop < min_kept) else "crop"
+    if fit == "pad":
+        pw, ph = max(W, int(round(H * a))), max(H, int(round(W / a)))
+        return WorkingView((W, H), (-((pw - W) // 2), -((ph - H) // 2), pw, ph), tuple(size), "pad")
+    if fit != "crop":
+        raise ValueError(f"fit {fit!r}: expected auto, crop or pad")
+    x0, y0, x1, y1 = view_box if view_box is not None else (0, 0, W, H)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    bx = int(np.clip(round(cx - cw / 2), 0, W - cw))
+    by = int(np.clip(round(cy - ch / 2), 0, H - ch))
+    return WorkingView((W, H), (bx, by, cw, ch), tuple(size), "crop")
