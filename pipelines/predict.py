@@ -40,7 +40,8 @@ import torch
 
 from recon.errors import ReconError
 
-OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png")  # + predict.json
+OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png",
+                "mask.png")  # + predict.json
 
 
 @dataclass
@@ -73,6 +74,10 @@ class PredictConfig:
     """Intrinsics replacing the input's own (file or fx,fy,cx,cy); only used to undistort here."""
     undistort: bool = True
     """Undistort frames when distortion coefficients are known."""
+    mask: str = "auto"
+    """The field of view, as ``recon run --mask`` (``pipelines.run_config.MASK_HELP``): auto | none | a PNG."""
+    fit: str = "crop"
+    """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -116,9 +121,13 @@ def frame_names(seq) -> list[str]:
     return [f"{i:06d}" for i in range(len(seq))]
 
 
-def _load_batch(seq, indices: range, size: tuple[int, int]) -> torch.Tensor:
-    """(B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the sequence says."""
-    imgs = [seq.frame(i, size=size, with_depth=False).image for i in indices]
+def _load_batch(seq, indices: range, view) -> torch.Tensor:
+    """(B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the sequence says and
+    cut to the working view's box (``recon.data.intrinsics.WorkingView``)."""
+    if view.is_whole_frame:
+        imgs = [seq.frame(i, size=view.size, with_depth=False).image for i in indices]
+    else:
+        imgs = [view.image(seq.frame(i, with_depth=False).image) for i in indices]
     return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
 
 
@@ -192,8 +201,10 @@ class _Outputs:
                 folder.rmdir()
 
 
-def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[str], progress: bool) -> np.ndarray:
-    """Disparity of every frame into ``outputs`` (and PNGs); returns the (N-1, 4, 4) poses."""
+def _run(seq, predictor, view, mask, batch_size: int, outputs: _Outputs, names: list[str],
+         progress: bool) -> np.ndarray:
+    """Disparity of every frame into ``outputs`` (and PNGs), 0 outside the (H, W) bool ``mask``
+    (None: all valid); returns the (N-1, 4, 4) poses."""
     from tqdm import tqdm
 
     from recon.geometry import disp_to_depth
@@ -204,10 +215,13 @@ def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[s
     with tqdm(total=n, desc="predict", unit="frame", disable=not progress) as bar:
         for start in range(0, n, batch_size):
             idx = range(start, min(start + batch_size, n))
-            images = _load_batch(seq, idx, size)
+            images = _load_batch(seq, idx, view)
             disp = predictor.disparity(images)[:, 0].numpy().astype(np.float32)
+            depth = disp_to_depth(disp.astype(np.float64))[1]
+            if mask is not None:  # outside the field of view: unknown (0)
+                disp, depth = np.where(mask, disp, np.float32(0)), np.where(mask, depth, 0.0)
             outputs.disp[idx.start:idx.stop] = disp
-            outputs.depth[idx.start:idx.stop] = disp_to_depth(disp.astype(np.float64))[1]
+            outputs.depth[idx.start:idx.stop] = depth
             if outputs.png_dir is not None:
                 for i, d in zip(idx, disp):
                     outputs.write_png(names[i], d)
@@ -217,6 +231,18 @@ def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[s
             prev = images[-1:]
             bar.update(len(idx))
     return np.concatenate(poses).astype(np.float64) if poses else np.zeros((0, 4, 4))
+
+
+def _working_view(cfg: PredictConfig, seq, size: tuple[int, int]):
+    """(field of view at the native size, ``WorkingView``, (H, W) bool working mask or None): as
+    ``recon run`` decides them (``pipelines.run_plan.working_camera``), without a camera model."""
+    from recon.data.intrinsics import working_view
+    from recon.fov import resolve_fov
+
+    fov = resolve_fov(cfg.mask, seq)
+    view = working_view(fov.size, size, fov.box, fit=cfg.fit)
+    mask = view.mask(fov.mask)
+    return fov, view, (None if mask.all() else mask)
 
 
 def predict(cfg: PredictConfig) -> dict:
@@ -241,10 +267,14 @@ def predict(cfg: PredictConfig) -> dict:
     gaps = seq.gaps()
     timestamps = seq.timestamps()
 
+    fov, view, mask = _working_view(cfg, seq, size)
     start = time.perf_counter()
     outputs = _Outputs(out, n, size, cfg.png)
     try:
-        poses = _run(seq, predictor, size, cfg.batch_size, outputs, names, cfg.progress)
+        from recon.fov import write_mask_png
+
+        write_mask_png(outputs.stage / "mask.png", mask if mask is not None else np.ones(size[::-1], bool))
+        poses = _run(seq, predictor, view, mask, cfg.batch_size, outputs, names, cfg.progress)
         seconds = time.perf_counter() - start
         keep = seq.one_frame_pairs()  # pairs by frame number: none across a missing frame
         ids = seq.frame_ids
@@ -285,6 +315,13 @@ def predict(cfg: PredictConfig) -> dict:
         "seconds": round(seconds, 3),
         "frames_per_second": round(n / max(seconds, 1e-9), 2),
         "outputs": written,
+        "fov": {"mode": cfg.mask if cfg.mask in ("auto", "none") else "file", **fov.summary(),
+                "masked_share_working": round(0.0 if mask is None else float(1 - mask.mean()), 6)},
+        "view": view.summary(),
     }
+    if fov.shape != "none":
+        summary["notices"].append(f"field of view (--mask): {fov.describe()}")
+    if not view.is_whole_frame:
+        summary["notices"].append(view.describe() + " (not squashed)")
     write_json_atomic(out / "predict.json", summary)
     return summary

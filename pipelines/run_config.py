@@ -15,6 +15,14 @@ from recon.config import parse_size
 
 DEMO_SEQUENCE = "synthetic/demo"
 
+MASK_HELP = ("the scope's field of view: auto = found from the video once (its dark border: a circle, a rounded "
+             "rectangle or none; static overlays such as burnt-in text); none = every pixel valid; FILE = a PNG of "
+             "the frames' size, nonzero = valid. Pixels outside get no depth and are never fused, tracked or "
+             "evaluated")
+FIT_HELP = ("frames whose aspect differs from the working size: crop = the largest box of the working aspect, "
+            "centred on the field of view (measured better: recon.data.intrinsics.working_view); pad = the whole "
+            "frame with masked bars")
+
 ScaleMode = Literal["auto", "gt", "stereo", "fixed", "relative"]
 
 
@@ -137,14 +145,8 @@ class RunConfig:
     size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
                                           default_text="the size the weights were trained at; native in "
                                                        "oracle mode")
-    mask: str = option("auto", "the scope's field of view: auto = found from the video once (its dark border: a "
-                               "circle, a rounded rectangle or none; static overlays such as burnt-in text); none = "
-                               "every pixel valid; FILE = a PNG of the frames' size, nonzero = valid. Pixels outside "
-                               "get no depth and are never fused, tracked or evaluated", metavar="auto|none|FILE")
-    fit: Literal["crop", "pad"] = option("crop", "frames whose aspect differs from the working size: crop = the "
-                                                 "largest box of the working aspect, centred on the field of view "
-                                                 "(measured better, see recon.data.intrinsics.working_view); pad = "
-                                                 "the whole frame with masked bars")
+    mask: str = option("auto", MASK_HELP, metavar="auto|none|FILE")
+    fit: Literal["crop", "pad"] = option("crop", FIT_HELP)
     max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")
     fps: float | None = option(None, "frame rate for timestamps when the sequence has none",
                                default_text="the video's, else recon.trajectory.NOMINAL_FPS")

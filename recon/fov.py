@@ -338,7 +338,7 @@ def _shape_at(view: np.ndarray, size: tuple[int, int], sx: float, sy: float):
     box, radius, rect_iou = fit_rounded_rect(view)
     # pixel centres: analysis u -> full (u + 0.5) * s - 0.5
     to_full = lambda u, k: (u + 0.5) * k - 0.5  # noqa: E731
-    if circle is not None and circle_iou >= SHAPE_IOU and circle_iou >= rect_iou:
+    if circle is not None and circle_iou >= SHAPE_IOU and circle_iou >= rect_iou - 0.005:  # the simpler shape
         c = (to_full(circle[0], sx), to_full(circle[1], sy), circle[2] * s)
         return "circle", render_circle(size, c[0], c[1], c[2] - margin), c
     if rect_iou >= SHAPE_IOU:

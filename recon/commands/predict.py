@@ -20,6 +20,7 @@ DESCRIPTION = (
 
 
 def add_arguments(parser) -> None:
+    from pipelines.run_config import FIT_HELP, MASK_HELP
     from recon.commands.info import add_input_arguments
 
     parser.add_argument("--weights", required=True,
@@ -47,6 +48,8 @@ def add_arguments(parser) -> None:
                         help="weights are Monodepth2's own: normalise inputs with (x - 0.45) / 0.225 inside the "
                              "encoders as Monodepth2 does, and use pose scale 0.01 unless --pose-scale is given")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
+    parser.add_argument("--mask", default="auto", metavar="auto|none|FILE", help=MASK_HELP.replace("%", "%%"))
+    parser.add_argument("--fit", default="crop", choices=["crop", "pad"], help=FIT_HELP)
     add_input_arguments(parser)
 
 
@@ -58,7 +61,7 @@ def run(args) -> int:
         size=parse_size(args.size) if args.size else None,
         device=args.device, precision=args.precision, batch_size=args.batch_size,
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
-        data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort,
+        data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,
     )
     summary = predict(cfg)
     for notice in summary["notices"]:

@@ -65,6 +65,16 @@ def report(summary) -> None:
     factor = summary.scale.get("factor")
     print(f"scale:      {summary.scale['mode']}" + (f" (factor {factor:.6g})" if factor is not None else "")
           + f"; units: {units['description']}")
+    fov, view = summary.fov, summary.view
+    if fov:
+        print(f"mask:       --mask {fov['mode']}: {fov['shape']} ({fov['source']}), "
+              f"{100 * fov['masked_share']:.1f}% of the frame masked, {100 * fov['masked_share_working']:.1f}% of "
+              f"the working image; {outs.get('mask.png')}")
+    if view:
+        b, K = view["box"], view["K_working"]
+        print(f"view:       {view['fit']} {view['frame_size'][0]}x{view['frame_size'][1]} box x {b['x0']}+{b['width']}, "
+              f"y {b['y0']}+{b['height']} -> {view['size'][0]}x{view['size'][1]}; K_working fx {K[0][0]:.4g} "
+              f"fy {K[1][1]:.4g} cx {K[0][2]:.4g} cy {K[1][2]:.4g}")
     print(f"mesh:       {outs.get('mesh.ply')} ({summary.mesh_stats['vertices']} vertices, "
           f"{summary.mesh_stats['faces']} faces)")
     print(f"points:     {outs.get('points.ply')}")

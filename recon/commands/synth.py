@@ -40,6 +40,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--gt-dir", default=None, metavar="DIR",
                         help="with --format video: also write the same frames' SCARED tree (--layout, all GT) "
                              "into DIR, outside --out, for evaluating against the hidden GT")
+    parser.add_argument("--fov", default="none", choices=["none", "circle"],
+                        help="none: the whole image sees the scene; circle: a scope's field of view, a disc with a "
+                             "soft edge, extra vignetting and a dark border, its GT mask written as fov_mask.png "
+                             "beside the tree / clip (255 = inside)")
     parser.add_argument("--intermediates", action="store_true",
                         help="also write the GT optical flow, visibility mask and brightness change of every "
                              "adjacent frame pair, both directions, into the tree's intermediates/ folder "
@@ -59,7 +63,7 @@ def run(args) -> int:
 
     width, height = parse_size(args.size)
     cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
-                      seed=args.seed, layout=args.layout).validate()
+                      seed=args.seed, layout=args.layout, fov=getattr(args, "fov", "none")).validate()
     start = time.perf_counter()
     out = generate(cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite,
                    output_format=args.output_format, gt_dir=args.gt_dir,

@@ -27,15 +27,19 @@ from typing import Iterator, Literal, get_args
 import numpy as np
 
 from recon.errors import ReconError
+from recon.synth.fov import apply_fov, fov_geometry, fov_mask, fov_weights, write_fov_mask
 
 Scene = Literal["abdomen", "colon"]
 LightingName = Literal["constant", "endoscope", "severe", "wet"]
 Layout = Literal["scared", "scared-download"]
 OutputFormat = Literal["tree", "video"]
+FovName = Literal["none", "circle"]
 SCENES: tuple[str, ...] = get_args(Scene)
 LIGHTING_NAMES: tuple[str, ...] = get_args(LightingName)
 LAYOUTS: tuple[str, ...] = get_args(Layout)
 FORMATS: tuple[str, ...] = get_args(OutputFormat)
+FOVS: tuple[str, ...] = get_args(FovName)
+FOV_MASK_FILE = "fov_mask.png"  # the GT field of view (255 = fully visible), beside the frames
 GENERATOR_VERSION = 2  # 2: anti-aliased texture and a lens blur
 STEREO_BASELINE_MM = 4.0  # right camera of the download layout: left camera moved +4 mm along x
 MIN_SIZE, MAX_SIZE = 32, 4096
@@ -52,11 +56,12 @@ class SynthConfig:
     height: int = 256  # image height in pixels (even, 32-4096)
     seed: int = 0  # scene, texture, trajectory and noise seed (>= 0)
     layout: Layout = "scared"  # scared: extracted PNG/TIFF/JSON tree; scared-download: video + archives
+    fov: FovName = "none"  # none: the whole image sees the scene; circle: a scope's dark border (recon.synth.fov)
 
     def validate(self) -> "SynthConfig":
         """Raise ReconError (one line, naming the value and the fix) for invalid fields."""
         for name, value, choices in (("scene", self.scene, SCENES), ("lighting", self.lighting, LIGHTING_NAMES),
-                                     ("layout", self.layout, LAYOUTS)):
+                                     ("layout", self.layout, LAYOUTS), ("fov", self.fov, FOVS)):
             if value not in choices:
                 raise ReconError(f"--{name} {value!r}: unknown {name}; choose one of {', '.join(choices)}")
         for name, value in (("width", self.width), ("height", self.height)):
@@ -211,6 +216,7 @@ class SyntheticScene:
         ref = SCENE_DEFAULTS[cfg.scene]["ref_distance"]
         T_cam_right = np.eye(4)
         T_cam_right[0, 3] = STEREO_BASELINE_MM
+        fov_gain = None if cfg.fov == "none" else fov_weights(cfg.fov, cfg.width, cfg.height)
         exposure = None  # None under constant lighting; else set from frame 0
         target = None
         ae_rng = np.random.default_rng([int(cfg.seed), 0xAE])
@@ -227,11 +233,14 @@ class SyntheticScene:
                 target = ideal
             left = sensor(tone_map(rad, exposure), lighting, np.random.default_rng([int(cfg.seed), i, 0, 0x5E]),
                           hit.valid)
+            if fov_gain is not None:
+                left = apply_fov(left, fov_gain)
             right = None
             if right_view:  # the same sensor settings, its own noise
                 hit_r = renderer.cast(self.poses[i] @ T_cam_right)
                 right = sensor(tone_map(optical_blur(renderer.radiance(hit_r, lighting, ref, i)), exposure), lighting,
                                np.random.default_rng([int(cfg.seed), i, 1, 0x5E]), hit_r.valid)
+                right = apply_fov(right, fov_gain) if fov_gain is not None else right
             if not layers:
                 yield RenderedFrame(i, left, right, hit, self.poses[i])
                 continue
@@ -279,10 +288,21 @@ def _write_tree_files(root: Path, cfg: SynthConfig, synthetic: SyntheticScene, s
                          "max": stats.depth_max},
             "valid_fraction_min": float(min(stats.valid_fraction)),
             "translation_mm_per_frame": _stats(trans), "rotation_deg_per_frame": _stats(rot),
-            "config": asdict(cfg)}
+            "config": _config_dict(cfg)}
+    if cfg.fov != "none":
+        meta["fov"] = {"shape": cfg.fov, "mask": FOV_MASK_FILE, **fov_geometry(cfg.width, cfg.height)}
     if intermediates is not None:  # only then: the default sequence.json stays byte-identical
         meta["intermediates"] = intermediates
     (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _config_dict(cfg: SynthConfig) -> dict:
+    """``asdict(cfg)`` without the fields at values older generators had no field for (``fov``
+    none), so sequence.json of such configs stays byte-identical."""
+    d = asdict(cfg)
+    if d.get("fov") == "none":
+        d.pop("fov")
+    return d
 
 
 def _destinations(out_dir: Path, output_format: str, gt_dir) -> tuple[Path | None, Path | None]:
@@ -361,6 +381,9 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
         finally:
             for w in writers:
                 w.close()
+        if cfg.fov != "none":
+            for d in dests:
+                write_fov_mask(tmps[d] / FOV_MASK_FILE, fov_mask(cfg.fov, cfg.width, cfg.height))
         if tree_dir is not None:
             _write_tree_files(tmps[tree_dir], cfg, synthetic, stats, WRITERS[cfg.layout].needs_right_view,
                               pairs.summary() if pairs is not None else None)
