@@ -278,7 +278,7 @@ def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
 
         def posenet(est, factor):
             return posenet_motion(plan, est.index, est.image, est.source_image, factor)
-    tracker = ModelTracker(plan.cfg.tracking, plan.K, plan.size, fusion, plan.cfg.device, posenet)
+    tracker = ModelTracker(plan.cfg.tracking, plan.K, plan.size, fusion, plan.cfg.device, posenet, mask=plan.mask)
     return track_frames(stream, tracker, timer), tracker
 
 

@@ -298,6 +298,25 @@ def edge_margin(size: tuple[int, int]) -> float:
     return max(1.0, EDGE_MARGIN * min(size))
 
 
+def fill_outside(image: np.ndarray, mask: np.ndarray, sigma: float = 8.0) -> np.ndarray:
+    """(H, W, C) float image with the pixels outside the (H, W) bool ``mask`` replaced by a smooth
+    continuation of the inside (normalised Gaussian blur of width ``sigma`` px, the inside mean
+    farther out): no static edge at the border of the view for gradient-based methods (direct
+    alignment) to lock on to. A new array."""
+    import cv2
+
+    m = mask.astype(np.float32)
+    img = np.asarray(image, np.float32)
+    if mask.all() or not mask.any():
+        return img.copy()
+    num = cv2.GaussianBlur(img * m[..., None], (0, 0), sigma)
+    den = cv2.GaussianBlur(m, (0, 0), sigma)[..., None]
+    mean = img[mask].mean(axis=0)
+    w = np.clip(den / 0.05, 0.0, 1.0)  # trust the blur where enough of the view is near
+    smooth = w * (num / np.maximum(den, 1e-6)) + (1 - w) * mean
+    return np.where(mask[..., None], img, smooth).astype(np.float32)
+
+
 # --------------------------------------------------------------------------- detection
 def detect_fov(images: np.ndarray, size: tuple[int, int] | None = None, source: str = "detected") -> FieldOfView:
     """The field of view of a video from a few of its frames (see the module docstring).
@@ -334,6 +353,8 @@ def _shape_at(view: np.ndarray, size: tuple[int, int], sx: float, sy: float):
     margin = edge_margin(size)
     s = 0.5 * (sx + sy)
     circle = fit_circle(outline_points(view))
+    if circle is not None:  # the outline pixels' centres lie half a pixel inside the view's edge
+        circle = (circle[0], circle[1], circle[2] + 0.5)
     circle_iou = iou(render_circle((w, h), *circle), view) if circle is not None else 0.0
     box, radius, rect_iou = fit_rounded_rect(view)
     # pixel centres: analysis u -> full (u + 0.5) * s - 0.5

@@ -218,6 +218,25 @@ def gray_pyramid(image: np.ndarray, levels: int, min_level: int = 0) -> list[np.
     return out
 
 
+def mask_pyramid(mask: np.ndarray | None, shapes: list) -> list[np.ndarray | None] | None:
+    """(H, W) bool field of view (True = valid; None: all valid) -> one (H_l, W_l) bool map per
+    pyramid level of ``shapes`` ((H_l, W_l) of ``gray_pyramid``'s levels; None for a level it skips): the pixels whose whole footprint
+    is valid, less one pixel (the bilinear lookup and the central gradients reach a neighbour)."""
+    import cv2
+
+    if mask is None:
+        return None
+    out = []
+    for shape in shapes:
+        if shape is None:
+            out.append(None)
+            continue
+        h, w = shape
+        m = cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.999
+        out.append(cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool))
+    return out
+
+
 def _gradients(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Central differences (per pixel) of (H, W) float32: (d/du, d/dv)."""
     import cv2
@@ -383,7 +402,7 @@ def _photo_jacobian(q: np.ndarray, Gu: np.ndarray, Gv: np.ndarray, Iref: np.ndar
 
 def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_init: np.ndarray | None = None,
                       iterations: int = 8, min_level: int = 0, contrast: float | None = None,
-                      pyramid: list | None = None) -> PhotoResult:
+                      pyramid: list | None = None, valid: list[np.ndarray] | None = None) -> PhotoResult:
     """Direct alignment of a frame to a reference: Gauss-Newton on SE(3) and an affine brightness
     (gain, offset) of the reference's grey values, coarse to fine, Huber weights (threshold from the
     residuals' MAD, so it adapts to noise and lighting).
@@ -394,7 +413,8 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
     pose: inverse depth stretched about its median by (1 + c) (a monocular network's depth range is
     often compressed or stretched; its median is fixed by the scale).
     Residual per point: I_cur(pi(T p)) - ((1 + a) I_ref + b); pyramid: the image's ``gray_pyramid``
-    when already computed. Returns ``PhotoResult``."""
+    when already computed; valid: ``mask_pyramid`` of the current frame's field of view (points
+    landing outside it are not used), None: every pixel valid. Returns ``PhotoResult``."""
     levels = len(ref.points)
     pyr = gray_pyramid(image, levels, min_level) if pyramid is None else pyramid
     T = np.eye(4) if T_init is None else np.array(T_init, np.float64)
@@ -423,6 +443,8 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
         for _ in range(iterations):
             Pc, dPc = _contrast_points(P, x_extra[2]) if contrast is not None else (P, None)
             q, u, v, ok = _warp(Pc, T, Kl, w, h)
+            if valid is not None:  # inside the field of view (``_warp`` keeps u, v inside the image)
+                ok[ok] = valid[lvl][np.rint(v[ok]).astype(np.int64), np.rint(u[ok]).astype(np.int64)]
             if ok.sum() < 10:
                 singular = True
                 break
@@ -516,7 +538,7 @@ class ModelTracker:
     """
 
     def __init__(self, cfg, K: np.ndarray, size: tuple[int, int], fusion, device: str = "cpu",
-                 posenet=None):
+                 posenet=None, mask: np.ndarray | None = None):
         validate(cfg)
         # posenet: None (each estimate's T_world_cam chains PoseNet's motions), or, with ``init``
         # "motion", a callable (est, factor) -> PoseNet's motion (4, 4) camera i -> camera i-1, run
@@ -545,6 +567,10 @@ class ModelTracker:
         self.photo_levels = max(1, int(np.floor(np.log2(max(w, 40) / 40.0))) + 1)  # coarsest level >= 40 px wide
         self.photo_min_level = 0 if w <= 200 else 1  # above ~200 px wide, the finest level is half size
         self._last_pyramid: tuple[int, list | None] = (-1, None)
+        # (H, W) bool field of view at the working size (None: all valid): the frames' depth is already 0
+        # outside it (no reference points there); photo alignment also drops points landing outside
+        self.mask = mask
+        self._valid: list[np.ndarray] | None = None
 
     # -- model --------------------------------------------------------------------------
     def integrate(self, est) -> None:
@@ -643,7 +669,12 @@ class ModelTracker:
         """photo: the frame's ``gray_pyramid``, kept for its index: a frame that becomes the next
         reference right after its alignment needs it again."""
         if self._last_pyramid[0] != est.index:
-            self._last_pyramid = (est.index, gray_pyramid(est.image, self.photo_levels, self.photo_min_level))
+            image = est.image
+            if self.mask is not None:  # no static edge at the field of view's border to lock on to
+                from recon.fov import fill_outside
+
+                image = fill_outside(image, self.mask)
+            self._last_pyramid = (est.index, gray_pyramid(image, self.photo_levels, self.photo_min_level))
         return self._last_pyramid[1]
 
     def _align_photo(self, est, pred: np.ndarray) -> tuple[np.ndarray, float, float, int]:
@@ -652,8 +683,11 @@ class ModelTracker:
         if self.ref is None:
             return pred, 0.0, float("nan"), 1
         T_init = invert_transform_np(pred) @ self.ref_T  # reference camera -> current camera
+        pyramid = self._pyramid(est)
+        if self.mask is not None and self._valid is None:
+            self._valid = mask_pyramid(self.mask, [None if g is None else g.shape for g in pyramid])
         res = photometric_align(self.ref, est.image, self.K, T_init, cfg.iterations, self.photo_min_level,
-                                self.contrast, self._pyramid(est))
+                                self.contrast, pyramid, self._valid)
         self.last_fitness = res.fitness
         if res.singular:
             return pred, res.fitness, res.residual, 7
