@@ -317,7 +317,7 @@ def predict(cfg: PredictConfig) -> dict:
         "outputs": written,
         "fov": {"mode": cfg.mask if cfg.mask in ("auto", "none") else "file", **fov.summary(),
                 "masked_share_working": round(0.0 if mask is None else float(1 - mask.mean()), 6)},
-        "view": view.summary(),
+        "view": {**view.summary(), "view_kept": round(view.kept(fov.mask), 6)},
     }
     if fov.shape != "none":
         summary["notices"].append(f"field of view (--mask): {fov.describe()}")

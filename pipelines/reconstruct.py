@@ -329,7 +329,8 @@ def _view_info(plan: RunPlan) -> dict:
     """``summary.json["view"]``: how native frames became the working images, and K_working."""
     if plan.view is None:
         return {}
-    return {**plan.view.summary(), "K_working": plan.K.tolist()}
+    kept = plan.view.kept(plan.fov.mask) if plan.fov is not None else None
+    return {**plan.view.summary(), "view_kept": None if kept is None else round(kept, 6), "K_working": plan.K.tolist()}
 
 
 def _compile_info(predictor) -> dict:

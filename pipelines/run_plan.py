@@ -339,7 +339,8 @@ def view_notices(fov, view) -> list[str]:
     """What the run states about its field of view and working view (CLI notices, summary)."""
     out = [f"field of view (--mask): {fov.describe()}"] if not fov.all_valid or fov.shape == "file" else []
     if not view.is_whole_frame:
-        out.append(view.describe() + ": the frame's aspect differs from the working size's, so it is "
+        out.append(view.describe() + f" ({100 * view.kept(fov.mask):.1f}% of the field of view kept): the "
+                   "frame's aspect differs from the working size's, so it is "
                    f"{'cropped' if view.fit == 'crop' else 'padded'} instead of squashed")
     return out
 

@@ -96,11 +96,18 @@ def test_real_scope_mask(tmp_path):
     from recon.fov import fov_of_sequence
 
     seq = FolderSequence(SINUS, intrinsics="677.171,677.171,872.127,471.918", require_intrinsics=True)
-    seq.files = [f for f in seq.files if f.name[0].isdigit()]  # the mask images are not frames
-    seq.frame_ids = range(len(seq.files))
+    assert len(seq) == 35  # undistorted_mask.bmp / .jpg are not frames
     fov = fov_of_sequence(seq)
     gt = cv2.imread(str(SINUS / "undistorted_mask.bmp"), cv2.IMREAD_GRAYSCALE) > 127
     assert _iou(fov.mask, gt) >= 0.97
+
+
+def test_mask_images_beside_frames_are_not_frames(tmp_path):
+    from recon.data.folder import list_images
+
+    for name in ("0001.png", "0002.png", "mask.png", "undistorted_mask.bmp", "FOV_Mask.jpg"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((8, 8, 3), np.uint8))
+    assert [p.name for p in list_images(tmp_path)] == ["0001.png", "0002.png"]
 
 
 # --------------------------------------------------------------------------- masking in a run

@@ -73,7 +73,9 @@ def report(summary) -> None:
     if view:
         b, K = view["box"], view["K_working"]
         print(f"view:       {view['fit']} {view['frame_size'][0]}x{view['frame_size'][1]} box x {b['x0']}+{b['width']}, "
-              f"y {b['y0']}+{b['height']} -> {view['size'][0]}x{view['size'][1]}; K_working fx {K[0][0]:.4g} "
+              f"y {b['y0']}+{b['height']} -> {view['size'][0]}x{view['size'][1]}"
+              + (f" ({100 * view['view_kept']:.1f}% of the field of view kept)" if view.get("view_kept") is not None else "")
+              + f"; K_working fx {K[0][0]:.4g} "
               f"fy {K[1][1]:.4g} cx {K[0][2]:.4g} cy {K[1][2]:.4g}")
     print(f"mesh:       {outs.get('mesh.ply')} ({summary.mesh_stats['vertices']} vertices, "
           f"{summary.mesh_stats['faces']} faces)")

@@ -34,12 +34,20 @@ def natural_key(path: Path) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
 
 
+def is_mask_name(path: Path) -> bool:
+    """Whether an image's name says it is a mask, not a frame (``mask.png``, ``undistorted_mask.bmp``,
+    ``fov_mask.png``: a scope's field of view kept beside the frames)."""
+    return "mask" in path.stem.lower()
+
+
 def list_images(folder: Path) -> list[Path]:
-    """Image files directly in ``folder``, naturally sorted (hidden files ignored)."""
+    """Image files directly in ``folder``, naturally sorted (hidden files and masks, ``is_mask_name``,
+    ignored)."""
     if not folder.is_dir():
         return []
     files = [p for p in folder.iterdir()
-             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
+             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+             and not is_mask_name(p)]
     return sorted(files, key=natural_key)
 
 

@@ -433,6 +433,11 @@ class WorkingView:
 
         return resize_mask(self.cut(mask.astype(bool), False), self.size)
 
+    def kept(self, mask: np.ndarray) -> float:
+        """Share of the valid pixels of ``mask`` ((H, W) bool at ``frame_size``) inside the box."""
+        total = int(np.count_nonzero(mask))
+        return float(np.count_nonzero(self.cut(mask.astype(bool), False)) / total) if total else 0.0
+
     def summary(self) -> dict:
         x0, y0, w, h = self.box
         return {"frame_size": list(self.frame_size), "size": list(self.size), "fit": self.fit,
@@ -446,28 +451,25 @@ class WorkingView:
 
 
 def working_view(frame_size: tuple[int, int], size: tuple[int, int], view_box: tuple[int, int, int, int] | None = None,
-                 fit: str = "auto", min_kept: float = 0.0, kept_by_crop: float | None = None) -> WorkingView:
+                 fit: str = "crop") -> WorkingView:
     """The ``WorkingView`` of frames of ``frame_size`` for networks of ``size`` (both (W, H)).
 
     Same aspect (the box of the working aspect is the whole frame after rounding): a plain
     resize, as before. Otherwise ``crop``: the largest box of the working aspect inside the frame,
     centred on ``view_box`` (x0, y0, x1, y1: the field of view's bounding box; default the frame)
     and shifted to stay inside; ``pad``: the smallest box of the working aspect around the whole
-    frame, centred. ``auto`` crops unless the crop keeps less than ``min_kept`` of the field of
-    view (``kept_by_crop``: that share, computed by the caller), and pads then.
+    frame, centred (the bars are outside the field of view).
     """
     W, H = int(frame_size[0]), int(frame_size[1])
     a = size[0] / size[1]
     cw, ch = min(W, int(round(H * a))), min(H, int(round(W / a)))
-    if (cw, ch) == (W, H) or (abs(W / H / a - 1) < 1e-9):
+    if (cw, ch) == (W, H):
         return WorkingView((W, H), (0, 0, W, H), tuple(size), "resize")
-    if fit == "auto":
-        fit = "pad" if (kept_by_crop is not None and kept_by_crop < min_kept) else "crop"
     if fit == "pad":
         pw, ph = max(W, int(round(H * a))), max(H, int(round(W / a)))
         return WorkingView((W, H), (-((pw - W) // 2), -((ph - H) // 2), pw, ph), tuple(size), "pad")
     if fit != "crop":
-        raise ValueError(f"fit {fit!r}: expected auto, crop or pad")
+        raise ValueError(f"fit {fit!r}: expected crop or pad")
     x0, y0, x1, y1 = view_box if view_box is not None else (0, 0, W, H)
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     bx = int(np.clip(round(cx - cw / 2), 0, W - cw))
