@@ -8,7 +8,8 @@ without requiring intrinsics: predict needs no camera model, but frames are undi
 distortion coefficients are known (from the sequence or ``intrinsics``) unless ``undistort`` is off.
 
 Network size: ``size`` if given, else the weights' trained input size (``recon.checkpoints.
-load_weights``: the one size rule ``run`` uses too).
+load_weights``: the one size rule ``run`` uses too). Frames of another aspect are cropped to it
+(``fit``), centred on the field of view, as ``recon run`` does (``recon.data.intrinsics.working_view``).
 
 Writes to ``out``: ``disp.npy`` (N, H, W) float32, the scale-0 sigmoid disparity at the network
 resolution; ``depth.npy`` (N, H, W) float32, ``disp_to_depth`` with min 0.1 / max 150 (network
@@ -21,7 +22,8 @@ number (``Sequence.frame_ids``): where a frame is missing (SCARED / Hamlyn numbe
 motion across the gap is left out and reported (``skipped_motions``, ``notices``), so M = N - 1
 minus the gaps, as ``recon export-gt --poses`` pairs GT; ``timestamps.npy`` (N,)
 float64 seconds when the input knows them (videos: i / fps); with ``png`` colour-mapped disparity
-images ``png/<frame>.png``; and ``predict.json`` with provenance, settings, the input's summary and
+images ``png/<frame>.png``; ``mask.png``, the field of view at the network size (``mask``: 255 =
+valid; disparity and depth are 0 outside it); and ``predict.json`` with provenance, settings, the input's summary and
 frame names (paths relative, never absolute). Results stream to disk (memory does not grow with
 N) and are published only when every frame succeeded: on an error nothing is left in ``out``.
 """

@@ -51,6 +51,8 @@ STATIC_STD = 0.01  # ... and below this absolute std (brightness 0-1)
 STATIC_LEVEL = 0.2  # ... on pixels brighter than this on average (overlays are drawn bright)
 MIN_MOTION_STD = 0.02  # overlay detection needs the view's median temporal std above this
 MIN_OVERLAY = 1e-4  # overlays smaller than this share of the image are ignored (noise)
+MIN_OVERLAY_PIXELS = 6  # ... and connected pieces smaller than this (analysis pixels)
+MIN_OVERLAY_FRAMES = 8  # overlays are looked for only with at least this many frames
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,7 +257,7 @@ def static_overlay(gray: np.ndarray, view: np.ndarray) -> np.ndarray:
     import cv2
 
     std = gray.std(axis=0)
-    if not view.any() or len(gray) < 3:
+    if not view.any() or len(gray) < MIN_OVERLAY_FRAMES:
         return np.zeros_like(view)
     motion = float(np.median(std[view]))
     if motion < MIN_MOTION_STD:
@@ -263,6 +265,9 @@ def static_overlay(gray: np.ndarray, view: np.ndarray) -> np.ndarray:
     lit = gray.mean(axis=0) > STATIC_LEVEL  # dark tissue varies little in absolute terms: not an overlay
     static = view & lit & (std < min(STATIC_STD, STATIC_FRACTION * motion))
     static = cv2.morphologyEx(static.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(static, connectivity=8)
+    small = np.nonzero(stats[:, cv2.CC_STAT_AREA] < MIN_OVERLAY_PIXELS)[0]
+    static[np.isin(labels, small[small > 0])] = 0  # isolated pixels that happen to repeat: noise
     static = cv2.dilate(static, np.ones((3, 3), np.uint8)).astype(bool) & view
     if static.mean() < MIN_OVERLAY:
         return np.zeros_like(view)

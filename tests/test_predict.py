@@ -25,10 +25,20 @@ def setup(tmp_path_factory):
     return root, nets, weights, frames
 
 
+def _centre_crop(img, size):
+    """The centred box of ``size``'s aspect (a frame of another aspect is cropped, not squashed),
+    resized to ``size`` as the loader resizes (area when shrinking both sides, else bilinear)."""
+    h, w = img.shape[:2]
+    cw, ch = min(w, round(h * size[0] / size[1])), min(h, round(w * size[1] / size[0]))
+    x0, y0 = (w - cw) // 2, (h - ch) // 2
+    img = img[y0:y0 + ch, x0:x0 + cw]
+    shrink = size[0] < img.shape[1] and size[1] < img.shape[0]
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
 def _load_rgb(path, size):
     img = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
-    img = cv2.resize(img, size, interpolation=cv2.INTER_AREA if size[0] < img.shape[1] else cv2.INTER_LINEAR)
-    return torch.from_numpy(img).permute(2, 0, 1)[None]
+    return torch.from_numpy(_centre_crop(img, size)).permute(2, 0, 1)[None]
 
 
 def test_predict_folder_writes_documented_files(setup):
@@ -187,7 +197,7 @@ def test_predict_on_video_writes_timestamps(setup, tmp_path):
     cap = cv2.VideoCapture(str(clip))
     for _ in range(4):
         ok, bgr = cap.read()
-    rgb = cv2.resize(bgr[..., ::-1].astype(np.float32) / 255, (64, 64), interpolation=cv2.INTER_LINEAR)
+    rgb = _centre_crop(np.ascontiguousarray(bgr[..., ::-1]).astype(np.float32) / 255, (64, 64))
     with torch.no_grad():
         ref = nets.depth(torch.from_numpy(rgb).permute(2, 0, 1)[None]).disp[0][0, 0].numpy()
     np.testing.assert_allclose(disp[3], ref, atol=1e-5)
@@ -212,11 +222,12 @@ def test_predict_on_sequence_specs_and_undistorts(setup, tmp_path):
     # inline intrinsics with strong pincushion distortion for the 32x24 frames (the fixture's frames are
     # uniform: only the corners, which get no source pixels, change)
     spec = "30,30,16,12,0.4,0.1,0,0"
-    assert main(base + ["--input", "scared/d1k1", "--intrinsics", spec, "--out", str(tmp_path / "c")]) == 0
+    assert main(base + ["--input", "scared/d1k1", "--intrinsics", spec, "--mask", "none",
+                        "--out", str(tmp_path / "c")]) == 0
     summary = json.loads((tmp_path / "c" / "predict.json").read_text())
     assert summary["input"]["undistorted"] and summary["input"]["distortion"] == [0.4, 0.1, 0, 0]
     seq = open_sequence("scared/d1k1", tmp_path / "root", intrinsics=spec)
-    x = torch.from_numpy(seq.frame(2, size=(64, 64)).image).permute(2, 0, 1)[None]
+    x = torch.from_numpy(_centre_crop(seq.frame(2).image, (64, 64))).permute(2, 0, 1)[None]
     with torch.no_grad():
         ref = nets.depth(x).disp[0][0, 0].numpy()
     np.testing.assert_allclose(np.load(tmp_path / "c" / "disp.npy")[2], ref, atol=1e-5)
@@ -230,7 +241,7 @@ def test_predict_error_leaves_nothing_and_rerun_removes_stale_files(setup, tmp_p
     assert main(base + ["--input", str(frames), "--png"]) == 0
     assert (out / "poses.npy").is_file() and (out / "png").is_dir()
     assert main(base + ["--input", str(frames / "2.png")]) == 0  # one image: no poses, no PNGs asked
-    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "predict.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "mask.png", "predict.json"]
     import os
     umask = os.umask(0)
     os.umask(umask)
@@ -245,4 +256,4 @@ def test_predict_error_leaves_nothing_and_rerun_removes_stale_files(setup, tmp_p
     assert main(base + ["--input", str(bad)]) == 2
     assert "2.png" in capsys.readouterr().err
     assert (out / "predict.json").read_text() == before
-    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "predict.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "mask.png", "predict.json"]
