@@ -233,3 +233,39 @@ def test_square_and_16_9_frames_keep_their_geometry(size, tmp_path):
     angle = np.degrees(np.arccos(abs(normal[2])))
     assert abs(angle - 30.0) < 0.5
     assert np.abs(centred @ normal).max() < 0.5  # flat (mm)
+
+
+def test_gt_outside_the_view_is_never_evaluated(circle_clip):
+    from pipelines.run_config import RunConfig
+    from pipelines.run_plan import make_plan
+
+    gt_mask = cv2.imread(str(circle_clip / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    plan = make_plan(RunConfig(sequence=str(circle_clip), depth_source="gt", pose_source="gt", verbose=False,
+                               mask=str(circle_clip / "fov_mask.png")))
+    raw = plan.seq.gt_depth(0)
+    assert (raw[~gt_mask] > 0).all()  # the synthetic scene has GT behind the border ...
+    native = plan.gt_depth_native(0)
+    assert (native[~gt_mask] == 0).all() and (native[gt_mask] == raw[gt_mask]).all()  # ... never evaluated
+    assert (plan.frame(0).depth[~plan.mask] == 0).all()
+
+
+def test_recording_logs_the_mask(circle_clip, tmp_path):
+    from rerun.chunk import RrdReader
+
+    out = tmp_path / "rec"
+    assert main(["run", "--sequence", str(circle_clip), "--depth-source", "gt", "--pose-source", "gt", "--frames", "3",
+                 "--voxel-size", "1", "--no-progress", "--no-eval", "--out", str(out)]) == 0
+    paths = {str(p) for p in RrdReader(str(out / "recording.rrd")).store().schema().entity_paths()}
+    assert "/world/camera/mask" in paths or "world/camera/mask" in paths, paths
+
+
+def test_predict_gives_no_depth_outside_the_view(circle_clip, tmp_path):
+    from pipelines.run_plan import DEMO_WEIGHTS
+
+    out = tmp_path / "pred"
+    assert main(["predict", "--weights", str(DEMO_WEIGHTS), "--input", str(circle_clip), "--out", str(out),
+                 "--precision", "fp32", "--no-progress"]) == 0
+    disp, depth = np.load(out / "disp.npy"), np.load(out / "depth.npy")
+    mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert mask.shape == disp.shape[1:] and 0.3 < 1 - mask.mean() < 0.7
+    assert (disp[:, ~mask] == 0).all() and (depth[:, ~mask] == 0).all() and (disp[:, mask] > 0).all()
