@@ -459,6 +459,16 @@ def working_view(frame_size: tuple[int, int], size: tuple[int, int], view_box: t
     centred on ``view_box`` (x0, y0, x1, y1: the field of view's bounding box; default the frame)
     and shifted to stay inside; ``pad``: the smallest box of the working aspect around the whole
     frame, centred (the bars are outside the field of view).
+
+    Why crop is the default (``--fit``), measured with the demo model (160x128) on 16:9 synthetic
+    clips with square pixels (560x448 renders cut to 560x316, 40 frames, abdomen and colon, with
+    and without a circular field of view of radius 0.47 x 448 px, seeds 0-2, mean abs_rel of the
+    depth over the evaluated pixels / Sim(3) ATE mm), crop vs pad: abdomen + circle 0.067 / 2.24
+    vs 0.070 / 1.98; abdomen 0.072 / 1.52 vs 0.074 / 1.19; colon + circle 0.231 / 2.19 vs 0.271 /
+    3.48; colon 0.213 / 1.43 vs 0.281 / 2.55. Crop gives the better depth on all four (the view
+    spans 1.4x the working pixels) and the better trajectory in the colon, pad the better one in
+    the abdomen; crop keeps 98 % of the circular view (the disc is wider than the 5:4 box) and
+    70.5 % of a borderless 16:9 frame, pad all of it (``WorkingView.kept``; both stated per run).
     """
     W, H = int(frame_size[0]), int(frame_size[1])
     a = size[0] / size[1]
