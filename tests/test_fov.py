@@ -74,6 +74,23 @@ def test_no_border_gives_an_all_valid_mask(plain_clip):
     assert detect_fov(images * dim[None, ..., None]).mask.all()
 
 
+def test_rounded_rectangle_view_is_found():
+    rng = np.random.default_rng(0)
+    h, w = 180, 320
+    base = cv2.resize(rng.uniform(0.2, 1.0, (45, 80, 3)).astype(np.float32), (w + 40, h), cv2.INTER_CUBIC)
+    gt = np.zeros((h, w), np.uint8)
+    cv2.rectangle(gt, (60, 20), (259, 159), 1, -1)  # a 200x140 rectangle with 25 px rounded corners, by hand
+    gt[20:45, 60:85] = gt[20:45, 235:260] = gt[135:160, 60:85] = gt[135:160, 235:260] = 0
+    for cx, cy in ((85, 45), (234, 45), (85, 134), (234, 134)):
+        cv2.circle(gt, (cx, cy), 25, 1, -1)
+    gt = gt.astype(bool)
+    frames = np.stack([np.clip(base[:, i:i + w], 0, 1) * gt[..., None] for i in range(0, 40, 2)])
+    from recon.fov import detect_fov
+
+    fov = detect_fov(frames)
+    assert fov.shape == "rounded-rect" and _iou(fov.mask, gt) >= 0.97
+
+
 def test_static_text_overlay_is_masked(circle_clip):
     from recon.fov import detect_fov
 
