@@ -427,12 +427,13 @@ def _stereo_scale(plan: RunPlan) -> ScalePlan:
 
     def depth_fn(image: np.ndarray) -> np.ndarray:
         images = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].contiguous()
-        return plan.predictor.depth(images)[0, 0].cpu().numpy()
+        return masked(plan.predictor.depth(images)[0, 0].cpu().numpy(), plan.mask)  # 0: not compared
 
     n = plan.frames
     k = min(plan.cfg.scale.stereo_frames, n)
     frames = sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
-    res = estimate_stereo_scale(plan.seq, depth_fn, plan.size, frames=frames, max_frames=k)
+    res = estimate_stereo_scale(plan.seq, depth_fn, plan.size, frames=frames, max_frames=k,
+                                frame_fn=lambda i: plan.frame(i, with_depth=False))
     details = {"method": "median over frames of median(stereo depth / network depth)", "frames": list(res.frames),
                "per_frame": [float(f) for f in res.per_frame], "spread": float(res.spread)}
     return ScalePlan("stereo", MM, float(res.factor), details)

@@ -393,7 +393,8 @@ def narrowed_rectification(seq, rig: StereoRig, probe: int) -> Rectification:
 
 
 def estimate_stereo_scale(seq, depth_fn: Callable[[np.ndarray], np.ndarray], size: tuple[int, int],
-                          frames: Seq[int] | None = None, max_frames: int = 5, max_width: int = 640) -> StereoScale:
+                          frames: Seq[int] | None = None, max_frames: int = 5, max_width: int = 640,
+                          frame_fn: Callable[[int], object] | None = None) -> StereoScale:
     """Metric factor for ``depth_fn``'s depth on ``seq`` from its stereo view.
 
     seq: a ``recon.data.types.Sequence`` with ``stereo_rig()`` and ``_load_right_image``.
@@ -401,7 +402,9 @@ def estimate_stereo_scale(seq, depth_fn: Callable[[np.ndarray], np.ndarray], siz
     frame the networks see (``seq.frame(i, size)``). size: (W, H) network input size. frames:
     the indices to use (default: ``max_frames`` spread over the sequence). Stereo matching runs on
     the raw pair at most ``max_width`` pixels wide (rig rescaled); the stereo depth is sampled
-    directly in the network frame (``seq.frame``'s intrinsics at ``size``).
+    directly in the network frame (``seq.frame``'s intrinsics at ``size``). frame_fn: ``i -> Frame``
+    of the network frame when it is not ``seq.frame(i, size)`` (``RunPlan.frame``: cropped to the
+    working view); its intrinsics are the network frame's K.
     """
     rig = seq.stereo_rig()
     if rig is None:
@@ -421,7 +424,7 @@ def estimate_stereo_scale(seq, depth_fn: Callable[[np.ndarray], np.ndarray], siz
     def pairs():
         for i in idx:
             left, right = _stereo_pair(seq, i, work)
-            frame = seq.frame(i, size=size, with_depth=False)
+            frame = frame_fn(i) if frame_fn is not None else seq.frame(i, size=size, with_depth=False)
             stereo = stereo_depth(left, right, work, K_out=frame.intrinsics.K, out_size=size, rectification=rect)
             yield np.asarray(depth_fn(frame.image)), stereo
 
