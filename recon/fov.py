@@ -135,7 +135,7 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     import cv2
 
     outside = ~mask
-    n, labels = cv2.connectedComponents(outside.astype(np.uint8), connectivity=4)
+    _, labels = cv2.connectedComponents(outside.astype(np.uint8), connectivity=4)
     edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     touching = np.isin(labels, edge[edge > 0])
     return mask | (outside & ~touching)
@@ -265,7 +265,7 @@ def static_overlay(gray: np.ndarray, view: np.ndarray) -> np.ndarray:
     lit = gray.mean(axis=0) > STATIC_LEVEL  # dark tissue varies little in absolute terms: not an overlay
     static = view & lit & (std < min(STATIC_STD, STATIC_FRACTION * motion))
     static = cv2.morphologyEx(static.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(static, connectivity=8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(static, connectivity=8)
     small = np.nonzero(stats[:, cv2.CC_STAT_AREA] < MIN_OVERLAY_PIXELS)[0]
     static[np.isin(labels, small[small > 0])] = 0  # isolated pixels that happen to repeat: noise
     static = cv2.dilate(static, np.ones((3, 3), np.uint8)).astype(bool) & view
@@ -362,8 +362,10 @@ def _shape_at(view: np.ndarray, size: tuple[int, int], sx: float, sy: float):
         circle = (circle[0], circle[1], circle[2] + 0.5)
     circle_iou = iou(render_circle((w, h), *circle), view) if circle is not None else 0.0
     box, radius, rect_iou = fit_rounded_rect(view)
-    # pixel centres: analysis u -> full (u + 0.5) * s - 0.5
-    to_full = lambda u, k: (u + 0.5) * k - 0.5  # noqa: E731
+
+    def to_full(u: float, k: float) -> float:  # pixel centres: analysis u -> full (u + 0.5) * k - 0.5
+        return (u + 0.5) * k - 0.5
+
     if circle is not None and circle_iou >= SHAPE_IOU and circle_iou >= rect_iou - 0.005:  # the simpler shape
         c = (to_full(circle[0], sx), to_full(circle[1], sy), circle[2] * s)
         return "circle", render_circle(size, c[0], c[1], c[2] - margin), c

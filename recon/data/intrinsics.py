@@ -34,6 +34,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -360,7 +361,7 @@ class Undistorter:
 
 
 # --------------------------------------------------------------------------- working view
-FitMode = str  # "resize" (same aspect) | "crop" | "pad"
+FitMode = Literal["resize", "crop", "pad"]  # resize: same aspect, the whole frame
 
 
 @dataclass(frozen=True)
