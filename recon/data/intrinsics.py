@@ -470,6 +470,7 @@ def working_view(frame_size: tuple[int, int], size: tuple[int, int], view_box: t
     spans 1.4x the working pixels) and the better trajectory in the colon, pad the better one in
     the abdomen; crop keeps 98 % of the circular view (the disc is wider than the 5:4 box) and
     70.5 % of a borderless 16:9 frame, pad all of it (``WorkingView.kept``; both stated per run).
+    ``benchmarks/fov_fit.py`` reproduces it (``benchmarks/results/fov_fit.json``).
     """
     W, H = int(frame_size[0]), int(frame_size[1])
     a = size[0] / size[1]
