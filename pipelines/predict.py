@@ -8,7 +8,8 @@ without requiring intrinsics: predict needs no camera model, but frames are undi
 distortion coefficients are known (from the sequence or ``intrinsics``) unless ``undistort`` is off.
 
 Network size: ``size`` if given, else the weights' trained input size (``recon.checkpoints.
-load_weights``: the one size rule ``run`` uses too).
+load_weights``: the one size rule ``run`` uses too). Frames of another aspect are cropped to it
+(``fit``), centred on the field of view, as ``recon run`` does (``recon.data.intrinsics.working_view``).
 
 Writes to ``out``: ``disp.npy`` (N, H, W) float32, the scale-0 sigmoid disparity at the network
 resolution; ``depth.npy`` (N, H, W) float32, ``disp_to_depth`` with min 0.1 / max 150 (network
@@ -21,7 +22,8 @@ number (``Sequence.frame_ids``): where a frame is missing (SCARED / Hamlyn numbe
 motion across the gap is left out and reported (``skipped_motions``, ``notices``), so M = N - 1
 minus the gaps, as ``recon export-gt --poses`` pairs GT; ``timestamps.npy`` (N,)
 float64 seconds when the input knows them (videos: i / fps); with ``png`` colour-mapped disparity
-images ``png/<frame>.png``; and ``predict.json`` with provenance, settings, the input's summary and
+images ``png/<frame>.png``; ``mask.png``, the field of view at the network size (``mask``: 255 =
+valid; disparity and depth are 0 outside it); and ``predict.json`` with provenance, settings, the input's summary and
 frame names (paths relative, never absolute). Results stream to disk (memory does not grow with
 N) and are published only when every frame succeeded: on an error nothing is left in ``out``.
 """
@@ -42,7 +44,8 @@ from recon import geometry
 from recon.errors import ReconError
 from recon.lock import output_lock
 
-OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png")  # + predict.json
+OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png",
+                "mask.png")  # + predict.json
 
 
 @dataclass
@@ -75,6 +78,10 @@ class PredictConfig:
     """Intrinsics replacing the input's own (file or fx,fy,cx,cy); only used to undistort here."""
     undistort: bool = True
     """Undistort frames when distortion coefficients are known."""
+    mask: str = "auto"
+    """The field of view, as ``recon run --mask`` (``pipelines.run_config.MASK_HELP``): auto | none | a PNG."""
+    fit: str = "crop"
+    """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -118,9 +125,13 @@ def frame_names(seq) -> list[str]:
     return [f"{i:06d}" for i in range(len(seq))]
 
 
-def _load_batch(seq, indices: range, size: tuple[int, int]) -> torch.Tensor:
-    """(B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the sequence says."""
-    imgs = [seq.frame(i, size=size, with_depth=False).image for i in indices]
+def _load_batch(seq, indices: range, view) -> torch.Tensor:
+    """(B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the sequence says and
+    cut to the working view's box (``recon.data.intrinsics.WorkingView``)."""
+    if view.is_whole_frame:
+        imgs = [seq.frame(i, size=view.size, with_depth=False).image for i in indices]
+    else:
+        imgs = [view.image(seq.frame(i, with_depth=False).image) for i in indices]
     return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
 
 
@@ -194,8 +205,10 @@ class _Outputs:
                 folder.rmdir()
 
 
-def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[str], progress: bool) -> np.ndarray:
-    """Disparity of every frame into ``outputs`` (and PNGs); returns the (N-1, 4, 4) poses."""
+def _run(seq, predictor, view, mask, batch_size: int, outputs: _Outputs, names: list[str],
+         progress: bool) -> np.ndarray:
+    """Disparity of every frame into ``outputs`` (and PNGs), 0 outside the (H, W) bool ``mask``
+    (None: all valid); returns the (N-1, 4, 4) poses."""
     from tqdm import tqdm
 
     from recon.geometry import disp_to_depth
@@ -206,10 +219,13 @@ def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[s
     with tqdm(total=n, desc="predict", unit="frame", disable=not progress) as bar:
         for start in range(0, n, batch_size):
             idx = range(start, min(start + batch_size, n))
-            images = _load_batch(seq, idx, size)
+            images = _load_batch(seq, idx, view)
             disp = predictor.disparity(images)[:, 0].numpy().astype(np.float32)
+            depth = disp_to_depth(disp.astype(np.float64))[1]
+            if mask is not None:  # outside the field of view: unknown (0)
+                disp, depth = np.where(mask, disp, np.float32(0)), np.where(mask, depth, 0.0)
             outputs.disp[idx.start:idx.stop] = disp
-            outputs.depth[idx.start:idx.stop] = disp_to_depth(disp.astype(np.float64))[1]
+            outputs.depth[idx.start:idx.stop] = depth
             if outputs.png_dir is not None:
                 for i, d in zip(idx, disp):
                     outputs.write_png(names[i], d)
@@ -219,6 +235,18 @@ def _run(seq, predictor, size, batch_size: int, outputs: _Outputs, names: list[s
             prev = images[-1:]
             bar.update(len(idx))
     return np.concatenate(poses).astype(np.float64) if poses else np.zeros((0, 4, 4))
+
+
+def _working_view(cfg: PredictConfig, seq, size: tuple[int, int]):
+    """(field of view at the native size, ``WorkingView``, (H, W) bool working mask or None): as
+    ``recon run`` decides them (``pipelines.run_plan.working_camera``), without a camera model."""
+    from recon.data.intrinsics import working_view
+    from recon.fov import resolve_fov
+
+    fov = resolve_fov(cfg.mask, seq)
+    view = working_view(fov.size, size, fov.box, fit=cfg.fit)
+    mask = view.mask(fov.mask)
+    return fov, view, (None if mask.all() else mask)
 
 
 def predict(cfg: PredictConfig) -> dict:
@@ -242,11 +270,15 @@ def predict(cfg: PredictConfig) -> dict:
     gaps = seq.gaps()
     timestamps = seq.timestamps()
 
+    fov, view, mask = _working_view(cfg, seq, size)
     lock = output_lock(out, "recon predict").acquire()  # one writer per --out
     start = time.perf_counter()
     outputs = _Outputs(out, n, size, cfg.png)
     try:
-        poses = _run(seq, predictor, size, cfg.batch_size, outputs, names, cfg.progress)
+        from recon.fov import write_mask_png
+
+        write_mask_png(outputs.stage / "mask.png", mask if mask is not None else np.ones(size[::-1], bool))
+        poses = _run(seq, predictor, view, mask, cfg.batch_size, outputs, names, cfg.progress)
         seconds = time.perf_counter() - start
         keep = seq.one_frame_pairs()  # pairs by frame number: none across a missing frame
         ids = seq.frame_ids
@@ -289,6 +321,13 @@ def predict(cfg: PredictConfig) -> dict:
         "seconds": round(seconds, 3),
         "frames_per_second": round(n / max(seconds, 1e-9), 2),
         "outputs": written,
+        "fov": {"mode": cfg.mask if cfg.mask in ("auto", "none") else "file", **fov.summary(),
+                "masked_share_working": round(0.0 if mask is None else float(1 - mask.mean()), 6)},
+        "view": {**view.summary(), "view_kept": round(view.kept(fov.mask), 6)},
     }
+    if fov.shape != "none":
+        summary["notices"].append(f"field of view (--mask): {fov.describe()}")
+    if not view.is_whole_frame:
+        summary["notices"].append(view.describe() + " (not squashed)")
     write_json_atomic(out / "predict.json", summary)
     return summary

@@ -39,6 +39,25 @@ def gray_pyramid(image: np.ndarray, levels: int, min_level: int = 0) -> list[np.
     return out
 
 
+def mask_pyramid(mask: np.ndarray | None, shapes: list) -> list[np.ndarray | None] | None:
+    """(H, W) bool field of view (True = valid; None: all valid) -> one (H_l, W_l) bool map per
+    pyramid level of ``shapes`` ((H_l, W_l) of ``gray_pyramid``'s levels; None for a level it skips): the pixels whose whole footprint
+    is valid, less one pixel (the bilinear lookup and the central gradients reach a neighbour)."""
+    import cv2
+
+    if mask is None:
+        return None
+    out = []
+    for shape in shapes:
+        if shape is None:
+            out.append(None)
+            continue
+        h, w = shape
+        m = cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.999
+        out.append(cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool))
+    return out
+
+
 def _gradients(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Central differences (per pixel) of (H, W) float32: (d/du, d/dv)."""
     import cv2
@@ -204,7 +223,7 @@ def _photo_jacobian(q: np.ndarray, Gu: np.ndarray, Gv: np.ndarray, Iref: np.ndar
 
 def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_init: np.ndarray | None = None,
                       iterations: int = 8, min_level: int = 0, contrast: float | None = None,
-                      pyramid: list | None = None) -> PhotoResult:
+                      pyramid: list | None = None, valid: list[np.ndarray] | None = None) -> PhotoResult:
     """Direct alignment of a frame to a reference: Gauss-Newton on SE(3) and an affine brightness
     (gain, offset) of the reference's grey values, coarse to fine, Huber weights (threshold from the
     residuals' MAD, so it adapts to noise and lighting).
@@ -215,7 +234,8 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
     pose: inverse depth stretched about its median by (1 + c) (a monocular network's depth range is
     often compressed or stretched; its median is fixed by the scale).
     Residual per point: I_cur(pi(T p)) - ((1 + a) I_ref + b); pyramid: the image's ``gray_pyramid``
-    when already computed. Returns ``PhotoResult``."""
+    when already computed; valid: ``mask_pyramid`` of the current frame's field of view (points
+    landing outside it are not used), None: every pixel valid. Returns ``PhotoResult``."""
     levels = len(ref.points)
     pyr = gray_pyramid(image, levels, min_level) if pyramid is None else pyramid
     T = np.eye(4) if T_init is None else np.array(T_init, np.float64)
@@ -244,6 +264,8 @@ def photometric_align(ref: PhotoReference, image: np.ndarray, K: np.ndarray, T_i
         for _ in range(iterations):
             Pc, dPc = _contrast_points(P, x_extra[2]) if contrast is not None else (P, None)
             q, u, v, ok = _warp(Pc, T, Kl, w, h)
+            if valid is not None:  # inside the field of view (``_warp`` keeps u, v inside the image)
+                ok[ok] = valid[lvl][np.rint(v[ok]).astype(np.int64), np.rint(u[ok]).astype(np.int64)]
             if ok.sum() < 10:
                 singular = True
                 break

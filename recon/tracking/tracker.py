@@ -11,7 +11,8 @@ import numpy as np
 
 from recon.geometry import invert_transform_np, rotation_angle_np
 from recon.tracking.icp import ICPResult, icp_point_to_plane, sample_points, vertex_normal_maps
-from recon.tracking.photometric import PhotoReference, gray_pyramid, photo_reference, photometric_align
+from recon.fov import fill_outside
+from recon.tracking.photometric import PhotoReference, gray_pyramid, mask_pyramid, photo_reference, photometric_align
 from recon.tracking.se3 import nearest_rigid
 
 TRACK_MEDIAN_DEPTH = 0.075  # scene median depth in tracking units (metre-like: Open3D's ray cast works there)
@@ -76,7 +77,7 @@ class ModelTracker:
     """
 
     def __init__(self, cfg, K: np.ndarray, size: tuple[int, int], fusion, device: str = "cpu",
-                 posenet=None):
+                 posenet=None, mask: np.ndarray | None = None):
         validate(cfg)
         # posenet: None (each estimate's T_world_cam chains PoseNet's motions), or, with ``init``
         # "motion", a callable (est, factor) -> PoseNet's motion (4, 4) camera i -> camera i-1, run
@@ -105,6 +106,10 @@ class ModelTracker:
         self.photo_levels = max(1, int(np.floor(np.log2(max(w, 40) / 40.0))) + 1)  # coarsest level >= 40 px wide
         self.photo_min_level = 0 if w <= 200 else 1  # above ~200 px wide, the finest level is half size
         self._last_pyramid: tuple[int, list | None] = (-1, None)
+        # (H, W) bool field of view at the working size (None: all valid): the frames' depth is already 0
+        # outside it (no reference points there); photo alignment also drops points landing outside
+        self.mask = mask
+        self._valid: list[np.ndarray] | None = None
 
     # -- model --------------------------------------------------------------------------
     def integrate(self, est) -> None:
@@ -203,7 +208,10 @@ class ModelTracker:
         """photo: the frame's ``gray_pyramid``, kept for its index: a frame that becomes the next
         reference right after its alignment needs it again."""
         if self._last_pyramid[0] != est.index:
-            self._last_pyramid = (est.index, gray_pyramid(est.image, self.photo_levels, self.photo_min_level))
+            image = est.image
+            if self.mask is not None:  # no static edge at the field of view's border to lock on to
+                image = fill_outside(image, self.mask)
+            self._last_pyramid = (est.index, gray_pyramid(image, self.photo_levels, self.photo_min_level))
         return self._last_pyramid[1]
 
     def _align_photo(self, est, pred: np.ndarray) -> tuple[np.ndarray, float, float, int]:
@@ -212,8 +220,11 @@ class ModelTracker:
         if self.ref is None:
             return pred, 0.0, float("nan"), 1
         T_init = invert_transform_np(pred) @ self.ref_T  # reference camera -> current camera
+        pyramid = self._pyramid(est)
+        if self.mask is not None and self._valid is None:
+            self._valid = mask_pyramid(self.mask, [None if g is None else g.shape for g in pyramid])
         res = photometric_align(self.ref, est.image, self.K, T_init, cfg.iterations, self.photo_min_level,
-                                self.contrast, self._pyramid(est))
+                                self.contrast, pyramid, self._valid)
         self.last_fitness = res.fitness
         if res.singular:
             return pred, res.fitness, res.residual, 7
