@@ -496,15 +496,15 @@ def pair_trajectories(pred: _LoadedTrajectory, gt: _LoadedTrajectory, max_diff: 
     return p.T_world_cam, g.T_world_cam, info
 
 
-MIN_ASSOCIATED = 0.9  # share of the longer trajectory's poses an evaluation must pair (else refused)
+MIN_ASSOCIATED = 0.9  # share of the predicted poses an evaluation must pair with GT (else refused)
 
 
 def check_association(info: dict, pred: str, gt: str, allow_subset: bool) -> None:
-    """ReconError naming both files and the counts when fewer than ``MIN_ASSOCIATED`` of the longer
-    trajectory's poses were paired (a clock or frame-rate mismatch evaluates a silent subset),
-    unless ``allow_subset``."""
-    longer = max(info["n_pred"], info["n_gt"])
-    if allow_subset or info["n_matched"] >= MIN_ASSOCIATED * longer:
+    """ReconError naming both files and the counts when fewer than ``MIN_ASSOCIATED`` of the
+    predicted poses found a GT pose (a clock or frame-rate mismatch would evaluate a silent
+    subset), unless ``allow_subset``. A prediction of a subset of the GT's frames (keyframes, a
+    stride) pairs all its poses and passes."""
+    if allow_subset or info["n_matched"] >= MIN_ASSOCIATED * info["n_pred"]:
         return
     raise ReconError(f"{pred} ({info['n_pred']} poses) and {gt} ({info['n_gt']} poses): only {info['n_matched']} "
                      f"associated ({info['method']}); check that both use one clock (the same fps), or pass "

@@ -47,12 +47,18 @@ def _tum(path, n, fps=25.0, start=0):
     return path
 
 
-def test_a_subset_is_refused_unless_asked(tmp_path, capsys):
-    pred, gt = _tum(tmp_path / "p.txt", 8), _tum(tmp_path / "g.txt", 10)
+def test_a_clock_mismatch_is_refused_unless_asked(tmp_path, capsys):
+    """Prediction timed at 30 fps, GT at 25 fps: a third of the predicted poses pair."""
+    pred, gt = _tum(tmp_path / "p.txt", 30, fps=30.0), _tum(tmp_path / "g.txt", 30)
     assert main(["eval-pose", "--pred", str(pred), "--gt", str(gt)]) == 2
     err = capsys.readouterr().err
-    assert "p.txt (8 poses)" in err and "g.txt (10 poses)" in err and "--allow-subset" in err
+    assert "p.txt (30 poses)" in err and "g.txt (30 poses)" in err and "--allow-subset" in err
     assert main(["eval-pose", "--pred", str(pred), "--gt", str(gt), "--allow-subset"]) == 0
+
+
+def test_a_prediction_of_some_gt_frames_is_accepted(tmp_path):
+    pred, gt = _tum(tmp_path / "p.txt", 8, start=1), _tum(tmp_path / "g.txt", 10)
+    assert main(["eval-pose", "--pred", str(pred), "--gt", str(gt)]) == 0
 
 
 def test_a_snippet_longer_than_the_trajectory_is_refused(tmp_path, capsys):

@@ -54,7 +54,7 @@ def add_arguments(parser) -> None:
                         help=f"frame rate giving a sequence's GT frames their timestamps (default: the sequence's own: "
                              f"a video's, a synthetic tree's, else {NOMINAL_FPS:g}; the clock recon run uses)")
     parser.add_argument("--allow-subset", action="store_true",
-                        help="evaluate the associated poses even when fewer than 90 %% of the poses associate "
+                        help="evaluate the associated poses even when fewer than 90 %% of the predicted poses find a GT pose "
                              "(refused otherwise: a clock mismatch would evaluate a silent subset)")
     parser.add_argument("--plot", metavar="OUT.png", help="draw the Sim(3)-aligned trajectories (top and side views)")
     parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
