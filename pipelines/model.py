@@ -441,7 +441,9 @@ class TrainModel(nn.Module):
             images = images or maps
         if m.use_es:
             for s in range(NUM_SCALES):
-                per_scale[s].setdefault("es", []).append(L.edge_aware_smoothness(disp[s], downsample(tgt, s), s))
+                mask_s = None if batch.valid_mask is None else L.downsample_mask(batch.valid_mask, s)
+                per_scale[s].setdefault("es", []).append(L.edge_aware_smoothness(disp[s], downsample(tgt, s), s,
+                                                                                 mask=mask_s))
         losses = L.combine_scales(per_scale, w)
         if with_images:
             images.update(disp=L.upsample_to(disp[0], size), depth=depth_full[0])
@@ -466,6 +468,8 @@ class TrainModel(nn.Module):
         if m.use_cm:
             n = NUM_SCALES if use_rs else 1
             flow, registered, V = self._register(src, src_aug, tgt_aug, size, "of" in grad, n, m.use_visibility)
+        if batch.valid_mask is not None:  # the field of view: masked pixels leave every term below
+            V = V * batch.valid_mask
         # the reference passes the registration detached unless OFNet is being trained (OFNet-dagger)
         reg_for_loss = registered[0] if "of" in trainable else registered[0].detach()
 
@@ -486,6 +490,8 @@ class TrainModel(nn.Module):
             pix, z = geometry.project(geometry.transform_points(T_src_tgt, points[s]), K)
             warped = align(geometry.sample(src, pix, padding_mode="border"))
             V_data = V * in_view_mask(pix, z) if m.use_in_view_mask else V
+            if batch.valid_mask is not None:  # nor may a target pixel draw on the source's masked pixels
+                V_data = V_data * (geometry.sample(batch.valid_mask, pix, padding_mode="zeros") > 0.999)
             terms[s]["data"] = L.data_term(warped, refined[s], V_data, w.ssim_alpha, self.phi)
             if m.use_ax:
                 terms[s]["ax"] = L.auxiliary_term(reg_aligned, refined[s], V)

@@ -359,22 +359,49 @@ def appearance_flow_smoothness(af: torch.Tensor, target: torch.Tensor, registere
     return (masked_mean(_dx(af) * wx, v[..., :, :-1]) + masked_mean(_dy(af) * wy, v[..., :-1, :]))
 
 
-def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, scale: int = 0) -> torch.Tensor:
+def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, scale: int = 0,
+                          mask: torch.Tensor | None = None) -> torch.Tensor:
     """Edge-aware disparity smoothness L_es (paper Eq. 21), divided by 2^scale -> scalar.
 
     disp: (B, 1, h, w) sigmoid disparity at ``scale``; image: (B, 3, h, w), the target at the same
     resolution. The disparity is divided by its per-image mean (scale invariance), then
         (mean(|d_x disp| e^{-g_x(I)}) + mean(|d_y disp| e^{-g_y(I)})) / 2^scale,
     with forward differences and g = channel-mean |forward difference| of the image (Monodepth2).
-    Gradients reach ``disp`` only.
+    mask: optional (B, 1, h, w) valid pixels (1 = in the field of view): the mean of the
+    normalisation and the two means are then over valid pixels (pairs of valid pixels), so masked
+    pixels take no part (None: every pixel, the reference). Gradients reach ``disp`` only.
     """
     _check_image("disp", disp, 1)
     _same_size(disp=disp, image=image)
-    norm = disp / (disp.mean(dim=(2, 3), keepdim=True) + EPS)
     image = image.detach()
-    gx = _dx(norm) * torch.exp(-_dx(image))
-    gy = _dy(norm) * torch.exp(-_dy(image))
-    return (gx.mean() + gy.mean()) / 2**scale
+    if mask is None:
+        norm = disp / (disp.mean(dim=(2, 3), keepdim=True) + EPS)
+        gx = _dx(norm) * torch.exp(-_dx(image))
+        gy = _dy(norm) * torch.exp(-_dy(image))
+        return (gx.mean() + gy.mean()) / 2**scale
+    _same_size(disp=disp, mask=mask)
+    m = mask.detach().to(disp.dtype)
+    mean = (disp * m).sum(dim=(2, 3), keepdim=True) / (m.sum(dim=(2, 3), keepdim=True) + EPS)
+    norm = disp / (mean + EPS) * m  # masked pixels' values do not reach the differences below
+    mx, my = m[..., :, :-1] * m[..., :, 1:], m[..., :-1, :] * m[..., 1:, :]
+    gx = _dx(norm) * torch.exp(-_dx(image * m))
+    gy = _dy(norm) * torch.exp(-_dy(image * m))
+    return (masked_mean(gx, mx) + masked_mean(gy, my)) / 2**scale
+
+
+def downsample_mask(mask: torch.Tensor, scale: int) -> torch.Tensor:
+    """A valid-pixel mask (B, 1, H, W) in {0, 1} at scale s -> (B, 1, H/2^s, W/2^s): a coarse pixel
+    is valid only where all its 2^s x 2^s fine pixels are (min pooling)."""
+    return mask if scale == 0 else -F.max_pool2d(-mask, 2**scale)
+
+
+def erode_mask(mask: torch.Tensor, radius: int = 1) -> torch.Tensor:
+    """(B, 1, H, W) in {0, 1} -> the pixels whose (2 r + 1)^2 neighbourhood is all valid (the image
+    border counts as valid): a pixel whose 3x3 SSIM window reaches a masked pixel is left out."""
+    if radius <= 0:
+        return mask
+    k = 2 * radius + 1
+    return -F.max_pool2d(-mask, k, stride=1, padding=radius)
 
 
 # --------------------------------------------------------------------------- stage one (OFNet)

@@ -53,6 +53,9 @@ class Batch:
     index: torch.Tensor | None = None
     appearance_gt: dict[int, torch.Tensor] | None = None
     motion_gt: dict[int, torch.Tensor] | None = None
+    valid_mask: torch.Tensor | None = None
+    """(B, 1, H, W) float, 1 = valid pixel (the field-of-view mask), or None (all valid): the
+    objective leaves the other pixels out of every loss term (``pipelines.model``)."""
 
     @property
     def target(self) -> torch.Tensor:
@@ -84,6 +87,7 @@ class Batch:
             index=mv(self.index),
             appearance_gt=None if self.appearance_gt is None else {k: mv(v) for k, v in self.appearance_gt.items()},
             motion_gt=None if self.motion_gt is None else {k: mv(v) for k, v in self.motion_gt.items()},
+            valid_mask=mv(self.valid_mask),
         )
 
 
