@@ -37,6 +37,7 @@ import numpy as np
 
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
+from recon.quality import Quality
 
 __all__ = ["RunConfig", "RunSummary", "reconstruct", "ensure_demo_sequence", "DEMO_SEQUENCE", "DEMO_WEIGHTS"]
 
@@ -92,11 +93,14 @@ class RunSummary:
     tracking: dict = field(default_factory=dict)  # recon.tracking.ModelTracker.summary(); {"method": "none"} off
     compile: dict = field(default_factory=dict)  # --compile: {"seconds": compiling (inside depth/pose), "error"}
     outputs: dict[str, str] = field(default_factory=dict)  # name -> path relative to the working folder
+    quality: Quality | None = None  # recon.quality.Quality: held-out photometric error, depth consistency, ...
+    adaptation: dict = field(default_factory=dict)  # --adapt: pipelines.adapt.AdaptOutcome.to_dict(); {} off
     mesh: Any = None  # recon.fusion.Mesh (vertices, faces, colors), not serialised
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "mesh"}
         d["mesh"] = d.pop("mesh_stats")
+        d["quality"] = self.quality.to_dict() if self.quality is not None else None
         return d
 
 
@@ -131,6 +135,10 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
     import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
 
     with StagedOutput(output_folder(cfg, plan)) as staged:
+        if cfg.adapt:
+            from pipelines.adapt import adapt_plan
+
+            plan = adapt_plan(plan, staged, say=lambda msg: _say(cfg, msg))
         timer.lap("setup", t_start)
         summary = _run_stages(plan, staged, timer, t_start)
         published = staged.publish()
@@ -153,16 +161,19 @@ class _Sinks:
     trajectory: Any
     evaluation: Any
     recording: Any
+    consistency: Any = None  # pipelines.run_quality.ConsistencySink
 
 
 def _open_sinks(plan: RunPlan, staged) -> _Sinks:
+    from pipelines.run_quality import ConsistencySink
     from pipelines.run_sinks import DepthSink, EvaluationSink, FusionSink, RecordingSink, TrajectorySink
 
     cfg = plan.cfg
     evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)
     return _Sinks(DepthSink(plan, staged), FusionSink(plan), TrajectorySink(plan),
                   EvaluationSink(plan) if evaluate else None,
-                  RecordingSink(plan, staged.path("recording.rrd")) if cfg.recording.enabled else None)
+                  RecordingSink(plan, staged.path("recording.rrd")) if cfg.recording.enabled else None,
+                  ConsistencySink(plan))
 
 
 def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> RunSummary:
@@ -174,6 +185,7 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
     try:
         stream, tracker = _tracked(plan, estimate_frames(plan, timer, factor_log), sinks.fusion, timer)
         _consume(plan, stream, tracker, sinks, timer)
+        quality = _quality(plan, sinks, tracker, timer)
         mesh, cloud, metrics = _finish(plan, staged, sinks, timer)
     finally:
         sinks.depth.close()
@@ -185,8 +197,27 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
         summary.scale.update(per_frame_median=float(np.median(f)), per_frame_min=float(f.min()),
                              per_frame_max=float(f.max()), per_frame_count=int(len(f)))
     summary.tracking = tracker.summary() if tracker is not None else {"method": "none"}
+    summary.quality = quality
+    if plan.adaptation is not None:
+        summary.adaptation = plan.adaptation.to_dict()
     _write_settings(plan, staged, summary)
     return summary
+
+
+def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Quality:
+    """The run's GT-free quality (``pipelines.run_quality``), also logged to the recording."""
+    from pipelines.run_quality import run_heldout, run_quality
+
+    t = timer.start()
+    quality = run_quality(plan, sinks.consistency.result(), run_heldout(plan),
+                          tracker.summary() if tracker is not None else None)
+    t = timer.lap("evaluation", t)
+    if sinks.recording is not None and sinks.recording.rec is not None:
+        from recon import viz
+
+        viz.log_quality(sinks.recording.rec, quality)
+        timer.lap("recording", t)
+    return quality
 
 
 def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -> None:
@@ -229,6 +260,9 @@ def _feed_sinks(sinks: _Sinks, est, tracking: dict | None, timer: StageTimer) ->
     t = timer.lap("writing", t)
     cloud = sinks.fusion.consume(est)
     t = timer.lap("fusion", t)
+    if sinks.consistency is not None:
+        sinks.consistency.consume(est)
+        t = timer.lap("evaluation", t)
     if sinks.evaluation is not None:
         sinks.evaluation.consume(est, sinks.fusion)
         t = timer.lap("evaluation", t)
@@ -285,7 +319,6 @@ def _ply_comments(plan: RunPlan) -> tuple[str, ...]:
 def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, timer: StageTimer,
              t_start: float) -> RunSummary:
     from recon.config import to_dict
-    from recon.provenance import provenance
 
     elapsed = time.perf_counter() - t_start
     units = plan.scale.units
@@ -305,9 +338,25 @@ def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, time
         points=int(len(cloud)), timestamps=plan.timestamps_source,
         timings_s={k: round(v, 4) for k, v in timer.seconds.items()}, total_s=round(elapsed, 4),
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
-        provenance=provenance(weights.path, weights.sha256()) if weights is not None else provenance(),
+        provenance=_provenance(plan),
         settings=_relative_paths(to_dict(plan.cfg)), notices=list(plan.notices), mesh=mesh,
         compile=_compile_info(plan.predictor))
+
+
+def _provenance(plan: RunPlan) -> dict:
+    """The provenance block: the weights used (with --adapt: ``adapted.ckpt`` in the out folder and
+    the weights it was adapted from)."""
+    from recon.provenance import provenance
+
+    weights = plan.weights
+    if weights is None:
+        return provenance()
+    out = provenance(weights.path, weights.sha256())
+    ad = plan.adaptation
+    if ad is not None and ad.accepted:
+        out.update(weights="adapted.ckpt", adapted_from=ad.provenance.get("source_weights"),
+                   adapted_from_sha256=ad.provenance.get("source_sha256"))
+    return out
 
 
 def _compile_info(predictor) -> dict:

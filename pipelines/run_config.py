@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from pipelines.adapt_config import AdaptConfig
 from recon.cliargs import option
 from recon.config import parse_size
 
@@ -155,13 +156,17 @@ class RunConfig:
                                                  "icp-prior, which align each frame to the model fused so far")
     depth_on_keyframes_only: bool = option(False, "fast path: run DepthNet on keyframes only")
     progress: bool = option(True, "show a progress bar")
+    adapt: bool = option(False, "fine-tune the networks on this video first (self-supervised, no GT; "
+                                "pipelines.adapt): used only if the held-out photometric error drops and the "
+                                "depth consistency does not worsen; the adapted weights go to adapted.ckpt")
     verbose: bool = option(True, "print what the run does", cli=False)
     scale: ScaleConfig = option(default_factory=ScaleConfig)
     fusion: FusionConfig = option(default_factory=FusionConfig)
     recording: RecordingConfig = option(default_factory=RecordingConfig)
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
     tracking: TrackingConfig = option(default_factory=TrackingConfig)
+    adaptation: AdaptConfig = option(default_factory=AdaptConfig)
 
 
 GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
-                "tracking": "tracking"}
+                "tracking": "tracking", "adaptation": "adaptation (--adapt)"}

@@ -85,6 +85,7 @@ class RunPlan:
     scale: ScalePlan
     max_depth: float  # run units
     notices: tuple[str, ...] = ()
+    adaptation: Any | None = None  # pipelines.adapt.AdaptOutcome when --adapt ran (adapt_plan)
 
     @property
     def uses_net(self) -> bool:

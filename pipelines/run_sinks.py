@@ -34,7 +34,7 @@ from recon.pointcloud import PixelRays  # noqa: F401  (re-exported; the fusion s
 STAGING_PREFIX = ".recon-partial-"
 # Everything a run may publish: a re-run into the same folder removes what it does not write again.
 OUTPUT_NAMES = ("depth.npz", "points.ply", "trajectory.txt", "recording.rrd", "mesh.ply", "config.yaml",
-                "summary.json")
+                "summary.json", "adapted.ckpt")
 OUTPUT_DIRS = ("depth",)
 
 

@@ -18,6 +18,7 @@ from typing import Sequence
 COMMANDS: dict[str, str] = {
     "run": "recon.commands.run",
     "train": "recon.commands.train",
+    "adapt": "recon.commands.adapt",
     "predict": "recon.commands.predict",
     "eval-depth": "recon.commands.eval_depth",
     "eval-pose": "recon.commands.eval_pose",

@@ -168,3 +168,33 @@ def log_appearance(rec: rr.RecordingStream, appearance_flow: np.ndarray | None =
         rec.log("flow/visibility", rr.Image(_rgb8(np.asarray(visibility, np.float32))))
     if refined is not None:
         rec.log("flow/refined", image(_rgb8(refined)))
+
+
+def log_quality(rec: rr.RecordingStream, quality) -> None:
+    """A run's GT-free quality (``recon.quality.Quality``) on the timeline: per keyframe the depth
+    consistency's median relative error and consistent share (``metrics/quality/consistency_*``),
+    per held-out frame its photometric error (``metrics/quality/heldout_photometric``), and the
+    run's aggregates as a text document at ``quality``."""
+    c = quality.consistency
+    for f, med, share in zip(c.frames, c.per_frame_median, c.per_frame_share):
+        set_frame(rec, f)
+        if med is not None:
+            log_scalar(rec, "quality/consistency_error", med)
+        if share is not None:
+            log_scalar(rec, "quality/consistent_share", share)
+    h = quality.heldout
+    if h is not None:
+        for f, v in zip(h.frames, h.per_frame):
+            if np.isfinite(v):
+                set_frame(rec, f)
+                log_scalar(rec, "quality/heldout_photometric", v)
+
+    def fmt(x):
+        return "n/a" if x is None or not np.isfinite(x) else f"{x:.4f}"
+
+    lines = [f"held-out photometric error: {fmt(h.mean) if h is not None else 'n/a'}",
+             f"depth consistency: median relative error {fmt(c.median)}, share within "
+             f"{100 * c.threshold:.0f} %: {fmt(c.share)}",
+             f"frames tracked: {fmt(quality.tracked_share)}", f"view masked: {fmt(quality.masked_share)}",
+             f"doubtful frames: {', '.join(map(str, quality.doubtful_frames)) or 'none'}"]
+    rec.log("quality", rr.TextDocument("\n".join(lines)), static=True)

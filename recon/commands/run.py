@@ -75,4 +75,28 @@ def report(summary) -> None:
     if mesh_eval:
         acc, comp = mesh_eval.get("accuracy"), mesh_eval.get("completeness")
         print(f"mesh vs GT: accuracy {acc:.3f} mm" + (f", completeness {comp:.3f} mm" if comp is not None else ""))
+    if summary.adaptation:
+        ad = summary.adaptation
+        print(f"adaptation: {'reused, ' if ad['cached'] else ''}{ad['reason']}"
+              + (f"; weights: {outs['adapted.ckpt']}" if "adapted.ckpt" in outs else ""))
+    if summary.quality is not None:
+        for line in quality_lines(summary.quality):
+            print(line)
     print(f"summary:    {outs.get('summary.json')}")
+
+
+def quality_lines(q) -> list[str]:
+    """The quality block of the summary (``recon.quality.Quality``) as a few lines."""
+    def fmt(x, pct=False):
+        if x is None or x != x:
+            return "n/a"
+        return f"{100 * x:.1f} %" if pct else f"{x:.4f}"
+
+    c, h = q.consistency, q.heldout
+    doubtful = ", ".join(map(str, q.doubtful_frames[:12])) + (" ..." if len(q.doubtful_frames) > 12 else "")
+    return [f"quality:    held-out photometric error {fmt(h.mean) if h is not None else 'n/a'}"
+            + (f" ({len(h.frames)} held-out frames)" if h is not None else ""),
+            f"            depth consistency: median {fmt(c.median, True)} relative error, "
+            f"{fmt(c.share, True)} of co-visible pixels within {100 * c.threshold:.0f} % ({len(c.frames)} keyframes)",
+            f"            frames tracked {fmt(q.tracked_share, True)}; view masked {fmt(q.masked_share, True)}; "
+            f"doubtful frames: {doubtful or 'none'}"]

@@ -1,0 +1,529 @@
+"""Use-time adaptation: fine-tune loaded networks on the input video, self-supervised, no GT.
+
+    from pipelines.adapt import adapt_sequence
+    outcome = adapt_sequence(seq, weights, AdaptConfig(steps=100), size=(160, 128))
+    outcome.accepted, outcome.before.mean, outcome.after.mean, outcome.networks
+
+What it does, in order:
+
+1. **Held-out split.** Every ``holdout_every``-th frame (positions ``k * N + N // 2``, which have
+   both neighbours) is a held-out target: never a training target. The training snippets are the
+   other frames (``recon.data.dataset.SnippetDataset`` with ``with_depth=False``: no GT file is
+   opened; no augmentation, so a field-of-view mask stays aligned with the frames).
+2. **Before.** The held-out photometric error (``heldout_error``: DepthNet on the target, PoseNet
+   per source, the source warped into the target, Phi = 0.85 SSIM + 0.15 L1 against the *raw*
+   target -- no AFNet calibration, so an adapted AFNet cannot lower it by explaining the error
+   away -- the per-pixel minimum over sources, averaged over valid pixels) and the held-out
+   depth consistency (``heldout_consistency``: each held-out target's depth against its
+   neighbours' depth reprojected with PoseNet's motion; ``recon.quality``).
+3. **Training.** The one objective of ``recon train`` (``pipelines.model.TrainModel``, the full
+   objective with the source checkpoint's method switches and loss weights), one stage built by
+   ``pipelines.train_config.stage_plans`` and stepped by ``pipelines.train.train_step``: Adam at
+   ``lr``, ``steps`` iterations or ``minutes`` of wall time. Which networks adapt
+   (``AdaptConfig.networks``): DepthNet + PoseNet by default. OFNet stays frozen: it provides V
+   and the registration the other terms are measured against, and training it needs its own
+   (flow) objective. AFNet is optional (``depth-pose-af``): measured on the held-out synthetic
+   clips of ``benchmarks/adapt.py`` it did not lower the held-out error or depth Abs Rel more
+   than DepthNet + PoseNet alone, and it costs a third more time a step.
+4. **Gate.** The adaptation is used only if it lowers the held-out photometric error and does
+   not worsen the held-out depth consistency (its share of pixels within 5 % down by more than
+   ``CONSISTENCY_SLACK``); otherwise the outcome says why and carries the original networks.
+5. **Provenance and cache.** The outcome's ``provenance`` (source weights' SHA-256, sequence,
+   settings, steps, held-out errors before / after, the gate's verdict) goes into the adapted
+   checkpoint (``save_adapted``; loadable with ``--weights``). The checkpoint is also kept under
+   ``$RECON_CACHE/adapt/<key>.ckpt`` (default ``~/.cache/recon``), key = SHA-256 of the frames'
+   content at the working size, K, the mask, the settings and the source weights' SHA-256, and
+   reused (no training) by a later call with the same key.
+
+A valid-pixel mask (the field of view, (H, W) bool at the working size, True = valid) is honoured
+everywhere: masked pixels are set to 0 in every network input, and left out of every loss term
+(``Batch.valid_mask``, eroded by one pixel so that no 3x3 SSIM window reaches them) and of the
+held-out measures.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig
+from recon import geometry
+from recon import losses as L
+from recon import quality as Q
+from recon.errors import ReconError
+
+CONSISTENCY_SLACK = 0.02
+"""The gate's tolerance on the held-out depth consistency: the share of co-visible pixels whose
+depth agrees within 5 % may drop by at most 0.02 (it comes from ~10 frames: noise, not a change).
+The share, not the median relative error, because on the held-out colon clip (seed 201) 90 steps
+at lr 3e-4 raised the median 0.031 -> 0.035 while the share rose 0.76 -> 0.80 and depth Abs Rel
+fell 0.218 -> 0.123: the median follows the many nearly-consistent pixels of an over-smooth depth."""
+FORMAT_KEY = "adaptation"  # the checkpoint entry holding the provenance
+CACHE_ENV = "RECON_CACHE"
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class AdaptOutcome:
+    """What ``adapt_sequence`` returns (``to_dict`` for JSON; ``networks`` stays in memory).
+
+    accepted: the gate let the adaptation through (``networks`` are then the adapted ones, else
+    the source's, untouched); reason: one line saying why; cached: reused from the cache (no
+    training); key: the cache key; steps, seconds: training done (0 when cached: the values of
+    the run that trained are in ``provenance``); before / after: held-out photometric errors;
+    consistency_before / _after: held-out depth consistency (median relative error, share within
+    5 %); provenance: what the adapted checkpoint records.
+    """
+
+    accepted: bool
+    reason: str
+    cached: bool
+    key: str
+    steps: int
+    seconds: float
+    before: Q.HeldOutError
+    after: Q.HeldOutError
+    consistency_before: Q.Consistency
+    consistency_after: Q.Consistency
+    provenance: dict = field(default_factory=dict)
+    checkpoint: str | None = None
+    """Where the adapted checkpoint was written (``save_adapted``), None until then."""
+    networks: Any = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        return {"accepted": self.accepted, "reason": self.reason, "cached": self.cached, "key": self.key,
+                "steps": self.steps, "seconds": round(self.seconds, 3), "heldout_before": self.before.to_dict(),
+                "heldout_after": self.after.to_dict(), "consistency_before": self.consistency_before.to_dict(),
+                "consistency_after": self.consistency_after.to_dict(), "checkpoint": self.checkpoint}
+
+
+# --------------------------------------------------------------------------- frames
+def heldout_positions(n: int, every: int) -> list[int]:
+    """Held-out target positions of an ``n``-frame sequence: ``k * every + every // 2`` (each has
+    both neighbours)."""
+    if every < 2:
+        raise ReconError(f"--adapt-holdout {every}: hold out every N-th frame with N >= 2 (e.g. 10)")
+    return [t for t in range(every // 2, n, every) if 1 <= t <= n - 2]
+
+
+def _datasets(seq, n: int, size: tuple[int, int], every: int, seed: int):
+    """(training snippets, held-out snippets): ``SnippetDataset``s of the first ``n`` frames, no GT
+    (``with_depth=False``), no augmentation."""
+    from recon.data.dataset import SnippetDataset
+
+    held = heldout_positions(n, every)
+    if not held:
+        raise ReconError(f"{seq.name}: {n} frames leave no held-out target at --adapt-holdout {every}; use a "
+                         "longer clip or a smaller --adapt-holdout")
+    kw = dict(size=size, frame_offsets=(0, -1, 1), num_scales=4, augment=False, with_depth=False, seed=seed)
+    train = SnippetDataset([(seq, t) for t in range(n) if t not in set(held)], **kw)
+    test = SnippetDataset([(seq, t) for t in held], **kw)
+    return train, test
+
+
+def frames_digest(seq, n: int, size: tuple[int, int]) -> str:
+    """SHA-256 of the first ``n`` frames' pixels at the working size (W, H): the video's identity
+    for the cache (content, not file names; reads every frame once)."""
+    h = hashlib.sha256(f"{n} {size[0]}x{size[1]}".encode())
+    for i in range(n):
+        h.update(np.ascontiguousarray(seq.frame(i, size=size, with_depth=False).image, np.float32).tobytes())
+    return h.hexdigest()
+
+
+def cache_key(frames_sha: str, K: np.ndarray, mask: np.ndarray | None, cfg: AdaptConfig, source_sha: str) -> str:
+    """The cache key: SHA-256 of the frames' digest, K, the mask, the settings and the source weights."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "cache"}
+    parts = [frames_sha, json.dumps(np.round(np.asarray(K, np.float64), 6).tolist()),
+             "nomask" if mask is None else hashlib.sha256(np.packbits(np.asarray(mask, bool))).hexdigest(),
+             json.dumps(settings, sort_keys=True), source_sha]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()
+
+
+def cache_dir() -> Path:
+    """``$RECON_CACHE/adapt`` (default ``~/.cache/recon/adapt``)."""
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "recon") / "adapt"
+
+
+def _mask_tensor(mask: np.ndarray | None, size: tuple[int, int], device) -> torch.Tensor | None:
+    """(H, W) bool -> (1, 1, H, W) float on ``device``; ReconError when not at the working size."""
+    if mask is None:
+        return None
+    m = np.asarray(mask, bool)
+    if m.shape != (size[1], size[0]):
+        raise ReconError(f"mask: shape {m.shape} is not the working size {size[0]}x{size[1]} (W x H); pass the "
+                         "field-of-view mask at the frames' working size")
+    return torch.from_numpy(m.astype(np.float32))[None, None].to(device)
+
+
+def masked_batch(batch, mask: torch.Tensor | None):
+    """The batch with masked pixels set to 0 in every image and ``valid_mask`` set to the mask
+    eroded by one pixel (no SSIM window reaches a masked pixel); unchanged without a mask."""
+    if mask is None:
+        return batch
+    return dataclasses.replace(batch, images={o: x * mask for o, x in batch.images.items()},
+                               images_aug={o: x * mask for o, x in batch.images_aug.items()},
+                               valid_mask=L.erode_mask(mask).expand(len(batch), 1, -1, -1).contiguous())
+
+
+def _batches(dataset, indices: list[int], batch_size: int, device, mask):
+    from recon.data.batch import collate
+
+    for k in range(0, len(indices), batch_size):
+        yield masked_batch(collate([dataset[i] for i in indices[k:k + batch_size]]).to(device), mask)
+
+
+# --------------------------------------------------------------------------- held-out measures
+@torch.no_grad()
+def _predict(networks, batch):
+    """(depth (B,1,H,W) network units, {offset: T_src_tgt (B,4,4)}) of a batch's targets."""
+    size = batch.size
+    disp = networks.depth(batch.images[0]).disp[0]
+    depth = geometry.disp_to_depth(L.upsample_to(disp, size))[1]
+    motions = {}
+    for o in batch.source_offsets:
+        pose = networks.pose(batch.images[o], batch.images[0])
+        motions[o] = geometry.pose_vec_to_matrix(pose.axis_angle, pose.translation, invert=False)
+    return depth, motions
+
+
+@torch.no_grad()
+def heldout_error(networks, dataset, device="cpu", mask: np.ndarray | None = None, batch_size: int = 8,
+                  alpha: float = 0.85) -> Q.HeldOutError:
+    """The held-out photometric error of ``networks`` (eval mode) on ``dataset``'s targets (see the
+    module docstring): per target the mean over valid pixels (in the source's view, in the field
+    of view of both frames) of the minimum over sources of Phi(warped source, raw target)."""
+    from pipelines.model import in_view_mask
+
+    was = {n: m.training for n, m in networks.present().items()}
+    networks.eval()
+    W, H = dataset.size
+    m = _mask_tensor(mask, (W, H), device)
+    per_frame: list[float] = []
+    try:
+        for batch in _batches(dataset, list(range(len(dataset))), batch_size, device, m):
+            depth, motions = _predict(networks, batch)
+            K = batch.K[:, 0, :3, :3].float()
+            points = geometry.backproject(depth, K)
+            warped, valid = [], []
+            for o, T in motions.items():
+                pix, z = geometry.project(geometry.transform_points(T, points), K)
+                warped.append(geometry.sample(batch.images[o], pix, padding_mode="border"))
+                v = in_view_mask(pix, z)
+                if batch.valid_mask is not None:
+                    v = v * batch.valid_mask * (geometry.sample(batch.valid_mask, pix, padding_mode="zeros") > 0.999)
+                valid.append(v)
+            err, ok = Q.min_photometric_error(batch.images[0], warped, valid, alpha)
+            per_frame += [float(x) for x in Q.frame_means(err, ok).cpu()]
+    finally:
+        for n, mod in networks.present().items():
+            mod.train(was[n])
+    frames = [int(seq_t) for _, seq_t in dataset.items]
+    finite = [x for x in per_frame if math.isfinite(x)]
+    return Q.HeldOutError(mean=float(np.mean(finite)) if finite else float("nan"), frames=frames,
+                          per_frame=per_frame)
+
+
+@torch.no_grad()
+def heldout_consistency(networks, dataset, device="cpu", mask: np.ndarray | None = None,
+                        batch_size: int = 8) -> Q.Consistency:
+    """Depth consistency of ``dataset``'s targets against their sources' depth, reprojected with
+    PoseNet's motion (``recon.quality.depth_consistency_error``; network units on both sides)."""
+    was = {n: m.training for n, m in networks.present().items()}
+    networks.eval()
+    m = _mask_tensor(mask, dataset.size, device)
+    errors, frames, medians, shares = [], [], [], []
+    try:
+        for batch in _batches(dataset, list(range(len(dataset))), batch_size, device, m):
+            depth, motions = _predict(networks, batch)
+            src_depth = {o: geometry.disp_to_depth(L.upsample_to(networks.depth(batch.images[o]).disp[0],
+                                                                 batch.size))[1] for o in motions}
+            K = batch.K[:, 0, :3, :3].double().cpu().numpy()
+            for b in range(len(batch)):
+                errs = [Q.depth_consistency_error(depth[b, 0].double().cpu().numpy(),
+                                                  src_depth[o][b, 0].double().cpu().numpy(),
+                                                  motions[o][b].double().cpu().numpy(), K[b], mask)
+                        for o in motions]
+                e = np.concatenate([x[np.isfinite(x)] for x in errs])
+                med, share, _ = Q.consistency_stats(e)
+                errors.append(e)
+                medians.append(med)
+                shares.append(share)
+    finally:
+        for n, mod in networks.present().items():
+            mod.train(was[n])
+    frames = [int(t) for _, t in dataset.items]
+    med, share, _ = Q.consistency_stats(np.concatenate(errors) if errors else np.zeros(0))
+    return Q.Consistency(median=med, share=share, pairs=2 * len(frames), frames=frames,
+                         per_frame_median=medians, per_frame_share=shares)
+
+
+# --------------------------------------------------------------------------- training
+def _objective_settings(weights) -> tuple[Any, Any]:
+    """(MethodConfig, LossWeights) the source weights were trained with: a recon checkpoint's last
+    stage's switches and loss weights; for a reference folder the paper's (AF + CM when the folder
+    has AFNet and OFNet, else the plain Monodepth2-style objective)."""
+    from pipelines.train_config import MethodConfig, StageConfig, TrainConfig, stage_method
+    from recon.config import from_dict
+    from recon.losses import LossWeights
+
+    tc = weights.train_config
+    if isinstance(tc, dict) and tc.get("method") is not None:
+        base = from_dict(TrainConfig, {k: tc[k] for k in ("method", "losses", "stages") if k in tc})
+        method = stage_method(base, base.stages[-1]) if base.stages else base.method
+        return dataclasses.replace(method, appearance="afnet", motion="posenet"), base.losses
+    if weights.has_flow_nets:
+        return MethodConfig(), LossWeights()
+    return MethodConfig(use_af=False, use_cm=False, use_visibility=False, use_rs=False, use_ax=False), LossWeights()
+
+
+def _stage_plan(method, loss_weights, cfg: AdaptConfig, steps: int):
+    """The frozen ``StagePlan`` of the adaptation's one stage (``pipelines.train_config``)."""
+    from pipelines.train_config import OptimConfig, StageConfig, TrainConfig, resolve, stage_plans
+
+    names = [n for n in cfg.network_names() if n != "af" or method.use_af]
+    stage = StageConfig(name="adapt", objective="full", train=names, epochs=10**6, max_steps=max(1, steps))
+    tc = resolve(TrainConfig(method=method, losses=loss_weights, stages=[stage],
+                             optim=OptimConfig(lr=cfg.lr, lr_step_epochs=10**6)))
+    return stage_plans(tc)[0]
+
+
+def _train(networks, dataset, cfg: AdaptConfig, method, loss_weights, device, mask, progress: bool) -> tuple[int, float]:
+    """Fine-tune ``networks`` in place for the budget of ``cfg``; returns (steps, seconds)."""
+    from pipelines.model import TrainModel
+    from pipelines.train import make_optimizers, train_step
+
+    max_steps = cfg.steps if cfg.steps is not None else (None if cfg.minutes is not None else DEFAULT_STEPS)
+    deadline = None if cfg.minutes is None else time.perf_counter() + 60.0 * cfg.minutes
+    plan = _stage_plan(method, loss_weights, cfg, max_steps or 10**9)
+    optimizers, _ = make_optimizers(plan, networks)
+    step, opt = plan.steps[0], optimizers[plan.steps[0].key]
+    model = TrainModel(networks, plan.method, loss_weights)
+    scaler = torch.amp.GradScaler(device.type if hasattr(device, "type") else str(device), enabled=False)
+    g = torch.Generator().manual_seed(int(cfg.seed))
+    bs = min(cfg.batch_size, len(dataset))
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=max_steps, desc="recon adapt", unit="step", file=sys.stderr, dynamic_ncols=True)
+    t0, done = time.perf_counter(), 0
+    try:
+        while max_steps is None or done < max_steps:
+            order = torch.randperm(len(dataset), generator=g).tolist()
+            for k in range(0, len(order) - bs + 1, bs):
+                if (max_steps is not None and done >= max_steps) or (deadline and time.perf_counter() >= deadline):
+                    return done, time.perf_counter() - t0
+                batch = next(_batches(dataset, order[k:k + bs], bs, device, mask))
+                out = train_step(model, batch, step, opt, scaler, plan.optim.grad_clip)
+                if not math.isfinite(out.value):  # diverged: no update was made; the gate will reject
+                    return done, time.perf_counter() - t0
+                done += 1
+                if bar is not None:
+                    bar.set_postfix(loss=f"{out.value:.4f}")
+                    bar.update(1)
+            if deadline and time.perf_counter() >= deadline:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        networks.eval()
+        for p in networks.parameters():
+            p.requires_grad_(False)
+    return done, time.perf_counter() - t0
+
+
+# --------------------------------------------------------------------------- gate
+def gate(before: Q.HeldOutError, after: Q.HeldOutError, cons_before: Q.Consistency,
+         cons_after: Q.Consistency) -> tuple[bool, str]:
+    """(accepted, reason): the adaptation must lower the held-out photometric error and may not lower
+    the held-out depth consistency's share of pixels within 5 % by more than ``CONSISTENCY_SLACK``."""
+    if not (math.isfinite(after.mean) and after.mean < before.mean):
+        return False, (f"held-out photometric error {before.mean:.4f} -> {after.mean:.4f} (not lower): "
+                       "adaptation not used, keeping the original weights")
+    cb, ca = cons_before.share, cons_after.share
+    if cb is not None and math.isfinite(cb) and (ca is None or not math.isfinite(ca) or ca < cb - CONSISTENCY_SLACK):
+        return False, (f"held-out depth consistency worse (share within 5 %: {cb:.3f} -> {ca:.3f}): "
+                       "adaptation not used, keeping the original weights")
+    return True, (f"held-out photometric error {before.mean:.4f} -> {after.mean:.4f}, depth consistency (share "
+                  f"within 5 %) {cb:.3f} -> {ca:.3f}: adapted weights used")
+
+
+# --------------------------------------------------------------------------- the whole thing
+def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None = None, frames: int | None = None,
+                   mask: np.ndarray | None = None, device: str | torch.device = "cpu", progress: bool = False,
+                   say=None) -> AdaptOutcome:
+    """Adapt ``weights`` (``recon.checkpoints.LoadedWeights``) to the first ``frames`` frames of
+    ``seq`` at ``size`` (W, H; default the weights' input size); see the module docstring.
+    ``say``: a callable for one-line notices (None: silent). The source networks are not changed."""
+    from recon.checkpoints import load_weights
+
+    say = say or (lambda msg: None)
+    device = torch.device(device) if not isinstance(device, torch.device) else device
+    size = tuple(int(x) for x in (size or weights.input_size))
+    n = len(seq) if frames is None else min(len(seq), int(frames))
+    _check(cfg)
+    train_ds, test_ds = _datasets(seq, n, size, cfg.holdout_every, cfg.seed)
+    K = seq.intrinsics.scaled(*size).K if tuple(size) != tuple(seq.intrinsics.size) else seq.intrinsics.K
+    source_sha = weights.sha256()
+    key = cache_key(frames_digest(seq, n, size), K, mask, cfg, source_sha)
+    cached = cache_dir() / f"{key}.ckpt"
+    if cfg.cache and cached.is_file():
+        loaded = load_weights(cached, device=device)
+        prov = loaded.extra.get(FORMAT_KEY) or {}
+        outcome = _outcome_from_provenance(prov, key, loaded.networks if prov.get("accepted") else weights.networks)
+        say(f"adaptation: reusing the earlier adaptation of these frames with these settings and weights "
+            f"({cached}); {outcome.reason}")
+        return outcome
+    networks = copy.deepcopy(weights.networks).to(device)
+    m = _mask_tensor(mask, size, device)
+    before = heldout_error(networks, test_ds, device, mask)
+    cons_before = heldout_consistency(networks, test_ds, device, mask)
+    method, loss_weights = _objective_settings(weights)
+    say(f"adaptation: {len(train_ds)} training snippets, {len(test_ds)} held-out targets, networks "
+        f"{'+'.join(cfg.network_names())}; held-out photometric error before: {before.mean:.4f}")
+    steps, seconds = _train(networks, train_ds, cfg, method, loss_weights, device, m, progress)
+    after = heldout_error(networks, test_ds, device, mask)
+    cons_after = heldout_consistency(networks, test_ds, device, mask)
+    accepted, reason = gate(before, after, cons_before, cons_after)
+    say(f"adaptation: {steps} steps in {seconds:.0f} s; {reason}")
+    prov = _provenance(weights, source_sha, seq, n, size, cfg, key, steps, seconds, before, after, cons_before,
+                       cons_after, accepted, reason, mask)
+    outcome = AdaptOutcome(accepted=accepted, reason=reason, cached=False, key=key, steps=steps, seconds=seconds,
+                           before=before, after=after, consistency_before=cons_before, consistency_after=cons_after,
+                           provenance=prov, networks=networks if accepted else weights.networks)
+    if cfg.cache:
+        _write_checkpoint(cached, networks, weights, size, prov)
+    return outcome
+
+
+def _check(cfg: AdaptConfig) -> None:
+    from recon import validate as V
+
+    V.at_least("--adapt-steps", cfg.steps, 1)
+    V.positive("--adapt-minutes", cfg.minutes)
+    V.positive("--adapt-lr", cfg.lr)
+    V.at_least("--adapt-batch-size", cfg.batch_size, 1)
+    V.at_least("--adapt-holdout", cfg.holdout_every, 2)
+
+
+def _provenance(weights, source_sha, seq, n, size, cfg, key, steps, seconds, before, after, cons_before, cons_after,
+                accepted, reason, mask) -> dict:
+    from recon.provenance import display_path, provenance
+
+    return {"source_weights": display_path(weights.path), "source_sha256": source_sha,
+            "sequence": str(seq.name), "sequence_root": display_path(getattr(seq, "root", None)), "frames": n,
+            "size": list(size), "settings": dataclasses.asdict(cfg), "steps": steps, "seconds": round(seconds, 3),
+            "heldout_before": before.to_dict(), "heldout_after": after.to_dict(),
+            "consistency_before": cons_before.to_dict(), "consistency_after": cons_after.to_dict(),
+            "accepted": accepted, "reason": reason, "cache_key": key, "masked_share": Q.masked_share(mask),
+            "written_by": provenance()}
+
+
+def _outcome_from_provenance(prov: dict, key: str, networks) -> AdaptOutcome:
+    def held(d):
+        return Q.HeldOutError(**d) if d else Q.HeldOutError(float("nan"))
+
+    def cons(d):
+        return Q.Consistency(**d) if d else Q.Consistency(None, None)
+
+    reason = prov.get("reason", "")
+    return AdaptOutcome(accepted=bool(prov.get("accepted")), reason=reason, cached=True, key=key, steps=0, seconds=0.0,
+                        before=held(prov.get("heldout_before")), after=held(prov.get("heldout_after")),
+                        consistency_before=cons(prov.get("consistency_before")),
+                        consistency_after=cons(prov.get("consistency_after")), provenance=prov, networks=networks)
+
+
+def _write_checkpoint(path: Path, networks, weights, size, prov: dict) -> Path:
+    """The networks + a training config whose data.width/height is ``size`` (so ``load_weights``
+    gives that input size) + the provenance under ``adaptation``, atomically."""
+    from recon.checkpoints import save_checkpoint
+
+    config = copy.deepcopy(weights.train_config) if isinstance(weights.train_config, dict) else {}
+    config.setdefault("data", {})
+    config["data"] = {**(config["data"] or {}), "width": int(size[0]), "height": int(size[1])}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return save_checkpoint(path, networks, config, **{FORMAT_KEY: prov})
+
+
+def save_adapted(outcome: AdaptOutcome, path: str | Path, weights, size) -> Path:
+    """Write the adapted networks (``outcome.networks``) with the provenance to ``path``."""
+    out = _write_checkpoint(Path(path), outcome.networks, weights, size, outcome.provenance)
+    outcome.checkpoint = str(out)
+    return out
+
+
+# --------------------------------------------------------------------------- recon run --adapt
+ADAPTED = "adapted.ckpt"  # in the run's out folder
+
+
+def adapt_plan(plan, staged, say=None):
+    """``recon run --adapt``: the ``RunPlan`` with its networks adapted (``adapt_sequence`` on the
+    plan's frames, size, mask and device), the adapted checkpoint staged as ``adapted.ckpt``, a
+    fresh predictor and the scale resolved again with the new depth; or, when the gate rejects the
+    adaptation, the plan unchanged but for ``adaptation`` (the outcome, saying why). Without
+    ``--adapt`` or without networks (oracle mode) the plan itself."""
+    from pipelines.run_plan import resolve_scale
+    from recon.inference import Predictor
+
+    say = say or (lambda msg: None)
+    if not plan.cfg.adapt:
+        return plan
+    if plan.weights is None:
+        say("NOTICE: --adapt ignored: this run uses no networks (GT depth and poses)")
+        return plan
+    cfg = plan.cfg
+    outcome = adapt_sequence(plan.seq, plan.weights, cfg.adaptation, size=plan.size, frames=plan.frames,
+                             mask=getattr(plan, "mask", None), device=plan.predictor.device, progress=cfg.progress,
+                             say=say)
+    if not outcome.accepted:
+        return dataclasses.replace(plan, adaptation=outcome)
+    path = save_adapted(outcome, staged.path(ADAPTED), plan.weights, plan.size)
+    weights = dataclasses.replace(plan.weights, networks=outcome.networks, path=path, source="project")
+    predictor = Predictor(outcome.networks, device=plan.predictor.device, precision=cfg.precision,
+                          batch_size=cfg.batch_size, compile=cfg.compile)
+    adapted = dataclasses.replace(plan, weights=weights, predictor=predictor, adaptation=outcome)
+    scale, _ = resolve_scale(adapted)  # its notices were said for the plan already
+    return dataclasses.replace(adapted, scale=scale)
+
+
+def run_adapt_command(cfg, say=None) -> AdaptOutcome:
+    """``recon adapt`` (``pipelines.adapt_config.AdaptCommandConfig``): open the sequence and the
+    weights, adapt, and write ``cfg.out`` when the gate accepts (nothing otherwise)."""
+    from pipelines.run_plan import DEMO_WEIGHTS
+    from recon.checkpoints import load_weights
+    from recon.data import open_sequence
+    from recon.inference import resolve_device
+    from recon.validate import output_folder
+
+    out = Path(cfg.out)
+    if out.is_dir():
+        raise ReconError(f"--out {out}: is a folder; give a file name, e.g. {out / 'adapted.ckpt'}")
+    output_folder("--out", out.parent if str(out.parent) else Path("."), create=False)
+    kwargs: dict = {}
+    if cfg.intrinsics is not None:
+        kwargs["intrinsics"] = cfg.intrinsics
+    if not cfg.undistort:
+        kwargs["undistort"] = False
+    seq = open_sequence(cfg.sequence, cfg.data_root, **kwargs)
+    device = resolve_device(cfg.device)
+    weights = load_weights(cfg.weights or DEMO_WEIGHTS, device=device)
+    size = tuple(cfg.size) if cfg.size is not None else weights.input_size
+    outcome = adapt_sequence(seq, weights, cfg.adaptation, size=size, frames=cfg.max_frames, device=device,
+                             progress=cfg.progress, say=say)
+    if outcome.accepted:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        save_adapted(outcome, out, weights, size)
+        (say or (lambda m: None))(f"adaptation: wrote {out}")
+    return outcome

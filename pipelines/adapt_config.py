@@ -1,0 +1,62 @@
+"""Settings of use-time adaptation (``recon run --adapt``, ``recon adapt``) as dataclasses whose
+fields declare their CLI flags (``recon.cliargs``). Standard library only, so ``recon --help``
+stays instant; the work is in ``pipelines.adapt``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from recon.cliargs import option
+from recon.config import parse_size
+
+DEFAULT_STEPS = 150
+"""Optimiser steps when neither --adapt-steps nor --adapt-minutes is given: measured on the 2-core
+AMD EPYC of this project (shared, so noisy) at ~1.3 s a step for batch 4 at 160x128 with the demo
+model (benchmarks/adapt.py), i.e. about 3.5 min of training plus the held-out checks, within the
+five minutes a 100-frame 160x128 clip may take on a 2-core laptop."""
+
+
+@dataclass
+class AdaptConfig:
+    """Fine-tuning the loaded networks on the input video with the self-supervised objective."""
+
+    steps: int | None = option(None, "optimiser steps of the adaptation", flag="adapt-steps",
+                               default_text=f"{DEFAULT_STEPS}, or unbounded when --adapt-minutes is given")
+    minutes: float | None = option(None, "wall-clock budget of the adaptation's training (stops at whichever "
+                                         "of steps and minutes comes first)", flag="adapt-minutes")
+    lr: float = option(5e-4, "Adam learning rate of the adaptation (the demo model's training rate; 3e-4 and 1e-3 did as well on benchmarks/adapt.py's colon clip)", flag="adapt-lr")
+    batch_size: int = option(4, "snippets per adaptation step", flag="adapt-batch-size")
+    networks: Literal["depth-pose", "depth-pose-af"] = option(
+        "depth-pose", "networks that adapt: DepthNet + PoseNet (the default: measured no worse and faster than "
+        "also adapting AFNet, benchmarks/adapt.py), or with AFNet; OFNet stays frozen (its visibility mask and "
+        "registration are the objective's reference)", flag="adapt-networks")
+    holdout_every: int = option(10, "every N-th frame is held out as a target (never trained on) to measure the "
+                                    "photometric error before and after", flag="adapt-holdout")
+    seed: int = option(0, "seed of the adaptation's data order", flag="adapt-seed")
+    cache: bool = option(True, "reuse an earlier adaptation of the same frames, settings and source weights "
+                               "(kept in $RECON_CACHE/adapt, default ~/.cache/recon/adapt)", flag="adapt-cache")
+
+    def network_names(self) -> tuple[str, ...]:
+        return ("depth", "pose", "af") if self.networks == "depth-pose-af" else ("depth", "pose")
+
+
+@dataclass
+class AdaptCommandConfig:
+    """Settings of ``recon adapt``."""
+
+    sequence: str = option("", "a video file, an image folder or a spec (scared/d1k1, synthetic/NAME)")
+    intrinsics: str | None = option(None, "camera intrinsics (a 3x3 text file, calibration YAML/JSON, or "
+                                          "fx,fy,cx,cy); overrides the sequence's own", metavar="SPEC")
+    data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
+    weights: str | None = option(None, "source weights: a recon checkpoint or a reference weights folder",
+                                 default_text="the shipped demo model recon/assets/demo.ckpt")
+    out: str | None = option(None, "where to write the adapted checkpoint (the weights and their provenance)",
+                             metavar="WEIGHTS.ckpt")
+    size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
+                                          default_text="the size the weights were trained at")
+    max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")
+    device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks")
+    undistort: bool = option(True, "undistort frames when distortion coefficients are known")
+    progress: bool = option(True, "show a progress bar (on a terminal)")
+    adaptation: AdaptConfig = option(default_factory=AdaptConfig)

@@ -1,0 +1,88 @@
+"""``recon run``'s quality report without GT (``RunSummary.quality``, a ``recon.quality.Quality``).
+
+* ``ConsistencySink`` consumes the frame stream (after tracking) and compares each keyframe's
+  depth with the previous keyframe's, both ways, with the run's poses
+  (``recon.quality.depth_consistency_error``); it keeps one keyframe in memory.
+* ``run_heldout`` is the held-out photometric error of the weights the run uses
+  (``pipelines.adapt.heldout_error`` on every ``--adapt-holdout``-th frame; the adaptation's own
+  measurement when ``--adapt`` ran).
+* ``run_quality`` puts them together with the share of frames tracked and the share masked.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from recon import quality as Q
+
+MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread): ~10 ms a pair at 320x256 on 2 cores
+
+
+class ConsistencySink:
+    """Multi-view depth consistency of consecutive keyframes with depth, as the stream passes."""
+
+    def __init__(self, plan):
+        self.K, self.mask = plan.K, getattr(plan, "mask", None)
+        keyframes = max(1, math.ceil(plan.frames / max(1, plan.cfg.fusion.stride)))
+        self.every = max(1, math.ceil(keyframes / MAX_PAIRS))
+        self.prev = None  # (index, depth, T_world_cam) of the last keyframe with depth
+        self.count = 0
+        self.errors: dict[int, list[np.ndarray]] = {}
+
+    def consume(self, est) -> None:
+        if not est.is_keyframe or est.depth is None or est.T_world_cam is None:
+            return
+        cur = (est.index, np.asarray(est.depth, np.float64), np.asarray(est.T_world_cam, np.float64))
+        if self.prev is not None and self.count % self.every == 0:
+            (i, d_i, T_i), (j, d_j, T_j) = cur, self.prev
+            for (a, da, Ta), (db, Tb) in (((i, d_i, T_i), (d_j, T_j)), ((j, d_j, T_j), (d_i, T_i))):
+                e = Q.depth_consistency_error(da, db, Q.relative_motion(Ta, Tb), self.K, self.mask)
+                self.errors.setdefault(a, []).append(e[np.isfinite(e)].astype(np.float32))
+        self.prev = cur
+        self.count += 1
+
+    def result(self) -> Q.Consistency:
+        frames = sorted(self.errors)
+        medians, shares, pooled = [], [], []
+        for f in frames:
+            e = np.concatenate(self.errors[f])
+            med, share, _ = Q.consistency_stats(e)
+            medians.append(None if not math.isfinite(med) else round(med, 5))
+            shares.append(None if not math.isfinite(share) else round(share, 4))
+            pooled.append(e)
+        med, share, _ = Q.consistency_stats(np.concatenate(pooled) if pooled else np.zeros(0))
+        return Q.Consistency(median=None if not math.isfinite(med) else med,
+                             share=None if not math.isfinite(share) else share,
+                             pairs=sum(len(v) for v in self.errors.values()), frames=frames,
+                             per_frame_median=medians, per_frame_share=shares)
+
+
+def run_heldout(plan) -> Q.HeldOutError | None:
+    """The held-out photometric error of the weights ``plan`` uses (None without networks or with
+    too few frames); the adaptation's own measurement when ``--adapt`` ran."""
+    from recon.errors import ReconError
+
+    ad = getattr(plan, "adaptation", None)
+    if ad is not None:
+        return ad.after if ad.accepted else ad.before
+    if plan.weights is None:
+        return None
+    from pipelines.adapt import _datasets, heldout_error
+
+    try:
+        _, test = _datasets(plan.seq, plan.frames, plan.size, plan.cfg.adaptation.holdout_every, 0)
+    except ReconError:
+        return None  # a clip too short for a held-out target
+    return heldout_error(plan.weights.networks, test, plan.predictor.device, getattr(plan, "mask", None))
+
+
+def run_quality(plan, consistency: Q.Consistency, heldout: Q.HeldOutError | None, tracking: dict | None) -> Q.Quality:
+    """The run's ``Quality`` (tracking: ``recon.tracking.ModelTracker.summary()`` or None)."""
+    tracked = None
+    if tracking and tracking.get("frames"):
+        tracked = float(tracking["tracked"]) / float(tracking["frames"])
+    return Q.Quality(heldout=heldout, consistency=consistency, tracked_share=tracked,
+                     masked_share=Q.masked_share(getattr(plan, "mask", None)),
+                     doubtful_frames=Q.doubtful_frames(consistency, heldout))
