@@ -466,6 +466,19 @@ def save_adapted(outcome: AdaptOutcome, path: str | Path, weights, size) -> Path
 
 # --------------------------------------------------------------------------- recon run --adapt
 ADAPTED = "adapted.ckpt"  # in the run's out folder
+ADAPT_SUGGESTION = ("the shipped demo model was trained on synthetic abdomen clips; on another video, --adapt "
+                    "(fine-tuning on this video, no GT, a few minutes on a laptop CPU for 100 frames at 160x128) "
+                    "usually lowers the depth error: see the quality block below")
+
+
+def suggests_adaptation(plan) -> bool:
+    """Whether a run without ``--adapt`` should suggest it: the demo weights (no ``--weights``) on a
+    video other than the demo sequence. Not adapting by default is a measured choice (the
+    module docstring of ``benchmarks/adapt.py``): the adaptation costs minutes where the run takes
+    seconds."""
+    from pipelines.run_config import DEMO_SEQUENCE
+
+    return plan.weights is not None and plan.cfg.weights is None and plan.cfg.sequence != DEMO_SEQUENCE
 
 
 def adapt_plan(plan, staged, say=None):
@@ -479,6 +492,8 @@ def adapt_plan(plan, staged, say=None):
 
     say = say or (lambda msg: None)
     if not plan.cfg.adapt:
+        if suggests_adaptation(plan):
+            say(f"NOTICE: {ADAPT_SUGGESTION}")
         return plan
     if plan.weights is None:
         say("NOTICE: --adapt ignored: this run uses no networks (GT depth and poses)")

@@ -10,11 +10,14 @@ from typing import Literal
 from recon.cliargs import option
 from recon.config import parse_size
 
-DEFAULT_STEPS = 150
-"""Optimiser steps when neither --adapt-steps nor --adapt-minutes is given: measured on the 2-core
-AMD EPYC of this project (shared, so noisy) at ~1.3 s a step for batch 4 at 160x128 with the demo
-model (benchmarks/adapt.py), i.e. about 3.5 min of training plus the held-out checks, within the
-five minutes a 100-frame 160x128 clip may take on a 2-core laptop."""
+DEFAULT_STEPS = 100
+"""Optimiser steps when neither --adapt-steps nor --adapt-minutes is given. Measured on the held-out
+colon clip (seed 201, 90 frames, 160x128, severe; demo model, lr 5e-4, batch 4, 1 thread on the
+shared 2-core AMD EPYC): depth Abs Rel 0.218 before, 0.111 after 100 steps (43 s), 0.118 / 0.122 /
+0.122 after 200 / 300 / 400 while the held-out photometric error kept falling (0.0182 -> 0.0154)
+and the depth consistency's share within 5 % fell from 0.79 to 0.68: the photometric optimum of
+one clip overfits beyond ~100 steps. About a minute of training here, well inside the five minutes
+a 100-frame 160x128 clip may take on a 2-core laptop."""
 
 
 @dataclass

@@ -135,10 +135,9 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
     import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
 
     with StagedOutput(output_folder(cfg, plan)) as staged:
-        if cfg.adapt:
-            from pipelines.adapt import adapt_plan
+        from pipelines.adapt import adapt_plan
 
-            plan = adapt_plan(plan, staged, say=lambda msg: _say(cfg, msg))
+        plan = adapt_plan(plan, staged, say=lambda msg: _say(cfg, msg))  # --adapt (or a notice suggesting it)
         timer.lap("setup", t_start)
         summary = _run_stages(plan, staged, timer, t_start)
         published = staged.publish()
