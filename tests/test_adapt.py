@@ -250,3 +250,18 @@ def test_adapt_command(clip, tmp_path, capsys):
     text = capsys.readouterr().out
     assert code == 0 and out.is_file() and '"accepted": true' in text
     assert main(["adapt", "--sequence", str(clip), "--size", "64x64"]) == 2  # no --out: one-line error
+
+
+def test_suggests_adaptation_only_for_the_demo_model_on_another_video():
+    from types import SimpleNamespace
+
+    from pipelines.run_config import DEMO_SEQUENCE
+
+    def plan(weights, sequence, loaded=True):
+        return SimpleNamespace(weights=object() if loaded else None,
+                               cfg=SimpleNamespace(weights=weights, sequence=sequence))
+
+    assert A.suggests_adaptation(plan(None, "clip.mp4"))
+    assert not A.suggests_adaptation(plan(None, DEMO_SEQUENCE))
+    assert not A.suggests_adaptation(plan("mine.ckpt", "clip.mp4"))
+    assert not A.suggests_adaptation(plan(None, "clip.mp4", loaded=False))  # oracle mode

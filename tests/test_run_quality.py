@@ -1,0 +1,79 @@
+"""pipelines.run_quality: the run's depth consistency over a frame stream (hand-built: a plane at
+known depth, a camera moving by a known translation), and the quality block in a recording."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipelines.run_quality import ConsistencySink, run_quality
+from pipelines.run_stream import FrameEstimate
+from recon import quality as Q
+
+H, W = 24, 32
+K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
+
+
+def _plan(frames: int, mask=None):
+    return SimpleNamespace(K=K, frames=frames, mask=mask, cfg=SimpleNamespace(fusion=SimpleNamespace(stride=1)))
+
+
+def _stream(n: int, scaled: int | None = None, factor: float = 1.2):
+    """Frames of a fronto-parallel plane 50 mm ahead, the camera moving 1 mm along x per frame."""
+    for i in range(n):
+        T = np.eye(4)
+        T[0, 3] = 1.0 * i
+        depth = np.full((H, W), 50.0 * (factor if i == scaled else 1.0), np.float32)
+        yield FrameEstimate(index=i, timestamp=i / 25, image=np.zeros((H, W, 3), np.float32), T_world_cam=T,
+                            is_keyframe=True, depth=depth)
+
+
+def _consistency(stream, plan):
+    sink = ConsistencySink(plan)
+    for est in stream:
+        sink.consume(est)
+    return sink.result()
+
+
+def test_exact_stream_is_consistent():
+    c = _consistency(_stream(6), _plan(6))
+    assert c.median == pytest.approx(0.0, abs=1e-9) and c.share == 1.0
+    assert c.frames == list(range(6)) and c.pairs == 10  # 5 neighbour pairs, both ways
+
+
+def test_one_frame_scaled_wrongly_is_flagged():
+    c = _consistency(_stream(6, scaled=3), _plan(6))
+    med = dict(zip(c.frames, c.per_frame_median))
+    assert med[3] == pytest.approx(1 / 6, abs=1e-4)  # |60 - 50| / 60 against both neighbours
+    assert med[2] == pytest.approx(0.1, abs=1e-4) and med[4] == pytest.approx(0.1, abs=1e-4)  # 0.2 vs frame 3, 0 vs the other
+    assert med[0] == pytest.approx(0.0, abs=1e-9) and med[5] == pytest.approx(0.0, abs=1e-9)
+    q = run_quality(_plan(6), c, None, {"frames": 6, "tracked": 5})
+    assert q.doubtful_frames == [3] and q.tracked_share == pytest.approx(5 / 6) and q.masked_share == 0.0
+
+
+def test_mask_and_frames_without_depth():
+    mask = np.ones((H, W), bool)
+    mask[:, :8] = False
+    ests = list(_stream(4))
+    ests[1].depth = None  # not a depth frame: skipped, its neighbours are compared with each other
+    c = _consistency(ests, _plan(4, mask))
+    assert c.frames == [0, 2, 3] and c.share == 1.0
+    assert run_quality(_plan(4, mask), c, None, None).masked_share == pytest.approx(0.25)
+
+
+def test_quality_in_the_recording(tmp_path):
+    from recon import viz
+
+    pytest.importorskip("rerun")
+    import rerun as rr
+
+    q = Q.Quality(heldout=Q.HeldOutError(0.05, [5], [0.05]),
+                  consistency=_consistency(_stream(4, scaled=2), _plan(4)), tracked_share=1.0, masked_share=0.0,
+                  doubtful_frames=[2])
+    path = tmp_path / "q.rrd"
+    rec = viz.open_recording(path)
+    viz.log_quality(rec, q)
+    viz.close_recording(rec)
+    paths = {str(p) for p in rr.chunk.RrdReader(str(path)).store().schema().entity_paths()}
+    assert {"/metrics/quality/consistency_error", "/metrics/quality/consistent_share",
+            "/metrics/quality/heldout_photometric", "/quality"} <= paths
