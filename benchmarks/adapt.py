@@ -119,7 +119,7 @@ def _sinus(folder: Path, steps: int | None, networks: str) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
+    p.add_argument("--scenes", nargs="*", default=list(SCENES), choices=list(SCENES))
     p.add_argument("--networks", nargs="+", default=["depth-pose"], choices=["depth-pose", "depth-pose-af"])
     p.add_argument("--af-scenes", nargs="*", default=["colon"], help="scenes that also try depth-pose-af")
     p.add_argument("--steps", type=int, default=None, help="adaptation steps (default: the default budget)")

@@ -128,7 +128,8 @@ def _datasets(seq, n: int, size: tuple[int, int], every: int, seed: int):
         raise ReconError(f"{seq.name}: {n} frames leave no held-out target at --adapt-holdout {every}; use a "
                          "longer clip or a smaller --adapt-holdout")
     kw = dict(size=size, frame_offsets=(0, -1, 1), num_scales=4, augment=False, with_depth=False, seed=seed)
-    train = SnippetDataset([(seq, t) for t in range(n) if t not in set(held)], **kw)
+    # targets 1 .. n-2 only: a neighbour of the last used frame may exist in the sequence beyond ``n``
+    train = SnippetDataset([(seq, t) for t in range(1, n - 1) if t not in set(held)], **kw)
     test = SnippetDataset([(seq, t) for t in held], **kw)
     return train, test
 

@@ -48,7 +48,8 @@ class StageTimer:
     # With the sinks on their own thread (``RunPlan.sink_queue``), fusion / writing / recording /
     # evaluation are that thread's time, overlapping the others; ``sink_wait`` is the time the
     # stream waited for it (a full queue, and the end of the run).
-    STAGES = ("setup", "read", "depth", "pose", "fusion", "writing", "recording", "evaluation", "sink_wait")
+    STAGES = ("setup", "adaptation", "read", "depth", "pose", "fusion", "writing", "recording", "evaluation",
+              "sink_wait")
 
     def __init__(self):
         self.seconds = {k: 0.0 for k in self.STAGES}
@@ -137,8 +138,9 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
     with StagedOutput(output_folder(cfg, plan)) as staged:
         from pipelines.adapt import adapt_plan
 
+        t = timer.lap("setup", t_start)
         plan = adapt_plan(plan, staged, say=lambda msg: _say(cfg, msg))  # --adapt (or a notice suggesting it)
-        timer.lap("setup", t_start)
+        timer.lap("adaptation", t)
         summary = _run_stages(plan, staged, timer, t_start)
         published = staged.publish()
     out = staged.out

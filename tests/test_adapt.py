@@ -265,3 +265,9 @@ def test_suggests_adaptation_only_for_the_demo_model_on_another_video():
     assert not A.suggests_adaptation(plan(None, DEMO_SEQUENCE))
     assert not A.suggests_adaptation(plan("mine.ckpt", "clip.mp4"))
     assert not A.suggests_adaptation(plan(None, "clip.mp4", loaded=False))  # oracle mode
+
+
+def test_frames_limit_bounds_the_snippets(clip):
+    train, test = A._datasets(_open(clip), 12, SIZE, 10, 0)
+    used = {p for positions in train._positions + test._positions for p in positions}
+    assert max(used) == 11 and 5 not in {t for _, t in train.items} and [t for _, t in test.items] == [5]
