@@ -89,11 +89,88 @@ def _run(sequence: Path, out: Path, adapt: str | None, steps: int | None) -> dic
     return row
 
 
+def _sfm(folder: Path):
+    """(points (P, 3), poses (F, 4, 4) as stored, views per point [list of frame numbers], frame numbers)
+    of the sinus clip's SfM files (README of realdata)."""
+    import re
+
+    text = (folder / "motion.yaml").read_text()
+    nums = [float(x) for x in re.findall(r"[xyzw]:\s*(-?[0-9.eE+-]+)", text)]
+    poses = []
+    for k in range(0, len(nums) - 6, 7):
+        (x, y, z), (qx, qy, qz, qw) = nums[k:k + 3], nums[k + 3:k + 7]
+        from recon.geometry import quaternion_xyzw_to_matrix_np
+
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = quaternion_xyzw_to_matrix_np(np.array([qx, qy, qz, qw])), [x, y, z]
+        poses.append(T)
+    lines = (folder / "structure.ply").read_text().splitlines()
+    start = lines.index("end_header") + 1
+    n = int(next(l.split()[-1] for l in lines if l.startswith("element vertex")))
+    points = np.array([[float(v) for v in l.split()[:3]] for l in lines[start:start + n]])
+    views, cur = [], None
+    for tok in (folder / "view_indexes_per_point").read_text().split():
+        if tok == "-1":
+            cur = []
+            views.append(cur)
+        else:
+            cur.append(int(tok))
+    frames = [int(x) for x in (folder / "selected_indexes").read_text().split()]
+    return points, np.array(poses), views[:len(points)], frames
+
+
+def _sparse_abs_rel(folder: Path, seq, networks, size, mask_full) -> dict:
+    """Median-scaled depth Abs Rel of ``networks`` at the SfM points each frame sees (sparse GT of
+    arbitrary scale: the per-frame median ratio removes it). The poses' direction (camera-to-world
+    or world-to-camera) is the one that puts a view's listed points in front of it and in its mask."""
+    import torch
+
+    from recon.geometry import disp_to_depth, invert_transform_np
+
+    points, poses, views, frames = _sfm(folder)
+    K = np.array([[677.171, 0, 872.127], [0, 677.171, 471.918], [0, 0, 1.0]])
+    Hf, Wf = mask_full.shape
+
+    def cam_points(T_cam_world, idx):
+        return points[idx] @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+
+    def in_mask(pc):
+        z = pc[:, 2]
+        uv = pc[:, :2] / np.maximum(z[:, None], 1e-9) @ K[:2, :2].T + K[:2, 2]
+        u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        ok = (z > 0) & (u >= 0) & (u < Wf) & (v >= 0) & (v < Hf)
+        ok[ok] &= mask_full[v[ok], u[ok]]
+        return ok, uv, z
+
+    seen = [[p for p, vs in enumerate(views) if f in vs] for f in frames]
+    score = {}
+    for name, conv in (("camera_to_world", invert_transform_np), ("world_to_camera", lambda T: T)):
+        score[name] = float(np.mean([in_mask(cam_points(conv(poses[i]), seen[i]))[0].mean() for i in range(len(frames))]))
+    direction = max(score, key=score.get)
+    conv = invert_transform_np if direction == "camera_to_world" else (lambda T: T)
+    W, H = size
+    rel = []
+    for i in range(len(frames)):
+        ok, uv, z = in_mask(cam_points(conv(poses[i]), seen[i]))
+        if ok.sum() < 5:
+            continue
+        img = torch.from_numpy(np.ascontiguousarray(seq.frame(i, size=size).image)).permute(2, 0, 1)[None]
+        with torch.no_grad():
+            d = disp_to_depth(networks.depth(img).disp[0])[1][0, 0].numpy()
+        u = np.clip((uv[ok, 0] * W / Wf).astype(int), 0, W - 1)
+        v = np.clip((uv[ok, 1] * H / Hf).astype(int), 0, H - 1)
+        pred, gt = d[v, u], z[ok]
+        pred = pred * np.median(gt) / np.median(pred)
+        rel.append(float(np.mean(np.abs(pred - gt) / gt)))
+    return {"abs_rel": float(np.mean(rel)), "frames": len(rel), "pose_direction": direction,
+            "points_in_view_share": score}
+
+
 def _sinus(folder: Path, steps: int | None, networks: str) -> dict:
     import cv2
     import torch
 
-    from pipelines.adapt import adapt_sequence
+    from pipelines.adapt import adapt_sequence, cache_dir
     from pipelines.adapt_config import AdaptConfig
     from recon.checkpoints import load_weights
     from recon.data import open_sequence
@@ -105,15 +182,19 @@ def _sinus(folder: Path, steps: int | None, networks: str) -> dict:
     raw = cv2.imread(str(folder / "undistorted_mask.bmp"), cv2.IMREAD_GRAYSCALE)
     mask = cv2.resize(raw, size, interpolation=cv2.INTER_AREA) > 250  # a working pixel is valid when all of it is
     row: dict = {"frames": SINUS_FRAMES, "size": list(size), "masked_share": float(1 - mask.mean())}
+    full_mask = raw > 127
+    row["sparse_before"] = _sparse_abs_rel(folder, seq, weights.networks, size, full_mask)
     for name, m in (("with_mask", mask), ("without_mask", None)):
         t0 = time.perf_counter()
-        out = adapt_sequence(seq, weights, AdaptConfig(steps=steps, networks=networks, cache=False), size=size,
+        out = adapt_sequence(seq, weights, AdaptConfig(steps=steps, networks=networks), size=size,
                              frames=SINUS_FRAMES, mask=m, device=torch.device("cpu"))
+        adapted = load_weights(cache_dir() / f"{out.key}.ckpt").networks  # kept even when the gate refused them
         row[name] = {"accepted": out.accepted, "reason": out.reason, "steps": out.steps,
                      "train_s": round(out.seconds, 1), "wall_s": round(time.perf_counter() - t0, 1),
                      "heldout_before": out.before.to_dict(), "heldout_after": out.after.to_dict(),
                      "consistency_before": out.consistency_before.to_dict(),
-                     "consistency_after": out.consistency_after.to_dict()}
+                     "consistency_after": out.consistency_after.to_dict(),
+                     "sparse_after": _sparse_abs_rel(folder, seq, adapted, size, full_mask)}
     return row
 
 
@@ -130,6 +211,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     data = Path(args.data or tempfile.mkdtemp(prefix="recon-adapt-bench-"))
+    os.environ["RECON_CACHE"] = tempfile.mkdtemp(prefix="recon-adapt-cache-")  # fresh: every adaptation trains
     work = Path(tempfile.mkdtemp(prefix="recon-adapt-runs-"))
     result = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": _machine(),
               "note": "shared 2-core machine: timings are noisy", "sequences": {}}
@@ -147,7 +229,7 @@ def main(argv=None) -> int:
     sinus = Path(args.sinus)
     if sinus.is_dir():
         result["sinus_dev"] = _sinus(sinus, args.steps, args.networks[0])
-        print(json.dumps({"sinus_dev": {k: (v if not isinstance(v, dict) else
+        print(json.dumps({"sinus_dev": {k: (v if not isinstance(v, dict) or "accepted" not in v else
                                             {kk: v[kk] for kk in ("accepted", "reason", "wall_s")})
                                         for k, v in result["sinus_dev"].items()}}), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
