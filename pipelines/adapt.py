@@ -22,9 +22,12 @@ What it does, in order:
    ``lr``, ``steps`` iterations or ``minutes`` of wall time. Which networks adapt
    (``AdaptConfig.networks``): DepthNet + PoseNet by default. OFNet stays frozen: it provides V
    and the registration the other terms are measured against, and training it needs its own
-   (flow) objective. AFNet is optional (``depth-pose-af``): measured on the held-out synthetic
-   clips of ``benchmarks/adapt.py`` it did not lower the held-out error or depth Abs Rel more
-   than DepthNet + PoseNet alone, and it costs a third more time a step.
+   (flow) objective. AFNet is optional (``depth-pose-af``): on the held-out colon clip of
+   ``benchmarks/adapt.py`` (seed 201, 100 steps) it gave the same depth Abs Rel (0.1107 against
+   0.1111 for DepthNet + PoseNet; 0.218 before) and held-out error (0.0181 against 0.0182), at
+   17-44 % more time a step (33 s against 28 s for the 100 steps on 2 threads, 62 s against 43 s
+   on one; the shared machine is noisy). AFNet only calibrates the target inside the loss, and
+   the appearance of one clip changes little within it: there is nothing for it to learn fast.
 4. **Gate.** The adaptation is used only if it lowers the held-out photometric error and does
    not worsen the held-out depth consistency (its share of pixels within 5 % down by more than
    ``CONSISTENCY_SLACK``); otherwise the outcome says why and carries the original networks.
@@ -244,7 +247,7 @@ def heldout_consistency(networks, dataset, device="cpu", mask: np.ndarray | None
     was = {n: m.training for n, m in networks.present().items()}
     networks.eval()
     m = _mask_tensor(mask, dataset.size, device)
-    errors, frames, medians, shares = [], [], [], []
+    errors, medians, shares = [], [], []
     try:
         for batch in _batches(dataset, list(range(len(dataset))), batch_size, device, m):
             depth, motions = _predict(networks, batch)
@@ -468,15 +471,20 @@ def save_adapted(outcome: AdaptOutcome, path: str | Path, weights, size) -> Path
 # --------------------------------------------------------------------------- recon run --adapt
 ADAPTED = "adapted.ckpt"  # in the run's out folder
 ADAPT_SUGGESTION = ("the shipped demo model was trained on synthetic abdomen clips; on another video, --adapt "
-                    "(fine-tuning on this video, no GT, a few minutes on a laptop CPU for 100 frames at 160x128) "
-                    "usually lowers the depth error: see the quality block below")
+                    "fine-tunes it on this video first (no GT; about a minute on a 2-core CPU at 160x128) and "
+                    "keeps the result only where its held-out checks improve: see the quality block below")
 
 
 def suggests_adaptation(plan) -> bool:
     """Whether a run without ``--adapt`` should suggest it: the demo weights (no ``--weights``) on a
-    video other than the demo sequence. Not adapting by default is a measured choice (the
-    module docstring of ``benchmarks/adapt.py``): the adaptation costs minutes where the run takes
-    seconds."""
+    video other than the demo sequence.
+
+    Not adapting by default is a measured choice (``benchmarks/results/adapt.json``, shared 2-core
+    AMD EPYC): the 100 steps took 28-155 s where the 90-frame 160x128 run itself took 6-33 s
+    (noisy machine); on held-out synthetic clips it paid (colon Abs Rel 0.218 -> 0.111, abdomen
+    0.074 -> 0.055), but on the one real clip (sinus_dev, 35 frames) the gate refused it (sparse
+    SfM-point Abs Rel 0.081 -> 0.075 with the field-of-view mask, 0.081 -> 0.332 without one, and
+    ``recon run`` has no mask yet). Worth revisiting once ``plan.mask`` exists."""
     from pipelines.run_config import DEMO_SEQUENCE
 
     return plan.weights is not None and plan.cfg.weights is None and plan.cfg.sequence != DEMO_SEQUENCE

@@ -31,8 +31,8 @@ class AdaptConfig:
     lr: float = option(5e-4, "Adam learning rate of the adaptation (the demo model's training rate; 3e-4 and 1e-3 did as well on benchmarks/adapt.py's colon clip)", flag="adapt-lr")
     batch_size: int = option(4, "snippets per adaptation step", flag="adapt-batch-size")
     networks: Literal["depth-pose", "depth-pose-af"] = option(
-        "depth-pose", "networks that adapt: DepthNet + PoseNet (the default: measured no worse and faster than "
-        "also adapting AFNet, benchmarks/adapt.py), or with AFNet; OFNet stays frozen (its visibility mask and "
+        "depth-pose", "networks that adapt: DepthNet + PoseNet (the default: as good as also adapting AFNet on "
+        "benchmarks/adapt.py, and faster), or with AFNet; OFNet stays frozen (its visibility mask and "
         "registration are the objective's reference)", flag="adapt-networks")
     holdout_every: int = option(10, "every N-th frame is held out as a target (never trained on) to measure the "
                                     "photometric error before and after", flag="adapt-holdout")
@@ -48,14 +48,15 @@ class AdaptConfig:
 class AdaptCommandConfig:
     """Settings of ``recon adapt``."""
 
-    sequence: str = option("", "a video file, an image folder or a spec (scared/d1k1, synthetic/NAME)")
+    sequence: str = option("", "a video file, an image folder or a spec (scared/d1k1, synthetic/NAME)",
+                           default_text="required")
     intrinsics: str | None = option(None, "camera intrinsics (a 3x3 text file, calibration YAML/JSON, or "
                                           "fx,fy,cx,cy); overrides the sequence's own", metavar="SPEC")
     data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
     weights: str | None = option(None, "source weights: a recon checkpoint or a reference weights folder",
                                  default_text="the shipped demo model recon/assets/demo.ckpt")
     out: str | None = option(None, "where to write the adapted checkpoint (the weights and their provenance)",
-                             metavar="WEIGHTS.ckpt")
+                             metavar="WEIGHTS.ckpt", default_text="required")
     size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
                                           default_text="the size the weights were trained at")
     max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")

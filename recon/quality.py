@@ -70,7 +70,7 @@ def _as_map(x, name: str) -> torch.Tensor:
     return t[None, None]
 
 
-def reproject_depth(depth_i, depth_j, T_j_i, K) -> tuple[np.ndarray, np.ndarray]:
+def reproject_depth(depth_i, depth_j, T_j_i, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frame j's depth seen from frame i, at frame i's pixels.
 
     depth_i, depth_j: (H, W) depth (any unit; 0 or non-finite = unknown); T_j_i: (4, 4) camera-i
@@ -78,7 +78,8 @@ def reproject_depth(depth_i, depth_j, T_j_i, K) -> tuple[np.ndarray, np.ndarray]
     and projected to p_j; d_j is sampled there (bilinearly, only where the four neighbours are
     known), lifted in j and moved back into i: ``warp(d_j)(p)`` is that point's z in camera i.
     Returns (warped (H, W) float64, NaN where undefined; covisible (H, W) bool: d_i known, p_j in
-    front of camera j and inside the image with d_j known around it).
+    front of camera j and inside the image with d_j known around it; pix_j (H, W, 2) float64 the
+    pixels (u, v) of view j that frame i's pixels land on).
     """
     di, dj = _as_map(depth_i, "depth_i"), _as_map(depth_j, "depth_j")
     if di.shape != dj.shape:
@@ -100,7 +101,7 @@ def reproject_depth(depth_i, depth_j, T_j_i, K) -> tuple[np.ndarray, np.ndarray]
     back = geometry.transform_points(geometry.invert_transform(T), geometry.backproject(sampled, K_t, grid_j))
     covisible = (known_i[:, 0] & inside & sampled_known[:, 0])[0]
     warped = torch.where(covisible, back[0, 2], torch.full_like(back[0, 2], float("nan")))
-    return warped.numpy(), covisible.numpy()
+    return warped.numpy(), covisible.numpy(), pix_j[0].numpy()
 
 
 def depth_consistency_error(depth_i, depth_j, T_j_i, K, mask: np.ndarray | None = None) -> np.ndarray:
@@ -110,7 +111,7 @@ def depth_consistency_error(depth_i, depth_j, T_j_i, K, mask: np.ndarray | None 
     views (p in i, and p_j in j, the nearest pixel). Returns (H, W) float64, NaN where not
     co-visible or masked. 0 everywhere co-visible for exact depth and poses.
     """
-    warped, covisible = reproject_depth(depth_i, depth_j, T_j_i, K)
+    warped, covisible, pix_j = reproject_depth(depth_i, depth_j, T_j_i, K)
     d_i = np.asarray(depth_i, np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         err = np.abs(d_i - warped) / d_i
@@ -120,19 +121,16 @@ def depth_consistency_error(depth_i, depth_j, T_j_i, K, mask: np.ndarray | None 
         if m.shape != d_i.shape:
             raise ReconError(f"mask: shape {m.shape} differs from the depth maps' {d_i.shape}; pass the "
                              "field-of-view mask at the working size")
-        keep = keep & m & _mask_at_warp(m, depth_i, T_j_i, K)
+        keep = keep & m & _nearest(m, pix_j)
     return np.where(keep, err, np.nan)
 
 
-def _mask_at_warp(mask: np.ndarray, depth_i, T_j_i, K) -> np.ndarray:
-    """mask of view j read at the nearest pixel p_j that each pixel of i lands on (H, W) bool."""
+def _nearest(mask: np.ndarray, pix: np.ndarray) -> np.ndarray:
+    """``mask`` (H, W) bool read at the nearest pixel of each (u, v) in ``pix`` (H, W, 2), clamped."""
     H, W = mask.shape
-    di = _as_map(np.where(np.isfinite(depth_i) & (np.asarray(depth_i) > 0), depth_i, 0.0), "depth_i")
-    K_t = torch.as_tensor(np.asarray(K, np.float64))[None, :3, :3]
-    T = torch.as_tensor(np.asarray(T_j_i, np.float64))[None]
-    pix, _ = geometry.project(geometry.transform_points(T, geometry.backproject(di, K_t)), K_t)
-    u = np.clip(np.rint(pix[0, ..., 0].numpy()), 0, W - 1).astype(int)
-    v = np.clip(np.rint(pix[0, ..., 1].numpy()), 0, H - 1).astype(int)
+    with np.errstate(invalid="ignore"):
+        u = np.clip(np.nan_to_num(np.rint(pix[..., 0])), 0, W - 1).astype(int)
+        v = np.clip(np.nan_to_num(np.rint(pix[..., 1])), 0, H - 1).astype(int)
     return mask[v, u]
 
 

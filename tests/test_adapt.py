@@ -78,6 +78,25 @@ def test_adaptation_never_reads_gt(clip, tmp_path, weights):
     assert a.before.mean == b.before.mean and a.after.mean == b.after.mean
 
 
+def test_adaptation_asks_for_no_gt(clip, weights, monkeypatch):
+    """A spy on the sequence: every frame read asks for no depth, and the poses are never read."""
+    seq = _open(clip)
+    frame = seq.frame
+    asked = []
+
+    def spy(i, *args, **kwargs):
+        asked.append(kwargs.get("with_depth", False))
+        return frame(i, *args, **kwargs)
+
+    def no_poses(*a, **k):
+        raise AssertionError("the adaptation read the GT poses")
+
+    monkeypatch.setattr(seq, "frame", spy)
+    monkeypatch.setattr(seq, "poses", no_poses)
+    A.adapt_sequence(seq, weights, AdaptConfig(steps=2, cache=False), size=SIZE)
+    assert asked and not any(asked)
+
+
 def test_adaptation_lowers_heldout_error(clip, weights):
     out = A.adapt_sequence(_open(clip), weights, AdaptConfig(steps=40, lr=5e-4, cache=False), size=SIZE)
     assert out.steps == 40 and not out.cached
