@@ -290,3 +290,17 @@ def test_frames_limit_bounds_the_snippets(clip):
     train, test = A._datasets(_open(clip), 12, SIZE, 10, 0)
     used = {p for positions in train._positions + test._positions for p in positions}
     assert max(used) == 11 and 5 not in {t for _, t in train.items} and [t for _, t in test.items] == [5]
+
+
+def test_minutes_budget_stops_training(clip, weights):
+    out = A.adapt_sequence(_open(clip), weights, AdaptConfig(minutes=1e-6, cache=False), size=SIZE)
+    assert out.steps == 0 and not out.accepted  # nothing trained: the error cannot be lower
+
+
+def test_adapt_command_refused_writes_nothing(clip, tmp_path, capsys):
+    from recon.cli import main
+
+    out = tmp_path / "w.ckpt"
+    code = main(["adapt", "--sequence", str(clip), "--size", "64x64", "--out", str(out), "--adapt-steps", "4",
+                 "--adapt-lr", "1.0", "--no-progress"])
+    assert code == 1 and not out.exists() and "keeping the original weights" in capsys.readouterr().out
