@@ -1,0 +1,84 @@
+"""Variants of the adaptation's objective and settings on a *tuning* clip (not the benchmark's):
+
+    .venv/bin/python benchmarks/adapt_variants.py SEQUENCE_FOLDER [base,in_view,offsets2,offsets12,lr1e-3]
+
+Each variant fine-tunes the demo model for the default 100 steps (2 threads) on the clip's frames
+(every 10th held out) and reports the held-out photometric error, the held-out depth consistency's
+share within 5 %, and depth Abs Rel against the clip's GT (every 3rd frame; GT only for this
+evaluation). Variants: ``base`` (the defaults), ``in_view`` (``method.use_in_view_mask``),
+``offsets2`` (sources at -2, +2), ``offsets12`` (-2, -1, +1, +2), ``lr1e-3``. Measured on colon seed
+203 (90 frames, 160x128, severe; shared 2-core AMD EPYC): Abs Rel 0.228 before; base 0.132,
+in_view 0.131, offsets2 0.149, offsets12 0.140, lr1e-3 0.136 -- the defaults stay. Prints one line
+per variant; writes benchmarks/results/adapt_variants.json.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def main(argv: list[str]) -> int:
+    import torch
+
+    from pipelines import adapt as A
+    from pipelines.adapt_config import AdaptConfig
+    from pipelines.run_plan import DEMO_WEIGHTS
+    from recon.checkpoints import load_weights
+    from recon.data import open_sequence
+    from recon.data.dataset import SnippetDataset
+    from recon.evaluation import DepthEvaluator, DepthProtocol
+
+    torch.set_num_threads(2)
+    seq, w, size = open_sequence(argv[0]), load_weights(DEMO_WEIGHTS), (160, 128)
+    method, lw = A._objective_settings(w)
+    n, held = len(seq), A.heldout_positions(len(seq), 10)
+    _, test = A._datasets(seq, n, size, 10, 0)
+
+    def abs_rel(nets) -> float:
+        ev = DepthEvaluator(DepthProtocol(), pred_kind="sigmoid", label="variants")
+        for i in range(0, n, 3):
+            img = torch.from_numpy(np.ascontiguousarray(seq.frame(i, size=size).image)).permute(2, 0, 1)[None]
+            with torch.no_grad():
+                ev.add(i, nets.depth(img).disp[0][0, 0].numpy(), seq.frame(i, with_depth=True).depth)
+        return round(float(ev.means()["abs_rel"]["mean"] if isinstance(ev.means()["abs_rel"], dict)
+                           else ev.means()["abs_rel"]), 4)
+
+    def snippets(offsets):
+        m = max(abs(o) for o in offsets)
+        return SnippetDataset([(seq, t) for t in range(m, n - m) if t not in held], size=size,
+                              frame_offsets=offsets, augment=False)
+
+    variants = {"base": (method, (0, -1, 1), AdaptConfig()),
+                "in_view": (dataclasses.replace(method, use_in_view_mask=True), (0, -1, 1), AdaptConfig()),
+                "offsets2": (method, (0, -2, 2), AdaptConfig()),
+                "offsets12": (method, (0, -2, -1, 1, 2), AdaptConfig()),
+                "lr1e-3": (method, (0, -1, 1), AdaptConfig(lr=1e-3))}
+    rows = {"before": {"abs_rel": abs_rel(w.networks)}}
+    print("before", rows["before"], flush=True)
+    for name in (argv[1].split(",") if len(argv) > 1 else list(variants)):
+        m, offsets, cfg = variants[name]
+        nets, t0 = copy.deepcopy(w.networks), time.time()
+        steps, _ = A._train(nets, snippets(offsets), cfg, m, lw, torch.device("cpu"), None, False)
+        c = A.heldout_consistency(nets, test)
+        rows[name] = {"steps": steps, "seconds": round(time.time() - t0, 1),
+                      "heldout": round(A.heldout_error(nets, test).mean, 4), "consistency_share": round(c.share, 3),
+                      "abs_rel": abs_rel(nets)}
+        print(name, rows[name], flush=True)
+    out = REPO / "benchmarks" / "results" / "adapt_variants.json"
+    out.write_text(json.dumps({"command": " ".join(["python", *sys.argv]), "sequence": argv[0], "rows": rows},
+                              indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
