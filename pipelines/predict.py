@@ -79,7 +79,7 @@ class PredictConfig:
     undistort: bool = True
     """Undistort frames when distortion coefficients are known."""
     mask: str = "auto"
-    """The field of view, as ``recon run --mask`` (``pipelines.run_config.MASK_HELP``): auto | none | a PNG."""
+    """The field of view, as ``recon run --mask`` (``pipelines.view_options.MASK_HELP``): auto | none | a PNG."""
     fit: str = "crop"
     """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
 

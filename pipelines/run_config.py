@@ -10,18 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from pipelines.adapt_config import AdaptConfig
+from pipelines.view_options import FitChoice, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
 
 DEMO_SEQUENCE = "synthetic/demo"
-
-MASK_HELP = ("the scope's field of view: auto = found from the video once (its dark border: a circle, a rounded "
-             "rectangle or none; static overlays such as burnt-in text); none = every pixel valid; FILE = a PNG of "
-             "the frames' size, nonzero = valid. Pixels outside get no depth and are never fused, tracked or "
-             "evaluated")
-FIT_HELP = ("frames whose aspect differs from the working size: crop = the largest box of the working aspect, "
-            "centred on the field of view (measured better: recon.data.intrinsics.working_view); pad = the whole "
-            "frame with masked bars")
 
 ScaleMode = Literal["auto", "gt", "stereo", "fixed", "relative"]
 
@@ -145,8 +139,8 @@ class RunConfig:
     size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
                                           default_text="the size the weights were trained at; native in "
                                                        "oracle mode")
-    mask: str = option("auto", MASK_HELP, metavar="auto|none|FILE")
-    fit: Literal["crop", "pad"] = option("crop", FIT_HELP)
+    mask: str = mask_option()
+    fit: FitChoice = fit_option()
     max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")
     fps: float | None = option(None, "frame rate for timestamps when the sequence has none",
                                default_text="the video's, else recon.trajectory.NOMINAL_FPS")
@@ -165,13 +159,17 @@ class RunConfig:
                                                  "icp-prior, which align each frame to the model fused so far")
     depth_on_keyframes_only: bool = option(False, "fast path: run DepthNet on keyframes only")
     progress: bool = option(True, "show a progress bar")
+    adapt: bool = option(False, "fine-tune the networks on this video first (self-supervised, no GT; "
+                                "pipelines.adapt): used only if the held-out photometric error drops and the "
+                                "depth consistency does not worsen; the adapted weights go to adapted.ckpt")
     verbose: bool = option(True, "print what the run does", cli=False)
     scale: ScaleConfig = option(default_factory=ScaleConfig)
     fusion: FusionConfig = option(default_factory=FusionConfig)
     recording: RecordingConfig = option(default_factory=RecordingConfig)
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
     tracking: TrackingConfig = option(default_factory=TrackingConfig)
+    adaptation: AdaptConfig = option(default_factory=AdaptConfig)
 
 
 GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
-                "tracking": "tracking"}
+                "tracking": "tracking", "adaptation": "adaptation (--adapt)"}

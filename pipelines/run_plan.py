@@ -117,6 +117,7 @@ class RunPlan:
         if self.fov is not None and not self.fov.all_valid:
             d = masked(d, self.view.cut(self.fov.mask, False))
         return d
+    adaptation: Any | None = None  # pipelines.adapt.AdaptOutcome when --adapt ran (adapt_plan)
 
     @property
     def uses_net(self) -> bool:

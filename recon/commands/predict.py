@@ -20,7 +20,7 @@ DESCRIPTION = (
 
 
 def add_arguments(parser) -> None:
-    from pipelines.run_config import FIT_HELP, MASK_HELP
+    from pipelines.view_options import FIT_HELP, MASK_HELP
     from recon.commands.info import add_input_arguments
 
     parser.add_argument("--weights", required=True,

@@ -46,6 +46,9 @@ class Batch:
     depth_gt: torch.Tensor | None = None
     index: torch.Tensor | None = None
     extras: dict[str, dict[int, torch.Tensor]] = field(default_factory=dict)
+    valid_mask: torch.Tensor | None = None
+    """(B, 1, H, W) float, 1 = valid pixel (the field-of-view mask), or None (all valid): the
+    objective leaves the other pixels out of every loss term (``pipelines.objective``)."""
 
     @property
     def target(self) -> torch.Tensor:
@@ -76,6 +79,7 @@ class Batch:
             depth_gt=mv(self.depth_gt),
             index=mv(self.index),
             extras={name: {k: mv(v) for k, v in per.items()} for name, per in self.extras.items()},
+            valid_mask=mv(self.valid_mask),
         )
 
 
