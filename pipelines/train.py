@@ -273,7 +273,8 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
                          "data.train=[synthetic/train1] (make them with `recon synth`)")
     kw = dict(size=(dc.width, dc.height), frame_offsets=tuple(dc.frame_offsets), num_scales=4,
               augment=dc.augment, with_depth=needs_training_depth(cfg), seed=cfg.seed,
-              extras=training_extras(cfg))  # what registered appearance / motion sources read
+              extras=training_extras(cfg),  # what registered appearance / motion sources read
+              masks=None if dc.mask == "none" else training_masks(dc.mask, (dc.width, dc.height)))
     parts, sequences = [], []
     for entry in dc.train:
         if entry.endswith(".txt"):
@@ -291,6 +292,18 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
     items = _EpochItems(parts)
     items.report = data_report(parts, dc.intrinsics)
     return items
+
+
+def training_masks(spec: str, size: tuple[int, int]):
+    """data.mask -> a function sequence -> its field of view at the training ``size`` ((H, W)
+    bool; ``recon.fov.resolve_fov``: ``auto`` detects it from the sequence's frames, else a PNG)."""
+    from recon.fov import resize_mask, resolve_fov
+
+    def mask_of(seq):
+        fov = resolve_fov(spec, seq)
+        return None if fov.all_valid else resize_mask(fov.mask, size)
+
+    return mask_of
 
 
 def _report_data(report: dict, main: bool) -> None:

@@ -99,6 +99,10 @@ class DataConfig:
     """Colour jitter + horizontal flip on the network inputs (losses see the raw frames)."""
     val_frames: int = 8
     """Frames per validation sequence (evenly spaced)."""
+    mask: str = "none"
+    """The training sequences' field of view: ``none`` (every pixel), ``auto`` (found from each
+    sequence's frames, as ``recon run --mask auto``), or a PNG (nonzero = valid) for all of them;
+    masked pixels are set to 0 and left out of every loss term."""
     intrinsics: Literal["calibration", "normalised"] = "calibration"
     """Camera of the training snippets: ``calibration`` = each sequence's own (SCARED:
     ``endoscope_calibration.yaml`` M1, else frame_data ``camera-calibration``; an error where a

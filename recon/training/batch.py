@@ -30,6 +30,9 @@ class Sample:
     depth_gt: torch.Tensor | None = None
     index: int = -1
     extras: dict[str, dict[int, torch.Tensor]] = field(default_factory=dict)
+    valid_mask: torch.Tensor | None = None
+    """(1, H, W) float, 1 = valid pixel (the field of view, eroded by one pixel), flipped with the
+    images; None: every pixel valid."""
 
 
 @dataclass
@@ -97,7 +100,17 @@ def collate(samples: list[Sample]) -> Batch:
         depth_gt=depth,
         index=torch.tensor([s.index for s in samples], dtype=torch.long),
         extras={n: _stack_per_offset([s.extras[n] for s in samples]) for n in sorted(names)},
+        valid_mask=_stack_masks(samples),
     )
+
+
+def _stack_masks(samples: list[Sample]) -> torch.Tensor | None:
+    """(B, 1, H, W) of the samples' valid masks (all-ones for a sample without one); None when no
+    sample has one."""
+    if all(s.valid_mask is None for s in samples):
+        return None
+    ones = torch.ones_like(samples[0].images[0][:1])
+    return torch.stack([ones if s.valid_mask is None else s.valid_mask for s in samples])
 
 
 def _stack_per_offset(per_sample: list[dict[int, torch.Tensor]]) -> dict[int, torch.Tensor]:

@@ -30,16 +30,17 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Protocol
+from typing import Callable, Iterable, Protocol
 
 import numpy as np
 import torch
 
-from recon.training.augment import ColorJitter, hflip
-from recon.training.batch import Sample
 from recon.data.types import Intrinsics, Sequence
 from recon.errors import ReconError
 from recon.geometry import intrinsics_pyramid
+from recon.losses import erode_mask
+from recon.training.augment import ColorJitter, hflip
+from recon.training.batch import Sample
 
 AUGMENT_PROBABILITY = 0.5
 TRAINING_INTRINSICS = ("calibration", "normalised")
@@ -120,12 +121,17 @@ class SnippetDataset(torch.utils.data.Dataset):
     (W, H) network resolution. num_scales: K pyramid depth. augment: colour jitter
     (``images_aug`` only) and flip (images, depth and K). with_depth: also load the target's GT
     depth (mm, nearest-resized) where the sequence has it. extras: ``SampleExtra``s whose
-    tensors each sample also carries (``Sample.extras``), checked at construction.
+    tensors each sample also carries (``Sample.extras``), checked at construction. masks: a
+    function sequence -> its field of view ((H, W) bool at ``size``, True = valid) or None (all
+    valid), called once per sequence; masked pixels are set to 0 in every image and the sample's
+    ``valid_mask`` (eroded by one pixel: no 3x3 SSIM window reaches them) keeps them out of every
+    loss term.
     """
 
     def __init__(self, items: Iterable[tuple], size: tuple[int, int] = (320, 256),
                  frame_offsets: tuple[int, ...] = (0, -1, 1), num_scales: int = 4, augment: bool = False,
-                 with_depth: bool = False, seed: int | None = 0, extras: Iterable[SampleExtra] = ()):
+                 with_depth: bool = False, seed: int | None = 0, extras: Iterable[SampleExtra] = (),
+                 masks: Callable[[Sequence], np.ndarray | None] | None = None):
         if 0 not in frame_offsets:
             raise ReconError(f"frame_offsets {tuple(frame_offsets)}: must contain 0 (the target)")
         self.size = (int(size[0]), int(size[1]))
@@ -160,6 +166,19 @@ class SnippetDataset(torch.utils.data.Dataset):
                              "sequences or fewer frame_offsets")
         for extra in self.extras:  # fail before training, naming the sequence, not in a worker mid-epoch
             extra.check(self)
+        self._masks: list[torch.Tensor] = []  # per distinct masked sequence: (1, H, W) float, eroded
+        self._mask_of: list[int] = [-1] * len(self.items)  # per item: index into _masks, -1 = all valid
+        if masks is not None:
+            for seq in self.sequences:
+                m = masks(seq)
+                if m is None or bool(np.all(m)):
+                    continue
+                if tuple(m.shape) != (self.size[1], self.size[0]):
+                    raise ReconError(f"sequence {seq.name}: field-of-view mask of {m.shape[1]}x{m.shape[0]} for "
+                                     f"training at {self.size[0]}x{self.size[1]}; give the mask at the training size")
+                self._masks.append(torch.from_numpy(np.ascontiguousarray(m, np.float32))[None])
+                k = len(self._masks) - 1
+                self._mask_of = [k if s is seq else j for (s, _), j in zip(self.items, self._mask_of)]
 
     @classmethod
     def from_sequences(cls, sequences: Iterable[Sequence], **kwargs) -> "SnippetDataset":
@@ -245,7 +264,15 @@ class SnippetDataset(torch.utils.data.Dataset):
         K_full = torch.as_tensor(K.K, dtype=torch.float32)
         Ks = torch.stack(intrinsics_pyramid(K_full, self.num_scales))
         extras = {e.name: e.load(seq, positions, self.size, do_flip) for e in self.extras}
-        return Sample(images=images, images_aug=images_aug, K=Ks, depth_gt=depth, index=index, extras=extras)
+        valid = None
+        if self._mask_of[index] >= 0:
+            m = self._masks[self._mask_of[index]]
+            m = hflip(m) if do_flip else m
+            images = {o: v * m for o, v in images.items()}
+            images_aug = {o: v * m for o, v in images_aug.items()}
+            valid = erode_mask(m[None])[0]
+        return Sample(images=images, images_aug=images_aug, K=Ks, depth_gt=depth, index=index, extras=extras,
+                      valid_mask=valid)
 
 
 def skip_notice(report: dict) -> str | None:
