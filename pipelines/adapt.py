@@ -531,7 +531,7 @@ def adapt_plan(plan, staged, say=None):
     plan's frames, size, mask and device), the adapted checkpoint staged as ``adapted.ckpt``, a
     fresh predictor and the scale resolved again with the new depth; or, when the gate rejects the
     adaptation, the plan unchanged but for ``adaptation`` (the outcome, saying why). Without
-    ``--adapt`` or without networks (oracle mode) the plan itself."""
+    ``--adapt`` or without networks (GT-input mode) the plan itself."""
     from pipelines.run_plan import resolve_scale
     from recon.inference import Predictor
 

@@ -133,12 +133,12 @@ class RunConfig:
     device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks and the TSDF")
     precision: Literal["auto", "fp32", "bf16", "fp16"] = option("auto", "network inference precision "
                                                                         "(auto: bf16 where fast)")
-    depth_source: Literal["net", "gt"] = option("net", "depth from DepthNet, or the sequence's GT (oracle)")
-    pose_source: Literal["net", "gt"] = option("net", "poses from PoseNet, or the sequence's GT (oracle)")
+    depth_source: Literal["net", "gt"] = option("net", "depth from DepthNet, or the sequence's GT (a check of the pipeline)")
+    pose_source: Literal["net", "gt"] = option("net", "poses from PoseNet, or the sequence's GT (a check of the pipeline)")
     undistort: bool = option(True, "undistort frames when distortion coefficients are known")
     size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
                                           default_text="the size the weights were trained at; native in "
-                                                       "oracle mode")
+                                                       "GT-input mode")
     mask: str = mask_option()
     fit: FitChoice = fit_option()
     max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")

@@ -56,7 +56,7 @@ RELATIVE = Units("relative", 1e-4, "relative units: 1 = the median network depth
 class ScalePlan:
     """The resolved scale: mode, units and (global modes) the factor network units -> run units."""
 
-    mode: str  # "gt" | "stereo" | "fixed" | "relative" | "oracle" (GT depth and poses: no network)
+    mode: str  # "gt" | "stereo" | "fixed" | "relative" | "gt-input" (GT depth and poses: no network)
     units: Units
     factor: float | None  # None in per-frame mode "gt"
     details: dict = field(default_factory=dict)
@@ -136,7 +136,7 @@ class RunPlan:
     @property
     def read_ahead(self) -> int:
         """Batches read ahead in a thread (``RunConfig.read_ahead``; None: see its help). Measured
-        on 2 CPU cores (benchmarks/reconstruct.py): oracle 78 -> 99 frames/s with it, network mode
+        on 2 CPU cores (benchmarks/reconstruct.py): GT input 78 -> 99 frames/s with it, network mode
         20.6 -> 18.1 (the reader competes with the networks' threads)."""
         if self.cfg.read_ahead is not None:
             return int(self.cfg.read_ahead)
@@ -151,7 +151,7 @@ class RunPlan:
         step). Measured on 2 CPU cores (benchmarks/results/reconstruct_overlap.json, 400 frames,
         320x256, twice in turn): network mode 19.0 / 20.2 frames/s with the thread against 20.5 /
         20.4 without, fast path 38.0 / 37.7 against 39.4 / 39.7 (the thread takes the cores the
-        networks' threads use), oracle 108.6 / 117.3 against 89.5 / 93.2."""
+        networks' threads use), GT input 108.6 / 117.3 against 89.5 / 93.2."""
         if self.cfg.sink_queue is not None:
             return int(self.cfg.sink_queue)
         if self.reads_fused_model:
@@ -239,7 +239,7 @@ def _sources(cfg: RunConfig, seq) -> tuple[str, str, str | None, list[str]]:
         elif seq.has_depth and seq.has_poses:
             depth_source, pose_source = "gt", "gt"
             notices.append("no --weights given and the demo weights recon/assets/demo.ckpt are missing; "
-                           "reconstructing from the sequence's GT depth and poses (oracle mode) instead")
+                           "reconstructing from the sequence's GT depth and poses (GT-input mode) instead")
         else:
             raise ReconError(f"{cfg.sequence}: no --weights given and the demo weights recon/assets/demo.ckpt "
                              "are missing; pass --weights CHECKPOINT_OR_FOLDER")
@@ -299,7 +299,7 @@ def make_plan(cfg: RunConfig) -> RunPlan:
     timestamps, ts_source = _timestamps(cfg, seq, n)
     plan = RunPlan(cfg=cfg, seq=seq, name=str(seq.name), frames=n, size=tuple(view.size), K=K,
                    timestamps=timestamps, timestamps_source=ts_source, depth_source=depth_source,
-                   pose_source=pose_source, weights=weights, predictor=predictor, scale=ScalePlan("oracle", MM, 1.0),
+                   pose_source=pose_source, weights=weights, predictor=predictor, scale=ScalePlan("gt-input", MM, 1.0),
                    max_depth=METRIC_MAX_DEPTH_MM, notices=tuple(notices), fov=fov, view=view, mask=mask)
     scale, more = resolve_scale(plan)
     max_depth = cfg.fusion.max_depth
@@ -373,7 +373,7 @@ def _stereo_rig(seq):
 def resolve_scale(plan: RunPlan) -> tuple[ScalePlan, list[str]]:
     """The ``ScalePlan`` of a run (see the module docstring), and notices to print."""
     if not plan.uses_net:
-        return ScalePlan("oracle", MM, 1.0, {"note": "GT depth and poses: already in mm"}), []
+        return ScalePlan("gt-input", MM, 1.0, {"note": "GT depth and poses: already in mm"}), []
     mode = _requested_mode(plan)
     if mode in ("relative",) and (plan.depth_source == "gt" or plan.pose_source == "gt"):
         raise ReconError("relative scale with GT depth or GT poses (in mm) would mix units; use --scale-mode gt "

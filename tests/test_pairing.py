@@ -128,7 +128,7 @@ def test_paper_presets_train_with_normalised_intrinsics():
 
     configs = Path(__file__).resolve().parents[1] / "configs"
     for path in sorted(configs.glob("*.yaml")):
-        want = "calibration" if path.name == "demo.yaml" else "normalised"  # demo: synthetic, exact K
+        want = "calibration" if path.name.startswith("demo") else "normalised"  # demo: synthetic, exact K
         assert load_train_config(path).data.intrinsics == want, path.name
     with pytest.raises(ReconError, match="intrinsics"):
         load_train_config(configs / "baseline.yaml", ["data.intrinsics=auto"])
