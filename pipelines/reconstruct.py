@@ -154,8 +154,9 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
 
 
 def _say(cfg: RunConfig, msg: str) -> None:
+    """A line for the user: notices (``NOTICE: ...``) on stderr, the rest on stdout."""
     if cfg.verbose:
-        print(msg, flush=True)
+        print(msg, file=sys.stderr if msg.startswith("NOTICE") else sys.stdout, flush=True)
 
 
 @dataclass

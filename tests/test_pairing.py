@@ -166,8 +166,9 @@ def test_export_gt_skips_the_motion_across_a_missing_frame(tmp_path, capsys):
     kf = gapped_keyframe(tmp_path / "kf")
     out = tmp_path / "gt.npz"
     assert main(["export-gt", "--sequence", str(kf), "--out", str(out), "--poses", "--fps", "10"]) == 0
-    printed = capsys.readouterr().out
-    assert "NOTICE: 1 of 4 GT motions skipped" in printed and "3 -> 5" in printed
+    printed = capsys.readouterr()
+    assert "NOTICE: 1 of 4 GT motions skipped" in printed.err and "NOTICE" not in printed.out
+    printed = printed.err and "3 -> 5" in printed
     depth = np.load(out)["data"]
     np.testing.assert_allclose(depth, np.stack([expected_depth(f - 1) for f in GAPPED]), atol=1e-5)
     with np.load(tmp_path / "gt_poses.npz") as z:
@@ -193,7 +194,7 @@ def test_export_gt_split_equals_the_per_line_gt(tmp_path, capsys):
     out = tmp_path / "gt_depths.npz"
     argv = ["export-gt", "--split", str(split), "--out", str(out), "--poses", "--data-root", str(tmp_path)]
     assert main(argv) == 0
-    printed = capsys.readouterr().out
+    printed = "".join(capsys.readouterr())  # the summary on stdout, the NOTICE on stderr
     assert "4 split lines" in printed and "2 of 3 GT motions skipped" in printed
 
     def line_depth(folder: str, f: int) -> np.ndarray:  # the reference's read: Z of the TIFF, left rows
@@ -228,7 +229,7 @@ def test_predict_leaves_out_the_motion_across_a_missing_frame(tmp_path, capsys):
     out = tmp_path / "pred"
     assert main(["predict", "--weights", "recon/assets/demo.ckpt", "--input", str(kf), "--out", str(out),
                  "--size", "64x64", "--device", "cpu", "--no-progress"]) == 0
-    assert "NOTICE: 1 of 4 motions skipped" in capsys.readouterr().out
+    assert "NOTICE: 1 of 4 motions skipped" in capsys.readouterr().err
     assert np.load(out / "poses.npy").shape == (3, 4, 4)
     assert np.load(out / "pose_frames.npy").tolist() == [[1, 2], [2, 3], [5, 6]]
     assert json.loads((out / "predict.json").read_text())["skipped_motions"] == [{"from": 3, "to": 5}]

@@ -275,7 +275,7 @@ def test_default_falls_back_to_oracle_without_demo_weights(data_root, tmp_path, 
                max_frames=3)
     monkeypatch.setattr(plan, "DEMO_WEIGHTS", tmp_path / "absent.ckpt")
     s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "d"), **off))
-    assert "NOTICE" in capsys.readouterr().out
+    assert "NOTICE" in capsys.readouterr().err
     assert s.depth_source == s.pose_source == "gt" and "weights" not in s.provenance
     demo = _tiny_checkpoint(tmp_path / "demo.ckpt", use_flow=False)
     monkeypatch.setattr(plan, "DEMO_WEIGHTS", demo)

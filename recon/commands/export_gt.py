@@ -1,5 +1,7 @@
 """`recon export-gt`: GT depth (and poses) of a sequence or of a split file's lines, in the reference's .npz layout."""
 
+import sys
+
 HELP = "export GT depth (and relative GT poses + a TUM trajectory) in the reference's .npz layout"
 DESCRIPTION = (
     "Writes --out (.npz) with key 'data' = GT depth (N, H, W) float32 mm at the native resolution, 0 where "
@@ -45,7 +47,7 @@ def run(args) -> int:
     r = export_gt(args.sequence, args.out, poses=args.poses, fps=args.fps, data_root=args.data_root,
                   split=args.split, undistort=getattr(args, "undistort", True))
     for notice in r["notices"]:
-        print(f"NOTICE: {notice}")
+        print(f"NOTICE: {notice}", file=sys.stderr)
     what = f"{r['lines']} split lines" if r["lines"] is not None else f"{r['frames']} frames"
     wrote = [p for p in (r["poses"], r["trajectory"]) if p]
     print(f"wrote {r['depth']} ({what}, {r['size'][0]}x{r['size'][1]})"

@@ -1,5 +1,7 @@
 """`recon predict`: depth and relative poses for an image or a folder of frames."""
 
+import sys
+
 HELP = "predict disparity/depth (and poses for a sequence) with trained or released weights"
 
 DESCRIPTION = (
@@ -65,7 +67,7 @@ def run(args) -> int:
     )
     summary = predict(cfg)
     for notice in summary["notices"]:
-        print(f"NOTICE: {notice}")
+        print(f"NOTICE: {notice}", file=sys.stderr)
     w, h = summary["settings"]["size"]
     undistorted = ", undistorted" if summary["input"]["undistorted"] else ""
     print(f"recon predict: {summary['num_frames']} frames, {summary['num_poses']} poses at {w}x{h}{undistorted} "
