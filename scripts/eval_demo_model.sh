@@ -3,13 +3,14 @@
 # sequences (seeds 101, 102: abdomen, made by scripts/make_demo_model.sh; 103: colon; none used for training), with
 # Table 2's metrics and per-frame median scaling, next to a flat (constant-depth) prediction as a
 # floor: median scaling alone already scores well where depth varies little within a frame.
-#   scripts/eval_demo_model.sh [OUT_DIR]     (default runs/demo-eval)
+#   [WEIGHTS=CKPT] scripts/eval_demo_model.sh [OUT_DIR]     (default recon/assets/demo.ckpt, runs/demo-eval)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RECON=${RECON:-.venv/bin/recon}
 PY=${PY:-.venv/bin/python}
 ROOT=${RECON_DATA:-data}
 OUT=${1:-runs/demo-eval}
+WEIGHTS=${WEIGHTS:-recon/assets/demo.ckpt}
 mkdir -p "$OUT"
 # the colon (seed 103, severe): a scene the stage-B model saw, on a seed it did not
 [ -f "$ROOT/synthetic/demo-val-colon-severe-103/sequence.json" ] || "$RECON" synth \
@@ -17,7 +18,7 @@ mkdir -p "$OUT"
   --size 160x128 --no-progress --overwrite
 for name in demo-val-endoscope-101 demo-val-severe-102 demo-val-colon-severe-103; do
   rm -rf "$OUT/$name"
-  "$RECON" predict --weights recon/assets/demo.ckpt --input "$ROOT/synthetic/$name/image_02/data" \
+  "$RECON" predict --weights "$WEIGHTS" --input "$ROOT/synthetic/$name/image_02/data" \
     --out "$OUT/$name" --size 160x128
   "$PY" -c "import numpy as np, sys; d = np.load(sys.argv[1]); np.save(sys.argv[2], np.ones_like(d))" \
     "$OUT/$name/depth.npy" "$OUT/$name-flat.npy"
