@@ -1,6 +1,6 @@
 """Benchmark of use-time adaptation (``recon run --adapt``): depth Abs Rel and held-out errors.
 
-    .venv/bin/python benchmarks/adapt.py                       # colon 201 + abdomen 202, sinus_dev
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt.py     # colon 201 + abdomen 202, sinus_dev
     .venv/bin/python benchmarks/adapt.py --scenes colon --networks depth-pose depth-pose-af
 
 Held-out synthetic sequences (``recon.synth.generate``, seeds never used for training or tuning:
@@ -14,6 +14,15 @@ median scaling; ATE). The adaptation itself never opens a GT file (``tests/test_
 Real frames (``--sinus``, default ``../shared/realdata/sinus_dev``; never copied into the repo):
 35 frames of in-vivo sinus endoscopy, its field-of-view mask resized to the working size and
 passed to the adaptation: held-out photometric error and depth consistency before / after.
+
+The sinus adaptation is numerically sensitive: the same 100 steps gave sparse Abs Rel 0.075 in a
+fresh process and 0.256 when run after the synthetic runs in one process (bit-identical inputs,
+some library state of the earlier runs changing the float rounding), so it runs first and a second
+data-order seed shows the spread; the synthetic clips' results did not move between such runs.
+
+Run it with ``OMP_NUM_THREADS=1`` on a shared machine: with two threads and other processes on the
+two cores a step took 5-15 s instead of 0.3-0.7 s (the threads wait for each other), and one such
+run did not finish.
 
 Timings on the shared 2-core machine are noisy (other processes compete for the cores). JSON to
 ``benchmarks/results/adapt.json`` with the command, the CPU (``lscpu``) and the numbers.
@@ -80,6 +89,7 @@ def _run(sequence: Path, out: Path, adapt: str | None, steps: int | None) -> dic
     ev = d["evaluation"]
     row = {"adapt": adapt, "wall_s": round(wall, 1), "abs_rel": ev["depth"]["abs_rel"], "a1": ev["depth"]["a1"],
            "ate_sim3": ev.get("pose", {}).get("ate_sim3"), "quality": d["quality"]}
+    row["quality_vs_gt"] = _quality_vs_gt(out, sequence, d["quality"])
     if adapt is not None:
         a = d["adaptation"]
         row.update(accepted=a["accepted"], reason=a["reason"], steps=a["steps"], train_s=a["seconds"],
@@ -166,6 +176,34 @@ def _sparse_abs_rel(folder: Path, seq, networks, size, mask_full) -> dict:
             "points_in_view_share": score}
 
 
+def _quality_vs_gt(out: Path, sequence: Path, quality: dict) -> dict:
+    """How well the GT-free per-frame consistency tells the frames' real depth error: Spearman
+    correlation of each keyframe's consistency median (and share) with its median-scaled depth
+    Abs Rel against GT (from the run's depth.npz, GT valid in (1e-3, 150) mm), and the mean Abs Rel
+    of the doubtful frames against the others."""
+    from scipy.stats import spearmanr
+
+    from recon.data import open_sequence
+
+    seq, z = open_sequence(str(sequence)), np.load(out / "depth.npz")
+    rel = {}
+    for d, f in zip(z["depth"], z["frames"]):
+        gt = seq.frame(int(f), size=(d.shape[1], d.shape[0]), with_depth=True).depth
+        ok = (gt > 1e-3) & (gt < 150) & (d > 0)
+        p = d[ok] * np.median(gt[ok]) / np.median(d[ok])
+        rel[int(f)] = float(np.mean(np.abs(p - gt[ok]) / gt[ok]))
+    c = quality["consistency"]
+    rows = [(f, m, s) for f, m, s in zip(c["frames"], c["per_frame_median"], c["per_frame_share"])
+            if m is not None and f in rel]
+    a = np.array([rel[f] for f, _, _ in rows])
+    doubtful = set(quality["doubtful_frames"])
+    return {"spearman_median_vs_abs_rel": float(spearmanr([m for _, m, _ in rows], a).correlation),
+            "spearman_share_vs_abs_rel": float(spearmanr([s for _, _, s in rows], a).correlation),
+            "abs_rel_doubtful": float(np.mean([rel[f] for f in doubtful if f in rel])) if doubtful else None,
+            "abs_rel_others": float(np.mean([rel[f] for f, _, _ in rows if f not in doubtful])),
+            "doubtful": len(doubtful), "frames": len(rows)}
+
+
 def _sinus(folder: Path, steps: int | None, networks: str) -> dict:
     import cv2
     import torch
@@ -184,9 +222,9 @@ def _sinus(folder: Path, steps: int | None, networks: str) -> dict:
     row: dict = {"frames": SINUS_FRAMES, "size": list(size), "masked_share": float(1 - mask.mean())}
     full_mask = raw > 127
     row["sparse_before"] = _sparse_abs_rel(folder, seq, weights.networks, size, full_mask)
-    for name, m in (("with_mask", mask), ("without_mask", None)):
+    for name, m, seed in (("with_mask", mask, 0), ("with_mask_seed1", mask, 1), ("without_mask", None, 0)):
         t0 = time.perf_counter()
-        out = adapt_sequence(seq, weights, AdaptConfig(steps=steps, networks=networks), size=size,
+        out = adapt_sequence(seq, weights, AdaptConfig(steps=steps, networks=networks, seed=seed), size=size,
                              frames=SINUS_FRAMES, mask=m, device=torch.device("cpu"))
         adapted = load_weights(cache_dir() / f"{out.key}.ckpt").networks  # kept even when the gate refused them
         row[name] = {"accepted": out.accepted, "reason": out.reason, "steps": out.steps,
@@ -215,6 +253,12 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="recon-adapt-runs-"))
     result = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": _machine(),
               "note": "shared 2-core machine: timings are noisy", "sequences": {}}
+    sinus = Path(args.sinus)
+    if sinus.is_dir():  # first: its 100 steps are sensitive to the process's numeric state (module docstring)
+        result["sinus_dev"] = _sinus(sinus, args.steps, args.networks[0])
+        print(json.dumps({"sinus_dev": {k: (v if not isinstance(v, dict) or "accepted" not in v else
+                                            {kk: v[kk] for kk in ("accepted", "reason", "wall_s")})
+                                        for k, v in result["sinus_dev"].items()}}), flush=True)
     for scene in args.scenes:
         seq = _sequence(data, scene, SCENES[scene], args.frames, (160, 128))
         rows = [_run(seq, work / f"{scene}-plain", None, None)]
@@ -226,12 +270,6 @@ def main(argv=None) -> int:
         print(json.dumps({scene: [{k: r.get(k) for k in ("adapt", "abs_rel", "heldout_before", "heldout_after",
                                                           "accepted", "wall_s", "train_s")} for r in rows]}),
               flush=True)
-    sinus = Path(args.sinus)
-    if sinus.is_dir():
-        result["sinus_dev"] = _sinus(sinus, args.steps, args.networks[0])
-        print(json.dumps({"sinus_dev": {k: (v if not isinstance(v, dict) or "accepted" not in v else
-                                            {kk: v[kk] for kk in ("accepted", "reason", "wall_s")})
-                                        for k, v in result["sinus_dev"].items()}}), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2, default=float))
     print(f"wrote {args.out}")

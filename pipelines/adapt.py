@@ -491,11 +491,12 @@ def suggests_adaptation(plan) -> bool:
     video other than the demo sequence.
 
     Not adapting by default is a measured choice (``benchmarks/results/adapt.json``, shared 2-core
-    AMD EPYC): the 100 steps took 28-155 s where the 90-frame 160x128 run itself took 6-33 s
+    AMD EPYC): the 100 steps took 26-155 s where the 90-frame 160x128 run itself took 4-33 s
     (noisy machine); on held-out synthetic clips it paid (colon Abs Rel 0.218 -> 0.111, abdomen
-    0.074 -> 0.055), but on the one real clip (sinus_dev, 35 frames) the gate refused it (sparse
-    SfM-point Abs Rel 0.081 -> 0.075 with the field-of-view mask, 0.081 -> 0.332 without one, and
-    ``recon run`` has no mask yet). Worth revisiting once ``plan.mask`` exists."""
+    0.074 -> 0.056), but on the one real clip (sinus_dev, 35 frames) the gate refused it and the
+    result was unstable (sparse SfM-point Abs Rel 0.081 -> 0.075 or 0.094 with the field-of-view
+    mask, by data order; 0.081 -> 0.347 without one, and ``recon run`` has no mask yet). Worth
+    revisiting once ``plan.mask`` exists."""
     from pipelines.run_config import DEMO_SEQUENCE
 
     return plan.weights is not None and plan.cfg.weights is None and plan.cfg.sequence != DEMO_SEQUENCE

@@ -7,6 +7,13 @@
   (``pipelines.adapt.heldout_error`` on every ``--adapt-holdout``-th frame; the adaptation's own
   measurement when ``--adapt`` ran).
 * ``run_quality`` puts them together with the share of frames tracked and the share masked.
+
+What the numbers tell (``benchmarks/results/adapt.json``, ``quality_vs_gt``): over a run, the
+consistency followed the depth error (held-out colon clip: share within 5 % 0.67 -> 0.78 as Abs Rel
+fell 0.218 -> 0.111 with ``--adapt``; abdomen 0.90 -> 0.98, 0.074 -> 0.056). Per frame it is a weak
+signal: Spearman correlation of a keyframe's consistency median with its own GT Abs Rel 0.12-0.58,
+and colon's doubtful frames were no worse than the others. It flags a frame whose depth disagrees
+with its neighbours', not one that is wrong the same way they are.
 """
 
 from __future__ import annotations
