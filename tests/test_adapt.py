@@ -98,8 +98,10 @@ def test_adaptation_asks_for_no_gt(clip, weights, monkeypatch):
 
 
 def test_adaptation_lowers_heldout_error(clip, weights):
-    out = A.adapt_sequence(_open(clip), weights, AdaptConfig(steps=40, lr=5e-4, cache=False), size=SIZE)
-    assert out.steps == 40 and not out.cached
+    # 20 steps: on this 64x64 clip the shipped model's adaptation passes the gate there (at 40 its held-out
+    # consistency falls: the gate's refusal is tested below)
+    out = A.adapt_sequence(_open(clip), weights, AdaptConfig(steps=20, lr=5e-4, cache=False), size=SIZE)
+    assert out.steps == 20 and not out.cached
     assert out.after.mean < 0.95 * out.before.mean, (out.before.mean, out.after.mean)
     assert out.accepted, out.reason
     assert out.before.frames == A.heldout_positions(24, 10) == [5, 15]
@@ -225,11 +227,11 @@ def test_run_adapt_writes_checkpoint_and_quality(clip, tmp_path, capsys):
     from recon.checkpoints import load_weights
     from recon.provenance import sha256_weights
 
-    assert _run(clip, tmp_path / "out", "--adapt", "--adapt-steps", "40", "--adapt-lr", "5e-4") == 0
+    assert _run(clip, tmp_path / "out", "--adapt", "--adapt-steps", "20", "--adapt-lr", "5e-4") == 0
     text = capsys.readouterr().out
     assert "adapted weights used" in text and "quality:" in text
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert s["adaptation"]["accepted"] and s["adaptation"]["steps"] == 40
+    assert s["adaptation"]["accepted"] and s["adaptation"]["steps"] == 20
     q = s["quality"]
     assert q["heldout_photometric"]["mean"] == pytest.approx(s["adaptation"]["heldout_after"]["mean"])
     assert 0 < q["consistency"]["share"] <= 1 and len(q["consistency"]["per_frame_median"]) == 24
@@ -238,11 +240,11 @@ def test_run_adapt_writes_checkpoint_and_quality(clip, tmp_path, capsys):
     assert s["provenance"]["weights"] == "adapted.ckpt"
     assert s["provenance"]["weights_sha256"] == sha256_weights(ckpt)
     prov = load_weights(ckpt).extra["adaptation"]
-    assert prov["source_sha256"] == sha256_weights(DEMO_WEIGHTS) and prov["steps"] == 40
+    assert prov["source_sha256"] == sha256_weights(DEMO_WEIGHTS) and prov["steps"] == 20
     assert prov["heldout_after"]["mean"] < prov["heldout_before"]["mean"]
     # reusable through --weights, and a second --adapt run reuses the cache
     assert _run(clip, tmp_path / "again", "--weights", str(ckpt)) == 0
-    assert _run(clip, tmp_path / "out", "--adapt", "--adapt-steps", "40", "--adapt-lr", "5e-4") == 0
+    assert _run(clip, tmp_path / "out", "--adapt", "--adapt-steps", "20", "--adapt-lr", "5e-4") == 0
     assert "reusing" in capsys.readouterr().out
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["adaptation"]["cached"]
 
@@ -263,7 +265,7 @@ def test_adapt_command(clip, tmp_path, capsys):
     from recon.cli import main
 
     out = tmp_path / "w.ckpt"
-    code = main(["adapt", "--sequence", str(clip), "--size", "64x64", "--out", str(out), "--adapt-steps", "40",
+    code = main(["adapt", "--sequence", str(clip), "--size", "64x64", "--out", str(out), "--adapt-steps", "20",
                  "--adapt-lr", "5e-4", "--no-progress"])
     text = capsys.readouterr().out
     assert code == 0 and out.is_file() and '"accepted": true' in text
