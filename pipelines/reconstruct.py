@@ -128,26 +128,44 @@ def output_folder(cfg: RunConfig, plan: RunPlan) -> Path:
 
 
 def reconstruct(cfg: RunConfig) -> RunSummary:
-    """Run the whole reconstruction (see the module docstring); returns the ``RunSummary``."""
+    """Run the whole reconstruction (see the module docstring); returns the ``RunSummary``.
+
+    Notices go to stderr at the end of the run; a run that fails with a ``ReconError`` carries them
+    as ``exc.notices`` so that the CLI prints them after the one-line error, not before it."""
     from pipelines.run_sinks import StagedOutput
+    from recon.errors import ReconError
 
-    t_start = time.perf_counter()
-    timer = StageTimer()
-    plan = make_plan(cfg)
-    for n in plan.notices:
-        _say(cfg, "NOTICE: " + n)
-    import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
+    notices: list[str] = []
 
-    with StagedOutput(output_folder(cfg, plan)) as staged:
-        if staged.lock.notice():
-            _say(cfg, "NOTICE: " + staged.lock.notice())
-        from pipelines.adapt import adapt_plan
+    def say(msg: str) -> None:
+        if msg.startswith("NOTICE"):
+            notices.append(msg)
+        else:
+            _say(cfg, msg)
 
-        t = timer.lap("setup", t_start)
-        plan = adapt_plan(plan, staged, say=lambda msg: _say(cfg, msg))  # --adapt (or a notice suggesting it)
-        timer.lap("adaptation", t)
-        summary = _run_stages(plan, staged, timer, t_start)
-        published = staged.publish()
+    try:
+        t_start = time.perf_counter()
+        timer = StageTimer()
+        plan = make_plan(cfg)
+        for n in plan.notices:
+            say("NOTICE: " + n)
+        import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
+
+        with StagedOutput(output_folder(cfg, plan)) as staged:
+            if staged.lock.notice():
+                say("NOTICE: " + staged.lock.notice())
+            from pipelines.adapt import adapt_plan
+
+            t = timer.lap("setup", t_start)
+            plan = adapt_plan(plan, staged, say=say)  # --adapt (or a notice suggesting it)
+            timer.lap("adaptation", t)
+            summary = _run_stages(plan, staged, timer, t_start)
+            published = staged.publish()
+    except ReconError as exc:
+        exc.notices = notices
+        raise
+    for n in notices:
+        _say(cfg, n)
     out = staged.out
     summary.outputs = {name: (out / name).as_posix() for name in published}
     return summary

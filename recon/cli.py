@@ -186,6 +186,8 @@ def _run_command(args: argparse.Namespace, command: str, debug: bool) -> int:
         if debug:
             raise
         print(f"{command}: error: {exc}", file=sys.stderr)
+        for notice in getattr(exc, "notices", ()):  # what the command noticed before it failed, after the error
+            print(notice, file=sys.stderr)
         return exc.exit_code
     except OSError as exc:
         # A file the system refused (disk full, permissions changed mid-run, ...): still the

@@ -180,8 +180,10 @@ def test_scale_mode_errors(scene, tmp_path, capsys):
                        (["--scale", "-2"], "must be a positive number"),
                        (["--scale", "1"], "is the scale right")):  # ~0.2 mm of depth: an empty surface
         assert main(base + video + extra) == 2, extra
-        err = capsys.readouterr().err
-        assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        err = capsys.readouterr().err.strip().splitlines()
+        # one error line first; what the run noticed before failing follows it
+        assert msg in err[0] and not any("Traceback" in e for e in err), err
+        assert all(e.startswith("NOTICE") for e in err[1:]), err
     assert not (tmp_path / "o" / "summary.json").exists()
 
 
