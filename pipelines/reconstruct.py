@@ -38,6 +38,14 @@ import numpy as np
 
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
+from pipelines.run_quality import ConsistencySink
+from pipelines.run_sinks import (
+    DepthSink,
+    EvaluationSink,
+    FusionSink,
+    RecordingSink,
+    TrajectorySink,
+)
 from recon.quality import Quality
 
 __all__ = ["RunConfig", "RunSummary", "reconstruct", "ensure_demo_sequence", "DEMO_SEQUENCE", "DEMO_WEIGHTS"]
@@ -181,17 +189,23 @@ def _say(cfg: RunConfig, msg: str) -> None:
 class _Sinks:
     """The sinks of one run (``pipelines.run_sinks``); evaluation / recording may be off (None)."""
 
-    depth: Any
-    fusion: Any
-    trajectory: Any
-    evaluation: Any
-    recording: Any
-    consistency: Any = None  # pipelines.run_quality.ConsistencySink
+    depth: DepthSink
+    fusion: FusionSink
+    trajectory: TrajectorySink
+    evaluation: EvaluationSink | None
+    recording: RecordingSink | None
+    consistency: ConsistencySink | None = None
 
 
 def _open_sinks(plan: RunPlan, staged) -> _Sinks:
     from pipelines.run_quality import ConsistencySink
-    from pipelines.run_sinks import DepthSink, EvaluationSink, FusionSink, RecordingSink, TrajectorySink
+    from pipelines.run_sinks import (
+        DepthSink,
+        EvaluationSink,
+        FusionSink,
+        RecordingSink,
+        TrajectorySink,
+    )
 
     cfg = plan.cfg
     evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)

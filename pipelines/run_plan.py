@@ -27,9 +27,13 @@ from typing import Any
 import numpy as np
 
 from pipelines.run_config import RunConfig
-from recon.checkpoints import DEMO_WEIGHTS
+from recon.checkpoints import DEMO_WEIGHTS, LoadedWeights
+from recon.data.intrinsics import WorkingView
+from recon.data.types import Sequence
 from recon.errors import ReconError
+from recon.fov import FieldOfView
 from recon.geometry import DEPTH_CAP_MM
+from recon.inference import Predictor
 
 METRIC_MAX_DEPTH_MM = DEPTH_CAP_MM
 
@@ -71,7 +75,7 @@ class RunPlan:
     """Everything decided before the frame stream starts."""
 
     cfg: RunConfig
-    seq: Any  # recon.data.types.Sequence
+    seq: Sequence
     name: str
     frames: int
     size: tuple[int, int]  # working (W, H)
@@ -80,13 +84,13 @@ class RunPlan:
     timestamps_source: str
     depth_source: str
     pose_source: str
-    weights: Any | None  # recon.checkpoints.LoadedWeights
-    predictor: Any | None  # recon.inference.Predictor
+    weights: LoadedWeights | None  # None: GT depth and poses, no networks
+    predictor: Predictor | None
     scale: ScalePlan
     max_depth: float  # run units
     notices: tuple[str, ...] = ()
-    fov: Any | None = None  # recon.fov.FieldOfView at the frames' native size (--mask)
-    view: Any | None = None  # recon.data.intrinsics.WorkingView: native frame -> working size
+    fov: FieldOfView | None = None  # at the frames' native size (--mask)
+    view: WorkingView | None = None  # native frame -> working size
     mask: np.ndarray | None = None  # (H, W) bool at the working size, True = valid; None: every pixel valid
 
     def frame(self, i: int, with_depth: bool = True):

@@ -77,26 +77,22 @@ def register_motion(name: str, source: MotionSource) -> None:
 
 def appearance_source(name: str) -> AppearanceSource | None:
     """The registered source ``name``; None for AFNet; ReconError naming the choices otherwise."""
-    if name == NETWORK_APPEARANCE:
-        return None
-    if name not in APPEARANCE_SOURCES:
-        raise ReconError(f"config: method.appearance {name!r}: choose {_choices(NETWORK_APPEARANCE, APPEARANCE_SOURCES)}"
-                         " (a module listed in the config's plugins registers the others)")
-    return APPEARANCE_SOURCES[name]
+    return _lookup("appearance", name, NETWORK_APPEARANCE, APPEARANCE_SOURCES)
 
 
 def motion_source(name: str) -> MotionSource | None:
     """The registered source ``name``; None for PoseNet; ReconError naming the choices otherwise."""
-    if name == NETWORK_MOTION:
+    return _lookup("motion", name, NETWORK_MOTION, MOTION_SOURCES)
+
+
+def _lookup(field: str, name: str, own: str, registered: dict):
+    if name == own:
         return None
-    if name not in MOTION_SOURCES:
-        raise ReconError(f"config: method.motion {name!r}: choose {_choices(NETWORK_MOTION, MOTION_SOURCES)}"
-                         " (a module listed in the config's plugins registers the others)")
-    return MOTION_SOURCES[name]
-
-
-def _choices(own: str, registered: dict) -> str:
-    return " or ".join([own, *sorted(registered)])
+    if name not in registered:
+        choices = " or ".join([own, *sorted(registered)])
+        raise ReconError(f"config: method.{field} {name!r}: choose {choices} (a module listed in the config's "
+                         "plugins registers the others)")
+    return registered[name]
 
 
 def load_plugins(modules: list[str]) -> None:
