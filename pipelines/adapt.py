@@ -52,7 +52,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +65,7 @@ from recon import geometry
 from recon import losses as L
 from recon import quality as Q
 from recon.errors import ReconError
+from recon.progress import progress_bar
 
 CONSISTENCY_SLACK = 0.02
 """The gate's tolerance on the held-out depth consistency: the share of co-visible pixels whose
@@ -353,11 +353,7 @@ def _train(networks, dataset, cfg: AdaptConfig, method, loss_weights, device, ma
     scaler = torch.amp.GradScaler(device.type if hasattr(device, "type") else str(device), enabled=False)
     g = torch.Generator().manual_seed(int(cfg.seed))
     bs = min(cfg.batch_size, len(dataset))
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=max_steps, desc="recon adapt", unit="step", file=sys.stderr, dynamic_ncols=True)
+    bar = progress_bar(total=max_steps, enabled=progress, desc="recon adapt", unit="step")
     t0, done = time.perf_counter(), 0
     try:
         while max_steps is None or done < max_steps:

@@ -304,7 +304,7 @@ def load_gt_depth(spec: str | Path, data_root: str | None = None, undistort: boo
 
 def _pairs(pred: PredictedDepth, gt: GroundTruthDepth, progress: bool = True) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """``(GT frame index, pred (h, w), gt (H, W) mm)`` for every prediction, in order."""
-    from tqdm import tqdm
+    from recon.progress import progress_bar
 
     if pred.frames is None:
         if len(pred) != len(gt):
@@ -317,7 +317,7 @@ def _pairs(pred: PredictedDepth, gt: GroundTruthDepth, progress: bool = True) ->
         if len(bad):
             raise ReconError(f"{pred.source}: frame index {int(bad[0])} is outside GT {gt.source} (0..{len(gt) - 1}); "
                              "evaluate against the sequence the prediction was made from")
-    for j in tqdm(range(len(index)), desc="eval", unit="frame", disable=None if progress else True, leave=False):
+    for j in progress_bar(range(len(index)), enabled=progress, desc="eval", unit="frame", leave=False):
         i = int(index[j])
         yield i, np.asarray(pred.stack[j], dtype=np.float64), np.asarray(gt.frames[i], dtype=np.float64)
 
@@ -571,8 +571,7 @@ def _skipped_motions_notice(skipped: list[dict], total: int, why: str) -> list[s
 
 def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, progress: bool, undistort: bool = True) -> dict:
     """Depth stack, motions between consecutive frame numbers and the TUM poses of a sequence."""
-    from tqdm import tqdm
-
+    from recon.progress import progress_bar
     from recon.trajectory import motions_from_trajectory
 
     seq = _open_sequence(sequence, data_root, undistort)
@@ -580,7 +579,7 @@ def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, p
         raise ReconError(f"{sequence}: sequence has no GT depth to export")
     if poses and not seq.has_poses:
         raise ReconError(f"{sequence}: sequence has no GT poses; drop --poses")
-    bar = tqdm(range(len(seq)), desc="export GT", unit="frame", disable=None if progress else True, leave=False)
+    bar = progress_bar(range(len(seq)), enabled=progress, desc="export GT", unit="frame", leave=False)
     out = {"depth": _stack_depths([_gt_depth(seq, i) for i in bar], sequence), "lines": None, "notices": []}
     if poses:
         T = check_poses(seq.poses(), sequence)
@@ -597,9 +596,8 @@ def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, p
 def _export_split(split: str, data_root, poses: bool, progress: bool, undistort: bool = True) -> dict:
     """Depth of each split line in order; motions between consecutive lines that are consecutive
     frames of one keyframe (``recon.data.scared.open_split`` resolves the lines)."""
-    from tqdm import tqdm
-
     from recon.data.scared import open_split
+    from recon.progress import progress_bar
     from recon.trajectory import motions_from_trajectory
 
     samples = open_split(split, data_root)
@@ -611,7 +609,7 @@ def _export_split(split: str, data_root, poses: bool, progress: bool, undistort:
                              "the left camera's, side l); fix the line")
         if poses and not s.seq.has_poses:
             raise ReconError(f"{split}:{e.line_no}: {s.seq.root}: {e.folder} ({e.side}) has no GT poses; drop --poses")
-    bar = tqdm(samples, desc="export GT", unit="line", disable=None if progress else True, leave=False)
+    bar = progress_bar(samples, enabled=progress, desc="export GT", unit="line", leave=False)
     out = {"depth": _stack_depths([_gt_depth(s.seq, s.position) for s in bar], split), "lines": len(samples),
            "notices": []}
     if poses:

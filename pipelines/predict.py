@@ -209,14 +209,13 @@ def _run(seq, predictor, view, mask, batch_size: int, outputs: _Outputs, names: 
          progress: bool) -> np.ndarray:
     """Disparity of every frame into ``outputs`` (and PNGs), 0 outside the (H, W) bool ``mask``
     (None: all valid); returns the (N-1, 4, 4) poses."""
-    from tqdm import tqdm
-
     from recon.geometry import disp_to_depth
+    from recon.progress import progress_bar
 
     n = len(seq)
     poses: list[np.ndarray] = []
     prev: torch.Tensor | None = None
-    with tqdm(total=n, desc="predict", unit="frame", disable=not progress) as bar:
+    with progress_bar(total=n, enabled=progress, desc="predict", unit="frame") as bar:
         for start in range(0, n, batch_size):
             idx = range(start, min(start + batch_size, n))
             images = _load_batch(seq, idx, view)

@@ -262,12 +262,10 @@ def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Qualit
 def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -> None:
     """Every frame estimate through every sink, in order, with a progress bar; on a background
     thread (``SinkThread``) ``plan.sink_queue`` frames behind the stream unless that is 0."""
-    from tqdm import tqdm
-
     from pipelines.run_sinks import SinkThread
+    from recon.progress import progress_bar
 
-    with tqdm(total=plan.frames, desc=f"recon run {plan.name}", unit="frame", disable=not plan.cfg.progress,
-              file=sys.stderr) as bar:
+    with progress_bar(total=plan.frames, enabled=plan.cfg.progress, desc=f"recon run {plan.name}", unit="frame") as bar:
         def feed(item) -> None:
             _feed_sinks(sinks, *item, timer)
             bar.update(1)

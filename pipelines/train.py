@@ -65,15 +65,16 @@ import numpy as np
 import torch
 
 from pipelines.objective import CompiledNetworks, TrainModel
-from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, stage_plans,
-                                    step_param_groups, training_extras, needs_training_depth)
+from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, needs_training_depth,
+                                    stage_plans, step_param_groups, training_extras)
 from recon import losses as L
+from recon import validate as V
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
 from recon.inference import PRECISION_DTYPES, resolve_precision
-from recon import validate as V
 from recon.io import remove_stale_temps, write_json_atomic
 from recon.lock import FolderLock
+from recon.progress import progress_bar
 from recon.validate import output_folder
 
 LATEST = "latest.ckpt"
@@ -863,10 +864,7 @@ def _run_stage(sess: _Session, plan: StagePlan, pos: _Position, stop_after: int 
     total = plan.total_steps(sess.sampler.batches_per_epoch())
     bar = None
     if sess.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, initial=min(pos.state.stage_step, total), desc=plan.name, unit="it",
-                   dynamic_ncols=True, file=sys.stderr)
+        bar = progress_bar(total=total, initial=min(pos.state.stage_step, total), desc=plan.name, unit="it")
     try:
         if _run_epochs(sess, plan, step_model, optimizers, schedulers, total, pos, bar, stop_after):
             return True

@@ -42,3 +42,13 @@ def test_version_names_the_commit():
     if (REPO / ".git").exists():
         head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout
         assert f"commit {head.strip()[:12]}" in out.stdout
+
+
+def test_no_progress_bar_off_a_terminal(tmp_path, capfd):
+    """A bar is drawn only on a terminal: a log (here pytest's captured stderr) gets none, even
+    without --no-progress."""
+    from recon.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "s"), "--frames", "3", "--size", "64x64"]) == 0
+    err = capfd.readouterr().err
+    assert "frame/s" not in err and "%|" not in err, err

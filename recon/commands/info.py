@@ -37,10 +37,10 @@ def add_arguments(parser) -> None:
 
 def check_sequence(seq, progress: bool = True) -> dict:
     """Read every frame of ``seq`` (raising ReconError on the first bad one); returns counts."""
-    from tqdm import tqdm
+    from recon.progress import progress_bar
 
     valid = 0
-    for i in tqdm(range(len(seq)), desc=f"checking {seq.name}", disable=not progress, unit="frame"):
+    for i in progress_bar(range(len(seq)), enabled=progress, desc=f"checking {seq.name}", unit="frame"):
         f = seq.frame(i)
         if f.depth is not None:
             valid += int(f.depth_valid.sum())

@@ -205,8 +205,7 @@ class SyntheticScene:
                layers: bool = False) -> Iterator[RenderedFrame]:
         """Render the frames in order; ``layers`` also returns each left view's radiance layers
         (``RenderedFrame.radiance``/``specular``/``exposure``; the images are the same either way)."""
-        from tqdm import tqdm
-
+        from recon.progress import progress_bar
         from recon.synth.render import (
             AE_JITTER,
             AE_RATE,
@@ -231,7 +230,7 @@ class SyntheticScene:
         exposure = None  # None under constant lighting; else set from frame 0
         target = None
         ae_rng = np.random.default_rng([int(cfg.seed), 0xAE])
-        for i in tqdm(range(cfg.frames), desc="recon synth", unit="frame", disable=not progress):
+        for i in progress_bar(range(cfg.frames), enabled=progress, desc="recon synth", unit="frame"):
             hit = renderer.cast(self.poses[i])
             rad = optical_blur(renderer.radiance(hit, lighting, ref, i))
             if lighting.falloff:
