@@ -61,11 +61,25 @@ import numpy as np
 import torch
 
 from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig
+from pipelines.run_config import DEMO_SEQUENCE, RunConfig, ScaleConfig
+from pipelines.run_plan import make_plan, resolve_scale
+from pipelines.train import make_optimizers, train_step
+from pipelines.train_config import (MethodConfig, OptimConfig, StageConfig, TrainConfig, resolve, stage_method,
+                                    stage_plans)
 from recon import geometry
 from recon import losses as L
 from recon import quality as Q
+from recon.checkpoints import load_weights, save_checkpoint
+from recon.config import from_dict
+from recon.data.types import Intrinsics
 from recon.errors import ReconError
+from recon.inference import Predictor
+from recon.losses import LossWeights
 from recon.progress import progress_bar
+from recon.provenance import display_path, provenance
+from recon.training.batch import collate
+from recon.training.dataset import SnippetDataset
+from recon.validate import output_folder
 
 CONSISTENCY_SLACK = 0.02
 """The gate's tolerance on the held-out depth consistency: the share of co-visible pixels whose
@@ -100,8 +114,6 @@ class WorkingFrames:
 
     @property
     def intrinsics(self):
-        from recon.data.types import Intrinsics
-
         K, (W, H) = self._plan.K, self._plan.size
         return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(W), int(H))
 
@@ -159,7 +171,6 @@ def heldout_positions(n: int, every: int) -> list[int]:
 def _datasets(seq, n: int, size: tuple[int, int], every: int, seed: int):
     """(training snippets, held-out snippets): ``SnippetDataset``s of the first ``n`` frames, no GT
     (``with_depth=False``), no augmentation."""
-    from recon.training.dataset import SnippetDataset
 
     held = heldout_positions(n, every)
     if not held:
@@ -217,8 +228,6 @@ def masked_batch(batch, mask: torch.Tensor | None):
 
 
 def _batches(dataset, indices: list[int], batch_size: int, device, mask):
-    from recon.training.batch import collate
-
     for k in range(0, len(indices), batch_size):
         yield masked_batch(collate([dataset[i] for i in indices[k:k + batch_size]]).to(device), mask)
 
@@ -313,9 +322,6 @@ def _objective_settings(weights) -> tuple[Any, Any]:
     """(MethodConfig, LossWeights) the source weights were trained with: a recon checkpoint's last
     stage's switches and loss weights; for a reference folder the paper's (AF + CM when the folder
     has AFNet and OFNet, else the plain Monodepth2-style objective)."""
-    from pipelines.train_config import MethodConfig, TrainConfig, stage_method
-    from recon.config import from_dict
-    from recon.losses import LossWeights
 
     tc = weights.train_config
     if isinstance(tc, dict) and tc.get("method") is not None:
@@ -329,7 +335,6 @@ def _objective_settings(weights) -> tuple[Any, Any]:
 
 def _stage_plan(method, loss_weights, cfg: AdaptConfig, steps: int):
     """The frozen ``StagePlan`` of the adaptation's one stage (``pipelines.train_config``)."""
-    from pipelines.train_config import OptimConfig, StageConfig, TrainConfig, resolve, stage_plans
 
     names = [n for n in cfg.network_names() if n != "af" or method.use_af]
     stage = StageConfig(name="adapt", objective="full", train=names, epochs=10**6, max_steps=max(1, steps))
@@ -340,7 +345,6 @@ def _stage_plan(method, loss_weights, cfg: AdaptConfig, steps: int):
 
 def _train(networks, dataset, cfg: AdaptConfig, method, loss_weights, device, mask, progress: bool) -> tuple[int, float]:
     """Fine-tune ``networks`` in place for the budget of ``cfg``; returns (steps, seconds)."""
-    from pipelines.train import make_optimizers, train_step
 
     TrainModel = objective_module().TrainModel
 
@@ -403,7 +407,6 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
     """Adapt ``weights`` (``recon.checkpoints.LoadedWeights``) to the first ``frames`` frames of
     ``seq`` at ``size`` (W, H; default the weights' input size); see the module docstring.
     ``say``: a callable for one-line notices (None: silent). The source networks are not changed."""
-    from recon.checkpoints import load_weights
 
     say = say or (lambda msg: None)
     device = torch.device(device) if not isinstance(device, torch.device) else device
@@ -456,7 +459,6 @@ def _check(cfg: AdaptConfig) -> None:
 
 def _provenance(weights, source_sha, seq, n, size, cfg, key, steps, seconds, before, after, cons_before, cons_after,
                 accepted, reason, mask) -> dict:
-    from recon.provenance import display_path, provenance
 
     return {"source_weights": display_path(weights.path), "source_sha256": source_sha,
             "sequence": str(seq.name), "sequence_root": display_path(getattr(seq, "root", None)), "frames": n,
@@ -484,7 +486,6 @@ def _outcome_from_provenance(prov: dict, key: str, networks) -> AdaptOutcome:
 def _write_checkpoint(path: Path, networks, weights, size, prov: dict) -> Path:
     """The networks + a training config whose data.width/height is ``size`` (so ``load_weights``
     gives that input size) + the provenance under ``adaptation``, atomically."""
-    from recon.checkpoints import save_checkpoint
 
     config = copy.deepcopy(weights.train_config) if isinstance(weights.train_config, dict) else {}
     config.setdefault("data", {})
@@ -518,7 +519,6 @@ def suggests_adaptation(plan) -> bool:
     result was unstable (sparse SfM-point Abs Rel 0.081 -> 0.075 or 0.094 with the field-of-view
     mask, by data order; 0.081 -> 0.347 without one, and ``recon run`` has no mask yet). Worth
     revisiting once ``plan.mask`` exists."""
-    from pipelines.run_config import DEMO_SEQUENCE
 
     return plan.weights is not None and plan.cfg.weights is None and plan.cfg.sequence != DEMO_SEQUENCE
 
@@ -529,8 +529,6 @@ def adapt_plan(plan, staged, say=None):
     fresh predictor and the scale resolved again with the new depth; or, when the gate rejects the
     adaptation, the plan unchanged but for ``adaptation`` (the outcome, saying why). Without
     ``--adapt`` or without networks (GT-input mode) the plan itself."""
-    from pipelines.run_plan import resolve_scale
-    from recon.inference import Predictor
 
     say = say or (lambda msg: None)
     if not plan.cfg.adapt:
@@ -559,9 +557,6 @@ def run_adapt_command(cfg, say=None) -> AdaptOutcome:
     sequence (``make_plan``: the same field of view, working view and camera as ``recon run``, no
     GT read: relative scale, no evaluation), adapt, and write ``cfg.out`` when the gate accepts
     (nothing otherwise)."""
-    from pipelines.run_config import RunConfig, ScaleConfig
-    from pipelines.run_plan import make_plan
-    from recon.validate import output_folder
 
     out = Path(cfg.out)
     if out.is_dir():

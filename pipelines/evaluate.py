@@ -42,29 +42,18 @@ from typing import Iterator
 
 import numpy as np
 
+from pipelines.run_plan import MM
 from recon import metrics as M
+from recon.data.scared import open_split
 from recon.errors import ReconError
-from recon.evaluation import (
-    DEFAULT_CROP_MARGIN_MM,
-    DEFAULT_SURFACE_SAMPLES,
-    SNIPPET_TRACK_LENGTH,
-    DepthEvaluator,
-    DepthProtocol,
-    PoseEvalResult,
-    SurfaceEvalResult,
-    pose_metrics,
-    surface_metrics,
-)
+from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, SNIPPET_TRACK_LENGTH, DepthEvaluator,
+                              DepthProtocol, PoseEvalResult, SurfaceEvalResult, pose_metrics, surface_metrics)
+from recon.io import save_npz_atomic
 from recon.plots import draw_trajectories, write_png
+from recon.progress import progress_bar
 from recon.stats import ci95, paired_tests
-from recon.trajectory import (
-    DEFAULT_MAX_DIFF_S,
-    Trajectory,
-    associate,
-    check_poses,
-    read_trajectory,
-    sequence_timestamps,
-)
+from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_poses, motions_from_trajectory,
+                              read_trajectory, sequence_timestamps, write_tum)
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
                    "warnings", "protocol", "compare", "settings")
@@ -171,7 +160,6 @@ def _as_stack(a: np.ndarray, path: Path, what: str) -> np.ndarray:
 def _png_unit(folder: Path) -> float:
     """Depth per PNG step of a `recon run` depth/ folder: its summary.json's ``units`` (0.01 mm,
     or 1e-4 relative units in relative scale mode); 0.01 mm without a summary."""
-    from pipelines.run_plan import MM
 
     try:
         return float(json.loads((folder.parent / "summary.json").read_text())["units"]["depth_png_unit"])
@@ -304,7 +292,6 @@ def load_gt_depth(spec: str | Path, data_root: str | None = None, undistort: boo
 
 def _pairs(pred: PredictedDepth, gt: GroundTruthDepth, progress: bool = True) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """``(GT frame index, pred (h, w), gt (H, W) mm)`` for every prediction, in order."""
-    from recon.progress import progress_bar
 
     if pred.frames is None:
         if len(pred) != len(gt):
@@ -571,8 +558,6 @@ def _skipped_motions_notice(skipped: list[dict], total: int, why: str) -> list[s
 
 def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, progress: bool, undistort: bool = True) -> dict:
     """Depth stack, motions between consecutive frame numbers and the TUM poses of a sequence."""
-    from recon.progress import progress_bar
-    from recon.trajectory import motions_from_trajectory
 
     seq = _open_sequence(sequence, data_root, undistort)
     if not seq.has_depth:
@@ -596,9 +581,6 @@ def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, p
 def _export_split(split: str, data_root, poses: bool, progress: bool, undistort: bool = True) -> dict:
     """Depth of each split line in order; motions between consecutive lines that are consecutive
     frames of one keyframe (``recon.data.scared.open_split`` resolves the lines)."""
-    from recon.data.scared import open_split
-    from recon.progress import progress_bar
-    from recon.trajectory import motions_from_trajectory
 
     samples = open_split(split, data_root)
     for s in samples:
@@ -661,8 +643,6 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
     "trajectory": path or None, "frames": N, "size": [W, H], "lines": N or None, "motions": M or
     None, "skipped_motions": [{"from", "to"}], "notices": [str]}``.
     """
-    from recon.io import save_npz_atomic
-    from recon.trajectory import write_tum
 
     if (sequence is None) == (split is None):
         raise ReconError("export-gt: pass exactly one of --sequence SPEC and --split FILE")

@@ -41,8 +41,18 @@ import numpy as np
 import torch
 
 from recon import geometry
+from recon.checkpoints import load_weights
+from recon.config import parse_size as parse_wxh
+from recon.data.intrinsics import working_view
 from recon.errors import ReconError
+from recon.fov import resolve_fov
+from recon.geometry import disp_to_depth
+from recon.inference import Predictor, resolve_device
+from recon.io import current_umask, write_json_atomic
 from recon.lock import output_lock
+from recon.progress import progress_bar
+from recon.provenance import display_path, provenance
+from recon.validate import output_folder
 
 OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png",
                 "mask.png")  # + predict.json
@@ -86,7 +96,6 @@ class PredictConfig:
 
 def parse_size(text: str) -> tuple[int, int]:
     """'320x256' -> (320, 256), checked to be multiples of 32, at least 64."""
-    from recon.config import parse_size as parse_wxh
 
     return check_size(parse_wxh(text))
 
@@ -136,8 +145,6 @@ def _load_batch(seq, indices: range, view) -> torch.Tensor:
 
 
 def _load_weights(cfg: PredictConfig):
-    from recon.checkpoints import load_weights
-
     overrides = {"pose_scale": cfg.pose_scale}
     if cfg.monodepth2:
         overrides = {"normalize_input": True, "pose_scale": 0.01 if cfg.pose_scale is None else cfg.pose_scale}
@@ -149,8 +156,6 @@ class _Outputs:
     ``out`` together; on an error the stage is removed and ``out`` is untouched."""
 
     def __init__(self, out: Path, n: int, size: tuple[int, int], png: bool):
-        from recon.validate import output_folder
-
         # folders made here (out and missing parents, deepest first) are removed again if nothing is published
         self._made = [p for p in (out, *out.parents) if not p.exists()]
         self.out = output_folder("--out", out)
@@ -171,7 +176,6 @@ class _Outputs:
     def publish(self, arrays: dict[str, np.ndarray]) -> dict[str, str]:
         """Flush, write ``arrays`` (name -> array) and move everything into ``out``; returns the
         files written, relative to ``out``."""
-        from recon.io import current_umask
 
         self.disp.flush()
         self.depth.flush()
@@ -209,8 +213,6 @@ def _run(seq, predictor, view, mask, batch_size: int, outputs: _Outputs, names: 
          progress: bool) -> np.ndarray:
     """Disparity of every frame into ``outputs`` (and PNGs), 0 outside the (H, W) bool ``mask``
     (None: all valid); returns the (N-1, 4, 4) poses."""
-    from recon.geometry import disp_to_depth
-    from recon.progress import progress_bar
 
     n = len(seq)
     poses: list[np.ndarray] = []
@@ -239,8 +241,6 @@ def _run(seq, predictor, view, mask, batch_size: int, outputs: _Outputs, names: 
 def _working_view(cfg: PredictConfig, seq, size: tuple[int, int]):
     """(field of view at the native size, ``WorkingView``, (H, W) bool working mask or None): as
     ``recon run`` decides them (``pipelines.run_plan.working_camera``), without a camera model."""
-    from recon.data.intrinsics import working_view
-    from recon.fov import resolve_fov
 
     fov = resolve_fov(cfg.mask, seq)
     view = working_view(fov.size, size, fov.box, fit=cfg.fit)
@@ -252,9 +252,6 @@ def predict(cfg: PredictConfig) -> dict:
     """Run DepthNet (every frame) and PoseNet (consecutive pairs) and write the outputs; returns
     the summary also written to ``predict.json``."""
     from recon import validate as V
-    from recon.inference import Predictor, resolve_device
-    from recon.io import write_json_atomic
-    from recon.provenance import display_path, provenance
 
     V.at_least("--batch-size", cfg.batch_size, 1)
     V.positive("--pose-scale", cfg.pose_scale)

@@ -38,14 +38,17 @@ import numpy as np
 
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
-from pipelines.run_quality import ConsistencySink
-from pipelines.run_sinks import (
-    DepthSink,
-    EvaluationSink,
-    FusionSink,
-    RecordingSink,
-    TrajectorySink,
-)
+from pipelines.run_quality import ConsistencySink, run_heldout, run_quality
+from pipelines.run_sinks import (DepthSink, EvaluationSink, FusionSink, RecordingSink, SinkThread, StagedOutput,
+                                 TrajectorySink)
+from pipelines.run_stream import estimate_frames
+from recon.config import save_config, to_dict
+from recon.errors import ReconError
+from recon.fov import write_mask_png
+from recon.io import write_json_atomic
+from recon.pointcloud import write_ply
+from recon.progress import progress_bar
+from recon.provenance import display_path, provenance
 from recon.quality import Quality
 
 __all__ = ["RunConfig", "RunSummary", "reconstruct", "ensure_demo_sequence", "DEMO_SEQUENCE", "DEMO_WEIGHTS"]
@@ -140,8 +143,6 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
 
     Notices go to stderr at the end of the run; a run that fails with a ``ReconError`` carries them
     as ``exc.notices`` so that the CLI prints them after the one-line error, not before it."""
-    from pipelines.run_sinks import StagedOutput
-    from recon.errors import ReconError
 
     notices: list[str] = []
 
@@ -198,15 +199,6 @@ class _Sinks:
 
 
 def _open_sinks(plan: RunPlan, staged) -> _Sinks:
-    from pipelines.run_quality import ConsistencySink
-    from pipelines.run_sinks import (
-        DepthSink,
-        EvaluationSink,
-        FusionSink,
-        RecordingSink,
-        TrajectorySink,
-    )
-
     cfg = plan.cfg
     evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)
     return _Sinks(DepthSink(plan, staged), FusionSink(plan), TrajectorySink(plan),
@@ -217,7 +209,6 @@ def _open_sinks(plan: RunPlan, staged) -> _Sinks:
 
 def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> RunSummary:
     """Stream the estimates through the sinks, then write the outputs into ``staged``."""
-    from pipelines.run_stream import estimate_frames
 
     sinks = _open_sinks(plan, staged)
     factor_log: list[float] = []
@@ -245,7 +236,6 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
 
 def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Quality:
     """The run's GT-free quality (``pipelines.run_quality``), also logged to the recording."""
-    from pipelines.run_quality import run_heldout, run_quality
 
     t = timer.start()
     quality = run_quality(plan, sinks.consistency.result(), run_heldout(plan),
@@ -262,8 +252,6 @@ def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Qualit
 def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -> None:
     """Every frame estimate through every sink, in order, with a progress bar; on a background
     thread (``SinkThread``) ``plan.sink_queue`` frames behind the stream unless that is 0."""
-    from pipelines.run_sinks import SinkThread
-    from recon.progress import progress_bar
 
     with progress_bar(total=plan.frames, enabled=plan.cfg.progress, desc=f"recon run {plan.name}", unit="frame") as bar:
         def feed(item) -> None:
@@ -312,8 +300,6 @@ def _feed_sinks(sinks: _Sinks, est, tracking: dict | None, timer: StageTimer) ->
 
 def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer):
     """Extract the surface and write the outputs into ``staged``: (mesh, cloud, metrics)."""
-    from recon.fov import write_mask_png
-    from recon.pointcloud import write_ply
 
     t = timer.start()
     mesh, cloud = sinks.fusion.finish()
@@ -357,7 +343,6 @@ def _ply_comments(plan: RunPlan) -> tuple[str, ...]:
 
 def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, timer: StageTimer,
              t_start: float) -> RunSummary:
-    from recon.config import to_dict
 
     elapsed = time.perf_counter() - t_start
     units = plan.scale.units
@@ -402,7 +387,6 @@ def _view_info(plan: RunPlan) -> dict:
 def _provenance(plan: RunPlan) -> dict:
     """The provenance block: the weights used (with --adapt: ``adapted.ckpt`` in the out folder and
     the weights it was adapted from)."""
-    from recon.provenance import provenance
 
     weights = plan.weights
     if weights is None:
@@ -423,7 +407,6 @@ def _compile_info(predictor) -> dict:
 
 def _relative_paths(settings: dict) -> dict:
     """The settings with path values made relative (no absolute machine paths in outputs)."""
-    from recon.provenance import display_path
 
     out = dict(settings)
     for key in ("sequence", "intrinsics", "data_root", "weights", "out"):
@@ -433,9 +416,6 @@ def _relative_paths(settings: dict) -> dict:
 
 
 def _write_settings(plan: RunPlan, staged, summary: RunSummary) -> None:
-    from recon.config import save_config
-    from recon.io import write_json_atomic
-
     save_config(summary.settings, staged.path("config.yaml"))
     write_json_atomic(staged.path("summary.json"), _json_safe(summary.to_dict()))
 

@@ -28,12 +28,14 @@ import numpy as np
 
 from pipelines.run_config import RunConfig
 from recon.checkpoints import DEMO_WEIGHTS, LoadedWeights
-from recon.data.intrinsics import WorkingView
+from recon.data.intrinsics import WorkingView, working_view
 from recon.data.types import Sequence
 from recon.errors import ReconError
-from recon.fov import FieldOfView
+from recon.fov import FieldOfView, resolve_fov
 from recon.geometry import DEPTH_CAP_MM
 from recon.inference import Predictor
+from recon.stereo import estimate_stereo_scale
+from recon.trajectory import sequence_timestamps
 
 METRIC_MAX_DEPTH_MM = DEPTH_CAP_MM
 
@@ -257,8 +259,6 @@ def _sources(cfg: RunConfig, seq) -> tuple[str, str, str | None, list[str]]:
 
 
 def _timestamps(cfg: RunConfig, seq, n: int) -> tuple[np.ndarray, str]:
-    from recon.trajectory import sequence_timestamps
-
     return sequence_timestamps(seq, n, cfg.fps)
 
 
@@ -321,8 +321,6 @@ def working_camera(cfg: RunConfig, seq, n: int, size: tuple[int, int]):
     frame that becomes the ``size`` working image (crop to the working aspect, centred on the field
     of view, or ``--fit pad``); ``WorkingView.intrinsics`` the camera. The mask is None when every
     working pixel is valid (no border, no overlay, no padding)."""
-    from recon.data.intrinsics import working_view
-    from recon.fov import resolve_fov
 
     fov = resolve_fov(cfg.mask, seq, n)
     native = seq.intrinsics
@@ -423,7 +421,6 @@ def _relative_scale(plan: RunPlan) -> ScalePlan:
 def _stereo_scale(plan: RunPlan) -> ScalePlan:
     import torch
 
-    from recon.stereo import estimate_stereo_scale
 
     def depth_fn(image: np.ndarray) -> np.ndarray:
         images = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].contiguous()

@@ -22,7 +22,9 @@ import math
 
 import numpy as np
 
+from pipelines.adapt import WorkingFrames, _datasets, heldout_error
 from recon import quality as Q
+from recon.errors import ReconError
 
 MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread): ~10 ms a pair at 320x256 on 2 cores
 
@@ -69,14 +71,12 @@ class ConsistencySink:
 def run_heldout(plan) -> Q.HeldOutError | None:
     """The held-out photometric error of the weights ``plan`` uses (None without networks or with
     too few frames); the adaptation's own measurement when ``--adapt`` ran."""
-    from recon.errors import ReconError
 
     ad = plan.adaptation
     if ad is not None:
         return ad.after if ad.accepted else ad.before
     if plan.weights is None:
         return None
-    from pipelines.adapt import WorkingFrames, _datasets, heldout_error
 
     try:  # the frames as the run sees them (working view and camera)
         _, test = _datasets(WorkingFrames(plan), plan.frames, plan.size, plan.cfg.adaptation.holdout_every, 0)

@@ -29,8 +29,18 @@ import numpy as np
 from pipelines.run_plan import RunPlan
 from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (depth_to_png: re-exported)
 from recon.errors import ReconError
+from recon.evaluation import DepthEvaluator, DepthProtocol
+from recon.fusion import TSDFVolume, default_voxel_size
 from recon.lock import FolderLock
-from recon.pointcloud import PixelRays  # noqa: F401  (re-exported; the fusion sink's back-projection)
+from recon.pointcloud import (
+    PixelRays,  # noqa: F401  (re-exported; the fusion sink's back-projection)
+    VoxelCloudAccumulator,
+    depth_to_world_points,
+    pixel_step,
+    voxel_downsample,
+)
+from recon.trajectory import MM_PER_M, write_tum
+from recon.validate import output_folder
 
 STAGING_PREFIX = ".recon-partial-"
 # Everything a run may publish: a re-run into the same folder removes what it does not write again.
@@ -127,8 +137,6 @@ class StagedOutput:
     """
 
     def __init__(self, out: Path):
-        from recon.validate import output_folder
-
         self.created = not Path(out).exists()
         self.out = output_folder("--out", out)  # a file, under a file, unwritable: one-line errors
         self.lock = FolderLock(self.out, "recon run").acquire()  # one writer per --out
@@ -290,9 +298,6 @@ class FusionSink:
         self.median_depth: float | None = None
 
     def _start(self, depth: np.ndarray) -> bool:
-        from recon.fusion import TSDFVolume, default_voxel_size
-        from recon.pointcloud import VoxelCloudAccumulator, pixel_step
-
         cfg, plan = self.plan.cfg.fusion, self.plan
         valid = depth[np.isfinite(depth) & (depth > 0) & (depth <= plan.max_depth)]
         if not valid.size:
@@ -376,7 +381,6 @@ class TrajectorySink:
     def finish(self, path: Path, metric: bool) -> None:
         """TUM file: metres when the run is metric; in relative mode the relative units are
         written as they are (``write_tum`` takes mm, hence the x1000 that it undoes)."""
-        from recon.trajectory import MM_PER_M, write_tum
 
         T = self.T_world
         if not metric:
@@ -414,8 +418,6 @@ class RecordingSink:
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
 
     def consume(self, est: FrameEstimate, cloud, fusion: FusionSink, trajectory: TrajectorySink) -> None:
-        from recon.pointcloud import voxel_downsample
-
         if cloud is None:
             return
         viz, rec, i = self.viz, self.rec, est.index
@@ -483,16 +485,12 @@ class EvaluationSink:
     """
 
     def __init__(self, plan: RunPlan):
-        from recon.evaluation import DepthEvaluator, DepthProtocol
-
         self.plan = plan
         self.depth = DepthEvaluator(DepthProtocol(), label=plan.name)
         self.gt_T: np.ndarray | None = np.zeros((plan.frames, 4, 4)) if plan.seq.has_poses else None
         self.seen = None
 
     def consume(self, est: FrameEstimate, fusion: FusionSink) -> None:
-        from recon.pointcloud import VoxelCloudAccumulator, depth_to_world_points
-
         if est.net_depth is not None and self.plan.seq.has_depth:
             native = self.plan.gt_depth_native(est.index)  # the GT at its own size (working box, field of view)
             self.depth.add(est.index, est.net_depth, native)

@@ -21,6 +21,7 @@ import numpy as np
 from pipelines.run_plan import RunPlan, masked
 from recon.errors import ReconError
 from recon.evaluation import median_ratio  # the evaluated pixels of the depth protocol
+from recon.geometry import chain_relative_poses_np, invert_transform_np
 
 
 @dataclass
@@ -116,7 +117,6 @@ class _PoseChain:
         """Camera-to-world (len(idx), 4, 4) of the chunk's frames. images: (n, 3, H, W) tensor."""
         import torch
 
-        from recon.geometry import chain_relative_poses_np
 
         if self.last_image is None:
             src, tgt, tgt_factors = images[1:], images[:-1], factors[:-1]
@@ -146,7 +146,6 @@ def posenet_motion(plan: RunPlan, index: int, image: np.ndarray, previous: np.nd
     and i-1."""
     import torch
 
-    from recon.geometry import invert_transform_np
 
     as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None]  # noqa: E731
     T = plan.predictor.relative_poses(as_t(image), as_t(previous)).cpu().numpy().astype(np.float64)

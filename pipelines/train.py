@@ -65,16 +65,22 @@ import numpy as np
 import torch
 
 from pipelines.objective import CompiledNetworks, TrainModel
-from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, needs_training_depth,
-                                    stage_plans, step_param_groups, training_extras)
+from pipelines.train_config import (StagePlan, Step, TrainConfig, load_train_config, needs_training_depth, stage_plans,
+                                    step_param_groups, training_extras)
 from recon import losses as L
 from recon import validate as V
+from recon.checkpoints import init_from_imagenet, safe_load, save_checkpoint
 from recon.config import save_config, to_dict
 from recon.errors import ReconError
+from recon.evaluation import DepthEvaluator, DepthProtocol
+from recon.fov import resize_mask, resolve_fov
 from recon.inference import PRECISION_DTYPES, resolve_precision
-from recon.io import remove_stale_temps, write_json_atomic
+from recon.io import remove_stale_temps, write_atomic, write_json_atomic, write_text_atomic
 from recon.lock import FolderLock
 from recon.progress import progress_bar
+from recon.provenance import provenance
+from recon.training.batch import collate
+from recon.training.dataset import SnippetDataset, data_report, skip_notice, use_training_intrinsics
 from recon.validate import output_folder
 
 LATEST = "latest.ckpt"
@@ -266,7 +272,6 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
     """The training snippets of ``cfg.data`` (camera: ``data.intrinsics``); ``.report`` is the
     account of targets and skipped targets (``recon.training.dataset.data_report``)."""
     from recon.data import open_sequence
-    from recon.training.dataset import SnippetDataset, data_report, use_training_intrinsics
 
     dc = cfg.data
     if not dc.train:
@@ -298,7 +303,6 @@ def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
 def training_masks(spec: str, size: tuple[int, int]):
     """data.mask -> a function sequence -> its field of view at the training ``size`` ((H, W)
     bool; ``recon.fov.resolve_fov``: ``auto`` detects it from the sequence's frames, else a PNG)."""
-    from recon.fov import resize_mask, resolve_fov
 
     def mask_of(seq):
         fov = resolve_fov(spec, seq)
@@ -309,7 +313,6 @@ def training_masks(spec: str, size: tuple[int, int]):
 
 def _report_data(report: dict, main: bool) -> None:
     """Say once per run (rank 0, stderr) how many training targets were skipped and why."""
-    from recon.training.dataset import skip_notice
 
     notice = skip_notice(report)
     if main and notice:
@@ -317,8 +320,6 @@ def _report_data(report: dict, main: bool) -> None:
 
 
 def _collate(samples):
-    from recon.training.batch import collate
-
     return collate(samples)
 
 
@@ -347,8 +348,6 @@ def _set_rng_state(state: dict) -> None:
 
 
 def _save(path: Path, networks, cfg: TrainConfig, **extra) -> Path:
-    from recon.checkpoints import save_checkpoint
-
     return save_checkpoint(path, networks, to_dict(cfg), **extra)
 
 
@@ -363,7 +362,6 @@ def _full_state(state: TrainState, optimizers: dict, schedulers: dict, scaler) -
 
 def load_network_states(path: str | Path) -> dict[str, torch.Tensor]:
     """A project checkpoint's weights as one flat dict ``{"<network>.<key>": tensor}``."""
-    from recon.checkpoints import safe_load
 
     ckpt = safe_load(path)
     return {f"{net}.{k}": v for net, state in ckpt["networks"].items() for k, v in state.items()}
@@ -373,7 +371,6 @@ def _truncate_metrics(path: Path, step: int) -> None:
     """Drop records written after the checkpoint being resumed (they will be redone)."""
     if not path.is_file():
         return
-    from recon.io import write_text_atomic
 
     keep = []
     for line in path.read_text().splitlines():
@@ -461,7 +458,6 @@ def _init_imagenet(networks, cfg: TrainConfig, d: Dist) -> None:
             warnings.warn(f"nets.width={cfg.nets.width}: no ImageNet weights at this width; training from scratch",
                           stacklevel=3)
         return
-    from recon.checkpoints import init_from_imagenet
 
     try:
         init_from_imagenet(networks, cfg.init.imagenet_weights)
@@ -482,7 +478,6 @@ def validate(networks, cfg: TrainConfig, device: torch.device, autocast) -> dict
     if not cfg.data.val:
         return None
     from recon.data import open_sequence
-    from recon.evaluation import DepthEvaluator, DepthProtocol
 
     ev = DepthEvaluator(DepthProtocol(), pred_kind="sigmoid", label="validation")
     was_training = networks.depth.training
@@ -507,7 +502,6 @@ def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> l
     """First item of a batch's maps -> PNGs ``samples/step<N>_<name>.png`` (colour-mapped)."""
     import cv2
 
-    from recon.io import write_atomic
 
     def to_u8(x: np.ndarray) -> np.ndarray:
         return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -658,7 +652,6 @@ def _backward_and_step(total: torch.Tensor, opt, scaler, grad_clip: float | None
 
 def _provenance(cfg: TrainConfig, resume_step: int | None) -> dict:
     """What wrote this run (``provenance.json``; rewritten on resume, with the step resumed from)."""
-    from recon.provenance import provenance
 
     out = provenance(weights=cfg.init.weights) if cfg.init.weights else provenance()
     out["resumed_from_step"] = resume_step

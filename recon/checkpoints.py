@@ -25,8 +25,10 @@ from typing import Any
 
 import torch
 
+from recon.config import from_dict
 from recon.errors import ReconError
 from recon.io import atomic_path
+from recon.provenance import sha256_weights
 
 FORMAT = "recon-checkpoint"
 VERSION = 1
@@ -303,7 +305,6 @@ def _check_state(module, state: dict, label: str) -> None:
 
 def _load_project(path: Path, ckpt: dict, overrides: dict) -> tuple[Any, dict]:
     from nets import NetConfig, Networks
-    from recon.config import from_dict
 
     version = ckpt.get("version")
     if not isinstance(version, int) or version > VERSION:
@@ -384,8 +385,6 @@ class LoadedWeights:
         return getattr(self.networks, "af", None) is not None and getattr(self.networks, "of", None) is not None
 
     def sha256(self) -> str:
-        from recon.provenance import sha256_weights
-
         return sha256_weights(self.path)
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 from recon.errors import ReconError
+from recon.io import write_text_atomic
 
 T = TypeVar("T")
 
@@ -195,8 +196,6 @@ def dump_yaml(cfg: Any) -> str:
 
 
 def save_config(cfg: Any, path: str | Path) -> Path:
-    from recon.io import write_text_atomic
-
     return write_text_atomic(path, dump_yaml(cfg))
 
 

@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.data.images import resize_image
 from recon.errors import ReconError
+from recon.provenance import display_path
 
 ANALYSIS_SIDE = 480  # the frames are analysed with their long side at most this many pixels
 SAMPLE_FRAMES = 24  # frames sampled over the sequence for the detection
@@ -402,7 +404,6 @@ def fov_of_sequence(seq, n: int | None = None) -> FieldOfView:
     """``detect_fov`` on ``SAMPLE_FRAMES`` frames spread over the first ``n`` frames of ``seq``
     (a ``recon.data.types.Sequence``), read at the frames' native size (undistorted as the run
     reads them) and analysed at ``analysis_size``; the mask is at the native size."""
-    from recon.data.images import resize_image
 
     n = len(seq) if n is None else min(int(n), len(seq))
     positions = sample_positions(n)
@@ -421,7 +422,6 @@ def read_mask_file(path: str | os.PathLike, size: tuple[int, int]) -> FieldOfVie
     Raises ReconError naming the file when it is unreadable, of another size, or all zero."""
     import cv2
 
-    from recon.provenance import display_path
 
     path = Path(path)
     if not path.is_file():

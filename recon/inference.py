@@ -22,8 +22,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from nets.decoders import ConvBlock, Head
 from recon import geometry
 from recon.errors import ReconError
+from recon.losses import calibrate_brightness, visibility_mask
 
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
 PRECISION_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -168,7 +170,6 @@ class _PadHead(nn.Module):
 def _compile_ready(fast: nn.Module) -> nn.Module:
     """A copy of a ``_fast_copy`` with the decoders' blocks swapped for their compile-friendly
     twins (same arithmetic)."""
-    from nets.decoders import ConvBlock, Head
 
     ready = copy.deepcopy(fast)
     for parent in list(ready.modules()):
@@ -372,7 +373,6 @@ class Predictor:
     @torch.inference_mode()
     def appearance(self, source: torch.Tensor, target: torch.Tensor) -> AppearanceOutput:
         """source, target: (N, 3, H, W) -> AppearanceOutput at full resolution (float32)."""
-        from recon.losses import calibrate_brightness, visibility_mask
 
         self._check(source, "source")
         self._check(target, "target")

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from recon.geometry import DEPTH_CAP_MM
+from recon.errors import ReconError
+from recon.geometry import DEPTH_CAP_MM, backproject_np, rotation_angle_np
 
 DEPTH_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 CLOUD_METRICS: tuple[str, ...] = ("accuracy", "completeness", "chamfer", "fscore", "precision", "recall")
@@ -255,7 +256,6 @@ def umeyama_alignment(src: np.ndarray, dst: np.ndarray, with_scale: bool = True)
 
 def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     """Angle of rotation matrices (..., 3, 3) in degrees (``geometry.rotation_angle``)."""
-    from recon.geometry import rotation_angle_np
 
     return np.degrees(rotation_angle_np(R))
 
@@ -493,7 +493,6 @@ def pointcloud_frame_metrics(frame: DepthFrame, gt: np.ndarray, K: np.ndarray, t
     log r)^2))``. (Pred and GT points of a pixel lie on one ray, so rmse_log equals the depth
     rmse_log, and sq_rel is the depth sq_rel weighted by each ray's length per unit depth.)
     """
-    from recon.geometry import backproject_np
 
     if frame.problem:
         raise ValueError(f"pointcloud_frame_metrics: {frame.problem}")
@@ -517,7 +516,6 @@ def pointcloud_frame_metrics(frame: DepthFrame, gt: np.ndarray, K: np.ndarray, t
 def _as_trimesh(mesh):
     import trimesh
 
-    from recon.errors import ReconError
 
     if isinstance(mesh, trimesh.Trimesh):
         return mesh

@@ -14,12 +14,12 @@ import os
 import subprocess
 from pathlib import Path
 
+from recon.version import __version__
+
 _REPO = Path(__file__).resolve().parent.parent
 
 
 def version() -> str:
-    from recon.version import __version__
-
     return __version__
 
 

@@ -24,12 +24,15 @@ needs no z-buffer (no two rays of a rotation meet).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterable, Sequence as Seq
+from typing import Callable, Iterable
+from typing import Sequence as Seq
 
 import numpy as np
 
+from recon.data.images import resize_image
 from recon.data.rig import StereoRig, checked_matrix
 from recon.errors import ReconError
+from recon.metrics import resize_to
 
 MIN_DEPTH_MM, MAX_DEPTH_MM = 20.0, 300.0  # plausible endoscopic working range -> disparity search range
 SPECULAR_LEVEL = 250  # 8-bit grey level from which a pixel is treated as a specular highlight
@@ -239,7 +242,6 @@ def frame_factor(net_depth: np.ndarray, stereo_mm: np.ndarray) -> tuple[float, f
     net_depth: (h, w) network units (resized bilinearly to the stereo map's size if it differs);
     stereo_mm: (H, W) mm, 0 = unknown.
     """
-    from recon.metrics import resize_to
 
     stereo = np.asarray(stereo_mm, dtype=np.float64)
     net = np.asarray(net_depth, dtype=np.float64)
@@ -287,8 +289,6 @@ def default_stereo_frames(n: int, max_frames: int) -> list[int]:
 
 
 def _stereo_pair(seq, i: int, work: StereoRig) -> tuple[np.ndarray, np.ndarray]:
-    from recon.data.images import resize_image
-
     left, right = seq._load_image(i), seq._load_right_image(i)
     if right is None:
         raise ReconError(f"{seq.name}: frame {i} has no right view; restore the right frames")

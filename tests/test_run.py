@@ -187,16 +187,16 @@ def test_killed_run_leaves_no_partial_mesh(data_root, tmp_path):
 
 
 def test_failure_midway_cleans_up(data_root, tmp_path, monkeypatch):
-    import recon.pointcloud
+    import pipelines.reconstruct as run_module
 
-    real = recon.pointcloud.write_ply
+    real = run_module.write_ply
 
     def failing(path, *a, **k):
         if Path(path).name == "points.ply":  # mesh.ply is already staged by now
             raise KeyboardInterrupt
         return real(path, *a, **k)
 
-    monkeypatch.setattr(recon.pointcloud, "write_ply", failing)
+    monkeypatch.setattr(run_module, "write_ply", failing)  # where the run looks it up
     out = tmp_path / "interrupted"
     code = main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
                  "--depth-source", "gt", "--pose-source", "gt", "--no-progress", "--no-eval", "--frames", "3"])

@@ -38,8 +38,11 @@ from typing import Literal
 
 import numpy as np
 
+from recon.data.images import resize_depth, resize_image
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
+from recon.fov import resize_mask
+from recon.provenance import display_path
 
 SCARED_VIEW_SIZE = (1280, 1024)
 ASPECT_TOLERANCE = 0.01  # relative difference of W/H that still counts as the same camera, rescaled
@@ -284,7 +287,6 @@ def resolve_intrinsics(spec, folder: Path, names, width: int, height: int,
     ``spec`` (an ``Intrinsics``, a file, or inline ``fx,fy,cx,cy``) wins; else the first of
     ``names`` found in ``folder``; else ReconError(``missing``), or (None, None) if ``missing`` is None.
     """
-    from recon.provenance import display_path
 
     if isinstance(spec, Intrinsics):
         return rescale(spec, width, height, "the given intrinsics"), "given"
@@ -365,19 +367,16 @@ class WorkingView:
 
     def image(self, image: np.ndarray) -> np.ndarray:
         """(H, W, 3) float32 frame -> (size[1], size[0], 3) working image."""
-        from recon.data.images import resize_image
 
         return resize_image(self.cut(image), self.size)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         """(H, W) depth (0 = unknown) -> working size, nearest (unknown stays unknown)."""
-        from recon.data.images import resize_depth
 
         return resize_depth(self.cut(depth, 0), self.size)
 
     def mask(self, mask: np.ndarray) -> np.ndarray:
         """(H, W) bool valid mask at ``frame_size`` -> working size (outside the frame: invalid)."""
-        from recon.fov import resize_mask
 
         return resize_mask(self.cut(mask.astype(bool), False), self.size)
 

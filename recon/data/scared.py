@@ -49,8 +49,9 @@ from pathlib import Path
 import numpy as np
 
 from recon.data.folder import ImageFileSequence
-from recon.data.images import check_depth_values
-from recon.data.intrinsics import assumed_size, check_dist, check_K, read_opencv
+from recon.data.images import check_depth_values, check_frame_size, read_rgb
+from recon.data.intrinsics import assumed_size, check_dist, check_K, opencv_nodes, read_opencv
+from recon.data.rig import StereoRig
 from recon.data.splits import SplitEntry, read_split
 from recon.data.types import Intrinsics, Sequence
 from recon.data.video import VideoFrames, bgr_to_rgb_float
@@ -88,9 +89,7 @@ def read_stereo_rig(path: Path, width: int, height: int):
     """``recon.stereo.StereoRig`` at ``width x height`` from a calibration with M1/K1, M2/K2, R, T
     (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. The K's are
     rescaled like ``read_calibration``'s; T stays in mm."""
-    from recon.data.rig import StereoRig
 
-    from recon.data.intrinsics import opencv_nodes
 
     m = opencv_nodes(path, ("M2", "K2", "R", "T"))
     if (m["M2"] is None and m["K2"] is None) or m["R"] is None or m["T"] is None:
@@ -303,7 +302,6 @@ class ScaredSequence(ImageFileSequence):
 
     def _load_right_image(self, i: int) -> np.ndarray | None:
         """``image_03/data/<the left frame's file name>``, raw; None without image_03."""
-        from recon.data.images import check_frame_size, read_rgb
 
         d = self._right_dir()
         if d is None:

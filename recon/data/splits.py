@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from recon.errors import ReconError
+from recon.io import write_text_atomic
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,5 @@ def read_split(path: str | Path) -> list[SplitEntry]:
 
 def write_split(path: str | Path, entries: list[SplitEntry]) -> Path:
     """Write entries in the reference format (atomically)."""
-    from recon.io import write_text_atomic
 
     return write_text_atomic(path, "".join(e.line() + "\n" for e in entries))

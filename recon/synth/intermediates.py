@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from recon.errors import ReconError
+from recon.geometry import invert_transform_np, pixel_grid, rigid_flow_pixels, warp_by_flow
+from recon.synth.render import tone_map
 
 FOLDER = "intermediates"
 FORMAT_VERSION = 1
@@ -124,7 +126,6 @@ def warp_np(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
     (bilinear, border padding). Returns (H, W, C) float32."""
     import torch
 
-    from recon.geometry import warp_by_flow
 
     img = _torch(np.asarray(image, np.float32).transpose(2, 0, 1), torch.float32)[None]
     out = warp_by_flow(img, _torch(flow, torch.float32)[None])
@@ -140,7 +141,6 @@ def rigid_flow(depth: np.ndarray, T_src_tgt: np.ndarray, K: np.ndarray) -> tuple
     """
     import torch
 
-    from recon.geometry import pixel_grid, rigid_flow_pixels
 
     H, W = depth.shape
     pix, z = rigid_flow_pixels(_torch(depth, torch.float64)[None, None], _torch(T_src_tgt, torch.float64)[None],
@@ -185,8 +185,6 @@ def pair_ground_truth(target: FrameLayers, source: FrameLayers, K: np.ndarray, t
     K: (3, 3) at the images' resolution. The brightness parts are computed when both frames
     have radiance layers.
     """
-    from recon.geometry import invert_transform_np
-    from recon.synth.render import tone_map
 
     T_src_tgt = invert_transform_np(source.T_first_cam) @ np.asarray(target.T_first_cam, np.float64)
     flow, z, flow_valid = rigid_flow(target.depth, T_src_tgt, K)

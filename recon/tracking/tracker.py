@@ -9,9 +9,11 @@ from typing import Iterator
 
 import numpy as np
 
+from recon.errors import ReconError
+from recon.fov import fill_outside
+from recon.fusion import TSDFVolume
 from recon.geometry import invert_transform_np, rotation_angle_np
 from recon.tracking.icp import ICPResult, icp_point_to_plane, sample_points, vertex_normal_maps
-from recon.fov import fill_outside
 from recon.tracking.photometric import PhotoReference, gray_pyramid, mask_pyramid, photo_reference, photometric_align
 from recon.tracking.se3 import nearest_rigid
 
@@ -35,7 +37,6 @@ def max_correction(cfg) -> float:
 
 def validate(cfg) -> None:
     """One-line ``ReconError`` for tracking settings no data could make valid."""
-    from recon.errors import ReconError
 
     checks = [(cfg.iterations >= 1, f"--track-iterations {cfg.iterations}: must be >= 1"),
               (cfg.pixel_step is None or cfg.pixel_step >= 1, f"--track-step {cfg.pixel_step}: must be >= 1"),
@@ -129,7 +130,6 @@ class ModelTracker:
     def start_model(self, voxel: float, truncation: float, max_depth: float, median_depth: float,
                     block_count: int = 20000) -> None:
         """Create the model TSDF: lengths in run units, scaled by TRACK_MEDIAN_DEPTH / median_depth."""
-        from recon.fusion import TSDFVolume
 
         self.to_track = TRACK_MEDIAN_DEPTH / median_depth
         s = self.to_track

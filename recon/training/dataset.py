@@ -35,6 +35,7 @@ from typing import Callable, Iterable, Protocol
 import numpy as np
 import torch
 
+from recon.data.scared import NORMALISED_SOURCE, open_split
 from recon.data.types import Intrinsics, Sequence
 from recon.errors import ReconError
 from recon.geometry import intrinsics_pyramid
@@ -58,7 +59,6 @@ def use_training_intrinsics(seq: Sequence, mode: str) -> Sequence:
     native size, without distortion coefficients (frames are then not undistorted, as in the
     reference). ``auto`` (loaders' default) leaves the sequence as opened.
     """
-    from recon.data.scared import NORMALISED_SOURCE
 
     if mode == "auto":
         return seq
@@ -195,7 +195,6 @@ class SnippetDataset(torch.utils.data.Dataset):
         folder or frame is an error naming the line). ``intrinsics``: ``calibration``,
         ``normalised`` (``use_training_intrinsics``) or ``auto`` (the loaders' own order).
         """
-        from recon.data.scared import open_split
         from recon.provenance import display_path  # labels end up in run metadata
 
         samples = open_split(split_file, data_root, scared_root)
