@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recon.synth import SynthConfig, SyntheticScene, generate, parse_size  # noqa: E402
+from recon.synth import SynthConfig, SyntheticScene, generate, parse_synth_size  # noqa: E402
 
 
 def machine() -> dict:
@@ -108,7 +108,7 @@ def main() -> None:
     ap.add_argument("--size", default="320x256", help="frame size WxH")
     ap.add_argument("--out", default="benchmarks/results/synth_speed.json", help="JSON output path")
     args = ap.parse_args()
-    width, height = parse_size(args.size)
+    width, height = parse_synth_size(args.size)
     result = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": machine(),
               "size": [width, height], "frames_per_pass": args.frames, "repeats": args.repeats, "render": {}}
     for scene in ("abdomen", "colon"):

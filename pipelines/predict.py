@@ -94,9 +94,9 @@ class PredictConfig:
     """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """'320x256' -> (320, 256), checked to be multiples of 32, at least 64."""
-
+def parse_network_size(text: str) -> tuple[int, int]:
+    """'320x256' -> (320, 256) (``recon.config.parse_size``, the one WxH parser), then the networks'
+    range: multiples of 32, at least 64."""
     return check_size(parse_wxh(text))
 
 

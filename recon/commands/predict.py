@@ -56,11 +56,11 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from pipelines.predict import PredictConfig, parse_size, predict
+    from pipelines.predict import PredictConfig, parse_network_size, predict
 
     cfg = PredictConfig(
         weights=args.weights, input=args.input, out=args.out,
-        size=parse_size(args.size) if args.size else None,
+        size=parse_network_size(args.size) if args.size else None,
         device=args.device, precision=args.precision, batch_size=args.batch_size,
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
         data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,

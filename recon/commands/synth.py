@@ -58,10 +58,10 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
-    from recon.synth import SynthConfig, generate, parse_size
+    from recon.synth import SynthConfig, generate, parse_synth_size
     from recon.synth.writer import VIDEO_FPS
 
-    width, height = parse_size(args.size)
+    width, height = parse_synth_size(args.size)
     cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
                       seed=args.seed, layout=args.layout, fov=getattr(args, "fov", "none")).validate()
     start = time.perf_counter()

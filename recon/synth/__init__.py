@@ -94,8 +94,9 @@ def sequence_is_current(folder: str | os.PathLike, frames: int | None = None) ->
     return meta.get("version") == GENERATOR_VERSION and (frames is None or meta.get("frames") == frames)
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``"320x256"`` -> ``(320, 256)``; ReconError for anything else or an invalid size."""
+def parse_synth_size(text: str) -> tuple[int, int]:
+    """``"320x256"`` -> ``(320, 256)`` (``recon.config.parse_size``, the one WxH parser), then the
+    generator's range (``SynthConfig.validate``); ReconError for anything else."""
     from recon.config import parse_size as parse_wxh
 
     w, h = parse_wxh(text)
