@@ -251,7 +251,10 @@ def main(argv=None) -> int:
     data = Path(args.data or tempfile.mkdtemp(prefix="recon-adapt-bench-"))
     os.environ["RECON_CACHE"] = tempfile.mkdtemp(prefix="recon-adapt-cache-")  # fresh: every adaptation trains
     work = Path(tempfile.mkdtemp(prefix="recon-adapt-runs-"))
-    result = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": _machine(),
+    from recon.provenance import display_path  # no machine paths in results
+
+    shown = [display_path(x) if Path(x).is_absolute() else x for x in sys.argv[1:]]
+    result = {"command": " ".join(["python", "benchmarks/adapt.py", *shown]), "machine": _machine(),
               "note": "shared 2-core machine: timings are noisy", "sequences": {}}
     sinus = Path(args.sinus)
     if sinus.is_dir():  # first: its 100 steps are sensitive to the process's numeric state (module docstring)

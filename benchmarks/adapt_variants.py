@@ -75,8 +75,11 @@ def main(argv: list[str]) -> int:
                       "abs_rel": abs_rel(nets)}
         print(name, rows[name], flush=True)
     out = REPO / "benchmarks" / "results" / "adapt_variants.json"
-    out.write_text(json.dumps({"command": " ".join(["python", *sys.argv]), "sequence": argv[0], "rows": rows},
-                              indent=2))
+    from recon.provenance import display_path  # no machine paths in results
+
+    shown = display_path(argv[0])
+    out.write_text(json.dumps({"command": " ".join(["python", "benchmarks/adapt_variants.py", shown]),
+                               "sequence": shown, "rows": rows}, indent=2))
     return 0
 
 

@@ -148,10 +148,13 @@ def _border_vertices(run: Path, summary: dict, gt_mask: np.ndarray) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sinus", default=str(REPO.parent / "shared" / "realdata" / "sinus_dev"))
-    p.add_argument("--work", default="/tmp/recon-sinus-bench", help="run folders (scratch)")
+    p.add_argument("--work", default=None, help="run folders (default: a fresh temporary folder)")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "sinus.json"))
     args = p.parse_args(argv)
-    sinus, work = Path(args.sinus), Path(args.work)
+    import tempfile
+
+    sinus = Path(args.sinus)
+    work = Path(args.work or tempfile.mkdtemp(prefix="recon-sinus-bench-"))
     if not sinus.is_dir():
         print(f"{sinus}: not found; nothing measured", file=sys.stderr)
         return 2
