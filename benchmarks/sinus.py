@@ -55,7 +55,6 @@ def _view_map(summary: dict):
 
 
 def _native_mask_from_working(mask_png: Path, summary: dict, native: tuple[int, int]) -> np.ndarray:
-    x0, y0, sx, sy, W, H = _view_map(summary)
     m = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE) > 127
     full = np.zeros((native[1], native[0]), bool)
     box = summary["view"]["box"]

@@ -16,7 +16,7 @@ What it does, in order:
    away -- the per-pixel minimum over sources, averaged over valid pixels) and the held-out
    depth consistency (``heldout_consistency``: each held-out target's depth against its
    neighbours' depth reprojected with PoseNet's motion; ``recon.quality``).
-3. **Training.** The one objective of ``recon train`` (``TrainModel`` of ``objective_module()``, the full
+3. **Training.** The one objective of ``recon train`` (``pipelines.objective.TrainModel``, the full
    objective with the source checkpoint's method switches and loss weights), one stage built by
    ``pipelines.train_config.stage_plans`` and stepped by ``pipelines.train.train_step``: Adam at
    ``lr``, ``steps`` iterations or ``minutes`` of wall time. Which networks adapt
@@ -61,6 +61,7 @@ import numpy as np
 import torch
 
 from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig
+from pipelines.objective import TrainModel, in_view_mask
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig, ScaleConfig
 from pipelines.run_plan import make_plan, resolve_scale
 from pipelines.train import make_optimizers, train_step
@@ -89,13 +90,6 @@ at lr 3e-4 raised the median 0.031 -> 0.035 while the share rose 0.76 -> 0.80 an
 fell 0.218 -> 0.123: the median follows the many nearly-consistent pixels of an over-smooth depth."""
 FORMAT_KEY = "adaptation"  # the checkpoint entry holding the provenance
 CACHE_ENV = "RECON_CACHE"
-
-
-def objective_module():
-    """The training objective's module (``pipelines.objective``)."""
-    from pipelines import objective
-
-    return objective
 
 
 class WorkingFrames:
@@ -252,7 +246,6 @@ def heldout_error(networks, dataset, device="cpu", mask: np.ndarray | None = Non
     """The held-out photometric error of ``networks`` (eval mode) on ``dataset``'s targets (see the
     module docstring): per target the mean over valid pixels (in the source's view, in the field
     of view of both frames) of the minimum over sources of Phi(warped source, raw target)."""
-    in_view_mask = objective_module().in_view_mask
 
     was = {n: m.training for n, m in networks.present().items()}
     networks.eval()
@@ -346,7 +339,6 @@ def _stage_plan(method, loss_weights, cfg: AdaptConfig, steps: int):
 def _train(networks, dataset, cfg: AdaptConfig, method, loss_weights, device, mask, progress: bool) -> tuple[int, float]:
     """Fine-tune ``networks`` in place for the budget of ``cfg``; returns (steps, seconds)."""
 
-    TrainModel = objective_module().TrainModel
 
     max_steps = cfg.steps if cfg.steps is not None else (None if cfg.minutes is not None else DEFAULT_STEPS)
     deadline = None if cfg.minutes is None else time.perf_counter() + 60.0 * cfg.minutes

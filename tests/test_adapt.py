@@ -164,10 +164,11 @@ def _batch(clip, positions):
 
 
 def test_masked_pixels_do_not_affect_the_loss(clip, weights):
+    from pipelines.objective import TrainModel
     from pipelines.train_config import MethodConfig
 
     networks = weights.networks.eval()
-    model = A.objective_module().TrainModel(networks, MethodConfig(), L.LossWeights())
+    model = TrainModel(networks, MethodConfig(), L.LossWeights())
     mask = _mask()
     m = torch.from_numpy(mask.astype(np.float32))[None, None]
     batch = _batch(clip, [3, 8])
