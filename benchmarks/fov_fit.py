@@ -68,14 +68,15 @@ def run_one(clip: Path, fit: str, out: Path) -> dict:
 
     s = reconstruct(RunConfig(sequence=str(clip), out=str(out), fit=fit, progress=False, verbose=False,
                               recording=RecordingConfig(enabled=False)))
-    ev = s.evaluation
+    d = s.to_dict()
+    ev, view, fov, tracking = d["evaluation"], d["view"], d["fov"], d["tracking"]
     abs_rel = ev["depth"]["abs_rel"]
     return {"fit": fit, "abs_rel": abs_rel.get("mean") if isinstance(abs_rel, dict) else abs_rel,
             "ate_sim3_mm": ev["pose"]["ate_sim3"], "mesh_accuracy_mm": ev["mesh"]["accuracy"],
-            "mesh_completeness_mm": ev["mesh"]["completeness"], "view_kept": s.view.get("view_kept"),
-            "masked_share_working": s.fov.get("masked_share_working"), "box": s.view.get("box"),
-            "K_working": s.view.get("K_working"), "tracked": s.tracking.get("tracked"),
-            "fallbacks": s.tracking.get("fallbacks")}
+            "mesh_completeness_mm": ev["mesh"]["completeness"], "view_kept": view.get("view_kept"),
+            "masked_share_working": fov.get("masked_share_working"), "box": view.get("box"),
+            "K_working": view.get("K_working"), "tracked": tracking.get("tracked"),
+            "fallbacks": tracking.get("fallbacks")}
 
 
 def main() -> int:

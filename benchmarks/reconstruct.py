@@ -42,10 +42,11 @@ s = reconstruct(cfg)
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
 rrd = os.path.join(cfg.out, "recording.rrd")
 rrd_mb = os.path.getsize(rrd) / 1e6 if os.path.exists(rrd) else None
-after_setup = s.frames / max(s.total_s - s.timings_s["setup"] - s.compile.get("seconds", 0.0), 1e-9)
+compiled = s.to_dict()["compile"]  # {} without --compile
+after_setup = s.frames / max(s.total_s - s.timings_s["setup"] - compiled.get("seconds", 0.0), 1e-9)
 print("RESULT " + json.dumps({"frames": s.frames, "keyframes": s.keyframes, "total_s": s.total_s,
                              "frames_per_s": s.frames_per_s, "frames_per_s_after_setup": after_setup,
-                             "timings_s": s.timings_s, "compile": s.compile, "peak_rss_mib": hwm / 1024.0,
+                             "timings_s": s.timings_s, "compile": compiled, "peak_rss_mib": hwm / 1024.0,
                              "recording_mb": rrd_mb,
                              "recording_mb_per_keyframe": rrd_mb / s.keyframes if rrd_mb else None}))
 """

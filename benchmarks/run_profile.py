@@ -199,7 +199,7 @@ def child(spec: dict) -> None:
     hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))
     print("RESULT " + json.dumps({"frames": s.frames, "keyframes": s.keyframes, "depth_maps": s.depth_maps,
                                  "mesh_vertices": len(s.mesh.vertices), "points": s.points,
-                                 "active_blocks": s.fusion["active_blocks"], "peak_rss_mib": round(hwm / 1024, 1), "depth_png_bytes": png_bytes,
+                                 "active_blocks": s.to_dict()["fusion"]["active_blocks"], "peak_rss_mib": round(hwm / 1024, 1), "depth_png_bytes": png_bytes,
                                  "recording_bytes": rrd.stat().st_size if rrd.is_file() else None,
                                  "recon_file": str(Path(recon.__file__).resolve().relative_to(spec["code_root"])),
                                  "stats": probe.stats}))

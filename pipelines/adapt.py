@@ -53,7 +53,6 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +60,7 @@ import numpy as np
 import torch
 
 from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig
+from pipelines.adapt_outcome import AdaptOutcome  # noqa: F401  (re-exported)
 from pipelines.objective import TrainModel, in_view_mask
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig, ScaleConfig
 from pipelines.run_plan import make_plan, resolve_scale
@@ -119,40 +119,6 @@ class WorkingFrames:
 
 
 # --------------------------------------------------------------------------- results
-@dataclass
-class AdaptOutcome:
-    """What ``adapt_sequence`` returns (``to_dict`` for JSON; ``networks`` stays in memory).
-
-    accepted: the gate let the adaptation through (``networks`` are then the adapted ones, else
-    the source's, untouched); reason: one line saying why; cached: reused from the cache (no
-    training); key: the cache key; steps, seconds: training done (0 when cached: the values of
-    the run that trained are in ``provenance``); before / after: held-out photometric errors;
-    consistency_before / _after: held-out depth consistency (median relative error, share within
-    5 %); provenance: what the adapted checkpoint records.
-    """
-
-    accepted: bool
-    reason: str
-    cached: bool
-    key: str
-    steps: int
-    seconds: float
-    before: Q.HeldOutError
-    after: Q.HeldOutError
-    consistency_before: Q.Consistency
-    consistency_after: Q.Consistency
-    provenance: dict = field(default_factory=dict)
-    checkpoint: str | None = None
-    """Where the adapted checkpoint was written (``save_adapted``), None until then."""
-    networks: Any = field(default=None, repr=False, compare=False)
-
-    def to_dict(self) -> dict:
-        return {"accepted": self.accepted, "reason": self.reason, "cached": self.cached, "key": self.key,
-                "steps": self.steps, "seconds": round(self.seconds, 3), "heldout_before": self.before.to_dict(),
-                "heldout_after": self.after.to_dict(), "consistency_before": self.consistency_before.to_dict(),
-                "consistency_after": self.consistency_after.to_dict(), "checkpoint": self.checkpoint}
-
-
 # --------------------------------------------------------------------------- frames
 def heldout_positions(n: int, every: int) -> list[int]:
     """Held-out target positions of an ``n``-frame sequence: ``k * every + every // 2`` (each has

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipelines.view_info import fov_info, view_info
 from recon import geometry
 from recon.checkpoints import load_weights
 from recon.config import parse_size as parse_wxh
@@ -317,9 +318,8 @@ def predict(cfg: PredictConfig) -> dict:
         "seconds": round(seconds, 3),
         "frames_per_second": round(n / max(seconds, 1e-9), 2),
         "outputs": written,
-        "fov": {"mode": cfg.mask if cfg.mask in ("auto", "none") else "file", **fov.summary(),
-                "masked_share_working": round(0.0 if mask is None else float(1 - mask.mean()), 6)},
-        "view": {**view.summary(), "view_kept": round(view.kept(fov.mask), 6)},
+        "fov": fov_info(cfg.mask, fov, mask, mask_png=None).to_dict(),
+        "view": view_info(view, fov).to_dict(),
     }
     if fov.shape != "none":
         summary["notices"].append(f"field of view (--mask): {fov.describe()}")

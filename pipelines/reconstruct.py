@@ -2,7 +2,7 @@
 
     from pipelines.reconstruct import RunConfig, reconstruct
     summary = reconstruct(RunConfig(sequence="clip.mp4", intrinsics="K.txt"))
-    summary.mesh.vertices, summary.scale["mode"], summary.to_dict()
+    summary.mesh.vertices, summary.scale.mode, summary.to_dict()
 
 A chain of small stages, each testable alone:
 
@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,16 +39,17 @@ import numpy as np
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
 from pipelines.run_quality import ConsistencySink, run_heldout, run_quality
-from pipelines.run_sinks import (DepthSink, EvaluationSink, FusionSink, RecordingSink, SinkThread, StagedOutput,
-                                 TrajectorySink)
-from pipelines.run_stream import estimate_frames
-from recon.config import save_config, to_dict
+from pipelines.run_summary import (CompileInfo, InputInfo, MeshStats, PerFrameFactors, RunEvaluation, RunSummary,
+                                   ScaleInfo, fov_info, relative_paths, view_info)
+from pipelines.run_sinks import (DepthSink, EvaluationSink, FusionSink, RecordingSink, Sink, SinkThread, StagedOutput,
+                                 Surface, SurfaceSink, TrajectorySink)
+from pipelines.run_stream import FrameEstimate, estimate_frames
+from recon.config import save_config
 from recon.errors import ReconError
 from recon.fov import write_mask_png
 from recon.io import write_json_atomic
-from recon.pointcloud import write_ply
 from recon.progress import progress_bar
-from recon.provenance import display_path, provenance
+from recon.provenance import Provenance
 from recon.quality import Quality
 
 __all__ = ["RunConfig", "RunSummary", "reconstruct", "ensure_demo_sequence", "DEMO_SEQUENCE", "DEMO_WEIGHTS"]
@@ -74,49 +75,6 @@ class StageTimer:
         now = time.perf_counter()
         self.seconds[stage] = self.seconds.get(stage, 0.0) + now - t0
         return now
-
-
-@dataclass
-class RunSummary:
-    """What a run did and produced (``summary.json`` is ``to_dict()``; ``mesh`` stays in memory)."""
-
-    sequence: str
-    name: str
-    frames: int
-    keyframes: int
-    depth_maps: int
-    size: list[int]
-    K: list[list[float]]
-    units: dict
-    scale: dict
-    depth_source: str
-    pose_source: str
-    input: dict
-    fusion: dict
-    mesh_stats: dict
-    points: int
-    timestamps: str
-    timings_s: dict
-    total_s: float
-    frames_per_s: float
-    evaluation: dict
-    provenance: dict
-    settings: dict
-    notices: list[str] = field(default_factory=list)
-    tracking: dict = field(default_factory=dict)  # recon.tracking.ModelTracker.summary(); {"method": "none"} off
-    compile: dict = field(default_factory=dict)  # --compile: {"seconds": compiling (inside depth/pose), "error"}
-    fov: dict = field(default_factory=dict)  # the field of view (--mask): mode, source, shape, masked shares
-    view: dict = field(default_factory=dict)  # native frame -> working size: fit, crop box, size, K_working
-    outputs: dict[str, str] = field(default_factory=dict)  # name -> path relative to the working folder
-    quality: Quality | None = None  # recon.quality.Quality: held-out photometric error, depth consistency, ...
-    adaptation: dict = field(default_factory=dict)  # --adapt: pipelines.adapt.AdaptOutcome.to_dict(); {} off
-    mesh: Any = None  # recon.fusion.Mesh (vertices, faces, colors), not serialised
-
-    def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "mesh"}
-        d["mesh"] = d.pop("mesh_stats")
-        d["quality"] = self.quality.to_dict() if self.quality is not None else None
-        return d
 
 
 def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True) -> Path:
@@ -191,20 +149,28 @@ class _Sinks:
     """The sinks of one run (``pipelines.run_sinks``); evaluation / recording may be off (None)."""
 
     depth: DepthSink
-    fusion: FusionSink
     trajectory: TrajectorySink
+    fusion: FusionSink
+    surface: SurfaceSink
+    consistency: ConsistencySink
     evaluation: EvaluationSink | None
     recording: RecordingSink | None
-    consistency: ConsistencySink | None = None
+
+    def all(self) -> list[Sink]:
+        """Every sink that is on, in the order each frame and the end reach them (the recording
+        and the evaluation read the fusion's and the trajectory's state of the same frame)."""
+        return [s for s in (self.depth, self.trajectory, self.fusion, self.surface, self.consistency,
+                            self.evaluation, self.recording) if s is not None]
 
 
 def _open_sinks(plan: RunPlan, staged) -> _Sinks:
     cfg = plan.cfg
     evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)
-    return _Sinks(DepthSink(plan, staged), FusionSink(plan), TrajectorySink(plan),
-                  EvaluationSink(plan) if evaluate else None,
-                  RecordingSink(plan, staged.path("recording.rrd")) if cfg.recording.enabled else None,
-                  ConsistencySink(plan))
+    depth, trajectory, fusion = DepthSink(plan, staged), TrajectorySink(plan, staged), FusionSink(plan)
+    return _Sinks(depth, trajectory, fusion, SurfaceSink(plan, staged), ConsistencySink(plan),
+                  EvaluationSink(plan, fusion, trajectory) if evaluate else None,
+                  RecordingSink(plan, staged.path("recording.rrd"), fusion, trajectory)
+                  if cfg.recording.enabled else None)
 
 
 def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> RunSummary:
@@ -214,23 +180,20 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
     factor_log: list[float] = []
     try:
         stream, tracker = _tracked(plan, estimate_frames(plan, timer, factor_log), sinks.fusion, timer)
-        _consume(plan, stream, tracker, sinks, timer)
+        _consume(plan, stream, tracker, sinks.all(), timer)
         quality = _quality(plan, sinks, tracker, timer)
-        mesh, cloud, metrics = _finish(plan, staged, sinks, timer)
+        surface = _finish(plan, staged, sinks, timer)
     finally:
-        sinks.depth.close()
-        if sinks.recording is not None:
-            sinks.recording.close()
-    summary = _summary(plan, sinks.fusion, sinks.depth, mesh, cloud, metrics, timer, t_start)
-    if factor_log:
-        f = np.asarray(factor_log)
-        summary.scale.update(per_frame_median=float(np.median(f)), per_frame_min=float(f.min()),
-                             per_frame_max=float(f.max()), per_frame_count=int(len(f)))
-    summary.tracking = tracker.summary() if tracker is not None else {"method": "none"}
+        for sink in sinks.all():
+            sink.close()
+    metrics = sinks.evaluation.result if sinks.evaluation is not None else RunEvaluation()
+    summary = _summary(plan, sinks.fusion, sinks.depth, surface, metrics, timer, t_start,
+                       PerFrameFactors.of(factor_log))
+    if tracker is not None:
+        summary.tracking = tracker.summary()
     summary.quality = quality
-    if plan.adaptation is not None:
-        summary.adaptation = plan.adaptation.to_dict()
-    _write_settings(plan, staged, summary)
+    summary.adaptation = plan.adaptation
+    _write_settings(staged, summary)
     return summary
 
 
@@ -249,18 +212,22 @@ def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Qualit
     return quality
 
 
-def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -> None:
+def _consume(plan: RunPlan, stream, tracker, sinks: list[Sink], timer: StageTimer) -> None:
     """Every frame estimate through every sink, in order, with a progress bar; on a background
     thread (``SinkThread``) ``plan.sink_queue`` frames behind the stream unless that is 0."""
 
     with progress_bar(total=plan.frames, enabled=plan.cfg.progress, desc=f"recon run {plan.name}", unit="frame") as bar:
-        def feed(item) -> None:
-            _feed_sinks(sinks, *item, timer)
+        def feed(est: FrameEstimate) -> None:
+            t = timer.start()
+            for sink in sinks:
+                sink.consume(est)
+                t = timer.lap(sink.stage, t)
             bar.update(1)
 
         # The tracker's last diagnostics are copied with the frame: the stream refines the next
         # frames while the sinks are still behind.
-        items = ((est, dict(tracker.last) if tracker is not None else None) for est in stream)
+        items = (dataclasses.replace(est, tracking=dict(tracker.last)) if tracker is not None else est
+                 for est in stream)
         if plan.sink_queue == 0:
             for item in items:
                 feed(item)
@@ -277,46 +244,18 @@ def _consume(plan: RunPlan, stream, tracker, sinks: _Sinks, timer: StageTimer) -
             timer.seconds["sink_wait"] += worker.waited_s
 
 
-def _feed_sinks(sinks: _Sinks, est, tracking: dict | None, timer: StageTimer) -> None:
-    """One frame estimate through every sink (``tracking``: the tracker's diagnostics of it)."""
-    t = timer.start()
-    sinks.depth.consume(est)
-    sinks.trajectory.consume(est)
-    t = timer.lap("writing", t)
-    cloud = sinks.fusion.consume(est)
-    t = timer.lap("fusion", t)
-    if sinks.consistency is not None:
-        sinks.consistency.consume(est)
-        t = timer.lap("evaluation", t)
-    if sinks.evaluation is not None:
-        sinks.evaluation.consume(est, sinks.fusion)
-        t = timer.lap("evaluation", t)
-    if sinks.recording is not None:
-        sinks.recording.consume(est, cloud, sinks.fusion, sinks.trajectory)
-        if tracking is not None:
-            sinks.recording.log_tracking(est, tracking, sinks.fusion, sinks.trajectory)
-        timer.lap("recording", t)
-
-
-def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer):
-    """Extract the surface and write the outputs into ``staged``: (mesh, cloud, metrics)."""
+def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer) -> Surface:
+    """Extract the surface, and let every sink finish with it (the files go into ``staged``)."""
 
     t = timer.start()
-    mesh, cloud = sinks.fusion.finish()
+    surface = sinks.fusion.surface()
     t = timer.lap("fusion", t)
-    comments, units = _ply_comments(plan), plan.scale.units.name
-    write_ply(staged.path("mesh.ply"), mesh.vertices, mesh.colors, mesh.faces, units=units, comments=comments)
-    write_ply(staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=comments)
-    sinks.trajectory.finish(staged.path("trajectory.txt"), plan.scale.units.metric)
-    sinks.depth.finish(staged.path("depth.npz"))
     write_mask_png(staged.path("mask.png"), plan.mask if plan.mask is not None else np.ones(plan.size[::-1], bool))
     t = timer.lap("writing", t)
-    metrics = sinks.evaluation.finish(mesh, sinks.trajectory) if sinks.evaluation is not None else {}
-    t = timer.lap("evaluation", t)
-    if sinks.recording is not None:
-        sinks.recording.finish(mesh, sinks.trajectory)
-        timer.lap("recording", t)
-    return mesh, cloud, metrics
+    for sink in sinks.all():
+        sink.finish(surface)
+        t = timer.lap(sink.stage, t)
+    return surface
 
 
 def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
@@ -336,87 +275,50 @@ def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
     return track_frames(stream, tracker, timer), tracker
 
 
-def _ply_comments(plan: RunPlan) -> tuple[str, ...]:
-    return (f"scale mode {plan.scale.mode}", plan.scale.units.description,
-            f"sequence {plan.name}, {plan.frames} frames, camera-to-world of frame 0 = world")
-
-
-def _summary(plan: RunPlan, fusion, depth_sink, mesh, cloud, metrics: dict, timer: StageTimer,
-             t_start: float) -> RunSummary:
+def _summary(plan: RunPlan, fusion: FusionSink, depth_sink: DepthSink, surface: Surface, metrics: RunEvaluation,
+             timer: StageTimer, t_start: float, per_frame: PerFrameFactors | None) -> RunSummary:
 
     elapsed = time.perf_counter() - t_start
-    units = plan.scale.units
-    scale = {"mode": plan.scale.mode, "units": units.name, "factor": plan.scale.factor, **plan.scale.details}
-    seq_info = plan.seq.summary()
-    input_info = {k: seq_info[k] for k in ("layout", "frames", "size", "fps", "frame_numbers", "missing_frames",
-                                           "intrinsics", "intrinsics_source", "undistorted", "distortion",
-                                           "gt_depth", "gt_poses") if k in seq_info}
-    input_info["K_working"] = plan.K.tolist()
+    scale = ScaleInfo(plan.scale.mode, plan.scale.units.name, plan.scale.factor, dict(plan.scale.details), per_frame)
     return RunSummary(
-        sequence=_relative_paths({"sequence": plan.cfg.sequence})["sequence"], name=plan.name, frames=plan.frames, keyframes=len(fusion.keyframes),
-        depth_maps=len(depth_sink.frames), size=list(plan.size), K=plan.K.tolist(),
-        units={"name": units.name, "description": units.description, "depth_png_unit": units.depth_png_unit},
-        scale=scale, depth_source=plan.depth_source, pose_source=plan.pose_source, input=input_info,
-        fusion=fusion.summary(), mesh_stats={"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))},
-        points=int(len(cloud)), timestamps=plan.timestamps_source,
+        sequence=relative_paths({"sequence": plan.cfg.sequence})["sequence"], name=plan.name, frames=plan.frames,
+        keyframes=len(fusion.keyframes), depth_maps=len(depth_sink.frames), size=list(plan.size), K=plan.K.tolist(),
+        units=plan.scale.units, scale=scale, depth_source=plan.depth_source, pose_source=plan.pose_source,
+        input=InputInfo.of(plan), fusion=fusion.summary(),
+        mesh_stats=MeshStats(int(len(surface.mesh.vertices)), int(len(surface.mesh.faces))),
+        points=int(len(surface.cloud)), timestamps=plan.timestamps_source,
         timings_s={k: round(v, 4) for k, v in timer.seconds.items()}, total_s=round(elapsed, 4),
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
-        provenance=_provenance(plan),
-        settings=_relative_paths(to_dict(plan.cfg)), notices=list(plan.notices), mesh=mesh,
-        compile=_compile_info(plan.predictor), fov=_fov_info(plan), view=_view_info(plan))
+        provenance=_provenance(plan), settings=plan.cfg, notices=list(plan.notices), mesh=surface.mesh,
+        compile=_compile_info(plan.predictor),
+        fov=fov_info(plan.cfg.mask, plan.fov, plan.mask) if plan.fov is not None else None,
+        view=view_info(plan.view, plan.fov, plan.K) if plan.view is not None else None)
 
 
-def _fov_info(plan: RunPlan) -> dict:
-    """``summary.json["fov"]``: --mask mode, how the field of view was found, and the share of the
-    view masked at the native size and at the working size (``mask.png``)."""
-    if plan.fov is None:
-        return {}
-    working = 0.0 if plan.mask is None else float(1.0 - plan.mask.mean())
-    return {"mode": plan.cfg.mask if plan.cfg.mask in ("auto", "none") else "file", **plan.fov.summary(),
-            "masked_share_working": round(working, 6), "mask_png": "mask.png"}
-
-
-def _view_info(plan: RunPlan) -> dict:
-    """``summary.json["view"]``: how native frames became the working images, and K_working."""
-    if plan.view is None:
-        return {}
-    kept = plan.view.kept(plan.fov.mask) if plan.fov is not None else None
-    return {**plan.view.summary(), "view_kept": None if kept is None else round(kept, 6), "K_working": plan.K.tolist()}
-
-
-def _provenance(plan: RunPlan) -> dict:
+def _provenance(plan: RunPlan) -> Provenance:
     """The provenance block: the weights used (with --adapt: ``adapted.ckpt`` in the out folder and
     the weights it was adapted from)."""
 
     weights = plan.weights
     if weights is None:
-        return provenance()
-    out = provenance(weights.path, weights.sha256())
+        return Provenance.now()
+    out = Provenance.now(weights.path, weights.sha256())
     ad = plan.adaptation
     if ad is not None and ad.accepted:
-        out.update(weights="adapted.ckpt", adapted_from=ad.provenance.get("source_weights"),
-                   adapted_from_sha256=ad.provenance.get("source_sha256"))
+        out = dataclasses.replace(out, weights="adapted.ckpt", adapted=True,
+                                  adapted_from=ad.provenance.get("source_weights"),
+                                  adapted_from_sha256=ad.provenance.get("source_sha256"))
     return out
 
 
-def _compile_info(predictor) -> dict:
+def _compile_info(predictor) -> CompileInfo | None:
     if predictor is None or not predictor.compile:
-        return {}
-    return {"seconds": round(predictor.compile_seconds, 3), "error": predictor.compile_error}
+        return None
+    return CompileInfo(round(predictor.compile_seconds, 3), predictor.compile_error)
 
 
-def _relative_paths(settings: dict) -> dict:
-    """The settings with path values made relative (no absolute machine paths in outputs)."""
-
-    out = dict(settings)
-    for key in ("sequence", "intrinsics", "data_root", "weights", "out"):
-        if isinstance(out.get(key), str) and Path(out[key]).is_absolute():
-            out[key] = display_path(out[key])
-    return out
-
-
-def _write_settings(plan: RunPlan, staged, summary: RunSummary) -> None:
-    save_config(summary.settings, staged.path("config.yaml"))
+def _write_settings(staged, summary: RunSummary) -> None:
+    save_config(summary.settings_dict(), staged.path("config.yaml"))
     write_json_atomic(staged.path("summary.json"), _json_safe(summary.to_dict()))
 
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.adapt_outcome import AdaptOutcome
 from pipelines.run_config import RunConfig
 from recon.checkpoints import DEMO_WEIGHTS, LoadedWeights
 from recon.data.intrinsics import WorkingView, working_view
@@ -123,7 +124,7 @@ class RunPlan:
         if self.fov is not None and not self.fov.all_valid:
             d = masked(d, self.view.cut(self.fov.mask, False))
         return d
-    adaptation: Any | None = None  # pipelines.adapt.AdaptOutcome when --adapt ran (adapt_plan)
+    adaptation: AdaptOutcome | None = None  # when --adapt ran (pipelines.adapt.adapt_plan)
 
     @property
     def uses_net(self) -> bool:

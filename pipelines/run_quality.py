@@ -25,12 +25,16 @@ import numpy as np
 from pipelines.adapt import WorkingFrames, _datasets, heldout_error
 from recon import quality as Q
 from recon.errors import ReconError
+from recon.tracking import TrackingSummary
 
 MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread): ~10 ms a pair at 320x256 on 2 cores
 
 
 class ConsistencySink:
-    """Multi-view depth consistency of consecutive keyframes with depth, as the stream passes."""
+    """Multi-view depth consistency of consecutive keyframes with depth, as the stream passes
+    (a ``pipelines.run_sinks.Sink``; ``result()`` once the stream is done)."""
+
+    stage = "evaluation"
 
     def __init__(self, plan):
         self.K, self.mask = plan.K, plan.mask
@@ -51,6 +55,12 @@ class ConsistencySink:
                 self.errors.setdefault(a, []).append(e[np.isfinite(e)].astype(np.float32))
         self.prev = cur
         self.count += 1
+
+    def finish(self, surface=None) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
     def result(self) -> Q.Consistency:
         frames = sorted(self.errors)
@@ -85,11 +95,10 @@ def run_heldout(plan) -> Q.HeldOutError | None:
     return heldout_error(plan.weights.networks, test, plan.predictor.device, plan.mask)
 
 
-def run_quality(plan, consistency: Q.Consistency, heldout: Q.HeldOutError | None, tracking: dict | None) -> Q.Quality:
-    """The run's ``Quality`` (tracking: ``recon.tracking.ModelTracker.summary()`` or None)."""
-    tracked = None
-    if tracking and tracking.get("frames"):
-        tracked = float(tracking["tracked"]) / float(tracking["frames"])
-    return Q.Quality(heldout=heldout, consistency=consistency, tracked_share=tracked,
+def run_quality(plan, consistency: Q.Consistency, heldout: Q.HeldOutError | None,
+                tracking: TrackingSummary | None) -> Q.Quality:
+    """The run's ``Quality`` (tracking: ``recon.tracking.ModelTracker.summary()``, None untracked)."""
+    return Q.Quality(heldout=heldout, consistency=consistency,
+                     tracked_share=tracking.tracked_share if tracking is not None else None,
                      masked_share=Q.masked_share(plan.mask),
                      doubtful_frames=Q.doubtful_frames(consistency, heldout))

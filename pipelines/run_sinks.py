@@ -1,14 +1,19 @@
 """Stage 3 of ``recon run``: sinks that consume the stream of ``FrameEstimate``s.
 
-Each sink has ``consume(est)`` (called once per frame, in order) and ``finish(...)``; they write
-only into the run's staging folder (``StagedOutput``), which is published atomically at the end,
-so a killed or failing run leaves no partial file under a final name.
+Every sink is a ``Sink``: ``consume(est)`` once per frame, in order; ``finish(surface)`` once at
+the end, with the fused ``Surface``; ``close()`` to release files after an error. A sink that
+needs another's state (the recording draws the fused cloud and the trajectory) is given that
+sink when it is made. Sinks write only into the run's staging folder (``StagedOutput``), which
+is published atomically at the end, so a killed or failing run leaves no partial file under a
+final name.
 
 * ``DepthSink``      depth/%06d.png (uint16, ``units.depth_png_unit`` per step) + depth.npz
-* ``FusionSink``     TSDF (Open3D VoxelBlockGrid) -> mesh, and the voxel-merged point cloud
 * ``TrajectorySink`` camera-to-world poses -> trajectory.txt (TUM: metres, seconds)
-* ``RecordingSink``  recording.rrd (rerun), JPEG-compressed frames
+* ``FusionSink``     TSDF (Open3D VoxelBlockGrid) -> the ``Surface``: mesh + voxel-merged point cloud
+* ``SurfaceSink``    the surface -> mesh.ply, points.ply
 * ``EvaluationSink`` depth / pose / mesh metrics against GT, when the sequence has GT
+* ``RecordingSink``  recording.rrd (rerun), JPEG-compressed frames
+(``pipelines.run_quality.ConsistencySink``: the GT-free multi-view depth consistency.)
 
 ``SinkThread`` runs the sinks on a background thread, a bounded number of frames behind the
 stream, so that fusion, writing and recording overlap the networks and the tracking.
@@ -22,22 +27,27 @@ import shutil
 import threading
 import time
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from pipelines.run_plan import RunPlan
 from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (depth_to_png: re-exported)
+from pipelines.run_summary import FusionInfo, MeshEvaluation, RunEvaluation
 from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
-from recon.fusion import TSDFVolume, default_voxel_size
+from recon.fusion import Mesh, TSDFVolume, default_voxel_size
 from recon.lock import FolderLock
 from recon.pointcloud import (
     PixelRays,  # noqa: F401  (re-exported; the fusion sink's back-projection)
+    PointCloud,
     VoxelCloudAccumulator,
     depth_to_world_points,
     pixel_step,
     voxel_downsample,
+    write_ply,
 )
 from recon.trajectory import MM_PER_M, write_tum
 from recon.validate import output_folder
@@ -47,6 +57,27 @@ STAGING_PREFIX = ".recon-partial-"
 OUTPUT_NAMES = ("depth.npz", "points.ply", "trajectory.txt", "recording.rrd", "mesh.ply", "config.yaml",
                 "summary.json", "mask.png", "adapted.ckpt")
 OUTPUT_DIRS = ("depth",)
+
+
+# --------------------------------------------------------------------------- the protocol
+@dataclass(frozen=True)
+class Surface:
+    """What the fusion made of the run: the mesh and the fused point cloud (run units)."""
+
+    mesh: Mesh
+    cloud: PointCloud
+
+
+class Sink(Protocol):
+    """A consumer of the frame stream (see the module docstring)."""
+
+    stage: str  # the ``StageTimer`` stage its time counts to
+
+    def consume(self, est: FrameEstimate) -> None: ...
+
+    def finish(self, surface: Surface) -> None: ...
+
+    def close(self) -> None: ...
 
 
 # --------------------------------------------------------------------------- overlap
@@ -220,6 +251,8 @@ class DepthSink:
     whose header states the count ``expected_depth_maps`` predicts; were it wrong, ``finish``
     rewrites the entry with the count seen (one extra copy, never a wrong file)."""
 
+    stage = "writing"
+
     def __init__(self, plan: RunPlan, staged: StagedOutput, expected: int | None = None):
         self.unit = plan.scale.units.depth_png_unit
         self.dir = staged.path("depth")
@@ -247,8 +280,8 @@ class DepthSink:
         self._entry.write(d.tobytes())
         self.frames.append(est.index)
 
-    def finish(self, npz_path: Path | None = None) -> None:
-        """Complete ``depth.npz`` (moved to ``npz_path`` when another path is given)."""
+    def finish(self, surface: Surface | None = None) -> None:
+        """Complete ``depth.npz``."""
         self._entry.close()
         if len(self.frames) != self.expected:
             self._zip.close()
@@ -257,8 +290,6 @@ class DepthSink:
         with self._zip.open("frames.npy", "w") as f:
             np.lib.format.write_array(f, np.asarray(self.frames, np.int64))
         self._zip.close()
-        if npz_path is not None and Path(npz_path) != self.npz_path:
-            os.replace(self.npz_path, npz_path)
 
     def _recount(self) -> None:
         """Rewrite ``depth.npy`` with the header of the maps actually written."""
@@ -286,9 +317,11 @@ class FusionSink:
     voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count)."""
 
     POINTS_MERGE_EVERY = 200_000
+    stage = "fusion"
 
     def __init__(self, plan: RunPlan):
         self.plan = plan
+        self.last_cloud: tuple[int, PointCloud] | None = None  # (frame, its world cloud): the latest fused
         self.tsdf = None
         self.voxel: float | None = None
         self.step = 1
@@ -317,21 +350,31 @@ class FusionSink:
         """The depth that is fused: unknown and beyond the cap set to 0."""
         return np.where(np.isfinite(depth) & (depth <= self.plan.max_depth), depth, 0.0).astype(np.float32)
 
-    def consume(self, est: FrameEstimate):
-        """Fuse a keyframe; returns its world cloud (for the recording) or None."""
+    def consume(self, est: FrameEstimate) -> None:
+        """Fuse a keyframe; its world cloud is ``last_cloud`` (for the recording)."""
         if not est.is_keyframe or est.depth is None:
-            return None
+            return
         if self.tsdf is None and not self._start(est.depth):
-            return None
+            return
         d = self.fuse_depth(est.depth)
         if self.tsdf.integrate(d, est.image, self.plan.K, est.T_world_cam):
             self.keyframes.append(est.index)
         cloud = self.rays.world_points(d, est.image, est.T_world_cam, self.plan.max_depth)
         self.points.add(cloud)
-        return cloud
+        self.last_cloud = (est.index, cloud)
 
-    def finish(self):
-        """(mesh, fused cloud) — ``recon.fusion.Mesh`` and ``recon.pointcloud.PointCloud``."""
+    def cloud_of(self, index: int) -> PointCloud | None:
+        """The world cloud fused from frame ``index``, if it was the latest fused."""
+        return self.last_cloud[1] if self.last_cloud is not None and self.last_cloud[0] == index else None
+
+    def finish(self, surface: Surface) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def surface(self) -> Surface:
+        """The mesh and the fused cloud (``recon.fusion.Mesh``, ``recon.pointcloud.PointCloud``)."""
         if self.tsdf is None:
             raise ReconError(f"{self.plan.cfg.sequence}: no keyframe has depth within the depth cap "
                              f"({self.plan.max_depth:g} {self.plan.scale.units.name}); check --max-depth, "
@@ -340,7 +383,7 @@ class FusionSink:
             mesh = self.tsdf.extract_mesh(self.plan.cfg.fusion.min_weight)
         except ReconError:
             raise ReconError(self._empty_surface_advice()) from None
-        return mesh, self.points.cloud()
+        return Surface(mesh, self.points.cloud())
 
     def _empty_surface_advice(self) -> str:
         """Why a TSDF can come out empty, with the numbers that tell which cause it is."""
@@ -355,38 +398,70 @@ class FusionSink:
             return what + "; fuse more keyframes (a lower --stride or more --frames)"
         return what + "; lower --min-weight, or raise --truncation"
 
-    def summary(self) -> dict:
-        units = self.plan.scale.units.name
-        return {"units": units, "voxel_size": self.voxel, "truncation": self.tsdf.truncation,
-                "median_depth_first_keyframe": self.median_depth, "block_count": self.plan.cfg.fusion.block_count,
-                "active_blocks": self.tsdf.active_blocks, "device": str(self.tsdf.device),
-                "stride": self.plan.cfg.fusion.stride, "max_depth": self.plan.max_depth if
-                np.isfinite(self.plan.max_depth) else None, "keyframes_fused": len(self.keyframes),
-                "min_weight": self.plan.cfg.fusion.min_weight if self.plan.cfg.fusion.min_weight is not None
-                else float(min(3, self.tsdf.frames)), "points_pixel_step": self.step}
+    def summary(self) -> FusionInfo:
+        fcfg = self.plan.cfg.fusion
+        return FusionInfo(units=self.plan.scale.units.name, voxel_size=self.voxel, truncation=self.tsdf.truncation,
+                          median_depth_first_keyframe=self.median_depth, block_count=fcfg.block_count,
+                          active_blocks=self.tsdf.active_blocks, device=str(self.tsdf.device), stride=fcfg.stride,
+                          max_depth=self.plan.max_depth if np.isfinite(self.plan.max_depth) else None,
+                          keyframes_fused=len(self.keyframes),
+                          min_weight=fcfg.min_weight if fcfg.min_weight is not None else float(min(3, self.tsdf.frames)),
+                          points_pixel_step=self.step)
+
+
+class SurfaceSink:
+    """The fused surface -> ``mesh.ply`` and ``points.ply`` (run units, stated in the header)."""
+
+    stage = "writing"
+
+    def __init__(self, plan: RunPlan, staged: StagedOutput):
+        self.plan, self.staged = plan, staged
+
+    def consume(self, est: FrameEstimate) -> None:
+        pass
+
+    def finish(self, surface: Surface) -> None:
+        plan = self.plan
+        comments = (f"scale mode {plan.scale.mode}", plan.scale.units.description,
+                    f"sequence {plan.name}, {plan.frames} frames, camera-to-world of frame 0 = world")
+        units, mesh, cloud = plan.scale.units.name, surface.mesh, surface.cloud
+        write_ply(self.staged.path("mesh.ply"), mesh.vertices, mesh.colors, mesh.faces, units=units,
+                  comments=comments)
+        write_ply(self.staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=comments)
+
+    def close(self) -> None:
+        pass
 
 
 # --------------------------------------------------------------------------- trajectory
 class TrajectorySink:
     """Collects the camera-to-world poses ((N, 4, 4), 128 bytes a frame) for the trajectory file
-    and the pose metrics."""
+    (``trajectory.txt``) and the pose metrics."""
 
-    def __init__(self, plan: RunPlan):
+    stage = "writing"
+
+    def __init__(self, plan: RunPlan, staged: StagedOutput | None = None):
         self.T_world = np.zeros((plan.frames, 4, 4), np.float64)
         self.timestamps = plan.timestamps
+        self.metric = plan.scale.units.metric
+        self.path = staged.path("trajectory.txt") if staged is not None else None
 
     def consume(self, est: FrameEstimate) -> None:
         self.T_world[est.index] = est.T_world_cam
 
-    def finish(self, path: Path, metric: bool) -> None:
+    def finish(self, surface: Surface | None = None) -> None:
         """TUM file: metres when the run is metric; in relative mode the relative units are
         written as they are (``write_tum`` takes mm, hence the x1000 that it undoes)."""
 
         T = self.T_world
-        if not metric:
+        if not self.metric:
             T = T.copy()
             T[:, :3, 3] *= MM_PER_M
-        write_tum(path, T, self.timestamps)
+        if self.path is not None:
+            write_tum(self.path, T, self.timestamps)
+
+    def close(self) -> None:
+        pass
 
 
 # --------------------------------------------------------------------------- recording
@@ -404,11 +479,13 @@ class RecordingSink:
     the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs."""
 
     TRAJECTORY_EVERY = 10  # keyframes between trajectory updates (each logs the whole path so far)
+    stage = "recording"
 
-    def __init__(self, plan: RunPlan, path: Path):
+    def __init__(self, plan: RunPlan, path: Path, fusion: FusionSink, trajectory: TrajectorySink):
         from recon import viz
 
         self.viz, self.plan, self.cfg = viz, plan, plan.cfg.recording
+        self.fusion, self.trajectory = fusion, trajectory
         self.rec = viz.open_recording(path, spawn=self.cfg.spawn, application_id="recon")
         viz.log_pinhole(self.rec, plan.K, plan.size)
         if plan.mask is not None:
@@ -417,9 +494,16 @@ class RecordingSink:
         self.logged = 0
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
 
-    def consume(self, est: FrameEstimate, cloud, fusion: FusionSink, trajectory: TrajectorySink) -> None:
+    def consume(self, est: FrameEstimate) -> None:
+        self._log_keyframe(est)
+        if est.tracking is not None:
+            self._log_tracking(est, est.tracking)
+
+    def _log_keyframe(self, est: FrameEstimate) -> None:
+        cloud = self.fusion.cloud_of(est.index)
         if cloud is None:
             return
+        fusion, trajectory = self.fusion, self.trajectory
         viz, rec, i = self.viz, self.rec, est.index
         viz.set_frame(rec, i)
         unit = self.plan.scale.units.depth_png_unit
@@ -436,11 +520,12 @@ class RecordingSink:
             self._log_appearance(est)
         self.logged += 1
 
-    def log_tracking(self, est: FrameEstimate, diag: dict, fusion: FusionSink, trajectory: TrajectorySink) -> None:
+    def _log_tracking(self, est: FrameEstimate, diag: dict) -> None:
         """Per-frame tracking scalars (``recon.tracking``: fitness, residual, fallbacks so far) on the
         timeline, and the fused keyframes' poses (every ``TRAJECTORY_EVERY`` keyframes)."""
         if diag.get("index") != est.index:
             return
+        fusion, trajectory = self.fusion, self.trajectory
         self.viz.set_frame(self.rec, est.index)
         for name in ("fitness", "residual", "fallbacks"):
             if np.isfinite(diag[name]):
@@ -456,9 +541,10 @@ class RecordingSink:
         self.viz.log_appearance(self.rec, _to_hwc(app.af), _to_hwc(app.of), _to_hwc(app.visibility),
                                 _to_hwc(app.refined), jpeg_quality=self.cfg.jpeg_quality)
 
-    def finish(self, mesh, trajectory: TrajectorySink) -> None:
+    def finish(self, surface: Surface) -> None:
+        mesh = surface.mesh
         self.viz.set_frame(self.rec, self.plan.frames - 1)
-        self.viz.log_trajectory(self.rec, trajectory.T_world[:, :3, 3])
+        self.viz.log_trajectory(self.rec, self.trajectory.T_world[:, :3, 3])
         self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
         self.close()
 
@@ -484,13 +570,17 @@ class EvaluationSink:
       GT poses (the part of the GT the cameras saw).
     """
 
-    def __init__(self, plan: RunPlan):
-        self.plan = plan
+    stage = "evaluation"
+
+    def __init__(self, plan: RunPlan, fusion: FusionSink, trajectory: TrajectorySink):
+        self.plan, self.fusion, self.trajectory = plan, fusion, trajectory
+        self.result = RunEvaluation()
         self.depth = DepthEvaluator(DepthProtocol(), label=plan.name)
         self.gt_T: np.ndarray | None = np.zeros((plan.frames, 4, 4)) if plan.seq.has_poses else None
         self.seen = None
 
-    def consume(self, est: FrameEstimate, fusion: FusionSink) -> None:
+    def consume(self, est: FrameEstimate) -> None:
+        fusion = self.fusion
         if est.net_depth is not None and self.plan.seq.has_depth:
             native = self.plan.gt_depth_native(est.index)  # the GT at its own size (working box, field of view)
             self.depth.add(est.index, est.net_depth, native)
@@ -503,24 +593,32 @@ class EvaluationSink:
             self.seen.add(depth_to_world_points(est.gt_depth, est.image, self.plan.K, est.gt_T_world_cam,
                                                 self.depth.protocol.max_depth, step=fusion.step))
 
-    def finish(self, mesh, trajectory: TrajectorySink) -> dict:
+    def close(self) -> None:
+        pass
+
+    def finish(self, surface: Surface) -> None:
+        """The metrics, in ``result``."""
+        self.result = self._metrics(surface.mesh, self.trajectory)
+
+    def _metrics(self, mesh, trajectory: TrajectorySink) -> RunEvaluation:
         from recon import evaluation as ev
 
-        plan, cfg, out = self.plan, self.plan.cfg.evaluation, {}
-        if self.depth.n_frames:
-            out["depth"] = self.depth.result().to_dict(per_frame=False)
+        plan, cfg = self.plan, self.plan.cfg.evaluation
+        depth = self.depth.result() if self.depth.n_frames else None
+        pose = None
         if plan.pose_source == "net" and self.gt_T is not None and plan.frames >= 3:
-            out["pose"] = ev.pose_metrics(trajectory.T_world, self.gt_T).to_dict(per_snippet=False)
+            pose = ev.pose_metrics(trajectory.T_world, self.gt_T)
         gt_path = getattr(plan.seq, "gt_mesh_path", None)
+        mesh_eval = None
         if gt_path is not None and Path(gt_path).is_file() and plan.scale.units.metric:
-            res = ev.surface_metrics((mesh.vertices, mesh.faces), gt_path, n_samples=cfg.samples).to_dict()
+            surface = ev.surface_metrics((mesh.vertices, mesh.faces), gt_path, n_samples=cfg.samples)
             seen_points = self.seen.cloud().points if self.seen is not None else np.zeros((0, 3))
+            seen = None
             if len(seen_points):
                 seen = ev.surface_metrics((mesh.vertices, mesh.faces), seen_points,
                                           n_samples=cfg.samples, crop_margin=None)
-                res["completeness_seen"] = seen.completeness
-                res["recall_seen"] = seen.recall
-            res["frame"] = ("GT world (first camera)" if plan.pose_source == "gt"
-                            else "estimated trajectory, anchored at frame 0, not aligned to GT")
-            out["mesh"] = res
-        return out
+            frame = ("GT world (first camera)" if plan.pose_source == "gt"
+                     else "estimated trajectory, anchored at frame 0, not aligned to GT")
+            mesh_eval = MeshEvaluation(surface, frame, seen.completeness if seen is not None else None,
+                                       seen.recall if seen is not None else None)
+        return RunEvaluation(depth, pose, mesh_eval)

@@ -33,7 +33,8 @@ class FrameEstimate:
     out of ``estimate_frames`` when PoseNet runs on demand: the tracker sets it);
     factor: network units -> run units used for this frame's depth (None without network depth);
     net_depth: (H, W) network units (unmasked); gt_depth: (H, W) mm (0 outside the field of view); gt_T_world_cam: (4, 4) mm;
-    source_image: the previous frame's image (for the appearance outputs), None for frame 0.
+    source_image: the previous frame's image (for the appearance outputs), None for frame 0;
+    tracking: the tracker's diagnostics of this frame (``recon.tracking.ModelTracker.last``), None untracked.
     """
 
     index: int
@@ -47,6 +48,7 @@ class FrameEstimate:
     gt_depth: np.ndarray | None = None
     gt_T_world_cam: np.ndarray | None = None
     source_image: np.ndarray | None = None
+    tracking: dict | None = None
     # (unit, uint16 steps) memo of ``depth_steps``; not an init field, so ``dataclasses.replace``
     # (e.g. with another depth) starts a new one
     _steps: tuple[float, np.ndarray] | None = field(default=None, init=False, repr=False, compare=False)

@@ -4,7 +4,7 @@
     import recon
     depth = recon.predict_depth(image_rgb_uint8)               # (H, W) float32, network units
     summary = recon.reconstruct("clip.mp4", intrinsics="K.txt", out="outputs/clip")
-    summary.scale["mode"], summary.units["name"], summary.mesh.vertices.shape
+    summary.scale.mode, summary.units.name, summary.mesh.vertices.shape
 
 Both use the shipped demo model unless ``weights`` names a recon checkpoint or a released
 AF-SfMLearner / Monodepth2 weights folder.
@@ -66,7 +66,7 @@ def predict_depth(image: np.ndarray, weights: str | Path | None = None, scale: f
     were trained at; the network's disparity is resized back to (H, W) bilinearly and then
     inverted (the reference's order). Returns (H, W) float32 depth in network units (up to
     scale, within the network's range 0.1-150), or in mm when ``scale`` (network units -> mm,
-    e.g. a run's ``summary.scale["factor"]``) is given.
+    e.g. a run's ``summary.scale.factor``) is given.
     """
     import cv2
     import torch

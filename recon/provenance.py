@@ -12,6 +12,7 @@ import functools
 import hashlib
 import os
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 
 from recon.version import __version__
@@ -75,11 +76,37 @@ def display_path(path: str | os.PathLike | None, base: str | os.PathLike | None 
     return p.name
 
 
+@dataclass(frozen=True)
+class Provenance:
+    """Where a result came from: recon's version and commit, the date (UTC), the weights used
+    (a path as ``display_path`` shows it, and their SHA-256) and, for adapted weights, the
+    weights they were adapted from."""
+
+    recon_version: str
+    git_commit: str | None
+    date: str
+    weights: str | None = None
+    weights_sha256: str | None = None
+    adapted: bool = False  # the weights are an adaptation (``adapted_from*`` written)
+    adapted_from: str | None = None
+    adapted_from_sha256: str | None = None
+
+    @classmethod
+    def now(cls, weights: str | os.PathLike | None = None, weights_sha256: str | None = None) -> Provenance:
+        date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+        if weights is None:
+            return cls(version(), git_commit(), date)
+        return cls(version(), git_commit(), date, display_path(weights), weights_sha256 or sha256_weights(weights))
+
+    def to_dict(self) -> dict:
+        d = {"recon_version": self.recon_version, "git_commit": self.git_commit, "date": self.date}
+        if self.weights is not None:
+            d.update(weights=self.weights, weights_sha256=self.weights_sha256)
+        if self.adapted:
+            d.update(adapted_from=self.adapted_from, adapted_from_sha256=self.adapted_from_sha256)
+        return d
+
+
 def provenance(weights: str | os.PathLike | None = None, weights_sha256: str | None = None) -> dict:
-    """The provenance block of a result file."""
-    out = {"recon_version": version(), "git_commit": git_commit(),
-           "date": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()}
-    if weights is not None:
-        out["weights"] = display_path(weights)
-        out["weights_sha256"] = weights_sha256 or sha256_weights(weights)
-    return out
+    """The provenance block of a result file (``Provenance.now(...).to_dict()``)."""
+    return Provenance.now(weights, weights_sha256).to_dict()

@@ -187,7 +187,7 @@ def test_killed_run_leaves_no_partial_mesh(data_root, tmp_path):
 
 
 def test_failure_midway_cleans_up(data_root, tmp_path, monkeypatch):
-    import pipelines.reconstruct as run_module
+    import pipelines.run_sinks as run_module
 
     real = run_module.write_ply
 
@@ -276,13 +276,13 @@ def test_default_falls_back_to_oracle_without_demo_weights(data_root, tmp_path, 
     monkeypatch.setattr(plan, "DEMO_WEIGHTS", tmp_path / "absent.ckpt")
     s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "d"), **off))
     assert "NOTICE" in capsys.readouterr().err
-    assert s.depth_source == s.pose_source == "gt" and "weights" not in s.provenance
+    assert s.depth_source == s.pose_source == "gt" and s.provenance.weights is None
     demo = _tiny_checkpoint(tmp_path / "demo.ckpt", use_flow=False)
     monkeypatch.setattr(plan, "DEMO_WEIGHTS", demo)
     s = rc.reconstruct(rc.RunConfig(sequence="synthetic/tiny", data_root=str(data_root), out=str(tmp_path / "e"),
                                     precision="fp32", **off))
     assert s.depth_source == s.pose_source == "net"
-    assert s.provenance["weights_sha256"] == hashlib.sha256(demo.read_bytes()).hexdigest()
+    assert s.provenance.weights_sha256 == hashlib.sha256(demo.read_bytes()).hexdigest()
 
 
 def test_demo_sequence_is_regenerated_when_made_by_an_older_generator(tmp_path, monkeypatch):

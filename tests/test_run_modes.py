@@ -229,7 +229,7 @@ def test_python_api(scene, tmp_path):
     np.testing.assert_allclose(recon.predict_depth(img, scale=10.0), 10.0 * depth, rtol=1e-6)
     s = recon.reconstruct(str(scene["video"]), intrinsics=str(scene["K"]), out=str(tmp_path / "api"),
                           max_frames=4, recording={"enabled": False})
-    assert s.scale["mode"] == "relative" and len(s.mesh.faces) > 0
+    assert s.scale.mode == "relative" and len(s.mesh.faces) > 0
     assert json.loads((tmp_path / "api" / "summary.json").read_text())["mesh"]["faces"] == len(s.mesh.faces)
 
 
@@ -274,7 +274,7 @@ def test_readme_python_snippet_runs(tmp_path, monkeypatch):
     scope = {"image": image}
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["depth"].shape == (256, 320)
-    assert scope["summary"].units["name"] == "relative" and (tmp_path / "outputs" / "clip" / "mesh.ply").is_file()
+    assert scope["summary"].units.name == "relative" and (tmp_path / "outputs" / "clip" / "mesh.ply").is_file()
 
 
 def test_bad_video_and_intrinsics_inputs_exit_2_and_write_nothing(scene, tmp_path, capsys):

@@ -9,6 +9,7 @@ import pytest
 from pipelines.run_quality import ConsistencySink, run_quality
 from pipelines.run_stream import FrameEstimate
 from recon import quality as Q
+from recon.tracking import TrackingSummary
 
 H, W = 24, 32
 K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
@@ -47,7 +48,7 @@ def test_one_frame_scaled_wrongly_is_flagged():
     assert med[3] == pytest.approx(1 / 6, abs=1e-4)  # |60 - 50| / 60 against both neighbours
     assert med[2] == pytest.approx(0.1, abs=1e-4) and med[4] == pytest.approx(0.1, abs=1e-4)  # 0.2 vs frame 3, 0 vs the other
     assert med[0] == pytest.approx(0.0, abs=1e-9) and med[5] == pytest.approx(0.0, abs=1e-9)
-    q = run_quality(_plan(6), c, None, {"frames": 6, "tracked": 5})
+    q = run_quality(_plan(6), c, None, TrackingSummary("photo", frames=6, tracked=5))
     assert q.doubtful_frames == [3] and q.tracked_share == pytest.approx(5 / 6) and q.masked_share == 0.0
 
 

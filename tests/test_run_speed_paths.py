@@ -119,15 +119,16 @@ def test_depth_npz_streamed_equals_np_save(tmp_path, written):
     for i, d in enumerate(maps):
         sink.consume(_est(10 + i, d))
     sink.consume(_est(99, None))  # no depth: not written
-    sink.finish(tmp_path / "out.npz")
-    assert not (tmp_path / "depth.npz").exists() and not list(tmp_path.glob("*.recount"))
-    with zipfile.ZipFile(tmp_path / "out.npz") as zf:
+    sink.finish()
+    out = tmp_path / "depth.npz"
+    assert not list(tmp_path.glob("*.recount"))
+    with zipfile.ZipFile(out) as zf:
         assert zf.testzip() is None  # CRCs right
-    with np.load(tmp_path / "out.npz") as z:
+    with np.load(out) as z:
         assert z["depth"].dtype == np.float32 and np.array_equal(z["depth"], np.stack(maps))
         assert z["frames"].tolist() == [10 + i for i in range(written)]
     np.savez(tmp_path / "ref.npz", depth=np.stack(maps))
-    with np.load(tmp_path / "ref.npz") as ref, np.load(tmp_path / "out.npz") as z:
+    with np.load(tmp_path / "ref.npz") as ref, np.load(out) as z:
         assert np.array_equal(ref["depth"], z["depth"])
     assert [p.name for p in sorted((tmp_path / "depth").iterdir())] == [f"{10 + i:06d}.png" for i in range(written)]
 

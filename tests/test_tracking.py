@@ -146,7 +146,7 @@ def test_untrackable_frames_fall_back_to_the_posenet_motion(data_root):
     np.testing.assert_allclose(out5.T_world_cam, out4.T_world_cam @ invert_transform_np(raw4) @ raw5, atol=1e-9)
     assert STATUS[tracker.log.status[-1]] == "no_depth"
     summary = tracker.summary()
-    assert summary["fallbacks"] == 1 and summary["skipped"] == 1 and summary["frames"] == 3
+    assert summary.fallbacks == 1 and summary.skipped == 1 and summary.frames == 3
 
 
 def _run(data_root, out, *extra) -> Path:
@@ -311,7 +311,7 @@ def test_photo_tracking_removes_a_posenet_error_and_falls_back_on_a_blank_frame(
     out4 = tracker.refine(_estimate(np.full_like(f[4].image, 0.5), raw4, None, 4))  # blank, no depth
     assert STATUS[tracker.log.status[-1]] in ("low_fitness", "high_residual", "large_correction", "singular")
     np.testing.assert_allclose(out4.T_world_cam, out3.T_world_cam @ invert_transform_np(raw3) @ raw4, atol=1e-9)
-    assert tracker.summary()["fallbacks"] == 1
+    assert tracker.summary().fallbacks == 1
 
 
 class _PoseNetStub:
@@ -346,7 +346,7 @@ def test_motion_init_repeats_the_last_tracked_motion_and_asks_posenet_once():
         np.testing.assert_allclose(T, np.linalg.matrix_power(M, k), atol=1e-9)
     assert stub.calls == [(1, 2.5)]
     s = tracker.summary()
-    assert s["init"] == "motion" and s["posenet_pairs"] == 1 and s["skipped"] == 6
+    assert s.init == "motion" and s.posenet_pairs == 1 and s.skipped == 6
 
 
 def test_motion_init_falls_back_to_posenet_where_the_alignment_fails(data_root):
@@ -370,7 +370,7 @@ def test_motion_init_falls_back_to_posenet_where_the_alignment_fails(data_root):
     out3 = tracker.refine(_estimate(np.full_like(f[3].image, 0.5), None, None, 3))  # blank
     assert STATUS[tracker.log.status[-1]] in ("low_fitness", "high_residual", "large_correction", "singular")
     np.testing.assert_allclose(out3.T_world_cam, outs[2].T_world_cam @ M, atol=1e-9)
-    assert [c[0] for c in stub.calls] == [1, 3] and tracker.summary()["posenet_pairs"] == 2
+    assert [c[0] for c in stub.calls] == [1, 3] and tracker.summary().posenet_pairs == 2
 
 
 def test_run_with_motion_init_runs_posenet_on_demand_only(data_root, tmp_path, monkeypatch):

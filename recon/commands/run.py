@@ -62,34 +62,34 @@ def report(summary) -> None:
     outs, units = summary.outputs, summary.units
     print(f"{summary.frames} frames ({summary.keyframes} fused) in {summary.total_s:.1f} s "
           f"({summary.frames_per_s:.1f} frames/s); depth {summary.depth_source}, poses {summary.pose_source}")
-    factor = summary.scale.get("factor")
-    print(f"scale:      {summary.scale['mode']}" + (f" (factor {factor:.6g})" if factor is not None else "")
-          + f"; units: {units['description']}")
+    factor = summary.scale.factor
+    print(f"scale:      {summary.scale.mode}" + (f" (factor {factor:.6g})" if factor is not None else "")
+          + f"; units: {units.description}")
     fov, view = summary.fov, summary.view
-    if fov:
-        print(f"mask:       --mask {fov['mode']}: {fov['shape']} ({fov['source']}), "
-              f"{100 * fov['masked_share']:.1f}% of the frame masked, {100 * fov['masked_share_working']:.1f}% of "
+    if fov is not None:
+        print(f"mask:       --mask {fov.mode}: {fov.found['shape']} ({fov.found['source']}), "
+              f"{100 * fov.masked_share:.1f}% of the frame masked, {100 * fov.masked_share_working:.1f}% of "
               f"the working image; {outs.get('mask.png')}")
-    if view:
-        b, K = view["box"], view["K_working"]
-        print(f"view:       {view['fit']} {view['frame_size'][0]}x{view['frame_size'][1]} box x {b['x0']}+{b['width']}, "
-              f"y {b['y0']}+{b['height']} -> {view['size'][0]}x{view['size'][1]}"
-              + (f" ({100 * view['view_kept']:.1f}% of the field of view kept)" if view.get("view_kept") is not None else "")
+    if view is not None:
+        b, K = view.box, view.K_working
+        print(f"view:       {view.fit} {view.frame_size[0]}x{view.frame_size[1]} box x {b['x0']}+{b['width']}, "
+              f"y {b['y0']}+{b['height']} -> {view.size[0]}x{view.size[1]}"
+              + (f" ({100 * view.view_kept:.1f}% of the field of view kept)" if view.view_kept is not None else "")
               + f"; K_working fx {K[0][0]:.4g} "
               f"fy {K[1][1]:.4g} cx {K[0][2]:.4g} cy {K[1][2]:.4g}")
-    print(f"mesh:       {outs.get('mesh.ply')} ({summary.mesh_stats['vertices']} vertices, "
-          f"{summary.mesh_stats['faces']} faces)")
+    print(f"mesh:       {outs.get('mesh.ply')} ({summary.mesh_stats.vertices} vertices, "
+          f"{summary.mesh_stats.faces} faces)")
     print(f"points:     {outs.get('points.ply')}")
     print(f"trajectory: {outs.get('trajectory.txt')}")
     if "recording.rrd" in outs:
         print(f"recording:  {outs['recording.rrd']}  (view with: rerun {outs['recording.rrd']})")
-    mesh_eval = summary.evaluation.get("mesh")
-    if mesh_eval:
-        acc, comp = mesh_eval.get("accuracy"), mesh_eval.get("completeness")
+    mesh_eval = summary.evaluation.mesh
+    if mesh_eval is not None:
+        acc, comp = mesh_eval.surface.accuracy, mesh_eval.surface.completeness
         print(f"mesh vs GT: accuracy {acc:.3f} mm" + (f", completeness {comp:.3f} mm" if comp is not None else ""))
-    if summary.adaptation:
+    if summary.adaptation is not None:
         ad = summary.adaptation
-        print(f"adaptation: {'reused, ' if ad['cached'] else ''}{ad['reason']}"
+        print(f"adaptation: {'reused, ' if ad.cached else ''}{ad.reason}"
               + (f"; weights: {outs['adapted.ckpt']}" if "adapted.ckpt" in outs else ""))
     if summary.quality is not None:
         for line in quality_lines(summary.quality):

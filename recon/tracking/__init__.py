@@ -34,5 +34,5 @@ State: the model grid, the previous raw and refined poses, and per-frame scalars
 
 from recon.tracking.icp import ICPResult, icp_point_to_plane, sample_points, vertex_normal_maps  # noqa: F401
 from recon.tracking.photometric import PhotoReference, PhotoResult, photo_reference, photometric_align  # noqa: F401
-from recon.tracking.tracker import (SKIPS, STATUS, TRACK_MEDIAN_DEPTH, ModelTracker, TrackingLog,  # noqa: F401
-                                    max_correction, track_frames, validate)
+from recon.tracking.tracker import (NO_TRACKING, SKIPS, STATUS, TRACK_MEDIAN_DEPTH, ModelTracker, TrackingLog,  # noqa: F401
+                                    TrackingSummary, max_correction, track_frames, validate)

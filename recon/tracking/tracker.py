@@ -55,6 +55,65 @@ def validate(cfg) -> None:
             raise ReconError(msg)
 
 
+@dataclass(frozen=True)
+class PriorSigma:
+    """``icp-prior``: how far PoseNet's motion is trusted."""
+
+    rotation_deg: float
+    translation_of_median_depth: float
+
+
+@dataclass(frozen=True)
+class TrackingThresholds:
+    """When an alignment is judged poor (lengths in fusion voxels or fractions of the median depth)."""
+
+    min_fitness: float
+    max_residual_voxels: float
+    max_distance_voxels: float
+    max_correction_of_median_depth: float
+    max_rotation_deg: float
+
+
+@dataclass(frozen=True)
+class TrackingSummary:
+    """What the tracker did (``summary.json["tracking"]``): counts, medians over the tracked
+    frames, the thresholds, and per-frame fitness / residual (run units) / status (into ``STATUS``)."""
+
+    method: str
+    init: str | None = None
+    posenet_pairs: int | None = None
+    frames: int = 0
+    tracked: int = 0
+    fallbacks: int = 0
+    skipped: int = 0
+    status_counts: dict[str, int] = field(default_factory=dict)  # status name -> frames
+    fitness_median: float | None = None
+    residual_median: float | None = None
+    prior_sigma: PriorSigma | None = None
+    thresholds: TrackingThresholds | None = None
+    fitness: list[float] = field(default_factory=list)
+    residual: list[float | None] = field(default_factory=list)
+    status: list[int] = field(default_factory=list)
+
+    @property
+    def tracked_share(self) -> float | None:
+        return self.tracked / self.frames if self.frames else None
+
+    def to_dict(self) -> dict:
+        if self.thresholds is None:  # no tracker ran (--tracking none, or GT poses)
+            return {"method": self.method}
+        d = {k: getattr(self, k) for k in ("method", "init", "posenet_pairs", "frames", "tracked", "fallbacks",
+                                             "skipped", "status_counts", "fitness_median", "residual_median")}
+        d["prior_sigma"] = dataclasses.asdict(self.prior_sigma) if self.prior_sigma is not None else None
+        d["thresholds"] = dataclasses.asdict(self.thresholds)
+        d["per_frame"] = {"fitness": self.fitness, "residual": self.residual, "status": self.status,
+                          "status_names": list(STATUS)}
+        return d
+
+
+NO_TRACKING = TrackingSummary("none")
+
+
 @dataclass
 class TrackingLog:
     """Per-frame scalars (fitness, residual in run units, status code into ``STATUS``)."""
@@ -290,7 +349,7 @@ class ModelTracker:
             return 6
         return 0
 
-    def summary(self) -> dict:
+    def summary(self) -> TrackingSummary:
         """Aggregates and compact per-frame arrays (residual in the run's units)."""
         st = np.asarray(self.log.status, np.int64)
         fit = np.asarray(self.log.fitness, np.float64)
@@ -298,24 +357,20 @@ class ModelTracker:
         skipped = np.isin(st, SKIPS)
         counts = {name: int(np.sum(st == k)) for k, name in enumerate(STATUS) if np.any(st == k)}
         res = np.asarray(self.log.residual, np.float64)
-        return {
-            "method": self.cfg.method, "init": self.cfg.init if self.photo else "posenet",
-            "posenet_pairs": self.posenet_pairs if self.posenet is not None else None,
-            "frames": int(len(st)), "tracked": int(tracked.sum()),
-            "fallbacks": int((~tracked & ~skipped).sum()), "skipped": int(skipped.sum()), "status_counts": counts,
-            "fitness_median": float(np.median(fit[tracked])) if tracked.any() else None,
-            "residual_median": float(np.median(res[tracked])) if tracked.any() else None,
-            "prior_sigma": ({"rotation_deg": self.cfg.prior_rotation,
-                             "translation_of_median_depth": self.cfg.prior_translation}
-                            if self.cfg.method == "icp-prior" else None),
-            "thresholds": {"min_fitness": self.cfg.min_fitness, "max_residual_voxels": self.cfg.max_residual,
-                           "max_distance_voxels": self.cfg.max_distance,
-                           "max_correction_of_median_depth": max_correction(self.cfg),
-                           "max_rotation_deg": self.cfg.max_rotation},
-            "per_frame": {"fitness": [round(x, 4) for x in self.log.fitness],
-                          "residual": [None if not np.isfinite(x) else float(f"{x:.4g}") for x in self.log.residual],
-                          "status": self.log.status, "status_names": list(STATUS)},
-        }
+        cfg = self.cfg
+        return TrackingSummary(
+            method=cfg.method, init=cfg.init if self.photo else "posenet",
+            posenet_pairs=self.posenet_pairs if self.posenet is not None else None,
+            frames=int(len(st)), tracked=int(tracked.sum()), fallbacks=int((~tracked & ~skipped).sum()),
+            skipped=int(skipped.sum()), status_counts=counts,
+            fitness_median=float(np.median(fit[tracked])) if tracked.any() else None,
+            residual_median=float(np.median(res[tracked])) if tracked.any() else None,
+            prior_sigma=PriorSigma(cfg.prior_rotation, cfg.prior_translation) if cfg.method == "icp-prior" else None,
+            thresholds=TrackingThresholds(cfg.min_fitness, cfg.max_residual, cfg.max_distance, max_correction(cfg),
+                                          cfg.max_rotation),
+            fitness=[round(x, 4) for x in self.log.fitness],
+            residual=[None if not np.isfinite(x) else float(f"{x:.4g}") for x in self.log.residual],
+            status=list(self.log.status))
 
 
 def track_frames(stream: Iterator, tracker: ModelTracker, timer=None) -> Iterator:
