@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -38,7 +39,7 @@ def main(argv: list[str]) -> int:
     from recon.training.dataset import SnippetDataset
     from recon.evaluation import DepthEvaluator, DepthProtocol
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     seq, w, size = open_sequence(argv[0]), load_weights(DEMO_WEIGHTS), (160, 128)
     method, lw = A._objective_settings(w)
     n, held = len(seq), A.heldout_positions(len(seq), 10)
@@ -63,10 +64,25 @@ def main(argv: list[str]) -> int:
                 "offsets2": (method, (0, -2, 2), AdaptConfig()),
                 "offsets12": (method, (0, -2, -1, 1, 2), AdaptConfig()),
                 "lr1e-3": (method, (0, -1, 1), AdaptConfig(lr=1e-3))}
+
+    def variant(name: str):
+        """A named variant, or ``lrX`` / ``stepsN`` / ``lrX-stepsN`` on the defaults."""
+        if name in variants:
+            return variants[name]
+        kw = {}
+        for part in name.split("-steps"):
+            if part.startswith("lr"):
+                kw["lr"] = float(part[2:])
+            elif part.startswith("steps"):
+                kw["steps"] = int(part[5:])
+            else:
+                kw["steps"] = int(part)
+        return method, (0, -1, 1), AdaptConfig(**kw)
+
     rows = {"before": {"abs_rel": abs_rel(w.networks)}}
     print("before", rows["before"], flush=True)
     for name in (argv[1].split(",") if len(argv) > 1 else list(variants)):
-        m, offsets, cfg = variants[name]
+        m, offsets, cfg = variant(name)
         nets, t0 = copy.deepcopy(w.networks), time.time()
         steps, _ = A._train(nets, snippets(offsets), cfg, m, lw, torch.device("cpu"), None, False)
         c = A.heldout_consistency(nets, test)

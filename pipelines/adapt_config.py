@@ -54,8 +54,8 @@ class AdaptCommandConfig:
     intrinsics: str | None = option(None, "camera intrinsics (a 3x3 text file, calibration YAML/JSON, or "
                                           "fx,fy,cx,cy); overrides the sequence's own", metavar="SPEC")
     data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
-    weights: str | None = option(None, "source weights: a recon checkpoint or a reference weights folder",
-                                 default_text="the shipped demo model recon/assets/demo.ckpt")
+    weights: str | None = option(None, "source weights: a recon checkpoint, a reference weights folder, or "
+                                 "demo (the shipped demo model)", default_text="demo")
     out: str | None = option(None, "where to write the adapted checkpoint (the weights and their provenance)",
                              metavar="WEIGHTS.ckpt", default_text="required")
     size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",

@@ -39,12 +39,13 @@ import numpy as np
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
 from pipelines.run_quality import ConsistencySink, run_heldout, run_quality
-from pipelines.run_summary import (CompileInfo, InputInfo, MeshStats, PerFrameFactors, RunEvaluation, RunSummary,
-                                   ScaleInfo, fov_info, relative_paths, view_info)
+from pipelines.run_summary import (PATHS_NOTE, CompileInfo, InputInfo, MeshStats, PerFrameFactors, RunEvaluation,
+                                   RunSummary, ScaleInfo, fov_info, paths_for_file, view_info)
 from pipelines.run_sinks import (DepthSink, EvaluationSink, FusionSink, RecordingSink, Sink, SinkThread, StagedOutput,
                                  Surface, SurfaceSink, TrajectorySink)
 from pipelines.run_stream import FrameEstimate, estimate_frames
 from recon.config import save_config
+from recon.checkpoints import weights_label
 from recon.errors import ReconError
 from recon.fov import write_mask_png
 from recon.io import write_json_atomic
@@ -187,7 +188,7 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
         for sink in sinks.all():
             sink.close()
     metrics = sinks.evaluation.result if sinks.evaluation is not None else RunEvaluation()
-    summary = _summary(plan, sinks.fusion, sinks.depth, surface, metrics, timer, t_start,
+    summary = _summary(plan, staged.out, sinks.fusion, sinks.depth, surface, metrics, timer, t_start,
                        PerFrameFactors.of(factor_log))
     if tracker is not None:
         summary.tracking = tracker.summary()
@@ -275,13 +276,13 @@ def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
     return track_frames(stream, tracker, timer), tracker
 
 
-def _summary(plan: RunPlan, fusion: FusionSink, depth_sink: DepthSink, surface: Surface, metrics: RunEvaluation,
+def _summary(plan: RunPlan, folder: Path, fusion: FusionSink, depth_sink: DepthSink, surface: Surface, metrics: RunEvaluation,
              timer: StageTimer, t_start: float, per_frame: PerFrameFactors | None) -> RunSummary:
 
     elapsed = time.perf_counter() - t_start
     scale = ScaleInfo(plan.scale.mode, plan.scale.units.name, plan.scale.factor, dict(plan.scale.details), per_frame)
     return RunSummary(
-        sequence=relative_paths({"sequence": plan.cfg.sequence})["sequence"], name=plan.name, frames=plan.frames,
+        sequence=paths_for_file({"sequence": plan.cfg.sequence}, folder)["sequence"], name=plan.name, frames=plan.frames,
         keyframes=len(fusion.keyframes), depth_maps=len(depth_sink.frames), size=list(plan.size), K=plan.K.tolist(),
         units=plan.scale.units, scale=scale, depth_source=plan.depth_source, pose_source=plan.pose_source,
         input=InputInfo.of(plan), fusion=fusion.summary(),
@@ -289,20 +290,20 @@ def _summary(plan: RunPlan, fusion: FusionSink, depth_sink: DepthSink, surface: 
         points=int(len(surface.cloud)), timestamps=plan.timestamps_source,
         timings_s={k: round(v, 4) for k, v in timer.seconds.items()}, total_s=round(elapsed, 4),
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
-        provenance=_provenance(plan), settings=plan.cfg, notices=list(plan.notices), mesh=surface.mesh,
+        provenance=_provenance(plan, folder), settings=plan.cfg, folder=folder, notices=list(plan.notices), mesh=surface.mesh,
         compile=_compile_info(plan.predictor),
         fov=fov_info(plan.cfg.mask, plan.fov, plan.mask) if plan.fov is not None else None,
         view=view_info(plan.view, plan.fov, plan.K) if plan.view is not None else None)
 
 
-def _provenance(plan: RunPlan) -> Provenance:
+def _provenance(plan: RunPlan, folder: Path) -> Provenance:
     """The provenance block: the weights used (with --adapt: ``adapted.ckpt`` in the out folder and
     the weights it was adapted from)."""
 
     weights = plan.weights
     if weights is None:
         return Provenance.now()
-    out = Provenance.now(weights.path, weights.sha256())
+    out = Provenance.now(weights.path, weights.sha256(), weights_label(weights.path, folder))
     ad = plan.adaptation
     if ad is not None and ad.accepted:
         out = dataclasses.replace(out, weights="adapted.ckpt", adapted=True,
@@ -318,7 +319,8 @@ def _compile_info(predictor) -> CompileInfo | None:
 
 
 def _write_settings(staged, summary: RunSummary) -> None:
-    save_config(summary.settings_dict(), staged.path("config.yaml"))
+    save_config(summary.settings_dict(), staged.path("config.yaml"),
+                header=f"recon run settings; paths are {PATHS_NOTE}")
     write_json_atomic(staged.path("summary.json"), _json_safe(summary.to_dict()))
 
 

@@ -7,7 +7,10 @@ with every result (``config.yaml`` and ``summary.json["settings"]``).
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from pipelines.adapt_config import AdaptConfig
@@ -127,8 +130,8 @@ class RunConfig:
                                           "JSON {fx, fy, cx, cy[, dist], width, height} or fx,fy,cx,cy inline; "
                                           "overrides the sequence's own calibration", metavar="SPEC")
     data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
-    weights: str | None = option(None, "recon checkpoint or reference (AF-SfMLearner/Monodepth2) weights folder",
-                                 default_text="the shipped demo model recon/assets/demo.ckpt")
+    weights: str | None = option(None, "recon checkpoint, reference (AF-SfMLearner/Monodepth2) weights folder, "
+                                 "or demo (the shipped demo model)", default_text="demo")
     out: str | None = option(None, "output folder", default_text="outputs/<sequence name>")
     device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks and the TSDF")
     precision: Literal["auto", "fp32", "bf16", "fp16"] = option("auto", "network inference precision "
@@ -173,3 +176,23 @@ class RunConfig:
 
 GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
                 "tracking": "tracking", "adaptation": "adaptation (--adapt)"}
+
+
+PATH_FIELDS = ("sequence", "intrinsics", "data_root", "weights", "out")
+
+
+def resolve_config_paths(cfg: RunConfig, folder: str | Path) -> RunConfig:
+    """``cfg`` as read from a file in ``folder``: its relative paths are relative to that folder
+    (as ``config.yaml`` writes them: ``pipelines.run_summary.paths_for_file``). ``out`` always;
+    the others where they name a file or folder there (a sequence name the data root resolves,
+    such as ``synthetic/demo``, inline intrinsics and ``demo`` weights stay as they are)."""
+    folder = Path(folder)
+    changes = {}
+    for key in PATH_FIELDS:
+        value = getattr(cfg, key)
+        if not isinstance(value, str) or Path(value).expanduser().is_absolute():
+            continue
+        candidate = folder / value
+        if key == "out" or candidate.exists():
+            changes[key] = os.path.normpath(candidate)
+    return dataclasses.replace(cfg, **changes)

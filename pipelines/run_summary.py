@@ -22,11 +22,13 @@ from recon.config import to_dict
 from recon.data.types import Intrinsics
 from recon.evaluation import DepthEvalResult, PoseEvalResult, SurfaceEvalResult
 from recon.fusion import Mesh
-from recon.provenance import Provenance, display_path
+from recon.checkpoints import weights_label
+from recon.provenance import Provenance, path_from
 from recon.quality import Quality
 from recon.tracking import NO_TRACKING, TrackingSummary
 
 PATH_SETTINGS = ("sequence", "intrinsics", "data_root", "weights", "out")
+PATHS_NOTE = "relative to the folder of this file (recon run --config resolves them so, from any folder)"
 
 
 @dataclass(frozen=True)
@@ -211,11 +213,12 @@ class RunSummary:
     outputs: dict[str, str] = field(default_factory=dict)  # output name -> path
     quality: Quality | None = None
     adaptation: AdaptOutcome | None = None
+    folder: Path = Path(".")  # the output folder: paths in the files are relative to it; not serialised
     mesh: Mesh | None = None  # not serialised
 
     def settings_dict(self) -> dict:
-        """The settings as ``config.yaml`` and ``summary.json`` store them: no absolute machine paths."""
-        return relative_paths(to_dict(self.settings))
+        """The settings as ``config.yaml`` and ``summary.json`` store them (``paths_for_file``)."""
+        return paths_for_file(to_dict(self.settings), self.folder)
 
     def to_dict(self) -> dict:
         block = {"units": {"name": self.units.name, "description": self.units.description,
@@ -230,18 +233,27 @@ class RunSummary:
                  "adaptation": self.adaptation.to_dict() if self.adaptation is not None else {}}
         d = {}
         for f in dataclasses.fields(self):
-            if f.name not in ("mesh", "mesh_stats"):
+            if f.name not in ("mesh", "mesh_stats", "folder"):
                 d[f.name] = block[f.name] if f.name in block else getattr(self, f.name)
         d["mesh"] = self.mesh_stats.to_dict()
+        d["paths"] = PATHS_NOTE
         return d
 
 
-def relative_paths(settings: dict) -> dict:
-    """The settings with path values made relative (no absolute machine paths in outputs)."""
+def paths_for_file(settings: dict, folder: Path) -> dict:
+    """The settings as a file in ``folder`` stores them: every path setting that names an existing
+    file or folder (or, for ``out``, ``folder`` itself) relative to ``folder``, so that the file
+    resolves them from any working directory (``pipelines.run_config.resolve_config_paths``);
+    the demo weights as ``demo``; names resolved by the data root (``synthetic/demo``) and inline
+    intrinsics as given. No absolute machine paths."""
 
     out = dict(settings)
     for key in PATH_SETTINGS:
-        if isinstance(out.get(key), str) and Path(out[key]).is_absolute():
-            out[key] = display_path(out[key])
+        value = out.get(key)
+        if key == "out":
+            out[key] = "."
+        elif key == "weights" and isinstance(value, str):
+            out[key] = weights_label(value, folder)
+        elif isinstance(value, str) and Path(value).expanduser().exists():
+            out[key] = path_from(Path(value).expanduser(), folder)
     return out
-

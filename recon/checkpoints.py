@@ -28,11 +28,12 @@ import torch
 from recon.config import from_dict
 from recon.errors import ReconError
 from recon.io import atomic_path
-from recon.provenance import sha256_weights
+from recon.provenance import display_path, path_from, sha256_weights
 
 FORMAT = "recon-checkpoint"
 VERSION = 1
 DEMO_WEIGHTS = Path(__file__).resolve().parent / "assets" / "demo.ckpt"  # the shipped demo model
+DEMO_NAME = "demo"  # ``--weights demo``: the shipped demo model, from any folder
 
 # sub-network -> (encoder file, decoder file, decoder kind)
 REFERENCE_FILES: dict[str, tuple[str, str, str]] = {
@@ -331,6 +332,25 @@ def _load_project(path: Path, ckpt: dict, overrides: dict) -> tuple[Any, dict]:
     return networks, info
 
 
+def resolve_weights(weights: str | Path) -> Path:
+    """The weights' path: ``demo`` names the shipped demo model (unless a file or folder of that
+    name is in the working directory)."""
+    path = Path(weights)
+    if str(weights) == DEMO_NAME and not path.exists():
+        return DEMO_WEIGHTS
+    return path
+
+
+def weights_label(weights: str | Path, folder: str | Path | None = None) -> str:
+    """How result files name the weights so that ``--weights`` finds them again: ``demo`` for the
+    shipped model, else the path relative to ``folder`` (the folder of the file that records it),
+    else as ``display_path`` shows it."""
+    path = resolve_weights(weights)
+    if path.resolve() == DEMO_WEIGHTS:
+        return DEMO_NAME
+    return path_from(path, folder) if folder is not None else display_path(path)
+
+
 def load_networks(weights: str | Path, device: str | torch.device = "cpu", **overrides) -> tuple[Any, dict]:
     """Load a reference weights folder or a project checkpoint file.
 
@@ -340,7 +360,7 @@ def load_networks(weights: str | Path, device: str | torch.device = "cpu", **ove
     ("reference" | "project"), ``path``, ``net_config`` and, when known, ``size`` (W, H); a
     project checkpoint's other entries (``config``, extras) are included).
     """
-    path = Path(weights)
+    path = resolve_weights(weights)
     if path.is_dir():
         networks, info = _load_reference_folder(path, overrides)
     elif path.is_file():
@@ -403,7 +423,7 @@ def load_weights(weights: str | Path, device: str | torch.device = "cpu", **over
     networks, info = load_networks(weights, device, **overrides)
     size, why = _input_size(info)
     extra = {k: v for k, v in info.items() if k not in ("source", "path", "net_config", "config", "size")}
-    return LoadedWeights(networks=networks, source=info["source"], path=Path(weights), input_size=size,
+    return LoadedWeights(networks=networks, source=info["source"], path=resolve_weights(weights), input_size=size,
                          input_size_source=why, net_config=info["net_config"], train_config=info.get("config"),
                          extra=extra)
 

@@ -195,8 +195,9 @@ def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
 
 
-def save_config(cfg: Any, path: str | Path) -> Path:
-    return write_text_atomic(path, dump_yaml(cfg))
+def save_config(cfg: Any, path: str | Path, header: str | None = None) -> Path:
+    """``cfg`` as YAML at ``path`` (atomically), after ``header`` as a comment line if given."""
+    return write_text_atomic(path, (f"# {header}\n" if header else "") + dump_yaml(cfg))
 
 
 def parse_size(text: str, option: str = "--size") -> tuple[int, int]:

@@ -76,6 +76,16 @@ def display_path(path: str | os.PathLike | None, base: str | os.PathLike | None 
     return p.name
 
 
+def path_from(path: str | os.PathLike, folder: str | os.PathLike) -> str:
+    """``path`` relative to ``folder`` (POSIX separators): a file in ``folder`` that names ``path``
+    this way resolves it from any working directory. Just the name where no relative path exists
+    (another drive)."""
+    try:
+        return Path(os.path.relpath(Path(path).resolve(), Path(folder).resolve())).as_posix()
+    except ValueError:
+        return Path(path).name
+
+
 @dataclass(frozen=True)
 class Provenance:
     """Where a result came from: recon's version and commit, the date (UTC), the weights used
@@ -92,11 +102,15 @@ class Provenance:
     adapted_from_sha256: str | None = None
 
     @classmethod
-    def now(cls, weights: str | os.PathLike | None = None, weights_sha256: str | None = None) -> Provenance:
+    def now(cls, weights: str | os.PathLike | None = None, weights_sha256: str | None = None,
+            weights_label: str | None = None) -> Provenance:
+        """weights_label: how to name the weights (``recon.checkpoints.weights_label``), else
+        ``display_path(weights)``."""
         date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
         if weights is None:
             return cls(version(), git_commit(), date)
-        return cls(version(), git_commit(), date, display_path(weights), weights_sha256 or sha256_weights(weights))
+        return cls(version(), git_commit(), date, weights_label or display_path(weights),
+                   weights_sha256 or sha256_weights(weights))
 
     def to_dict(self) -> dict:
         d = {"recon_version": self.recon_version, "git_commit": self.git_commit, "date": self.date}

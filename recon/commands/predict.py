@@ -26,7 +26,7 @@ def add_arguments(parser) -> None:
     from recon.commands.info import add_input_arguments
 
     parser.add_argument("--weights", required=True,
-                        help="reference weights folder or recon checkpoint (.ckpt/.pth); loaded with "
+                        help="reference weights folder, recon checkpoint (.ckpt/.pth), or demo (the shipped demo model); loaded with "
                              "torch.load(weights_only=True), files that would run code are refused")
     parser.add_argument("--input", "--sequence", "-s", dest="input", required=True,
                         help="a video, an image, a folder of ordered frames (png/jpg/bmp, natural sort order), or "

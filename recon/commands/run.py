@@ -4,6 +4,7 @@ The flags are generated from ``pipelines.run_config.RunConfig`` (one declaration
 """
 
 import argparse
+from pathlib import Path
 
 HELP = "reconstruct a video or sequence: depth + poses -> TSDF mesh, point cloud, trajectory, rerun recording"
 DESCRIPTION = (
@@ -32,17 +33,20 @@ def add_arguments(parser) -> None:
 
     parser.epilog = EPILOG
     parser.add_argument("--config", default=None, metavar="YAML",
-                        help="settings file (a run's config.yaml); flags given here override it")
+                        help="settings file (a run's config.yaml; relative paths in it are relative to its "
+                             "folder); flags given here override it")
     add_config_arguments(parser, RunConfig, GROUP_TITLES)
 
 
 def build_config(args):
     """RunConfig from ``--config`` (if given) with the typed flags applied."""
-    from pipelines.run_config import RunConfig
+    from pipelines.run_config import RunConfig, resolve_config_paths
     from recon.cliargs import config_from_args
     from recon.config import load_config
 
-    base = load_config(RunConfig, args.config) if args.config else RunConfig()
+    base = RunConfig()
+    if args.config:  # its relative paths are relative to its folder
+        base = resolve_config_paths(load_config(RunConfig, args.config), Path(args.config).parent)
     return config_from_args(RunConfig, args, base)
 
 
