@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from pipelines.adapt_config import AdaptConfig
-from pipelines.view_options import FitChoice, fit_option, mask_option
+from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
 
@@ -163,6 +163,7 @@ class RunConfig:
                                 "pipelines.adapt): used only if the held-out photometric error drops and the "
                                 "depth consistency does not worsen; the adapted weights go to adapted.ckpt")
     verbose: bool = option(True, "print what the run does", cli=False)
+    stereo: StereoInputConfig = option(default_factory=StereoInputConfig)
     scale: ScaleConfig = option(default_factory=ScaleConfig)
     fusion: FusionConfig = option(default_factory=FusionConfig)
     recording: RecordingConfig = option(default_factory=RecordingConfig)
@@ -171,5 +172,5 @@ class RunConfig:
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
 
 
-GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
+GROUP_TITLES = {"stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
                 "tracking": "tracking", "adaptation": "adaptation (--adapt)"}

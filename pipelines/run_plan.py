@@ -30,6 +30,8 @@ from pipelines.adapt_outcome import AdaptOutcome
 from pipelines.run_config import RunConfig
 from recon.checkpoints import DEMO_WEIGHTS, LoadedWeights
 from recon.data.intrinsics import WorkingView, working_view
+from recon.data.rig import StereoInfo
+from recon.data.stereo_input import check_stereo_options
 from recon.data.types import Sequence
 from recon.errors import ReconError
 from recon.fov import FieldOfView, resolve_fov
@@ -219,6 +221,7 @@ def validate(cfg: RunConfig) -> None:
         w, h = cfg.size
         if not (w >= 32 and h >= 32 and w % 32 == 0 and h % 32 == 0):
             raise ReconError(f"--size {w}x{h}: width and height must be positive multiples of 32 (e.g. 320x256)")
+    check_stereo_options(cfg.stereo.right, cfg.stereo.layout, cfg.stereo.calibration)
     if cfg.out is not None:
         V.output_folder("--out", cfg.out, create=False)
 
@@ -232,7 +235,7 @@ def open_input(cfg: RunConfig):
         kwargs["intrinsics"] = cfg.intrinsics
     if not cfg.undistort:
         kwargs["undistort"] = False
-    seq = open_sequence(cfg.sequence, cfg.data_root, **kwargs)
+    seq = open_sequence(cfg.sequence, cfg.data_root, **kwargs, **cfg.stereo.kwargs())
     return seq
 
 
@@ -389,7 +392,7 @@ def resolve_scale(plan: RunPlan) -> tuple[ScalePlan, list[str]]:
         return ScalePlan("fixed", MM, float(plan.cfg.scale.factor), {"method": "--scale"}), []
     if mode == "stereo":
         try:
-            return _stereo_scale(plan), []
+            return _stereo_scale(plan), [_rig_notice(plan.seq.stereo_info())]
         except ReconError as exc:
             if plan.cfg.scale.mode != "auto":
                 raise
@@ -397,6 +400,12 @@ def resolve_scale(plan: RunPlan) -> tuple[ScalePlan, list[str]]:
             return _relative_scale(plan), [notice]
     return _relative_scale(plan), ["no metric scale information (no GT depth, no stereo, no --scale): outputs are "
                                    "in relative units, 1 = the median depth of the first frame"]
+
+
+def _rig_notice(rig: StereoInfo) -> str:
+    """What a stereo-scaled run states about its rig (the unit of T may have been assumed)."""
+    return (f"stereo scale: right view {rig.right_view}, calibration {rig.calibration}, baseline "
+            f"{rig.baseline_mm:.4g} mm ({rig.T_unit})")
 
 
 def _net_depth(plan: RunPlan, index: int) -> np.ndarray:
@@ -433,5 +442,6 @@ def _stereo_scale(plan: RunPlan) -> ScalePlan:
     res = estimate_stereo_scale(plan.seq, depth_fn, plan.size, frames=frames, max_frames=k,
                                 frame_fn=lambda i: plan.frame(i, with_depth=False))
     details = {"method": "median over frames of median(stereo depth / network depth)", "frames": list(res.frames),
-               "per_frame": [float(f) for f in res.per_frame], "spread": float(res.spread)}
+               "per_frame": [float(f) for f in res.per_frame], "spread": float(res.spread),
+               "rig": plan.seq.stereo_info().to_dict()}
     return ScalePlan("stereo", MM, float(res.factor), details)

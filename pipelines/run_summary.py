@@ -19,6 +19,7 @@ from pipelines.run_config import RunConfig
 from pipelines.run_plan import RunPlan, Units
 from pipelines.view_info import FovInfo, ViewInfo, fov_info, view_info  # noqa: F401  (re-exported)
 from recon.config import to_dict
+from recon.data.rig import StereoInfo
 from recon.data.types import Intrinsics
 from recon.evaluation import DepthEvalResult, PoseEvalResult, SurfaceEvalResult
 from recon.fusion import Mesh
@@ -82,21 +83,25 @@ class InputInfo:
     layout: str | None = None
     size: list[int] | None = None
     fps: float | None = None
+    stereo: StereoInfo | None = None  # the stereo rig, when the sequence has one
 
     KEYS = ("layout", "frames", "size", "fps", "frame_numbers", "missing_frames", "intrinsics", "intrinsics_source",
-            "undistorted", "distortion", "gt_depth", "gt_poses", "K_working")
-    OPTIONAL = ("layout", "size", "fps")  # not every sequence type knows them: left out when unknown
+            "undistorted", "distortion", "gt_depth", "gt_poses", "K_working", "stereo")
+    OPTIONAL = ("layout", "size", "fps", "stereo")  # not every sequence type knows them: left out when unknown
 
     @classmethod
     def of(cls, plan: RunPlan) -> InputInfo:
         seq = plan.seq.summary()
         kwargs = {k: seq.get(k) for k in cls.KEYS if k != "K_working"}
         kwargs["intrinsics"] = plan.seq.intrinsics
+        kwargs["stereo"] = plan.seq.stereo_info()
         return cls(**kwargs, K_working=plan.K.tolist())
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.KEYS if not (k in self.OPTIONAL and getattr(self, k) is None)}
         d["intrinsics"] = self.intrinsics.to_dict() if self.intrinsics is not None else None
+        if self.stereo is not None:
+            d["stereo"] = self.stereo.to_dict()
         return d
 
 
@@ -243,5 +248,13 @@ def relative_paths(settings: dict) -> dict:
     for key in PATH_SETTINGS:
         if isinstance(out.get(key), str) and Path(out[key]).is_absolute():
             out[key] = display_path(out[key])
+    stereo = dict(out.get("stereo") or {})
+    if isinstance(stereo.get("right"), str) and Path(stereo["right"]).is_absolute():
+        stereo["right"] = display_path(stereo["right"])
+    if isinstance(stereo.get("calibration"), str):  # FILE or FILE1,FILE2
+        stereo["calibration"] = ",".join(display_path(p) if Path(p).is_absolute() else p
+                                         for p in stereo["calibration"].split(","))
+    if stereo:
+        out["stereo"] = stereo
     return out
 

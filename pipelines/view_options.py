@@ -1,8 +1,10 @@
 """The field-of-view and working-view options, declared once for every command that reads frames
-(``recon run``, ``recon adapt``; ``recon predict`` shows the same help)."""
+(``recon run``, ``recon adapt``; ``recon predict`` shows the same help), and the stereo input
+options (``StereoInputConfig``: ``recon run``, ``recon info``)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 from recon.cliargs import option
@@ -26,3 +28,29 @@ def mask_option():
 def fit_option():
     """The ``--fit`` field (default ``crop``)."""
     return option("crop", FIT_HELP)
+
+
+StereoLayoutChoice = Literal["side-by-side", "top-bottom"]
+
+
+@dataclass
+class StereoInputConfig:
+    """A stereo scope's right view and calibration, for ``--scale-mode stereo`` on any input
+    (``recon.data.stereo_input``; SCARED layouts carry their own)."""
+
+    right: str | None = option(None, "the right view as its own frame folder or video (frame i beside the "
+                                     "sequence's frame i; same count and size); needs --stereo-calib",
+                               metavar="FOLDER|VIDEO")
+    layout: StereoLayoutChoice | None = option(None, "the sequence holds both views in each frame: side-by-side "
+                                                     "(left half = left view) or top-bottom (top half = left "
+                                                     "view); needs --stereo-calib", flag="stereo")
+    calibration: str | None = option(None, "the stereo calibration (cv2.stereoCalibrate's K1 D1 K2 D2 R T, "
+                                           "also spelt M1/cameraMatrix1/camera_matrix_left..., optional image "
+                                           "size and unit) as OpenCV YAML/XML, plain YAML or JSON; FILE1,FILE2 "
+                                           "for intrinsics + extrinsics files; T in mm unless a unit field or a "
+                                           "baseline < 1 (metres) says otherwise; the left view's intrinsics "
+                                           "unless --intrinsics", flag="stereo-calib", metavar="FILE")
+
+    def kwargs(self) -> dict:
+        """The ``recon.data.open_sequence`` keywords."""
+        return {"right": self.right, "stereo": self.layout, "stereo_calib": self.calibration}

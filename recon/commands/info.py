@@ -6,7 +6,8 @@ DESCRIPTION = (
     "layouts and intrinsics formats in data/README.md) and print its summary, including the "
     "intrinsics the frames are read with and whether they are undistorted. With --check every "
     "frame, GT depth map and pose is read and validated, which finds corrupt, truncated or "
-    "odd-sized frames anywhere in the sequence."
+    "odd-sized frames anywhere in the sequence. With a stereo input (--right or --stereo, and "
+    "--stereo-calib) it states the rig: baseline in mm, how T's unit was decided, the calibration file."
 )
 
 
@@ -26,34 +27,46 @@ def add_input_arguments(parser) -> None:
 
 
 def add_arguments(parser) -> None:
+    from pipelines.view_options import StereoInputConfig  # the flags recon run has, declared once
+    from recon.cliargs import add_config_arguments
+
     parser.add_argument("--sequence", "-s", required=True,
                         help="sequence spec (scared/d1k1, hamlyn/NAME, synthetic/NAME), folder or video file "
                              "(.mp4, .avi, .mov, .mkv)")
     add_input_arguments(parser)
+    add_config_arguments(parser.add_argument_group("stereo input"), StereoInputConfig)
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     parser.add_argument("--check", action="store_true",
                         help="read and validate every frame (and GT depth/pose) instead of only the first")
 
 
 def check_sequence(seq, progress: bool = True) -> dict:
-    """Read every frame of ``seq`` (raising ReconError on the first bad one); returns counts."""
+    """Read every frame of ``seq`` and of its right view, if any (raising ReconError on the first
+    bad one); returns counts."""
     from recon.progress import progress_bar
 
     valid = 0
+    stereo = seq.stereo_rig() is not None
     for i in progress_bar(range(len(seq)), enabled=progress, desc=f"checking {seq.name}", unit="frame"):
         f = seq.frame(i)
         if f.depth is not None:
             valid += int(f.depth_valid.sum())
-    return {"frames_read": len(seq), "gt_valid_pixels": valid}
+        if stereo:
+            seq._load_right_image(i)  # the right view is read raw, as the stereo scale reads it
+    return {"frames_read": len(seq), "gt_valid_pixels": valid, **({"right_frames_read": len(seq)} if stereo else {})}
 
 
 def run(args) -> int:
     import json
     import sys
 
+    from pipelines.view_options import StereoInputConfig
+    from recon.cliargs import config_from_args
     from recon.data import open_sequence
 
-    seq = open_sequence(args.sequence, args.data_root, intrinsics=args.intrinsics, undistort=args.undistort)
+    stereo = config_from_args(StereoInputConfig, args)
+    seq = open_sequence(args.sequence, args.data_root, intrinsics=args.intrinsics, undistort=args.undistort,
+                        **stereo.kwargs())
     summary = seq.summary()
     if args.check:
         summary["check"] = check_sequence(seq, progress=sys.stderr.isatty())

@@ -208,7 +208,8 @@ def open_folder(folder: str | os.PathLike, side: str = "l", intrinsics=None, und
 
 
 def open_sequence(spec: str, data_root: str | os.PathLike | None = None, intrinsics=None, undistort: bool = True,
-                  require_intrinsics: bool = True):
+                  require_intrinsics: bool = True, *, right: str | None = None, stereo: str | None = None,
+                  stereo_calib: str | None = None):
     """Open a sequence from a spec (``scared/d1k1``, ``hamlyn/NAME``, ``synthetic/NAME``), a folder
     or a video file.
 
@@ -216,12 +217,21 @@ def open_sequence(spec: str, data_root: str | os.PathLike | None = None, intrins
     sequence's own calibration for every layout; undistort: undistort frames when distortion
     coefficients are known (``Sequence.frame``); require_intrinsics=False opens plain folders and
     videos that have none (``calibration`` None; for ``recon predict``).
+    right / stereo / stereo_calib: a stereo scope's right view (``--right`` FOLDER|VIDEO, or
+    ``--stereo side-by-side|top-bottom`` for frames holding both) and its calibration
+    (``--stereo-calib``), attached for the stereo scale (``recon.data.stereo_input.open_stereo``).
     Returns a ``recon.data.types.Sequence``; frames are read lazily. Bad input raises
     ReconError with a one-line message naming the file and the fix.
     """
     spec = str(spec)
     if not spec.strip():
         raise ReconError("empty sequence spec; pass e.g. --sequence scared/d1k1, a folder or a video path")
+    if right is not None or stereo is not None or stereo_calib is not None:
+        from recon.data.stereo_input import check_stereo_options, open_stereo
+
+        check_stereo_options(right, stereo, stereo_calib)  # before resolving: the flags alone can be wrong
+        return open_stereo(_resolve_spec(spec, data_root), right=right, layout=stereo, calibration=stereo_calib,
+                           intrinsics=intrinsics, undistort=undistort)
     return open_folder(_resolve_spec(spec, data_root), intrinsics=intrinsics, undistort=undistort,
                        require_intrinsics=require_intrinsics)
 

@@ -39,7 +39,8 @@ class StereoRig:
     K_left, K_right: (3, 3) pinhole matrices (pixel-centre coordinates). D_left, D_right: OpenCV
     distortion vectors (4-14 values; zeros or empty for none). R: (3, 3) and T: (3,) mm, the
     right-from-left extrinsics: ``X_right = R @ X_left + T``. ``source`` names where the rig came
-    from, for error messages. Invalid values raise ReconError on construction.
+    from, for error messages; ``note`` says how T's unit was decided (``recon.data.stereo_calib``).
+    Invalid values raise ReconError on construction.
     """
 
     K_left: np.ndarray
@@ -51,6 +52,7 @@ class StereoRig:
     width: int
     height: int
     source: str = field(default="stereo rig", compare=False)
+    note: str = field(default="T in mm", compare=False)
 
     def __post_init__(self):
         src = self.source
@@ -90,4 +92,31 @@ class StereoRig:
         ``Intrinsics.scaled``); distortion (normalised coordinates) and extrinsics unchanged."""
         S = np.diag([width / self.width, height / self.height, 1.0])
         return StereoRig(S @ self.K_left, self.D_left, S @ self.K_right, self.D_right, self.R, self.T,
-                         int(width), int(height), self.source)
+                         int(width), int(height), self.source, self.note)
+
+    def info(self, calibration: str | None, right_view: str | None) -> "StereoInfo":
+        """What ``recon info`` and a run's summary state about the rig; ``calibration`` and
+        ``right_view`` say where the rig and the right frames come from (display paths)."""
+        return StereoInfo(round(self.baseline_mm, 6), [round(float(t), 6) for t in self.T], [self.width, self.height],
+                          self.note, calibration, right_view)
+
+
+@dataclass(frozen=True)
+class StereoInfo:
+    """A sequence's stereo rig as ``recon info`` and ``summary.json`` state it: baseline (mm), T (mm),
+    the views' size, how T's unit was decided, the calibration file(s) and the right view; or only
+    ``unusable`` (why the calibration makes no rig) with the other fields None."""
+
+    baseline_mm: float | None
+    T_mm: list[float] | None
+    size: list[int] | None
+    T_unit: str | None
+    calibration: str | None
+    right_view: str | None
+    unusable: str | None = None
+
+    def to_dict(self) -> dict:
+        if self.unusable is not None:
+            return {"unusable": self.unusable}
+        return {"baseline_mm": self.baseline_mm, "T_mm": self.T_mm, "size": self.size, "T_unit": self.T_unit,
+                "calibration": self.calibration, "right_view": self.right_view}

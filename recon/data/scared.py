@@ -97,7 +97,7 @@ def read_stereo_rig(path: Path, width: int, height: int):
     left = read_calibration(path, "l", width, height)
     right = read_calibration(path, "r", width, height)
     return StereoRig(left.K, left.dist, right.K, right.dist, m["R"], m["T"], int(width), int(height),
-                     source=str(path))
+                     source=str(path), note="T in mm (SCARED's convention)")
 
 
 def _scared_stereo_rig(seq):
@@ -297,12 +297,20 @@ class ScaredSequence(ImageFileSequence):
 
     def stereo_rig(self):
         """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) when ``image_03/data``
-        holds the right frames (left side only); else None."""
+        holds the right frames (left side only); else None. An attached ``right_view`` wins."""
+        if self.right_view is not None:
+            return super().stereo_rig()
         return _scared_stereo_rig(self) if self._right_dir() is not None else None
+
+    def _stereo_origin(self) -> tuple[str | None, str | None]:
+        if self.right_view is not None:
+            return super()._stereo_origin()
+        return display_path(self.root / CALIBRATION_FILE), f"{_SIDES['r']}/data"
 
     def _load_right_image(self, i: int) -> np.ndarray | None:
         """``image_03/data/<the left frame's file name>``, raw; None without image_03."""
-
+        if self.right_view is not None:
+            return super()._load_right_image(i)
         d = self._right_dir()
         if d is None:
             return None
@@ -481,11 +489,21 @@ class ScaredDownloadSequence(Sequence):
         return bgr_to_rgb_float(view)
 
     def stereo_rig(self):
-        """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) for side ``l``; else None."""
+        """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) for side ``l``; else None.
+        An attached ``right_view`` wins."""
+        if self.right_view is not None:
+            return super().stereo_rig()
         return _scared_stereo_rig(self)
+
+    def _stereo_origin(self) -> tuple[str | None, str | None]:
+        if self.right_view is not None:
+            return super()._stereo_origin()
+        return display_path(self.root / CALIBRATION_FILE), "bottom half of data/rgb.mp4"
 
     def _load_right_image(self, i: int) -> np.ndarray | None:
         """The bottom half of video frame i (raw right view) for side ``l``; else None."""
+        if self.right_view is not None:
+            return super()._load_right_image(i)
         if self.side != "l":
             return None
         h = self._size[1]

@@ -137,6 +137,7 @@ class Sequence(abc.ABC):
     calibration: Intrinsics | None = None  # as read, at the native resolution, with any distortion
     undistort: bool = True  # undistort frames when ``calibration`` has distortion coefficients
     intrinsics_source: str | None = None  # where the calibration came from (file, "inline", ...)
+    right_view: "RightView | None" = None  # noqa: F821 (recon.data.stereo_input): a right view attached to any layout
     root: Path | None = None
     gt_mesh_path: Path | None = None
 
@@ -229,13 +230,33 @@ class Sequence(abc.ABC):
 
     def stereo_rig(self) -> "StereoRig | None":  # noqa: F821 (recon.data.rig)
         """The calibrated stereo rig (``recon.data.rig.StereoRig``) at the native resolution, when
-        the sequence has both a right view and its calibration; else None."""
-        return None
+        the sequence has both a right view and its calibration (its own, as SCARED's, or an
+        attached ``right_view``); else None."""
+        return self.right_view.rig if self.right_view is not None else None
 
     def _load_right_image(self, i: int) -> np.ndarray | None:
         """Right view of frame i: (H, W, 3) float32 RGB in [0, 1], native resolution, raw
         (distorted, unrectified); None without a right view."""
-        return None
+        return self.right_view.image(i) if self.right_view is not None else None
+
+    def _stereo_origin(self) -> tuple[str | None, str | None]:
+        """(where the rig's calibration came from, where the right view is read from), for summaries."""
+        rv = self.right_view
+        return (rv.calibration, rv.description) if rv is not None else (None, None)
+
+    def stereo_info(self) -> "StereoInfo | None":  # noqa: F821 (recon.data.rig)
+        """The stereo rig as ``recon info`` states it (``recon.data.rig.StereoInfo``: baseline in mm,
+        T's unit, the calibration file, the right view), None without one, or one whose ``unusable``
+        says why the calibration cannot make a rig (stated instead of raised: a run's summary is
+        written at its end)."""
+        from recon.data.rig import StereoInfo  # local: keeps import light
+        from recon.errors import ReconError
+
+        try:
+            rig = self.stereo_rig()
+        except ReconError as exc:
+            return StereoInfo(None, None, None, None, None, None, unusable=str(exc))
+        return None if rig is None else rig.info(*self._stereo_origin())
 
     @property
     def has_depth(self) -> bool:
@@ -302,6 +323,7 @@ class Sequence(abc.ABC):
 
         cal = self.calibration
         ids, gaps = self.frame_ids, self.gaps()
+        stereo = self.stereo_info()
         return {
             "name": self.name,
             "root": display_path(self.root),
@@ -315,6 +337,7 @@ class Sequence(abc.ABC):
             "gt_depth": self.has_depth,
             "gt_poses": self.has_poses,
             "gt_mesh": display_path(self.gt_mesh_path),
+            "stereo": stereo.to_dict() if stereo is not None else None,
         }
 
 
