@@ -139,6 +139,13 @@ def _cases(env) -> list[tuple[str, list[str], list[str]]]:
         ("run_frames_0", oracle + ["--frames", "0"], ["--frames 0", ">= 1"]),
         ("run_jpeg_quality_101", oracle + ["--jpeg-quality", "101"], ["--jpeg-quality 101", "1-100"]),
         ("run_fps_inf", oracle + ["--fps", "inf"], ["--fps inf", "finite"]),
+        # stereo input (issue 30)
+        ("run_right_and_stereo", oracle + ["--right", D, "--stereo", "side-by-side", "--stereo-calib", str(afile)],
+         ["--right", "--stereo side-by-side", "use one of them"]),
+        ("run_right_without_calib", oracle + ["--right", D], ["--right needs --stereo-calib FILE"]),
+        ("info_stereo_calib_missing", ["info", "--data-root", D, "--sequence", "synthetic/good", "--right",
+                                       f"{D}/synthetic/good/image_02/data", "--stereo-calib", str(R / "nope.yaml")],
+         ["nope.yaml", "stereo calibration file not found"]),
         ("train_batch_size_negative", tiny_train(env, "data.batch_size=-4", "--out", str(R / "w" / "t")),
          ["data.batch_size -4", ">= 1"]),
         ("train_lr_nan", tiny_train(env, "optim.lr=nan", "--out", str(R / "w" / "t")), ["optim.lr", "finite"]),
