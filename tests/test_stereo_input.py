@@ -73,7 +73,7 @@ def test_filestorage_files(tmp_path, suffix):
 def test_opencv_yaml_1_0_header_written_by_hand(tmp_path):
     """OpenCV 3/4 wrote ``%YAML:1.0`` (OpenCV 5 writes ``%YAML 1.2``); SCARED-style M1/M2 names."""
     m = lambda a: f"!!opencv-matrix\n   rows: {a.shape[0]}\n   cols: {a.shape[1]}\n   dt: d\n   data: [ " + \
-        ", ".join(repr(float(v)) for v in a.ravel()) + " ]"  # noqa: E731
+        ", ".join(repr(float(v)) for v in a.ravel()) + " ]"
     text = "%YAML:1.0\n---\n" + "".join(f"{k}: {m(np.atleast_2d(v))}\n" for k, v in
                                         (("M1", K_A), ("D1", D_A), ("M2", K_B), ("D2", D_B), ("R", _R()),
                                          ("T", T_MM.reshape(3, 1)))) + "image_width: 640\nimage_height: 512\n"
@@ -153,6 +153,9 @@ def test_missing_key_names_it_and_its_spellings(tmp_path, key, spelt):
         read_stereo_calibration(p)
     msg = str(exc.value)
     assert msg.startswith(f"{p}: no {key} in the stereo calibration") and spelt in msg and "\n" not in msg
+    if key in ("D1", "D2"):  # SCARED's endoscope_calibration.yaml is read with the distortion optional
+        c = read_stereo_calibration(p, distortion_optional=True)
+        assert getattr(c, key) is None and not np.any(getattr(c.rig(640, 512), "D_left" if key == "D1" else "D_right"))
 
 
 def test_unreadable_and_malformed_calibrations(tmp_path):

@@ -51,7 +51,7 @@ import numpy as np
 from recon.data.folder import ImageFileSequence
 from recon.data.images import check_depth_values, check_frame_size, read_rgb
 from recon.data.intrinsics import assumed_size, check_dist, check_K, opencv_nodes, read_opencv
-from recon.data.rig import StereoRig
+from recon.data.stereo_calib import read_stereo_calibration
 from recon.data.splits import SplitEntry, read_split
 from recon.data.types import Intrinsics, Sequence
 from recon.data.video import VideoFrames, bgr_to_rgb_float
@@ -87,17 +87,13 @@ def read_calibration(path: Path, side: str, width: int, height: int) -> Intrinsi
 
 def read_stereo_rig(path: Path, width: int, height: int):
     """``recon.stereo.StereoRig`` at ``width x height`` from a calibration with M1/K1, M2/K2, R, T
-    (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. The K's are
-    rescaled like ``read_calibration``'s; T stays in mm."""
-
-
+    (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. Read by the one
+    stereo calibration reader (``recon.data.stereo_calib``: K's rescaled like ``read_calibration``'s,
+    T in mm for SCARED's millimetre baselines)."""
     m = opencv_nodes(path, ("M2", "K2", "R", "T"))
     if (m["M2"] is None and m["K2"] is None) or m["R"] is None or m["T"] is None:
         return None
-    left = read_calibration(path, "l", width, height)
-    right = read_calibration(path, "r", width, height)
-    return StereoRig(left.K, left.dist, right.K, right.dist, m["R"], m["T"], int(width), int(height),
-                     source=str(path), note="T in mm (SCARED's convention)")
+    return read_stereo_calibration([path], distortion_optional=True).rig(int(width), int(height))
 
 
 def _scared_stereo_rig(seq):

@@ -40,7 +40,13 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.data.intrinsics import _open_storage, assumed_size, check_dist, check_K, rescale
+from recon.data.intrinsics import (
+    _open_storage,
+    assumed_size,
+    check_dist,
+    check_K,
+    rescale,
+)
 from recon.data.rig import StereoRig
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
@@ -110,7 +116,7 @@ def _read_opencv(path: Path) -> dict:
     fs = _open_storage(path)
     try:
         root = fs.root()
-        return {k: _fs_tree(root.getNode(k)) for k in root.keys()}
+        return {k: _fs_tree(root.getNode(k)) for k in root.keys()}  # noqa: SIM118 (a cv2.FileNode, not a dict)
     finally:
         fs.release()
 
@@ -304,10 +310,12 @@ def split_calibration_paths(spec: str) -> list[Path]:
     return [Path(p.strip()).expanduser() for p in text.split(",") if p.strip()]
 
 
-def read_stereo_calibration(spec: str | Path | list) -> StereoCalibration:
+def read_stereo_calibration(spec: str | Path | list, distortion_optional: bool = False) -> StereoCalibration:
     """The stereo calibration in ``spec`` (a file, ``FILE1,FILE2``, or a list of files); see the
     module docstring. ReconError naming the file and the entry (with its accepted names) when
-    something is missing or malformed."""
+    something is missing or malformed. ``distortion_optional``: a missing D1/D2 means none (SCARED's
+    ``endoscope_calibration.yaml`` was always read so); else it is an error, since a misspelt
+    distortion entry would otherwise be silently dropped."""
     paths = [Path(p) for p in spec] if isinstance(spec, (list, tuple)) else split_calibration_paths(str(spec))
     entries: dict = {}
     for p in paths:
@@ -317,6 +325,8 @@ def read_stereo_calibration(spec: str | Path | list) -> StereoCalibration:
     found: dict[str, tuple[str, np.ndarray]] = {}
     for key in ("K1", "D1", "K2", "D2", "R", "T"):
         hit = _find(entries, key)
+        if hit is None and distortion_optional and key in ("D1", "D2"):
+            hit = (f"{key} (none: zeros)", [])
         if hit is None:
             raise ReconError(f"{source}: no {key} in the stereo calibration (accepted names: {SPELLINGS[key]}; case "
                              "and _ ignored); add it or rename the entry")

@@ -180,8 +180,8 @@ def open_stereo(path: str | Path, *, right: str | None = None, layout: str | Non
     if layout is not None:
         base = _plain_frames(path, f"--stereo {layout}:")
         seq: Sequence = SplitStereoSequence(base, layout)
-        frames, description = base, f"{'right half' if layout == 'side-by-side' else 'bottom half'} of " \
-                                    f"{display_path(base.root)}"
+        half = "right half" if layout == "side-by-side" else "bottom half"
+        frames, description = base, f"{half} of {display_path(base.root)}"
         size = seq._size
     else:
         seq = open_folder(path, intrinsics=intrinsics, undistort=undistort, require_intrinsics=False)
