@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 from pipelines.adapt_config import AdaptConfig
-from pipelines.view_options import FitChoice, fit_option, mask_option
+from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
 
@@ -166,6 +166,7 @@ class RunConfig:
                                 "pipelines.adapt): used only if the held-out photometric error drops and the "
                                 "depth consistency does not worsen; the adapted weights go to adapted.ckpt")
     verbose: bool = option(True, "print what the run does", cli=False)
+    stereo: StereoInputConfig = option(default_factory=StereoInputConfig)
     scale: ScaleConfig = option(default_factory=ScaleConfig)
     fusion: FusionConfig = option(default_factory=FusionConfig)
     recording: RecordingConfig = option(default_factory=RecordingConfig)
@@ -174,7 +175,7 @@ class RunConfig:
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
 
 
-GROUP_TITLES = {"scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
+GROUP_TITLES = {"stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
                 "tracking": "tracking", "adaptation": "adaptation (--adapt)"}
 
 
@@ -187,12 +188,17 @@ def resolve_config_paths(cfg: RunConfig, folder: str | Path) -> RunConfig:
     the others where they name a file or folder there (a sequence name the data root resolves,
     such as ``synthetic/demo``, inline intrinsics and ``demo`` weights stay as they are)."""
     folder = Path(folder)
-    changes = {}
-    for key in PATH_FIELDS:
-        value = getattr(cfg, key)
-        if not isinstance(value, str) or Path(value).expanduser().is_absolute():
-            continue
+
+    def resolved(value: str, always: bool = False) -> str:
+        if Path(value).expanduser().is_absolute():
+            return value
         candidate = folder / value
-        if key == "out" or candidate.exists():
-            changes[key] = os.path.normpath(candidate)
-    return dataclasses.replace(cfg, **changes)
+        return os.path.normpath(candidate) if always or candidate.exists() else value
+
+    changes = {key: resolved(getattr(cfg, key), key == "out") for key in PATH_FIELDS
+               if isinstance(getattr(cfg, key), str)}
+    st = cfg.stereo
+    stereo = dataclasses.replace(
+        st, right=resolved(st.right) if st.right else st.right,
+        calibration=",".join(resolved(p) for p in st.calibration.split(",")) if st.calibration else st.calibration)
+    return dataclasses.replace(cfg, stereo=stereo, **changes)

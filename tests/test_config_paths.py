@@ -91,3 +91,11 @@ def test_data_root_names_stay_names(tmp_path):
     assert Path(cfg.out) == tmp_path / "x"
     os.makedirs(tmp_path / "clip")
     assert Path(resolve_config_paths(RunConfig(sequence="clip"), tmp_path).sequence) == tmp_path / "clip"
+    (tmp_path / "right").mkdir()
+    (tmp_path / "calib.yaml").write_text("K1: []\n")
+    from pipelines.view_options import StereoInputConfig
+
+    st = resolve_config_paths(RunConfig(stereo=StereoInputConfig(right="right", calibration="calib.yaml,absent.yaml")),
+                              tmp_path).stereo
+    assert Path(st.right) == tmp_path / "right"
+    assert st.calibration.split(",") == [os.path.normpath(tmp_path / "calib.yaml"), "absent.yaml"]

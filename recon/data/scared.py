@@ -51,7 +51,7 @@ import numpy as np
 from recon.data.folder import ImageFileSequence
 from recon.data.images import check_depth_values, check_frame_size, read_rgb
 from recon.data.intrinsics import assumed_size, check_dist, check_K, opencv_nodes, read_opencv
-from recon.data.rig import StereoRig
+from recon.data.stereo_calib import read_stereo_calibration
 from recon.data.splits import SplitEntry, read_split
 from recon.data.types import Intrinsics, Sequence
 from recon.data.video import VideoFrames, bgr_to_rgb_float
@@ -87,17 +87,13 @@ def read_calibration(path: Path, side: str, width: int, height: int) -> Intrinsi
 
 def read_stereo_rig(path: Path, width: int, height: int):
     """``recon.stereo.StereoRig`` at ``width x height`` from a calibration with M1/K1, M2/K2, R, T
-    (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. The K's are
-    rescaled like ``read_calibration``'s; T stays in mm."""
-
-
+    (D1/D2 optional: zeros), or None when it has no right camera or extrinsics. Read by the one
+    stereo calibration reader (``recon.data.stereo_calib``: K's rescaled like ``read_calibration``'s,
+    T in mm for SCARED's millimetre baselines)."""
     m = opencv_nodes(path, ("M2", "K2", "R", "T"))
     if (m["M2"] is None and m["K2"] is None) or m["R"] is None or m["T"] is None:
         return None
-    left = read_calibration(path, "l", width, height)
-    right = read_calibration(path, "r", width, height)
-    return StereoRig(left.K, left.dist, right.K, right.dist, m["R"], m["T"], int(width), int(height),
-                     source=str(path))
+    return read_stereo_calibration([path], distortion_optional=True).rig(int(width), int(height))
 
 
 def _scared_stereo_rig(seq):
@@ -297,12 +293,20 @@ class ScaredSequence(ImageFileSequence):
 
     def stereo_rig(self):
         """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) when ``image_03/data``
-        holds the right frames (left side only); else None."""
+        holds the right frames (left side only); else None. An attached ``right_view`` wins."""
+        if self.right_view is not None:
+            return super().stereo_rig()
         return _scared_stereo_rig(self) if self._right_dir() is not None else None
+
+    def _stereo_origin(self) -> tuple[str | None, str | None]:
+        if self.right_view is not None:
+            return super()._stereo_origin()
+        return display_path(self.root / CALIBRATION_FILE), f"{_SIDES['r']}/data"
 
     def _load_right_image(self, i: int) -> np.ndarray | None:
         """``image_03/data/<the left frame's file name>``, raw; None without image_03."""
-
+        if self.right_view is not None:
+            return super()._load_right_image(i)
         d = self._right_dir()
         if d is None:
             return None
@@ -481,11 +485,21 @@ class ScaredDownloadSequence(Sequence):
         return bgr_to_rgb_float(view)
 
     def stereo_rig(self):
-        """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) for side ``l``; else None."""
+        """``StereoRig`` from ``endoscope_calibration.yaml`` (M1/D1/M2/D2/R/T) for side ``l``; else None.
+        An attached ``right_view`` wins."""
+        if self.right_view is not None:
+            return super().stereo_rig()
         return _scared_stereo_rig(self)
+
+    def _stereo_origin(self) -> tuple[str | None, str | None]:
+        if self.right_view is not None:
+            return super()._stereo_origin()
+        return display_path(self.root / CALIBRATION_FILE), "bottom half of data/rgb.mp4"
 
     def _load_right_image(self, i: int) -> np.ndarray | None:
         """The bottom half of video frame i (raw right view) for side ``l``; else None."""
+        if self.right_view is not None:
+            return super()._load_right_image(i)
         if self.side != "l":
             return None
         h = self._size[1]
