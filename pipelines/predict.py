@@ -50,7 +50,7 @@ from recon.fov import resolve_fov
 from recon.geometry import disp_to_depth
 from recon.inference import Predictor, resolve_device
 from recon.io import current_umask, write_json_atomic
-from recon.lock import output_lock
+from recon.lock import claim_output, output_lock
 from recon.progress import progress_bar
 from recon.provenance import display_path, provenance
 from recon.validate import output_folder
@@ -93,6 +93,8 @@ class PredictConfig:
     """The field of view, as ``recon run --mask`` (``pipelines.view_options.MASK_HELP``): auto | none | a PNG."""
     fit: str = "crop"
     """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
+    overwrite: bool = False
+    """Replace an ``out`` that holds anything but an earlier ``recon predict`` output (``recon.lock.claim_output``)."""
 
 
 def parse_network_size(text: str) -> tuple[int, int]:
@@ -257,18 +259,29 @@ def predict(cfg: PredictConfig) -> dict:
     V.at_least("--batch-size", cfg.batch_size, 1)
     V.positive("--pose-scale", cfg.pose_scale)
     V.output_folder("--out", cfg.out, create=False)  # before the slow part; created when publishing
+    claim_output(cfg.out, "recon predict", cfg.overwrite, legacy=("predict.json",))  # refused, untouched
     size = check_size(cfg.size) if cfg.size else None
     seq = open_input(cfg)
     weights = _load_weights(cfg)
     size = size or check_size(weights.input_size)
     predictor = Predictor(weights.networks, device=resolve_device(cfg.device), precision=cfg.precision,
                           batch_size=cfg.batch_size)
+    out = Path(cfg.out)
+    fov, view, mask = _working_view(cfg, seq, size)
+    lock = output_lock(out, "recon predict").acquire()  # one writer per --out
+    try:
+        claim = claim_output(out, "recon predict", cfg.overwrite, legacy=("predict.json",))  # again, locked
+        summary = _predict_locked(cfg, seq, predictor, weights, view, fov, mask, size, claim)
+    finally:
+        lock.release()
+    return summary
+
+
+def _predict_locked(cfg: PredictConfig, seq, predictor, weights, view, fov, mask, size, claim) -> dict:
+    """The predictions into ``cfg.out`` (under its lock), ``predict.json`` and the folder's marker."""
     names, n, out = frame_names(seq), len(seq), Path(cfg.out)
     gaps = seq.gaps()
     timestamps = seq.timestamps()
-
-    fov, view, mask = _working_view(cfg, seq, size)
-    lock = output_lock(out, "recon predict").acquire()  # one writer per --out
     start = time.perf_counter()
     outputs = _Outputs(out, n, size, cfg.png)
     try:
@@ -283,12 +296,11 @@ def predict(cfg: PredictConfig) -> dict:
                   "pose_frames": np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2)} if n >= 2 else {}
         if timestamps is not None:
             arrays["timestamps"] = np.asarray(timestamps, np.float64)
+        claim.remove_replaced()
         written = outputs.publish(arrays)
     except BaseException:
         outputs.discard()
         raise
-    finally:
-        lock.release()
 
     settings = {**asdict(cfg), "size": list(size)}
     for key in ("weights", "input", "out", "intrinsics"):
@@ -325,5 +337,8 @@ def predict(cfg: PredictConfig) -> dict:
         summary["notices"].append(f"field of view (--mask): {fov.describe()}")
     if not view.is_whole_frame:
         summary["notices"].append(view.describe() + " (not squashed)")
+    if claim.notice():
+        summary["notices"].append(claim.notice())
     write_json_atomic(out / "predict.json", summary)
+    claim.mark([*(w.rstrip("/") for w in written.values()), "predict.json"])
     return summary

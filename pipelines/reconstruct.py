@@ -78,9 +78,10 @@ class StageTimer:
         return now
 
 
-def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True) -> Path:
+def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True, progress: bool = True) -> Path:
     """The demo's synthetic sequence folder, generated first if missing or made by another
-    version of the generator (the demo model is trained on the current one)."""
+    version of the generator (the demo model is trained on the current one); ``progress``: the
+    generator's bar (``recon run --no-progress`` hides it)."""
     from recon.data import resolve_data_root
     from recon.synth import SynthConfig, generate, sequence_is_current
 
@@ -89,7 +90,7 @@ def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True) -> 
         if verbose:
             why = "made by an older generator" if (folder / "sequence.json").is_file() else "first run only"
             print(f"Generating the synthetic demo sequence in {folder} ({why}) ...", flush=True)
-        generate(SynthConfig(), folder, progress=verbose, overwrite=True)
+        generate(SynthConfig(), folder, progress=verbose and progress, overwrite=True)
     return folder
 
 
@@ -119,7 +120,7 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
             say("NOTICE: " + n)
         import open3d  # noqa: F401  (imported here so its start-up cost counts as setup, not fusion)
 
-        with StagedOutput(output_folder(cfg, plan)) as staged:
+        with StagedOutput(output_folder(cfg, plan), cfg.overwrite) as staged:
             if staged.lock.notice():
                 say("NOTICE: " + staged.lock.notice())
             from pipelines.adapt import adapt_plan
@@ -129,6 +130,8 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
             timer.lap("adaptation", t)
             summary = _run_stages(plan, staged, timer, t_start)
             published = staged.publish()
+            if staged.claim.notice():
+                say("NOTICE: " + staged.claim.notice())
     except ReconError as exc:
         exc.notices = notices
         raise

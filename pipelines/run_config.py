@@ -17,6 +17,7 @@ from pipelines.adapt_config import AdaptConfig
 from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
+from recon.lock import overwrite_option
 
 DEMO_SEQUENCE = "synthetic/demo"
 
@@ -133,6 +134,7 @@ class RunConfig:
     weights: str | None = option(None, "recon checkpoint, reference (AF-SfMLearner/Monodepth2) weights folder, "
                                  "or demo (the shipped demo model)", default_text="demo")
     out: str | None = option(None, "output folder", default_text="outputs/<sequence name>")
+    overwrite: bool = overwrite_option()
     device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks and the TSDF")
     precision: Literal["auto", "fp32", "bf16", "fp16"] = option("auto", "network inference precision "
                                                                         "(auto: bf16 where fast)")

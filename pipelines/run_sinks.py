@@ -39,7 +39,7 @@ from pipelines.run_summary import FusionInfo, MeshEvaluation, RunEvaluation
 from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fusion import Mesh, TSDFVolume, default_voxel_size
-from recon.lock import FolderLock
+from recon.lock import FolderLock, claim_output
 from recon.pointcloud import (
     PixelRays,  # noqa: F401  (re-exported; the fusion sink's back-projection)
     PointCloud,
@@ -164,13 +164,21 @@ class StagedOutput:
     """A hidden staging folder inside ``out``; ``publish`` renames its files into place.
 
     Use as a context manager: on exit the staging folder is removed (after ``publish`` it is
-    empty). Staging folders of killed runs (their pid is gone) are removed on entry.
+    empty). Staging folders of killed runs (their pid is gone) are removed on entry. ``out`` is
+    claimed by the overwrite policy (``recon.lock.claim_output``): refused, untouched, unless
+    empty, an earlier run's or ``overwrite``.
     """
 
-    def __init__(self, out: Path):
+    def __init__(self, out: Path, overwrite: bool = False):
         self.created = not Path(out).exists()
+        claim_output(out, "recon run", overwrite, legacy=("summary.json",))  # refused before anything is made
         self.out = output_folder("--out", out)  # a file, under a file, unwritable: one-line errors
         self.lock = FolderLock(self.out, "recon run").acquire()  # one writer per --out
+        try:
+            self.claim = claim_output(out, "recon run", overwrite, legacy=("summary.json",))  # again, locked
+        except ReconError:
+            self.lock.release()
+            raise
         self._clean_stale()
         self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}-{int(time.time() * 1000) % 10**9}"
         self.dir.mkdir()
@@ -189,7 +197,9 @@ class StagedOutput:
 
     def publish(self) -> list[str]:
         """Move every staged output into ``out`` (replacing the previous run's) and remove the
-        previous run's outputs that this run did not produce. Returns the published names."""
+        previous run's outputs that this run did not produce (with ``overwrite``, everything else
+        the folder held), and mark the folder as this run's. Returns the published names."""
+        self.claim.remove_replaced()
         published = []
         for name in OUTPUT_DIRS:
             src, dst = self.dir / name, self.out / name
@@ -207,6 +217,7 @@ class StagedOutput:
                 published.append(name)
             elif dst.exists():
                 dst.unlink()
+        self.claim.mark(published)
         return published
 
     def __enter__(self) -> "StagedOutput":

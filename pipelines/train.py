@@ -76,7 +76,7 @@ from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fov import resize_mask, resolve_fov
 from recon.inference import PRECISION_DTYPES, resolve_precision
 from recon.io import remove_stale_temps, write_atomic, write_json_atomic, write_text_atomic
-from recon.lock import FolderLock
+from recon.lock import FolderLock, claim_output, output_entries
 from recon.progress import progress_bar
 from recon.provenance import provenance
 from recon.training.batch import collate
@@ -104,6 +104,8 @@ class TrainResult:
     stopped_early: bool = False
     data: dict = field(default_factory=dict)
     """The training data's account (``data.json``): snippets, skipped targets and why, intrinsics."""
+    notices: list[str] = field(default_factory=list)
+    """``NOTICE: ...`` lines for the user (skipped targets, a lock taken over, what --overwrite replaced)."""
     networks: object = field(default=None, repr=False, compare=False)
     """The trained ``nets.Networks`` (eval mode), for notebooks and tests; not serialised."""
 
@@ -311,12 +313,12 @@ def training_masks(spec: str, size: tuple[int, int]):
     return mask_of
 
 
-def _report_data(report: dict, main: bool) -> None:
-    """Say once per run (rank 0, stderr) how many training targets were skipped and why."""
+def _report_data(report: dict, main: bool, notices: list[str]) -> None:
+    """Note once per run (rank 0) how many training targets were skipped and why."""
 
     notice = skip_notice(report)
     if main and notice:
-        print(f"recon train: NOTICE: {notice} (details: {DATA_REPORT})", file=sys.stderr, flush=True)
+        notices.append(f"NOTICE: {notice} (details: {DATA_REPORT})")
 
 
 def _collate(samples):
@@ -534,9 +536,11 @@ def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> l
 
 # --------------------------------------------------------------------------- the loop
 def prepare_run(config: str | Path | None = None, overrides: list[str] | None = None,
-                out: str | Path | None = None, resume: str | Path | None = None) -> tuple[TrainConfig, Path, bool]:
+                out: str | Path | None = None, resume: str | Path | None = None,
+                overwrite: bool = False) -> tuple[TrainConfig, Path, bool]:
     """(config, run dir, resuming?) from CLI-style arguments. With ``resume`` the run's saved
-    config is the base (``config`` is not allowed), updated by ``overrides``."""
+    config is the base (``config`` is not allowed), updated by ``overrides``. A new run's folder
+    is claimed by the overwrite policy (``claim_run_folder``) before anything is written."""
     if resume is not None:
         run_dir = Path(resume)
         if config is not None:
@@ -553,10 +557,17 @@ def prepare_run(config: str | Path | None = None, overrides: list[str] | None = 
     cfg = check_train_config(load_train_config(config, overrides))
     run_dir = Path(out) if out is not None else Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     output_folder("--out", run_dir, create=False)  # nothing is written before the run starts
-    if (run_dir / LATEST).exists():
-        raise ReconError(f"{run_dir}: already holds a run ({LATEST}); continue it with --resume {run_dir} "
-                         f"or choose another --out")
+    claim_run_folder(run_dir, overwrite)
     return cfg, run_dir, False
+
+
+def claim_run_folder(run_dir: Path, overwrite: bool, resuming: bool = False):
+    """``recon.lock.claim_output`` for a run folder: an earlier run that can be resumed (its
+    ``latest.ckpt``) is replaced only with ``overwrite``; resuming claims the run as it is."""
+    resumable = (Path(run_dir) / LATEST).is_file()
+    return claim_output(run_dir, "recon train", overwrite or resuming, legacy=(LATEST,),
+                        replace_own=resuming or not resumable,
+                        own_hint=f"it holds {LATEST}: continue it with --resume {run_dir}")
 
 
 def _at_least(minimum: int):
@@ -663,14 +674,23 @@ class _RunFiles:
     ``config.yaml`` and ``data.json`` written, ``metrics.jsonl`` truncated to the resumed step (or
     started afresh) and open for appending. ``close`` releases everything."""
 
-    def __init__(self, run_dir: Path, cfg: TrainConfig, report: dict, resume_step: int | None):
+    def __init__(self, run_dir: Path, cfg: TrainConfig, report: dict, resume_step: int | None,
+                 overwrite: bool = False, notices: list[str] | None = None):
         output_folder("--out", run_dir)
         self.dir = run_dir
         self.lock = FolderLock(run_dir, "recon train").acquire()
+        notices = notices if notices is not None else []
         if self.lock.notice():
-            print("NOTICE: " + self.lock.notice(), file=sys.stderr, flush=True)
+            notices.append("NOTICE: " + self.lock.notice())
         self.metrics = None
         try:
+            self.claim = claim_run_folder(run_dir, overwrite, resuming=resume_step is not None)  # locked
+            # resuming keeps what the run did not write; a new run replaces it (only with overwrite)
+            self.kept = {e for e in self.claim.replaced if not _is_run_file(e)} if resume_step is not None else set()
+            if resume_step is None:
+                self.claim.remove_replaced()
+                if self.claim.notice():
+                    notices.append("NOTICE: " + self.claim.notice())
             remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
             save_config(cfg, run_dir / "config.yaml")
             write_json_atomic(run_dir / DATA_REPORT, report)
@@ -680,6 +700,7 @@ class _RunFiles:
             else:  # records of a run killed before its first checkpoint: that run is being redone
                 (run_dir / METRICS).unlink(missing_ok=True)
             self.metrics = open(run_dir / METRICS, "a")
+            self.mark()
         except BaseException:
             self.close()
             raise
@@ -689,13 +710,26 @@ class _RunFiles:
         self.metrics.flush()
 
     def save(self, name: str, networks, cfg: TrainConfig, **extra) -> str:
-        return str(_save(self.dir / name, networks, cfg, **extra))
+        path = str(_save(self.dir / name, networks, cfg, **extra))
+        self.mark()
+        return path
+
+    def mark(self) -> None:
+        """The folder's ``.recon-output`` marker: everything in it but what the run kept."""
+        self.claim.mark(set(output_entries(self.dir)) - self.kept)
 
     def close(self) -> None:
         if self.metrics is not None:
             self.metrics.close()
         remove_stale_temps(self.dir)
+        if hasattr(self, "kept"):
+            self.mark()
         self.lock.release()
+
+
+def _is_run_file(name: str) -> bool:
+    """Whether a name in a run folder is one ``recon train`` writes (its marker may predate it)."""
+    return name in ("config.yaml", DATA_REPORT, PROVENANCE, METRICS, "samples") or name.endswith(".ckpt")
 
 
 @dataclass
@@ -767,7 +801,8 @@ def _make_loader(dataset, cfg: TrainConfig, d: Dist, device: torch.device):
     return sampler, torch.utils.data.DataLoader(dataset, **loader_kw)
 
 
-def _open_session(cfg: TrainConfig, run_dir: Path | None, resume: bool, progress: bool | None):
+def _open_session(cfg: TrainConfig, run_dir: Path | None, resume: bool, progress: bool | None,
+                  overwrite: bool, notices: list[str]):
     """Devices, process group, networks, data and run folder of a run -> (``_Session``, ``_Position``).
     Order matters: a bad checkpoint or data path fails before anything slow or written."""
     device_kind = cfg.device.device
@@ -785,7 +820,7 @@ def _open_session(cfg: TrainConfig, run_dir: Path | None, resume: bool, progress
         pos.last_good = str(run_dir / LATEST)
 
     dataset = build_train_dataset(cfg)  # before anything slow: bad data paths fail first
-    _report_data(dataset.report, d.main)
+    _report_data(dataset.report, d.main, notices)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     networks = _load_or_init_networks(cfg, pos.ckpt, d)
@@ -794,11 +829,12 @@ def _open_session(cfg: TrainConfig, run_dir: Path | None, resume: bool, progress
         networks.to(memory_format=torch.channels_last)
     files = None
     if d.main and run_dir is not None:
-        files = _RunFiles(run_dir, cfg, dataset.report, pos.state.global_step if resume else None)
+        files = _RunFiles(run_dir, cfg, dataset.report, pos.state.global_step if resume else None,
+                          overwrite=overwrite, notices=notices)
     sampler, loader = _make_loader(dataset, cfg, d, device)
     scaler = torch.amp.GradScaler(device.type, enabled=(dtype == torch.float16 and device.type == "cuda"))
     result = TrainResult(run_dir=str(run_dir) if run_dir else None, final_checkpoint=None,
-                         global_step=pos.state.global_step, data=dataset.report)
+                         global_step=pos.state.global_step, data=dataset.report, notices=notices)
     sess = _Session(cfg=cfg, d=d, device=device, autocast=_autocast_factory(dtype, device),
                     phi=L.photometric_impl(cfg.device.compile_losses), networks=networks, sampler=sampler,
                     loader=loader, scaler=scaler, result=result, files=files,
@@ -815,29 +851,39 @@ def _close_session(sess: _Session) -> None:
 
 
 def train(cfg: TrainConfig, run_dir: str | Path | None, resume: bool = False, stop_after: int | None = None,
-          progress: bool | None = None) -> TrainResult:
+          progress: bool | None = None, overwrite: bool = False) -> TrainResult:
     """Run (or, with ``resume``, continue) the stages of ``cfg`` in ``run_dir``.
 
     The stages' frozen plans (``stage_plans``) drive the loop: ``_run_stage`` per stage, its
     iterations by ``train_iteration``. stop_after: end after this many global iterations (as if
     killed right after the last checkpoint; tests). Returns ``TrainResult``; raises
     ``ReconError`` on a non-finite loss naming the step and the last good checkpoint.
+    overwrite: replace a ``run_dir`` holding anything else than a new run's (``claim_run_folder``).
+    Notices (``NOTICE: ...`` lines: skipped training targets, a lock taken over, what --overwrite
+    replaced) are returned in ``TrainResult.notices``, or, when a ``ReconError`` ends the run, as its
+    ``notices``: the CLI prints them after the result or the one-line error, never before.
     """
     t_start = time.time()
-    sess, pos = _open_session(cfg, Path(run_dir) if run_dir is not None else None, resume, progress)
+    notices: list[str] = []
     try:
-        for plan in stage_plans(cfg)[pos.state.stage:]:
-            if _run_stage(sess, plan, pos, stop_after):
-                sess.result.stopped_early = True
-                return _finish(sess.result, pos, t_start)
-        if cfg.data.val and pos.last_val is None:
-            pos.last_val = _validate_and_log(sess, pos.state)
-        if sess.files is not None:
-            sess.result.final_checkpoint = sess.files.save(FINAL, sess.networks, cfg,
-                                                           train_state=pos.state.to_dict())
-        return _finish(sess.result, pos, t_start)
-    finally:
-        _close_session(sess)
+        sess, pos = _open_session(cfg, Path(run_dir) if run_dir is not None else None, resume, progress,
+                                  overwrite, notices)
+        try:
+            for plan in stage_plans(cfg)[pos.state.stage:]:
+                if _run_stage(sess, plan, pos, stop_after):
+                    sess.result.stopped_early = True
+                    return _finish(sess.result, pos, t_start)
+            if cfg.data.val and pos.last_val is None:
+                pos.last_val = _validate_and_log(sess, pos.state)
+            if sess.files is not None:
+                sess.result.final_checkpoint = sess.files.save(FINAL, sess.networks, cfg,
+                                                               train_state=pos.state.to_dict())
+            return _finish(sess.result, pos, t_start)
+        finally:
+            _close_session(sess)
+    except ReconError as exc:
+        exc.notices = [*getattr(exc, "notices", ()), *notices]
+        raise
 
 
 def _run_stage(sess: _Session, plan: StagePlan, pos: _Position, stop_after: int | None) -> bool:

@@ -1,4 +1,6 @@
-"""One writer per output: an exclusive ``flock`` for as long as a command writes there
+"""One writer per output, and one rule for what a command may replace.
+
+**Lock.** An exclusive ``flock`` for as long as a command writes there
 (``recon run``, ``train``, ``predict``, ``synth``, ``adapt``): ``FOLDER/.lock`` for a folder the
 command writes into (``FolderLock``), ``PARENT/.NAME.lock`` for an output published by a rename
 into place (``output_lock``), so the lock never sits inside what is replaced.
@@ -7,17 +9,37 @@ The kernel releases the lock when the process ends, however it ends, so a lock l
 process is never in the way: its file still names the dead pid, and the next command takes it over
 and says so (``FolderLock.took_over``). A second live process gets a one-line ReconError naming
 the holder's pid. The file is removed when the holder finishes, before the lock is released.
+
+**Overwrite policy** (``claim_output``; every command that writes a folder calls it, and states
+it in its ``--help`` with ``OVERWRITE_HELP``): a missing or empty folder is written; a folder
+that holds only the same command's earlier output (named, with its entries, by the folder's
+``.recon-output`` marker) is replaced; anything else (another command's output, files recon did
+not write) is refused with a one-line ReconError unless ``--overwrite``, which replaces all of it
+and says what it replaced (``OutputClaim.notice``). ``OutputClaim.mark`` writes the marker.
 """
 
 from __future__ import annotations
 
 import fcntl
+import json
 import os
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
+from recon.cliargs import option
 from recon.errors import ReconError
+from recon.io import is_atomic_temp, write_json_atomic
 
 LOCK_NAME = ".lock"
+MARKER = ".recon-output"  # {"command": "recon run", "entries": [top-level names it wrote]}
+# recon's own transient entries inside an output folder (locks, staging folders, atomic temporaries)
+TRANSIENT_PREFIXES = (".recon-", ".predict.", ".depth-old-")
+OVERWRITE_HELP = (
+    "replace an --out folder that holds anything but this command's earlier output. Without it: a new or empty "
+    "folder is written, one holding only this command's earlier output (listed in its .recon-output file) is "
+    "replaced, and any other folder (another command's output, files recon did not write) is refused, untouched "
+    "(recon train: an earlier resumable run is continued with --resume; --overwrite replaces it)")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -117,3 +139,120 @@ def output_lock(out: str | os.PathLike, command: str) -> FolderLock:
     ``out``'s parent (created when the lock is taken) as ``.<name>.lock``."""
     out = Path(out)
     return FolderLock(out.parent, command, name=f".{out.name}.lock", target=str(out))
+
+
+# --------------------------------------------------------------------------- overwrite policy
+def overwrite_option():
+    """The ``--overwrite`` field of a config dataclass (one declaration, ``OVERWRITE_HELP``)."""
+    return option(False, OVERWRITE_HELP)
+
+
+@dataclass
+class OutputOptions:
+    """``--overwrite`` for commands whose flags are not generated from a config (synth, predict,
+    train): ``recon.cliargs.add_config_arguments(parser, OutputOptions)``."""
+
+    overwrite: bool = overwrite_option()
+
+
+def _is_transient(name: str) -> bool:
+    return name in (LOCK_NAME, MARKER) or name.startswith(TRANSIENT_PREFIXES) or is_atomic_temp(name)
+
+
+def output_entries(folder: str | os.PathLike) -> list[str]:
+    """Top-level names in ``folder`` other than recon's transient ones (sorted; [] if missing)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if not _is_transient(p.name))
+
+
+def read_marker(folder: str | os.PathLike) -> tuple[str, list[str]] | None:
+    """(command, entries) of ``folder``'s ``.recon-output`` marker, None when it has none (or an
+    unreadable one)."""
+    try:
+        data = json.loads((Path(folder) / MARKER).read_text())
+        return str(data["command"]), [str(e) for e in data["entries"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+@dataclass(frozen=True)
+class OutputClaim:
+    """What ``command`` may do with ``folder`` (``claim_output``).
+
+    earlier: the command whose output the folder holds (None: new, empty or not recon's);
+    replaced: the entries that are not ``command``'s earlier output, to be removed before the new
+    output is published (non-empty only with ``--overwrite``); what: those entries in words."""
+
+    folder: Path
+    command: str
+    earlier: str | None = None
+    replaced: tuple[str, ...] = ()
+    what: str = ""
+
+    def remove_replaced(self) -> None:
+        """Delete the ``replaced`` entries (call it under the folder's lock, just before publishing)."""
+        for name in self.replaced:
+            p = self.folder / name
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
+
+    def mark(self, entries, into: str | os.PathLike | None = None) -> Path:
+        """Write the marker: ``folder`` (or ``into``, a folder about to be renamed onto it) holds
+        ``command``'s output, these top-level ``entries``."""
+        return write_json_atomic(Path(into or self.folder) / MARKER,
+                                 {"command": self.command, "entries": sorted(set(entries))})
+
+    def notice(self) -> str | None:
+        """One line saying what ``--overwrite`` replaced, else None."""
+        if not self.replaced:
+            return None
+        return f"{self.folder}: --overwrite replaced {self.what} ({_names(self.replaced)})"
+
+
+def _names(entries, shown: int = 3) -> str:
+    entries = list(entries)
+    head = ", ".join(entries[:shown])
+    return head + (f" and {len(entries) - shown} more" if len(entries) > shown else "")
+
+
+def claim_output(folder: str | os.PathLike, command: str, overwrite: bool = False, *, flag: str = "--out",
+                 legacy: tuple[str, ...] = (), replace_own: bool = True, own_hint: str = "") -> OutputClaim:
+    """The overwrite policy (module docstring) for ``command`` (e.g. ``"recon run"``) writing into
+    ``folder``: an ``OutputClaim``, or a one-line ReconError naming ``flag folder`` and
+    ``--overwrite`` when the folder holds something else. Writes nothing.
+
+    legacy: file names that mark the command's output from before markers (``summary.json``);
+    replace_own: False when even the command's own earlier output needs ``--overwrite`` (a
+    resumable training run), with ``own_hint`` (e.g. "continue it with --resume R") in the message.
+    Call it before the slow part and again under the folder's lock."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ReconError(f"{flag} {folder}: exists and is not a folder; pass a folder path")
+    entries = output_entries(folder)
+    if not entries:
+        return OutputClaim(folder, command)
+    marker = read_marker(folder)
+    if marker is None and any((folder / n).is_file() for n in legacy):
+        marker = (command, entries)
+    earlier, own = marker if marker is not None else (None, [])
+    others = [e for e in entries if not (earlier == command and replace_own and e in own)]
+    if not others:
+        return OutputClaim(folder, command, earlier)
+    if earlier == command and not replace_own:
+        what = f"an earlier {command} output"
+    elif earlier == command:
+        what = f"files {command} did not write"
+    elif earlier is not None:
+        what = f"the output of {earlier}"
+    else:
+        what = "files recon did not write"
+    if not overwrite:
+        listed = "" if earlier not in (None, command) else f" ({_names(others)})"
+        hint = f"; {own_hint}" if own_hint and earlier == command and not replace_own else ""
+        raise ReconError(f"{flag} {folder}: holds {what}{listed}{hint}; pass --overwrite to replace it, "
+                         f"or choose another {flag}")
+    return OutputClaim(folder, command, earlier, tuple(others), what)

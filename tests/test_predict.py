@@ -56,7 +56,7 @@ def test_predict_folder_writes_documented_files(setup):
     summary = json.loads((out / "predict.json").read_text())
     assert summary["frames"] == ["1.png", "2.png", "10.png"] and summary["precision"] == "fp32"
     assert sorted(p.name for p in (out / "png").iterdir()) == ["1.png", "10.png", "2.png"]
-    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [".recon-output"]  # no temp files left
 
     # independent check: frame 0 disparity and pose of pair (source = frame 1, target = frame 0)
     f = [_load_rgb(frames / n, (96, 64)) for n in summary["frames"]]
@@ -86,7 +86,7 @@ def test_predict_bad_inputs(setup, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(base + ["--input", str(tmp_path / "empty")]) == 2
     assert "no images" in capsys.readouterr().err
-    assert main(["predict", "--weights", str(tmp_path / "nope"), "--input", str(frames), "--out", str(tmp_path)]) == 2
+    assert main(["predict", "--weights", str(tmp_path / "nope"), "--input", str(frames), "--out", str(tmp_path / "o")]) == 2
     assert "weights not found" in capsys.readouterr().err
 
 
@@ -241,7 +241,7 @@ def test_predict_error_leaves_nothing_and_rerun_removes_stale_files(setup, tmp_p
     assert main(base + ["--input", str(frames), "--png"]) == 0
     assert (out / "poses.npy").is_file() and (out / "png").is_dir()
     assert main(base + ["--input", str(frames / "2.png")]) == 0  # one image: no poses, no PNGs asked
-    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "mask.png", "predict.json"]
+    assert sorted(p.name for p in out.iterdir()) == [".recon-output", "depth.npy", "disp.npy", "mask.png", "predict.json"]
     import os
     umask = os.umask(0)
     os.umask(umask)
@@ -256,4 +256,4 @@ def test_predict_error_leaves_nothing_and_rerun_removes_stale_files(setup, tmp_p
     assert main(base + ["--input", str(bad)]) == 2
     assert "2.png" in capsys.readouterr().err
     assert (out / "predict.json").read_text() == before
-    assert sorted(p.name for p in out.iterdir()) == ["depth.npy", "disp.npy", "mask.png", "predict.json"]
+    assert sorted(p.name for p in out.iterdir()) == [".recon-output", "depth.npy", "disp.npy", "mask.png", "predict.json"]

@@ -201,7 +201,7 @@ def test_rerun_replaces_outputs_and_keeps_no_stale_files(scene, tmp_path):
     assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{i:06d}.png" for i in range(4)]
     for name in ("mesh.ply", "points.ply", "trajectory.txt", "summary.json", "depth.npz", "config.yaml"):
         assert (out / name).stat().st_mode & 0o777 == 0o644, name
-    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [".recon-output"]  # the marker, no temps
 
 
 def test_summary_provenance_and_no_machine_paths(scene, video_run):

@@ -279,7 +279,8 @@ def test_existing_output_needs_overwrite(tmp_path, capsys):
     (out / "keep.txt").write_text("x")
     args = ["synth", "--out", str(out), "--frames", "2", "--size", "64x48", "--no-progress"]
     assert main(args) == 2
-    assert "not empty; pass --overwrite" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"--out {out}: holds files recon did not write (keep.txt); pass --overwrite" in err
     assert (out / "keep.txt").exists()
     assert main(args + ["--overwrite"]) == 0
     assert "wrote" in capsys.readouterr().out
@@ -397,7 +398,8 @@ def _read_video(path: Path) -> tuple[list[np.ndarray], float]:
 
 
 def _all_files(root: Path) -> set[str]:
-    return {str(p.relative_to(root)) for p in root.rglob("*")}
+    """Every path under ``root`` but recon's ownership marker (``recon.lock.MARKER``)."""
+    return {str(p.relative_to(root)) for p in root.rglob("*") if p.name != ".recon-output"}
 
 
 @pytest.mark.parametrize("layout", ["scared", "scared-download"])
@@ -442,7 +444,7 @@ def test_video_format_library_call(tmp_path):
     (["--gt-dir", "{tmp}/gt"], "only with --format video"),
     (["--format", "video", "--gt-dir", "{tmp}/out/gt"], "must lie outside --out"),
     (["--format", "video", "--gt-dir", "{tmp}"], "must lie outside --out"),
-    (["--format", "video", "--gt-dir", "{tmp}/full"], "full: folder exists and is not empty"),
+    (["--format", "video", "--gt-dir", "{tmp}/full"], "--gt-dir {tmp}/full: holds files recon did not write (keep.txt); pass --overwrite"),
 ])
 def test_video_format_bad_input(tmp_path, capsys, extra, needle):
     (tmp_path / "full").mkdir()
@@ -450,5 +452,5 @@ def test_video_format_bad_input(tmp_path, capsys, extra, needle):
     extra = [e.replace("{tmp}", str(tmp_path)) for e in extra]
     code = main(["synth", "--out", str(tmp_path / "out"), "--frames", "2", "--size", "64x48", "--no-progress", *extra])
     err = capsys.readouterr().err
-    assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert code == 2 and needle.replace("{tmp}", str(tmp_path)) in err and len(err.strip().splitlines()) == 1, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full"]  # nothing written

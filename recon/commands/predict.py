@@ -23,7 +23,9 @@ DESCRIPTION = (
 
 def add_arguments(parser) -> None:
     from pipelines.view_options import FIT_HELP, MASK_HELP
+    from recon.cliargs import add_config_arguments
     from recon.commands.info import add_input_arguments
+    from recon.lock import OutputOptions
 
     parser.add_argument("--weights", required=True,
                         help="reference weights folder, recon checkpoint (.ckpt/.pth), or demo (the shipped demo model); loaded with "
@@ -31,7 +33,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--input", "--sequence", "-s", dest="input", required=True,
                         help="a video, an image, a folder of ordered frames (png/jpg/bmp, natural sort order), or "
                              "a sequence spec/folder as for `recon run --sequence`")
-    parser.add_argument("--out", required=True, help="output folder (created if missing)")
+    parser.add_argument("--out", required=True, help="output folder (created if missing; see --overwrite)")
+    add_config_arguments(parser, OutputOptions)
     parser.add_argument("--size", default=None, metavar="WxH",
                         help="network input size, multiples of 32; default: the size the weights were trained at "
                              "(a reference folder's encoder.pth width/height, a recon checkpoint's training size), "
@@ -57,6 +60,8 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from pipelines.predict import PredictConfig, parse_network_size, predict
+    from recon.cliargs import config_from_args
+    from recon.lock import OutputOptions
 
     cfg = PredictConfig(
         weights=args.weights, input=args.input, out=args.out,
@@ -64,6 +69,7 @@ def run(args) -> int:
         device=args.device, precision=args.precision, batch_size=args.batch_size,
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
         data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,
+        overwrite=config_from_args(OutputOptions, args).overwrite,
     )
     summary = predict(cfg)
     for notice in summary["notices"]:

@@ -55,7 +55,7 @@ def run(args) -> int:
 
     cfg = build_config(args)
     if cfg.sequence == DEMO_SEQUENCE:
-        ensure_demo_sequence(cfg.data_root, cfg.verbose)
+        ensure_demo_sequence(cfg.data_root, cfg.verbose, cfg.progress)
     summary = reconstruct(cfg)
     report(summary)
     return 0

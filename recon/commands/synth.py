@@ -19,7 +19,7 @@ FORMATS = ("tree", "video")
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR",
-                        help="output folder (must not exist or be empty unless --overwrite)")
+                        help="output folder (see --overwrite; it applies to --gt-dir too)")
     parser.add_argument("--scene", default="abdomen", metavar="{" + ",".join(SCENES) + "}",
                         help="abdomen: tissue surface with folds seen from 40-110 mm; "
                              "colon: tube with haustral folds traversed from inside")
@@ -48,16 +48,21 @@ def add_arguments(parser) -> None:
                         help="also write the GT optical flow, visibility mask and brightness change of every "
                              "adjacent frame pair, both directions, into the tree's intermediates/ folder "
                              "(pair_TTTTTT_SSSSSS.npz; data/README.md; read with recon.synth.intermediates)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing non-empty --out (and --gt-dir) folder")
+    from recon.cliargs import add_config_arguments
+    from recon.lock import OutputOptions
+
+    add_config_arguments(parser, OutputOptions)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args) -> int:
     import json
+    import sys
     import time
     from pathlib import Path
 
+    from recon.cliargs import config_from_args
+    from recon.lock import OutputOptions
     from recon.synth import SynthConfig, generate, parse_synth_size
     from recon.synth.writer import VIDEO_FPS
 
@@ -65,9 +70,10 @@ def run(args) -> int:
     cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
                       seed=args.seed, layout=args.layout, fov=getattr(args, "fov", "none")).validate()
     start = time.perf_counter()
-    out = generate(cfg, args.out, progress=not args.no_progress, overwrite=args.overwrite,
-                   output_format=args.output_format, gt_dir=args.gt_dir,
-                   intermediates=getattr(args, "intermediates", False))
+    overwrite = config_from_args(OutputOptions, args).overwrite
+    say = lambda notice: print(f"NOTICE: {notice}", file=sys.stderr)  # noqa: E731  (what --overwrite replaced)
+    out = generate(cfg, args.out, progress=not args.no_progress, overwrite=overwrite, output_format=args.output_format,
+                   gt_dir=args.gt_dir, intermediates=getattr(args, "intermediates", False), say=say)
     what = f"{cfg.frames} frames {width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}"
     took = f"{time.perf_counter() - start:.1f} s"
     if args.output_format == "video":

@@ -22,12 +22,12 @@ import shutil
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterator, Literal, get_args
+from typing import Callable, Iterator, Literal, get_args
 
 import numpy as np
 
 from recon.errors import ReconError
-from recon.lock import output_lock
+from recon.lock import claim_output, output_entries, output_lock
 from recon.synth.fov import apply_fov, fov_geometry, fov_mask, fov_weights, write_fov_mask
 from recon.synth.writer import VIDEO_FPS
 
@@ -148,11 +148,11 @@ def to_first_camera(mesh, T_world_cam: np.ndarray):
     return Mesh(v.astype(np.float32).astype(np.float64), mesh.faces), poses
 
 
-def _prepare_destination(out_dir: Path, overwrite: bool) -> None:
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ReconError(f"{out_dir}: exists and is not a folder; choose another --out")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
-        raise ReconError(f"{out_dir}: folder exists and is not empty; pass --overwrite or choose another --out")
+def _claim(d: Path, out_dir: Path, overwrite: bool):
+    """The overwrite policy (``recon.lock.claim_output``) for destination ``d``: the whole folder
+    is replaced, so one holding anything but an earlier ``recon synth`` output needs ``overwrite``."""
+    return claim_output(d, "recon synth", overwrite, flag="--out" if d == out_dir else "--gt-dir",
+                        legacy=("sequence.json",))
 
 
 def _move_into_place(tmp: Path, out_dir: Path) -> None:
@@ -336,7 +336,7 @@ def _destinations(out_dir: Path, output_format: str, gt_dir) -> tuple[Path | Non
 
 def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True, overwrite: bool = False,
              output_format: OutputFormat = "tree", gt_dir: str | os.PathLike | None = None,
-             intermediates: bool = False) -> Path:
+             intermediates: bool = False, say: Callable[[str], None] | None = None) -> Path:
     """Render and write a synthetic sequence into ``out_dir``; returns ``out_dir`` as a Path.
 
     output_format ``tree``: the SCARED tree of ``cfg.layout`` with all GT. ``video``: only
@@ -349,8 +349,10 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
     (``recon.synth.intermediates``; read them with its ``load_pair``). Needs a tree.
 
     Everything is written into temporary folders next to the destinations that are renamed at
-    the end, so an interrupted run leaves nothing half-written. An existing non-empty
-    destination is an error unless ``overwrite``.
+    the end, so an interrupted run leaves nothing half-written. A destination is claimed by the
+    overwrite policy (``recon.lock.claim_output``): an earlier ``recon synth`` output is replaced,
+    any other non-empty folder is an error unless ``overwrite``; ``say`` gets one line for each
+    folder ``overwrite`` replaced. Each folder gets the ``.recon-output`` marker.
     """
     from recon.geometry import invert_transform_np
     from recon.synth.writer import WRITERS, ClipWriter
@@ -362,12 +364,13 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
         raise ReconError("--intermediates: needs the GT tree; use --format tree, or --gt-dir DIR with --format video")
     dests = [d for d in (video_dir, tree_dir) if d is not None]
     for d in dests:
-        _prepare_destination(d, overwrite)
+        _claim(d, out_dir, overwrite)  # refused before anything is written
     locks = [output_lock(d, "recon synth") for d in dests]  # one writer per destination
     tmps: dict[Path, Path] = {}
     try:
         for lock in locks:
             lock.acquire()
+        claims = {d: _claim(d, out_dir, overwrite) for d in dests}  # again, locked
         for d in dests:
             d.parent.mkdir(parents=True, exist_ok=True)
             tmps[d] = Path(tempfile.mkdtemp(prefix=f".{d.name}.tmp-", dir=d.parent))
@@ -402,7 +405,10 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
             _write_tree_files(tmps[tree_dir], cfg, synthetic, stats, WRITERS[cfg.layout].needs_right_view,
                               pairs.summary() if pairs is not None else None)
         for d in dests:
+            claims[d].mark(output_entries(tmps[d]), into=tmps[d])  # the folder about to replace d
             _move_into_place(tmps[d], d)
+            if say is not None and claims[d].notice():
+                say(claims[d].notice())
     finally:
         for tmp in tmps.values():
             if tmp.exists():
