@@ -45,10 +45,12 @@ import numpy as np
 from pipelines.run_plan import MM
 from recon import metrics as M
 from recon.data.scared import open_split
+from recon.data.video import VIDEO_SUFFIXES
 from recon.errors import ReconError
 from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, SNIPPET_TRACK_LENGTH, DepthEvaluator,
                               DepthProtocol, PoseEvalResult, SurfaceEvalResult, pose_metrics, surface_metrics)
 from recon.io import save_npz_atomic
+from recon.lock import read_marker
 from recon.plots import draw_trajectories, write_png
 from recon.progress import progress_bar
 from recon.stats import ci95, paired_tests
@@ -65,6 +67,8 @@ POINTCLOUD_JSON_KEYS = ("mode", *M.POINTCLOUD_METRICS, "n_frames", "n_frames_tot
 POINTCLOUD_PER_FRAME_KEYS = ("frame", *M.POINTCLOUD_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
 MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "settings")
 
+GT_FORMATS = ("GT depth in mm: a .npy stack (N, H, W), an .npz with key 'data' (`recon export-gt`, the reference's "
+              "gt_depths.npz) or a sequence with GT depth (scared/d1k1, synthetic/NAME, a SCARED folder)")
 PRED_DEPTH_KEYS = ("depth", "disp", "data", "arr_0")
 GT_DEPTH_KEYS = ("data", "arr_0")
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb")
@@ -281,9 +285,14 @@ def load_gt_depth(spec: str | Path, data_root: str | None = None, undistort: boo
     the raw maps, as the reference evaluates)."""
     path = Path(spec)
     if path.is_file():
+        if path.suffix.lower() in VIDEO_SUFFIXES:
+            raise ReconError(f"--gt {path}: a video holds no depth ground truth; pass {GT_FORMATS}")
         if path.suffix not in (".npy", ".npz"):
-            raise ReconError(f"{path}: unsupported GT file; pass a .npy stack, an .npz with key 'data' or a sequence")
+            raise ReconError(f"--gt {path}: unsupported GT file ({path.suffix or 'no suffix'}); pass {GT_FORMATS}")
         return GroundTruthDepth(_as_stack(_load_array(path, GT_DEPTH_KEYS)[0], path, "GT depth"), None, str(path))
+    marker = read_marker(path) if path.is_dir() else None
+    if marker is not None and marker[0] != "recon synth":
+        raise ReconError(f"--gt {path}: the output of {marker[0]} (predictions), not ground truth; pass {GT_FORMATS}")
     seq = _open_sequence(str(spec), data_root, undistort)
     if not seq.has_depth:
         raise ReconError(f"{spec}: sequence has no GT depth; evaluate on a sequence with ground truth")
@@ -314,7 +323,23 @@ def _evaluate_depth_stack(pred: PredictedDepth, gt: GroundTruthDepth, protocol: 
     ev = DepthEvaluator(protocol, pred.kind, label)
     for i, p, g in _pairs(pred, gt):
         ev.add(i, p, g)
+    if not ev.n_frames:
+        raise _nothing_evaluated(ev.warnings, ev.n_added, pred.source, gt.source, protocol)
     return ev
+
+
+def _nothing_evaluated(warnings: list[dict], n: int, pred: str, gt: str, protocol: DepthProtocol) -> ReconError:
+    """The one-line error when none of the ``n`` paired frames could be evaluated, naming the file
+    at fault: the GT when no frame has a valid GT pixel, else the prediction."""
+    lo, hi = protocol.min_depth, protocol.max_depth
+    kinds = {w["kind"] for w in warnings} - {"nonfinite_pred"}
+    if kinds == {"no_valid_gt"}:
+        return ReconError(f"--gt {gt}: no valid GT pixel in any of its {n} paired frames (valid: depth in ({lo:g}, "
+                          f"{hi:g}) mm; 0 / NaN = unknown); check that it holds depth in mm, or --min-depth / --max-depth")
+    first = next((w["message"] for w in warnings if w["kind"] != "nonfinite_pred"), None)
+    return ReconError(f"--pred {pred}: none of its {n} frames could be evaluated against {gt}"
+                      + (f" (first: {first})" if first else "") + "; check that it holds depth (or pass --disp / "
+                      "--scaled-disp) and the prediction covers the GT")
 
 
 def evaluate_depth(cfg: DepthEvalConfig) -> dict:
@@ -381,7 +406,11 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
     V.non_negative("--crop-margin", cfg.crop_margin)
     if _is_surface_file(cfg.pred) or _is_surface_file(cfg.gt):
         if not (_is_surface_file(cfg.pred) and _is_surface_file(cfg.gt)):
-            raise ReconError(f"{cfg.pred} / {cfg.gt}: surface mode needs mesh / point cloud files for both --pred and --gt")
+            flag, other = ("--pred", cfg.pred) if not _is_surface_file(cfg.pred) else ("--gt", cfg.gt)
+            inside = [Path(other) / n for n in ("mesh.ply", "points.ply", "gt_mesh.ply") if (Path(other) / n).is_file()]
+            hint = f" such as {inside[0]}" if inside else ""
+            raise ReconError(f"{flag} {other}: surface mode (the other input is a mesh / point cloud) needs a mesh or "
+                             f"point cloud file ({', '.join(MESH_SUFFIXES)}) here too{hint}")
         r = surface_metrics(cfg.pred, cfg.gt, tau=cfg.tau, n_samples=cfg.samples, seed=cfg.seed,
                             crop_margin=cfg.crop_margin)
         return {"mode": "mesh", **r.to_dict(), "settings": asdict(cfg)}
@@ -418,8 +447,7 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
         rows.append({"frame": i, **m, "scale": f.scale, "n_valid": f.n_valid, "n_excluded": f.n_excluded,
                      "n_nonfinite": f.n_nonfinite_input})
     if not rows:
-        raise ReconError(f"{cfg.pred}: no frame could be evaluated (no valid GT/prediction pixel in any frame); "
-                         "check --min-depth/--max-depth and the GT units (mm)")
+        raise _nothing_evaluated(ev.warnings, ev.n_added, pred.source, gt.source, protocol)
     summary = {k: {"mean": float(np.mean([r[k] for r in rows])), "ci95": list(ci95([r[k] for r in rows]))}
                for k in M.POINTCLOUD_METRICS}
     return {"mode": "depth", **summary, "n_frames": len(rows), "n_frames_total": ev.n_added,

@@ -50,6 +50,7 @@ import numpy as np
 from recon import metrics as M
 from recon.errors import ReconError
 from recon.metrics import DEPTH_METRICS, DepthProtocol
+from recon.pointcloud import check_ply_complete
 from recon.stats import ci95
 from recon.trajectory import motions_from_trajectory, trajectory_from_motions
 
@@ -322,7 +323,12 @@ def load_surface(obj, what: str = "surface") -> _Surface:
     if isinstance(obj, (str, Path)):
         path = Path(obj)
         if not path.is_file():
-            raise ReconError(f"{path}: {what} not found")
+            raise ReconError(f"{path}: {what} not found" + ("; pass a mesh or point cloud file, not a folder"
+                                                             if path.is_dir() else ""))
+        if path.stat().st_size == 0:
+            raise ReconError(f"{path}: {what} is an empty file (0 bytes); pass a .ply/.obj mesh or point cloud")
+        if path.suffix.lower() == ".ply":
+            check_ply_complete(path)  # trimesh reads a cut ASCII PLY as a smaller surface without a word
         try:
             obj = trimesh.load(str(path), process=False)
         except Exception as exc:  # trimesh raises many types on bad files

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.errors import ReconError
 from recon.geometry import DEPTH_CAP_MM, backproject_np, transform_points_np
 from recon.io import write_atomic
 
@@ -211,3 +212,98 @@ def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None 
                 f.write(face_rec.tobytes())
 
     return write_atomic(path, _write)
+
+
+# --------------------------------------------------------------------------- reading PLY headers
+PLY_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+                  "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PLURAL = {"vertex": "vertices", "face": "faces", "edge": "edges"}
+
+
+@dataclass(frozen=True)
+class PlyElement:
+    """One ``element NAME COUNT`` of a PLY header; properties: ``("x", "float")`` for a scalar,
+    ``("vertex_indices", "uchar", "int")`` for a list (count type, item type)."""
+
+    name: str
+    count: int
+    properties: tuple[tuple[str, ...], ...]
+
+
+def read_ply_header(path: str | Path) -> tuple[str, list[PlyElement], int]:
+    """(format, elements, header length in bytes) of the PLY file ``path``; ReconError naming it
+    when it has no complete PLY header."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise ReconError(f"{path}: not a PLY file (no 'ply' ... 'end_header' header); pass a .ply/.obj mesh or point cloud")
+    nl = head.find(b"\n", end)
+    length = len(head) if nl < 0 else nl + 1
+    fmt, elements = "", []
+    for line in head[:end].decode("ascii", errors="replace").splitlines():
+        words = line.split()
+        if not words:
+            continue
+        try:
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                elements.append(PlyElement(words[1], int(words[2]), ()))
+            elif words[0] == "property" and elements:
+                prop = (words[4], words[2], words[3]) if words[1] == "list" else (words[2], words[1])
+                last = elements[-1]
+                elements[-1] = PlyElement(last.name, last.count, (*last.properties, prop))
+        except (IndexError, ValueError):
+            raise ReconError(f"{path}: malformed PLY header line {line!r}; re-export the file") from None
+    return fmt, elements, length
+
+
+def _row_bytes(el: PlyElement, data: bytes, offset: int) -> int | None:
+    """Bytes per row of a binary element: fixed-size properties, or a single list whose rows all
+    hold the count the first row states (triangles); None when rows differ in size."""
+    scalars = [PLY_TYPE_BYTES.get(p[1], 0) for p in el.properties if len(p) == 2]
+    lists = [p for p in el.properties if len(p) == 3]
+    if not lists:
+        return sum(scalars)
+    if len(lists) > 1 or el.properties[-1] not in lists or offset + sum(scalars) >= len(data):
+        return None
+    count_bytes, item_bytes = PLY_TYPE_BYTES.get(lists[0][1], 0), PLY_TYPE_BYTES.get(lists[0][2], 0)
+    if count_bytes != 1:
+        return None
+    n = data[offset + sum(scalars)]
+    row = sum(scalars) + 1 + n * item_bytes
+    counts = np.frombuffer(data, np.uint8, offset=offset + sum(scalars))[::row] if row else None
+    full = (len(data) - offset) // row if row else 0
+    return row if counts is not None and np.all(counts[:full] == n) else None
+
+
+def check_ply_complete(path: str | Path) -> None:
+    """ReconError naming ``path`` when a PLY file holds fewer vertices / faces than its header
+    declares (a truncated copy or download); nothing when it holds them all (or its rows cannot
+    be counted without parsing: binary lists of mixed lengths)."""
+    path = Path(path)
+    fmt, elements, offset = read_ply_header(path)
+    data = path.read_bytes()
+    if fmt == "ascii":
+        rows = len([ln for ln in data[offset:].splitlines() if ln.strip()])
+        for el in elements:
+            if rows < el.count:
+                _truncated(path, el, rows)
+            rows -= el.count
+        return
+    for el in elements:
+        row = _row_bytes(el, data, offset)
+        if row is None:
+            return
+        held = (len(data) - offset) // row if row else el.count
+        if held < el.count:
+            _truncated(path, el, held)
+        offset += el.count * row
+
+
+def _truncated(path: Path, el: PlyElement, held: int) -> None:
+    name = _PLURAL.get(el.name, el.name + "s")
+    raise ReconError(f"{path}: truncated PLY: its header declares {el.count} {name} but the file holds {max(held, 0)}; "
+                     "copy or export the file again")

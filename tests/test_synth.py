@@ -232,7 +232,7 @@ def test_download_layout(seqs):
     n, w, h = 5, 64, 48
     dl = _gen(seqs["root"], "download", lighting="severe", frames=n, width=w, height=h, layout="scared-download")
     ex = _gen(seqs["root"], "extracted", lighting="severe", frames=n, width=w, height=h)
-    assert {p.name for p in dl.iterdir()} == {"data", "endoscope_calibration.yaml", "gt_mesh.ply", "sequence.json"}
+    assert {p.name for p in dl.iterdir()} == {".recon-output", "data", "endoscope_calibration.yaml", "gt_mesh.ply", "sequence.json"}
     frames, _ = _read_video(dl / "data" / "rgb.mp4")
     assert len(frames) == n and frames[0].shape == (2 * h, w, 3)
     for i, frame in enumerate(frames):

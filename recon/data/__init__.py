@@ -26,6 +26,7 @@ import re
 from pathlib import Path
 
 from recon.errors import ReconError
+from recon.lock import read_marker
 
 SPEC_PREFIXES = ("scared", "hamlyn", "synthetic")
 _SCARED_SHORT = re.compile(r"^d(?:ataset)?_?(\d+)k(?:eyframe)?_?(\d+)$", re.IGNORECASE)
@@ -159,9 +160,20 @@ def detect_layout(folder: str | os.PathLike) -> str:
         return "folder"
     if _single_video(folder) is not None:
         return "video"
-    raise ReconError(
-        f"{folder}: empty folder (no images, no video and no known layout); expected images (*.png, *.jpg) "
-        "with an intrinsics file, a video file, or a SCARED/Hamlyn sequence (see data/README.md)")
+    raise ReconError(f"{folder}: {_what_folder_holds(folder)}; expected images (*.png, *.jpg) with an "
+                     "intrinsics file, a video file, or a SCARED/Hamlyn sequence (see data/README.md)")
+
+
+def _what_folder_holds(folder: Path) -> str:
+    """Why ``folder`` is no sequence, in words: empty, another recon command's output, or what it holds."""
+    marker = read_marker(folder)
+    if marker is not None:
+        return f"the output of {marker[0]}, not a sequence"
+    names = sorted(p.name for p in folder.iterdir() if not p.name.startswith("."))
+    if not names:
+        return "empty folder"
+    shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+    return f"no images, no video and no known layout (it holds {shown})"
 
 
 def _override_intrinsics(seq, intrinsics) -> None:
