@@ -86,6 +86,7 @@ class DepthEvalConfig:
     compare: str | None = None  # a second prediction (same pred_kind) for paired tests
     data_root: str | None = None  # root for sequence specs
     undistort: bool = True  # a sequence GT undistorted like recon's inputs (False: raw, as the reference)
+    progress: bool = True  # a progress bar over the frames (on a terminal)
 
     @property
     def protocol(self) -> DepthProtocol:
@@ -122,6 +123,7 @@ class PointCloudEvalConfig:
     stride: int = 1  # depth mode: use every stride-th pixel (both clouds) for speed; 1 = all
     data_root: str | None = None
     undistort: bool = True  # a sequence GT undistorted like recon's inputs (False: raw, as the reference)
+    progress: bool = True  # a progress bar over the frames (on a terminal)
 
     @property
     def protocol(self) -> DepthProtocol:
@@ -319,9 +321,10 @@ def _pairs(pred: PredictedDepth, gt: GroundTruthDepth, progress: bool = True) ->
 
 
 # --------------------------------------------------------------------------- depth
-def _evaluate_depth_stack(pred: PredictedDepth, gt: GroundTruthDepth, protocol: DepthProtocol, label: str) -> DepthEvaluator:
+def _evaluate_depth_stack(pred: PredictedDepth, gt: GroundTruthDepth, protocol: DepthProtocol, label: str,
+                          progress: bool = True) -> DepthEvaluator:
     ev = DepthEvaluator(protocol, pred.kind, label)
-    for i, p, g in _pairs(pred, gt):
+    for i, p, g in _pairs(pred, gt, progress):
         ev.add(i, p, g)
     if not ev.n_frames:
         raise _nothing_evaluated(ev.warnings, ev.n_added, pred.source, gt.source, protocol)
@@ -358,10 +361,10 @@ def evaluate_depth(cfg: DepthEvalConfig) -> dict:
     """
     protocol = cfg.protocol
     gt = load_gt_depth(cfg.gt, cfg.data_root, cfg.undistort)
-    ev = _evaluate_depth_stack(load_pred_depth(cfg.pred, cfg.pred_kind), gt, protocol, "pred")
+    ev = _evaluate_depth_stack(load_pred_depth(cfg.pred, cfg.pred_kind), gt, protocol, "pred", cfg.progress)
     result = {**ev.result().to_dict(), "compare": None, "settings": asdict(cfg)}
     if cfg.compare:
-        ev2 = _evaluate_depth_stack(load_pred_depth(cfg.compare, cfg.pred_kind), gt, protocol, "compare")
+        ev2 = _evaluate_depth_stack(load_pred_depth(cfg.compare, cfg.pred_kind), gt, protocol, "compare", cfg.progress)
         result["warnings"] += ev2.warnings
         result["compare"] = _compare(result["per_frame"], [r.to_dict() for r in ev2.rows], M.DEPTH_METRICS, cfg.compare)
     return result
@@ -431,7 +434,7 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
         K = Intrinsics.scared_normalised(W, H).K
     ev = DepthEvaluator(protocol, pred.kind, "pred")
     rows = []
-    for i, p, g in _pairs(pred, gt):
+    for i, p, g in _pairs(pred, gt, cfg.progress):
         if g.shape != (H, W):
             raise ReconError(f"{cfg.gt}: GT frame {i} is {g.shape[1]}x{g.shape[0]}, frame 0 is {W}x{H}; "
                              "all GT frames must share one resolution")

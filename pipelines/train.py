@@ -55,7 +55,6 @@ import json
 import math
 import os
 import random
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field

@@ -33,6 +33,7 @@ Exit status 2 on unusable input (different frame counts, unreadable files, no ev
 def add_arguments(parser) -> None:
     import argparse
 
+    from recon.commands.info import add_progress_argument
     from recon.metrics import DepthProtocol
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
@@ -52,6 +53,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--compare", metavar="P2", help="second prediction (same kind): paired t-test and Wilcoxon p-values per metric")
     parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
+    add_progress_argument(parser)
     parser.add_argument("--no-undistort", dest="undistort", action="store_false",
                         help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
                              "calibration has distortion coefficients, as recon predict / run undistort their frames")
@@ -72,7 +74,7 @@ def run(args) -> int:
         writable_file("--json", args.json)
     cfg = DepthEvalConfig(pred=args.pred, gt=args.gt, min_depth=args.min_depth, max_depth=args.max_depth,
                           median_scaling=not args.no_median_scaling, pred_kind=pred_kind(args), compare=args.compare,
-                          data_root=args.data_root, undistort=args.undistort)
+                          data_root=args.data_root, undistort=args.undistort, progress=args.progress)
     result = evaluate_depth(cfg)
     if args.json:
         write_json_atomic(args.json, result)

@@ -34,6 +34,7 @@ Exit status 2 on unusable input (unreadable or empty clouds, no GT inside the cr
 def add_arguments(parser) -> None:
     import argparse
 
+    from recon.commands.info import add_progress_argument
     from recon.evaluation import DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES
     from recon.metrics import DepthProtocol
 
@@ -63,6 +64,7 @@ def add_arguments(parser) -> None:
     crop.add_argument("--no-crop", action="store_true", help="surface mode: use all of the GT")
     parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
+    add_progress_argument(parser)
     parser.add_argument("--no-undistort", dest="undistort", action="store_false",
                         help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
                              "calibration has distortion coefficients, as recon predict / run undistort their frames")
@@ -85,7 +87,8 @@ def run(args) -> int:
                                max_depth=args.max_depth, median_scaling=not args.no_median_scaling,
                                pred_kind=pred_kind(args), intrinsics=args.intrinsics, samples=args.samples,
                                seed=args.seed, crop_margin=None if args.no_crop else args.crop_margin,
-                               stride=args.stride, data_root=args.data_root, undistort=args.undistort)
+                               stride=args.stride, data_root=args.data_root, undistort=args.undistort,
+                               progress=args.progress)
     r = evaluate_pointcloud(cfg)
     if args.json:
         write_json_atomic(args.json, r)

@@ -23,6 +23,7 @@ DESCRIPTION = (
 def add_arguments(parser) -> None:
     import argparse
 
+    from recon.commands.info import add_progress_argument
     from recon.trajectory import NOMINAL_FPS
 
     which = parser.add_mutually_exclusive_group(required=True)
@@ -36,6 +37,7 @@ def add_arguments(parser) -> None:
                         help=f"frame rate of the TUM timestamps (default: the sequence's own: a video's, a synthetic "
                              f"tree's, else {NOMINAL_FPS:g}; the clock recon run uses)")
     parser.add_argument("--data-root", help="data root for sequence specs and split folders (default $RECON_DATA, else ./data)")
+    add_progress_argument(parser)
     parser.add_argument("--no-undistort", dest="undistort", action="store_false", default=argparse.SUPPRESS,
                         help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
                              "calibration has distortion coefficients, as recon predict / run undistort their frames")
@@ -45,7 +47,7 @@ def run(args) -> int:
     from pipelines.evaluate import export_gt
 
     r = export_gt(args.sequence, args.out, poses=args.poses, fps=args.fps, data_root=args.data_root,
-                  split=args.split, undistort=getattr(args, "undistort", True))
+                  split=args.split, undistort=getattr(args, "undistort", True), progress=args.progress)
     for notice in r["notices"]:
         print(f"NOTICE: {notice}", file=sys.stderr)
     what = f"{r['lines']} split lines" if r["lines"] is not None else f"{r['frames']} frames"

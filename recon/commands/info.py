@@ -26,6 +26,12 @@ def add_input_arguments(parser) -> None:
                              "(by default they are undistorted)")
 
 
+def add_progress_argument(parser) -> None:
+    """--no-progress (dest ``progress``), for the commands whose progress bar is not a config field."""
+    parser.add_argument("--no-progress", dest="progress", action="store_false",
+                        help="hide the progress bar (drawn only when stderr is a terminal)")
+
+
 def add_arguments(parser) -> None:
     from pipelines.view_options import StereoInputConfig  # the flags recon run has, declared once
     from recon.cliargs import add_config_arguments
@@ -38,6 +44,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     parser.add_argument("--check", action="store_true",
                         help="read and validate every frame (and GT depth/pose) instead of only the first")
+    add_progress_argument(parser)
 
 
 def check_sequence(seq, progress: bool = True) -> dict:
@@ -58,7 +65,6 @@ def check_sequence(seq, progress: bool = True) -> dict:
 
 def run(args) -> int:
     import json
-    import sys
 
     from pipelines.view_options import StereoInputConfig
     from recon.cliargs import config_from_args
@@ -69,7 +75,7 @@ def run(args) -> int:
                         **stereo.kwargs())
     summary = seq.summary()
     if args.check:
-        summary["check"] = check_sequence(seq, progress=sys.stderr.isatty())
+        summary["check"] = check_sequence(seq, progress=args.progress)
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0

@@ -71,7 +71,10 @@ def run(args) -> int:
                       seed=args.seed, layout=args.layout, fov=getattr(args, "fov", "none")).validate()
     start = time.perf_counter()
     overwrite = config_from_args(OutputOptions, args).overwrite
-    say = lambda notice: print(f"NOTICE: {notice}", file=sys.stderr)  # noqa: E731  (what --overwrite replaced)
+
+    def say(notice: str) -> None:  # what --overwrite replaced
+        print(f"NOTICE: {notice}", file=sys.stderr)
+
     out = generate(cfg, args.out, progress=not args.no_progress, overwrite=overwrite, output_format=args.output_format,
                    gt_dir=args.gt_dir, intermediates=getattr(args, "intermediates", False), say=say)
     what = f"{cfg.frames} frames {width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}"
