@@ -53,6 +53,7 @@ from recon.io import save_npz_atomic
 from recon.lock import read_marker
 from recon.plots import draw_trajectories, write_png
 from recon.progress import progress_bar
+from recon.validate import writable_file
 from recon.stats import ci95, paired_tests
 from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_poses, motions_from_trajectory,
                               read_trajectory, sequence_timestamps, write_tum)
@@ -69,6 +70,8 @@ MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "setting
 
 GT_FORMATS = ("GT depth in mm: a .npy stack (N, H, W), an .npz with key 'data' (`recon export-gt`, the reference's "
               "gt_depths.npz) or a sequence with GT depth (scared/d1k1, synthetic/NAME, a SCARED folder)")
+POSE_GT_FORMATS = ("GT poses: a TUM or KITTI file, a .npy/.npz (N, 4, 4) array (`recon export-gt --poses`) or a "
+                   "sequence with GT poses (scared/d1k1, synthetic/NAME, a SCARED folder)")
 PRED_DEPTH_KEYS = ("depth", "disp", "data", "arr_0")
 GT_DEPTH_KEYS = ("data", "arr_0")
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb")
@@ -134,6 +137,8 @@ class PointCloudEvalConfig:
 def _load_array(path: Path, keys: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray | None]:
     """A .npy array (memory-mapped), or the first of ``keys`` in an .npz with its ``frames``
     entry (None if absent); ReconError if unreadable."""
+    if path.is_file() and path.stat().st_size == 0:
+        raise ReconError(f"{path}: empty file (0 bytes); pass the array file itself, written completely")
     try:
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
@@ -232,7 +237,9 @@ def load_pred_depth(path: str | Path, pred_kind: str = "depth") -> PredictedDept
             raise ReconError(f"{path}: no depth.npy, depth.npz or depth/ in folder; pass a `recon predict`/`recon run` output")
     elif path.is_file():
         if path.suffix not in (".npy", ".npz"):
-            raise ReconError(f"{path}: unsupported prediction file; pass a .npy/.npz stack (N, H, W) or an output folder")
+            mesh = "; a mesh / point cloud is evaluated by `recon eval-pointcloud`" if _is_surface_file(str(path)) else ""
+            raise ReconError(f"{path}: unsupported prediction file; pass a .npy/.npz stack (N, H, W) or an output "
+                             f"folder{mesh}")
         a, frames = _load_array(path, PRED_DEPTH_KEYS)
         stack = _as_stack(a, path, "prediction")
     else:
@@ -281,20 +288,28 @@ class _SeqDepth:
         return self.seq.gt_depth(i)
 
 
+def refuse_non_gt(path: Path, what: str, formats: str) -> None:
+    """ReconError for a ``--gt`` that cannot hold ground truth: a video, or a folder (or a file in
+    one) that another recon command wrote (``recon.lock`` marker; ``recon synth`` trees hold GT)."""
+    if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+        raise ReconError(f"--gt {path}: a video holds no {what} ground truth; pass {formats}")
+    folder = path if path.is_dir() else path.parent
+    marker = read_marker(folder)
+    if marker is not None and marker[0] != "recon synth" and (folder == path or path.name in marker[1]):
+        where = f"the output of {marker[0]}" if folder == path else f"in the output of {marker[0]}"
+        raise ReconError(f"--gt {path}: {where} (estimates), not ground truth; pass {formats}")
+
+
 def load_gt_depth(spec: str | Path, data_root: str | None = None, undistort: bool = True) -> GroundTruthDepth:
     """GT depth from a .npy stack, an .npz (key ``data`` or ``arr_0``) or a sequence spec / folder
     (``undistort``: as recon's predictions are made when the calibration has distortion; False:
     the raw maps, as the reference evaluates)."""
     path = Path(spec)
+    refuse_non_gt(path, "depth", GT_FORMATS)
     if path.is_file():
-        if path.suffix.lower() in VIDEO_SUFFIXES:
-            raise ReconError(f"--gt {path}: a video holds no depth ground truth; pass {GT_FORMATS}")
         if path.suffix not in (".npy", ".npz"):
             raise ReconError(f"--gt {path}: unsupported GT file ({path.suffix or 'no suffix'}); pass {GT_FORMATS}")
         return GroundTruthDepth(_as_stack(_load_array(path, GT_DEPTH_KEYS)[0], path, "GT depth"), None, str(path))
-    marker = read_marker(path) if path.is_dir() else None
-    if marker is not None and marker[0] != "recon synth":
-        raise ReconError(f"--gt {path}: the output of {marker[0]} (predictions), not ground truth; pass {GT_FORMATS}")
     seq = _open_sequence(str(spec), data_root, undistort)
     if not seq.has_depth:
         raise ReconError(f"{spec}: sequence has no GT depth; evaluate on a sequence with ground truth")
@@ -547,6 +562,7 @@ def evaluate_pose(cfg: PoseEvalConfig) -> dict:
     if cfg.plot:
         V.writable_file("--plot", cfg.plot, (".png", ".jpg", ".jpeg"), example="trajectory.png")
     pred = load_trajectory(cfg.pred, cfg.relative, cfg.data_root, cfg.fps)
+    refuse_non_gt(Path(cfg.gt), "pose", POSE_GT_FORMATS)
     gt = load_trajectory(cfg.gt, cfg.gt_relative, cfg.data_root, cfg.fps)
     P, G, info = pair_trajectories(pred, gt, cfg.t_max_diff)
     if len(G) < 3:
@@ -677,9 +693,7 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
 
     if (sequence is None) == (split is None):
         raise ReconError("export-gt: pass exactly one of --sequence SPEC and --split FILE")
-    out = Path(out)
-    if out.suffix != ".npz":
-        raise ReconError(f"{out}: output must be an .npz file")
+    out = writable_file("--out", out, (".npz",), example="gt_depths.npz")  # before anything is read
     r = _export_sequence(sequence, data_root, poses, fps, progress, undistort) if split is None else \
         _export_split(split, data_root, poses, progress, undistort)
     pose_path = tum_path = None

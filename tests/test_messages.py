@@ -42,7 +42,7 @@ def _error(capfd, args: list[str]) -> str:
 def test_a_run_folder_as_gt_says_it_holds_predictions(files, capfd):
     run = files["run"]
     line = _error(capfd, ["eval-depth", "--pred", str(run), "--gt", str(run)])
-    assert f"--gt {run}: the output of recon run (predictions), not ground truth" in line
+    assert f"--gt {run}: the output of recon run (estimates), not ground truth" in line
     assert "empty folder" not in line and ".npy" in line
 
 
@@ -193,3 +193,42 @@ def test_recon_run_passes_no_progress_to_the_demo_sequence(tmp_path, monkeypatch
     with pytest.raises(SystemExit):
         main(["run", "--data-root", str(tmp_path)])
     assert seen == [False, True]
+
+
+# ----------------------------------------------------------------------------- found by trying the commands
+def test_a_run_folder_as_pose_gt_is_refused(files, capfd):
+    run = files["run"]  # read before as its own GT: a perfect score of the run against itself
+    line = _error(capfd, ["eval-pose", "--pred", str(run), "--gt", str(run)])
+    assert f"--gt {run}: the output of recon run (estimates), not ground truth" in line and "TUM" in line
+    line = _error(capfd, ["eval-depth", "--pred", str(run), "--gt", str(run / "depth.npz")])
+    assert f"--gt {run / 'depth.npz'}: in the output of recon run (estimates), not ground truth" in line
+
+
+def test_a_user_file_inside_a_run_folder_is_still_gt(files, tmp_path, capfd):
+    from pipelines.evaluate import GT_FORMATS, refuse_non_gt
+
+    mine = files["run"] / "my_gt.npz"  # not among the files the run wrote
+    refuse_non_gt(mine, "depth", GT_FORMATS)
+
+
+def test_a_video_as_pose_gt_says_a_video_holds_no_poses(files, capfd):
+    line = _error(capfd, ["eval-pose", "--pred", str(files["run"]), "--gt", str(files["video"])])
+    assert f"--gt {files['video']}: a video holds no pose ground truth" in line
+
+
+def test_an_empty_array_file_is_called_empty(files, tmp_path, capfd):
+    empty = tmp_path / "pred.npy"
+    empty.write_bytes(b"")
+    line = _error(capfd, ["eval-depth", "--pred", str(empty), "--gt", str(files["seq"])])
+    assert f"{empty}: empty file (0 bytes)" in line
+
+
+def test_a_mesh_as_depth_prediction_points_to_eval_pointcloud(files, capfd):
+    line = _error(capfd, ["eval-depth", "--pred", str(files["run"] / "mesh.ply"), "--gt", str(files["seq"])])
+    assert "unsupported prediction file" in line and "recon eval-pointcloud" in line
+
+
+def test_export_gt_into_a_folder_names_a_file_to_use_before_reading(files, tmp_path, capfd):
+    line = _error(capfd, ["export-gt", "--sequence", str(files["seq"]), "--out", str(tmp_path)])
+    assert f"--out {tmp_path}: is a folder; pass a file path such as {tmp_path / 'gt_depths.npz'}" in line
+    assert list(tmp_path.iterdir()) == []

@@ -171,7 +171,7 @@ def _what_folder_holds(folder: Path) -> str:
         return f"the output of {marker[0]}, not a sequence"
     names = sorted(p.name for p in folder.iterdir() if not p.name.startswith("."))
     if not names:
-        return "empty folder"
+        return "empty folder (no images, no video and no known layout)"
     shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
     return f"no images, no video and no known layout (it holds {shown})"
 
