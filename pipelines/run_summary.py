@@ -223,7 +223,9 @@ class RunSummary:
 
     def settings_dict(self) -> dict:
         """The settings as ``config.yaml`` and ``summary.json`` store them (``paths_for_file``)."""
-        return paths_for_file(to_dict(self.settings), self.folder)
+        settings = paths_for_file(to_dict(self.settings), self.folder)
+        settings.pop("overwrite", None)  # a permission for that run, not a setting to replay with --config
+        return settings
 
     def to_dict(self) -> dict:
         block = {"units": {"name": self.units.name, "description": self.units.description,
