@@ -30,7 +30,9 @@ sequence's frame-rate clock is used only when the lengths differ; otherwise the 
 be equal and poses pair by index.
 
 Outputs: ``DEPTH_JSON_KEYS``, ``POSE_JSON_KEYS``, ``POINTCLOUD_JSON_KEYS`` and
-``MESH_JSON_KEYS`` (documented again in each command's ``--help``).
+``MESH_JSON_KEYS`` (documented again in each command's ``--help``). Each result holds a
+``units`` block mapping its metrics to their units (``recon.metrics.METRIC_UNITS``: lengths in
+mm, the GT's unit; ``ate_sim3_m`` in metres as evo prints it); the tables print a unit column.
 """
 
 from __future__ import annotations
@@ -46,8 +48,9 @@ from pipelines.run_plan import MM
 from recon import metrics as M
 from recon.data.scared import open_split
 from recon.errors import ReconError
-from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, SNIPPET_TRACK_LENGTH, DepthEvaluator,
-                              DepthProtocol, PoseEvalResult, SurfaceEvalResult, pose_metrics, surface_metrics)
+from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, POINTCLOUD_UNITS,
+                              SNIPPET_TRACK_LENGTH, DepthEvaluator, DepthProtocol, PoseEvalResult, SurfaceEvalResult,
+                              pose_metrics, surface_metrics)
 from recon.io import save_npz_atomic
 from recon.plots import draw_trajectories, write_png
 from recon.progress import progress_bar
@@ -56,14 +59,14 @@ from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_p
                               read_trajectory, sequence_timestamps, write_tum)
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
-                   "warnings", "protocol", "compare", "settings")
+                   "warnings", "protocol", "units", "compare", "settings")
 DEPTH_PER_FRAME_KEYS = ("frame", *M.DEPTH_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
-POSE_JSON_KEYS = (*(f.name for f in fields(PoseEvalResult)), "association", "plot", "settings")
+POSE_JSON_KEYS = (*(f.name for f in fields(PoseEvalResult)), "units", "association", "plot", "settings")
 POSE_PER_SNIPPET_KEYS = ("start", "n_positions", "ate", "re", "scale")
 POINTCLOUD_JSON_KEYS = ("mode", *M.POINTCLOUD_METRICS, "n_frames", "n_frames_total", "n_frames_excluded",
-                        "per_frame", "warnings", "protocol", "settings")
+                        "per_frame", "warnings", "protocol", "units", "settings")
 POINTCLOUD_PER_FRAME_KEYS = ("frame", *M.POINTCLOUD_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
-MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "settings")
+MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "units", "settings")
 
 PRED_DEPTH_KEYS = ("depth", "disp", "data", "arr_0")
 GT_DEPTH_KEYS = ("data", "arr_0")
@@ -424,7 +427,8 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
                for k in M.POINTCLOUD_METRICS}
     return {"mode": "depth", **summary, "n_frames": len(rows), "n_frames_total": ev.n_added,
             "n_frames_excluded": ev.n_added - len(rows), "per_frame": rows, "warnings": ev.warnings,
-            "protocol": {**asdict(protocol), "pred_kind": pred.kind}, "settings": {**asdict(cfg), "K": K.tolist()}}
+            "protocol": {**asdict(protocol), "pred_kind": pred.kind}, "units": dict(POINTCLOUD_UNITS),
+            "settings": {**asdict(cfg), "K": K.tolist()}}
 
 
 # --------------------------------------------------------------------------- pose
@@ -669,13 +673,15 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
 
 # --------------------------------------------------------------------------- text output
 def markdown_table(result: dict, keys, title: str = "") -> str:
-    """Markdown table of ``{"mean", "ci95"}`` entries (and the compare block if present)."""
-    head = "| metric | mean | 95% CI |" + (" compare mean | t-test p | Wilcoxon p |" if result.get("compare") else "")
-    sep = "|---|---|---|" + ("---|---|---|" if result.get("compare") else "")
+    """Markdown table of ``{"mean", "ci95"}`` entries with their unit (``result["units"]``) and the
+    compare block if present."""
+    head = "| metric | unit | mean | 95% CI |" + (" compare mean | t-test p | Wilcoxon p |" if result.get("compare") else "")
+    sep = "|---|---|---|---|" + ("---|---|---|" if result.get("compare") else "")
     lines = ([f"### {title}", ""] if title else []) + [head, sep]
+    units = result.get("units", {})
     for k in keys:
         v = result[k]
-        line = f"| {k} | {v['mean']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |"
+        line = f"| {k} | {units.get(k, '')} | {v['mean']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |"
         if result.get("compare"):
             c = result["compare"]["metrics"][k]
             line += f" {c['mean']:.4f} | {c['t_test_p']:.3g} | {c['wilcoxon_p']:.3g} |"

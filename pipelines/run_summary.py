@@ -23,6 +23,7 @@ from recon.data.rig import StereoInfo
 from recon.data.types import Intrinsics
 from recon.evaluation import DepthEvalResult, PoseEvalResult, SurfaceEvalResult
 from recon.fusion import Mesh
+from recon.metrics import metric_units
 from recon.checkpoints import weights_label
 from recon.provenance import Provenance, path_from
 from recon.quality import Quality
@@ -150,6 +151,7 @@ class MeshEvaluation:
         d = self.surface.to_dict()
         if self.completeness_seen is not None:
             d.update(completeness_seen=self.completeness_seen, recall_seen=self.recall_seen)
+            d["units"].update(metric_units(("completeness_seen", "recall_seen")))
         d["frame"] = self.frame
         return d
 

@@ -51,16 +51,25 @@ from recon import metrics as M
 from recon.errors import ReconError
 from recon.metrics import DEPTH_METRICS, DepthProtocol
 from recon.stats import ci95
-from recon.trajectory import motions_from_trajectory, trajectory_from_motions
+from recon.trajectory import MM_PER_M, motions_from_trajectory, trajectory_from_motions
 
 __all__ = ["DepthProtocol", "DepthRow", "DepthEvalResult", "DepthEvaluator", "MetricSummary", "median_ratio",
            "trajectory_from_motions", "motions_from_trajectory", "ate_snippet", "re_snippet", "PoseEvalResult",
            "pose_metrics", "SurfaceEvalResult", "surface_metrics", "load_surface", "DEFAULT_CROP_MARGIN_MM",
-           "DEFAULT_SURFACE_SAMPLES", "SNIPPET_TRACK_LENGTH"]
+           "DEFAULT_SURFACE_SAMPLES", "SNIPPET_TRACK_LENGTH", "DEPTH_UNITS", "POSE_UNITS", "SURFACE_UNITS",
+           "POINTCLOUD_UNITS"]
 
 SNIPPET_TRACK_LENGTH = 5  # the reference's track_length: 5 positions = 4 motions per full window
 DEFAULT_CROP_MARGIN_MM = 5.0
 DEFAULT_SURFACE_SAMPLES = 200_000
+# The ``units`` block of each result (``recon.metrics.METRIC_UNITS``): mm, or dimensionless.
+DEPTH_UNITS = M.metric_units((*DEPTH_METRICS, "scale", "min_depth", "max_depth"))
+POSE_UNITS = M.metric_units(("ate_sim3", "ate_sim3_m", "sim3_scale", "ate_snippet", "ate_snippet_std",
+                             "ate_snippet_ci95", "re_snippet", "re_snippet_std", "re_snippet_ci95", "ate_window_rmse",
+                             "rpe_trans", "rpe_rot", "ate", "re", "scale"))
+SURFACE_UNITS = M.metric_units(("accuracy", "completeness", "chamfer", "precision", "recall", "fscore", "tau",
+                                "crop_margin"))
+POINTCLOUD_UNITS = M.metric_units((*M.POINTCLOUD_METRICS, "scale", "min_depth", "max_depth", "tau"))
 
 
 # --------------------------------------------------------------------------- depth
@@ -113,7 +122,7 @@ class DepthEvalResult:
     def to_dict(self, per_frame: bool = True) -> dict:
         """``{abs_rel..a3: {"mean", "ci95"}, n_frames, n_frames_total, n_frames_excluded,
         per_frame: [row dicts] (omitted with per_frame=False), warnings, protocol: {min_depth,
-        max_depth, median_scaling, pred_kind}}``."""
+        max_depth, median_scaling, pred_kind}, units: DEPTH_UNITS}``."""
         out = {k: self.metrics[k].to_dict() for k in DEPTH_METRICS}
         out.update(n_frames=self.n_frames, n_frames_total=self.n_frames_total,
                    n_frames_excluded=self.n_frames_excluded)
@@ -121,6 +130,7 @@ class DepthEvalResult:
             out["per_frame"] = [r.to_dict() for r in self.per_frame]
         out["warnings"] = list(self.warnings)
         out["protocol"] = {**asdict(self.protocol), "pred_kind": self.pred_kind}
+        out["units"] = dict(DEPTH_UNITS)
         return out
 
 
@@ -240,7 +250,8 @@ def re_snippet(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray, track_l
 class PoseEvalResult:
     """Pose metrics of one trajectory against GT (positions in GT units, mm for recon's data).
 
-    ate_sim3: RMSE of the positions after Umeyama Sim(3) alignment (= ``evo_ape -as``), with
+    ate_sim3: RMSE of the positions after Umeyama Sim(3) alignment (mm; ``ate_sim3_m`` is the
+    same in metres, the number ``evo_ape tum gt.txt est.txt -as`` prints for TUM files), with
     sim3_scale; ate_snippet / re_snippet: the reference's snippet ATE (GT units) and RE
     (radians), means over its windows, with ``np.std`` (ddof 0, as the reference prints) and
     t-distribution CI95s; ate_window_rmse: mean over the full ``track_length``-frame windows of
@@ -248,9 +259,11 @@ class PoseEvalResult:
     scale (``recon.metrics.ate_snippets``; not the reference's normalisation nor its windows;
     None with fewer than track_length poses); rpe_trans (GT units) / rpe_rot (degrees):
     frame-to-frame errors after the Sim(3) scale, RMSE; per_snippet: the reference's windows.
+    ``to_dict`` adds ``units`` (``POSE_UNITS``).
     """
 
     ate_sim3: float
+    ate_sim3_m: float
     sim3_scale: float
     ate_snippet: float
     ate_snippet_std: float
@@ -272,6 +285,7 @@ class PoseEvalResult:
         d["re_snippet_ci95"] = list(self.re_snippet_ci95)
         if not per_snippet:
             del d["per_snippet"]
+        d["units"] = dict(POSE_UNITS)
         return d
 
 
@@ -287,8 +301,9 @@ def pose_metrics(pred_T_world_cam: np.ndarray, gt_T_world_cam: np.ndarray,
     window = float(M.ate_snippets(pred, gt, track_length).ate.mean()) if len(pred) >= track_length else None
     per = [{"start": int(a), "n_positions": int(b), "ate": float(c), "re": float(d), "scale": float(e)}
            for a, b, c, d, e in zip(sn.start, sn.n_positions, sn.ate, sn.re, sn.scale)]
+    ate = M.ate_sim3(pred, gt)
     return PoseEvalResult(
-        ate_sim3=M.ate_sim3(pred, gt), sim3_scale=float(s),
+        ate_sim3=ate, ate_sim3_m=ate / MM_PER_M, sim3_scale=float(s),
         ate_snippet=float(sn.ate.mean()), ate_snippet_std=float(sn.ate.std()), ate_snippet_ci95=ci95(sn.ate),
         re_snippet=float(sn.re.mean()), re_snippet_std=float(sn.re.std()), re_snippet_ci95=ci95(sn.re),
         ate_window_rmse=window, rpe_trans=rpe["rpe_trans"], rpe_rot=rpe["rpe_rot"], n_poses=len(pred),
@@ -381,7 +396,8 @@ class SurfaceEvalResult:
     seed: int
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields, and ``units`` (``SURFACE_UNITS``)."""
+        return {**asdict(self), "units": dict(SURFACE_UNITS)}
 
 
 def _crop_gt(gt: _Surface, lo: np.ndarray, hi: np.ndarray) -> _Surface:

@@ -42,6 +42,31 @@ DEPTH_METRICS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1",
 CLOUD_METRICS: tuple[str, ...] = ("accuracy", "completeness", "chamfer", "fscore", "precision", "recall")
 POINTCLOUD_METRICS: tuple[str, ...] = ("accuracy", "sq_rel", "rmse_log", "completeness", "chamfer", "fscore")
 
+# The unit of every number the evaluation reports, by key: the ``units`` block of each result
+# (``metric_units``) and the unit column of the CLI tables. Lengths are in the GT's unit, which
+# is mm in recon (TUM / KITTI files in metres are read as mm); "m" only where the key says so
+# (``ate_sim3_m``: the number ``evo_ape tum gt.txt est.txt -as`` prints for TUM files in metres).
+# Dimensionless: "ratio" (relative to the GT, or a scale factor), "log ratio" (natural log of a
+# depth ratio), "fraction" (a share in [0, 1]). Keys of per-frame / per-snippet rows and of the
+# compare block have the unit of the metric they are named after.
+METRIC_UNITS: dict[str, str] = {
+    # depth (Table 2) and its protocol
+    "abs_rel": "ratio", "sq_rel": "mm", "rmse": "mm", "rmse_log": "log ratio",
+    "a1": "fraction", "a2": "fraction", "a3": "fraction", "scale": "ratio", "min_depth": "mm", "max_depth": "mm",
+    # pose
+    "ate_sim3": "mm", "ate_sim3_m": "m", "sim3_scale": "ratio", "ate_snippet": "mm", "ate_snippet_std": "mm",
+    "ate_snippet_ci95": "mm", "re_snippet": "rad", "re_snippet_std": "rad", "re_snippet_ci95": "rad",
+    "ate_window_rmse": "mm", "rpe_trans": "mm", "rpe_rot": "deg", "ate": "mm", "re": "rad",
+    # point clouds and surfaces
+    "accuracy": "mm", "completeness": "mm", "chamfer": "mm", "precision": "fraction", "recall": "fraction",
+    "fscore": "fraction", "tau": "mm", "crop_margin": "mm", "completeness_seen": "mm", "recall_seen": "fraction",
+}
+
+
+def metric_units(keys) -> dict[str, str]:
+    """``{key: unit}`` for those of ``keys`` that carry a unit (``METRIC_UNITS``), in their order."""
+    return {k: METRIC_UNITS[k] for k in keys if k in METRIC_UNITS}
+
 
 # --------------------------------------------------------------------------- depth
 PRED_KINDS: tuple[str, ...] = ("depth", "disparity", "sigmoid")

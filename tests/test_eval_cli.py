@@ -13,19 +13,22 @@ from recon.trajectory import write_tum
 
 # The documented JSON keys (the commands' --help epilogs), written out independently of the code.
 DEPTH_KEYS = {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "n_frames", "n_frames_total",
-              "n_frames_excluded", "per_frame", "warnings", "protocol", "compare", "settings"}
+              "n_frames_excluded", "per_frame", "warnings", "protocol", "units", "compare", "settings"}
 DEPTH_FRAME_KEYS = {"frame", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3", "scale", "n_valid",
                     "n_excluded", "n_nonfinite"}
 # Issue 13: ate_snippet / re_snippet are now the reference's numbers (floats, its windows and
 # normalisation; RE in radians), the old RMSE variant is ate_window_rmse; pairing is reported.
-POSE_KEYS = {"ate_sim3", "sim3_scale", "ate_snippet", "ate_snippet_std", "ate_snippet_ci95", "re_snippet",
+POSE_KEYS = {"ate_sim3", "ate_sim3_m", "sim3_scale", "ate_snippet", "ate_snippet_std", "ate_snippet_ci95", "re_snippet",
              "re_snippet_std", "re_snippet_ci95", "ate_window_rmse", "rpe_trans", "rpe_rot", "n_poses", "n_snippets",
-             "track_length", "per_snippet", "association", "plot", "settings"}
+             "track_length", "per_snippet", "units", "association", "plot", "settings"}
 PC_KEYS = {"mode", "accuracy", "sq_rel", "rmse_log", "completeness", "chamfer", "fscore", "n_frames",
-           "n_frames_total", "n_frames_excluded", "per_frame", "warnings", "protocol", "settings"}
+           "n_frames_total", "n_frames_excluded", "per_frame", "warnings", "protocol", "units", "settings"}
 MESH_KEYS = {"mode", "accuracy", "completeness", "chamfer", "fscore", "precision", "recall", "tau", "n_pred_points",
-             "n_gt_points", "pred_kind", "gt_kind", "crop_margin", "n_samples", "seed", "settings"}
+             "n_gt_points", "pred_kind", "gt_kind", "crop_margin", "n_samples", "seed", "units", "settings"}
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+# Issue 30: every metric names its unit (lengths: mm, the GT's unit; ate_sim3_m: metres, as evo).
+DEPTH_UNITS = {"abs_rel": "ratio", "sq_rel": "mm", "rmse": "mm", "rmse_log": "log ratio", "a1": "fraction",
+               "a2": "fraction", "a3": "fraction", "scale": "ratio", "min_depth": "mm", "max_depth": "mm"}
 
 
 @pytest.fixture
@@ -139,6 +142,15 @@ def test_eval_depth_warnings_for_empty_gt_frame_and_nan(depth_files):
     assert all(math.isfinite(f4[k]) for k in METRICS)
 
 
+def test_eval_depth_names_units_in_json_and_table(depth_files, capsys):
+    d = depth_files
+    assert main(["eval-depth", "--pred", str(d / "pred.npy"), "--gt", str(d / "gt.npz"), "--json", str(d / "o.json")]) == 0
+    assert _json(d / "o.json")["units"] == DEPTH_UNITS
+    table = capsys.readouterr().out
+    assert "| metric | unit | mean | 95% CI |" in table
+    assert "| rmse | mm |" in table and "| abs_rel | ratio |" in table and "| a1 | fraction |" in table
+
+
 # --------------------------------------------------------------------------- pose
 def _trajectory(n=12, seed=0):
     from recon.geometry import axis_angle_to_matrix_np
@@ -177,6 +189,41 @@ def test_eval_pose_tum_relative_and_plot(tmp_path):
         assert np.any((half[..., 1] > 100) & (half[..., 2] < 80))
 
 
+def _umeyama_rmse(P, G):
+    """Sim(3)-aligned position RMSE (Umeyama 1991), written out here as evo computes it."""
+    mp, mg = P.mean(0), G.mean(0)
+    p, g = P - mp, G - mg
+    U, D, Vt = np.linalg.svd(g.T @ p / len(P))
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ S @ Vt
+    s = np.trace(np.diag(D) @ S) / (p ** 2).sum(1).mean()
+    return float(np.sqrt((((s * (R @ p.T)).T - g) ** 2).sum(1).mean()))
+
+
+def test_eval_pose_on_tum_metres_reports_mm_and_evo_metres(tmp_path, capsys):
+    """Two TUM files in metres (as evo reads them): ate_sim3 in mm, ate_sim3_m = what evo prints (m),
+    and both the JSON and the table say which is which."""
+    gt = _trajectory(12, seed=3)
+    pred = gt.copy()
+    pred[:, :3, 3] = 0.5 * pred[:, :3, 3] + np.random.default_rng(4).normal(scale=2.0, size=(12, 3))  # mm
+    write_tum(tmp_path / "gt.txt", gt)
+    write_tum(tmp_path / "est.txt", pred)
+    assert main(["eval-pose", "--pred", str(tmp_path / "est.txt"), "--gt", str(tmp_path / "gt.txt"),
+                 "--json", str(tmp_path / "o.json")]) == 0
+    r = _json(tmp_path / "o.json")
+    m = {n: np.loadtxt(tmp_path / f"{n}.txt", comments="#")[:, 1:4] for n in ("gt", "est")}  # metres
+    expected_m = _umeyama_rmse(m["est"], m["gt"])
+    assert r["ate_sim3_m"] == pytest.approx(expected_m, rel=1e-6)
+    assert r["ate_sim3"] == pytest.approx(1000 * expected_m, rel=1e-6)
+    assert r["units"]["ate_sim3"] == "mm" and r["units"]["ate_sim3_m"] == "m"
+    assert {r["units"][k] for k in ("ate_snippet", "rpe_trans", "ate_window_rmse")} == {"mm"}
+    assert r["units"]["re_snippet"] == "rad" and r["units"]["rpe_rot"] == "deg" and r["units"]["sim3_scale"] == "ratio"
+    table = capsys.readouterr().out
+    assert "| metric | unit | value | 95% CI |" in table
+    assert f"| ate_sim3 | mm | {1000 * expected_m:.4f} |" in table and f"| ate_sim3_m | m | {expected_m:.6f} |" in table
+    assert "| re_snippet | rad |" in table and "| rpe_rot | deg |" in table
+
+
 def test_eval_pose_npy_noise_and_bad_input(tmp_path, capsys):
     gt = _trajectory(10, seed=1)
     pred = gt.copy()
@@ -209,6 +256,9 @@ def test_eval_pointcloud_depth_mode(tmp_path):
                  "--json", str(tmp_path / "o.json")]) == 0
     r = _json(tmp_path / "o.json")
     assert set(r) == PC_KEYS and r["mode"] == "depth"
+    assert {k: r["units"][k] for k in ("accuracy", "sq_rel", "rmse_log", "completeness", "chamfer", "fscore")} == \
+        {"accuracy": "mm", "sq_rel": "mm", "rmse_log": "log ratio", "completeness": "mm", "chamfer": "mm",
+         "fscore": "fraction"}
     assert r["accuracy"]["mean"] == pytest.approx(0, abs=1e-4) and r["fscore"]["mean"] == 1.0  # float32 rounding
     # K defaults to the SCARED normalised K at the GT size
     assert r["settings"]["K"][0][0] == pytest.approx(0.82 * W) and r["settings"]["K"][1][2] == pytest.approx(0.5 * H)
@@ -232,6 +282,8 @@ def test_eval_pointcloud_mesh_mode(tmp_path):
                  "--samples", "20000", "--tau", "2", "--json", str(tmp_path / "o.json")]) == 0
     r = _json(tmp_path / "o.json")
     assert set(r) == MESH_KEYS and r["mode"] == "mesh"
+    assert r["units"] == {"accuracy": "mm", "completeness": "mm", "chamfer": "mm", "precision": "fraction",
+                          "recall": "fraction", "fscore": "fraction", "tau": "mm", "crop_margin": "mm"}
     assert r["accuracy"] == pytest.approx(1.0, abs=0.05) and r["fscore"] == 1.0
     (tmp_path / "broken.ply").write_text("ply\nthis is not a mesh\n")
     assert main(["eval-pointcloud", "--pred", str(tmp_path / "broken.ply"), "--gt", str(tmp_path / "gt.ply")]) == 2

@@ -220,6 +220,10 @@ def test_network_mode_end_to_end(data_root, tmp_path):
     assert s["scale"]["mode"] == "gt" and s["units"]["name"] == "mm"
     assert set(s["evaluation"]["depth"]) >= {"abs_rel", "rmse", "a1"} and "ate_sim3" in s["evaluation"]["pose"]
     assert "accuracy" in s["evaluation"]["mesh"]
+    ev = s["evaluation"]  # every number names its unit (issue 30)
+    assert ev["depth"]["units"]["rmse"] == "mm" and ev["depth"]["units"]["abs_rel"] == "ratio"
+    assert ev["pose"]["units"]["ate_sim3"] == "mm" and ev["pose"]["ate_sim3_m"] == pytest.approx(ev["pose"]["ate_sim3"] / 1000)
+    assert ev["mesh"]["units"]["accuracy"] == "mm" and ev["mesh"]["units"]["completeness_seen"] == "mm"
     with np.load(out / "depth.npz") as z:
         depth = z["depth"]
     # Per-frame median scaling: each frame's median over GT-valid pixels equals the GT median.

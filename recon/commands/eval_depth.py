@@ -19,6 +19,8 @@ JSON keys (exactly these):
   warnings            [{"frame", "kind", "count", "message"}], kind: nonfinite_pred (count = NaN/inf
                       input pixels, excluded), no_valid_gt / no_valid_pred (frame excluded)
   protocol            {"min_depth", "max_depth", "median_scaling", "pred_kind"}
+  units               {metric: unit}: abs_rel "ratio", sq_rel / rmse "mm", rmse_log "log ratio", a1-a3
+                      "fraction", scale "ratio", min_depth / max_depth "mm" (per_frame and compare alike)
   compare             null, or {"pred", "n_frames", "metrics": {<metric>: {"mean", "ci95",
                       "mean_diff" (pred - compare), "t_test_p", "wilcoxon_p"}}}
   settings            the options used

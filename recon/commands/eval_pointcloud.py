@@ -21,11 +21,13 @@ JSON keys, depth mode (exactly these):
   per_frame           [{"frame", <6 metrics>, "scale", "n_valid", "n_excluded", "n_nonfinite"}]
   warnings            as eval-depth
   protocol            as eval-depth
+  units               {metric: unit}: accuracy / sq_rel / completeness / chamfer / tau "mm", rmse_log
+                      "log ratio", fscore "fraction", ...
   settings            the options used, plus "K" (3x3 at the GT resolution)
 JSON keys, surface mode (exactly these):
   mode ("mesh"), accuracy, completeness, chamfer, precision, recall, fscore (mm / fractions), tau,
   n_pred_points, n_gt_points, pred_kind, gt_kind ("mesh" | "cloud"), crop_margin, n_samples, seed,
-  settings
+  units ({metric: unit}: "mm" or "fraction"), settings
 K: --intrinsics (.txt 3x3/4x4, .json {"K"} or fx/fy/cx/cy [+width/height], OpenCV .yaml M1), else the
 sequence's K, else the SCARED normalised K (fx=0.82W, fy=1.02H, centre) at the GT resolution.
 Exit status 2 on unusable input (unreadable or empty clouds, no GT inside the crop, ...)."""
@@ -91,9 +93,9 @@ def run(args) -> int:
         write_json_atomic(args.json, r)
     if r["mode"] == "mesh":
         print(f"### surface: {r['pred_kind']} ({r['n_pred_points']} points) vs GT {r['gt_kind']} "
-              f"({r['n_gt_points']} points)\n\n| metric | value |\n|---|---|")
+              f"({r['n_gt_points']} points)\n\n| metric | unit | value |\n|---|---|---|")
         for k in CLOUD_METRICS:
-            print(f"| {k} | {r[k]:.4f} |")
+            print(f"| {k} | {r['units'][k]} | {r[k]:.4f} |")
     else:
         print(markdown_table(r, POINTCLOUD_METRICS, f"point cloud: {r['n_frames']}/{r['n_frames_total']} frames"))
         if r["warnings"]:

@@ -9,19 +9,21 @@ DESCRIPTION = (
     "s = sum(g.p)/sum(|p|^2); ate = sqrt(sum |s p - g|^2) / k over the window's k positions; re = sum of "
     "the rotation angles of the k chained rotations / k (radians); both are averaged over the windows "
     "(std: np.std, as the reference prints). ate_sim3: RMSE of the positions after Umeyama Sim(3) "
-    "alignment of the whole trajectory, = `evo_ape tum gt.txt est.txt -as` (recon's TUM files are in m; "
-    "recon reports mm). ate_window_rmse: a different variant (full windows only, RMSE over positions "
+    "alignment of the whole trajectory in mm; ate_sim3_m, the same in m, = `evo_ape tum gt.txt est.txt -as` "
+    "(recon's TUM files are in m). ate_window_rmse: a different variant (full windows only, RMSE over positions "
     "relative to each window's first camera). RPE: frame-to-frame errors after the Sim(3) scale, RMSE."
 )
 EPILOG = """\
-JSON keys (exactly these; positions in mm):
-  ate_sim3, sim3_scale                    floats
+JSON keys (exactly these; lengths in mm, the GT's unit; "units" names each metric's unit):
+  ate_sim3, sim3_scale                    floats (ate_sim3 in mm)
+  ate_sim3_m                              ate_sim3 in metres: what `evo_ape tum gt.txt est.txt -as` prints
   ate_snippet, ate_snippet_std, ate_snippet_ci95    the reference's snippet ATE (mean, np.std, [lo, hi])
   re_snippet, re_snippet_std, re_snippet_ci95       the reference's snippet RE, radians
   ate_window_rmse                         RMSE variant over full windows (null if too few poses)
   rpe_trans, rpe_rot                      RMSE of frame-to-frame errors (mm, degrees)
   n_poses, n_snippets, track_length
   per_snippet         [{"start", "n_positions", "ate", "re", "scale"}]
+  units               {metric: unit}: "mm", "m", "rad", "deg", "ratio" (per_snippet's ate / re / scale too)
   association         {"method": "timestamps" | "index", "t_max_diff", "n_pred", "n_gt", "n_matched"}
   plot                the PNG path or null
   settings            the options used
@@ -78,11 +80,14 @@ def run(args) -> int:
     how = (f"associated by timestamp ({a['n_matched']} of {a['n_pred']} predicted poses)" if a["method"] == "timestamps"
            else "paired by index")
     print(f"### pose: {r['n_poses']} poses {how}, {r['n_snippets']} snippets (track length {r['track_length']})\n")
-    print("| metric | value | 95% CI |\n|---|---|---|")
-    for k, unit in (("ate_snippet", "mm"), ("re_snippet", "rad")):
+    units = r["units"]
+    print("| metric | unit | value | 95% CI |\n|---|---|---|---|")
+    for k in ("ate_snippet", "re_snippet"):
         lo, hi = r[f"{k}_ci95"]
-        print(f"| {k} ({unit}) | {r[k]:.4f} ± {r[k + '_std']:.4f} | [{lo:.4f}, {hi:.4f}] |")
-    for k in ("ate_sim3", "sim3_scale", "ate_window_rmse", "rpe_trans", "rpe_rot"):
+        print(f"| {k} | {units[k]} | {r[k]:.4f} ± {r[k + '_std']:.4f} | [{lo:.4f}, {hi:.4f}] |")
+    for k in ("ate_sim3", "ate_sim3_m", "sim3_scale", "ate_window_rmse", "rpe_trans", "rpe_rot"):
         if r[k] is not None:
-            print(f"| {k} | {r[k]:.4f} | |")
+            print(f"| {k} | {units[k]} | {r[k]:.6f} | |" if k == "ate_sim3_m" else f"| {k} | {units[k]} | {r[k]:.4f} | |")
+    print("\n(lengths in mm, the GT's unit: TUM / KITTI metres are read as mm; ate_sim3_m is what "
+          "`evo_ape tum GT PRED -as` prints for TUM files)")
     return 0
