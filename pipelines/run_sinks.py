@@ -49,7 +49,7 @@ from recon.pointcloud import (
     voxel_downsample,
     write_ply,
 )
-from recon.trajectory import MM_PER_M, write_tum
+from recon.trajectory import write_tum
 from recon.validate import output_folder
 
 STAGING_PREFIX = ".recon-partial-"
@@ -451,14 +451,9 @@ class TrajectorySink:
 
     def finish(self, surface: Surface | None = None) -> None:
         """TUM file: metres when the run is metric; in relative mode the relative units are
-        written as they are (``write_tum`` takes mm, hence the x1000 that it undoes)."""
-
-        T = self.T_world
-        if not self.metric:
-            T = T.copy()
-            T[:, :3, 3] *= MM_PER_M
+        written as they are; its header line says which."""
         if self.path is not None:
-            write_tum(self.path, T, self.timestamps)
+            write_tum(self.path, self.T_world, self.timestamps, "m" if self.metric else "relative")
 
     def close(self) -> None:
         pass

@@ -5,7 +5,10 @@ follow evo's conventions instead:
 
 * TUM: one pose per line, ``timestamp tx ty tz qx qy qz qw`` separated by exactly one space
   (evo rejects double spaces, trailing spaces and commas), positions in **metres**, timestamps
-  in **seconds**. ``write_tum`` converts mm -> m, ``read_tum`` m -> mm.
+  in **seconds**. ``write_tum`` converts mm -> m, ``read_tum`` m -> mm. recon's files open with a
+  ``#`` comment line (``tum_header``) naming the columns, the convention (camera-to-world) and
+  the unit (metres, or relative units from ``recon run``'s relative scale mode); evo and
+  ``read_tum`` skip ``#`` lines.
 * KITTI: 12 values per line, the top 3x4 of ``T_world_cam``, metres, no timestamps.
 * ``.npy`` / ``.npz`` (key ``data``, ``poses`` or ``arr_0``; optional ``timestamps`` in
   seconds): (N, 4, 4) in mm, recon's own unit and the reference's GT exports'.
@@ -102,26 +105,43 @@ def _fmt(v: float) -> str:
     return repr(float(v))  # shortest exact round trip; evo parses any Python float literal
 
 
-def format_tum(T_world_cam_mm: np.ndarray, timestamps_s: np.ndarray | None = None) -> str:
+TUM_UNITS = {"m": "positions in metres", "relative": "positions in relative units (no metric scale: 1 = the "
+                                                     "median network depth of the first frame)"}
+
+
+def tum_header(units: str = "m") -> str:
+    """The comment line opening recon's TUM files (evo and ``read_tum`` skip lines starting with '#'):
+    the columns, the convention and the unit (``units``: "m" or "relative", ``TUM_UNITS``)."""
+    if units not in TUM_UNITS:
+        raise ValueError(f"TUM units {units!r}: expected one of {', '.join(TUM_UNITS)}")
+    return (f"# recon trajectory (TUM): timestamp tx ty tz qx qy qz qw; camera-to-world poses (T_world_cam), "
+            f"{TUM_UNITS[units]}, timestamps in s, quaternion xyzw")
+
+
+def format_tum(T_world_cam_mm: np.ndarray, timestamps_s: np.ndarray | None = None, units: str = "m") -> str:
     """T_world_cam_mm: (N, 4, 4) camera-to-world in mm; timestamps_s: (N,) seconds (default:
-    0, 1, 2, ... s, i.e. frame numbers at 1 frame/s; pass real ones). Returns TUM text in metres,
-    one newline-terminated line per pose."""
+    0, 1, 2, ... s, i.e. frame numbers at 1 frame/s; pass real ones). Returns TUM text in metres
+    (``units="relative"``: the positions are relative units and are written as they are), a
+    ``tum_header`` comment line then one newline-terminated line per pose."""
     T = np.asarray(T_world_cam_mm, dtype=np.float64).reshape(-1, 4, 4)
+    header = tum_header(units)
     ts = np.arange(len(T), dtype=np.float64) if timestamps_s is None else np.asarray(timestamps_s, np.float64).ravel()
     if len(ts) != len(T):
         raise ValueError(f"format_tum: {len(T)} poses but {len(ts)} timestamps")
     if not (np.all(np.isfinite(T)) and np.all(np.isfinite(ts))):
         raise ReconError("trajectory has NaN/inf poses or timestamps; nothing written")
     q = matrix_to_quaternion_xyzw_np(T[:, :3, :3])
-    t_m = T[:, :3, 3] / MM_PER_M
-    lines = [" ".join(_fmt(v) for v in (ts[i], *t_m[i], *q[i])) for i in range(len(T))]
+    t_m = T[:, :3, 3] / MM_PER_M if units == "m" else T[:, :3, 3]
+    lines = [header] + [" ".join(_fmt(v) for v in (ts[i], *t_m[i], *q[i])) for i in range(len(T))]
     return "\n".join(lines) + "\n"
 
 
-def write_tum(path: str | Path, T_world_cam_mm: np.ndarray, timestamps_s: np.ndarray | None = None) -> Path:
+def write_tum(path: str | Path, T_world_cam_mm: np.ndarray, timestamps_s: np.ndarray | None = None,
+              units: str = "m") -> Path:
     """Write camera-to-world poses (N, 4, 4, mm) as a TUM file in metres / seconds, atomically.
-    ``timestamps_s`` (N,): see ``format_tum`` and ``frame_timestamps``."""
-    return write_text_atomic(path, format_tum(T_world_cam_mm, timestamps_s))
+    ``timestamps_s`` (N,): see ``format_tum`` and ``frame_timestamps``; ``units="relative"``: the
+    poses are in relative units, written as they are (the header says so)."""
+    return write_text_atomic(path, format_tum(T_world_cam_mm, timestamps_s, units))
 
 
 def _read_rows(path: Path) -> list[tuple[int, list[float]]]:

@@ -118,13 +118,40 @@ def test_motions_round_trip():
 def test_tum_in_metres_and_seconds(tmp_path):
     T = np.stack([_T(t=(0, 0, 0)), _T(_rz(0.1), (1000.0, -250.0, 12.5))])  # mm
     p = write_tum(tmp_path / "t.txt", T, [0.0, 1 / 30])
-    lines = p.read_text().splitlines()
+    lines = [ln for ln in p.read_text().splitlines() if not ln.startswith("#")]
     v = [float(x) for x in lines[1].split(" ")]
     assert v[0] == pytest.approx(1 / 30) and v[1:4] == pytest.approx([1.0, -0.25, 0.0125])  # metres
     assert v[4:6] == pytest.approx([0, 0]) and v[6] == pytest.approx(math.sin(0.05)) and v[7] == pytest.approx(math.cos(0.05))
     t = read_trajectory(p)
     np.testing.assert_allclose(t.T_world_cam, T, atol=1e-9)  # back in mm
     np.testing.assert_allclose(t.timestamps, [0, 1 / 30])
+
+
+def _evo_read_tum(path):
+    """evo's TUM reader as written in evo.tools.file_interface (csv_read_matrix with delim " " and
+    comment_str "#", then exactly 8 float entries a row): (N, 8) array."""
+    import csv
+
+    with open(path) as f:
+        rows = list(csv.reader((ln for ln in f if not ln.startswith("#")), delimiter=" "))
+    assert rows and all(len(r) == 8 for r in rows), "TUM trajectory files must have 8 entries per row"
+    return np.array(rows).astype(float)
+
+
+def test_tum_files_say_their_unit_and_convention_and_still_read(tmp_path):
+    T = np.stack([_T(t=(0, 0, 0)), _T(_rz(0.1), (1000.0, -250.0, 12.5))])  # mm
+    p = write_tum(tmp_path / "m.txt", T, [0.0, 0.5])
+    head = p.read_text().splitlines()[0]
+    assert head.startswith("# ") and "metres" in head and "camera-to-world" in head and "timestamps in s" in head
+    assert "xyzw" in head
+    np.testing.assert_allclose(_evo_read_tum(p)[:, 1:4], [[0, 0, 0], [1.0, -0.25, 0.0125]])  # evo reads metres
+    np.testing.assert_allclose(read_trajectory(p).T_world_cam, T, atol=1e-9)  # recon reads mm
+    rel = write_tum(tmp_path / "rel.txt", T / 100.0, [0.0, 0.5], units="relative")  # relative units as they are
+    head = rel.read_text().splitlines()[0]
+    assert head.startswith("# ") and "relative units" in head and "metres" not in head
+    np.testing.assert_allclose(_evo_read_tum(rel)[:, 1:4], [[0, 0, 0], [10.0, -2.5, 0.125]])
+    with pytest.raises(ValueError, match="units"):
+        write_tum(tmp_path / "x.txt", T, units="mm")
 
 
 def test_kitti_npz_arr0_and_unknown_format(tmp_path):

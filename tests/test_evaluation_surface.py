@@ -145,7 +145,8 @@ def test_export_gt_writes_tum_in_metres(tmp_path):
     kf = write_scared(tmp_path / "kf", n=4)
     out = tmp_path / "gt.npz"
     assert main(["export-gt", "--sequence", str(kf), "--out", str(out), "--poses", "--fps", "25"]) == 0
-    rows = [[float(x) for x in line.split(" ")] for line in (tmp_path / "gt_trajectory.txt").read_text().splitlines()]
+    rows = [[float(x) for x in line.split(" ")] for line in (tmp_path / "gt_trajectory.txt").read_text().splitlines()
+            if not line.startswith("#")]
     # data_fixtures.camera_pose: camera i centred at x = 2i mm -> 0.002 i m, frame i at i / 25 s
     assert [r[0] for r in rows] == pytest.approx([0, 0.04, 0.08, 0.12])
     assert [r[1] for r in rows] == pytest.approx([0, 0.002, 0.004, 0.006])

@@ -110,7 +110,7 @@ def test_tum_round_trip_and_format(tmp_path):
     T[:, :3, :3] = rots.as_matrix()
     T[:, :3, 3] = np.arange(15).reshape(5, 3) * 1.5
     p = write_tum(tmp_path / "t.txt", T)
-    lines = p.read_text().splitlines()
+    lines = [ln for ln in p.read_text().splitlines() if not ln.startswith("#")]  # a header comment first
     assert len(lines) == 5
     assert all(len(l.split(" ")) == 8 and "  " not in l and not l.endswith(" ") for l in lines)
     ts, T2 = read_tum(p)

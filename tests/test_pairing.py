@@ -174,7 +174,8 @@ def test_export_gt_skips_the_motion_across_a_missing_frame(tmp_path, capsys):
     with np.load(tmp_path / "gt_poses.npz") as z:
         assert z["frames"].tolist() == [[1, 2], [2, 3], [5, 6]]
         np.testing.assert_allclose(z["data"], np.stack([scared_motion(a, b) for a, b in z["frames"]]), atol=1e-9)
-    stamps = [float(line.split()[0]) for line in (tmp_path / "gt_trajectory.txt").read_text().splitlines()]
+    stamps = [float(line.split()[0]) for line in (tmp_path / "gt_trajectory.txt").read_text().splitlines()
+              if not line.startswith("#")]
     np.testing.assert_allclose(stamps, [0.0, 0.1, 0.2, 0.4, 0.5])  # frame number f at (f - 1) / fps
 
 

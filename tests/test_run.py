@@ -133,7 +133,8 @@ def test_trajectory_and_depth_outputs(data_root, oracle_out):
     from recon.trajectory import read_tum
 
     seq = _seq(data_root)
-    lines = (oracle_out / "trajectory.txt").read_text().splitlines()
+    head, *lines = (oracle_out / "trajectory.txt").read_text().splitlines()
+    assert head.startswith("# ") and "metres" in head and "camera-to-world" in head  # the file says its unit
     assert len(lines) == N and all(len(line.split(" ")) == 8 for line in lines)
     _, T = read_tum(oracle_out / "trajectory.txt")
     gt = np.stack([seq.frame(i).T_world_cam for i in range(N)])

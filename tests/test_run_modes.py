@@ -76,7 +76,9 @@ def test_video_without_gt_is_in_relative_units(scene, video_run):
     assert np.median(d0[d0 > 0]) == pytest.approx(1.0, rel=1e-4)  # the stated reference: frame 0's median = 1
     png = cv2.imread(str(video_run / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
     assert png.dtype == np.uint16 and len(np.unique(png)) > 2000  # precision kept in relative units
-    stamps = [float(line.split(" ")[0]) for line in (video_run / "trajectory.txt").read_text().splitlines()]
+    head, *rows = (video_run / "trajectory.txt").read_text().splitlines()
+    assert head.startswith("# ") and "relative units" in head and "metres" not in head  # the file says its unit
+    stamps = [float(line.split(" ")[0]) for line in rows]
     np.testing.assert_allclose(stamps, np.arange(N) / 20.0, atol=1e-6)  # the video's frame rate
     assert s["fusion"]["voxel_size"] == pytest.approx(s["fusion"]["median_depth_first_keyframe"] / 80, rel=1e-6)
 
