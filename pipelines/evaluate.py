@@ -11,7 +11,8 @@ Predicted depth ``pred``: a ``.npy`` stack (N, h, w) (or (N, 1, h, w)), or an ``
 folder (``depth.npy``, or ``disp.npy`` with ``pred_kind="sigmoid"``); a ``recon run`` output
 folder (``depth.npz``: ``depth`` with the evaluated frame indices ``frames``, so keyframe-only
 runs are paired with their GT frames; else ``depth/*.png`` 16-bit in steps of the run's
-``summary.json`` ``units.depth_png_unit`` (0.01 mm, or 1e-4 relative units), sorted by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
+``summary.json`` ``units.depth_png_unit`` (0.01 mm, or 1e-4 relative units; without a summary the
+``depth unit`` text chunk each PNG carries), sorted by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
 reference's ``--save_pred_disps`` file: scaled disparity, 1/depth); disparities are resized
 to the GT size as disparity and then inverted (the reference's order).
 
@@ -53,6 +54,7 @@ from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, P
                               pose_metrics, surface_metrics)
 from recon.io import save_npz_atomic
 from recon.plots import draw_trajectories, write_png
+from recon.pngtext import png_text
 from recon.progress import progress_bar
 from recon.stats import ci95, paired_tests
 from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_poses, motions_from_trajectory,
@@ -160,23 +162,28 @@ def _as_stack(a: np.ndarray, path: Path, what: str) -> np.ndarray:
     return a
 
 
-def _png_unit(folder: Path) -> float:
+def _png_unit(folder: Path, first: Path | None = None) -> float:
     """Depth per PNG step of a `recon run` depth/ folder: its summary.json's ``units`` (0.01 mm,
-    or 1e-4 relative units in relative scale mode); 0.01 mm without a summary."""
+    or 1e-4 relative units in relative scale mode); without a summary, the ``depth unit`` text
+    chunk of its first PNG (``first``); else 0.01 mm."""
 
     try:
         return float(json.loads((folder.parent / "summary.json").read_text())["units"]["depth_png_unit"])
     except (OSError, ValueError, KeyError, TypeError):
+        pass
+    try:
+        return float(png_text(first.read_bytes())["depth unit"].split()[0])
+    except (AttributeError, OSError, ValueError, KeyError, IndexError):
         return MM.depth_png_unit
 
 
 def _read_depth_pngs(folder: Path) -> np.ndarray:
     import cv2
 
-    unit = _png_unit(folder)
     files = sorted(folder.glob("*.png"))
     if not files:
         raise ReconError(f"{folder}: no depth PNGs; pass a folder with depth.npz, depth.npy or depth/*.png")
+    unit = _png_unit(folder, files[0])
     out = []
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)

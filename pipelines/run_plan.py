@@ -55,6 +55,13 @@ class Units:
     def metric(self) -> bool:
         return self.name == "mm"
 
+    @property
+    def png_text(self) -> dict[str, str]:
+        """The text chunks of the depth PNGs (``recon.pngtext``): what one step of a pixel is."""
+        step = f"{self.depth_png_unit:g} {'mm' if self.metric else 'relative units'}"
+        return {"depth unit": step, "Description": f"recon depth map: uint16, depth = pixel value x {step}; "
+                                                   f"0 = no depth; {self.description}"}
+
 
 MM = Units("mm", 0.01, "millimetres")
 RELATIVE = Units("relative", 1e-4, "relative units: 1 = the median network depth of the first frame "

@@ -7,7 +7,7 @@ sink when it is made. Sinks write only into the run's staging folder (``StagedOu
 is published atomically at the end, so a killed or failing run leaves no partial file under a
 final name.
 
-* ``DepthSink``      depth/%06d.png (uint16, ``units.depth_png_unit`` per step) + depth.npz
+* ``DepthSink``      depth/%06d.png (uint16, ``units.depth_png_unit`` per step, said in a tEXt chunk) + depth.npz
 * ``TrajectorySink`` camera-to-world poses -> trajectory.txt (TUM: metres, seconds)
 * ``FusionSink``     TSDF (Open3D VoxelBlockGrid) -> the ``Surface``: mesh + voxel-merged point cloud
 * ``SurfaceSink``    the surface -> mesh.ply, points.ply
@@ -40,6 +40,7 @@ from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fusion import Mesh, TSDFVolume, default_voxel_size
 from recon.lock import FolderLock
+from recon.pngtext import add_png_text
 from recon.pointcloud import (
     PixelRays,  # noqa: F401  (re-exported; the fusion sink's back-projection)
     PointCloud,
@@ -223,16 +224,22 @@ class StagedOutput:
 
 
 # --------------------------------------------------------------------------- depth
-def write_depth_png(path: Path, steps: np.ndarray) -> None:
+def write_depth_png(path: Path, steps: np.ndarray, text: dict[str, str] | None = None) -> None:
     """Write (H, W) uint16 ``steps`` as a 16-bit PNG: the SUB filter and Huffman-only deflate, which
     keep the pixels (PNG is lossless) in about half the CPU time of zlib level 1 with libpng's
-    adaptive filters, and 2-7 % smaller files on 320x256 network depth (benchmarks/run_profile.py)."""
+    adaptive filters, and 2-7 % smaller files on 320x256 network depth (benchmarks/run_profile.py).
+    ``text``: tEXt chunks (keyword -> text, ``recon.pngtext``), e.g. the unit of a step."""
     import cv2
 
-    ok = cv2.imwrite(str(path), steps, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-                                        cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
-    if not ok:
-        raise ReconError(f"{path.parent}: could not write a depth PNG; check free space and permissions")
+    ok, buf = cv2.imencode(".png", steps, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
+                                           cv2.IMWRITE_PNG_FILTER_SUB, cv2.IMWRITE_PNG_STRATEGY,
+                                           cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    try:
+        if not ok:
+            raise OSError("OpenCV could not encode it")
+        path.write_bytes(add_png_text(buf, text) if text else buf)
+    except OSError:
+        raise ReconError(f"{path.parent}: could not write a depth PNG; check free space and permissions") from None
 
 
 def expected_depth_maps(plan: RunPlan) -> int:
@@ -255,6 +262,7 @@ class DepthSink:
 
     def __init__(self, plan: RunPlan, staged: StagedOutput, expected: int | None = None):
         self.unit = plan.scale.units.depth_png_unit
+        self.png_text = plan.scale.units.png_text  # each PNG says its unit
         self.dir = staged.path("depth")
         self.dir.mkdir()
         self.frames: list[int] = []
@@ -272,7 +280,7 @@ class DepthSink:
     def consume(self, est: FrameEstimate) -> None:
         if est.depth is None:
             return
-        write_depth_png(self.dir / f"{est.index:06d}.png", est.depth_steps(self.unit))
+        write_depth_png(self.dir / f"{est.index:06d}.png", est.depth_steps(self.unit), self.png_text)
         W, H = self.size
         d = np.ascontiguousarray(est.depth, "<f4")
         if d.shape != (H, W):

@@ -102,6 +102,21 @@ def test_eval_depth_run_folder_pngs(tmp_path):
     assert _json(tmp_path / "o.json")["rmse"]["mean"] < 0.01  # 0.01 mm quantisation
 
 
+def test_eval_depth_reads_the_unit_a_depth_png_states(tmp_path):
+    """Without a summary.json, the PNGs' own 'depth unit' text chunk gives the step (here 0.1 mm)."""
+    from recon.pngtext import add_png_text
+
+    gt = np.random.default_rng(4).uniform(10, 100, (2, 16, 20)).astype(np.float32)
+    (tmp_path / "run" / "depth").mkdir(parents=True)
+    for i, g in enumerate(gt):
+        ok, buf = cv2.imencode(".png", np.round(g / 0.1).astype(np.uint16))
+        (tmp_path / "run" / "depth" / f"{i:06d}.png").write_bytes(add_png_text(buf, {"depth unit": "0.1 mm"}))
+    np.save(tmp_path / "gt.npy", gt)
+    assert main(["eval-depth", "--pred", str(tmp_path / "run"), "--gt", str(tmp_path / "gt.npy"),
+                 "--no-median-scaling", "--json", str(tmp_path / "o.json")]) == 0
+    assert _json(tmp_path / "o.json")["rmse"]["mean"] < 0.05  # read as 0.1 mm steps (not 0.01 mm: 90 % off)
+
+
 def test_eval_depth_bad_inputs(depth_files, capsys):
     d = depth_files
     np.save(d / "short.npy", np.load(d / "pred.npy")[:4])

@@ -144,6 +144,11 @@ def test_trajectory_and_depth_outputs(data_root, oracle_out):
     assert [p.name for p in pngs] == [f"{i:06d}.png" for i in range(N)]
     d3 = cv2.imread(str(pngs[3]), cv2.IMREAD_UNCHANGED)
     assert d3.dtype == np.uint16
+    from PIL import Image
+
+    with Image.open(pngs[3]) as im:  # the file says its unit (a tEXt chunk, read by Pillow)
+        im.load()
+        assert im.text["depth unit"] == "0.01 mm" and "0 = no depth" in im.text["Description"]
     np.testing.assert_allclose(d3 / 100.0, seq.frame(3).depth, atol=0.0051)  # units of 0.01 mm
     with np.load(oracle_out / "depth.npz") as z:
         assert z["depth"].shape == (N, H, W) and z["depth"].dtype == np.float32

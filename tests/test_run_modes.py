@@ -76,6 +76,11 @@ def test_video_without_gt_is_in_relative_units(scene, video_run):
     assert np.median(d0[d0 > 0]) == pytest.approx(1.0, rel=1e-4)  # the stated reference: frame 0's median = 1
     png = cv2.imread(str(video_run / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
     assert png.dtype == np.uint16 and len(np.unique(png)) > 2000  # precision kept in relative units
+    from PIL import Image
+
+    with Image.open(video_run / "depth" / "000003.png") as im:
+        im.load()
+        assert im.text["depth unit"] == "0.0001 relative units"
     head, *rows = (video_run / "trajectory.txt").read_text().splitlines()
     assert head.startswith("# ") and "relative units" in head and "metres" not in head  # the file says its unit
     stamps = [float(line.split(" ")[0]) for line in rows]

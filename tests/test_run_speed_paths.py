@@ -93,7 +93,7 @@ def test_depth_png_decodes_to_the_same_pixels(tmp_path):
 
 
 def _sink(tmp_path: Path, expected: int | None = None, frames: int = 4) -> DepthSink:
-    plan = SimpleNamespace(scale=SimpleNamespace(units=SimpleNamespace(depth_png_unit=0.01)), size=(16, 12),
+    plan = SimpleNamespace(scale=SimpleNamespace(units=SimpleNamespace(depth_png_unit=0.01, png_text={})), size=(16, 12),
                            depth_source="net", frames=frames, runs_depth_on=lambda i: i % 2 == 0)
     staged = SimpleNamespace(path=lambda name: tmp_path / name)
     return DepthSink(plan, staged, expected)
