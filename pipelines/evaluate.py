@@ -649,6 +649,9 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
     ``undistort``: GT depth undistorted when the calibration has distortion coefficients, as recon
     undistorts its inputs; False writes the raw maps, as the reference's export scripts do.
 
+    ``out`` ending in ``.txt`` writes only the sequence's camera-to-world GT poses as TUM (as
+    above; ``poses`` is implied, no depth is read); another extension is a ReconError.
+
     Everything is computed before anything is written. A split line naming a missing folder or
     frame is a ReconError naming the line. Returns ``{"depth": path, "poses": path or None,
     "trajectory": path or None, "frames": N, "size": [W, H], "lines": N or None, "motions": M or
@@ -658,8 +661,11 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
     if (sequence is None) == (split is None):
         raise ReconError("export-gt: pass exactly one of --sequence SPEC and --split FILE")
     out = Path(out)
-    if out.suffix != ".npz":
-        raise ReconError(f"{out}: output must be an .npz file")
+    if out.suffix.lower() not in (".npz", ".txt"):
+        raise ReconError(f"{out}: --out must end in .npz (GT depth in the reference's layout) or .txt (the GT "
+                         "trajectory as TUM)")
+    if out.suffix.lower() == ".txt":
+        return _export_tum(sequence, split, out, fps, data_root)
     r = _export_sequence(sequence, data_root, poses, fps, progress, undistort) if split is None else \
         _export_split(split, data_root, poses, progress, undistort)
     pose_path = tum_path = None
@@ -676,6 +682,20 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
             "trajectory": str(tum_path) if tum_path else None, "frames": N, "size": [W, H], "lines": r["lines"],
             "motions": int(len(r["motions"])) if poses else None, "skipped_motions": r.get("skipped", []),
             "notices": r["notices"]}
+
+
+def _export_tum(sequence: str | None, split: str | None, out: Path, fps: float | None, data_root) -> dict:
+    """``export_gt`` to a ``.txt``: the sequence's GT trajectory as TUM (metres, seconds)."""
+    if sequence is None:
+        raise ReconError(f"{out}: a TUM trajectory needs --sequence (the lines of --split {split} may come from "
+                         "several keyframes, each with its own world frame); export a split to an .npz")
+    seq = _open_sequence(sequence, data_root)
+    if not seq.has_poses:
+        raise ReconError(f"{sequence}: sequence has no GT poses to write to {out}; pass an .npz for its GT depth")
+    T = check_poses(seq.poses(), sequence)
+    write_tum(out, T, sequence_timestamps(seq, fps=fps)[0])
+    return {"depth": None, "poses": None, "trajectory": str(out), "frames": len(T), "size": None, "lines": None,
+            "motions": None, "skipped_motions": [], "notices": []}
 
 
 # --------------------------------------------------------------------------- text output

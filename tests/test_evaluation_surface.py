@@ -157,6 +157,26 @@ def test_export_gt_writes_tum_in_metres(tmp_path):
     assert _json(tmp_path / "p.json")["ate_sim3"] == pytest.approx(0, abs=1e-6)
 
 
+def test_export_gt_out_extension_picks_the_format(tmp_path, capsys):
+    """--out gt.txt writes the TUM trajectory alone (metres, seconds, header comment); .npz the
+    reference layout; another extension, or a split to .txt, is a one-line error writing nothing."""
+    kf = write_scared(tmp_path / "kf", n=4)
+    out = tmp_path / "gt.txt"
+    assert main(["export-gt", "--sequence", str(kf), "--out", str(out), "--fps", "25"]) == 0
+    head, *lines = out.read_text().splitlines()
+    assert head.startswith("# ") and "metres" in head
+    rows = np.array([[float(x) for x in ln.split(" ")] for ln in lines])
+    np.testing.assert_allclose(rows[:, 0], [0, 0.04, 0.08, 0.12])  # frame i at i / 25 s
+    np.testing.assert_allclose(rows[:, 1], [0, 0.002, 0.004, 0.006])  # camera i at x = 2i mm, in metres
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gt.txt", "kf"]  # nothing else written
+    assert main(["export-gt", "--sequence", str(kf), "--out", str(tmp_path / "gt.csv")]) == 2
+    assert "gt.csv: --out must end in .npz" in capsys.readouterr().err
+    split = tmp_path / "split.txt"
+    split.write_text("kf 1 l\n")
+    assert main(["export-gt", "--split", str(split), "--out", str(tmp_path / "s.txt")]) == 2
+    assert "needs --sequence" in capsys.readouterr().err and not (tmp_path / "s.txt").exists()
+
+
 # --------------------------------------------------------------------------- training validation
 class _ConstDisp(torch.nn.Module):
     def __init__(self, disp):

@@ -2,7 +2,7 @@
 
 import sys
 
-HELP = "export GT depth (and relative GT poses + a TUM trajectory) in the reference's .npz layout"
+HELP = "export GT depth (and relative GT poses + a TUM trajectory) in the reference's .npz layout, or GT poses as TUM"
 DESCRIPTION = (
     "Writes --out (.npz) with key 'data' = GT depth (N, H, W) float32 mm at the native resolution, 0 where "
     "unknown (the reference's gt_depths.npz): every frame of --sequence, or one entry per line of --split "
@@ -15,8 +15,9 @@ DESCRIPTION = (
     "split lines that are not consecutive frames of one keyframe, is skipped and reported. --sequence --poses "
     "also writes <out stem>_trajectory.txt, the camera-to-world GT poses as TUM in metres, frame f at "
     "(f - first frame) / --fps seconds (for evo: `evo_ape tum <stem>_trajectory.txt "
-    "outputs/<run>/trajectory.txt -as`). A split line naming a missing folder or frame is an error naming "
-    "the line (exit status 2)."
+    "outputs/<run>/trajectory.txt -as`). --out chosen by its extension: .npz as above; .txt writes only the "
+    "sequence's GT trajectory as TUM (metres, seconds, the same file); any other extension is an error. A "
+    "split line naming a missing folder or frame is an error naming the line (exit status 2)."
 )
 
 
@@ -28,7 +29,8 @@ def add_arguments(parser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--sequence", help="sequence spec (scared/d1k1, synthetic/NAME) or folder")
     which.add_argument("--split", help="split file (lines 'dataset3/keyframe4 390 l'): export exactly its lines, in order")
-    parser.add_argument("--out", required=True, help="output .npz for the GT depths")
+    parser.add_argument("--out", required=True, help="output file: .npz = GT depths in the reference's layout, "
+                                                     ".txt = the GT trajectory as TUM (metres, seconds)")
     parser.add_argument("--poses", action="store_true",
                         help="also write relative GT poses to <out stem>_poses.npz (and, for --sequence, a TUM "
                              "trajectory to <out stem>_trajectory.txt)")
@@ -49,6 +51,9 @@ def run(args) -> int:
     for notice in r["notices"]:
         print(f"NOTICE: {notice}", file=sys.stderr)
     what = f"{r['lines']} split lines" if r["lines"] is not None else f"{r['frames']} frames"
+    if r["depth"] is None:
+        print(f"wrote {r['trajectory']} ({what}, TUM: camera-to-world, metres, seconds)")
+        return 0
     wrote = [p for p in (r["poses"], r["trajectory"]) if p]
     print(f"wrote {r['depth']} ({what}, {r['size'][0]}x{r['size'][1]})"
           + (f", {' and '.join(wrote)} ({r['motions']} motions)" if wrote else ""))
