@@ -168,7 +168,7 @@ def _open_sinks(plan: RunPlan, staged) -> _Sinks:
     cfg = plan.cfg
     evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)
     depth, trajectory, fusion = DepthSink(plan, staged), TrajectorySink(plan, staged), FusionSink(plan)
-    return _Sinks(depth, trajectory, fusion, SurfaceSink(plan, staged), ConsistencySink(plan),
+    return _Sinks(depth, trajectory, fusion, SurfaceSink(plan, staged, trajectory, fusion), ConsistencySink(plan),
                   EvaluationSink(plan, fusion, trajectory) if evaluate else None,
                   RecordingSink(plan, staged.path("recording.rrd"), fusion, trajectory)
                   if cfg.recording.enabled else None)

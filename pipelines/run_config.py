@@ -55,6 +55,15 @@ class FusionConfig:
 
 
 @dataclass
+class OutputConfig:
+    """What the output files hold, beyond the run's own units."""
+
+    mesh_units: Literal["mm", "m"] = option(
+        "mm", "length unit of mesh.ply and points.ply (their header says it): mm = the run's unit; m = metres, "
+              "for tools that assume them (relative-scale runs stay in relative units)")
+
+
+@dataclass
 class RecordingConfig:
     """The rerun recording."""
 
@@ -169,13 +178,15 @@ class RunConfig:
     stereo: StereoInputConfig = option(default_factory=StereoInputConfig)
     scale: ScaleConfig = option(default_factory=ScaleConfig)
     fusion: FusionConfig = option(default_factory=FusionConfig)
+    output: OutputConfig = option(default_factory=OutputConfig)
     recording: RecordingConfig = option(default_factory=RecordingConfig)
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
     tracking: TrackingConfig = option(default_factory=TrackingConfig)
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
 
 
-GROUP_TITLES = {"stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
+GROUP_TITLES = {"stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion",
+                "output": "output files", "recording": "recording", "evaluation": "evaluation",
                 "tracking": "tracking", "adaptation": "adaptation (--adapt)"}
 
 

@@ -38,7 +38,7 @@ from recon.fov import FieldOfView, resolve_fov
 from recon.geometry import DEPTH_CAP_MM
 from recon.inference import Predictor
 from recon.stereo import estimate_stereo_scale
-from recon.trajectory import sequence_timestamps
+from recon.trajectory import MM_PER_M, sequence_timestamps
 
 METRIC_MAX_DEPTH_MM = DEPTH_CAP_MM
 
@@ -138,6 +138,14 @@ class RunPlan:
     @property
     def uses_net(self) -> bool:
         return self.weights is not None
+
+    @property
+    def ply_units(self) -> tuple[str, float, str]:
+        """(unit name, factor run units -> file units, description) of mesh.ply / points.ply:
+        ``--mesh-units m`` writes a metric run in metres; otherwise the run's units."""
+        if self.cfg.output.mesh_units == "m" and self.scale.units.metric:
+            return "m", 1.0 / MM_PER_M, "metres"
+        return self.scale.units.name, 1.0, self.scale.units.description
 
     @property
     def need_net_depth(self) -> bool:
@@ -320,6 +328,9 @@ def make_plan(cfg: RunConfig) -> RunPlan:
     max_depth = cfg.fusion.max_depth
     if max_depth is None:
         max_depth = METRIC_MAX_DEPTH_MM if scale.units.metric else float("inf")
+    if cfg.output.mesh_units == "m" and not scale.units.metric:
+        more = [*more, "--mesh-units m: the run has no metric scale, so mesh.ply and points.ply stay in relative "
+                       "units (their header says so)"]
     return dataclasses.replace(plan, scale=scale, max_depth=float(max_depth), notices=plan.notices + tuple(more))
 
 

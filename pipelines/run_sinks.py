@@ -39,6 +39,7 @@ from pipelines.run_summary import FusionInfo, MeshEvaluation, RunEvaluation
 from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fusion import Mesh, TSDFVolume, default_voxel_size
+from recon.geometry import vertex_normals_np
 from recon.lock import FolderLock
 from recon.pngtext import add_png_text
 from recon.pointcloud import (
@@ -47,6 +48,7 @@ from recon.pointcloud import (
     VoxelCloudAccumulator,
     depth_to_world_points,
     pixel_step,
+    point_normals,
     voxel_downsample,
     write_ply,
 )
@@ -418,24 +420,32 @@ class FusionSink:
 
 
 class SurfaceSink:
-    """The fused surface -> ``mesh.ply`` and ``points.ply`` (run units, stated in the header)."""
+    """The fused surface -> ``mesh.ply`` and ``points.ply`` (run units, or metres with
+    ``--mesh-units m``: ``RunPlan.ply_units``, stated in the header), with normals towards the
+    cameras: the mesh's from its triangles, the cloud's turned towards the nearest fused keyframe
+    (``trajectory`` and ``fusion`` give the keyframes' camera centres)."""
 
     stage = "writing"
 
-    def __init__(self, plan: RunPlan, staged: StagedOutput):
-        self.plan, self.staged = plan, staged
+    def __init__(self, plan: RunPlan, staged: StagedOutput, trajectory: "TrajectorySink | None" = None,
+                 fusion: FusionSink | None = None):
+        self.plan, self.staged, self.trajectory, self.fusion = plan, staged, trajectory, fusion
 
     def consume(self, est: FrameEstimate) -> None:
         pass
 
     def finish(self, surface: Surface) -> None:
         plan = self.plan
-        comments = (f"scale mode {plan.scale.mode}", plan.scale.units.description,
+        units, s, description = plan.ply_units
+        comments = (f"scale mode {plan.scale.mode}", description,
                     f"sequence {plan.name}, {plan.frames} frames, camera-to-world of frame 0 = world")
-        units, mesh, cloud = plan.scale.units.name, surface.mesh, surface.cloud
-        write_ply(self.staged.path("mesh.ply"), mesh.vertices, mesh.colors, mesh.faces, units=units,
-                  comments=comments)
-        write_ply(self.staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=comments)
+        mesh, cloud = surface.mesh, surface.cloud
+        cameras = (self.trajectory.T_world[self.fusion.keyframes, :3, 3] if self.trajectory is not None
+                   and self.fusion is not None else np.zeros((0, 3)))
+        write_ply(self.staged.path("mesh.ply"), mesh.vertices * s, mesh.colors, mesh.faces, units=units,
+                  comments=comments, normals=vertex_normals_np(mesh.vertices, mesh.faces))
+        write_ply(self.staged.path("points.ply"), cloud.points * s, cloud.colors, units=units, comments=comments,
+                  normals=point_normals(cloud.points, cameras) if len(cameras) else None)
 
     def close(self) -> None:
         pass

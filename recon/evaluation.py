@@ -33,7 +33,8 @@ Inputs may be ``trimesh`` meshes / point clouds, objects with ``vertices`` and `
 ``recon.fusion.Mesh``), ``(V, F)`` tuples, (N, 3) arrays, or .ply/.obj/... files (a file
 without faces, such as SCARED's ``point_cloud.obj``, is a point cloud). Meshes are sampled
 area-uniformly (``n_samples``, pred with ``seed``, GT with ``seed + 1``); clouds are used as
-they are (cloud-to-cloud distances). Crop rule (the only one): with ``crop_margin`` (mm, default
+they are (cloud-to-cloud distances); a recon PLY whose header says it is in metres
+(``recon run --mesh-units m``) is read back in mm. Crop rule (the only one): with ``crop_margin`` (mm, default
 5) the GT keeps what lies inside the prediction's axis-aligned bounding box (of its vertices or
 points) grown by ``crop_margin`` on every side -- a GT mesh the triangles whose centroid is
 inside (sampled afterwards, so the samples stay dense near the reconstruction), a GT cloud its
@@ -50,6 +51,7 @@ import numpy as np
 from recon import metrics as M
 from recon.errors import ReconError
 from recon.metrics import DEPTH_METRICS, DepthProtocol
+from recon.pointcloud import ply_units
 from recon.stats import ci95
 from recon.trajectory import MM_PER_M, motions_from_trajectory, trajectory_from_motions
 
@@ -334,10 +336,13 @@ def load_surface(obj, what: str = "surface") -> _Surface:
     import trimesh
 
     source = str(obj) if isinstance(obj, (str, Path)) else what
+    to_mm = 1.0
     if isinstance(obj, (str, Path)):
         path = Path(obj)
         if not path.is_file():
             raise ReconError(f"{path}: {what} not found")
+        if ply_units(path) == "m":  # a recon PLY written with --mesh-units m: back to mm
+            to_mm = MM_PER_M
         try:
             obj = trimesh.load(str(path), process=False)
         except Exception as exc:  # trimesh raises many types on bad files
@@ -366,6 +371,11 @@ def load_surface(obj, what: str = "surface") -> _Surface:
         surf = _Surface(None, a, source)
     else:
         raise ReconError(f"{source}: unsupported {what} ({type(obj).__name__}); pass a mesh or point cloud file")
+    if to_mm != 1.0:
+        if surf.mesh is not None:
+            surf.mesh.apply_scale(to_mm)
+        else:
+            surf.points = surf.points * to_mm
     if len(surf.vertices) == 0:
         raise ReconError(f"{source}: {what} is empty (no vertices / points); pass a non-empty mesh or point cloud")
     if not np.all(np.isfinite(surf.vertices)):

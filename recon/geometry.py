@@ -353,3 +353,19 @@ def chain_relative_poses_np(T_next_prev: np.ndarray, T_world_first: np.ndarray |
     ((4, 4); the origin by default)."""
     first = None if T_world_first is None else _t(T_world_first)
     return chain_relative_poses(_t(np.asarray(T_next_prev).reshape(-1, 4, 4)), first).numpy()
+
+
+def vertex_normals_np(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) float64 of a triangle mesh: vertices (V, 3), faces
+    (F, 3) vertex indices. Each face adds its cross product (length = 2 x area) to its three
+    vertices, so the orientation follows the winding (counter-clockwise seen from the side the
+    normal points to); a vertex of no face gets (0, 0, 0)."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        for j in range(3):
+            n[:, j] += np.bincount(f[:, k], weights=fn[:, j], minlength=len(v))
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 1e-12)

@@ -1,9 +1,10 @@
 """Coloured point clouds from depth maps, voxel downsampling, and PLY output.
 
 Units: points in millimetres (world = the first camera's frame unless said otherwise),
-colours float32 RGB in [0, 1]. PLY files are binary little-endian with float32 ``x y z`` and
-uint8 ``red green blue`` per vertex (and int32 triangle lists for meshes), which trimesh,
-Open3D, MeshLab and CloudCompare all read.
+colours float32 RGB in [0, 1]. PLY files are binary little-endian with float32 ``x y z``, optional
+float32 unit normals ``nx ny nz`` and uint8 ``red green blue`` per vertex (and int32 triangle
+lists for meshes), which trimesh, Open3D, MeshLab and CloudCompare all read; the header states
+the unit (``comment recon (units: mm)``, ``ply_units``).
 """
 
 from __future__ import annotations
@@ -164,33 +165,72 @@ class VoxelCloudAccumulator:
         return PointCloud((self._sum_pts / c).astype(np.float32), (self._sum_col / c).astype(np.float32))
 
 
+def point_normals(points: np.ndarray, viewpoints: np.ndarray, k: int = 16, chunk: int = 65536) -> np.ndarray:
+    """Unit normals (M, 3) float32 of a cloud: points (M, 3); viewpoints (C, 3) the camera centres
+    that saw it (same unit). Each normal is the direction of least variance of the point's ``k``
+    nearest neighbours (itself included; PCA of their covariance), flipped to point towards the
+    nearest viewpoint, i.e. out of the surface into the space the cameras looked through. A cloud
+    of fewer than 3 points gets (0, 0, 0)."""
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    V = np.asarray(viewpoints, np.float64).reshape(-1, 3)
+    if len(P) < 3 or len(V) == 0:
+        return np.zeros((len(P), 3), np.float32)
+    tree, cams = cKDTree(P), cKDTree(V)
+    out = np.empty((len(P), 3), np.float32)
+    for a in range(0, len(P), chunk):  # (chunk, k, 3) neighbourhoods at a time: memory stays bounded
+        p = P[a:a + chunk]
+        _, idx = tree.query(p, k=min(int(k), len(P)), workers=-1)
+        nb = P[idx] - P[idx].mean(axis=1, keepdims=True)
+        n = np.linalg.eigh(np.einsum("mki,mkj->mij", nb, nb))[1][:, :, 0]  # least-variance direction
+        _, near = cams.query(p, k=1, workers=-1)
+        n[np.einsum("mi,mi->m", n, V[near] - p) < 0] *= -1.0
+        out[a:a + chunk] = n
+    return out
+
+
 def colors_to_uint8(colors: np.ndarray) -> np.ndarray:
     """(M, 3) float [0, 1] -> (M, 3) uint8."""
     return np.clip(np.rint(np.asarray(colors, np.float64) * 255.0), 0, 255).astype(np.uint8)
 
 
+PLY_UNITS_COMMENT = "comment recon (units: "  # + unit + ")": the header line that states a PLY's unit
+
+
 def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None = None,
-              faces: np.ndarray | None = None, units: str = "mm", comments: tuple[str, ...] = ()) -> Path:
+              faces: np.ndarray | None = None, units: str = "mm", comments: tuple[str, ...] = (),
+              normals: np.ndarray | None = None) -> Path:
     """Write a binary PLY atomically.
 
-    vertices: (V, 3) in ``units`` (stated in the header: ``comment recon (units: ...)``); colors:
-    (V, 3) float [0, 1] or uint8; faces: (F, 3) vertex indices; comments: extra header lines.
+    vertices: (V, 3) in ``units`` (stated in the header: ``comment recon (units: ...)``, read back
+    by ``ply_units``); colors: (V, 3) float [0, 1] or uint8; faces: (F, 3) vertex indices;
+    normals: (V, 3) unit vectors, written as float ``nx ny nz``; comments: extra header lines.
     """
     for c in (units, *comments):
         if "\n" in c or "\r" in c:
             raise ValueError(f"PLY comment {c!r}: must be one line")
     vertices = np.ascontiguousarray(vertices, dtype="<f4").reshape(-1, 3)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        normals = np.asarray(normals, "<f4").reshape(-1, 3)
+        if len(normals) != len(vertices):
+            raise ValueError(f"write_ply: {len(normals)} normals for {len(vertices)} vertices")
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if colors is not None:
         colors = np.asarray(colors)
         colors = colors if colors.dtype == np.uint8 else colors_to_uint8(colors)
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     rec = np.empty(len(vertices), dtype=fields)
     rec["x"], rec["y"], rec["z"] = vertices.T
+    if normals is not None:
+        rec["nx"], rec["ny"], rec["nz"] = normals.T
     if colors is not None:
         rec["red"], rec["green"], rec["blue"] = colors.reshape(-1, 3).T
-    header = ["ply", "format binary_little_endian 1.0", f"comment recon (units: {units})",
+    header = ["ply", "format binary_little_endian 1.0", f"{PLY_UNITS_COMMENT}{units})",
               *(f"comment {c}" for c in comments), f"element vertex {len(vertices)}", "property float x", "property float y", "property float z"]
+    if normals is not None:
+        header += ["property float nx", "property float ny", "property float nz"]
     if colors is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     face_rec = None
@@ -211,3 +251,19 @@ def write_ply(path: str | Path, vertices: np.ndarray, colors: np.ndarray | None 
                 f.write(face_rec.tobytes())
 
     return write_atomic(path, _write)
+
+
+def ply_units(path: str | Path) -> str | None:
+    """The unit a PLY file's header states in ``write_ply``'s comment (``mm``, ``m``, ``relative``),
+    or None when it states none (not a recon file, or not a PLY)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    if not head.startswith(b"ply"):
+        return None
+    for line in head.split(b"end_header", 1)[0].decode("ascii", "replace").splitlines():
+        if line.startswith(PLY_UNITS_COMMENT) and line.endswith(")"):
+            return line[len(PLY_UNITS_COMMENT):-1]
+    return None

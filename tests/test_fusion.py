@@ -7,8 +7,9 @@ import pytest
 
 from recon.errors import ReconError
 from recon.fusion import TSDFVolume, default_voxel_size
-from recon.pointcloud import (PointCloud, VoxelCloudAccumulator, depth_to_world_points, voxel_downsample,
-                              write_ply)
+from recon.geometry import vertex_normals_np
+from recon.pointcloud import (PointCloud, VoxelCloudAccumulator, depth_to_world_points, ply_units, point_normals,
+                              voxel_downsample, write_ply)
 
 W, H = 64, 48
 K = np.array([[0.82 * W, 0, 0.5 * W], [0, 1.02 * H, 0.5 * H], [0, 0, 1.0]])
@@ -143,6 +144,74 @@ def test_ply_loads_in_trimesh_and_open3d(tmp_path):
     op = o3d.io.read_point_cloud(str(tmp_path / "points.ply"))
     assert len(op.points) == len(cloud)
     np.testing.assert_allclose(np.asarray(op.colors), np.rint(cloud.colors * 255) / 255, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- normals (issue 30)
+def test_vertex_normals_of_a_sphere_point_out_and_a_plane_up():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=7.0)  # counter-clockwise seen from outside
+    n = vertex_normals_np(sphere.vertices, sphere.faces)
+    radial = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0) and np.einsum("ij,ij->i", n, radial).min() > 0.99
+    quad = np.array([[0, 0, 5.0], [2, 0, 5.0], [2, 3, 5.0], [0, 3, 5.0]])
+    np.testing.assert_allclose(vertex_normals_np(quad, [[0, 1, 2], [0, 2, 3]]), [[0, 0, 1.0]] * 4, atol=1e-12)
+    np.testing.assert_allclose(vertex_normals_np(quad, [[0, 2, 1], [0, 3, 2]]), [[0, 0, -1.0]] * 4, atol=1e-12)
+
+
+def test_tsdf_mesh_normals_face_the_cameras():
+    """Open3D's marching-cubes winding puts the normals on the free-space side: towards the camera,
+    against the closed-form plane normal N (the cameras look along +z at the plane)."""
+    tsdf = TSDFVolume(voxel_size=1.0)
+    for T in POSES:
+        tsdf.integrate(_plane_depth(T), np.full((H, W, 3), 0.5, np.float32), K, T)
+    mesh = tsdf.extract_mesh()
+    n = vertex_normals_np(mesh.vertices, mesh.faces)
+    towards_camera = -N / np.linalg.norm(N)
+    assert np.median(n @ towards_camera) > 0.999 and np.mean(n @ towards_camera > 0.9) > 0.95
+
+
+def test_point_normals_of_a_sphere_seen_from_inside_and_a_plane_from_above():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    on_sphere = 20.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    inward = -on_sphere / 20.0  # an endoscope inside: the normals point at the centre camera
+    n = point_normals(on_sphere, np.zeros((1, 3)), k=12, chunk=1000)
+    assert n.dtype == np.float32 and np.einsum("ij,ij->i", n, inward).min() > 0.95
+    outside = point_normals(on_sphere, np.array([[0, 0, 500.0], [0, 0, -500.0]]), k=12)  # nearest camera wins
+    outward = on_sphere / 20.0  # each hemisphere's camera is outside it: the normals point out
+    hemi = np.abs(on_sphere[:, 2]) > 5.0  # away from the equator, whose nearest camera is ambiguous
+    assert np.einsum("ij,ij->i", outside, outward)[hemi].min() > 0.95
+    xy = rng.uniform(-10, 10, (500, 2))
+    plane = np.column_stack([xy, np.full(500, 30.0)])
+    np.testing.assert_allclose(point_normals(plane, [[0, 0, 0.0]]), [[0, 0, -1.0]] * 500, atol=1e-6)
+    assert point_normals(plane[:2], [[0, 0, 0.0]]).tolist() == [[0, 0, 0]] * 2
+
+
+def test_ply_normals_and_units_read_back_by_open3d_and_trimesh(tmp_path):
+    import open3d as o3d
+    import trimesh
+
+    quad = np.array([[0, 0, 5.0], [2, 0, 5.0], [2, 3, 5.0], [0, 3, 5.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    normals = vertex_normals_np(quad, faces)
+    write_ply(tmp_path / "m.ply", quad / 1000.0, np.full((4, 3), 0.5), faces, units="m", normals=normals)
+    om = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
+    assert om.has_vertex_normals() and om.has_vertex_colors()
+    np.testing.assert_allclose(np.asarray(om.vertex_normals), [[0, 0, 1.0]] * 4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(om.vertices), quad / 1000.0, atol=1e-7)
+    tm = trimesh.load(tmp_path / "m.ply", process=False)
+    assert len(tm.faces) == 2 and tm.visual.vertex_colors[0, 0] == 128
+    header = (tmp_path / "m.ply").read_bytes()[:400].decode("ascii", "replace")
+    assert "comment recon (units: m)" in header and "property float nx" in header
+    assert ply_units(tmp_path / "m.ply") == "m"
+    write_ply(tmp_path / "p.ply", quad, normals=normals)
+    op = o3d.io.read_point_cloud(str(tmp_path / "p.ply"))
+    assert op.has_normals() and ply_units(tmp_path / "p.ply") == "mm"
+    (tmp_path / "other.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    assert ply_units(tmp_path / "other.ply") is None
+    with pytest.raises(ValueError, match="normals"):
+        write_ply(tmp_path / "x.ply", quad, normals=normals[:3])
 
 
 def test_backprojection_pixel_step_is_the_even_pixel_subset():

@@ -127,6 +127,59 @@ def test_outputs_load_with_expected_counts_and_colours(data_root, oracle_out):
     np.testing.assert_allclose(np.asarray(op.colors) * 255, tp.colors[:, :3], atol=0.51)
 
 
+def _ply_header(path: Path) -> str:
+    return path.read_bytes().split(b"end_header", 1)[0].decode("ascii", "replace")
+
+
+def test_ply_outputs_say_their_unit_and_have_normals_towards_the_cameras(data_root, oracle_out):
+    """Both PLYs state mm in their header and carry nx ny nz; the normals point from the surface
+    towards the (GT) camera centres, on the side the cameras saw it from."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    seq = _seq(data_root)
+    centres = np.stack([seq.frame(i).T_world_cam[:3, 3] for i in range(N)])
+    for name in ("mesh.ply", "points.ply"):
+        head = _ply_header(oracle_out / name)
+        assert "comment recon (units: mm)" in head and "millimetres" in head, name
+        assert "property float nx" in head and "property float nz" in head, name
+    om = o3d.io.read_triangle_mesh(str(oracle_out / "mesh.ply"))
+    op = o3d.io.read_point_cloud(str(oracle_out / "points.ply"))
+    assert om.has_vertex_normals() and op.has_normals()
+    for xyz, n in ((np.asarray(om.vertices), np.asarray(om.vertex_normals)), (np.asarray(op.points), np.asarray(op.normals))):
+        to_cam = centres[cKDTree(centres).query(xyz)[1]] - xyz
+        cos = np.einsum("ij,ij->i", n, to_cam) / np.linalg.norm(to_cam, axis=1)
+        assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+        assert np.mean(cos > 0) > 0.97 and np.median(cos) > 0.5
+
+
+def test_mesh_units_m_writes_metres_and_eval_reads_them_back(data_root, oracle_out, tmp_path):
+    import trimesh
+
+    out = tmp_path / "m"
+    assert main(["run", "--sequence", "synthetic/tiny", "--data-root", str(data_root), "--out", str(out),
+                 "--depth-source", "gt", "--pose-source", "gt", "--voxel-size", "1", "--no-progress",
+                 "--no-recording", "--mesh-units", "m"]) == 0
+    for name in ("mesh.ply", "points.ply"):
+        head = _ply_header(out / name)
+        assert "comment recon (units: m)" in head and "metres" in head and "millimetres" not in head, name
+        mm = trimesh.load(oracle_out / name, process=False).vertices
+        np.testing.assert_allclose(trimesh.load(out / name, process=False).vertices, mm / 1000.0, rtol=1e-6, atol=1e-9)
+    # eval-pointcloud reads the metres back as mm: the mm run's numbers against the GT mesh
+    import json
+
+    gt_mesh = str(_seq(data_root).gt_mesh_path)
+    for run, js in ((out, "m.json"), (oracle_out, "mm.json")):
+        assert main(["eval-pointcloud", "--pred", str(run / "mesh.ply"), "--gt", gt_mesh, "--samples", "5000",
+                     "--json", str(tmp_path / js)]) == 0
+    r_m, r_mm = (json.loads((tmp_path / js).read_text()) for js in ("m.json", "mm.json"))
+    assert r_mm["accuracy"] < 2.0 and r_m["n_gt_points"] == r_mm["n_gt_points"]  # the same crop: same unit
+    assert r_m["accuracy"] == pytest.approx(r_mm["accuracy"], rel=1e-3)
+    s_mm, s_m = (json.loads((d / "summary.json").read_text()) for d in (oracle_out, out))
+    assert s_m["settings"]["output"]["mesh_units"] == "m" and s_m["units"]["name"] == "mm"  # the run itself stays mm
+    assert s_m["evaluation"]["mesh"]["accuracy"] == pytest.approx(s_mm["evaluation"]["mesh"]["accuracy"])
+
+
 def test_trajectory_and_depth_outputs(data_root, oracle_out):
     import cv2
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recon.geometry import vertex_normals_np
 from recon.synth.texture import SolidTexture, PALETTES
 
 
@@ -38,14 +39,9 @@ def grid_faces(rows: int, cols: int, wrap_cols: bool = False) -> np.ndarray:
 
 
 def vertex_normals(mesh: Mesh) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) float64 (orientation follows the faces)."""
-    v, f = mesh.vertices, mesh.faces
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 * area
-    n = np.zeros_like(v)
-    for k in range(3):
-        for j in range(3):
-            n[:, j] += np.bincount(f[:, k], weights=fn[:, j], minlength=len(v))
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    """Area-weighted unit vertex normals (V, 3) float64 (orientation follows the faces;
+    ``recon.geometry.vertex_normals_np``)."""
+    return vertex_normals_np(mesh.vertices, mesh.faces)
 
 
 def _noise2d(tex: SolidTexture, x: np.ndarray, y: np.ndarray, scale: float, octaves: int, k: int) -> np.ndarray:
