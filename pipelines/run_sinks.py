@@ -489,7 +489,11 @@ def _to_hwc(x) -> np.ndarray:
 
 class RecordingSink:
     """The rerun recording of the keyframes: camera, JPEG frame, depth, the keyframe's cloud,
-    the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs."""
+    the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs.
+
+    Images, depth and clouds are logged per frame; the small per-frame data (camera poses, the
+    trajectory and keyframe poses so far, the scalars) is kept (bytes a frame) and sent in one
+    batch per entity by ``finish`` (``recon.viz.send_*``), which spares rerun a chunk per frame."""
 
     TRAJECTORY_EVERY = 10  # keyframes between trajectory updates (each logs the whole path so far)
     stage = "recording"
@@ -505,6 +509,12 @@ class RecordingSink:
             viz.log_mask(self.rec, plan.mask)
         self.units_per_metre = 1000.0 if plan.scale.units.metric else 1.0
         self.logged = 0
+        # batched until finish: (frame, T_world_cam) of logged cameras, frames of trajectory / keyframe-pose
+        # snapshots (with the keyframes of each), and name -> (frames, values) of every scalar series
+        self._poses: list[tuple[int, np.ndarray]] = []
+        self._path_frames: list[int] = []
+        self._keyframe_rows: list[tuple[int, list[int], float]] = []
+        self._scalars: dict[str, tuple[list[int], list[float]]] = {}
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
 
     def consume(self, est: FrameEstimate) -> None:
@@ -516,18 +526,19 @@ class RecordingSink:
         cloud = self.fusion.cloud_of(est.index)
         if cloud is None:
             return
-        fusion, trajectory = self.fusion, self.trajectory
+        fusion = self.fusion
         viz, rec, i = self.viz, self.rec, est.index
         viz.set_frame(rec, i)
         unit = self.plan.scale.units.depth_png_unit
-        viz.log_camera(rec, est.T_world_cam, est.image, est.depth_steps(unit), jpeg_quality=self.cfg.jpeg_quality,
+        viz.log_camera(rec, None, est.image, est.depth_steps(unit), jpeg_quality=self.cfg.jpeg_quality,
                        depth_unit=unit, units_per_metre=self.units_per_metre)
+        self._poses.append((i, np.array(est.T_world_cam, np.float64)))
         if self.logged % self.TRAJECTORY_EVERY == 0:
-            viz.log_trajectory(rec, trajectory.T_world[: i + 1, :3, 3])
+            self._path_frames.append(i)
         small = voxel_downsample(cloud, 2.0 * fusion.voxel)
         viz.log_points(rec, f"kf_{i:06d}", small.points, small.colors, radius=0.5 * fusion.voxel)
         if est.factor is not None:
-            viz.log_scalar(rec, "scale_factor", est.factor)
+            self._scalar("scale_factor", i, est.factor)
         if self.appearance and est.source_image is not None and self.logged >= 1 and \
                 (self.logged - 1) % self.cfg.appearance_every == 0:
             self._log_appearance(est)
@@ -538,13 +549,31 @@ class RecordingSink:
         timeline, and the fused keyframes' poses (every ``TRAJECTORY_EVERY`` keyframes)."""
         if diag.get("index") != est.index:
             return
-        fusion, trajectory = self.fusion, self.trajectory
-        self.viz.set_frame(self.rec, est.index)
+        fusion = self.fusion
         for name in ("fitness", "residual", "fallbacks"):
             if np.isfinite(diag[name]):
-                self.viz.log_scalar(self.rec, f"tracking/{name}", diag[name])
+                self._scalar(f"tracking/{name}", est.index, diag[name])
         if fusion.keyframes and fusion.keyframes[-1] == est.index and self.logged % self.TRAJECTORY_EVERY == 1:
-            self.viz.log_keyframe_poses(self.rec, trajectory.T_world[fusion.keyframes], 2.0 * fusion.voxel)
+            self._keyframe_rows.append((est.index, list(fusion.keyframes), 2.0 * fusion.voxel))
+
+    def _scalar(self, name: str, frame: int, value: float) -> None:
+        frames, values = self._scalars.setdefault(name, ([], []))
+        frames.append(int(frame))
+        values.append(float(value))
+
+    def _send_batches(self, trajectory: TrajectorySink) -> None:
+        """Everything kept for ``finish``, one ``recon.viz.send_*`` call per entity."""
+        viz, rec, T = self.viz, self.rec, trajectory.T_world
+        if self._poses:
+            viz.send_camera_poses(rec, [f for f, _ in self._poses], np.stack([t for _, t in self._poses]))
+        last = self.plan.frames - 1  # the whole path at the last frame, after the snapshots so far
+        viz.send_trajectory(rec, [*self._path_frames, last],
+                            [T[: f + 1, :3, 3] for f in self._path_frames] + [T[:, :3, 3]])
+        if self._keyframe_rows:
+            frames, keyframes, lengths = zip(*self._keyframe_rows)  # one arrow length: 2 voxels
+            viz.send_keyframe_poses(rec, frames, [T[k] for k in keyframes], lengths[-1])
+        for name, (frames, values) in self._scalars.items():
+            viz.send_scalars(rec, name, frames, values)
 
     def _log_appearance(self, est: FrameEstimate) -> None:
         import torch
@@ -556,8 +585,8 @@ class RecordingSink:
 
     def finish(self, surface: Surface) -> None:
         mesh = surface.mesh
+        self._send_batches(self.trajectory)
         self.viz.set_frame(self.rec, self.plan.frames - 1)
-        self.viz.log_trajectory(self.rec, self.trajectory.T_world[:, :3, 3])
         self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
         self.close()
 

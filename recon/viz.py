@@ -14,21 +14,39 @@ RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline
 * ``metrics/tracking/*``          Scalars, per-frame tracking fitness, residual and fallbacks so far
 * ``world/keyframes``             Arrows3D, the fused keyframes' poses (centre + optical axis)
 * ``flow/appearance``, ``flow/optical``, ``flow/visibility``, ``flow/refined``: AFNet/OFNet outputs
+
+Time series and small per-frame data (scalars, camera poses, the growing trajectory, the keyframe
+poses) go out in batches (``send_*``: ``rr.send_columns``, one chunk per entity) rather than one
+``log`` call per frame, which made one chunk each; images, depth and clouds are logged per frame.
 """
 
 from __future__ import annotations
 
 import uuid
+from datetime import timedelta
 from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
+TRAJECTORY_COLOR = [255, 200, 0]
+KEYFRAME_COLOR = [80, 160, 255]
+
+
+# A recording written to a file alone needs no low latency: rows are gathered into chunks for up
+# to FILE_FLUSH_S seconds (or 2 MiB, rerun's default size), not rerun's 0.2 s, so that frames
+# logged a few a second share chunks instead of making one each.
+FILE_FLUSH_S = 10.0
+FILE_FLUSH_BYTES = 2 << 20
+
 
 def open_recording(path: str | Path | None, spawn: bool = False, application_id: str = "recon") -> rr.RecordingStream:
-    """A recording stream saving to ``path`` (and to a spawned viewer with ``spawn``)."""
-    rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
+    """A recording stream saving to ``path`` (and to a spawned viewer with ``spawn``, at rerun's
+    default latency; a file alone is written in larger chunks, ``FILE_FLUSH_S``)."""
+    batcher = None if spawn else rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=FILE_FLUSH_S),
+                                                        flush_num_bytes=FILE_FLUSH_BYTES)
+    rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()), batcher_config=batcher)
     sinks = []
     if spawn:
         rec.spawn(connect=False)
@@ -93,7 +111,7 @@ def log_mask(rec: rr.RecordingStream, mask: np.ndarray) -> None:
                                                         (1, "field of view", (0, 0, 0, 0))]), static=True)
 
 
-def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, image: np.ndarray | None = None,
+def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray | None, image: np.ndarray | None = None,
                depth_steps: np.ndarray | None = None, jpeg_quality: int | None = None, depth_unit: float = 1.0,
                units_per_metre: float = 1000.0) -> None:
     """One frame's camera: pose (4, 4) camera-to-world (run units), image (H, W, 3) [0, 1], depth_steps
@@ -101,11 +119,13 @@ def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray, image: np.ndarr
     caller once per frame). The camera model is logged once, by ``log_pinhole``.
 
     jpeg_quality: store the image JPEG-encoded (None: raw RGB). The depth image's ``meter`` is set
-    so the viewer shows lengths in the run's units (``units_per_metre``: 1000 for mm).
+    so the viewer shows lengths in the run's units (``units_per_metre``: 1000 for mm). T_world_cam
+    None: the pose is sent apart (``send_camera_poses``, in one batch).
     """
-    T = np.asarray(T_world_cam, np.float64)
-    # the rotation as a matrix: rerun takes it as is (a quaternion cost a torch round trip a frame)
-    rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+    if T_world_cam is not None:
+        T = np.asarray(T_world_cam, np.float64)
+        # the rotation as a matrix: rerun takes it as is (a quaternion cost a torch round trip a frame)
+        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
     if image is not None:
         rec.log("world/camera/image", _image(_rgb8(image), jpeg_quality))
     if depth_steps is not None:
@@ -119,9 +139,56 @@ def log_scalar(rec: rr.RecordingStream, name: str, value: float) -> None:
     rec.log(f"metrics/{name}", rr.Scalars([float(value)]))
 
 
+def _frames(frames) -> list:
+    return [rr.TimeColumn("frame", sequence=np.asarray(frames, np.int64).ravel())]
+
+
+def send_scalars(rec: rr.RecordingStream, name: str, frames, values) -> None:
+    """A whole time series at ``metrics/<name>`` in one batch (``rr.send_columns``): frames (N,)
+    indices on the ``frame`` timeline, values (N,). Nothing is sent for an empty series."""
+    values = np.asarray(values, np.float64).ravel()
+    if len(values):
+        rr.send_columns(f"metrics/{name}", indexes=_frames(frames), columns=rr.Scalars.columns(scalars=values),
+                        recording=rec)
+
+
+def send_camera_poses(rec: rr.RecordingStream, frames, T_world_cam: np.ndarray) -> None:
+    """The camera pose of many frames at ``world/camera`` in one batch: frames (N,), T_world_cam
+    (N, 4, 4) camera-to-world (run units); what ``log_camera`` logs frame by frame."""
+    T = np.asarray(T_world_cam, np.float64).reshape(-1, 4, 4)
+    if len(T):
+        rr.send_columns("world/camera", indexes=_frames(frames),
+                        columns=rr.Transform3D.columns(translation=T[:, :3, 3], mat3x3=T[:, :3, :3]), recording=rec)
+
+
+def send_trajectory(rec: rr.RecordingStream, frames, paths: list[np.ndarray]) -> None:
+    """The trajectory as it grew, in one batch at ``world/trajectory``: at frame ``frames[k]`` the
+    line through the camera centres ``paths[k]`` ((n_k, 3), run units)."""
+    if len(paths):
+        strips = [np.asarray(p, np.float32).reshape(-1, 3) for p in paths]
+        rr.send_columns("world/trajectory", indexes=_frames(frames),
+                        columns=rr.LineStrips3D.columns(strips=strips, colors=[TRAJECTORY_COLOR] * len(strips)),
+                        recording=rec)
+
+
+def send_keyframe_poses(rec: rr.RecordingStream, frames, poses: list[np.ndarray], length: float) -> None:
+    """The fused keyframes' poses as they accumulated, in one batch at ``world/keyframes``: at frame
+    ``frames[k]`` the poses ``poses[k]`` ((K_k, 4, 4) camera-to-world) as ``log_keyframe_poses``
+    draws them (arrows of ``length`` along the optical axes)."""
+    if not len(poses):
+        return
+    T = [np.asarray(t, np.float64).reshape(-1, 4, 4) for t in poses]
+    allT = np.concatenate(T)
+    cols = rr.Arrows3D.columns(origins=allT[:, :3, 3].astype(np.float32),
+                               vectors=(allT[:, :3, 2] * float(length)).astype(np.float32),
+                               colors=[KEYFRAME_COLOR] * len(allT))
+    rr.send_columns("world/keyframes", indexes=_frames(frames), columns=cols.partition([len(t) for t in T]),
+                    recording=rec)
+
+
 def log_trajectory(rec: rr.RecordingStream, positions: np.ndarray) -> None:
     """positions: (N, 3) camera centres in mm."""
-    rec.log("world/trajectory", rr.LineStrips3D([np.asarray(positions, np.float32)], colors=[[255, 200, 0]]))
+    rec.log("world/trajectory", rr.LineStrips3D([np.asarray(positions, np.float32)], colors=[TRAJECTORY_COLOR]))
 
 
 def log_keyframe_poses(rec: rr.RecordingStream, T_world_cam: np.ndarray, length: float) -> None:
@@ -130,7 +197,7 @@ def log_keyframe_poses(rec: rr.RecordingStream, T_world_cam: np.ndarray, length:
     T = np.asarray(T_world_cam, np.float64).reshape(-1, 4, 4)
     rec.log("world/keyframes", rr.Arrows3D(origins=T[:, :3, 3].astype(np.float32),
                                            vectors=(T[:, :3, 2] * float(length)).astype(np.float32),
-                                           colors=[[80, 160, 255]]))
+                                           colors=[KEYFRAME_COLOR]))
 
 
 def log_points(rec: rr.RecordingStream, name: str, points: np.ndarray, colors: np.ndarray, radius: float = 0.3) -> None:
@@ -188,18 +255,13 @@ def log_quality(rec: rr.RecordingStream, quality) -> None:
     per held-out frame its photometric error (``metrics/quality/heldout_photometric``), and the
     run's aggregates as a text document at ``quality``."""
     c = quality.consistency
-    for f, med, share in zip(c.frames, c.per_frame_median, c.per_frame_share):
-        set_frame(rec, f)
-        if med is not None:
-            log_scalar(rec, "quality/consistency_error", med)
-        if share is not None:
-            log_scalar(rec, "quality/consistent_share", share)
+    for name, values in (("consistency_error", c.per_frame_median), ("consistent_share", c.per_frame_share)):
+        kept = [(f, v) for f, v in zip(c.frames, values) if v is not None]
+        send_scalars(rec, f"quality/{name}", [f for f, _ in kept], [v for _, v in kept])
     h = quality.heldout
     if h is not None:
-        for f, v in zip(h.frames, h.per_frame):
-            if np.isfinite(v):
-                set_frame(rec, f)
-                log_scalar(rec, "quality/heldout_photometric", v)
+        kept = [(f, v) for f, v in zip(h.frames, h.per_frame) if np.isfinite(v)]
+        send_scalars(rec, "quality/heldout_photometric", [f for f, _ in kept], [v for _, v in kept])
 
     def fmt(x):
         return "n/a" if x is None or not np.isfinite(x) else f"{x:.4f}"

@@ -119,6 +119,23 @@ def test_overlapped_sinks_write_what_the_serial_loop_writes(short_demo, tmp_path
     ra, rb = _rows(a / "recording.rrd"), _rows(b / "recording.rrd")
     assert ra == rb
     assert ra.get("/metrics/tracking/fitness", 0) == 14  # one per frame
+    # issue 30: time series, camera poses and the trajectory are sent in one batch each, not a chunk a frame
+    chunks = _chunks(a / "recording.rrd")
+    for entity in ("/metrics/tracking/fitness", "/metrics/tracking/residual", "/metrics/scale_factor",
+                   "/world/camera", "/world/trajectory", "/world/keyframes"):
+        assert chunks.get(entity) == 1, (entity, chunks)
+    assert chunks["/world/camera/image"] <= 2 and ra["/world/camera/image"] == 14  # frames gathered into chunks
+
+
+def _chunks(rrd: Path) -> dict[str, int]:
+    """entity path -> chunks on the ``frame`` timeline (static chunks not counted)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, int] = {}
+    for chunk in RrdReader(str(rrd)).store().stream():
+        if not chunk.is_static:
+            out[chunk.entity_path] = out.get(chunk.entity_path, 0) + 1
+    return out
 
 
 def test_a_sink_error_on_the_thread_fails_the_run_and_writes_nothing(short_demo, tmp_path, monkeypatch):
