@@ -11,7 +11,8 @@ Predicted depth ``pred``: a ``.npy`` stack (N, h, w) (or (N, 1, h, w)), or an ``
 folder (``depth.npy``, or ``disp.npy`` with ``pred_kind="sigmoid"``); a ``recon run`` output
 folder (``depth.npz``: ``depth`` with the evaluated frame indices ``frames``, so keyframe-only
 runs are paired with their GT frames; else ``depth/*.png`` 16-bit in steps of the run's
-``summary.json`` ``units.depth_png_unit`` (0.01 mm, or 1e-4 relative units), sorted by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
+``summary.json`` ``units.depth_png_unit`` (0.01 mm, or 1e-4 relative units; without a summary the
+``depth unit`` text chunk each PNG carries), sorted by name). ``pred_kind``: ``depth``, ``sigmoid`` (DepthNet's disparity) or ``disparity`` (the
 reference's ``--save_pred_disps`` file: scaled disparity, 1/depth); disparities are resized
 to the GT size as disparity and then inverted (the reference's order).
 
@@ -30,7 +31,9 @@ sequence's frame-rate clock is used only when the lengths differ; otherwise the 
 be equal and poses pair by index.
 
 Outputs: ``DEPTH_JSON_KEYS``, ``POSE_JSON_KEYS``, ``POINTCLOUD_JSON_KEYS`` and
-``MESH_JSON_KEYS`` (documented again in each command's ``--help``).
+``MESH_JSON_KEYS`` (documented again in each command's ``--help``). Each result holds a
+``units`` block mapping its metrics to their units (``recon.metrics.METRIC_UNITS``: lengths in
+mm, the GT's unit; ``ate_sim3_m`` in metres as evo prints it); the tables print a unit column.
 """
 
 from __future__ import annotations
@@ -47,11 +50,13 @@ from recon import metrics as M
 from recon.data.scared import open_split
 from recon.data.video import VIDEO_SUFFIXES
 from recon.errors import ReconError
-from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, SNIPPET_TRACK_LENGTH, DepthEvaluator,
-                              DepthProtocol, PoseEvalResult, SurfaceEvalResult, pose_metrics, surface_metrics)
+from recon.evaluation import (DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES, POINTCLOUD_UNITS,
+                              SNIPPET_TRACK_LENGTH, DepthEvaluator, DepthProtocol, PoseEvalResult, SurfaceEvalResult,
+                              pose_metrics, surface_metrics)
 from recon.io import save_npz_atomic
 from recon.lock import read_marker
 from recon.plots import draw_trajectories, write_png
+from recon.pngtext import png_text
 from recon.progress import progress_bar
 from recon.validate import writable_file
 from recon.stats import ci95, paired_tests
@@ -59,14 +64,14 @@ from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_p
                               read_trajectory, sequence_timestamps, write_tum)
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
-                   "warnings", "protocol", "compare", "settings")
+                   "warnings", "protocol", "units", "compare", "settings")
 DEPTH_PER_FRAME_KEYS = ("frame", *M.DEPTH_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
-POSE_JSON_KEYS = (*(f.name for f in fields(PoseEvalResult)), "association", "plot", "settings")
+POSE_JSON_KEYS = (*(f.name for f in fields(PoseEvalResult)), "units", "association", "plot", "settings")
 POSE_PER_SNIPPET_KEYS = ("start", "n_positions", "ate", "re", "scale")
 POINTCLOUD_JSON_KEYS = ("mode", *M.POINTCLOUD_METRICS, "n_frames", "n_frames_total", "n_frames_excluded",
-                        "per_frame", "warnings", "protocol", "settings")
+                        "per_frame", "warnings", "protocol", "units", "settings")
 POINTCLOUD_PER_FRAME_KEYS = ("frame", *M.POINTCLOUD_METRICS, "scale", "n_valid", "n_excluded", "n_nonfinite")
-MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "settings")
+MESH_JSON_KEYS = ("mode", *(f.name for f in fields(SurfaceEvalResult)), "units", "settings")
 
 GT_FORMATS = ("GT depth in mm: a .npy stack (N, H, W), an .npz with key 'data' (`recon export-gt`, the reference's "
               "gt_depths.npz) or a sequence with GT depth (scared/d1k1, synthetic/NAME, a SCARED folder)")
@@ -168,23 +173,28 @@ def _as_stack(a: np.ndarray, path: Path, what: str) -> np.ndarray:
     return a
 
 
-def _png_unit(folder: Path) -> float:
+def _png_unit(folder: Path, first: Path | None = None) -> float:
     """Depth per PNG step of a `recon run` depth/ folder: its summary.json's ``units`` (0.01 mm,
-    or 1e-4 relative units in relative scale mode); 0.01 mm without a summary."""
+    or 1e-4 relative units in relative scale mode); without a summary, the ``depth unit`` text
+    chunk of its first PNG (``first``); else 0.01 mm."""
 
     try:
         return float(json.loads((folder.parent / "summary.json").read_text())["units"]["depth_png_unit"])
     except (OSError, ValueError, KeyError, TypeError):
+        pass
+    try:
+        return float(png_text(first.read_bytes())["depth unit"].split()[0])
+    except (AttributeError, OSError, ValueError, KeyError, IndexError):
         return MM.depth_png_unit
 
 
 def _read_depth_pngs(folder: Path) -> np.ndarray:
     import cv2
 
-    unit = _png_unit(folder)
     files = sorted(folder.glob("*.png"))
     if not files:
         raise ReconError(f"{folder}: no depth PNGs; pass a folder with depth.npz, depth.npy or depth/*.png")
+    unit = _png_unit(folder, files[0])
     out = []
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
@@ -470,7 +480,8 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
                for k in M.POINTCLOUD_METRICS}
     return {"mode": "depth", **summary, "n_frames": len(rows), "n_frames_total": ev.n_added,
             "n_frames_excluded": ev.n_added - len(rows), "per_frame": rows, "warnings": ev.warnings,
-            "protocol": {**asdict(protocol), "pred_kind": pred.kind}, "settings": {**asdict(cfg), "K": K.tolist()}}
+            "protocol": {**asdict(protocol), "pred_kind": pred.kind}, "units": dict(POINTCLOUD_UNITS),
+            "settings": {**asdict(cfg), "K": K.tolist()}}
 
 
 # --------------------------------------------------------------------------- pose
@@ -685,6 +696,9 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
     ``undistort``: GT depth undistorted when the calibration has distortion coefficients, as recon
     undistorts its inputs; False writes the raw maps, as the reference's export scripts do.
 
+    ``out`` ending in ``.txt`` writes only the sequence's camera-to-world GT poses as TUM (as
+    above; ``poses`` is implied, no depth is read); another extension is a ReconError.
+
     Everything is computed before anything is written. A split line naming a missing folder or
     frame is a ReconError naming the line. Returns ``{"depth": path, "poses": path or None,
     "trajectory": path or None, "frames": N, "size": [W, H], "lines": N or None, "motions": M or
@@ -693,7 +707,9 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
 
     if (sequence is None) == (split is None):
         raise ReconError("export-gt: pass exactly one of --sequence SPEC and --split FILE")
-    out = writable_file("--out", out, (".npz",), example="gt_depths.npz")  # before anything is read
+    out = writable_file("--out", out, (".npz", ".txt"), example="gt_depths.npz")  # before anything is read
+    if out.suffix.lower() == ".txt":  # the GT trajectory as TUM; .npz: GT depth in the reference's layout
+        return _export_tum(sequence, split, out, fps, data_root)
     r = _export_sequence(sequence, data_root, poses, fps, progress, undistort) if split is None else \
         _export_split(split, data_root, poses, progress, undistort)
     pose_path = tum_path = None
@@ -712,15 +728,31 @@ def export_gt(sequence: str | None, out: str | Path, poses: bool = False, fps: f
             "notices": r["notices"]}
 
 
+def _export_tum(sequence: str | None, split: str | None, out: Path, fps: float | None, data_root) -> dict:
+    """``export_gt`` to a ``.txt``: the sequence's GT trajectory as TUM (metres, seconds)."""
+    if sequence is None:
+        raise ReconError(f"{out}: a TUM trajectory needs --sequence (the lines of --split {split} may come from "
+                         "several keyframes, each with its own world frame); export a split to an .npz")
+    seq = _open_sequence(sequence, data_root)
+    if not seq.has_poses:
+        raise ReconError(f"{sequence}: sequence has no GT poses to write to {out}; pass an .npz for its GT depth")
+    T = check_poses(seq.poses(), sequence)
+    write_tum(out, T, sequence_timestamps(seq, fps=fps)[0])
+    return {"depth": None, "poses": None, "trajectory": str(out), "frames": len(T), "size": None, "lines": None,
+            "motions": None, "skipped_motions": [], "notices": []}
+
+
 # --------------------------------------------------------------------------- text output
 def markdown_table(result: dict, keys, title: str = "") -> str:
-    """Markdown table of ``{"mean", "ci95"}`` entries (and the compare block if present)."""
-    head = "| metric | mean | 95% CI |" + (" compare mean | t-test p | Wilcoxon p |" if result.get("compare") else "")
-    sep = "|---|---|---|" + ("---|---|---|" if result.get("compare") else "")
+    """Markdown table of ``{"mean", "ci95"}`` entries with their unit (``result["units"]``) and the
+    compare block if present."""
+    head = "| metric | unit | mean | 95% CI |" + (" compare mean | t-test p | Wilcoxon p |" if result.get("compare") else "")
+    sep = "|---|---|---|---|" + ("---|---|---|" if result.get("compare") else "")
     lines = ([f"### {title}", ""] if title else []) + [head, sep]
+    units = result.get("units", {})
     for k in keys:
         v = result[k]
-        line = f"| {k} | {v['mean']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |"
+        line = f"| {k} | {units.get(k, '')} | {v['mean']:.4f} | [{v['ci95'][0]:.4f}, {v['ci95'][1]:.4f}] |"
         if result.get("compare"):
             c = result["compare"]["metrics"][k]
             line += f" {c['mean']:.4f} | {c['t_test_p']:.3g} | {c['wilcoxon_p']:.3g} |"

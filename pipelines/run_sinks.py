@@ -7,7 +7,7 @@ sink when it is made. Sinks write only into the run's staging folder (``StagedOu
 is published atomically at the end, so a killed or failing run leaves no partial file under a
 final name.
 
-* ``DepthSink``      depth/%06d.png (uint16, ``units.depth_png_unit`` per step) + depth.npz
+* ``DepthSink``      depth/%06d.png (uint16, ``units.depth_png_unit`` per step, said in a tEXt chunk) + depth.npz
 * ``TrajectorySink`` camera-to-world poses -> trajectory.txt (TUM: metres, seconds)
 * ``FusionSink``     TSDF (Open3D VoxelBlockGrid) -> the ``Surface``: mesh + voxel-merged point cloud
 * ``SurfaceSink``    the surface -> mesh.ply, points.ply
@@ -39,17 +39,20 @@ from pipelines.run_summary import FusionInfo, MeshEvaluation, RunEvaluation
 from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fusion import Mesh, TSDFVolume, default_voxel_size
+from recon.geometry import vertex_normals_np
 from recon.lock import FolderLock, claim_output
+from recon.pngtext import add_png_text
 from recon.pointcloud import (
     PixelRays,  # noqa: F401  (re-exported; the fusion sink's back-projection)
     PointCloud,
     VoxelCloudAccumulator,
     depth_to_world_points,
     pixel_step,
+    point_normals,
     voxel_downsample,
     write_ply,
 )
-from recon.trajectory import MM_PER_M, write_tum
+from recon.trajectory import write_tum
 from recon.validate import output_folder
 
 STAGING_PREFIX = ".recon-partial-"
@@ -234,16 +237,22 @@ class StagedOutput:
 
 
 # --------------------------------------------------------------------------- depth
-def write_depth_png(path: Path, steps: np.ndarray) -> None:
+def write_depth_png(path: Path, steps: np.ndarray, text: dict[str, str] | None = None) -> None:
     """Write (H, W) uint16 ``steps`` as a 16-bit PNG: the SUB filter and Huffman-only deflate, which
     keep the pixels (PNG is lossless) in about half the CPU time of zlib level 1 with libpng's
-    adaptive filters, and 2-7 % smaller files on 320x256 network depth (benchmarks/run_profile.py)."""
+    adaptive filters, and 2-7 % smaller files on 320x256 network depth (benchmarks/run_profile.py).
+    ``text``: tEXt chunks (keyword -> text, ``recon.pngtext``), e.g. the unit of a step."""
     import cv2
 
-    ok = cv2.imwrite(str(path), steps, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-                                        cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
-    if not ok:
-        raise ReconError(f"{path.parent}: could not write a depth PNG; check free space and permissions")
+    ok, buf = cv2.imencode(".png", steps, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
+                                           cv2.IMWRITE_PNG_FILTER_SUB, cv2.IMWRITE_PNG_STRATEGY,
+                                           cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    try:
+        if not ok:
+            raise OSError("OpenCV could not encode it")
+        path.write_bytes(add_png_text(buf, text) if text else buf)
+    except OSError:
+        raise ReconError(f"{path.parent}: could not write a depth PNG; check free space and permissions") from None
 
 
 def expected_depth_maps(plan: RunPlan) -> int:
@@ -266,6 +275,7 @@ class DepthSink:
 
     def __init__(self, plan: RunPlan, staged: StagedOutput, expected: int | None = None):
         self.unit = plan.scale.units.depth_png_unit
+        self.png_text = plan.scale.units.png_text  # each PNG says its unit
         self.dir = staged.path("depth")
         self.dir.mkdir()
         self.frames: list[int] = []
@@ -283,7 +293,7 @@ class DepthSink:
     def consume(self, est: FrameEstimate) -> None:
         if est.depth is None:
             return
-        write_depth_png(self.dir / f"{est.index:06d}.png", est.depth_steps(self.unit))
+        write_depth_png(self.dir / f"{est.index:06d}.png", est.depth_steps(self.unit), self.png_text)
         W, H = self.size
         d = np.ascontiguousarray(est.depth, "<f4")
         if d.shape != (H, W):
@@ -421,24 +431,32 @@ class FusionSink:
 
 
 class SurfaceSink:
-    """The fused surface -> ``mesh.ply`` and ``points.ply`` (run units, stated in the header)."""
+    """The fused surface -> ``mesh.ply`` and ``points.ply`` (run units, or metres with
+    ``--mesh-units m``: ``RunPlan.ply_units``, stated in the header), with normals towards the
+    cameras: the mesh's from its triangles, the cloud's turned towards the nearest fused keyframe
+    (``trajectory`` and ``fusion`` give the keyframes' camera centres)."""
 
     stage = "writing"
 
-    def __init__(self, plan: RunPlan, staged: StagedOutput):
-        self.plan, self.staged = plan, staged
+    def __init__(self, plan: RunPlan, staged: StagedOutput, trajectory: "TrajectorySink | None" = None,
+                 fusion: FusionSink | None = None):
+        self.plan, self.staged, self.trajectory, self.fusion = plan, staged, trajectory, fusion
 
     def consume(self, est: FrameEstimate) -> None:
         pass
 
     def finish(self, surface: Surface) -> None:
         plan = self.plan
-        comments = (f"scale mode {plan.scale.mode}", plan.scale.units.description,
+        units, s, description = plan.ply_units
+        comments = (f"scale mode {plan.scale.mode}", description,
                     f"sequence {plan.name}, {plan.frames} frames, camera-to-world of frame 0 = world")
-        units, mesh, cloud = plan.scale.units.name, surface.mesh, surface.cloud
-        write_ply(self.staged.path("mesh.ply"), mesh.vertices, mesh.colors, mesh.faces, units=units,
-                  comments=comments)
-        write_ply(self.staged.path("points.ply"), cloud.points, cloud.colors, units=units, comments=comments)
+        mesh, cloud = surface.mesh, surface.cloud
+        cameras = (self.trajectory.T_world[self.fusion.keyframes, :3, 3] if self.trajectory is not None
+                   and self.fusion is not None else np.zeros((0, 3)))
+        write_ply(self.staged.path("mesh.ply"), mesh.vertices * s, mesh.colors, mesh.faces, units=units,
+                  comments=comments, normals=vertex_normals_np(mesh.vertices, mesh.faces))
+        write_ply(self.staged.path("points.ply"), cloud.points * s, cloud.colors, units=units, comments=comments,
+                  normals=point_normals(cloud.points, cameras) if len(cameras) else None)
 
     def close(self) -> None:
         pass
@@ -462,14 +480,9 @@ class TrajectorySink:
 
     def finish(self, surface: Surface | None = None) -> None:
         """TUM file: metres when the run is metric; in relative mode the relative units are
-        written as they are (``write_tum`` takes mm, hence the x1000 that it undoes)."""
-
-        T = self.T_world
-        if not self.metric:
-            T = T.copy()
-            T[:, :3, 3] *= MM_PER_M
+        written as they are; its header line says which."""
         if self.path is not None:
-            write_tum(self.path, T, self.timestamps)
+            write_tum(self.path, self.T_world, self.timestamps, "m" if self.metric else "relative")
 
     def close(self) -> None:
         pass
@@ -487,7 +500,11 @@ def _to_hwc(x) -> np.ndarray:
 
 class RecordingSink:
     """The rerun recording of the keyframes: camera, JPEG frame, depth, the keyframe's cloud,
-    the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs."""
+    the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs.
+
+    Images, depth and clouds are logged per frame; the small per-frame data (camera poses, the
+    trajectory and keyframe poses so far, the scalars) is kept (bytes a frame) and sent in one
+    batch per entity by ``finish`` (``recon.viz.send_*``), which spares rerun a chunk per frame."""
 
     TRAJECTORY_EVERY = 10  # keyframes between trajectory updates (each logs the whole path so far)
     stage = "recording"
@@ -503,6 +520,12 @@ class RecordingSink:
             viz.log_mask(self.rec, plan.mask)
         self.units_per_metre = 1000.0 if plan.scale.units.metric else 1.0
         self.logged = 0
+        # batched until finish: (frame, T_world_cam) of logged cameras, frames of trajectory / keyframe-pose
+        # snapshots (with the keyframes of each), and name -> (frames, values) of every scalar series
+        self._poses: list[tuple[int, np.ndarray]] = []
+        self._path_frames: list[int] = []
+        self._keyframe_rows: list[tuple[int, list[int], float]] = []
+        self._scalars: dict[str, tuple[list[int], list[float]]] = {}
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
 
     def consume(self, est: FrameEstimate) -> None:
@@ -514,18 +537,19 @@ class RecordingSink:
         cloud = self.fusion.cloud_of(est.index)
         if cloud is None:
             return
-        fusion, trajectory = self.fusion, self.trajectory
+        fusion = self.fusion
         viz, rec, i = self.viz, self.rec, est.index
         viz.set_frame(rec, i)
         unit = self.plan.scale.units.depth_png_unit
-        viz.log_camera(rec, est.T_world_cam, est.image, est.depth_steps(unit), jpeg_quality=self.cfg.jpeg_quality,
+        viz.log_camera(rec, None, est.image, est.depth_steps(unit), jpeg_quality=self.cfg.jpeg_quality,
                        depth_unit=unit, units_per_metre=self.units_per_metre)
+        self._poses.append((i, np.array(est.T_world_cam, np.float64)))
         if self.logged % self.TRAJECTORY_EVERY == 0:
-            viz.log_trajectory(rec, trajectory.T_world[: i + 1, :3, 3])
+            self._path_frames.append(i)
         small = voxel_downsample(cloud, 2.0 * fusion.voxel)
         viz.log_points(rec, f"kf_{i:06d}", small.points, small.colors, radius=0.5 * fusion.voxel)
         if est.factor is not None:
-            viz.log_scalar(rec, "scale_factor", est.factor)
+            self._scalar("scale_factor", i, est.factor)
         if self.appearance and est.source_image is not None and self.logged >= 1 and \
                 (self.logged - 1) % self.cfg.appearance_every == 0:
             self._log_appearance(est)
@@ -536,13 +560,31 @@ class RecordingSink:
         timeline, and the fused keyframes' poses (every ``TRAJECTORY_EVERY`` keyframes)."""
         if diag.get("index") != est.index:
             return
-        fusion, trajectory = self.fusion, self.trajectory
-        self.viz.set_frame(self.rec, est.index)
+        fusion = self.fusion
         for name in ("fitness", "residual", "fallbacks"):
             if np.isfinite(diag[name]):
-                self.viz.log_scalar(self.rec, f"tracking/{name}", diag[name])
+                self._scalar(f"tracking/{name}", est.index, diag[name])
         if fusion.keyframes and fusion.keyframes[-1] == est.index and self.logged % self.TRAJECTORY_EVERY == 1:
-            self.viz.log_keyframe_poses(self.rec, trajectory.T_world[fusion.keyframes], 2.0 * fusion.voxel)
+            self._keyframe_rows.append((est.index, list(fusion.keyframes), 2.0 * fusion.voxel))
+
+    def _scalar(self, name: str, frame: int, value: float) -> None:
+        frames, values = self._scalars.setdefault(name, ([], []))
+        frames.append(int(frame))
+        values.append(float(value))
+
+    def _send_batches(self, trajectory: TrajectorySink) -> None:
+        """Everything kept for ``finish``, one ``recon.viz.send_*`` call per entity."""
+        viz, rec, T = self.viz, self.rec, trajectory.T_world
+        if self._poses:
+            viz.send_camera_poses(rec, [f for f, _ in self._poses], np.stack([t for _, t in self._poses]))
+        last = self.plan.frames - 1  # the whole path at the last frame, after the snapshots so far
+        viz.send_trajectory(rec, [*self._path_frames, last],
+                            [T[: f + 1, :3, 3] for f in self._path_frames] + [T[:, :3, 3]])
+        if self._keyframe_rows:
+            frames, keyframes, lengths = zip(*self._keyframe_rows)  # one arrow length: 2 voxels
+            viz.send_keyframe_poses(rec, frames, [T[k] for k in keyframes], lengths[-1])
+        for name, (frames, values) in self._scalars.items():
+            viz.send_scalars(rec, name, frames, values)
 
     def _log_appearance(self, est: FrameEstimate) -> None:
         import torch
@@ -554,8 +596,8 @@ class RecordingSink:
 
     def finish(self, surface: Surface) -> None:
         mesh = surface.mesh
+        self._send_batches(self.trajectory)
         self.viz.set_frame(self.rec, self.plan.frames - 1)
-        self.viz.log_trajectory(self.rec, self.trajectory.T_world[:, :3, 3])
         self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
         self.close()
 
