@@ -72,6 +72,7 @@ from recon import losses as L
 from recon import quality as Q
 from recon.checkpoints import load_weights, save_checkpoint
 from recon.config import from_dict
+from recon.data.badframes import SkippedFrame
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
 from recon.inference import Predictor
@@ -132,13 +133,20 @@ def _datasets(seq, n: int, size: tuple[int, int], every: int, seed: int):
     """(training snippets, held-out snippets): ``SnippetDataset``s of the first ``n`` frames, no GT
     (``with_depth=False``), no augmentation."""
 
-    held = heldout_positions(n, every)
+    bad = getattr(seq, "bad_frames", None)  # frames skipped as bad so far (recon.data.badframes): in no snippet
+    usable = [t for t in range(n) if not any(bad is not None and bad.is_bad(p) for p in (t - 1, t, t + 1))]
+    held = [t for t in heldout_positions(n, every) if t in set(usable)]
     if not held:
         raise ReconError(f"{seq.name}: {n} frames leave no held-out target at --adapt-holdout {every}; use a "
                          "longer clip or a smaller --adapt-holdout")
     kw = dict(size=size, frame_offsets=(0, -1, 1), num_scales=4, augment=False, with_depth=False, seed=seed)
     # targets 1 .. n-2 only: a neighbour of the last used frame may exist in the sequence beyond ``n``
-    train = SnippetDataset([(seq, t) for t in range(1, n - 1) if t not in set(held)], **kw)
+    targets = [t for t in usable if 1 <= t <= n - 2 and t not in set(held)]
+    if not targets:
+        raise ReconError(f"{seq.name}: --adapt-holdout {every} leaves no training frames among the {n} frames "
+                         "(every target is held out or next to a bad frame); use a larger --adapt-holdout or a "
+                         "longer clip")
+    train = SnippetDataset([(seq, t) for t in targets], **kw)
     test = SnippetDataset([(seq, t) for t in held], **kw)
     return train, test
 
@@ -148,7 +156,10 @@ def frames_digest(seq, n: int, size: tuple[int, int]) -> str:
     for the cache (content, not file names; reads every frame once)."""
     h = hashlib.sha256(f"{n} {size[0]}x{size[1]}".encode())
     for i in range(n):
-        h.update(np.ascontiguousarray(seq.frame(i, size=size, with_depth=False).image, np.float32).tobytes())
+        try:
+            h.update(np.ascontiguousarray(seq.frame(i, size=size, with_depth=False).image, np.float32).tobytes())
+        except SkippedFrame:  # skipped as bad (recon.data.badframes): its place in the digest
+            h.update(f"skipped {i}".encode())
     return h.hexdigest()
 
 
@@ -371,10 +382,11 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
     size = tuple(int(x) for x in (size or weights.input_size))
     n = len(seq) if frames is None else min(len(seq), int(frames))
     _check(cfg)
+    digest = frames_digest(seq, n, size)  # reads every frame first: the bad ones are known before the split
     train_ds, test_ds = _datasets(seq, n, size, cfg.holdout_every, cfg.seed)
     K = seq.intrinsics.scaled(*size).K if tuple(size) != tuple(seq.intrinsics.size) else seq.intrinsics.K
     source_sha = weights.sha256()
-    key = cache_key(frames_digest(seq, n, size), K, mask, cfg, source_sha)
+    key = cache_key(digest, K, mask, cfg, source_sha)
     cached = cache_dir() / f"{key}.ckpt"
     if cfg.cache and cached.is_file():
         loaded = load_weights(cached, device=device)
@@ -522,7 +534,8 @@ def run_adapt_command(cfg, say=None) -> AdaptOutcome:
     output_folder("--out", out.parent if str(out.parent) else Path("."), create=False)
     run_cfg = RunConfig(sequence=cfg.sequence, intrinsics=cfg.intrinsics, data_root=cfg.data_root, weights=cfg.weights,
                         size=cfg.size, max_frames=cfg.max_frames, device=cfg.device, undistort=cfg.undistort,
-                        mask=cfg.mask, fit=cfg.fit, verbose=False, progress=False, scale=ScaleConfig(mode="relative"))
+                        mask=cfg.mask, fit=cfg.fit, verbose=False, progress=False, scale=ScaleConfig(mode="relative"),
+                        bad_frames=cfg.bad_frames)
     plan = make_plan(run_cfg)
     for notice in plan.notices:
         (say or (lambda m: None))("NOTICE: " + notice)

@@ -10,6 +10,7 @@ from typing import Literal
 from pipelines.view_options import FitChoice, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
+from recon.data.badframes import BadFrameConfig
 
 DEFAULT_STEPS = 100
 """Optimiser steps when neither --adapt-steps nor --adapt-minutes is given. Measured on the held-out
@@ -67,3 +68,4 @@ class AdaptCommandConfig:
     fit: FitChoice = fit_option()
     progress: bool = option(True, "show a progress bar (on a terminal)")
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
+    bad_frames: BadFrameConfig = option(default_factory=BadFrameConfig)

@@ -20,8 +20,10 @@ maps camera-a points into camera a+1 (``T_next_prev``, ready for ``geometry.chai
 and ``pose_frames.npy`` (M, 2) int64, the frame numbers (a, a+1) of each entry. Frames pair by
 number (``Sequence.frame_ids``): where a frame is missing (SCARED / Hamlyn numbered files) the
 motion across the gap is left out and reported (``skipped_motions``, ``notices``), so M = N - 1
-minus the gaps, as ``recon export-gt --poses`` pairs GT; ``timestamps.npy`` (N,)
-float64 seconds when the input knows them (videos: i / fps); with ``png`` colour-mapped disparity
+minus the gaps, as ``recon export-gt --poses`` pairs GT; a frame skipped as bad
+(``bad_frames``, ``--on-bad-frame skip``) has NaN rows in disp / depth and no motion to or from it;
+``timestamps.npy`` (N,) float64 seconds when the input knows them (videos: i / fps, or each
+frame's own time for a variable frame rate); with ``png`` colour-mapped disparity
 images ``png/<frame>.png``; ``mask.png``, the field of view at the network size (``mask``: 255 =
 valid; disparity and depth are 0 outside it); and ``predict.json`` with provenance, settings, the input's summary and
 frame names (paths relative, never absolute). Results stream to disk (memory does not grow with
@@ -34,7 +36,7 @@ import contextlib
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +46,7 @@ from pipelines.view_info import fov_info, view_info
 from recon import geometry
 from recon.checkpoints import load_weights
 from recon.config import parse_size as parse_wxh
+from recon.data.badframes import BadFrameConfig, SkippedFrame, guard_frames
 from recon.data.intrinsics import working_view
 from recon.errors import ReconError
 from recon.fov import resolve_fov
@@ -93,6 +96,9 @@ class PredictConfig:
     """The field of view, as ``recon run --mask`` (``pipelines.view_options.MASK_HELP``): auto | none | a PNG."""
     fit: str = "crop"
     """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
+    bad_frames: BadFrameConfig = field(default_factory=BadFrameConfig)
+    """Frames that cannot be used: skipped (NaN rows, no motion to or from them) or an error
+    (``recon.data.badframes``)."""
 
 
 def parse_network_size(text: str) -> tuple[int, int]:
@@ -135,14 +141,23 @@ def frame_names(seq) -> list[str]:
     return [f"{i:06d}" for i in range(len(seq))]
 
 
-def _load_batch(seq, indices: range, view) -> torch.Tensor:
-    """(B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the sequence says and
-    cut to the working view's box (``recon.data.intrinsics.WorkingView``)."""
-    if view.is_whole_frame:
-        imgs = [seq.frame(i, size=view.size, with_depth=False).image for i in indices]
-    else:
-        imgs = [view.image(seq.frame(i, with_depth=False).image) for i in indices]
-    return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
+def _load_batch(seq, indices: range, view) -> tuple[list[int], torch.Tensor | None]:
+    """(positions read, (B, 3, H, W) float32 RGB in [0, 1] at the network size, undistorted as the
+    sequence says and cut to the working view's box (``recon.data.intrinsics.WorkingView``)); frames
+    skipped as bad (``recon.data.badframes``) are left out (None when all are)."""
+    kept, imgs = [], []
+    for i in indices:
+        try:
+            if view.is_whole_frame:
+                imgs.append(seq.frame(i, size=view.size, with_depth=False).image)
+            else:
+                imgs.append(view.image(seq.frame(i, with_depth=False).image))
+        except SkippedFrame:
+            continue
+        kept.append(i)
+    if not imgs:
+        return kept, None
+    return kept, torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
 
 
 def _load_weights(cfg: PredictConfig):
@@ -213,30 +228,39 @@ class _Outputs:
 def _run(seq, predictor, view, mask, batch_size: int, outputs: _Outputs, names: list[str],
          progress: bool) -> np.ndarray:
     """Disparity of every frame into ``outputs`` (and PNGs), 0 outside the (H, W) bool ``mask``
-    (None: all valid); returns the (N-1, 4, 4) poses."""
+    (None: all valid), NaN for a frame skipped as bad; returns the (N-1, 4, 4) poses of the pairs
+    (k, k+1), NaN where either frame was skipped."""
 
     n = len(seq)
-    poses: list[np.ndarray] = []
-    prev: torch.Tensor | None = None
+    poses = np.full((max(n - 1, 0), 4, 4), np.nan)
+    prev: tuple[int, torch.Tensor] | None = None  # position and image of the last frame read
     with progress_bar(total=n, enabled=progress, desc="predict", unit="frame") as bar:
         for start in range(0, n, batch_size):
             idx = range(start, min(start + batch_size, n))
-            images = _load_batch(seq, idx, view)
+            kept, images = _load_batch(seq, idx, view)
+            for i in sorted(set(idx) - set(kept)):  # skipped as bad: no prediction
+                outputs.disp[i] = np.nan
+                outputs.depth[i] = np.nan
+            bar.update(len(idx))
+            if images is None:
+                continue
             disp = predictor.disparity(images)[:, 0].numpy().astype(np.float32)
             depth = disp_to_depth(disp.astype(np.float64))[1]
             if mask is not None:  # outside the field of view: unknown (0)
                 disp, depth = np.where(mask, disp, np.float32(0)), np.where(mask, depth, 0.0)
-            outputs.disp[idx.start:idx.stop] = disp
-            outputs.depth[idx.start:idx.stop] = depth
+            outputs.disp[kept] = disp
+            outputs.depth[kept] = depth
             if outputs.png_dir is not None:
-                for i, d in zip(idx, disp):
+                for i, d in zip(kept, disp):
                     outputs.write_png(names[i], d)
-            frames = images if prev is None else torch.cat([prev, images])
-            if frames.shape[0] >= 2:  # pairs (source = k+1, target = k)
-                poses.append(predictor.relative_poses(frames[1:], frames[:-1]).numpy())
-            prev = images[-1:]
-            bar.update(len(idx))
-    return np.concatenate(poses).astype(np.float64) if poses else np.zeros((0, 4, 4))
+            pos = ([prev[0]] if prev is not None else []) + kept
+            frames = images if prev is None else torch.cat([prev[1], images])
+            pairs = [k for k in range(len(pos) - 1) if pos[k + 1] == pos[k] + 1]  # none across a skipped frame
+            if pairs:  # (source = k+1, target = k)
+                T = predictor.relative_poses(frames[[k + 1 for k in pairs]], frames[pairs]).numpy()
+                poses[[pos[k] for k in pairs]] = T
+            prev = (kept[-1], images[-1:])
+    return poses.astype(np.float64)
 
 
 def _working_view(cfg: PredictConfig, seq, size: tuple[int, int]):
@@ -265,6 +289,7 @@ def predict(cfg: PredictConfig) -> dict:
                           batch_size=cfg.batch_size)
     names, n, out = frame_names(seq), len(seq), Path(cfg.out)
     gaps = seq.gaps()
+    bad = guard_frames(seq, cfg.bad_frames)  # --on-bad-frame: skip (up to --max-bad-frames) or fail
     timestamps = seq.timestamps()
 
     fov, view, mask = _working_view(cfg, seq, size)
@@ -277,7 +302,8 @@ def predict(cfg: PredictConfig) -> dict:
         write_mask_png(outputs.stage / "mask.png", mask if mask is not None else np.ones(size[::-1], bool))
         poses = _run(seq, predictor, view, mask, cfg.batch_size, outputs, names, cfg.progress)
         seconds = time.perf_counter() - start
-        keep = seq.one_frame_pairs()  # pairs by frame number: none across a missing frame
+        # pairs by frame number: none across a missing frame, none to or from a skipped one
+        keep = [k for k in seq.one_frame_pairs() if np.isfinite(poses[k]).all()]
         ids = seq.frame_ids
         arrays = {"poses": poses[keep],
                   "pose_frames": np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2)} if n >= 2 else {}
@@ -308,6 +334,7 @@ def predict(cfg: PredictConfig) -> dict:
         "num_frames": n,
         "num_poses": int(arrays["poses"].shape[0]) if n >= 2 else 0,
         "skipped_motions": [{"from": a, "to": b} for a, b in gaps],
+        "bad_frames": bad.to_dict() if bad is not None else None,
         "notices": [f"{len(gaps)} of {n - 1} motions skipped: a frame is missing between them (e.g. frame "
                     f"{gaps[0][0]} -> {gaps[0][1]}); poses.npy holds one-frame motions only (pose_frames.npy)"]
         if gaps else [],
@@ -321,6 +348,8 @@ def predict(cfg: PredictConfig) -> dict:
         "fov": fov_info(cfg.mask, fov, mask, mask_png=None).to_dict(),
         "view": view_info(view, fov).to_dict(),
     }
+    if bad is not None and bad.notice():
+        summary["notices"].append(bad.notice() + "; their rows of disp.npy / depth.npy are NaN")
     if fov.shape != "none":
         summary["notices"].append(f"field of view (--mask): {fov.describe()}")
     if not view.is_whole_frame:

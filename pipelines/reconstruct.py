@@ -128,6 +128,8 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
             plan = adapt_plan(plan, staged, say=say)  # --adapt (or a notice suggesting it)
             timer.lap("adaptation", t)
             summary = _run_stages(plan, staged, timer, t_start)
+            if plan.seq.bad_frames is not None and plan.seq.bad_frames.notice():
+                say("NOTICE: " + plan.seq.bad_frames.notice())
             published = staged.publish()
     except ReconError as exc:
         exc.notices = notices
@@ -281,6 +283,8 @@ def _summary(plan: RunPlan, folder: Path, fusion: FusionSink, depth_sink: DepthS
 
     elapsed = time.perf_counter() - t_start
     scale = ScaleInfo(plan.scale.mode, plan.scale.units.name, plan.scale.factor, dict(plan.scale.details), per_frame)
+    bad = plan.seq.bad_frames  # --on-bad-frame: the frames left out (recon.data.badframes; InputInfo lists them)
+    notices = list(plan.notices) + ([bad.notice()] if bad is not None and bad.notice() else [])
     return RunSummary(
         sequence=paths_for_file({"sequence": plan.cfg.sequence}, folder)["sequence"], name=plan.name, frames=plan.frames,
         keyframes=len(fusion.keyframes), depth_maps=len(depth_sink.frames), size=list(plan.size), K=plan.K.tolist(),
@@ -290,7 +294,7 @@ def _summary(plan: RunPlan, folder: Path, fusion: FusionSink, depth_sink: DepthS
         points=int(len(surface.cloud)), timestamps=plan.timestamps_source,
         timings_s={k: round(v, 4) for k, v in timer.seconds.items()}, total_s=round(elapsed, 4),
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
-        provenance=_provenance(plan, folder), settings=plan.cfg, folder=folder, notices=list(plan.notices), mesh=surface.mesh,
+        provenance=_provenance(plan, folder), settings=plan.cfg, folder=folder, notices=notices, mesh=surface.mesh,
         compile=_compile_info(plan.predictor),
         fov=fov_info(plan.cfg.mask, plan.fov, plan.mask) if plan.fov is not None else None,
         view=view_info(plan.view, plan.fov, plan.K) if plan.view is not None else None)

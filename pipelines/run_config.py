@@ -17,6 +17,7 @@ from pipelines.adapt_config import AdaptConfig
 from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
+from recon.data.badframes import BadFrameConfig
 
 DEMO_SEQUENCE = "synthetic/demo"
 
@@ -173,9 +174,10 @@ class RunConfig:
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
     tracking: TrackingConfig = option(default_factory=TrackingConfig)
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
+    bad_frames: BadFrameConfig = option(default_factory=BadFrameConfig)
 
 
-GROUP_TITLES = {"stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
+GROUP_TITLES = {"bad_frames": "broken frames", "stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion", "recording": "recording", "evaluation": "evaluation",
                 "tracking": "tracking", "adaptation": "adaptation (--adapt)"}
 
 

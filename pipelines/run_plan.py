@@ -29,6 +29,7 @@ import numpy as np
 from pipelines.adapt_outcome import AdaptOutcome
 from pipelines.run_config import RunConfig
 from recon.checkpoints import DEMO_WEIGHTS, LoadedWeights
+from recon.data.badframes import SkippedFrame, guard_frames
 from recon.data.intrinsics import WorkingView, working_view
 from recon.data.rig import StereoInfo
 from recon.data.stereo_input import check_stereo_options
@@ -285,6 +286,7 @@ def make_plan(cfg: RunConfig) -> RunPlan:
     n = len(seq) if cfg.max_frames is None else min(len(seq), int(cfg.max_frames))
     if n < 1:
         raise ReconError(f"{cfg.sequence}: the sequence has no frames")
+    guard_frames(seq, cfg.bad_frames, n)  # --on-bad-frame: skip (up to --max-bad-frames) or fail
     depth_source, pose_source, weights_path, notices = _sources(cfg, seq)
     notices += _gap_notices(seq, n, pose_source)
     weights = predictor = None
@@ -416,15 +418,28 @@ def _net_depth(plan: RunPlan, index: int) -> np.ndarray:
     return plan.predictor.depth(images)[0, 0].cpu().numpy()
 
 
+def first_readable(plan: RunPlan, start: int = 0) -> int:
+    """Position of the first frame at or after ``start`` that is not skipped as bad
+    (``recon.data.badframes``); reading it is left to the caller."""
+    for i in range(start, plan.frames):
+        try:
+            plan.frame(i, with_depth=False)
+            return i
+        except SkippedFrame:
+            continue
+    raise ReconError(f"{plan.name}: no readable frame (every frame was skipped as bad)")
+
+
 def _relative_scale(plan: RunPlan) -> ScalePlan:
-    d = _net_depth(plan, 0)
+    ref = first_readable(plan)
+    d = _net_depth(plan, ref)
     inside = plan.mask if plan.mask is not None else True
     valid = d[np.isfinite(d) & (d > 0) & inside]
     if not valid.size:
-        raise ReconError(f"{plan.name} frame 0: the network predicted no valid depth; check the weights")
+        raise ReconError(f"{plan.name} frame {ref}: the network predicted no valid depth; check the weights")
     median = float(np.median(valid))
     return ScalePlan("relative", RELATIVE, 1.0 / median,
-                     {"reference": "median network depth of frame 0 = 1 relative unit",
+                     {"reference": f"median network depth of frame {ref} = 1 relative unit",
                       "reference_network_depth": median})
 
 

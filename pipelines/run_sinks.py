@@ -436,29 +436,33 @@ class SurfaceSink:
 # --------------------------------------------------------------------------- trajectory
 class TrajectorySink:
     """Collects the camera-to-world poses ((N, 4, 4), 128 bytes a frame) for the trajectory file
-    (``trajectory.txt``) and the pose metrics."""
+    (``trajectory.txt``) and the pose metrics. ``present``: (N,) bool, the frames the stream
+    delivered (a frame skipped as bad, ``--on-bad-frame skip``, has no pose: the identity stands in
+    its row of ``T_world``, and it is left out of the file and the metrics)."""
 
     stage = "writing"
 
     def __init__(self, plan: RunPlan, staged: StagedOutput | None = None):
-        self.T_world = np.zeros((plan.frames, 4, 4), np.float64)
+        self.T_world = np.tile(np.eye(4), (plan.frames, 1, 1))
+        self.present = np.zeros(plan.frames, bool)
         self.timestamps = plan.timestamps
         self.metric = plan.scale.units.metric
         self.path = staged.path("trajectory.txt") if staged is not None else None
 
     def consume(self, est: FrameEstimate) -> None:
         self.T_world[est.index] = est.T_world_cam
+        self.present[est.index] = True
 
     def finish(self, surface: Surface | None = None) -> None:
-        """TUM file: metres when the run is metric; in relative mode the relative units are
-        written as they are (``write_tum`` takes mm, hence the x1000 that it undoes)."""
+        """TUM file of the delivered frames, with their own timestamps: metres when the run is
+        metric; in relative mode the relative units are written as they are (``write_tum`` takes
+        mm, hence the x1000 that it undoes)."""
 
-        T = self.T_world
+        T = self.T_world[self.present]
         if not self.metric:
-            T = T.copy()
             T[:, :3, 3] *= MM_PER_M
         if self.path is not None:
-            write_tum(self.path, T, self.timestamps)
+            write_tum(self.path, T, self.timestamps[self.present])
 
     def close(self) -> None:
         pass
@@ -510,7 +514,7 @@ class RecordingSink:
         viz.log_camera(rec, est.T_world_cam, est.image, est.depth_steps(unit), jpeg_quality=self.cfg.jpeg_quality,
                        depth_unit=unit, units_per_metre=self.units_per_metre)
         if self.logged % self.TRAJECTORY_EVERY == 0:
-            viz.log_trajectory(rec, trajectory.T_world[: i + 1, :3, 3])
+            viz.log_trajectory(rec, trajectory.T_world[: i + 1][trajectory.present[: i + 1], :3, 3])
         small = voxel_downsample(cloud, 2.0 * fusion.voxel)
         viz.log_points(rec, f"kf_{i:06d}", small.points, small.colors, radius=0.5 * fusion.voxel)
         if est.factor is not None:
@@ -544,7 +548,7 @@ class RecordingSink:
     def finish(self, surface: Surface) -> None:
         mesh = surface.mesh
         self.viz.set_frame(self.rec, self.plan.frames - 1)
-        self.viz.log_trajectory(self.rec, self.trajectory.T_world[:, :3, 3])
+        self.viz.log_trajectory(self.rec, self.trajectory.T_world[self.trajectory.present, :3, 3])
         self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
         self.close()
 
@@ -606,8 +610,9 @@ class EvaluationSink:
         plan, cfg = self.plan, self.plan.cfg.evaluation
         depth = self.depth.result() if self.depth.n_frames else None
         pose = None
-        if plan.pose_source == "net" and self.gt_T is not None and plan.frames >= 3:
-            pose = ev.pose_metrics(trajectory.T_world, self.gt_T)
+        kept = trajectory.present  # frames skipped as bad have no estimate
+        if plan.pose_source == "net" and self.gt_T is not None and int(kept.sum()) >= 3:
+            pose = ev.pose_metrics(trajectory.T_world[kept], self.gt_T[kept])
         gt_path = getattr(plan.seq, "gt_mesh_path", None)
         mesh_eval = None
         if gt_path is not None and Path(gt_path).is_file() and plan.scale.units.metric:

@@ -6,7 +6,9 @@ batched on each chunk and PoseNet on its consecutive pairs (source = i, target =
 chains the poses and yields one ``FrameEstimate`` per frame, in order. Pairs are consecutive
 positions: where frame numbers are missing between them (``Sequence.gaps``) the motion is still
 estimated from the two frames present, so the trajectory stays connected, and ``make_plan``
-reports each such gap in the plan's notices (printed, and in ``summary.json``). Nothing is kept from
+reports each such gap in the plan's notices (printed, and in ``summary.json``). A frame skipped as
+bad (``--on-bad-frame skip``, ``recon.data.badframes``) is left out the same way: its neighbours
+are paired across it and keep their indices and timestamps. Nothing is kept from
 earlier chunks except the previous frame's image, pose and factor: memory does not grow with
 the sequence.
 """
@@ -19,6 +21,7 @@ from typing import Iterator
 import numpy as np
 
 from pipelines.run_plan import RunPlan, masked
+from recon.data.badframes import SkippedFrame
 from recon.errors import ReconError
 from recon.evaluation import median_ratio  # the evaluated pixels of the depth protocol
 from recon.geometry import chain_relative_poses_np, invert_transform_np
@@ -166,14 +169,23 @@ def _carry(factors: list[float | None], previous: float | None) -> list[float | 
 
 
 def read_chunks(plan: RunPlan) -> Iterator[tuple[list[int], list, "torch.Tensor"]]:  # noqa: F821
-    """(frame indices, Frames at the working size, images (n, 3, H, W) float32) per chunk of
-    ``batch_size`` frames."""
+    """(frame indices, Frames at the working size, images (n, 3, H, W) float32) per chunk of up to
+    ``batch_size`` frames. A frame skipped as bad (``SkippedFrame``, ``--on-bad-frame skip``) is
+    left out of its chunk, the others keep their indices (and so their timestamps); a chunk of
+    skipped frames only is not yielded."""
     import torch
 
     step = plan.cfg.batch_size
     for c0 in range(0, plan.frames, step):
-        idx = list(range(c0, min(plan.frames, c0 + step)))
-        frames = [plan.frame(i, with_depth=plan.need_gt_depth) for i in idx]
+        idx, frames = [], []
+        for i in range(c0, min(plan.frames, c0 + step)):
+            try:
+                frames.append(plan.frame(i, with_depth=plan.need_gt_depth))
+            except SkippedFrame:
+                continue
+            idx.append(i)
+        if not frames:
+            continue
         images = torch.from_numpy(np.stack([f.image for f in frames])).permute(0, 3, 1, 2).contiguous()
         yield idx, frames, images
 

@@ -19,6 +19,7 @@ from pipelines.run_config import RunConfig
 from pipelines.run_plan import RunPlan, Units
 from pipelines.view_info import FovInfo, ViewInfo, fov_info, view_info  # noqa: F401  (re-exported)
 from recon.config import to_dict
+from recon.data.badframes import BadFrameReport
 from recon.data.rig import StereoInfo
 from recon.data.types import Intrinsics
 from recon.evaluation import DepthEvalResult, PoseEvalResult, SurfaceEvalResult
@@ -86,24 +87,33 @@ class InputInfo:
     size: list[int] | None = None
     fps: float | None = None
     stereo: StereoInfo | None = None  # the stereo rig, when the sequence has one
+    clock: str | None = None  # a video's: constant frame rate or each frame's own time (recon.data.video)
+    frames_stated: int | None = None  # a video's frame count as its container states it
+    frames_undecodable: int | None = None  # a video's frames missing from the file
+    bad_frames: BadFrameReport | None = None  # --on-bad-frame: the frames skipped (recon.data.badframes)
 
-    KEYS = ("layout", "frames", "size", "fps", "frame_numbers", "missing_frames", "intrinsics", "intrinsics_source",
-            "undistorted", "distortion", "gt_depth", "gt_poses", "K_working", "stereo")
-    OPTIONAL = ("layout", "size", "fps", "stereo")  # not every sequence type knows them: left out when unknown
+    KEYS = ("layout", "frames", "size", "fps", "clock", "frames_stated", "frames_undecodable", "frame_numbers",
+            "missing_frames", "intrinsics", "intrinsics_source", "undistorted", "distortion", "gt_depth", "gt_poses",
+            "K_working", "stereo", "bad_frames")
+    OPTIONAL = ("layout", "size", "fps", "stereo", "clock", "frames_stated", "frames_undecodable",
+                "bad_frames")  # not every sequence type knows them: left out when unknown
 
     @classmethod
     def of(cls, plan: RunPlan) -> InputInfo:
         seq = plan.seq.summary()
-        kwargs = {k: seq.get(k) for k in cls.KEYS if k != "K_working"}
+        kwargs = {k: seq.get(k) for k in cls.KEYS if k not in ("K_working", "bad_frames")}
         kwargs["intrinsics"] = plan.seq.intrinsics
         kwargs["stereo"] = plan.seq.stereo_info()
-        return cls(**kwargs, K_working=plan.K.tolist())
+        bad = plan.seq.bad_frames
+        return cls(**kwargs, K_working=plan.K.tolist(), bad_frames=bad.report() if bad is not None else None)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.KEYS if not (k in self.OPTIONAL and getattr(self, k) is None)}
         d["intrinsics"] = self.intrinsics.to_dict() if self.intrinsics is not None else None
         if self.stereo is not None:
             d["stereo"] = self.stereo.to_dict()
+        if self.bad_frames is not None:
+            d["bad_frames"] = self.bad_frames.to_dict()
         return d
 
 

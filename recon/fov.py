@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from recon.data.images import resize_image
+from recon.data.badframes import SkippedFrame
 from recon.errors import ReconError
 from recon.provenance import display_path
 
@@ -406,13 +407,30 @@ def fov_of_sequence(seq, n: int | None = None) -> FieldOfView:
     reads them) and analysed at ``analysis_size``; the mask is at the native size."""
 
     n = len(seq) if n is None else min(int(n), len(seq))
-    positions = sample_positions(n)
-    first = seq.frame(positions[0], with_depth=False).image
-    size = (first.shape[1], first.shape[0])
+    frames = [image for image in (_image_or_none(seq, i) for i in sample_positions(n)) if image is not None]
+    if not frames:  # every sampled frame skipped as bad: the first readable one
+        frames = [first_image(seq)]
+    size = (frames[0].shape[1], frames[0].shape[0])
     small = analysis_size(size)
-    images = [resize_image(first, small)]
-    images += [resize_image(seq.frame(i, with_depth=False).image, small) for i in positions[1:]]
-    return detect_fov(np.stack(images), size, source=f"detected on {len(positions)} frames")
+    images = [resize_image(image, small) for image in frames]
+    return detect_fov(np.stack(images), size, source=f"detected on {len(frames)} frames")
+
+
+def _image_or_none(seq, i: int) -> np.ndarray | None:
+    """Frame i's image at the native size, None when it is skipped as bad (``recon.data.badframes``)."""
+    try:
+        return seq.frame(i, with_depth=False).image
+    except SkippedFrame:
+        return None
+
+
+def first_image(seq) -> np.ndarray:
+    """The first frame's image that is not skipped as bad (native size)."""
+    for i in range(len(seq)):
+        image = _image_or_none(seq, i)
+        if image is not None:
+            return image
+    raise ReconError(f"{seq.name}: no readable frame (every frame was skipped as bad)")
 
 
 # --------------------------------------------------------------------------- files
@@ -454,12 +472,12 @@ def resolve_fov(spec: str, seq, n: int | None = None) -> FieldOfView:
     size = tuple(seq.intrinsics.size) if seq.intrinsics is not None else None
     if spec == "none":
         if size is None:
-            first = seq.frame(0, with_depth=False).image
+            first = first_image(seq)
             size = (first.shape[1], first.shape[0])
         return all_valid(size)
     if spec == "auto":
         return fov_of_sequence(seq, n)
     if size is None:
-        first = seq.frame(0, with_depth=False).image
+        first = first_image(seq)
         size = (first.shape[1], first.shape[0])
     return read_mask_file(spec, size)

@@ -92,7 +92,8 @@ def sequence_timestamps(seq, n: int | None = None, fps: float | None = None) -> 
     n = len(seq) if n is None else int(n)
     own = seq.timestamps() if hasattr(seq, "timestamps") else None
     if own is not None and len(own) >= n:
-        return np.asarray(own[:n], np.float64), "the sequence's own timestamps"
+        clock = getattr(seq, "clock", None)  # a video's: constant or variable frame rate
+        return np.asarray(own[:n], np.float64), "the sequence's own timestamps" + (f" ({clock})" if clock else "")
     rate = float(fps or getattr(seq, "fps", None) or NOMINAL_FPS)
     return frame_timestamps(seq.frame_steps(n), rate), f"frame number / {rate:g} fps"
 

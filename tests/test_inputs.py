@@ -184,8 +184,10 @@ def test_video_intrinsics_next_to_it_override_and_folder(tmp_path):
     assert len(open_sequence("synthetic/v.mp4", tmp_path / "root", intrinsics="50,50,32,24")) == 3
 
 
-@pytest.mark.parametrize("name,fourcc", [("cut.mp4", "mp4v"), ("cut.avi", "MJPG"), ("cut.mkv", "MJPG")])
+@pytest.mark.parametrize("name,fourcc", [("cut.mp4", "mp4v")])
 def test_truncated_video_fails_at_open(tmp_path, name, fourcc):
+    """An mp4 cut before its index cannot be opened at all (truncated avi / mkv open and their lost
+    frames are bad frames: tests/test_bad_frames.py)."""
     full = write_video(tmp_path / f"full{Path(name).suffix}", n=20, fourcc=fourcc)
     data = full.read_bytes()
     (tmp_path / name).write_bytes(data[: int(len(data) * 0.7)])

@@ -21,7 +21,7 @@ def add_arguments(parser) -> None:
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    add_config_arguments(parser, AdaptCommandConfig, {"adaptation": "adaptation"})
+    add_config_arguments(parser, AdaptCommandConfig, {"adaptation": "adaptation", "bad_frames": "broken frames"})
 
 
 def run(args) -> int:

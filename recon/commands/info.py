@@ -26,6 +26,22 @@ def add_input_arguments(parser) -> None:
                              "(by default they are undistorted)")
 
 
+def add_bad_frame_arguments(parser) -> None:
+    """--on-bad-frame and --max-bad-frames (``recon.data.badframes.BadFrameConfig``, declared once)."""
+    from recon.cliargs import add_config_arguments
+    from recon.data.badframes import BadFrameConfig
+
+    add_config_arguments(parser.add_argument_group("broken frames"), BadFrameConfig)
+
+
+def bad_frame_config(args):
+    """The ``BadFrameConfig`` of the flags given."""
+    from recon.cliargs import config_from_args
+    from recon.data.badframes import BadFrameConfig
+
+    return config_from_args(BadFrameConfig, args)
+
+
 def add_arguments(parser) -> None:
     from pipelines.view_options import StereoInputConfig  # the flags recon run has, declared once
     from recon.cliargs import add_config_arguments
@@ -38,22 +54,32 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     parser.add_argument("--check", action="store_true",
                         help="read and validate every frame (and GT depth/pose) instead of only the first")
+    add_bad_frame_arguments(parser)
 
 
 def check_sequence(seq, progress: bool = True) -> dict:
-    """Read every frame of ``seq`` and of its right view, if any (raising ReconError on the first
-    bad one); returns counts."""
+    """Read every frame of ``seq`` and of its right view, if any; a bad frame is skipped or stops
+    the check as the rule attached to ``seq`` says (``recon.data.badframes``; none: the first bad
+    frame raises). Returns counts."""
+    from recon.data.badframes import SkippedFrame
     from recon.progress import progress_bar
 
-    valid = 0
+    valid = read = 0
     stereo = seq.stereo_rig() is not None
     for i in progress_bar(range(len(seq)), enabled=progress, desc=f"checking {seq.name}", unit="frame"):
-        f = seq.frame(i)
+        try:
+            f = seq.frame(i)
+        except SkippedFrame:
+            continue
+        read += 1
         if f.depth is not None:
             valid += int(f.depth_valid.sum())
         if stereo:
             seq._load_right_image(i)  # the right view is read raw, as the stereo scale reads it
-    return {"frames_read": len(seq), "gt_valid_pixels": valid, **({"right_frames_read": len(seq)} if stereo else {})}
+    out = {"frames_read": read, "gt_valid_pixels": valid, **({"right_frames_read": read} if stereo else {})}
+    if seq.bad_frames is not None and len(seq.bad_frames):  # only when frames were skipped
+        out["bad_frames"] = seq.bad_frames.to_dict()
+    return out
 
 
 def run(args) -> int:
@@ -64,9 +90,12 @@ def run(args) -> int:
     from recon.cliargs import config_from_args
     from recon.data import open_sequence
 
+    from recon.data.badframes import guard_frames
+
     stereo = config_from_args(StereoInputConfig, args)
     seq = open_sequence(args.sequence, args.data_root, intrinsics=args.intrinsics, undistort=args.undistort,
                         **stereo.kwargs())
+    guard_frames(seq, bad_frame_config(args))  # a video's undecodable frames already count here
     summary = seq.summary()
     if args.check:
         summary["check"] = check_sequence(seq, progress=sys.stderr.isatty())

@@ -23,7 +23,7 @@ DESCRIPTION = (
 
 def add_arguments(parser) -> None:
     from pipelines.view_options import FIT_HELP, MASK_HELP
-    from recon.commands.info import add_input_arguments
+    from recon.commands.info import add_bad_frame_arguments, add_input_arguments
 
     parser.add_argument("--weights", required=True,
                         help="reference weights folder, recon checkpoint (.ckpt/.pth), or demo (the shipped demo model); loaded with "
@@ -53,10 +53,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mask", default="auto", metavar="auto|none|FILE", help=MASK_HELP.replace("%", "%%"))
     parser.add_argument("--fit", default="crop", choices=["crop", "pad"], help=FIT_HELP)
     add_input_arguments(parser)
+    add_bad_frame_arguments(parser)
 
 
 def run(args) -> int:
     from pipelines.predict import PredictConfig, parse_network_size, predict
+    from recon.commands.info import bad_frame_config
 
     cfg = PredictConfig(
         weights=args.weights, input=args.input, out=args.out,
@@ -64,6 +66,7 @@ def run(args) -> int:
         device=args.device, precision=args.precision, batch_size=args.batch_size,
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
         data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,
+        bad_frames=bad_frame_config(args),
     )
     summary = predict(cfg)
     for notice in summary["notices"]:

@@ -11,6 +11,7 @@ from typing import Iterator
 
 import numpy as np
 
+from recon.data.badframes import BadFrameError
 from recon.errors import ReconError
 
 
@@ -47,24 +48,25 @@ def _jpeg_truncated(data: bytes) -> bool:
 def read_rgb(path: str | Path) -> np.ndarray:
     """Read an 8- or 16-bit colour image as (H, W, 3) float32 RGB in [0, 1].
 
-    Corrupt or truncated files raise ReconError naming the file (``cv2.imread`` returns a JPEG
-    cut short with grey rows and only a libjpeg warning); decoder messages are not printed."""
+    Missing, corrupt or truncated files raise ``BadFrameError`` (a ReconError) naming the file
+    (``cv2.imread`` returns a JPEG cut short with grey rows and only a libjpeg warning); decoder
+    messages are not printed."""
     import cv2
 
     path = Path(path)
     if not path.is_file():
-        raise ReconError(f"{path}: image not found; check the sequence folder")
+        raise BadFrameError(f"{path}: image not found; check the sequence folder")
     data = np.fromfile(path, dtype=np.uint8)  # also reads names cv2.imread cannot (non-ASCII on some builds)
     with native_stderr_captured() as said:
         img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     said = [ln for ln in said if not ln.startswith("[")]  # the decoder's own words, not OpenCV's log lines
     if img is None:
         why = f": {said[0][:80]}" if said else ""
-        raise ReconError(f"{path}: cannot decode image (corrupt or truncated?{why}); re-export or delete the frame")
+        raise BadFrameError(f"{path}: cannot decode image (corrupt or truncated?{why}); re-export or delete the frame")
     if _jpeg_truncated(data.tobytes()) or any("Premature end of JPEG" in ln for ln in said):
-        raise ReconError(f"{path}: truncated JPEG (the image data ends early); re-export or delete the frame")
+        raise BadFrameError(f"{path}: truncated JPEG (the image data ends early); re-export or delete the frame")
     if img.ndim == 2 or img.shape[2] == 1:
-        raise ReconError(f"{path}: grayscale image, but recon needs RGB frames; convert it to 3-channel colour")
+        raise BadFrameError(f"{path}: grayscale image, but recon needs RGB frames; convert it to 3-channel colour")
     if img.shape[2] == 4:
         img = img[..., :3]
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
@@ -88,10 +90,10 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def check_frame_size(image: np.ndarray, path: str | Path, size: tuple[int, int], first_path: str | Path) -> np.ndarray:
-    """Raise ReconError if ``image`` (H, W, 3) is not ``size = (W, H)``, the size of ``first_path``."""
+    """Raise ``BadFrameError`` if ``image`` (H, W, 3) is not ``size = (W, H)``, the size of ``first_path``."""
     h, w = image.shape[:2]
     if (w, h) != tuple(size):
-        raise ReconError(
+        raise BadFrameError(
             f"{path}: frame is {w}x{h} but {first_path} is {size[0]}x{size[1]}; all frames of a sequence "
             "must have the same size (resize or remove the odd frames)")
     return image

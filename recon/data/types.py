@@ -131,6 +131,10 @@ class Sequence(abc.ABC):
     and Hamlyn, the position for videos and plain folders (whose names may be anything, e.g.
     timestamps). Temporal neighbours are paired by number (``neighbour``), never by position,
     so a missing file shows up as a gap (``gaps``) instead of a silent two-frame step.
+
+    Bad frames (``recon.data.badframes``): a reader raises ``BadFrameError`` for a frame it cannot
+    use; with a rule attached (``guard_frames``: ``--on-bad-frame``) ``frame(i)`` raises
+    ``SkippedFrame`` instead, and the frame keeps its position: the others are not renumbered.
     """
 
     name: str
@@ -140,6 +144,7 @@ class Sequence(abc.ABC):
     right_view: "RightView | None" = None  # noqa: F821 (recon.data.stereo_input): a right view attached to any layout
     root: Path | None = None
     gt_mesh_path: Path | None = None
+    bad_frames: "BadFrames | None" = None  # noqa: F821 (recon.data.badframes.guard_frames attaches the rule)
 
     @property
     def intrinsics(self) -> Intrinsics | None:
@@ -279,7 +284,7 @@ class Sequence(abc.ABC):
         if not -n <= i < n:
             raise IndexError(f"frame {i} out of range for {self.name} ({n} frames)")
         i = i % n
-        image = self._load_image(i)
+        image = self._guarded_image(i)
         depth = self._load_depth(i) if (with_depth and self.has_depth) else None
         K = self.calibration
         if size is not None and tuple(size) != (image.shape[1], image.shape[0]):
@@ -293,6 +298,22 @@ class Sequence(abc.ABC):
             depth = und.depth(depth) if depth is not None else None
         return Frame(index=i, image=image, intrinsics=K, depth=depth,
                      T_world_cam=self._load_pose(i) if self.has_poses else None)
+
+    def _guarded_image(self, i: int) -> np.ndarray:
+        """``_load_image(i)`` under the bad-frame rule (``bad_frames``, ``recon.data.badframes``):
+        a bad frame raises ``SkippedFrame`` (known ones without being read again), or the error
+        that stops the command; without a rule the reader's ``BadFrameError`` itself."""
+        from recon.data.badframes import BadFrameError  # local: keeps import light
+
+        log = self.bad_frames
+        if log is not None and log.is_bad(i):
+            raise log.skipped(i)
+        try:
+            return self._load_image(i)
+        except BadFrameError as exc:
+            if log is None:
+                raise
+            raise log.record(i, self.frame_ids[i], exc) from None
 
     def gt_depth(self, i: int) -> np.ndarray | None:
         """GT depth (H, W) mm of frame ``i`` at the native resolution, undistorted as ``frame(i)``
