@@ -36,7 +36,8 @@ What it does, in order:
    checkpoint (``save_adapted``; loadable with ``--weights``). The checkpoint is also kept under
    ``$RECON_CACHE/adapt/<key>.ckpt`` (default ``~/.cache/recon``), key = SHA-256 of the frames'
    content at the working size, K, the mask, the settings and the source weights' SHA-256, and
-   reused (no training) by a later call with the same key.
+   reused (no training) by a later call with the same key once its completion marker says it is
+   finished (``CacheEntry``: an interrupted adaptation is never reused; the next one starts over).
 
 A valid-pixel mask (the field of view, (H, W) bool at the working size, True = valid) is honoured
 everywhere: masked pixels are set to 0 in every network input, and left out of every loss term
@@ -76,9 +77,10 @@ from recon.data.badframes import SkippedFrame
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
 from recon.inference import Predictor
+from recon.io import is_atomic_temp, write_json_atomic, write_text_atomic
 from recon.losses import LossWeights
 from recon.progress import progress_bar
-from recon.provenance import display_path, provenance
+from recon.provenance import display_path, provenance, sha256_file
 from recon.training.batch import collate
 from recon.training.dataset import SnippetDataset
 from recon.validate import output_folder
@@ -175,6 +177,75 @@ def cache_key(frames_sha: str, K: np.ndarray, mask: np.ndarray | None, cfg: Adap
 def cache_dir() -> Path:
     """``$RECON_CACHE/adapt`` (default ``~/.cache/recon/adapt``)."""
     return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "recon") / "adapt"
+
+
+class CacheEntry:
+    """One adaptation in the cache: ``<key>.ckpt`` and its completion marker ``<key>.done.json``
+    (the checkpoint's SHA-256), written last; ``<key>.started`` while an adaptation trains.
+
+    Only an entry whose marker is there and matches the checkpoint is finished and reused. A
+    killed adaptation leaves nothing that passes for finished: killed while training, only
+    ``.started``; killed while writing the checkpoint, an ``atomic_path`` temporary (or, on a
+    file system without atomic renames, a checkpoint without a marker); killed before the marker,
+    a checkpoint without one. The next adaptation with the key says so (a NOTICE), clears the
+    entry and starts over: training resumes from nothing (the default 100 steps take about a
+    minute; a partial checkpoint would be about as large as the networks, 14 MB, every few steps)."""
+
+    def __init__(self, folder: Path, key: str):
+        self.folder, self.key = Path(folder), key
+        self.ckpt = self.folder / f"{key}.ckpt"
+        self.done = self.folder / f"{key}.done.json"
+        self.started = self.folder / f"{key}.started"
+
+    def _leftovers(self) -> list[Path]:
+        """The entry's files and the temporaries an interrupted write left."""
+        if not self.folder.is_dir():
+            return []
+        return [p for p in self.folder.iterdir()
+                if p.name.startswith(self.key) or (p.name.startswith(f".{self.key}.") and is_atomic_temp(p.name))]
+
+    def _clear(self) -> None:
+        for p in self._leftovers():
+            p.unlink(missing_ok=True)
+
+    def _finished(self) -> tuple[bool, str]:
+        """(finished, why not)."""
+        if not self.done.is_file():
+            return False, "interrupted (no completion marker)"
+        try:
+            marker = json.loads(self.done.read_text())
+            ok = self.ckpt.is_file() and marker.get("sha256") == sha256_file(self.ckpt)
+        except (OSError, ValueError, AttributeError):
+            ok = False
+        return ok, "damaged (the checkpoint does not match its completion marker)"
+
+    def load(self, device, say):
+        """The finished entry's ``LoadedWeights``, or None: nothing there, or an unfinished or damaged
+        entry (cleared, with a NOTICE through ``say``: the adaptation starts over)."""
+        if not self._leftovers():
+            return None
+        ok, why = self._finished()
+        if ok:
+            try:
+                return load_weights(self.ckpt, device=device)
+            except ReconError as exc:
+                why = f"unreadable ({exc})"
+        say(f"NOTICE: an earlier adaptation of these frames with these settings and weights was {why}; "
+            f"not reusing it ({display_path(self.folder)}/{self.key}.*): starting over")
+        self._clear()
+        return None
+
+    def start(self) -> None:
+        """Mark the adaptation as running (any earlier unfinished entry is gone: ``load``)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.started, f"{os.getpid()}\n")
+
+    def finish(self, write_checkpoint) -> None:
+        """``write_checkpoint(path)`` (atomic), then the completion marker, then drop ``.started``."""
+        write_checkpoint(self.ckpt)
+        write_json_atomic(self.done, {"key": self.key, "sha256": sha256_file(self.ckpt),
+                                      "written_by": provenance()})
+        self.started.unlink(missing_ok=True)
 
 
 def _mask_tensor(mask: np.ndarray | None, size: tuple[int, int], device) -> torch.Tensor | None:
@@ -387,14 +458,16 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
     K = seq.intrinsics.scaled(*size).K if tuple(size) != tuple(seq.intrinsics.size) else seq.intrinsics.K
     source_sha = weights.sha256()
     key = cache_key(digest, K, mask, cfg, source_sha)
-    cached = cache_dir() / f"{key}.ckpt"
-    if cfg.cache and cached.is_file():
-        loaded = load_weights(cached, device=device)
+    entry = CacheEntry(cache_dir(), key)
+    loaded = entry.load(device, say) if cfg.cache else None
+    if loaded is not None:
         prov = loaded.extra.get(FORMAT_KEY) or {}
         outcome = _outcome_from_provenance(prov, key, loaded.networks if prov.get("accepted") else weights.networks)
         say(f"adaptation: reusing the earlier adaptation of these frames with these settings and weights "
-            f"({cached}); {outcome.reason}")
+            f"({entry.ckpt}); {outcome.reason}")
         return outcome
+    if cfg.cache:
+        entry.start()
     networks = copy.deepcopy(weights.networks).to(device)
     m = _mask_tensor(mask, size, device)
     before = heldout_error(networks, test_ds, device, mask)
@@ -413,7 +486,7 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
                            before=before, after=after, consistency_before=cons_before, consistency_after=cons_after,
                            provenance=prov, networks=networks if accepted else weights.networks)
     if cfg.cache:
-        _write_checkpoint(cached, networks, weights, size, prov)
+        entry.finish(lambda path: _write_checkpoint(path, networks, weights, size, prov))
     return outcome
 
 

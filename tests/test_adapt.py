@@ -306,3 +306,65 @@ def test_adapt_command_refused_writes_nothing(clip, tmp_path, capsys):
     code = main(["adapt", "--sequence", str(clip), "--size", "64x64", "--out", str(out), "--adapt-steps", "4",
                  "--adapt-lr", "1.0", "--no-progress"])
     assert code == 1 and not out.exists() and "keeping the original weights" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- interrupted adaptations
+def _entry_files() -> list[str]:
+    folder = A.cache_dir()
+    return sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
+
+
+def test_interrupted_adaptation_is_never_reused(clip, weights, monkeypatch):
+    """Kills mid-training, mid-write (a truncated checkpoint) and before the completion marker: the
+    next adaptation does not take the leftovers as finished, says so and trains afresh; a
+    completed one is reused."""
+    cfg = AdaptConfig(steps=2, lr=3e-4)
+    real_train, real_json = A._train, A.write_json_atomic
+    seq = _open(clip)
+
+    def killed_training(*a, **k):
+        raise KeyboardInterrupt  # Ctrl-C mid-training
+
+    monkeypatch.setattr(A, "_train", killed_training)
+    with pytest.raises(KeyboardInterrupt):
+        A.adapt_sequence(seq, weights, cfg, size=SIZE)
+    files = _entry_files()
+    assert len(files) == 1 and files[0].endswith(".started")  # nothing that looks finished
+    entry = A.CacheEntry(A.cache_dir(), files[0][: -len(".started")])
+
+    trained = []
+
+    def counting_train(*a, **k):
+        trained.append(1)
+        return real_train(*a, **k)
+
+    def killed_before_marker(path, obj):
+        raise SystemExit(1)  # killed after the checkpoint, before its completion marker
+
+    monkeypatch.setattr(A, "_train", counting_train)
+    monkeypatch.setattr(A, "write_json_atomic", killed_before_marker)
+    said = []
+    with pytest.raises(SystemExit):
+        A.adapt_sequence(seq, weights, cfg, size=SIZE, say=said.append)
+    assert trained == [1] and any("interrupted" in m and m.startswith("NOTICE") and "starting over" in m
+                                  for m in said)
+    assert entry.ckpt.is_file() and not entry.done.exists()
+
+    monkeypatch.setattr(A, "write_json_atomic", real_json)
+    said.clear()
+    out = A.adapt_sequence(seq, weights, cfg, size=SIZE, say=said.append)  # checkpoint without marker
+    assert not out.cached and trained == [1, 1] and any("interrupted" in m for m in said)
+    assert entry.done.is_file() and not entry.started.exists()
+
+    data = entry.ckpt.read_bytes()  # damaged after it was finished: cut short
+    entry.ckpt.write_bytes(data[: len(data) // 2])
+    (A.cache_dir() / f".{entry.key}.ckpt.k1ll3d_x.ckpt").write_bytes(data[:100])  # a killed write's temporary
+    said.clear()
+    out = A.adapt_sequence(seq, weights, cfg, size=SIZE, say=said.append)
+    assert not out.cached and trained == [1, 1, 1] and any("damaged" in m for m in said)
+    assert not (A.cache_dir() / f".{entry.key}.ckpt.k1ll3d_x.ckpt").exists()
+
+    said.clear()
+    again = A.adapt_sequence(seq, weights, cfg, size=SIZE, say=said.append)  # completed: reused
+    assert again.cached and trained == [1, 1, 1] and "reusing" in said[-1]
+    assert _entry_files() == [f"{entry.key}.ckpt", f"{entry.key}.done.json"]
