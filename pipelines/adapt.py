@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig
+from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig, check_adaptation
 from pipelines.adapt_outcome import AdaptOutcome  # noqa: F401  (re-exported)
 from pipelines.objective import TrainModel, in_view_mask
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig, ScaleConfig
@@ -491,13 +491,7 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
 
 
 def _check(cfg: AdaptConfig) -> None:
-    from recon import validate as V
-
-    V.at_least("--adapt-steps", cfg.steps, 1)
-    V.positive("--adapt-minutes", cfg.minutes)
-    V.positive("--adapt-lr", cfg.lr)
-    V.at_least("--adapt-batch-size", cfg.batch_size, 1)
-    V.at_least("--adapt-holdout", cfg.holdout_every, 2)
+    check_adaptation(cfg)
 
 
 def _provenance(weights, source_sha, seq, n, size, cfg, key, steps, seconds, before, after, cons_before, cons_after,
@@ -601,6 +595,7 @@ def run_adapt_command(cfg, say=None) -> AdaptOutcome:
     GT read: relative scale, no evaluation), adapt, and write ``cfg.out`` when the gate accepts
     (nothing otherwise)."""
 
+    check_adaptation(cfg.adaptation)  # before the sequence is opened
     out = Path(cfg.out)
     if out.is_dir():
         raise ReconError(f"--out {out}: is a folder; give a file name, e.g. {out / 'adapted.ckpt'}")

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from pipelines.view_options import FitChoice, fit_option, mask_option
+from recon import validate as V
 from recon.cliargs import option
 from recon.config import parse_size
 from recon.data.badframes import BadFrameConfig
@@ -44,6 +45,16 @@ class AdaptConfig:
 
     def network_names(self) -> tuple[str, ...]:
         return ("depth", "pose", "af") if self.networks == "depth-pose-af" else ("depth", "pose")
+
+
+def check_adaptation(cfg: AdaptConfig) -> None:
+    """One-line errors for adaptation settings no video could make valid (budgets, rates, the
+    held-out spacing), before anything is opened or written."""
+    V.at_least("--adapt-steps", cfg.steps, 1)
+    V.positive("--adapt-minutes", cfg.minutes)
+    V.positive("--adapt-lr", cfg.lr)
+    V.at_least("--adapt-batch-size", cfg.batch_size, 1)
+    V.at_least("--adapt-holdout", cfg.holdout_every, 2)
 
 
 @dataclass

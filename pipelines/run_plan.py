@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.adapt_config import check_adaptation
 from pipelines.adapt_outcome import AdaptOutcome
 from pipelines.run_config import RunConfig
 from recon.checkpoints import DEMO_WEIGHTS, LoadedWeights
-from recon.data.badframes import SkippedFrame, guard_frames
+from recon.data.badframes import SkippedFrame, guard_frames, parse_bad_frame_limit
 from recon.data.intrinsics import WorkingView, working_view
 from recon.data.rig import StereoInfo
 from recon.data.stereo_input import check_stereo_options
@@ -218,6 +219,9 @@ def validate(cfg: RunConfig) -> None:
                         ("--points-voxel", cfg.fusion.points_voxel), ("--fps", cfg.fps)):
         V.positive(flag, value)
     V.non_negative("--min-weight", cfg.fusion.min_weight)
+    parse_bad_frame_limit(cfg.bad_frames.max_bad_frames)  # also when it came from a YAML file
+    if cfg.adapt:
+        check_adaptation(cfg.adaptation)
     if cfg.size is not None:
         w, h = cfg.size
         if not (w >= 32 and h >= 32 and w % 32 == 0 and h % 32 == 0):

@@ -82,6 +82,13 @@ def env(tmp_path_factory) -> dict:
     (root / "evil.pth").write_bytes(pickle.dumps({"state": _Evil()}))
     (root / "a_file").write_text("not a folder")
     (root / "self.yaml").write_text("base: self.yaml\nname: loop\n")
+    masks = root / "masks"  # --mask files that must be refused
+    masks.mkdir()
+    cv2.imwrite(str(masks / "small.png"), np.full((S // 2, S // 2), 255, np.uint8))
+    cv2.imwrite(str(masks / "black.png"), np.zeros((S, S), np.uint8))
+    (masks / "text.png").write_text("not an image\n")
+    (root / "bad_fit.yaml").write_text("fit: stretch\n")
+    (root / "bad_limit.yaml").write_text('bad_frames:\n  max_bad_frames: "-2"\n')
     from recon.data import open_sequence
 
     seq = open_sequence(str(good))
@@ -115,7 +122,52 @@ def _cases(env) -> list[tuple[str, list[str], list[str]]]:
     ev_depth = ["eval-depth", "--pred", str(R / "pred_depth.npy"), "--gt", "synthetic/good", "--data-root", D]
     ev_pose = ["eval-pose", "--pred", str(R / "pred_poses.npy"), "--gt", "synthetic/good", "--data-root", D]
     info = ["info", "--check", "--data-root", D, "--sequence"]
+    adapt = ["adapt", "--data-root", D, "--sequence", "synthetic/good", "--weights", ck, "--no-progress",
+             "--out", str(R / "w" / "a.ckpt")]
+    M = R / "masks"
     return [
+        # --mask files
+        ("mask_missing", oracle + ["--mask", str(M / "nope.png")], ["nope.png", "mask file not found", "--mask auto"]),
+        ("mask_wrong_size", oracle + ["--mask", str(M / "small.png")], ["small.png", "32x32", f"{S}x{S}"]),
+        ("mask_all_black", oracle + ["--mask", str(M / "black.png")], ["black.png", "every pixel is zero"]),
+        ("mask_not_an_image", oracle + ["--mask", str(M / "text.png")], ["text.png", "not a readable image", "PNG"]),
+        ("predict_mask_wrong_size", pred + ["--out", str(R / "w" / "p"), "--mask", str(M / "small.png")],
+         ["small.png", "32x32"]),
+        ("adapt_mask_all_black", adapt + ["--mask", str(M / "black.png")], ["black.png", "every pixel is zero"]),
+        # adaptation settings
+        ("run_adapt_steps_0", run_net + ["--out", str(R / "w" / "run"), "--adapt", "--adapt-steps", "0"],
+         ["--adapt-steps 0", ">= 1"]),
+        ("run_adapt_minutes_negative", run_net + ["--out", str(R / "w" / "run"), "--adapt", "--adapt-minutes", "-1"],
+         ["--adapt-minutes -1", "positive"]),
+        ("adapt_steps_negative", adapt + ["--adapt-steps", "-5"], ["--adapt-steps -5", ">= 1"]),
+        ("adapt_minutes_0", adapt + ["--adapt-minutes", "0"], ["--adapt-minutes 0", "positive"]),
+        ("adapt_lr_0", adapt + ["--adapt-lr", "0"], ["--adapt-lr 0", "positive"]),
+        ("adapt_batch_size_0", adapt + ["--adapt-batch-size", "0"], ["--adapt-batch-size 0", ">= 1"]),
+        ("adapt_holdout_1", adapt + ["--adapt-holdout", "1"], ["--adapt-holdout 1", ">= 2"]),
+        ("adapt_holdout_leaves_no_training", adapt + ["--frames", "3", "--adapt-holdout", "2"],
+         ["--adapt-holdout 2", "no training frames", "larger --adapt-holdout"]),
+        # --fit
+        ("run_fit_bad", run_net + ["--out", str(R / "w" / "run"), "--fit", "stretch"], ["stretch", "crop", "pad"]),
+        ("predict_fit_bad", pred + ["--out", str(R / "w" / "p"), "--fit", "squash"], ["squash", "crop", "pad"]),
+        ("adapt_fit_bad", adapt + ["--fit", "none"], ["'none'", "crop", "pad"]),
+        ("run_fit_bad_yaml", ["run", "--config", str(R / "bad_fit.yaml")] + oracle[1:], ["'fit'", "stretch", "crop, pad"]),
+        # --on-bad-frame, --max-bad-frames
+        ("run_on_bad_frame_bad", oracle + ["--on-bad-frame", "ignore"], ["ignore", "skip", "fail"]),
+        ("predict_on_bad_frame_bad", pred + ["--out", str(R / "w" / "p"), "--on-bad-frame", "drop"], ["drop", "skip"]),
+        ("info_on_bad_frame_bad", info + ["synthetic/good", "--on-bad-frame", "SKIP"], ["SKIP", "skip", "fail"]),
+        ("adapt_on_bad_frame_bad", adapt + ["--on-bad-frame", "retry"], ["retry", "skip", "fail"]),
+        ("run_max_bad_frames_negative", oracle + ["--max-bad-frames", "-1"], ["--max-bad-frames '-1'", "N >= 0"]),
+        ("run_max_bad_frames_share_over_100", oracle + ["--max-bad-frames", "150%"], ["'150%'", "0 <= X <= 100"]),
+        ("predict_max_bad_frames_text", pred + ["--out", str(R / "w" / "p"), "--max-bad-frames", "some"],
+         ["'some'", "e.g. 5%"]),
+        ("info_max_bad_frames_fraction", info + ["synthetic/good", "--max-bad-frames", "0.5"], ["'0.5'", "X%"]),
+        ("run_max_bad_frames_yaml", ["run", "--config", str(R / "bad_limit.yaml")] + oracle[1:],
+         ["--max-bad-frames '-2'", "N >= 0"]),
+        ("truncated_png_info_over_limit", info + ["synthetic/trunc_png", "--max-bad-frames", "0"],
+         ["1 of 4 frames are unusable", "--max-bad-frames 0", "0000000003.png"]),
+        ("truncated_png_info_fail", info + ["synthetic/trunc_png", "--on-bad-frame", "fail"],
+         ["0000000003.png", "--on-bad-frame fail"]),
+
         # files that must not be accepted
         ("truncated_jpeg_predict", pred[:3] + ["--input", str(env["jpgs"]), "--no-progress", "--out", str(R / "w" / "p")],
          ["0002.jpg", "re-export or delete"]),
@@ -183,8 +235,9 @@ def _tree(root: Path) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
 
-def test_bad_input_battery(env, capfd):
+def test_bad_input_battery(env, capfd, monkeypatch):
     """Each case: exit 2, one stderr line with the culprit and the fix, no traceback, nothing written."""
+    monkeypatch.setenv("RECON_CACHE", str(env["root"] / "cache"))  # an adaptation's cache would show as written
     failures = []
     for name, argv, needles in _cases(env):
         before = _tree(env["root"])
