@@ -213,14 +213,17 @@ def test_truncated_video_skips_its_lost_tail(tmp_path, ckpt, capfd):
     cut = tmp_path / "cut.avi"
     cut.write_bytes(data[: spans[N - 2][0] + 100])  # frame 18 cut inside its JPEG, 19 gone
     seq = open_sequence(str(cut), intrinsics="80,80,48,32")
-    assert len(seq) == N and [p for p, _ in seq.known_bad_frames()] == [18, 19]
+    assert len(seq) == N and 19 in [p for p, _ in seq.known_bad_frames()]  # 18: found when it is read
     assert close_to(seq.frame(17).image, 17)
+    with pytest.raises(ReconError, match="frame 18 of 20"):
+        seq.frame(18)
     K = ["--intrinsics", "80,80,48,32"]
     code = main(run_args(cut, tmp_path / "o1", ckpt, *K))  # 2 of 20 > 5 %: stops, naming frame 18
     err = capfd.readouterr().err
-    assert code == 2 and "cut.avi: frame 18 of 20 does not decode" in err and not (tmp_path / "o1").exists()
+    assert code == 2 and "2 of 20 frames are unusable" in err and "cut.avi" in err and "frame 18 of 20" in err
+    assert not (tmp_path / "o1").exists()
     code = main(run_args(cut, tmp_path / "o2", ckpt, *K, "--on-bad-frame", "fail"))
-    assert code == 2 and "frame 18" in capfd.readouterr().err
+    assert code == 2 and "frame 19 of 20 is not in the file" in capfd.readouterr().err  # known when opened
     assert main(run_args(cut, tmp_path / "o3", ckpt, *K, "--max-bad-frames", "2")) == 0
     s = json.loads((tmp_path / "o3" / "summary.json").read_text())
     assert s["input"]["bad_frames"]["frames"] == [18, 19] and s["input"]["frames_stated"] == N
@@ -236,10 +239,12 @@ def test_undecodable_packet_in_the_middle_keeps_positions(tmp_path):
     bad = tmp_path / "bad.avi"
     bad.write_bytes(bytes(data))
     seq = open_sequence(str(bad), intrinsics="80,80,48,32")
-    assert [p for p, _ in seq.known_bad_frames()] == [10]
-    guard_frames(seq, BadFrameConfig())
+    assert seq.known_bad_frames() == []  # its packet is there: found when read
+    log = guard_frames(seq, BadFrameConfig())
+    assert close_to(seq.frame(9).image, 9)
     with pytest.raises(SkippedFrame):
         seq.frame(10)
+    assert log.positions == [10]
     for i in (9, 11, 12, 3, 15, 11):  # in order across the bad packet, then back and forth
         assert close_to(seq.frame(i).image, i), i
     np.testing.assert_allclose(seq.timestamps()[[9, 11]], [0.9, 1.1], atol=1e-9)

@@ -6,8 +6,8 @@ Frames are decoded in order with one frame held in memory; out-of-order access s
 video with an undecodable packet, where seeking by frame count is unreliable, decodes forward
 from the start).
 
-Opening scans the video once (``VideoFrames.scan``: every frame grabbed, in order, without the
-colour conversion) for each frame's own time (``cv2.CAP_PROP_POS_MSEC``) and whether it decodes.
+Opening scans the video's packets once (``VideoFrames.scan``: demuxed, not decoded) for each
+frame's own time (``cv2.CAP_PROP_POS_MSEC``) and the frames the file has lost.
 The clock (``timestamps()``, ``clock``): frame i at ``i / fps`` seconds when every decodable
 frame's own time is within half a frame of that (constant frame rate), else each frame's own
 time (variable frame rate; NaN for a frame that does not decode); None without a stated rate and
@@ -58,8 +58,8 @@ def intrinsics_files_for(video: Path) -> list[str]:
 @dataclass(frozen=True)
 class VideoScan:
     """One pass over a video (``VideoFrames.scan``). times_ms: (N,) each position's own time in ms
-    (``CAP_PROP_POS_MSEC`` after its grab), NaN where the frame did not decode; N is the stated
-    frame count, or more when more frames decoded; stated: the container's frame count."""
+    (``CAP_PROP_POS_MSEC``), NaN where the file has no frame for it; N is the stated frame count, or
+    more when the file holds more frames; stated: the container's frame count."""
 
     times_ms: np.ndarray
     stated: int
@@ -87,6 +87,7 @@ class VideoScan:
         return bool(np.max(np.abs(self.times_ms[k] / 1000.0 - k / fps)) > 0.5 / fps)
 
 
+FIRST_FRAME_TRIES = 10  # leading frames tried for the first decodable one (a video that decodes none is refused)
 TIME_TOLERANCE_MS = 0.5  # a decoded frame's own time against the scan's (same source: exact up to rounding)
 
 
@@ -134,13 +135,28 @@ class VideoFrames:
         return self._cap
 
     def scan(self) -> VideoScan:
-        """Grab every frame once, in order (decoded, not converted to BGR): each position's own time,
-        NaN where it does not decode. Past the stated count, grabs go on while frames decode."""
+        """Each position's own time, NaN where the video has no frame for it (a truncated file's lost
+        tail). Reads the packets only (OpenCV's raw stream mode: demuxed, not decoded; 150 frames of
+        1280x1024 mp4v in 0.03 s here, against 3 s decoded), their presentation times sorted (a
+        codec with B-frames stores packets out of order); a packet that is there but does not decode
+        is found when its frame is read. Where raw mode is not available, every frame is grabbed
+        (decoded) instead, and a frame that does not decode is NaN too."""
         import cv2
 
         self.close()
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        raw = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_FORMAT, -1])
+        try:
+            if raw.isOpened() and raw.get(cv2.CAP_PROP_FORMAT) == -1:
+                times = []
+                while raw.grab():
+                    times.append(float(raw.get(cv2.CAP_PROP_POS_MSEC)))
+                times = sorted(times) + [math.nan] * max(0, self.count - len(times))
+                return VideoScan(np.asarray(times, np.float64), self.count)
+        finally:
+            raw.release()
         cap = self._open()
-        times: list[float] = []
+        times = []
         while True:
             ok = cap.grab()
             if not ok and len(times) >= self.count:
@@ -255,7 +271,16 @@ class VideoSequence(Sequence):
         self._times_ms = scan.times_ms[:self._count]
         self._stated = scan.stated
         self._video.expect(self._times_ms)
-        first = self._video.read(int(np.flatnonzero(scan.decoded)[0]))
+        self._undecodable: list[tuple[int, BadFrameError]] = []  # leading frames whose packet does not decode
+        first = None
+        for k in np.flatnonzero(scan.decoded)[:FIRST_FRAME_TRIES]:  # the first decodable frame sets the size
+            try:
+                first = self._video.read(int(k))
+                break
+            except BadFrameError as exc:
+                self._undecodable.append((int(k), exc))
+        if first is None:
+            raise self._undecodable[-1][1]
         self._size = (first.shape[1], first.shape[0])
         names = intrinsics_files_for(path)
         self.intrinsics, self.intrinsics_source = resolve_intrinsics(
@@ -289,10 +314,12 @@ class VideoSequence(Sequence):
         return np.arange(len(self), dtype=np.float64) / self.fps
 
     def known_bad_frames(self) -> list[tuple[int, BadFrameError]]:
-        """(position, error) of the frames the scan found undecodable."""
-        return [(int(k), BadFrameError(f"{self.root}: frame {k} of {self._stated} does not decode (truncated or "
-                                       f"damaged video?); {_FIX}"))
-                for k in np.flatnonzero(~np.isfinite(self._times_ms))]
+        """(position, error) of the frames the scan found missing (a packet that is there but does
+        not decode is found when its frame is read)."""
+        missing = [(int(k), BadFrameError(f"{self.root}: frame {k} of {self._stated} is not in the file (truncated "
+                                          f"or damaged video?); {_FIX}"))
+                   for k in np.flatnonzero(~np.isfinite(self._times_ms))]
+        return sorted(self._undecodable + missing, key=lambda item: item[0])
 
     def _load_image(self, i: int) -> np.ndarray:
         return bgr_to_rgb_float(self._video.read(i))
