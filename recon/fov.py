@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from recon.data.images import resize_image
 from recon.data.badframes import SkippedFrame
+from recon.data.images import resize_image
 from recon.errors import ReconError
 from recon.provenance import display_path
 

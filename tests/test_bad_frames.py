@@ -17,8 +17,13 @@ import pytest
 
 from recon.cli import main
 from recon.data import open_sequence
-from recon.data.badframes import (BadFrameConfig, SkippedFrame, bad_frame_limit, guard_frames,
-                                  parse_bad_frame_limit)
+from recon.data.badframes import (
+    BadFrameConfig,
+    SkippedFrame,
+    bad_frame_limit,
+    guard_frames,
+    parse_bad_frame_limit,
+)
 from recon.errors import ReconError
 
 W, H, N = 96, 64, 20

@@ -89,7 +89,6 @@ def run(args) -> int:
     from pipelines.view_options import StereoInputConfig
     from recon.cliargs import config_from_args
     from recon.data import open_sequence
-
     from recon.data.badframes import guard_frames
 
     stereo = config_from_args(StereoInputConfig, args)

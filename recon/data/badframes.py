@@ -75,7 +75,7 @@ def bad_frame_limit(limit: str, frames: int) -> int:
     """The most bad frames allowed among ``frames``: the count itself, or floor(X % x frames)."""
     limit = parse_bad_frame_limit(limit)
     if limit.endswith("%"):
-        return int(math.floor(float(limit[:-1]) / 100.0 * int(frames) + 1e-9))
+        return math.floor(float(limit[:-1]) / 100.0 * int(frames) + 1e-9)
     return int(limit)
 
 
@@ -207,5 +207,15 @@ def guard_frames(seq, cfg: BadFrameConfig | None, frames: int | None = None) -> 
     return log
 
 
-__all__ = ["BadFrameConfig", "BadFrameError", "BadFrames", "BadFrame", "BadFrameReport", "SkippedFrame", "guard_frames",
-           "parse_bad_frame_limit", "bad_frame_limit", "DEFAULT_LIMIT"]
+__all__ = [
+    "DEFAULT_LIMIT",
+    "BadFrame",
+    "BadFrameConfig",
+    "BadFrameError",
+    "BadFrameReport",
+    "BadFrames",
+    "SkippedFrame",
+    "bad_frame_limit",
+    "guard_frames",
+    "parse_bad_frame_limit",
+]

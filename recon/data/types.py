@@ -144,7 +144,7 @@ class Sequence(abc.ABC):
     right_view: "RightView | None" = None  # noqa: F821 (recon.data.stereo_input): a right view attached to any layout
     root: Path | None = None
     gt_mesh_path: Path | None = None
-    bad_frames: "BadFrames | None" = None  # noqa: F821 (recon.data.badframes.guard_frames attaches the rule)
+    bad_frames: BadFrames | None = None  # noqa: F821 (recon.data.badframes.guard_frames attaches the rule)
 
     @property
     def intrinsics(self) -> Intrinsics | None:
