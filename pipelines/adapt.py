@@ -36,7 +36,8 @@ What it does, in order:
    checkpoint (``save_adapted``; loadable with ``--weights``). The checkpoint is also kept under
    ``$RECON_CACHE/adapt/<key>.ckpt`` (default ``~/.cache/recon``), key = SHA-256 of the frames'
    content at the working size, K, the mask, the settings and the source weights' SHA-256, and
-   reused (no training) by a later call with the same key.
+   reused (no training) by a later call with the same key once its completion marker says it is
+   finished (``CacheEntry``: an interrupted adaptation is never reused; the next one starts over).
 
 A valid-pixel mask (the field of view, (H, W) bool at the working size, True = valid) is honoured
 everywhere: masked pixels are set to 0 in every network input, and left out of every loss term
@@ -59,7 +60,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig
+from pipelines.adapt_config import DEFAULT_STEPS, AdaptConfig, check_adaptation
 from pipelines.adapt_outcome import AdaptOutcome  # noqa: F401  (re-exported)
 from pipelines.objective import TrainModel, in_view_mask
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig, ScaleConfig
@@ -72,12 +73,14 @@ from recon import losses as L
 from recon import quality as Q
 from recon.checkpoints import load_weights, save_checkpoint
 from recon.config import from_dict
+from recon.data.badframes import SkippedFrame
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
 from recon.inference import Predictor
+from recon.io import is_atomic_temp, write_json_atomic, write_text_atomic
 from recon.losses import LossWeights
 from recon.progress import progress_bar
-from recon.provenance import display_path, provenance
+from recon.provenance import display_path, provenance, sha256_file
 from recon.training.batch import collate
 from recon.training.dataset import SnippetDataset
 from recon.validate import output_folder
@@ -132,13 +135,20 @@ def _datasets(seq, n: int, size: tuple[int, int], every: int, seed: int):
     """(training snippets, held-out snippets): ``SnippetDataset``s of the first ``n`` frames, no GT
     (``with_depth=False``), no augmentation."""
 
-    held = heldout_positions(n, every)
+    bad = getattr(seq, "bad_frames", None)  # frames skipped as bad so far (recon.data.badframes): in no snippet
+    usable = [t for t in range(n) if not any(bad is not None and bad.is_bad(p) for p in (t - 1, t, t + 1))]
+    held = [t for t in heldout_positions(n, every) if t in set(usable)]
     if not held:
         raise ReconError(f"{seq.name}: {n} frames leave no held-out target at --adapt-holdout {every}; use a "
                          "longer clip or a smaller --adapt-holdout")
     kw = dict(size=size, frame_offsets=(0, -1, 1), num_scales=4, augment=False, with_depth=False, seed=seed)
     # targets 1 .. n-2 only: a neighbour of the last used frame may exist in the sequence beyond ``n``
-    train = SnippetDataset([(seq, t) for t in range(1, n - 1) if t not in set(held)], **kw)
+    targets = [t for t in usable if 1 <= t <= n - 2 and t not in set(held)]
+    if not targets:
+        raise ReconError(f"{seq.name}: --adapt-holdout {every} leaves no training frames among the {n} frames "
+                         "(every target is held out or next to a bad frame); use a larger --adapt-holdout or a "
+                         "longer clip")
+    train = SnippetDataset([(seq, t) for t in targets], **kw)
     test = SnippetDataset([(seq, t) for t in held], **kw)
     return train, test
 
@@ -148,7 +158,10 @@ def frames_digest(seq, n: int, size: tuple[int, int]) -> str:
     for the cache (content, not file names; reads every frame once)."""
     h = hashlib.sha256(f"{n} {size[0]}x{size[1]}".encode())
     for i in range(n):
-        h.update(np.ascontiguousarray(seq.frame(i, size=size, with_depth=False).image, np.float32).tobytes())
+        try:
+            h.update(np.ascontiguousarray(seq.frame(i, size=size, with_depth=False).image, np.float32).tobytes())
+        except SkippedFrame:  # skipped as bad (recon.data.badframes): its place in the digest
+            h.update(f"skipped {i}".encode())
     return h.hexdigest()
 
 
@@ -164,6 +177,75 @@ def cache_key(frames_sha: str, K: np.ndarray, mask: np.ndarray | None, cfg: Adap
 def cache_dir() -> Path:
     """``$RECON_CACHE/adapt`` (default ``~/.cache/recon/adapt``)."""
     return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "recon") / "adapt"
+
+
+class CacheEntry:
+    """One adaptation in the cache: ``<key>.ckpt`` and its completion marker ``<key>.done.json``
+    (the checkpoint's SHA-256), written last; ``<key>.started`` while an adaptation trains.
+
+    Only an entry whose marker is there and matches the checkpoint is finished and reused. A
+    killed adaptation leaves nothing that passes for finished: killed while training, only
+    ``.started``; killed while writing the checkpoint, an ``atomic_path`` temporary (or, on a
+    file system without atomic renames, a checkpoint without a marker); killed before the marker,
+    a checkpoint without one. The next adaptation with the key says so (a NOTICE), clears the
+    entry and starts over: training resumes from nothing (the default 100 steps take about a
+    minute; a partial checkpoint would be about as large as the networks, 14 MB, every few steps)."""
+
+    def __init__(self, folder: Path, key: str):
+        self.folder, self.key = Path(folder), key
+        self.ckpt = self.folder / f"{key}.ckpt"
+        self.done = self.folder / f"{key}.done.json"
+        self.started = self.folder / f"{key}.started"
+
+    def _leftovers(self) -> list[Path]:
+        """The entry's files and the temporaries an interrupted write left."""
+        if not self.folder.is_dir():
+            return []
+        return [p for p in self.folder.iterdir()
+                if p.name.startswith(self.key) or (p.name.startswith(f".{self.key}.") and is_atomic_temp(p.name))]
+
+    def _clear(self) -> None:
+        for p in self._leftovers():
+            p.unlink(missing_ok=True)
+
+    def _finished(self) -> tuple[bool, str]:
+        """(finished, why not)."""
+        if not self.done.is_file():
+            return False, "interrupted (no completion marker)"
+        try:
+            marker = json.loads(self.done.read_text())
+            ok = self.ckpt.is_file() and marker.get("sha256") == sha256_file(self.ckpt)
+        except (OSError, ValueError, AttributeError):
+            ok = False
+        return ok, "damaged (the checkpoint does not match its completion marker)"
+
+    def load(self, device, say):
+        """The finished entry's ``LoadedWeights``, or None: nothing there, or an unfinished or damaged
+        entry (cleared, with a NOTICE through ``say``: the adaptation starts over)."""
+        if not self._leftovers():
+            return None
+        ok, why = self._finished()
+        if ok:
+            try:
+                return load_weights(self.ckpt, device=device)
+            except ReconError as exc:
+                why = f"unreadable ({exc})"
+        say(f"NOTICE: an earlier adaptation of these frames with these settings and weights was {why}; "
+            f"not reusing it ({display_path(self.folder)}/{self.key}.*): starting over")
+        self._clear()
+        return None
+
+    def start(self) -> None:
+        """Mark the adaptation as running (any earlier unfinished entry is gone: ``load``)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.started, f"{os.getpid()}\n")
+
+    def finish(self, write_checkpoint) -> None:
+        """``write_checkpoint(path)`` (atomic), then the completion marker, then drop ``.started``."""
+        write_checkpoint(self.ckpt)
+        write_json_atomic(self.done, {"key": self.key, "sha256": sha256_file(self.ckpt),
+                                      "written_by": provenance()})
+        self.started.unlink(missing_ok=True)
 
 
 def _mask_tensor(mask: np.ndarray | None, size: tuple[int, int], device) -> torch.Tensor | None:
@@ -371,18 +453,21 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
     size = tuple(int(x) for x in (size or weights.input_size))
     n = len(seq) if frames is None else min(len(seq), int(frames))
     _check(cfg)
+    digest = frames_digest(seq, n, size)  # reads every frame first: the bad ones are known before the split
     train_ds, test_ds = _datasets(seq, n, size, cfg.holdout_every, cfg.seed)
     K = seq.intrinsics.scaled(*size).K if tuple(size) != tuple(seq.intrinsics.size) else seq.intrinsics.K
     source_sha = weights.sha256()
-    key = cache_key(frames_digest(seq, n, size), K, mask, cfg, source_sha)
-    cached = cache_dir() / f"{key}.ckpt"
-    if cfg.cache and cached.is_file():
-        loaded = load_weights(cached, device=device)
+    key = cache_key(digest, K, mask, cfg, source_sha)
+    entry = CacheEntry(cache_dir(), key)
+    loaded = entry.load(device, say) if cfg.cache else None
+    if loaded is not None:
         prov = loaded.extra.get(FORMAT_KEY) or {}
         outcome = _outcome_from_provenance(prov, key, loaded.networks if prov.get("accepted") else weights.networks)
         say(f"adaptation: reusing the earlier adaptation of these frames with these settings and weights "
-            f"({cached}); {outcome.reason}")
+            f"({entry.ckpt}); {outcome.reason}")
         return outcome
+    if cfg.cache:
+        entry.start()
     networks = copy.deepcopy(weights.networks).to(device)
     m = _mask_tensor(mask, size, device)
     before = heldout_error(networks, test_ds, device, mask)
@@ -401,18 +486,12 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
                            before=before, after=after, consistency_before=cons_before, consistency_after=cons_after,
                            provenance=prov, networks=networks if accepted else weights.networks)
     if cfg.cache:
-        _write_checkpoint(cached, networks, weights, size, prov)
+        entry.finish(lambda path: _write_checkpoint(path, networks, weights, size, prov))
     return outcome
 
 
 def _check(cfg: AdaptConfig) -> None:
-    from recon import validate as V
-
-    V.at_least("--adapt-steps", cfg.steps, 1)
-    V.positive("--adapt-minutes", cfg.minutes)
-    V.positive("--adapt-lr", cfg.lr)
-    V.at_least("--adapt-batch-size", cfg.batch_size, 1)
-    V.at_least("--adapt-holdout", cfg.holdout_every, 2)
+    check_adaptation(cfg)
 
 
 def _provenance(weights, source_sha, seq, n, size, cfg, key, steps, seconds, before, after, cons_before, cons_after,
@@ -516,13 +595,15 @@ def run_adapt_command(cfg, say=None) -> AdaptOutcome:
     GT read: relative scale, no evaluation), adapt, and write ``cfg.out`` when the gate accepts
     (nothing otherwise)."""
 
+    check_adaptation(cfg.adaptation)  # before the sequence is opened
     out = Path(cfg.out)
     if out.is_dir():
         raise ReconError(f"--out {out}: is a folder; give a file name, e.g. {out / 'adapted.ckpt'}")
     output_folder("--out", out.parent if str(out.parent) else Path("."), create=False)
     run_cfg = RunConfig(sequence=cfg.sequence, intrinsics=cfg.intrinsics, data_root=cfg.data_root, weights=cfg.weights,
                         size=cfg.size, max_frames=cfg.max_frames, device=cfg.device, undistort=cfg.undistort,
-                        mask=cfg.mask, fit=cfg.fit, verbose=False, progress=False, scale=ScaleConfig(mode="relative"))
+                        mask=cfg.mask, fit=cfg.fit, verbose=False, progress=False, scale=ScaleConfig(mode="relative"),
+                        bad_frames=cfg.bad_frames)
     plan = make_plan(run_cfg)
     for notice in plan.notices:
         (say or (lambda m: None))("NOTICE: " + notice)

@@ -8,8 +8,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 from pipelines.view_options import FitChoice, fit_option, mask_option
+from recon import validate as V
 from recon.cliargs import option
 from recon.config import parse_size
+from recon.data.badframes import BadFrameConfig
 
 DEFAULT_STEPS = 100
 """Optimiser steps when neither --adapt-steps nor --adapt-minutes is given. Measured on the held-out
@@ -45,6 +47,16 @@ class AdaptConfig:
         return ("depth", "pose", "af") if self.networks == "depth-pose-af" else ("depth", "pose")
 
 
+def check_adaptation(cfg: AdaptConfig) -> None:
+    """One-line errors for adaptation settings no video could make valid (budgets, rates, the
+    held-out spacing), before anything is opened or written."""
+    V.at_least("--adapt-steps", cfg.steps, 1)
+    V.positive("--adapt-minutes", cfg.minutes)
+    V.positive("--adapt-lr", cfg.lr)
+    V.at_least("--adapt-batch-size", cfg.batch_size, 1)
+    V.at_least("--adapt-holdout", cfg.holdout_every, 2)
+
+
 @dataclass
 class AdaptCommandConfig:
     """Settings of ``recon adapt``."""
@@ -67,3 +79,4 @@ class AdaptCommandConfig:
     fit: FitChoice = fit_option()
     progress: bool = option(True, "show a progress bar (on a terminal)")
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
+    bad_frames: BadFrameConfig = option(default_factory=BadFrameConfig)

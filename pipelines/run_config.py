@@ -18,6 +18,7 @@ from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mas
 from recon.cliargs import option
 from recon.config import parse_size
 from recon.lock import overwrite_option
+from recon.data.badframes import BadFrameConfig
 
 DEMO_SEQUENCE = "synthetic/demo"
 
@@ -185,10 +186,11 @@ class RunConfig:
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
     tracking: TrackingConfig = option(default_factory=TrackingConfig)
     adaptation: AdaptConfig = option(default_factory=AdaptConfig)
+    bad_frames: BadFrameConfig = option(default_factory=BadFrameConfig)
 
 
-GROUP_TITLES = {"stereo": "stereo input (for --scale-mode stereo)", "scale": "scale", "fusion": "fusion",
-                "output": "output files", "recording": "recording", "evaluation": "evaluation",
+GROUP_TITLES = {"bad_frames": "broken frames", "stereo": "stereo input (for --scale-mode stereo)", "scale": "scale",
+                "fusion": "fusion", "output": "output files", "recording": "recording", "evaluation": "evaluation",
                 "tracking": "tracking", "adaptation": "adaptation (--adapt)"}
 
 

@@ -465,24 +465,29 @@ class SurfaceSink:
 # --------------------------------------------------------------------------- trajectory
 class TrajectorySink:
     """Collects the camera-to-world poses ((N, 4, 4), 128 bytes a frame) for the trajectory file
-    (``trajectory.txt``) and the pose metrics."""
+    (``trajectory.txt``) and the pose metrics. ``present``: (N,) bool, the frames the stream
+    delivered (a frame skipped as bad, ``--on-bad-frame skip``, has no pose: the identity stands in
+    its row of ``T_world``, and it is left out of the file and the metrics)."""
 
     stage = "writing"
 
     def __init__(self, plan: RunPlan, staged: StagedOutput | None = None):
-        self.T_world = np.zeros((plan.frames, 4, 4), np.float64)
+        self.T_world = np.tile(np.eye(4), (plan.frames, 1, 1))
+        self.present = np.zeros(plan.frames, bool)
         self.timestamps = plan.timestamps
         self.metric = plan.scale.units.metric
         self.path = staged.path("trajectory.txt") if staged is not None else None
 
     def consume(self, est: FrameEstimate) -> None:
         self.T_world[est.index] = est.T_world_cam
+        self.present[est.index] = True
 
     def finish(self, surface: Surface | None = None) -> None:
-        """TUM file: metres when the run is metric; in relative mode the relative units are
-        written as they are; its header line says which."""
+        """TUM file of the delivered frames, with their own timestamps: metres when the run is
+        metric; in relative mode the relative units are written as they are; its header line says which."""
         if self.path is not None:
-            write_tum(self.path, self.T_world, self.timestamps, "m" if self.metric else "relative")
+            write_tum(self.path, self.T_world[self.present], self.timestamps[self.present],
+                      "m" if self.metric else "relative")
 
     def close(self) -> None:
         pass
@@ -578,8 +583,9 @@ class RecordingSink:
         if self._poses:
             viz.send_camera_poses(rec, [f for f, _ in self._poses], np.stack([t for _, t in self._poses]))
         last = self.plan.frames - 1  # the whole path at the last frame, after the snapshots so far
+        kept = trajectory.present  # frames skipped as bad have no pose
         viz.send_trajectory(rec, [*self._path_frames, last],
-                            [T[: f + 1, :3, 3] for f in self._path_frames] + [T[:, :3, 3]])
+                            [T[: f + 1][kept[: f + 1], :3, 3] for f in self._path_frames] + [T[kept, :3, 3]])
         if self._keyframe_rows:
             frames, keyframes, lengths = zip(*self._keyframe_rows)  # one arrow length: 2 voxels
             viz.send_keyframe_poses(rec, frames, [T[k] for k in keyframes], lengths[-1])
@@ -659,8 +665,9 @@ class EvaluationSink:
         plan, cfg = self.plan, self.plan.cfg.evaluation
         depth = self.depth.result() if self.depth.n_frames else None
         pose = None
-        if plan.pose_source == "net" and self.gt_T is not None and plan.frames >= 3:
-            pose = ev.pose_metrics(trajectory.T_world, self.gt_T)
+        kept = trajectory.present  # frames skipped as bad have no estimate
+        if plan.pose_source == "net" and self.gt_T is not None and int(kept.sum()) >= 3:
+            pose = ev.pose_metrics(trajectory.T_world[kept], self.gt_T[kept])
         gt_path = getattr(plan.seq, "gt_mesh_path", None)
         mesh_eval = None
         if gt_path is not None and Path(gt_path).is_file() and plan.scale.units.metric:

@@ -24,7 +24,7 @@ DESCRIPTION = (
 def add_arguments(parser) -> None:
     from pipelines.view_options import FIT_HELP, MASK_HELP
     from recon.cliargs import add_config_arguments
-    from recon.commands.info import add_input_arguments
+    from recon.commands.info import add_bad_frame_arguments, add_input_arguments
     from recon.lock import OutputOptions
 
     parser.add_argument("--weights", required=True,
@@ -56,11 +56,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mask", default="auto", metavar="auto|none|FILE", help=MASK_HELP.replace("%", "%%"))
     parser.add_argument("--fit", default="crop", choices=["crop", "pad"], help=FIT_HELP)
     add_input_arguments(parser)
+    add_bad_frame_arguments(parser)
 
 
 def run(args) -> int:
     from pipelines.predict import PredictConfig, parse_network_size, predict
     from recon.cliargs import config_from_args
+    from recon.commands.info import bad_frame_config
     from recon.lock import OutputOptions
 
     cfg = PredictConfig(
@@ -70,6 +72,7 @@ def run(args) -> int:
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
         data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,
         overwrite=config_from_args(OutputOptions, args).overwrite,
+        bad_frames=bad_frame_config(args),
     )
     summary = predict(cfg)
     for notice in summary["notices"]:
