@@ -69,7 +69,8 @@ def run_args(seq: Path, out: Path, ckpt: Path, *extra: str) -> list[str]:
 
 
 def tum(path: Path) -> np.ndarray:
-    return np.array([[float(v) for v in ln.split()] for ln in path.read_text().splitlines()])
+    return np.array([[float(v) for v in ln.split()] for ln in path.read_text().splitlines()
+                     if not ln.startswith("#")])  # the header line names the columns and units
 
 
 # --------------------------------------------------------------------------- the rule
