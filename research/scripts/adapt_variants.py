@@ -1,6 +1,6 @@
 """Variants of the adaptation's objective and settings on a *tuning* clip (not the benchmark's):
 
-    .venv/bin/python benchmarks/adapt_variants.py SEQUENCE_FOLDER [base,in_view,offsets2,offsets12,lr1e-3]
+    .venv/bin/python research/scripts/adapt_variants.py SEQUENCE_FOLDER [base,in_view,offsets2,offsets12,lr1e-3,lrX,stepsN,lrX-stepsN] [--out NAME.json]
 
 Each variant fine-tunes the demo model for the default 100 steps (2 threads) on the clip's frames
 (every 10th held out) and reports the held-out photometric error, the held-out depth consistency's
@@ -8,8 +8,13 @@ share within 5 %, and depth Abs Rel against the clip's GT (every 3rd frame; GT o
 evaluation). Variants: ``base`` (the defaults), ``in_view`` (``method.use_in_view_mask``),
 ``offsets2`` (sources at -2, +2), ``offsets12`` (-2, -1, +1, +2), ``lr1e-3``. Measured on colon seed
 203 (90 frames, 160x128, severe; shared 2-core AMD EPYC): Abs Rel 0.228 before; base 0.132,
-in_view 0.131, offsets2 0.149, offsets12 0.140, lr1e-3 0.136 -- the defaults stay. Prints one line
-per variant; writes benchmarks/results/adapt_variants.json.
+in_view 0.131, offsets2 0.149, offsets12 0.140, lr1e-3 0.136 -- the defaults stay
+(results/adapt_variants_stage_a.json). With the stage-B demo model (which saw colon clips) every
+variant made the same clip's depth worse: Abs Rel 0.117 before; base 0.143, lr 1e-4 0.124, lr 2e-4
+0.123, 50 steps 0.125, lr 1e-4 x 200 steps 0.133, while the held-out photometric error fell in every
+case (results/adapt_variants_stage_b.json): the photometric objective alone no longer points to
+better depth there, which is why the run's gate also checks the depth consistency. Prints one line
+per variant; writes research/results/<--out, default adapt_variants.json>.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 
@@ -81,7 +86,7 @@ def main(argv: list[str]) -> int:
 
     rows = {"before": {"abs_rel": abs_rel(w.networks)}}
     print("before", rows["before"], flush=True)
-    for name in (argv[1].split(",") if len(argv) > 1 else list(variants)):
+    for name in (argv[1].split(",") if len(argv) > 1 and not argv[1].startswith("--") else list(variants)):
         m, offsets, cfg = variant(name)
         nets, t0 = copy.deepcopy(w.networks), time.time()
         steps, _ = A._train(nets, snippets(offsets), cfg, m, lw, torch.device("cpu"), None, False)
@@ -90,11 +95,12 @@ def main(argv: list[str]) -> int:
                       "heldout": round(A.heldout_error(nets, test).mean, 4), "consistency_share": round(c.share, 3),
                       "abs_rel": abs_rel(nets)}
         print(name, rows[name], flush=True)
-    out = REPO / "benchmarks" / "results" / "adapt_variants.json"
+    name = argv[argv.index("--out") + 1] if "--out" in argv else "adapt_variants.json"
+    out = REPO / "research" / "results" / name
     from recon.provenance import display_path  # no machine paths in results
 
     shown = display_path(argv[0])
-    out.write_text(json.dumps({"command": " ".join(["python", "benchmarks/adapt_variants.py", shown]),
+    out.write_text(json.dumps({"command": " ".join(["python", "research/scripts/adapt_variants.py", shown, *argv[1:]]),
                                "sequence": shown, "rows": rows}, indent=2))
     return 0
 
