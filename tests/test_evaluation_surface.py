@@ -170,7 +170,7 @@ def test_export_gt_out_extension_picks_the_format(tmp_path, capsys):
     np.testing.assert_allclose(rows[:, 1], [0, 0.002, 0.004, 0.006])  # camera i at x = 2i mm, in metres
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gt.txt", "kf"]  # nothing else written
     assert main(["export-gt", "--sequence", str(kf), "--out", str(tmp_path / "gt.csv")]) == 2
-    assert "gt.csv: --out must end in .npz" in capsys.readouterr().err
+    assert "gt.csv: must end in .npz or .txt" in capsys.readouterr().err
     split = tmp_path / "split.txt"
     split.write_text("kf 1 l\n")
     assert main(["export-gt", "--split", str(split), "--out", str(tmp_path / "s.txt")]) == 2

@@ -151,8 +151,8 @@ def test_train_reports_skipped_lines_once_and_saves_the_choice(tmp_path, capsys)
         "stages.0.max_steps=1", "checkpoint.per_epoch=false"])
     run = tmp_path / "run"
     result = T.train(cfg, run)
-    err = capsys.readouterr().err
-    assert err.count("training targets skipped") == 1 and "4 of 5 training targets skipped" in err
+    said = [n for n in result.notices if "training targets skipped" in n]  # the CLI prints them after the result
+    assert len(said) == 1 and "4 of 5 training targets skipped" in said[0]
     report = json.loads((run / "data.json").read_text())
     assert report == result.data
     assert report["skipped"] == 4 and report["skipped_by_reason"] == {MISSING_FRAME: 2, SEQUENCE_END: 2}

@@ -201,7 +201,7 @@ def test_default_output_unchanged(seqs):
     extra = sorted(p.relative_to(inter) for p in inter.rglob("*") if p.is_file())
     assert [f for f in extra if f.parts[0] != "intermediates"] == files
     for f in files:
-        if f.name != "sequence.json":
+        if f.name not in ("sequence.json", ".recon-output"):  # both list what was written
             assert (plain / f).read_bytes() == (inter / f).read_bytes(), f
     meta_plain = json.loads((plain / "sequence.json").read_text())
     meta = json.loads((inter / "sequence.json").read_text())
