@@ -62,6 +62,7 @@ from recon.validate import writable_file
 from recon.stats import ci95, paired_tests
 from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_poses, motions_from_trajectory,
                               read_trajectory, sequence_timestamps, write_tum)
+from recon import validate as V
 
 DEPTH_JSON_KEYS = (*M.DEPTH_METRICS, "n_frames", "n_frames_total", "n_frames_excluded", "per_frame",
                    "warnings", "protocol", "units", "compare", "settings")
@@ -276,7 +277,6 @@ def _open_sequence(spec: str, data_root: str | None, undistort: bool = True):
 @dataclass
 class GroundTruthDepth:
     """GT depth frames (N, H, W) mm, indexable; ``K`` (3, 3) at the GT resolution when known."""
-
     frames: object  # array, memmap or _SeqDepth
     K: np.ndarray | None
     source: str
@@ -287,7 +287,6 @@ class GroundTruthDepth:
 
 class _SeqDepth:
     """GT depth of a sequence as an indexable stack."""
-
     def __init__(self, seq):
         self.seq = seq
 
@@ -328,7 +327,6 @@ def load_gt_depth(spec: str | Path, data_root: str | None = None, undistort: boo
 
 def _pairs(pred: PredictedDepth, gt: GroundTruthDepth, progress: bool = True) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """``(GT frame index, pred (h, w), gt (H, W) mm)`` for every prediction, in order."""
-
     if pred.frames is None:
         if len(pred) != len(gt):
             raise ReconError(f"{pred.source} has {len(pred)} frames but GT {gt.source} has {len(gt)}; pass predictions "
@@ -426,7 +424,6 @@ def evaluate_pointcloud(cfg: PointCloudEvalConfig) -> dict:
     completeness chamfer precision recall fscore``, ``tau``, point counts, ``pred_kind`` /
     ``gt_kind`` "mesh" | "cloud", ``crop_margin``, ``n_samples``, ``seed``), ``settings``.
     """
-    from recon import validate as V
 
     V.positive("--tau", cfg.tau, required=True, unit="mm")
     V.at_least("--samples", cfg.samples, 1)
@@ -563,7 +560,6 @@ def evaluate_pose(cfg: PoseEvalConfig) -> dict:
     ``[{start, n_positions, ate, re, scale}]``), ``association`` (see ``pair_trajectories``),
     ``plot`` (the PNG path or null) and ``settings`` (the config).
     """
-    from recon import validate as V
 
     if cfg.snippet is not None:
         V.at_least("--snippet", cfg.snippet, 2)
@@ -616,7 +612,6 @@ def _skipped_motions_notice(skipped: list[dict], total: int, why: str) -> list[s
 
 def _export_sequence(sequence: str, data_root, poses: bool, fps: float | None, progress: bool, undistort: bool = True) -> dict:
     """Depth stack, motions between consecutive frame numbers and the TUM poses of a sequence."""
-
     seq = _open_sequence(sequence, data_root, undistort)
     if not seq.has_depth:
         raise ReconError(f"{sequence}: sequence has no GT depth to export")

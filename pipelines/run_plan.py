@@ -41,6 +41,8 @@ from recon.geometry import DEPTH_CAP_MM
 from recon.inference import Predictor
 from recon.stereo import estimate_stereo_scale
 from recon.trajectory import MM_PER_M, sequence_timestamps
+from recon import validate as V
+from recon.data import open_sequence
 
 METRIC_MAX_DEPTH_MM = DEPTH_CAP_MM
 
@@ -48,7 +50,6 @@ METRIC_MAX_DEPTH_MM = DEPTH_CAP_MM
 @dataclass(frozen=True)
 class Units:
     """Length unit of every output of a run."""
-
     name: str  # "mm" | "relative"
     depth_png_unit: float  # depth/%06d.png stores depth / depth_png_unit as uint16
     description: str
@@ -73,7 +74,6 @@ RELATIVE = Units("relative", 1e-4, "relative units: 1 = the median network depth
 @dataclass(frozen=True)
 class ScalePlan:
     """The resolved scale: mode, units and (global modes) the factor network units -> run units."""
-
     mode: str  # "gt" | "stereo" | "fixed" | "relative" | "gt-input" (GT depth and poses: no network)
     units: Units
     factor: float | None  # None in per-frame mode "gt"
@@ -87,7 +87,6 @@ class ScalePlan:
 @dataclass(frozen=True, eq=False)
 class RunPlan:
     """Everything decided before the frame stream starts."""
-
     cfg: RunConfig
     seq: Sequence
     name: str
@@ -215,7 +214,6 @@ def masked(depth: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
 def validate(cfg: RunConfig) -> None:
     """One-line errors for settings that no data could make valid (``recon.validate``), and an
     unusable ``--out``, before anything is opened or written."""
-    from recon import validate as V
 
     for flag, value, minimum in (("--stride", cfg.fusion.stride, 1), ("--batch-size", cfg.batch_size, 1),
                                  ("--frames", cfg.max_frames, 1), ("--block-count", cfg.fusion.block_count, 1),
@@ -248,8 +246,6 @@ def validate(cfg: RunConfig) -> None:
 
 def open_input(cfg: RunConfig):
     """The sequence of ``cfg.sequence`` (intrinsics override and undistortion as configured)."""
-    from recon.data import open_sequence
-
     kwargs: dict[str, Any] = {}
     if cfg.intrinsics is not None:
         kwargs["intrinsics"] = cfg.intrinsics

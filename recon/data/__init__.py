@@ -86,13 +86,13 @@ def resolve_scared_folder(scared_root: Path, folder: str) -> Path:
 
 
 def _is_video(path: Path) -> bool:
-    from recon.data.video import VIDEO_SUFFIXES
+    from recon.data.video import VIDEO_SUFFIXES  # local: start-up (OpenCV)
 
     return path.suffix.lower() in VIDEO_SUFFIXES
 
 
 def _is_image(path: Path) -> bool:
-    from recon.data.folder import IMAGE_SUFFIXES
+    from recon.data.folder import IMAGE_SUFFIXES  # local: start-up (OpenCV)
 
     return path.suffix.lower() in IMAGE_SUFFIXES
 
@@ -139,7 +139,7 @@ def detect_layout(folder: str | os.PathLike) -> str:
 
     Raises ReconError for a path that holds no recognised layout and no images.
     """
-    from recon.data.folder import list_images
+    from recon.data.folder import list_images  # local: start-up (OpenCV)
 
     folder = Path(folder)
     if folder.is_file():
@@ -178,7 +178,7 @@ def _what_folder_holds(folder: Path) -> str:
 
 def _override_intrinsics(seq, intrinsics) -> None:
     """Replace the calibration a sequence read itself by ``intrinsics`` (spec or Intrinsics)."""
-    from recon.data.intrinsics import resolve_intrinsics
+    from recon.data.intrinsics import resolve_intrinsics  # local: start-up (OpenCV)
 
     w, h = seq.calibration.size
     seq.intrinsics, seq.intrinsics_source = resolve_intrinsics(intrinsics, Path("."), (), w, h, None)

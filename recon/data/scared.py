@@ -57,6 +57,8 @@ from recon.data.types import Intrinsics, Sequence
 from recon.data.video import VideoFrames, bgr_to_rgb_float
 from recon.errors import ReconError
 from recon.provenance import display_path
+from recon.data import _require_root, resolve_data_root
+from recon.data import detect_layout, resolve_scared_folder
 
 CALIBRATION_FILE = "endoscope_calibration.yaml"
 NORMALISED_SOURCE = "normalised (fx=0.82W, fy=1.02H, centre)"  # intrinsics_source of the reference's K
@@ -549,8 +551,6 @@ def _frame_file(seq: Sequence, frame_id: int) -> Path:
 
 def split_scared_root(data_root=None, scared_root: str | Path | None = None) -> Path:
     """The folder split lines are relative to: ``scared_root``, else ``<data root>/scared``."""
-    from recon.data import _require_root, resolve_data_root
-
     if scared_root is None:
         root = resolve_data_root(data_root)
         _require_root(root)
@@ -570,7 +570,6 @@ def open_split(split_file: str | Path, data_root=None, scared_root: str | Path |
     The frame index is the number in the PNG name (``frame_ids``). A line naming a folder or a
     frame that does not exist raises one ReconError naming ``<split file>:<line>`` and the file.
     """
-    from recon.data import detect_layout, resolve_scared_folder
 
     entries = read_split(split_file)
     root = split_scared_root(data_root, scared_root)

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+from recon.errors import ReconError
 
 
 @dataclass(frozen=True)
@@ -224,7 +225,6 @@ class Sequence(abc.ABC):
     @abc.abstractmethod
     def _load_image(self, i: int) -> np.ndarray:
         """(H, W, 3) float32 RGB in [0, 1] at the native resolution."""
-
     def _load_depth(self, i: int) -> np.ndarray | None:
         """(H, W) float32 mm at the native resolution, 0 where unknown; None without GT."""
         return None
@@ -255,7 +255,6 @@ class Sequence(abc.ABC):
         says why the calibration cannot make a rig (stated instead of raised: a run's summary is
         written at its end)."""
         from recon.data.rig import StereoInfo  # local: keeps import light
-        from recon.errors import ReconError
 
         try:
             rig = self.stereo_rig()
