@@ -47,6 +47,7 @@ held-out measures.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
@@ -77,7 +78,7 @@ from recon.data.badframes import SkippedFrame
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
 from recon.inference import Predictor
-from recon.io import is_atomic_temp, write_json_atomic, write_text_atomic
+from recon.io import WriteError, is_atomic_temp, write_json_atomic, write_text_atomic, writing
 from recon.losses import LossWeights
 from recon.progress import progress_bar
 from recon.provenance import display_path, provenance, sha256_file
@@ -204,7 +205,8 @@ class CacheEntry:
         return [p for p in self.folder.iterdir()
                 if p.name.startswith(self.key) or (p.name.startswith(f".{self.key}.") and is_atomic_temp(p.name))]
 
-    def _clear(self) -> None:
+    def clear(self) -> None:
+        """Remove the entry's files (and an interrupted write's temporaries)."""
         for p in self._leftovers():
             p.unlink(missing_ok=True)
 
@@ -232,7 +234,7 @@ class CacheEntry:
                 why = f"unreadable ({exc})"
         say(f"NOTICE: an earlier adaptation of these frames with these settings and weights was {why}; "
             f"not reusing it ({display_path(self.folder)}/{self.key}.*): starting over")
-        self._clear()
+        self.clear()
         return None
 
     def start(self) -> None:
@@ -466,8 +468,14 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
         say(f"adaptation: reusing the earlier adaptation of these frames with these settings and weights "
             f"({entry.ckpt}); {outcome.reason}")
         return outcome
-    if cfg.cache:
-        entry.start()
+    caching = cfg.cache
+    if caching:
+        try:
+            with writing(entry.started, "the adaptation cache", tail=f"or point ${CACHE_ENV} elsewhere"):
+                entry.start()
+        except WriteError as exc:
+            say(f"NOTICE: adaptation not cached: {exc}")
+            caching = False
     networks = copy.deepcopy(weights.networks).to(device)
     m = _mask_tensor(mask, size, device)
     before = heldout_error(networks, test_ds, device, mask)
@@ -485,8 +493,14 @@ def adapt_sequence(seq, weights, cfg: AdaptConfig, size: tuple[int, int] | None 
     outcome = AdaptOutcome(accepted=accepted, reason=reason, cached=False, key=key, steps=steps, seconds=seconds,
                            before=before, after=after, consistency_before=cons_before, consistency_after=cons_after,
                            provenance=prov, networks=networks if accepted else weights.networks)
-    if cfg.cache:
-        entry.finish(lambda path: _write_checkpoint(path, networks, weights, size, prov))
+    if caching:
+        try:  # a cache: a disk that refuses it costs the reuse, not the adaptation just done
+            with writing(entry.ckpt, "the adaptation cache", tail=f"or point ${CACHE_ENV} elsewhere"):
+                entry.finish(lambda path: _write_checkpoint(path, networks, weights, size, prov))
+        except WriteError as exc:
+            with contextlib.suppress(OSError):
+                entry.clear()
+            say(f"NOTICE: adaptation not cached: {exc}")
     return outcome
 
 
@@ -580,7 +594,8 @@ def adapt_plan(plan, staged, say=None):
                              mask=plan.mask, device=plan.predictor.device, progress=cfg.progress, say=say)
     if not outcome.accepted:
         return dataclasses.replace(plan, adaptation=outcome)
-    path = save_adapted(outcome, staged.path(ADAPTED), plan.weights, plan.size)
+    with writing(staged.path(ADAPTED), "the adapted weights"):
+        path = save_adapted(outcome, staged.path(ADAPTED), plan.weights, plan.size)
     weights = dataclasses.replace(plan.weights, networks=outcome.networks, path=path, source="project")
     predictor = Predictor(outcome.networks, device=plan.predictor.device, precision=cfg.precision,
                           batch_size=cfg.batch_size, compile=cfg.compile)
@@ -610,7 +625,8 @@ def run_adapt_command(cfg, say=None) -> AdaptOutcome:
     outcome = adapt_sequence(WorkingFrames(plan), plan.weights, cfg.adaptation, size=plan.size, frames=plan.frames,
                              mask=plan.mask, device=plan.predictor.device, progress=cfg.progress, say=say)
     if outcome.accepted:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        save_adapted(outcome, out, plan.weights, plan.size)
+        with writing(out, "the adapted weights"):
+            out.parent.mkdir(parents=True, exist_ok=True)
+            save_adapted(outcome, out, plan.weights, plan.size)
         (say or (lambda m: None))(f"adaptation: wrote {out}")
     return outcome

@@ -33,6 +33,7 @@ N) and are published only when every frame succeeded: on an error nothing is lef
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import tempfile
 import time
@@ -52,8 +53,8 @@ from recon.errors import ReconError
 from recon.fov import resolve_fov
 from recon.geometry import disp_to_depth
 from recon.inference import Predictor, resolve_device
-from recon.io import current_umask, write_json_atomic
-from recon.lock import claim_output, output_lock
+from recon.io import current_umask, replace_together, write_image, write_json_atomic, writing
+from recon.lock import MARKER, claim_output, output_lock
 from recon.progress import progress_bar
 from recon.provenance import display_path, provenance
 from recon.validate import output_folder
@@ -177,48 +178,68 @@ class _Outputs:
         # folders made here (out and missing parents, deepest first) are removed again if nothing is published
         self._made = [p for p in (out, *out.parents) if not p.exists()]
         self.out = output_folder("--out", out)
-        self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
+        with writing(out, "the staging folder"):
+            self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
         w, h = size
-        self.disp = np.lib.format.open_memmap(self.stage / "disp.npy", mode="w+", dtype=np.float32, shape=(n, h, w))
-        self.depth = np.lib.format.open_memmap(self.stage / "depth.npy", mode="w+", dtype=np.float32, shape=(n, h, w))
+        self.disp = self._array(self.stage / "disp.npy", (n, h, w), "the disparities")
+        self.depth = self._array(self.stage / "depth.npy", (n, h, w), "the depth maps")
         self.png_dir = self.stage / "png" if png else None
         if self.png_dir is not None:
             self.png_dir.mkdir()
 
+    @staticmethod
+    def _array(path: Path, shape: tuple[int, ...], what: str) -> np.ndarray:
+        """A float32 ``.npy`` memmap of ``shape`` whose disk blocks are reserved now: a memmap page
+        the disk cannot hold would kill the process with SIGBUS when written, so a full disk
+        fails here, with an OSError."""
+        with writing(path, what):
+            array = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=shape)
+            with open(path, "r+b") as f:
+                os.posix_fallocate(f.fileno(), 0, os.fstat(f.fileno()).st_size)
+        return array
+
     def write_png(self, name: str, disp: np.ndarray) -> None:
-        import cv2
+        path = self.png_dir / f"{Path(name).stem}.png"
+        with writing(path, "a disparity PNG"):
+            write_image(path, colorize_disparity(disp))
 
-        if not cv2.imwrite(str(self.png_dir / f"{Path(name).stem}.png"), colorize_disparity(disp)):
-            raise ReconError(f"{self.out / 'png'}: could not write PNG files; check the folder is writable")
-
-    def publish(self, arrays: dict[str, np.ndarray]) -> dict[str, str]:
-        """Flush, write ``arrays`` (name -> array) and move everything into ``out``; returns the
-        files written, relative to ``out``."""
+    def stage_arrays(self, arrays: dict[str, np.ndarray]) -> dict[str, str]:
+        """Flush the memmaps and write ``arrays`` (name -> array) into the stage; returns the
+        outputs (name -> file or ``folder/``, relative to ``out``)."""
 
         self.disp.flush()
         self.depth.flush()
         del self.disp, self.depth  # release the memmaps before renaming (portable)
         for name, array in arrays.items():
-            np.save(self.stage / f"{name}.npy", array)
-        written = {}
+            with writing(self.stage / f"{name}.npy", f"the {name}"):
+                np.save(self.stage / f"{name}.npy", array)
+        return {p.stem: p.name + ("/" if p.is_dir() else "") for p in sorted(self.stage.iterdir())}
+
+    def publish(self, summary: dict, claim) -> None:
+        """Write ``summary`` as ``predict.json`` and the folder's marker (``claim``: a
+        ``recon.lock.OutputClaim``) and move everything into ``out``, all or none
+        (``recon.io.replace_together``), removing what an earlier run into the same folder wrote
+        and this one did not, and what ``--overwrite`` replaces (``claim.replaced``)."""
+        with writing(self.stage / "predict.json", "the summary"):
+            write_json_atomic(self.stage / "predict.json", summary)
+        entries = [p.name for p in self.stage.iterdir()]
+        with writing(self.stage / MARKER, "the output marker"):
+            claim.mark(entries, into=self.stage)
         mode = 0o666 & ~current_umask()  # mkdtemp/memmap files would otherwise keep 0600
-        for p in sorted(self.stage.iterdir()):
-            target = self.out / p.name
+        staged = sorted(self.stage.iterdir())
+        for p in staged:
             if p.is_dir():
-                shutil.rmtree(target, ignore_errors=True)  # no stale PNGs of an earlier run
                 for f in p.iterdir():
                     f.chmod(mode)
                 p.chmod(0o777 & ~current_umask())
             else:
                 p.chmod(mode)
-            p.replace(target)
-            written[p.stem] = p.name + ("/" if target.is_dir() else "")
+        names = {p.name for p in staged}
+        with writing(self.out, "moving the outputs into place"):
+            replace_together([(p, self.out / p.name) for p in staged],
+                             [self.out / n for n in (*OUTPUT_NAMES, *claim.replaced) if n not in names],
+                             backup_dir=self.stage / ".previous")
         self.stage.rmdir()
-        for name in OUTPUT_NAMES:  # what an earlier run into the same folder wrote and this one did not
-            stale = self.out / name
-            if Path(name).stem not in written and (stale.is_file() or stale.is_dir()):
-                shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
-        return written
 
     def discard(self) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)
@@ -312,7 +333,8 @@ def _predict_locked(cfg: PredictConfig, seq, predictor, weights, view, fov, mask
     try:
         from recon.fov import write_mask_png
 
-        write_mask_png(outputs.stage / "mask.png", mask if mask is not None else np.ones(size[::-1], bool))
+        with writing(outputs.stage / "mask.png", "the field-of-view mask"):
+            write_mask_png(outputs.stage / "mask.png", mask if mask is not None else np.ones(size[::-1], bool))
         poses = _run(seq, predictor, view, mask, cfg.batch_size, outputs, names, cfg.progress)
         seconds = time.perf_counter() - start
         # pairs by frame number: none across a missing frame, none to or from a skipped one
@@ -322,12 +344,20 @@ def _predict_locked(cfg: PredictConfig, seq, predictor, weights, view, fov, mask
                   "pose_frames": np.array([[ids[k], ids[k + 1]] for k in keep], np.int64).reshape(-1, 2)} if n >= 2 else {}
         if timestamps is not None:
             arrays["timestamps"] = np.asarray(timestamps, np.float64)
-        claim.remove_replaced()
-        written = outputs.publish(arrays)
+        written = outputs.stage_arrays(arrays)
+        summary = _summary(cfg, weights, seq, predictor, names, n, arrays, gaps, bad, seconds, written, fov, view,
+                           mask, size, claim)
+        outputs.publish(summary, claim)
     except BaseException:
         outputs.discard()
         raise
 
+    return summary
+
+
+def _summary(cfg: PredictConfig, weights, seq, predictor, names: list[str], n: int, arrays: dict, gaps, bad,
+             seconds: float, written: dict, fov, view, mask, size, claim) -> dict:
+    """``predict.json``: provenance, settings, input, outputs, poses' convention, field of view."""
     settings = {**asdict(cfg), "size": list(size)}
     for key in ("weights", "input", "out", "intrinsics"):
         if settings[key] is not None and (key != "intrinsics" or Path(settings[key]).is_file()):
@@ -368,6 +398,4 @@ def _predict_locked(cfg: PredictConfig, seq, predictor, weights, view, fov, mask
         summary["notices"].append(view.describe() + " (not squashed)")
     if claim.notice():
         summary["notices"].append(claim.notice())
-    write_json_atomic(out / "predict.json", summary)
-    claim.mark([*(w.rstrip("/") for w in written.values()), "predict.json"])
     return summary

@@ -48,7 +48,7 @@ from recon.config import save_config
 from recon.checkpoints import weights_label
 from recon.errors import ReconError
 from recon.fov import write_mask_png
-from recon.io import write_json_atomic
+from recon.io import write_json_atomic, writing
 from recon.progress import progress_bar
 from recon.provenance import Provenance
 from recon.quality import Quality
@@ -256,7 +256,8 @@ def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer) -> Surface:
     t = timer.start()
     surface = sinks.fusion.surface()
     t = timer.lap("fusion", t)
-    write_mask_png(staged.path("mask.png"), plan.mask if plan.mask is not None else np.ones(plan.size[::-1], bool))
+    with writing(staged.path("mask.png"), "the field-of-view mask"):
+        write_mask_png(staged.path("mask.png"), plan.mask if plan.mask is not None else np.ones(plan.size[::-1], bool))
     t = timer.lap("writing", t)
     for sink in sinks.all():
         sink.finish(surface)
@@ -326,9 +327,11 @@ def _compile_info(predictor) -> CompileInfo | None:
 
 
 def _write_settings(staged, summary: RunSummary) -> None:
-    save_config(summary.settings_dict(), staged.path("config.yaml"),
-                header=f"recon run settings; paths are {PATHS_NOTE}")
-    write_json_atomic(staged.path("summary.json"), _json_safe(summary.to_dict()))
+    with writing(staged.path("config.yaml"), "the settings"):
+        save_config(summary.settings_dict(), staged.path("config.yaml"),
+                    header=f"recon run settings; paths are {PATHS_NOTE}")
+    with writing(staged.path("summary.json"), "the summary"):
+        write_json_atomic(staged.path("summary.json"), _json_safe(summary.to_dict()))
 
 
 def _json_safe(obj: Any) -> Any:

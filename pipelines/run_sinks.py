@@ -21,6 +21,7 @@ stream, so that fusion, writing and recording overlap the networks and the track
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import shutil
@@ -40,7 +41,8 @@ from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fusion import Mesh, TSDFVolume, default_voxel_size
 from recon.geometry import vertex_normals_np
-from recon.lock import FolderLock, claim_output
+from recon.io import replace_together, writing
+from recon.lock import MARKER, FolderLock, claim_output
 from recon.pngtext import add_png_text
 from recon.pointcloud import (
     PixelRays,  # noqa: F401  (re-exported; the fusion sink's back-projection)
@@ -184,7 +186,15 @@ class StagedOutput:
             raise
         self._clean_stale()
         self.dir = self.out / f"{STAGING_PREFIX}{os.getpid()}-{int(time.time() * 1000) % 10**9}"
-        self.dir.mkdir()
+        try:
+            with writing(self.dir, "the staging folder"):
+                self.dir.mkdir()
+        except BaseException:
+            self.lock.release()
+            if self.created:
+                with contextlib.suppress(OSError):
+                    self.out.rmdir()
+            raise
 
     def _clean_stale(self) -> None:
         for p in self.out.glob(STAGING_PREFIX + "*"):
@@ -201,26 +211,17 @@ class StagedOutput:
     def publish(self) -> list[str]:
         """Move every staged output into ``out`` (replacing the previous run's) and remove the
         previous run's outputs that this run did not produce (with ``overwrite``, everything else
-        the folder held), and mark the folder as this run's. Returns the published names."""
-        self.claim.remove_replaced()
-        published = []
-        for name in OUTPUT_DIRS:
-            src, dst = self.dir / name, self.out / name
-            old = self.out / f".{name}-old-{os.getpid()}"
-            if dst.exists():
-                os.replace(dst, old)
-            if src.exists():
-                os.replace(src, dst)
-                published.append(name)
-            shutil.rmtree(old, ignore_errors=True)
-        for name in OUTPUT_NAMES:
-            src, dst = self.dir / name, self.out / name
-            if src.exists():
-                os.replace(src, dst)
-                published.append(name)
-            elif dst.exists():
-                dst.unlink()
-        self.claim.mark(published)
+        the folder held), and mark the folder as this run's, all or none
+        (``recon.io.replace_together``: a failed rename leaves ``out`` as it was). Returns the
+        published names."""
+        names = OUTPUT_DIRS + OUTPUT_NAMES
+        published = [name for name in names if (self.dir / name).exists()]
+        with writing(self.dir / MARKER, "the output marker"):
+            self.claim.mark(published, into=self.dir)
+        with writing(self.out, "moving the outputs into place"):
+            replace_together([(self.dir / n, self.out / n) for n in (*published, MARKER)],
+                             [self.out / n for n in (*names, *self.claim.replaced) if n not in published],
+                             backup_dir=self.dir / ".previous")
         return published
 
     def __enter__(self) -> "StagedOutput":
@@ -247,12 +248,10 @@ def write_depth_png(path: Path, steps: np.ndarray, text: dict[str, str] | None =
     ok, buf = cv2.imencode(".png", steps, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
                                            cv2.IMWRITE_PNG_FILTER_SUB, cv2.IMWRITE_PNG_STRATEGY,
                                            cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
-    try:
-        if not ok:
-            raise OSError("OpenCV could not encode it")
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode a depth PNG of shape {steps.shape}")
+    with writing(path, "a depth map"):
         path.write_bytes(add_png_text(buf, text) if text else buf)
-    except OSError:
-        raise ReconError(f"{path.parent}: could not write a depth PNG; check free space and permissions") from None
 
 
 def expected_depth_maps(plan: RunPlan) -> int:
@@ -277,14 +276,16 @@ class DepthSink:
         self.unit = plan.scale.units.depth_png_unit
         self.png_text = plan.scale.units.png_text  # each PNG says its unit
         self.dir = staged.path("depth")
-        self.dir.mkdir()
         self.frames: list[int] = []
         self.size = plan.size
         self.expected = expected_depth_maps(plan) if expected is None else int(expected)
         self.npz_path = staged.path("depth.npz")
-        self._zip = zipfile.ZipFile(self.npz_path, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
-        self._entry = self._zip.open("depth.npy", "w", force_zip64=True)
-        self._write_header(self._entry, self.expected)
+        with writing(self.dir, "the depth map folder"):
+            self.dir.mkdir()
+        with writing(self.npz_path, "the depth maps"):
+            self._zip = zipfile.ZipFile(self.npz_path, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
+            self._entry = self._zip.open("depth.npy", "w", force_zip64=True)
+            self._write_header(self._entry, self.expected)
 
     def _write_header(self, f, count: int) -> None:
         W, H = self.size
@@ -298,19 +299,21 @@ class DepthSink:
         d = np.ascontiguousarray(est.depth, "<f4")
         if d.shape != (H, W):
             raise ValueError(f"depth map {d.shape} for a run of {W}x{H}")
-        self._entry.write(d.tobytes())
+        with writing(self.npz_path, "the depth maps"):
+            self._entry.write(d.tobytes())
         self.frames.append(est.index)
 
     def finish(self, surface: Surface | None = None) -> None:
         """Complete ``depth.npz``."""
-        self._entry.close()
-        if len(self.frames) != self.expected:
+        with writing(self.npz_path, "the depth maps"):
+            self._entry.close()
+            if len(self.frames) != self.expected:
+                self._zip.close()
+                self._recount()
+                self._zip = zipfile.ZipFile(self.npz_path, "a", compression=zipfile.ZIP_STORED, allowZip64=True)
+            with self._zip.open("frames.npy", "w") as f:
+                np.lib.format.write_array(f, np.asarray(self.frames, np.int64))
             self._zip.close()
-            self._recount()
-            self._zip = zipfile.ZipFile(self.npz_path, "a", compression=zipfile.ZIP_STORED, allowZip64=True)
-        with self._zip.open("frames.npy", "w") as f:
-            np.lib.format.write_array(f, np.asarray(self.frames, np.int64))
-        self._zip.close()
 
     def _recount(self) -> None:
         """Rewrite ``depth.npy`` with the header of the maps actually written."""
@@ -325,11 +328,14 @@ class DepthSink:
         os.replace(fixed, self.npz_path)
 
     def close(self) -> None:
-        """Release the file (after an error: the staging folder, and this partial npz, is removed)."""
-        if not self._entry.closed:
-            self._entry.close()
-        if self._zip.fp is not None:
-            self._zip.close()
+        """Release the file (after an error: the staging folder, and this partial npz, is removed;
+        a write error of this last flush, e.g. the disk that is full, is not the one to report)."""
+        with contextlib.suppress(OSError):
+            if not self._entry.closed:
+                self._entry.close()
+        with contextlib.suppress(OSError):
+            if self._zip.fp is not None:
+                self._zip.close()
 
 
 # --------------------------------------------------------------------------- fusion
@@ -453,10 +459,12 @@ class SurfaceSink:
         mesh, cloud = surface.mesh, surface.cloud
         cameras = (self.trajectory.T_world[self.fusion.keyframes, :3, 3] if self.trajectory is not None
                    and self.fusion is not None else np.zeros((0, 3)))
-        write_ply(self.staged.path("mesh.ply"), mesh.vertices * s, mesh.colors, mesh.faces, units=units,
-                  comments=comments, normals=vertex_normals_np(mesh.vertices, mesh.faces))
-        write_ply(self.staged.path("points.ply"), cloud.points * s, cloud.colors, units=units, comments=comments,
-                  normals=point_normals(cloud.points, cameras) if len(cameras) else None)
+        with writing(self.staged.path("mesh.ply"), "the mesh"):
+            write_ply(self.staged.path("mesh.ply"), mesh.vertices * s, mesh.colors, mesh.faces, units=units,
+                      comments=comments, normals=vertex_normals_np(mesh.vertices, mesh.faces))
+        with writing(self.staged.path("points.ply"), "the point cloud"):
+            write_ply(self.staged.path("points.ply"), cloud.points * s, cloud.colors, units=units, comments=comments,
+                      normals=point_normals(cloud.points, cameras) if len(cameras) else None)
 
     def close(self) -> None:
         pass
@@ -486,8 +494,9 @@ class TrajectorySink:
         """TUM file of the delivered frames, with their own timestamps: metres when the run is
         metric; in relative mode the relative units are written as they are; its header line says which."""
         if self.path is not None:
-            write_tum(self.path, self.T_world[self.present], self.timestamps[self.present],
-                      "m" if self.metric else "relative")
+            with writing(self.path, "the trajectory"):
+                write_tum(self.path, self.T_world[self.present], self.timestamps[self.present],
+                          "m" if self.metric else "relative")
 
     def close(self) -> None:
         pass
@@ -517,9 +526,10 @@ class RecordingSink:
     def __init__(self, plan: RunPlan, path: Path, fusion: FusionSink, trajectory: TrajectorySink):
         from recon import viz
 
-        self.viz, self.plan, self.cfg = viz, plan, plan.cfg.recording
+        self.viz, self.plan, self.cfg, self.path = viz, plan, plan.cfg.recording, Path(path)
         self.fusion, self.trajectory = fusion, trajectory
-        self.rec = viz.open_recording(path, spawn=self.cfg.spawn, application_id="recon")
+        with writing(self.path, "the rerun recording"):
+            self.rec = viz.open_recording(path, spawn=self.cfg.spawn, application_id="recon")
         viz.log_pinhole(self.rec, plan.K, plan.size)
         if plan.mask is not None:
             viz.log_mask(self.rec, plan.mask)
@@ -605,14 +615,16 @@ class RecordingSink:
         self._send_batches(self.trajectory)
         self.viz.set_frame(self.rec, self.plan.frames - 1)
         self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
-        self.close()
+        rec, self.rec = self.rec, None
+        with writing(self.path, "the rerun recording"):
+            self.viz.close_recording(rec)
 
     def close(self) -> None:
+        """Close without reporting (after an error elsewhere: the staging folder is removed)."""
         if self.rec is not None:
-            try:
-                self.viz.close_recording(self.rec)
-            finally:
-                self.rec = None
+            rec, self.rec = self.rec, None
+            with contextlib.suppress(RuntimeError, OSError):
+                self.viz.close_recording(rec)
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -74,8 +74,9 @@ from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
 from recon.fov import resize_mask, resolve_fov
 from recon.inference import PRECISION_DTYPES, resolve_precision
-from recon.io import remove_stale_temps, write_atomic, write_json_atomic, write_text_atomic
-from recon.lock import FolderLock, claim_output, output_entries
+from recon.io import DEFAULT_TAIL, WriteError, remove_stale_temps, write_atomic, write_image, write_json_atomic, write_text_atomic
+from recon.io import writing as _writing
+from recon.lock import MARKER, FolderLock, claim_output, output_entries
 from recon.progress import progress_bar
 from recon.provenance import provenance
 from recon.training.batch import collate
@@ -528,7 +529,7 @@ def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> l
         else:
             img = cv2.cvtColor(to_u8(x.transpose(1, 2, 0)), cv2.COLOR_RGB2BGR)
         path = out_dir / f"step{step:08d}_{name}.png"
-        write_atomic(path, lambda p, img=img: cv2.imwrite(str(p), img))
+        write_atomic(path, lambda p, img=img: write_image(p, img))
         written.append(path)
     return written
 
@@ -671,12 +672,17 @@ def _provenance(cfg: TrainConfig, resume_step: int | None) -> dict:
 class _RunFiles:
     """Rank 0's run folder for one ``train`` call: locked (``recon.lock.FolderLock``), stale temps removed,
     ``config.yaml`` and ``data.json`` written, ``metrics.jsonl`` truncated to the resumed step (or
-    started afresh) and open for appending. ``close`` releases everything."""
+    started afresh) and open for appending. ``close`` releases everything.
+
+    A write the system refuses (a full disk) raises ``recon.io.WriteError`` naming the file; its
+    advice says how to go on: ``--resume`` from ``latest.ckpt`` (which atomic writes leave intact)
+    once there is one."""
 
     def __init__(self, run_dir: Path, cfg: TrainConfig, report: dict, resume_step: int | None,
                  overwrite: bool = False, notices: list[str] | None = None):
         output_folder("--out", run_dir)
         self.dir = run_dir
+        self.latest_step = resume_step  # the step latest.ckpt holds (None: no checkpoint yet)
         self.lock = FolderLock(run_dir, "recon train").acquire()
         notices = notices if notices is not None else []
         if self.lock.notice():
@@ -691,38 +697,67 @@ class _RunFiles:
                 if self.claim.notice():
                     notices.append("NOTICE: " + self.claim.notice())
             remove_stale_temps(run_dir)  # checkpoint temp files of a killed run (the lock says none is alive)
-            save_config(cfg, run_dir / "config.yaml")
-            write_json_atomic(run_dir / DATA_REPORT, report)
-            write_json_atomic(run_dir / PROVENANCE, _provenance(cfg, resume_step))
-            if resume_step is not None:
-                _truncate_metrics(run_dir / METRICS, resume_step)
-            else:  # records of a run killed before its first checkpoint: that run is being redone
-                (run_dir / METRICS).unlink(missing_ok=True)
-            self.metrics = open(run_dir / METRICS, "a")
+            with self.writing(run_dir / "config.yaml", "the run's config"):
+                save_config(cfg, run_dir / "config.yaml")
+            with self.writing(run_dir / DATA_REPORT, "the data report"):
+                write_json_atomic(run_dir / DATA_REPORT, report)
+            with self.writing(run_dir / PROVENANCE, "the provenance"):
+                write_json_atomic(run_dir / PROVENANCE, _provenance(cfg, resume_step))
+            with self.writing(run_dir / METRICS, "the metrics log"):
+                if resume_step is not None:
+                    _truncate_metrics(run_dir / METRICS, resume_step)
+                else:  # records of a run killed before its first checkpoint: that run is being redone
+                    (run_dir / METRICS).unlink(missing_ok=True)
+                self.metrics = open(run_dir / METRICS, "a")
             self.mark()
         except BaseException:
             self.close()
             raise
 
+    def tail(self) -> str:
+        """How to go on after a refused write: resume from latest.ckpt, or (none yet) start elsewhere."""
+        if self.latest_step is None:
+            return DEFAULT_TAIL
+        return f"and continue with --resume {self.dir.as_posix()}: {LATEST} (step {self.latest_step}) is intact"
+
+    def writing(self, path: Path, what: str):
+        """``recon.io.writing`` with this run's advice (``tail``)."""
+        return _writing(path, what, self.tail())
+
     def log(self, record: dict) -> None:
-        self.metrics.write(json.dumps(record) + "\n")
-        self.metrics.flush()
+        with self.writing(self.dir / METRICS, "the metrics log"):
+            self.metrics.write(json.dumps(record) + "\n")
+            self.metrics.flush()
 
     def save(self, name: str, networks, cfg: TrainConfig, **extra) -> str:
-        path = str(_save(self.dir / name, networks, cfg, **extra))
+        step = extra.get("train_state", {}).get("global_step")
+        with self.writing(self.dir / name, "the checkpoint" + (f" of step {step}" if step is not None else "")):
+            path = str(_save(self.dir / name, networks, cfg, **extra))
+        if name == LATEST:
+            self.latest_step = step
         self.mark()
         return path
 
     def mark(self) -> None:
         """The folder's ``.recon-output`` marker: everything in it but what the run kept."""
-        self.claim.mark(set(output_entries(self.dir)) - self.kept)
+        with self.writing(self.dir / MARKER, "the output marker"):
+            self.claim.mark(set(output_entries(self.dir)) - self.kept)
+
+    def save_samples(self, images: dict, step: int) -> None:
+        with self.writing(self.dir / "samples", f"the sample images of step {step}"):
+            save_samples(images, self.dir / "samples", step)
 
     def close(self) -> None:
+        """Release the folder. Quiet about write errors: after a refused write this is cleanup
+        (the metrics were flushed record by record; only an already failed record can be pending)."""
         if self.metrics is not None:
-            self.metrics.close()
-        remove_stale_temps(self.dir)
+            with contextlib.suppress(OSError):
+                self.metrics.close()
+        with contextlib.suppress(OSError):
+            remove_stale_temps(self.dir)
         if hasattr(self, "kept"):
-            self.mark()
+            with contextlib.suppress(WriteError):  # cleanup: the error to report is already on its way
+                self.mark()
         self.lock.release()
 
 
@@ -979,7 +1014,7 @@ def _train_batch(sess: _Session, plan: StagePlan, step_model, optimizers: dict, 
         sess.result.last_losses = terms
         rate.since, rate.samples = time.time(), 0
     if want_images and out.images:
-        save_samples(out.images, sess.files.dir / "samples", state.global_step)
+        sess.files.save_samples(out.images, state.global_step)
     if _due(cfg.log.val_every_steps, state.global_step):
         pos.last_val = _validate_and_log(sess, state)
     stop = stop_after is not None and state.global_step >= stop_after

@@ -287,9 +287,40 @@ def save_checkpoint(path: str | Path, networks, config: dict, **extra) -> Path:
         "config": config,
         **extra,
     }
-    with atomic_path(path) as tmp:
-        torch.save(ckpt, tmp)
+    with atomic_path(path, durable=True) as tmp, open(tmp, "wb") as f:
+        _torch_save(ckpt, f)
     return Path(path)
+
+
+class _WriteRecorder:
+    """A file's ``write`` / ``flush`` that remembers the first OSError: ``torch.save`` turns the
+    file's error into a RuntimeError ("unexpected pos") and drops the errno."""
+
+    def __init__(self, f):
+        self.f, self.error = f, None
+
+    def write(self, data) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
+
+
+def _torch_save(obj, f) -> None:
+    """``torch.save(obj, f)`` streamed into the open binary file ``f``; a failed write raises
+    its OSError (errno ENOSPC, EIO, ...) rather than torch's RuntimeError."""
+    rec = _WriteRecorder(f)
+    try:
+        torch.save(obj, rec)
+        f.flush()
+    except RuntimeError:
+        if rec.error is not None:
+            raise rec.error from None
+        raise
 
 
 def _check_state(module, state: dict, label: str) -> None:

@@ -39,6 +39,7 @@ import numpy as np
 from recon.data.badframes import SkippedFrame
 from recon.data.images import resize_image
 from recon.errors import ReconError
+from recon.io import write_image
 from recon.provenance import display_path
 
 ANALYSIS_SIDE = 480  # the frames are analysed with their long side at most this many pixels
@@ -459,11 +460,8 @@ def read_mask_file(path: str | os.PathLike, size: tuple[int, int]) -> FieldOfVie
 
 
 def write_mask_png(path: str | os.PathLike, mask: np.ndarray) -> None:
-    """(H, W) bool -> 8-bit PNG, 255 = valid, 0 = masked."""
-    import cv2
-
-    if not cv2.imwrite(str(path), np.where(mask, 255, 0).astype(np.uint8)):
-        raise ReconError(f"{path}: could not write the mask; check the output folder")
+    """(H, W) bool -> 8-bit PNG, 255 = valid, 0 = masked (a refused write raises OSError)."""
+    write_image(path, np.where(mask, 255, 0).astype(np.uint8))
 
 
 def resolve_fov(spec: str, seq, n: int | None = None) -> FieldOfView:

@@ -20,6 +20,7 @@ and says what it replaced (``OutputClaim.notice``). ``OutputClaim.mark`` writes 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -29,7 +30,7 @@ from pathlib import Path
 
 from recon.cliargs import option
 from recon.errors import ReconError
-from recon.io import is_atomic_temp, write_json_atomic
+from recon.io import is_atomic_temp, write_failure, write_json_atomic, writing
 
 LOCK_NAME = ".lock"
 MARKER = ".recon-output"  # {"command": "recon run", "entries": [top-level names it wrote]}
@@ -77,6 +78,9 @@ class FolderLock:
                 f = open(self.path, "a+")
             except OSError as e:
                 self._remove_created()
+                err = write_failure(e, self.path, "the lock file")
+                if err is not None:
+                    raise err from None
                 raise ReconError(f"{self.target}: cannot create the lock file {self.path.name} ({e.strerror}); "
                                  "choose a writable --out") from None
             try:
@@ -99,11 +103,16 @@ class FolderLock:
         previous = f.read().split()
         if previous and previous[0].isdigit() and int(previous[0]) != os.getpid() and not _pid_alive(int(previous[0])):
             self.took_over = int(previous[0])
-        f.seek(0)
-        f.truncate()
-        f.write(f"{os.getpid()} {self.command}\n")
-        f.flush()
         self._file = f
+        try:
+            with writing(self.path, "the lock file"):
+                f.seek(0)
+                f.truncate()
+                f.write(f"{os.getpid()} {self.command}\n")
+                f.flush()
+        except BaseException:
+            self.release()
+            raise
         return self
 
     def notice(self) -> str | None:
@@ -114,8 +123,10 @@ class FolderLock:
 
     def release(self) -> None:
         if self._file is not None:
-            self.path.unlink(missing_ok=True)  # while still held: no one can lock a file about to vanish
-            self._file.close()
+            with contextlib.suppress(OSError):  # a read-only or failing disk: the flock goes with the file handle
+                self.path.unlink(missing_ok=True)  # while still held: no one can lock a file about to vanish
+            with contextlib.suppress(OSError):  # the pid line that could not be written is not what to report
+                self._file.close()
             self._file = None
             self._remove_created()
 

@@ -22,6 +22,9 @@ poses) go out in batches (``send_*``: ``rr.send_columns``, one chunk per entity)
 
 from __future__ import annotations
 
+import contextlib
+import os
+import threading
 import uuid
 from datetime import timedelta
 from io import BytesIO
@@ -41,9 +44,60 @@ FILE_FLUSH_S = 10.0
 FILE_FLUSH_BYTES = 2 << 20
 
 
+class _FilePump:
+    """rerun's file sink writes into a pipe and this thread copies the bytes into the file.
+
+    rerun's own file writer fails in its own thread: it logs the error, and a flush or disconnect
+    that meets it can wait forever (rerun 0.41 on a disk that fills up). Through the pipe the
+    writer never fails; the file's write error is kept here, as the OSError with its errno, the
+    rest of the stream is drained unwritten, and ``close`` raises it."""
+
+    def __init__(self, path: str | Path):
+        self.file = open(path, "wb")  # a refused file raises here, in the caller's thread
+        self.read_fd, self.write_fd = os.pipe()
+        self.sink_path = f"/dev/fd/{self.write_fd}"  # rerun opens its own handle on the pipe
+        self.error: OSError | None = None
+        self.thread = threading.Thread(target=self._pump, name="recon-rrd-writer", daemon=True)
+        self.thread.start()
+
+    def _pump(self) -> None:
+        with open(self.read_fd, "rb", buffering=0) as src:
+            while True:
+                data = src.read(1 << 20)
+                if not data:
+                    break
+                if self.error is None:
+                    try:
+                        self.file.write(data)
+                    except OSError as exc:
+                        self.error = exc
+
+    def close(self, timeout_s: float = 60.0) -> None:
+        """After rerun closed its handle: wait for the last bytes, close the file, raise the
+        write error if there was one."""
+        os.close(self.write_fd)
+        self.thread.join(timeout_s)
+        try:
+            if self.thread.is_alive():
+                raise RuntimeError("rerun kept the recording open after disconnect")
+            if self.error is None:
+                self.file.flush()
+        except OSError as exc:
+            self.error = exc
+        finally:
+            with contextlib.suppress(OSError):
+                self.file.close()
+        if self.error is not None:
+            raise self.error
+
+
+_PUMPS: dict[str, _FilePump] = {}  # recording id -> the file pump of its recording
+
+
 def open_recording(path: str | Path | None, spawn: bool = False, application_id: str = "recon") -> rr.RecordingStream:
     """A recording stream saving to ``path`` (and to a spawned viewer with ``spawn``, at rerun's
-    default latency; a file alone is written in larger chunks, ``FILE_FLUSH_S``)."""
+    default latency; a file alone is written in larger chunks, ``FILE_FLUSH_S``). A write error of
+    the file (a full disk) is an OSError of ``close_recording`` (``_FilePump``)."""
     batcher = None if spawn else rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=FILE_FLUSH_S),
                                                         flush_num_bytes=FILE_FLUSH_BYTES)
     rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()), batcher_config=batcher)
@@ -52,7 +106,8 @@ def open_recording(path: str | Path | None, spawn: bool = False, application_id:
         rec.spawn(connect=False)
         sinks.append(rr.GrpcSink())
     if path is not None:
-        sinks.append(rr.FileSink(str(path)))
+        pump = _PUMPS[rec.get_recording_id()] = _FilePump(path)
+        sinks.append(rr.FileSink(pump.sink_path))
     if sinks:
         rec.set_sinks(*sinks)
     rec.log("world", rr.ViewCoordinates.RDF, static=True)
@@ -60,9 +115,15 @@ def open_recording(path: str | Path | None, spawn: bool = False, application_id:
 
 
 def close_recording(rec: rr.RecordingStream) -> None:
-    """Flush and disconnect, which writes the file footer (a bare flush leaves the file incomplete)."""
-    rec.flush()
-    rec.disconnect()
+    """Flush and disconnect, which writes the file footer (a bare flush leaves the file
+    incomplete), then finish the file: raises its write error (OSError: ENOSPC, EIO, ...)."""
+    pump = _PUMPS.pop(rec.get_recording_id(), None)
+    try:
+        rec.flush()
+    finally:
+        rec.disconnect()
+        if pump is not None:
+            pump.close()
 
 
 def set_frame(rec: rr.RecordingStream, index: int) -> None:

@@ -16,6 +16,7 @@ deterministic for a given config (identical PNG bytes for the same seed).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -28,7 +29,8 @@ from typing import Literal, get_args
 import numpy as np
 
 from recon.errors import ReconError
-from recon.lock import claim_output, output_entries, output_lock
+from recon.io import replace_together, writing
+from recon.lock import MARKER, claim_output, output_entries, output_lock
 from recon.synth.fov import apply_fov, fov_geometry, fov_mask, fov_weights, write_fov_mask
 from recon.synth.writer import VIDEO_FPS
 
@@ -156,14 +158,11 @@ def _claim(d: Path, out_dir: Path, overwrite: bool):
                         legacy=("sequence.json",))
 
 
-def _move_into_place(tmp: Path, out_dir: Path) -> None:
-    if out_dir.is_dir():
-        trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-        os.replace(out_dir, trash / "old")
-        os.replace(tmp, out_dir)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, out_dir)
+def _move_into_place(tmps: dict[Path, Path]) -> None:
+    """Rename each finished temporary folder onto its destination (``{destination: tmp}``), all
+    or none: a destination that exists (--overwrite) is replaced, and kept if a rename fails."""
+    with writing(next(iter(tmps)), "moving the sequence into place"):
+        replace_together([(tmp, d) for d, tmp in tmps.items()])
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -305,7 +304,8 @@ def _write_tree_files(root: Path, cfg: SynthConfig, synthetic: SyntheticScene, s
         meta["fov"] = {"shape": cfg.fov, "mask": FOV_MASK_FILE, **fov_geometry(cfg.width, cfg.height)}
     if intermediates is not None:  # only then: the default sequence.json stays byte-identical
         meta["intermediates"] = intermediates
-    (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
+    with writing(root / "sequence.json", "the sequence description"):
+        (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
 def _config_dict(cfg: SynthConfig) -> dict:
@@ -373,8 +373,9 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
             lock.acquire()
         claims = {d: _claim(d, out_dir, overwrite) for d in dests}  # again, locked
         for d in dests:
-            d.parent.mkdir(parents=True, exist_ok=True)
-            tmps[d] = Path(tempfile.mkdtemp(prefix=f".{d.name}.tmp-", dir=d.parent))
+            with writing(d, "a temporary folder beside it"):
+                d.parent.mkdir(parents=True, exist_ok=True)
+                tmps[d] = Path(tempfile.mkdtemp(prefix=f".{d.name}.tmp-", dir=d.parent))
         synthetic = SyntheticScene(cfg)
         writers = []
         if video_dir is not None:
@@ -396,18 +397,26 @@ def generate(cfg: SynthConfig, out_dir: str | os.PathLike, progress: bool = True
                 if pairs is not None:
                     pairs.add(fr)
                 stats.add(fr.hit)
-        finally:
-            for w in writers:
-                w.close()
+        except BaseException:
+            for w in writers:  # the error to report is the one raised above
+                with contextlib.suppress(Exception):
+                    w.close()
+            raise
+        for w in writers:
+            w.close()
+            w.check()
         if cfg.fov != "none":
             for d in dests:
-                write_fov_mask(tmps[d] / FOV_MASK_FILE, fov_mask(cfg.fov, cfg.width, cfg.height))
+                with writing(tmps[d] / FOV_MASK_FILE, "the field-of-view mask"):
+                    write_fov_mask(tmps[d] / FOV_MASK_FILE, fov_mask(cfg.fov, cfg.width, cfg.height))
         if tree_dir is not None:
             _write_tree_files(tmps[tree_dir], cfg, synthetic, stats, WRITERS[cfg.layout].needs_right_view,
                               pairs.summary() if pairs is not None else None)
         for d in dests:
-            claims[d].mark(output_entries(tmps[d]), into=tmps[d])  # the folder about to replace d
-            _move_into_place(tmps[d], d)
+            with writing(tmps[d] / MARKER, "the output marker"):
+                claims[d].mark(output_entries(tmps[d]), into=tmps[d])  # the folder about to replace d
+        _move_into_place(tmps)
+        for d in dests:
             if say is not None and claims[d].notice():
                 say(claims[d].notice())
     finally:

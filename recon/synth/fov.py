@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.io import write_image
+
 FOV_RADIUS = 0.47  # disc radius / the image's short side
 FOV_SOFT_EDGE = 0.005  # half-width of the soft edge / the short side (at least 1 px)
 FOV_VIGNETTING = 0.3  # brightness lost at the rim by the extra vignetting
@@ -58,7 +60,5 @@ def apply_fov(image: np.ndarray, gain: np.ndarray) -> np.ndarray:
 
 
 def write_fov_mask(path: Path, mask: np.ndarray) -> None:
-    """(H, W) bool -> 8-bit PNG, 255 = inside the field of view."""
-    import cv2
-
-    cv2.imwrite(str(path), np.where(mask, 255, 0).astype(np.uint8))
+    """(H, W) bool -> 8-bit PNG, 255 = inside the field of view (a refused write raises OSError)."""
+    write_image(path, np.where(mask, 255, 0).astype(np.uint8))

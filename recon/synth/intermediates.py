@@ -43,6 +43,7 @@ import numpy as np
 
 from recon.errors import ReconError
 from recon.geometry import invert_transform_np, pixel_grid, rigid_flow_pixels, warp_by_flow
+from recon.io import writing
 from recon.synth.render import tone_map
 
 FOLDER = "intermediates"
@@ -289,7 +290,8 @@ class PairWriter:
         if self._prev is not None:
             i, prev = self._prev
             for (t, ft), (s, fs) in (((i, prev), (frame.index, cur)), ((frame.index, cur), (i, prev))):
-                save_pair(self.dir, pair_ground_truth(ft, fs, self.K, t, s, self.tolerance), self.tolerance)
+                with writing(self.dir / f"pair_{t:06d}_{s:06d}.npz", "GT intermediates"):
+                    save_pair(self.dir, pair_ground_truth(ft, fs, self.K, t, s, self.tolerance), self.tolerance)
                 self.count += 1
         self._prev = (frame.index, cur)
 

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from recon.io import write_image, writer_failed, writing
+
 VIDEO_FPS = 25.0  # frame rate written into the videos (SCARED's endoscope records 25 fps)
 VIDEO_FOURCC = "mp4v"  # in every opencv-python wheel with FFmpeg
 
@@ -53,20 +55,20 @@ def frame_data(camera_pose: np.ndarray, K: np.ndarray, baseline_mm: float) -> di
 
 
 def write_calibration(path: Path, K: np.ndarray, baseline_mm: float) -> None:
-    """``endoscope_calibration.yaml`` (cv2.FileStorage): M1, D1, M2, D2, R, T."""
+    """``endoscope_calibration.yaml`` (cv2.FileStorage): M1, D1, M2, D2, R, T. Composed in memory
+    and written by Python, so a refused write raises OSError."""
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    try:
-        K = np.asarray(K, np.float64)
-        fs.write("M1", K)
-        fs.write("D1", np.zeros((1, 5)))
-        fs.write("M2", K)
-        fs.write("D2", np.zeros((1, 5)))
-        fs.write("R", np.eye(3))
-        fs.write("T", np.array([[-float(baseline_mm)], [0.0], [0.0]]))
-    finally:
-        fs.release()
+    fs = cv2.FileStorage(Path(path).name, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
+    K = np.asarray(K, np.float64)
+    fs.write("M1", K)
+    fs.write("D1", np.zeros((1, 5)))
+    fs.write("M2", K)
+    fs.write("D2", np.zeros((1, 5)))
+    fs.write("R", np.eye(3))
+    fs.write("T", np.array([[-float(baseline_mm)], [0.0], [0.0]]))
+    with writing(path, "the calibration"):
+        Path(path).write_text(fs.releaseAndGetString())
 
 
 def write_mesh_ply(path: Path, mesh) -> None:
@@ -77,7 +79,7 @@ def write_mesh_ply(path: Path, mesh) -> None:
                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)))
     if not o3d.io.write_triangle_mesh(str(path), m, write_ascii=False, compressed=False, write_vertex_normals=False,
                                       write_vertex_colors=False, write_triangle_uvs=False, print_progress=False):
-        raise RuntimeError(f"{path}: Open3D could not write the mesh")
+        raise writer_failed(path, "the GT mesh", "Open3D's PLY writer failed")
 
 
 def _tiff_bytes(points: np.ndarray) -> bytes:
@@ -103,14 +105,20 @@ class ScaredWriter:
     def write(self, index: int, left: np.ndarray, right: np.ndarray | None, points: np.ndarray,
               camera_pose: np.ndarray) -> None:
         """index: 0-based frame; left/right: (H, W, 3) uint8 RGB; points: (H, W, 3) mm."""
-        import cv2
-
-        cv2.imwrite(str(self.data / f"{index + 1:010d}.png"), left[..., ::-1])
-        (self.data / "groundtruth" / f"scene_points{index:06d}.tiff").write_bytes(_tiff_bytes(points))
-        (self.data / "frame_data" / f"frame_data{index:06d}.json").write_text(
-            json.dumps(frame_data(camera_pose, self.K, self.baseline), indent=1))
+        png = self.data / f"{index + 1:010d}.png"
+        tiff = self.data / "groundtruth" / f"scene_points{index:06d}.tiff"
+        pose = self.data / "frame_data" / f"frame_data{index:06d}.json"
+        with writing(png, f"frame {index + 1}"):
+            write_image(png, left[..., ::-1])
+        with writing(tiff, f"the GT points of frame {index + 1}"):
+            tiff.write_bytes(_tiff_bytes(points))
+        with writing(pose, f"the GT pose of frame {index + 1}"):
+            pose.write_text(json.dumps(frame_data(camera_pose, self.K, self.baseline), indent=1))
 
     def close(self) -> None:
+        pass
+
+    def check(self) -> None:
         pass
 
 
@@ -125,6 +133,20 @@ def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
     info = tarfile.TarInfo(name)
     info.size, info.mtime, info.mode = len(data), 0, 0o644
     tar.addfile(info, io.BytesIO(data))
+
+
+def check_video(path: Path, frames: int) -> None:
+    """After ``release``: the video opens and holds ``frames`` frames, else the error of a writer
+    that failed without saying so (OpenCV's video writer reports no write error)."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    try:
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else -1
+    finally:
+        cap.release()
+    if count != frames:
+        raise writer_failed(path, "the video", f"it holds {max(count, 0)} of {frames} frames")
 
 
 def open_video(path: Path, fps: float, width: int, height: int, fallback: str):
@@ -155,16 +177,23 @@ class ClipWriter:
     def __init__(self, root: Path, K: np.ndarray, width: int, height: int, fps: float = VIDEO_FPS):
         root = Path(root)
         root.mkdir(parents=True, exist_ok=True)
-        self.video = open_video(root / "clip.mp4", fps, width, height, "--format tree")
-        write_K_txt(root / "K.txt", K)
+        self.path, self.frames = root / "clip.mp4", 0
+        self.video = open_video(self.path, fps, width, height, "--format tree")
+        with writing(root / "K.txt", "the intrinsics"):
+            write_K_txt(root / "K.txt", K)
 
     def write(self, index: int, left: np.ndarray, right: np.ndarray | None, points: np.ndarray,
               camera_pose: np.ndarray) -> None:
         """left: (H, W, 3) uint8 RGB; the other arguments are ignored (no GT is written)."""
         self.video.write(np.ascontiguousarray(left[..., ::-1]))
+        self.frames += 1
 
     def close(self) -> None:
         self.video.release()
+
+    def check(self) -> None:
+        """After ``close``: the video is complete (``check_video``)."""
+        check_video(self.path, self.frames)
 
 
 class ScaredDownloadWriter:
@@ -177,24 +206,38 @@ class ScaredDownloadWriter:
         self.dir = Path(root) / "data"
         self.dir.mkdir(parents=True)
         self.K, self.baseline = K, baseline_mm
-        self.video = open_video(self.dir / "rgb.mp4", fps, width, 2 * int(height), "--layout scared")
-        self.frames_tar = _open_tar_gz(self.dir / "frame_data.tar.gz")
-        self.points_tar = _open_tar_gz(self.dir / "scene_points.tar.gz")
+        self.path, self.frames = self.dir / "rgb.mp4", 0
+        self.video = open_video(self.path, fps, width, 2 * int(height), "--layout scared")
+        self.tar_paths = (self.dir / "frame_data.tar.gz", self.dir / "scene_points.tar.gz")
+        with writing(self.tar_paths[0], "the GT poses"):
+            self.frames_tar = _open_tar_gz(self.tar_paths[0])
+        with writing(self.tar_paths[1], "the GT points"):
+            self.points_tar = _open_tar_gz(self.tar_paths[1])
 
     def write(self, index: int, left: np.ndarray, right: np.ndarray | None, points: np.ndarray,
               camera_pose: np.ndarray) -> None:
         stacked = np.concatenate([left, right if right is not None else left], axis=0)
         self.video.write(np.ascontiguousarray(stacked[..., ::-1]))
-        _add_member(self.frames_tar[0], f"frame_data{index:06d}.json",
-                    json.dumps(frame_data(camera_pose, self.K, self.baseline), indent=1).encode())
-        _add_member(self.points_tar[0], f"scene_points{index:06d}.tiff", _tiff_bytes(points))
+        self.frames += 1
+        with writing(self.tar_paths[0], "the GT poses"):
+            _add_member(self.frames_tar[0], f"frame_data{index:06d}.json",
+                        json.dumps(frame_data(camera_pose, self.K, self.baseline), indent=1).encode())
+        with writing(self.tar_paths[1], "the GT points"):
+            _add_member(self.points_tar[0], f"scene_points{index:06d}.tiff", _tiff_bytes(points))
 
     def close(self) -> None:
         self.video.release()
-        for tar, gz, raw in (self.frames_tar, self.points_tar):
-            tar.close()
-            gz.close()
-            raw.close()
+        for path, (tar, gz, raw) in zip(self.tar_paths, (self.frames_tar, self.points_tar)):
+            with writing(path, "a GT archive"):
+                try:
+                    tar.close()
+                    gz.close()
+                finally:
+                    raw.close()
+
+    def check(self) -> None:
+        """After ``close``: the video is complete (``check_video``)."""
+        check_video(self.path, self.frames)
 
 
 WRITERS = {"scared": ScaredWriter, "scared-download": ScaredDownloadWriter}
