@@ -181,11 +181,15 @@ class _Outputs:
         with writing(out, "the staging folder"):
             self.stage = Path(tempfile.mkdtemp(prefix=".predict.", dir=out))
         w, h = size
-        self.disp = self._array(self.stage / "disp.npy", (n, h, w), "the disparities")
-        self.depth = self._array(self.stage / "depth.npy", (n, h, w), "the depth maps")
-        self.png_dir = self.stage / "png" if png else None
-        if self.png_dir is not None:
-            self.png_dir.mkdir()
+        try:
+            self.disp = self._array(self.stage / "disp.npy", (n, h, w), "the disparities")
+            self.depth = self._array(self.stage / "depth.npy", (n, h, w), "the depth maps")
+            self.png_dir = self.stage / "png" if png else None
+            if self.png_dir is not None:
+                self.png_dir.mkdir()
+        except BaseException:
+            self.discard()
+            raise
 
     @staticmethod
     def _array(path: Path, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -329,8 +333,9 @@ def _predict_locked(cfg: PredictConfig, seq, predictor, weights, view, fov, mask
     bad = guard_frames(seq, cfg.bad_frames)  # --on-bad-frame: skip (up to --max-bad-frames) or fail
     timestamps = seq.timestamps()
     start = time.perf_counter()
-    outputs = _Outputs(out, n, size, cfg.png)
+    outputs = None
     try:
+        outputs = _Outputs(out, n, size, cfg.png)  # (removes its stage itself if it fails)
         from recon.fov import write_mask_png
 
         with writing(outputs.stage / "mask.png", "the field-of-view mask"):
@@ -349,7 +354,8 @@ def _predict_locked(cfg: PredictConfig, seq, predictor, weights, view, fov, mask
                            mask, size, claim)
         outputs.publish(summary, claim)
     except BaseException:
-        outputs.discard()
+        if outputs is not None:
+            outputs.discard()
         raise
 
     return summary

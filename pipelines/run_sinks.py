@@ -284,8 +284,12 @@ class DepthSink:
             self.dir.mkdir()
         with writing(self.npz_path, "the depth maps"):
             self._zip = zipfile.ZipFile(self.npz_path, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
-            self._entry = self._zip.open("depth.npy", "w", force_zip64=True)
-            self._write_header(self._entry, self.expected)
+            try:
+                self._entry = self._zip.open("depth.npy", "w", force_zip64=True)
+                self._write_header(self._entry, self.expected)
+            except BaseException:
+                self.close()
+                raise
 
     def _write_header(self, f, count: int) -> None:
         W, H = self.size
@@ -328,14 +332,14 @@ class DepthSink:
         os.replace(fixed, self.npz_path)
 
     def close(self) -> None:
-        """Release the file (after an error: the staging folder, and this partial npz, is removed;
-        a write error of this last flush, e.g. the disk that is full, is not the one to report)."""
+        """Release the file after an error (the staging folder, and this partial npz, is removed):
+        its handle is closed without completing the zip, which a full disk would refuse again and
+        which is not the error to report. After ``finish`` there is nothing to do."""
+        if self._zip.fp is None:
+            return
+        fp, self._zip.fp = self._zip.fp, None  # nothing more goes into the partial npz
         with contextlib.suppress(OSError):
-            if not self._entry.closed:
-                self._entry.close()
-        with contextlib.suppress(OSError):
-            if self._zip.fp is not None:
-                self._zip.close()
+            fp.close()
 
 
 # --------------------------------------------------------------------------- fusion

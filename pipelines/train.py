@@ -500,8 +500,9 @@ def validate(networks, cfg: TrainConfig, device: torch.device, autocast) -> dict
     return ev.means()
 
 
-def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> list[Path]:
-    """First item of a batch's maps -> PNGs ``samples/step<N>_<name>.png`` (colour-mapped)."""
+def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int, tail: str = DEFAULT_TAIL) -> list[Path]:
+    """First item of a batch's maps -> PNGs ``samples/step<N>_<name>.png`` (colour-mapped). A
+    refused write is a ``recon.io.WriteError`` naming the file, its advice ending with ``tail``."""
     import cv2
 
 
@@ -529,7 +530,8 @@ def save_samples(images: dict[str, torch.Tensor], out_dir: Path, step: int) -> l
         else:
             img = cv2.cvtColor(to_u8(x.transpose(1, 2, 0)), cv2.COLOR_RGB2BGR)
         path = out_dir / f"step{step:08d}_{name}.png"
-        write_atomic(path, lambda p, img=img: write_image(p, img))
+        with _writing(path, f"a sample image of step {step}", tail):
+            write_atomic(path, lambda p, img=img: write_image(p, img))
         written.append(path)
     return written
 
@@ -744,8 +746,7 @@ class _RunFiles:
             self.claim.mark(set(output_entries(self.dir)) - self.kept)
 
     def save_samples(self, images: dict, step: int) -> None:
-        with self.writing(self.dir / "samples", f"the sample images of step {step}"):
-            save_samples(images, self.dir / "samples", step)
+        save_samples(images, self.dir / "samples", step, self.tail())
 
     def close(self) -> None:
         """Release the folder. Quiet about write errors: after a refused write this is cleanup

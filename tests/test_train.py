@@ -335,8 +335,8 @@ def test_interrupted_checkpoint_write_keeps_latest_valid(seq_dir, tmp_path, monk
 
     def flaky_save(obj, f, *a, **k):
         calls["n"] += 1
-        if calls["n"] == 2:  # the second checkpoint dies half-way through writing
-            Path(f).write_bytes(b"PK\x03\x04 truncated")
+        if calls["n"] == 2:  # the second checkpoint dies half-way through writing (into the temp file's handle)
+            f.write(b"PK\x03\x04 truncated")
             raise KeyboardInterrupt("killed while saving")
         return real_save(obj, f, *a, **k)
 
