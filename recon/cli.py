@@ -113,9 +113,11 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespa
 
 
 def _quiet_native_decoders() -> None:
-    """OpenCV's own log lines (libtiff errors, ...) would print before recon's one-line error;
-    recon reports every unreadable file itself. A user's OPENCV_LOG_LEVEL wins."""
+    """OpenCV's own log lines (libtiff errors, FFmpeg's "moov atom not found" for a video cut short
+    by a full disk, ...) would print before recon's one-line error; recon reports every
+    unreadable or incomplete file itself. A user's OPENCV_LOG_LEVEL / OPENCV_FFMPEG_LOGLEVEL wins."""
     os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET; read when FFmpeg is first used
     cv2 = sys.modules.get("cv2")  # already imported (Python callers of main): its level is set by now
     if cv2 is not None and os.environ["OPENCV_LOG_LEVEL"] == "OFF":
         try:
