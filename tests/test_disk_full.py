@@ -24,6 +24,7 @@ import torch
 from data_fixtures import tiny_train_overrides, tiny_train_sequence
 from recon.cli import main
 from recon.io import DISK_ERRORS, WriteError, is_atomic_temp, replace_together, write_failure, writing
+from recon.lock import MARKER
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 W, H, N = 64, 48, 5
@@ -230,7 +231,7 @@ def test_run_refused_at_every_write_site_leaves_the_earlier_output(sequence, tmp
     out = tmp_path / "clip"
     assert main(_run_args(sequence, out)) == 0
     before = snapshot(out)
-    assert "mesh.ply" in before and not any(k.startswith(".") for k in before)
+    assert "mesh.ply" in before and not any(k.startswith(".") for k in before if k != ".recon-output")
     targets = _run_targets(sequence, tmp_path, monkeypatch)
     capsys.readouterr()
     for name in targets:
@@ -360,7 +361,7 @@ def test_train_checkpoint_refused_resumes_from_the_last_good_one(train_seq, tmp_
     from recon.checkpoints import safe_load
 
     assert safe_load(run / "latest.ckpt")["train_state"]["global_step"] == 1
-    assert not [p.name for p in run.iterdir() if p.name.startswith(".")]  # no temp file, no lock
+    assert [p.name for p in run.iterdir() if p.name.startswith(".")] == [MARKER]  # no temp file, no lock
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     full, cut = _states(tmp_path / "full" / "final.ckpt"), _states(run / "final.ckpt")
     assert full.keys() == cut.keys()
@@ -384,7 +385,7 @@ def test_train_refused_at_every_write_site(train_seq, tmp_path, monkeypatch, cap
         err = capsys.readouterr().err
         assert code == 2, (name, err)
         one_error_line(err, "recon train", run, name)
-        assert not list(run.glob(".*")), name  # no temp file, no lock
+        assert {p.name for p in run.glob(".*")} <= {MARKER}, name  # no temp file, no lock
 
 
 # --------------------------------------------------------------------------- recon adapt
@@ -465,7 +466,7 @@ def test_synth_refused_at_every_write_site_leaves_the_earlier_output(tmp_path, m
     seen = record_writes(monkeypatch, tmp_path)
     assert main(_synth_args(tmp_path / "probe")) == 0
     monkeypatch.undo()
-    names = list(dict.fromkeys(p.name.replace(".probe.", ".seq.") for p in seen))  # .probe.lock -> .seq.lock
+    names = list(dict.fromkeys(final_name(p).replace(".probe.", ".seq.") for p in seen))  # .probe.lock -> .seq.lock
     assert {"0000000002.png", "scene_points000001.tiff", "frame_data000001.json", "endoscope_calibration.yaml",
             "sequence.json"} <= set(names), names
     capsys.readouterr()
