@@ -556,7 +556,7 @@ def save_adapted(outcome: AdaptOutcome, path: str | Path, weights, size) -> Path
 ADAPTED = "adapted.ckpt"  # in the run's out folder
 ADAPT_SUGGESTION = ("the shipped demo model was trained on synthetic clips only; on another video, --adapt "
                     "fine-tunes it on this video first (no GT; about a minute on a 2-core CPU at 160x128) and "
-                    "keeps the result only where its held-out checks improve: see the quality block below")
+                    "keeps the result only where its held-out checks improve (the quality block of a run shows them)")
 
 
 def suggests_adaptation(plan) -> bool:
