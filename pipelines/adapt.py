@@ -78,7 +78,8 @@ from recon.data.badframes import SkippedFrame
 from recon.data.types import Intrinsics
 from recon.errors import ReconError
 from recon.inference import Predictor
-from recon.io import WriteError, is_atomic_temp, write_json_atomic, write_text_atomic, writing
+from recon.io import (CACHE_ENV, WriteError, cache_root, is_atomic_temp, write_json_atomic,  # noqa: F401  (CACHE_ENV: read by callers)
+                      write_text_atomic, writing)
 from recon.losses import LossWeights
 from recon.progress import progress_bar
 from recon.provenance import display_path, provenance, sha256_file
@@ -93,7 +94,6 @@ The share, not the median relative error, because on the held-out colon clip (se
 at lr 3e-4 raised the median 0.031 -> 0.035 while the share rose 0.76 -> 0.80 and depth Abs Rel
 fell 0.218 -> 0.123: the median follows the many nearly-consistent pixels of an over-smooth depth."""
 FORMAT_KEY = "adaptation"  # the checkpoint entry holding the provenance
-CACHE_ENV = "RECON_CACHE"
 
 
 class WorkingFrames:
@@ -177,7 +177,7 @@ def cache_key(frames_sha: str, K: np.ndarray, mask: np.ndarray | None, cfg: Adap
 
 def cache_dir() -> Path:
     """``$RECON_CACHE/adapt`` (default ``~/.cache/recon/adapt``)."""
-    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "recon") / "adapt"
+    return cache_root() / "adapt"
 
 
 class CacheEntry:

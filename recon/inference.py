@@ -7,12 +7,17 @@ in the reduced precision and channels_last memory layout (casting the whole netw
 faster here than ``torch.autocast``, which re-casts the weights on every call; keeping the heads
 in float32 cost ~20% speed for little accuracy). "fp32" runs the networks as they are. Every output is float32 (poses float64) on the input's device.
 ``Predictor(compile=True)`` additionally runs full batches through ``torch.compile`` (see there).
+``Predictor(engine=...)`` runs DepthNet and PoseNet on CPU through another inference engine
+(``recon.engines``: ONNX Runtime, OpenVINO, OpenVINO int8) or lets ``auto`` measure which is fastest
+here within 0.5 % of fp32; a missing package or a failed export falls back to PyTorch with a notice.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
+import typing
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,11 +28,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from nets.decoders import ConvBlock, Head
+from recon import engines as E
 from recon import geometry
 from recon.errors import ReconError
 from recon.losses import calibrate_brightness, visibility_mask
 
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
+Engine = Literal["auto", "torch", "onnxruntime", "openvino", "openvino-int8"]
+ENGINE_NETWORKS = ("depth", "pose")  # the networks another engine may run (AFNet / OFNet: PyTorch)
+_IO_NAMES = {"depth": (("image",), ("disp",)), "pose": (("source", "target"), ("axis_angle", "translation"))}
 PRECISION_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -217,6 +226,10 @@ def compile_outputs(outputs: nn.Module) -> Callable:
     return run
 
 
+def _as_tuple(out) -> tuple[torch.Tensor, ...]:
+    return tuple(out) if isinstance(out, (tuple, list)) else (out,)
+
+
 @dataclass
 class AppearanceOutput:
     """Full-resolution appearance outputs for pairs (source -> target).
@@ -256,14 +269,30 @@ class Predictor:
     batch size), PoseNet ~4 s; inductor's on-disk cache makes later runs faster. The default stays
     eager because a run pays that before its first batch: at ~45 vs ~90 f/s the compile pays off
     only after ~3000 frames (the SCARED test trajectories have 410 and 833).
+
+    engine: "torch" (default) | "onnxruntime" | "openvino" | "openvino-int8" | "auto" (see
+    ``recon.engines``): what runs DepthNet and PoseNet on CPU, decided per network and image size
+    at its first call. "openvino" uses OpenVINO's bf16 hint where ``precision`` resolves to bf16;
+    "openvino-int8" is calibrated on ``calibration`` (N, 3, H, W) frames (default: the first batch
+    the network runs on) and cached by the weights' content. "auto" measures PyTorch (this
+    precision and ``compile``) against every installed engine on that first batch, keeps the
+    fastest whose output moves less than ``recon.engines.MAX_ABS_REL`` (depth Abs Rel) from fp32,
+    and caches the choice per CPU model, weights, network and input shape. A missing package or a
+    failing export or engine falls back to PyTorch. Each decision is in ``engine_decisions`` and
+    said in ``notices`` (one line each).
     """
 
     def __init__(self, networks, device: str | torch.device = "auto", precision: Precision = "auto",
-                 batch_size: int = 8, compile: bool | Literal["auto"] = False):
+                 batch_size: int = 8, compile: bool | Literal["auto"] = False, engine: Engine = "torch",
+                 calibration: torch.Tensor | None = None):
         if batch_size < 1:
             raise ReconError(f"--batch-size {batch_size}: must be at least 1")
         if compile not in (True, False, "auto"):
             raise ReconError(f"compile {compile!r}: unknown; use True, False or \"auto\"")
+        if engine not in typing.get_args(Engine):
+            raise ReconError(f"--engine {engine}: unknown; use {', '.join(typing.get_args(Engine))}")
+        if engine not in typing.get_args(Engine):
+            raise ReconError(f"--engine {engine}: unknown; use {', '.join(typing.get_args(Engine))}")
         self.networks = networks.eval()
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision, self.device)
@@ -277,6 +306,12 @@ class Predictor:
         self.compile_error: str | None = None  # set when compilation failed and eager took over
         self.compile_seconds = 0.0  # wall time of the first (compiling) call of each compiled network and shape
         self._compiled_shapes: set = set()
+        self.engine = engine
+        self.calibration = calibration
+        self.engine_decisions: dict[str, E.EngineDecision] = {}  # network -> what runs it
+        self.notices: list[str] = []  # one line per engine decision or fallback
+        self._runners: dict[tuple, E.Runner | None] = {}  # (network, H, W) -> engine runner, None = PyTorch
+        self._digests: dict[str, str] = {}
 
     def _net(self, name: str) -> nn.Module:
         if name not in self._nets:
@@ -292,7 +327,16 @@ class Predictor:
 
     def _run(self, name: str, *inputs: torch.Tensor):
         """The network's inference outputs (see ``_Outputs``) for one batch of inputs (images
-        as given, any device): compiled for full batches when ``compile`` is on, else eager."""
+        as given, any device): through the chosen engine (``engine``), else PyTorch."""
+        if self.engine != "torch" and name in ENGINE_NETWORKS:
+            runner = self._engine_runner(name, inputs)
+            if runner is not None:
+                out = runner(*inputs)
+                return out[0] if name != "pose" else (out[0], out[1])
+        return self._torch_run(name, *inputs)
+
+    def _torch_run(self, name: str, *inputs: torch.Tensor):
+        """PyTorch's inference outputs: compiled for full batches when ``compile`` is on, else eager."""
         if name not in self._eager:
             self._eager[name] = _Outputs(name, self._net(name))
         if self.compile and self.compile_error is None and inputs[0].shape[0] == self.batch_size:
@@ -316,6 +360,107 @@ class Predictor:
                 warnings.warn(f"torch.compile failed ({self.compile_error[:300]}); running the networks eager",
                               RuntimeWarning, stacklevel=3)
         return self._eager[name](*(self._prep(x) for x in inputs))
+
+    # ----------------------------------------------------------------------- other engines
+    def _engine_runner(self, name: str, inputs: tuple[torch.Tensor, ...]) -> E.Runner | None:
+        """The engine runner for network ``name`` at this input size (None: PyTorch), decided at
+        the first call for the size (``engine``); every decision and fallback is noted."""
+        key = (name, *inputs[0].shape[-2:])
+        if key in self._runners:
+            return self._runners[key]
+        runner: E.Runner | None = None
+        shape = [int(s) for s in inputs[0].shape]
+        label = f"{'DepthNet' if name == 'depth' else 'PoseNet'} at {shape[-1]}x{shape[-2]}"
+        if self.device.type != "cpu":
+            decision = E.EngineDecision(name, "torch", self.engine, f"the engines run on CPU; {self.device.type}: PyTorch", shape)
+        elif self.engine == "auto":
+            runner, decision = self._auto(name, inputs, shape)
+        elif not E.available(self.engine):
+            missing = " and ".join(p for p in (E.INT8_NEEDS if self.engine == "openvino-int8" else (self.engine,))
+                                   if not E.available(p) or p == "nncf")
+            decision = E.EngineDecision(name, "torch", self.engine, f"{missing} not installed "
+                                        f"(pip install {missing.replace(' and ', ' ')}); running PyTorch", shape)
+        else:
+            try:
+                runner = self._build(self.engine, name, inputs)
+                decision = E.EngineDecision(name, self.engine, self.engine, "requested", shape)
+            except Exception as e:  # noqa: BLE001 - export / engine failure: PyTorch, loudly
+                decision = E.EngineDecision(name, "torch", self.engine, f"{E._one_line(e)}; running PyTorch", shape)
+        self._runners[key] = runner
+        self.engine_decisions.setdefault(name, decision)
+        self.notices.append(f"engine {self.engine}: {label} runs on {decision.variant} ({decision.reason})")
+        if decision.variant == "torch" and self.engine not in ("auto", "torch"):
+            warnings.warn(f"--engine {self.engine}: {decision.reason}", RuntimeWarning, stacklevel=4)
+        return runner
+
+    def _auto(self, name: str, inputs: tuple[torch.Tensor, ...], shape: list[int]):
+        """(runner or None, decision) for ``engine="auto"``: the cached choice for this CPU, weights,
+        network and shape, else a measurement of every installed variant on ``inputs``."""
+        torch_precision = self.precision + ("+compile" if self.compile else "")
+        key = E.choice_key(E.cpu_model(), self._digest(name), name, shape, torch.get_num_threads(), torch_precision)
+        cached = E.read_choice(key)
+        if cached is not None:
+            if cached.variant == "torch" or not E.available(cached.variant):
+                return None, dataclasses.replace(cached, variant="torch", reason="cached choice")
+            try:
+                return self._build(cached.variant, name, inputs), dataclasses.replace(cached, reason="cached choice")
+            except Exception as e:  # noqa: BLE001
+                return None, E.EngineDecision(name, "torch", "auto", f"cached {cached.variant}: {E._one_line(e)}", shape)
+        candidates: dict[str, E.Runner] = {"torch": lambda *x: self._torch_run(name, *x)}
+        failures: dict[str, str] = {}
+        for variant in E.VARIANTS[1:]:
+            if not E.available(variant):
+                continue
+            try:
+                candidates[variant] = self._build(variant, name, inputs)
+            except Exception as e:  # noqa: BLE001 - this variant cannot run here: not a candidate
+                failures[variant] = E._one_line(e)
+        reference = _as_tuple(_Outputs(name, self.networks_module(name).float())(*(x.to(self.device).float() for x in inputs)))
+        measured = E.measure({v: (lambda *x, r=r: _as_tuple(r(*x))) for v, r in candidates.items()}, inputs, reference, name)
+        for variant, why in failures.items():
+            measured[variant] = E.Measured(variant, failure=why)
+        variant = E.pick(measured)
+        summary = {v: {k: (round(x, 6) if isinstance(x, float) else x) for k, x in dataclasses.asdict(m).items()
+                       if k != "variant"} for v, m in measured.items()}
+        t, best = measured["torch"].seconds, measured[variant]
+        reason = (f"measured: {t / best.seconds:.2f}x PyTorch, output {100 * (best.error or 0):.3f} % from fp32"
+                  if variant != "torch" else "measured: no engine faster within "
+                                                 f"{100 * E.MAX_ABS_REL:.1f} % of fp32")
+        decision = E.EngineDecision(name, variant, "auto", reason, shape, summary)
+        E.write_choice(key, dataclasses.replace(decision, reason="cached choice"))
+        return (candidates[variant] if variant != "torch" else None), decision
+
+    def networks_module(self, name: str) -> nn.Module:
+        """The network ``name`` as given (fp32, eval mode)."""
+        return getattr(self.networks, name).eval()
+
+    def _digest(self, name: str) -> str:
+        if name not in self._digests:
+            self._digests[name] = E.network_digest(self.networks_module(name))
+        return self._digests[name]
+
+    def _build(self, variant: str, name: str, inputs: tuple[torch.Tensor, ...]) -> E.Runner:
+        """A runner of ``variant`` for network ``name`` at the inputs' size: the ONNX export (and
+        int8 model) from the cache (``recon.engines.cache_dir``), made first if missing."""
+        size = (int(inputs[0].shape[-1]), int(inputs[0].shape[-2]))
+        stem = E.model_stem(self._digest(name), name, size)
+        onnx_path = E.cache_dir() / f"{stem}.onnx"
+        if not onnx_path.is_file():
+            module = _Outputs(name, _compile_ready(_fast_copy(self.networks_module(name), torch.float32,
+                                                              torch.device("cpu"))))
+            example = tuple(x[:1].to("cpu", torch.float32) for x in inputs)
+            E.export_onnx(module, example, onnx_path, *_IO_NAMES[name])
+        threads = torch.get_num_threads()
+        if variant == "onnxruntime":
+            return E.onnxruntime_runner(onnx_path, threads)
+        if variant == "openvino":
+            return E.openvino_runner(onnx_path, threads, "bf16" if self.precision == "bf16" else "fp32")
+        int8_path = E.cache_dir() / f"{stem}-int8.xml"
+        if not int8_path.is_file():
+            frames = inputs if self.calibration is None or name != "depth" else (self.calibration,)
+            calib = [tuple(x[i:i + 1].to("cpu", torch.float32) for x in frames) for i in range(frames[0].shape[0])]
+            E.quantize_openvino(onnx_path, calib, int8_path)
+        return E.openvino_runner(int8_path, threads, "fp32")
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(self.device, non_blocking=True)

@@ -26,6 +26,15 @@ from typing import Any, Callable, Iterator, Sequence
 from recon.errors import ReconError
 
 
+CACHE_ENV = "RECON_CACHE"
+
+
+def cache_root() -> Path:
+    """recon's cache folder: ``$RECON_CACHE``, default ``~/.cache/recon`` (adapted weights,
+    exported inference models, engine choices)."""
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "recon")
+
+
 def current_umask() -> int:
     """The process umask (read by setting and restoring it)."""
     mask = os.umask(0)
