@@ -16,8 +16,10 @@ interleaved, round by round, and ``pick`` keeps the fastest whose outputs stay w
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.util
+import io
 import json
 import os
 import platform
@@ -178,7 +180,7 @@ def quantize_openvino(onnx_path: Path, calibration: Sequence[tuple[torch.Tensor,
 
     model = ov.Core().read_model(str(onnx_path))
     samples = [[_numpy(x) for x in inputs] for inputs in calibration]
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):  # NNCF's progress bars
         warnings.simplefilter("ignore")
         nncf.set_log_level(40)  # errors only
         quantized = nncf.quantize(model, nncf.Dataset(samples), subset_size=len(samples),

@@ -273,8 +273,9 @@ class Predictor:
     engine: "torch" (default) | "onnxruntime" | "openvino" | "openvino-int8" | "auto" (see
     ``recon.engines``): what runs DepthNet and PoseNet on CPU, decided per network and image size
     at its first call. "openvino" uses OpenVINO's bf16 hint where ``precision`` resolves to bf16;
-    "openvino-int8" is calibrated on ``calibration`` (N, 3, H, W) frames (default: the first batch
-    the network runs on) and cached by the weights' content. "auto" measures PyTorch (this
+    "openvino-int8" is calibrated on ``calibration`` (N, 3, H, W) frames of the network size (PoseNet
+    on their consecutive pairs; default: the first batch the network runs on) and cached by the
+    weights' content and size (a later Predictor with the same weights reuses that calibration). "auto" measures PyTorch (this
     precision and ``compile``) against every installed engine on that first batch, keeps the
     fastest whose output moves less than ``recon.engines.MAX_ABS_REL`` (depth Abs Rel) from fp32,
     and caches the choice per CPU model, weights, network and input shape. A missing package or a
@@ -457,7 +458,8 @@ class Predictor:
             return E.openvino_runner(onnx_path, threads, "bf16" if self.precision == "bf16" else "fp32")
         int8_path = E.cache_dir() / f"{stem}-int8.xml"
         if not int8_path.is_file():
-            frames = inputs if self.calibration is None or name != "depth" else (self.calibration,)
+            c = self.calibration
+            frames = inputs if c is None else (c,) if name == "depth" else (c[1:], c[:-1])  # pose: consecutive pairs
             calib = [tuple(x[i:i + 1].to("cpu", torch.float32) for x in frames) for i in range(frames[0].shape[0])]
             E.quantize_openvino(onnx_path, calib, int8_path)
         return E.openvino_runner(int8_path, threads, "fp32")
