@@ -598,7 +598,7 @@ def adapt_plan(plan, staged, say=None):
         path = save_adapted(outcome, staged.path(ADAPTED), plan.weights, plan.size)
     weights = dataclasses.replace(plan.weights, networks=outcome.networks, path=path, source="project")
     predictor = Predictor(outcome.networks, device=plan.predictor.device, precision=cfg.precision,
-                          batch_size=cfg.batch_size, compile=cfg.compile)
+                          batch_size=cfg.batch_size, compile=cfg.compile, engine=cfg.engine)
     adapted = dataclasses.replace(plan, weights=weights, predictor=predictor, adaptation=outcome)
     scale, _ = resolve_scale(adapted)  # its notices were said for the plan already
     return dataclasses.replace(adapted, scale=scale)

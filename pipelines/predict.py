@@ -77,6 +77,9 @@ class PredictConfig:
     """auto | cpu | cuda."""
     precision: str = "auto"
     """auto | fp32 | bf16 | fp16 (see recon.inference.resolve_precision)."""
+    engine: str = "torch"
+    """What runs the networks on CPU: torch | auto | onnxruntime | openvino | openvino-int8
+    (``pipelines.engine_option.ENGINE_HELP``)."""
     batch_size: int = 8
     """Frames per forward pass."""
     png: bool = False
@@ -314,7 +317,7 @@ def predict(cfg: PredictConfig) -> dict:
     weights = _load_weights(cfg)
     size = size or check_size(weights.input_size)
     predictor = Predictor(weights.networks, device=resolve_device(cfg.device), precision=cfg.precision,
-                          batch_size=cfg.batch_size)
+                          batch_size=cfg.batch_size, engine=cfg.engine)
     out = Path(cfg.out)
     fov, view, mask = _working_view(cfg, seq, size)
     lock = output_lock(out, "recon predict").acquire()  # one writer per --out
@@ -378,6 +381,7 @@ def _summary(cfg: PredictConfig, weights, seq, predictor, names: list[str], n: i
         "input": seq.summary(),
         "device": str(predictor.device),
         "precision": predictor.precision,
+        "engine": {"requested": cfg.engine, **{k: d.to_dict() for k, d in predictor.engine_decisions.items()}},
         "frames": names,
         "num_frames": n,
         "num_poses": int(arrays["poses"].shape[0]) if n >= 2 else 0,
@@ -398,6 +402,7 @@ def _summary(cfg: PredictConfig, weights, seq, predictor, names: list[str], n: i
     }
     if bad is not None and bad.notice():
         summary["notices"].append(bad.notice() + "; their rows of disp.npy / depth.npy are NaN")
+    summary["notices"] += predictor.notices
     if fov.shape != "none":
         summary["notices"].append(f"field of view (--mask): {fov.describe()}")
     if not view.is_whole_frame:

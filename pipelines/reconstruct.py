@@ -39,7 +39,7 @@ import numpy as np
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
 from pipelines.run_quality import ConsistencySink, run_heldout, run_quality
-from pipelines.run_summary import (PATHS_NOTE, CompileInfo, InputInfo, MeshStats, PerFrameFactors, RunEvaluation,
+from pipelines.run_summary import (PATHS_NOTE, CompileInfo, EngineInfo, InputInfo, MeshStats, PerFrameFactors, RunEvaluation,
                                    RunSummary, ScaleInfo, fov_info, paths_for_file, view_info)
 from pipelines.run_sinks import (DepthSink, EvaluationSink, FusionSink, RecordingSink, Sink, SinkThread, StagedOutput,
                                  Surface, SurfaceSink, TrajectorySink)
@@ -131,6 +131,8 @@ def reconstruct(cfg: RunConfig) -> RunSummary:
             summary = _run_stages(plan, staged, timer, t_start)
             if plan.seq.bad_frames is not None and plan.seq.bad_frames.notice():
                 say("NOTICE: " + plan.seq.bad_frames.notice())
+            for n in engine_notices(plan.predictor):
+                say("NOTICE: " + n)
             published = staged.publish()
             if staged.claim.notice():
                 say("NOTICE: " + staged.claim.notice())
@@ -289,6 +291,7 @@ def _summary(plan: RunPlan, folder: Path, fusion: FusionSink, depth_sink: DepthS
     scale = ScaleInfo(plan.scale.mode, plan.scale.units.name, plan.scale.factor, dict(plan.scale.details), per_frame)
     bad = plan.seq.bad_frames  # --on-bad-frame: the frames left out (recon.data.badframes; InputInfo lists them)
     notices = list(plan.notices) + ([bad.notice()] if bad is not None and bad.notice() else [])
+    notices += engine_notices(plan.predictor)
     return RunSummary(
         sequence=paths_for_file({"sequence": plan.cfg.sequence}, folder)["sequence"], name=plan.name, frames=plan.frames,
         keyframes=len(fusion.keyframes), depth_maps=len(depth_sink.frames), size=list(plan.size), K=plan.K.tolist(),
@@ -300,6 +303,7 @@ def _summary(plan: RunPlan, folder: Path, fusion: FusionSink, depth_sink: DepthS
         frames_per_s=round(plan.frames / elapsed, 3), evaluation=metrics,
         provenance=_provenance(plan, folder), settings=plan.cfg, folder=folder, notices=notices, mesh=surface.mesh,
         compile=_compile_info(plan.predictor),
+        engine=EngineInfo.of(plan.predictor),
         fov=fov_info(plan.cfg.mask, plan.fov, plan.mask) if plan.fov is not None else None,
         view=view_info(plan.view, plan.fov, plan.K) if plan.view is not None else None)
 
@@ -318,6 +322,11 @@ def _provenance(plan: RunPlan, folder: Path) -> Provenance:
                                   adapted_from=ad.provenance.get("source_weights"),
                                   adapted_from_sha256=ad.provenance.get("source_sha256"))
     return out
+
+
+def engine_notices(predictor) -> list[str]:
+    """The engine decisions of the run's networks, one line each (``Predictor.notices``)."""
+    return list(predictor.notices) if predictor is not None else []
 
 
 def _compile_info(predictor) -> CompileInfo | None:

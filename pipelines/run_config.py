@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 from pipelines.adapt_config import AdaptConfig
+from pipelines.engine_option import EngineName, engine_option
 from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mask_option
 from recon.cliargs import option
 from recon.config import parse_size
@@ -148,6 +149,7 @@ class RunConfig:
     device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks and the TSDF")
     precision: Literal["auto", "fp32", "bf16", "fp16"] = option("auto", "network inference precision "
                                                                         "(auto: bf16 where fast)")
+    engine: EngineName = engine_option()
     depth_source: Literal["net", "gt"] = option("net", "depth from DepthNet, or the sequence's GT (a check of the pipeline)")
     pose_source: Literal["net", "gt"] = option("net", "poses from PoseNet, or the sequence's GT (a check of the pipeline)")
     undistort: bool = option(True, "undistort frames when distortion coefficients are known")

@@ -312,7 +312,7 @@ def make_plan(cfg: RunConfig) -> RunPlan:
         device = resolve_device(cfg.device)  # "cuda" without a GPU -> a one-line error
         weights = load_weights(weights_path, device=device)
         predictor = Predictor(weights.networks, device=device, precision=cfg.precision, batch_size=cfg.batch_size,
-                              compile=cfg.compile)
+                              compile=cfg.compile, engine=cfg.engine)
     if cfg.size is not None:
         size = (int(cfg.size[0]), int(cfg.size[1]))
     elif weights is not None:

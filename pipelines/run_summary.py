@@ -22,6 +22,7 @@ from recon.config import to_dict
 from recon.data.badframes import BadFrameReport
 from recon.data.rig import StereoInfo
 from recon.data.types import Intrinsics
+from recon.engines import EngineDecision
 from recon.evaluation import DepthEvalResult, PoseEvalResult, SurfaceEvalResult
 from recon.fusion import Mesh
 from recon.metrics import metric_units
@@ -196,6 +197,31 @@ class CompileInfo:
         return dataclasses.asdict(self)
 
 
+@dataclass(frozen=True)
+class EngineInfo:
+    """``--engine``: what was asked for and what runs each network (``recon.engines.EngineDecision``:
+    the variant, why, and with ``auto`` what was measured); a network that never ran is absent."""
+
+    requested: str
+    depth: EngineDecision | None = None
+    pose: EngineDecision | None = None
+
+    @classmethod
+    def of(cls, predictor) -> EngineInfo | None:
+        if predictor is None:
+            return None
+        decisions = predictor.engine_decisions
+        return cls(predictor.engine, decisions.get("depth"), decisions.get("pose"))
+
+    def to_dict(self) -> dict:
+        d = {"requested": self.requested}
+        for name in ("depth", "pose"):
+            decision = getattr(self, name)
+            if decision is not None:
+                d[name] = decision.to_dict()
+        return d
+
+
 @dataclass
 class RunSummary:
     """What a run did and produced (``summary.json`` is ``to_dict()``; ``mesh`` stays in memory)."""
@@ -225,6 +251,7 @@ class RunSummary:
     notices: list[str] = field(default_factory=list)
     tracking: TrackingSummary = NO_TRACKING
     compile: CompileInfo | None = None
+    engine: EngineInfo | None = None
     fov: FovInfo | None = None
     view: ViewInfo | None = None
     outputs: dict[str, str] = field(default_factory=dict)  # output name -> path
@@ -246,6 +273,7 @@ class RunSummary:
                  "evaluation": self.evaluation.to_dict(), "provenance": self.provenance.to_dict(),
                  "settings": self.settings_dict(), "tracking": self.tracking.to_dict(),
                  "compile": self.compile.to_dict() if self.compile is not None else {},
+                 "engine": self.engine.to_dict() if self.engine is not None else {},
                  "fov": self.fov.to_dict() if self.fov is not None else {},
                  "view": self.view.to_dict() if self.view is not None else {},
                  "quality": self.quality.to_dict() if self.quality is not None else None,

@@ -7,7 +7,8 @@ packages: ``available(name)`` says whether one can be used, and every caller fal
 
 Variants (``VARIANTS``): ``onnxruntime`` (fp32), ``openvino`` (fp32, or bf16 where the PyTorch
 path runs bf16: OpenVINO's own inference-precision hint) and ``openvino-int8`` (post-training
-quantisation with NNCF, calibrated on frames the caller gives). ``measure`` times candidates
+quantisation with NNCF, calibrated on frames the caller gives; never picked by ``auto``:
+``AUTO_VARIANTS``). ``measure`` times candidates
 interleaved, round by round, and ``pick`` keeps the fastest whose outputs stay within
 ``MAX_ABS_REL`` of fp32 (``output_error``). Exports, quantised models and choices are cached in
 ``cache_dir()`` under keys of the weights' content (``network_digest``), the input size and
@@ -40,6 +41,11 @@ from recon.io import atomic_path, cache_root, write_json_atomic
 EngineChoice = Literal["auto", "torch", "onnxruntime", "openvino"]
 ENGINES: tuple[str, ...] = ("auto", "torch", "onnxruntime", "openvino")
 VARIANTS: tuple[str, ...] = ("torch", "onnxruntime", "openvino", "openvino-int8")
+# what ``auto`` measures besides PyTorch: not int8, whose error on held-out frames exceeded the
+# tolerance (benchmarks/inference.py --engines, demo model: depth Abs Rel 0.8 % calibrated on real
+# frames, 13.6 % on real frames when calibrated on synthetic ones; pose vectors 3-21 %), and which a
+# gate measured on its own calibration frames would not see
+AUTO_VARIANTS: tuple[str, ...] = ("onnxruntime", "openvino")
 PACKAGES = {"onnxruntime": "onnxruntime", "openvino": "openvino", "openvino-int8": "openvino"}
 INT8_NEEDS = ("openvino", "nncf")  # packages of the int8 variant
 MAX_ABS_REL = 0.005  # an engine may move depth (or pose vectors) by at most 0.5 % from fp32
@@ -52,12 +58,17 @@ def cache_dir() -> Path:
     return cache_root() / "engines"
 
 
+def missing_packages(variant: str) -> list[str]:
+    """The packages ``variant`` needs that are not installed here (``torch``: none)."""
+    if variant == "torch":
+        return []
+    needs = INT8_NEEDS if variant == "openvino-int8" else (PACKAGES[variant],)
+    return [p for p in needs if importlib.util.find_spec(p) is None]
+
+
 def available(variant: str) -> bool:
     """True when the packages of ``variant`` import here (``torch`` always)."""
-    if variant == "torch":
-        return True
-    needs = INT8_NEEDS if variant == "openvino-int8" else (PACKAGES[variant],)
-    return all(importlib.util.find_spec(p) is not None for p in needs)
+    return not missing_packages(variant)
 
 
 def cpu_model() -> str:
@@ -271,8 +282,8 @@ class EngineDecision:
     variant: str
     requested: str
     reason: str
-    shape: list[int] = field(default_factory=list)
-    measured: dict[str, dict] = field(default_factory=dict)
+    shape: list[int] = field(default_factory=list)  # (B, C, H, W) of the first call
+    measured: list[Measured] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -283,7 +294,8 @@ def read_choice(key: str) -> EngineDecision | None:
     path = cache_dir() / f"choice-{key}.json"
     try:
         d = json.loads(path.read_text())
-        return EngineDecision(**{k: d[k] for k in ("network", "variant", "requested", "reason", "shape", "measured")})
+        measured = [Measured(**m) for m in d["measured"]]
+        return EngineDecision(d["network"], d["variant"], d["requested"], d["reason"], list(d["shape"]), measured)
     except (OSError, ValueError, KeyError, TypeError):
         return None
 

@@ -226,6 +226,10 @@ def compile_outputs(outputs: nn.Module) -> Callable:
     return run
 
 
+def _round(x: float | None, digits: int = 6) -> float | None:
+    return None if x is None else round(x, digits)
+
+
 def _as_tuple(out) -> tuple[torch.Tensor, ...]:
     return tuple(out) if isinstance(out, (tuple, list)) else (out,)
 
@@ -275,8 +279,9 @@ class Predictor:
     at its first call. "openvino" uses OpenVINO's bf16 hint where ``precision`` resolves to bf16;
     "openvino-int8" is calibrated on ``calibration`` (N, 3, H, W) frames of the network size (PoseNet
     on their consecutive pairs; default: the first batch the network runs on) and cached by the
-    weights' content and size (a later Predictor with the same weights reuses that calibration). "auto" measures PyTorch (this
-    precision and ``compile``) against every installed engine on that first batch, keeps the
+    weights' content and size (a later Predictor with the same weights reuses that calibration).
+    "auto" measures PyTorch (this precision and ``compile``) against ONNX Runtime and OpenVINO
+    where installed (``recon.engines.AUTO_VARIANTS``: not int8) on that first batch, keeps the
     fastest whose output moves less than ``recon.engines.MAX_ABS_REL`` (depth Abs Rel) from fp32,
     and caches the choice per CPU model, weights, network and input shape. A missing package or a
     failing export or engine falls back to PyTorch. Each decision is in ``engine_decisions`` and
@@ -376,11 +381,10 @@ class Predictor:
             decision = E.EngineDecision(name, "torch", self.engine, f"the engines run on CPU; {self.device.type}: PyTorch", shape)
         elif self.engine == "auto":
             runner, decision = self._auto(name, inputs, shape)
-        elif not E.available(self.engine):
-            missing = " and ".join(p for p in (E.INT8_NEEDS if self.engine == "openvino-int8" else (self.engine,))
-                                   if not E.available(p) or p == "nncf")
-            decision = E.EngineDecision(name, "torch", self.engine, f"{missing} not installed "
-                                        f"(pip install {missing.replace(' and ', ' ')}); running PyTorch", shape)
+        elif E.missing_packages(self.engine):
+            missing = E.missing_packages(self.engine)
+            decision = E.EngineDecision(name, "torch", self.engine, f"{' and '.join(missing)} not installed "
+                                        f"(pip install {' '.join(missing)}); running PyTorch", shape)
         else:
             try:
                 runner = self._build(self.engine, name, inputs)
@@ -390,8 +394,6 @@ class Predictor:
         self._runners[key] = runner
         self.engine_decisions.setdefault(name, decision)
         self.notices.append(f"engine {self.engine}: {label} runs on {decision.variant} ({decision.reason})")
-        if decision.variant == "torch" and self.engine not in ("auto", "torch"):
-            warnings.warn(f"--engine {self.engine}: {decision.reason}", RuntimeWarning, stacklevel=4)
         return runner
 
     def _auto(self, name: str, inputs: tuple[torch.Tensor, ...], shape: list[int]):
@@ -409,7 +411,7 @@ class Predictor:
                 return None, E.EngineDecision(name, "torch", "auto", f"cached {cached.variant}: {E._one_line(e)}", shape)
         candidates: dict[str, E.Runner] = {"torch": lambda *x: self._torch_run(name, *x)}
         failures: dict[str, str] = {}
-        for variant in E.VARIANTS[1:]:
+        for variant in E.AUTO_VARIANTS:
             if not E.available(variant):
                 continue
             try:
@@ -421,8 +423,7 @@ class Predictor:
         for variant, why in failures.items():
             measured[variant] = E.Measured(variant, failure=why)
         variant = E.pick(measured)
-        summary = {v: {k: (round(x, 6) if isinstance(x, float) else x) for k, x in dataclasses.asdict(m).items()
-                       if k != "variant"} for v, m in measured.items()}
+        summary = [dataclasses.replace(m, seconds=_round(m.seconds), error=_round(m.error)) for m in measured.values()]
         t, best = measured["torch"].seconds, measured[variant]
         reason = (f"measured: {t / best.seconds:.2f}x PyTorch, output {100 * (best.error or 0):.3f} % from fp32"
                   if variant != "torch" else "measured: no engine faster within "

@@ -228,6 +228,7 @@ def _cases(env) -> list[tuple[str, list[str], list[str]]]:
         ("unknown_flag", ["run", "--frobnicate"], ["--frobnicate", "recon run --help"]),
         ("missing_required", ["predict", "--weights", ck], ["--input", "recon predict --help"]),
         ("bad_choice", ["run", "--device", "tpu"], ["tpu", "recon run --help"]),
+        ("bad_engine", ["run", "--engine", "tensorrt"], ["tensorrt", "recon run --help"]),
     ]
 
 

@@ -22,6 +22,7 @@ DESCRIPTION = (
 
 
 def add_arguments(parser) -> None:
+    from pipelines.engine_option import ENGINE_HELP, ENGINE_NAMES
     from pipelines.view_options import FIT_HELP, MASK_HELP
     from recon.cliargs import add_config_arguments
     from recon.commands.info import add_bad_frame_arguments, add_input_arguments
@@ -45,6 +46,7 @@ def add_arguments(parser) -> None:
                         help="auto = bf16 on CPUs with AVX512-BF16/AMX and on CUDA (fp16 on older GPUs), else "
                              "fp32; fp32 = exact reference arithmetic")
     parser.add_argument("--batch-size", type=int, default=8, help="frames per forward pass")
+    parser.add_argument("--engine", default="torch", choices=ENGINE_NAMES, help=ENGINE_HELP.replace("%", "%%"))
     parser.add_argument("--png", action="store_true", help="also write colour-mapped disparity PNGs to OUT/png/")
     parser.add_argument("--pose-scale", type=float, default=None,
                         help="PoseNet output scale: 0.001 for AF-SfMLearner weights (used for reference folders "
@@ -68,7 +70,7 @@ def run(args) -> int:
     cfg = PredictConfig(
         weights=args.weights, input=args.input, out=args.out,
         size=parse_network_size(args.size) if args.size else None,
-        device=args.device, precision=args.precision, batch_size=args.batch_size,
+        device=args.device, precision=args.precision, batch_size=args.batch_size, engine=args.engine,
         png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
         data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,
         overwrite=config_from_args(OutputOptions, args).overwrite,
