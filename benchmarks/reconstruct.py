@@ -13,6 +13,8 @@ Each (mode, length) runs in its own subprocess so its peak RSS (``VmHWM`` from
 * ``oracle``: GT depth and poses (no networks): the cost of reading, fusion, writing and
   recording alone, and the memory of the streaming pipeline itself.
 
+``--engine torch auto auto`` compares inference engines end to end (``RunConfig.engine``).
+
 Baseline measured in the same run: DepthNet + PoseNet alone, fp32, one frame at a time (the
 reference implementation's way). Writes JSON to ``benchmarks/results/reconstruct.json``.
 The synthetic sequence (320x256) is generated once under the data root and reused.
@@ -43,11 +45,12 @@ hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith(
 rrd = os.path.join(cfg.out, "recording.rrd")
 rrd_mb = os.path.getsize(rrd) / 1e6 if os.path.exists(rrd) else None
 compiled = s.to_dict()["compile"]  # {} without --compile
+engine = s.to_dict()["engine"]
 after_setup = s.frames / max(s.total_s - s.timings_s["setup"] - compiled.get("seconds", 0.0), 1e-9)
 print("RESULT " + json.dumps({"frames": s.frames, "keyframes": s.keyframes, "total_s": s.total_s,
                              "frames_per_s": s.frames_per_s, "frames_per_s_after_setup": after_setup,
                              "timings_s": s.timings_s, "compile": compiled, "peak_rss_mib": hwm / 1024.0,
-                             "recording_mb": rrd_mb,
+                             "recording_mb": rrd_mb, "engine": engine,
                              "recording_mb_per_keyframe": rrd_mb / s.keyframes if rrd_mb else None}))
 """
 
@@ -99,6 +102,9 @@ def main() -> int:
                     help="RunConfig.sink_queue values to run ('default', or frames; 0 = sinks in turn)")
     ap.add_argument("--with-flow-nets", action="store_true",
                     help="include AFNet/OFNet, so keyframes also log appearance/optical flow to the recording")
+    ap.add_argument("--engine", nargs="+", default=["torch"],
+                    help="RunConfig.engine values, run in this order (auto: the first run measures, later runs read "
+                         "the choice from a fresh $RECON_CACHE shared by this benchmark's runs)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "reconstruct.json"))
     args = ap.parse_args()
 
@@ -127,11 +133,13 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = save_checkpoint(Path(tmp) / "random.ckpt",
                                Networks(NetConfig(use_af=args.with_flow_nets, use_of=args.with_flow_nets)), {"data": {"width": size[0], "height": size[1]}})
-        runs = [(m, n, a, c, i, q) for m in args.modes for a in args.read_ahead for n in args.lengths
+        os.environ["RECON_CACHE"] = str(Path(tmp) / "cache")  # engine choices and exports: fresh, then shared
+        runs = [(m, n, a, c, i, q, e) for m in args.modes for a in args.read_ahead for n in args.lengths
                 for c in (["off"] if m == "oracle" else args.compile)
-                for i in (["default"] if m == "oracle" else args.track_init) for q in args.sink_queue]
-        for mode, n, ahead, comp, init, sinkq in runs:
-            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}-{comp}-{init}-{sinkq}"),
+                for i in (["default"] if m == "oracle" else args.track_init) for q in args.sink_queue
+                for e in (["torch"] if m == "oracle" else args.engine)]
+        for k, (mode, n, ahead, comp, init, sinkq, engine) in enumerate(runs):
+            cfg = {"sequence": str(seq_dir), "out": str(Path(tmp) / f"{mode}-{n}-{ahead}-{comp}-{init}-{sinkq}-{engine}-{k}"),
                    "max_frames": n, "progress": False, "verbose": False, "evaluation": {"enabled": False},
                    "batch_size": args.batch_size, "read_ahead": ahead}
             tracking = {"method": args.tracking} if args.tracking else {}
@@ -143,6 +151,8 @@ def main() -> int:
                 cfg["sink_queue"] = int(sinkq)
             if mode != "oracle":
                 cfg["compile"] = comp == "on"
+                if engine != "torch":
+                    cfg["engine"] = engine
             if mode == "oracle":
                 cfg.update(depth_source="gt", pose_source="gt", fusion={"stride": args.stride})
             else:
@@ -163,14 +173,15 @@ def main() -> int:
                      process_wall_s=round(wall, 2))
             results["runs"].append(r)
             print(f"{mode:9s} {n:5d} frames, read-ahead {ahead}, compile {comp}, track-init {init}, sink-queue "
-                  f"{sinkq}: {r['frames_per_s']:.2f} frames/s "
+                  f"{sinkq}, engine {engine}: {r['frames_per_s']:.2f} frames/s "
                   f"({r['frames_per_s_after_setup']:.2f} after setup and compiling), peak RSS {r['peak_rss_mib']:.0f} MiB, "
                   f"recording {r['recording_mb']:.1f} MB ({1e3 * r['recording_mb_per_keyframe']:.0f} kB per "
                   f"keyframe), stages {r['timings_s']}", flush=True)
     for mode in args.modes:
         rs = {r["frames"]: r for r in results["runs"] if r["mode"] == mode
               and r["settings"]["read_ahead"] == args.read_ahead[0] and not r["settings"].get("compile")
-              and "sink_queue" not in r["settings"] and "init" not in r["settings"].get("tracking", {})}
+              and "sink_queue" not in r["settings"] and "init" not in r["settings"].get("tracking", {})
+              and "engine" not in r["settings"]}
         if len(rs) >= 2:
             lo, hi = rs[min(rs)], rs[max(rs)]
             results.setdefault("memory_growth", {})[mode] = {

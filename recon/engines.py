@@ -147,6 +147,8 @@ def onnxruntime_runner(path: Path, threads: int) -> Runner:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = int(threads), 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # idle threads would take the
+    # cores from the rest of a run (tracking, fusion run between the network calls)
     session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]
 

@@ -418,7 +418,7 @@ class Predictor:
                 candidates[variant] = self._build(variant, name, inputs)
             except Exception as e:  # noqa: BLE001 - this variant cannot run here: not a candidate
                 failures[variant] = E._one_line(e)
-        reference = _as_tuple(_Outputs(name, self.networks_module(name).float())(*(x.to(self.device).float() for x in inputs)))
+        reference = _as_tuple(_Outputs(name, self._module(name).float())(*(x.to(self.device).float() for x in inputs)))
         measured = E.measure({v: (lambda *x, r=r: _as_tuple(r(*x))) for v, r in candidates.items()}, inputs, reference, name)
         for variant, why in failures.items():
             measured[variant] = E.Measured(variant, failure=why)
@@ -432,13 +432,13 @@ class Predictor:
         E.write_choice(key, dataclasses.replace(decision, reason="cached choice"))
         return (candidates[variant] if variant != "torch" else None), decision
 
-    def networks_module(self, name: str) -> nn.Module:
+    def _module(self, name: str) -> nn.Module:
         """The network ``name`` as given (fp32, eval mode)."""
         return getattr(self.networks, name).eval()
 
     def _digest(self, name: str) -> str:
         if name not in self._digests:
-            self._digests[name] = E.network_digest(self.networks_module(name))
+            self._digests[name] = E.network_digest(self._module(name))
         return self._digests[name]
 
     def _build(self, variant: str, name: str, inputs: tuple[torch.Tensor, ...]) -> E.Runner:
@@ -448,7 +448,7 @@ class Predictor:
         stem = E.model_stem(self._digest(name), name, size)
         onnx_path = E.cache_dir() / f"{stem}.onnx"
         if not onnx_path.is_file():
-            module = _Outputs(name, _compile_ready(_fast_copy(self.networks_module(name), torch.float32,
+            module = _Outputs(name, _compile_ready(_fast_copy(self._module(name), torch.float32,
                                                               torch.device("cpu"))))
             example = tuple(x[:1].to("cpu", torch.float32) for x in inputs)
             E.export_onnx(module, example, onnx_path, *_IO_NAMES[name])
