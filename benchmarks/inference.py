@@ -323,7 +323,7 @@ def engines_main(args) -> int:
     report = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine_at_start": start_machine, "machine": machine(), "cpu_model": E.cpu_model(),
-        "engines": {p: E._version(p) for p in ("onnxruntime", "openvino", "nncf")}, "missing": missing,
+        "engines": {p: E._version(p) for p in ("onnx", "onnxruntime", "openvino", "nncf")}, "missing": missing,
         "repeats": args.repeats, "calibration_frames": CALIBRATION_FRAMES,
         "held_out": "synthetic: recon synth seed 1 (calibration: seed 0), 16 frames; real: sinus_dev frames 17-35 "
                     "(calibration: frames 1-16), centre-cropped and resized",

@@ -46,8 +46,9 @@ VARIANTS: tuple[str, ...] = ("torch", "onnxruntime", "openvino", "openvino-int8"
 # frames, 13.6 % on real frames when calibrated on synthetic ones; pose vectors 3-21 %), and which a
 # gate measured on its own calibration frames would not see
 AUTO_VARIANTS: tuple[str, ...] = ("onnxruntime", "openvino")
-PACKAGES = {"onnxruntime": "onnxruntime", "openvino": "openvino", "openvino-int8": "openvino"}
-INT8_NEEDS = ("openvino", "nncf")  # packages of the int8 variant
+# the packages each variant needs (onnx: torch.onnx.export writes through it)
+PACKAGES = {"torch": (), "onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "onnx"),
+            "openvino-int8": ("openvino", "nncf", "onnx")}
 MAX_ABS_REL = 0.005  # an engine may move depth (or pose vectors) by at most 0.5 % from fp32
 EXPORT_VERSION = 1  # bump when the exported graph changes: old cache entries are then not read
 Runner = Callable[..., tuple[torch.Tensor, ...]]
@@ -60,10 +61,7 @@ def cache_dir() -> Path:
 
 def missing_packages(variant: str) -> list[str]:
     """The packages ``variant`` needs that are not installed here (``torch``: none)."""
-    if variant == "torch":
-        return []
-    needs = INT8_NEEDS if variant == "openvino-int8" else (PACKAGES[variant],)
-    return [p for p in needs if importlib.util.find_spec(p) is None]
+    return [p for p in PACKAGES[variant] if importlib.util.find_spec(p) is None]
 
 
 def available(variant: str) -> bool:
@@ -109,7 +107,7 @@ def choice_key(cpu: str, digest: str, name: str, shape: Sequence[int], threads: 
     """The cache key of an ``auto`` choice: SHA-256 of the CPU model and flags, the weights' digest,
     the network, the input shape (B, C, H, W), the thread count, PyTorch's precision and the
     engines' package versions (a new version is measured anew)."""
-    versions = {p: _version(p) for p in ("onnxruntime", "openvino", "nncf")}
+    versions = {p: _version(p) for p in ("onnx", "onnxruntime", "openvino", "nncf")}
     text = json.dumps({"cpu": cpu, "digest": digest, "name": name, "shape": [int(s) for s in shape],
                        "threads": int(threads), "torch_precision": torch_precision, "torch": torch.__version__,
                        "versions": versions, "export": EXPORT_VERSION}, sort_keys=True)

@@ -58,7 +58,7 @@ TOLERANCE = {"onnxruntime": 1e-4, "openvino": 1e-4, "openvino-int8": 0.03}  # de
 
 @pytest.mark.parametrize("variant", ["onnxruntime", "openvino", "openvino-int8"])
 def test_engine_matches_fp32_within_its_tolerance(nets, variant):
-    for package in (E.INT8_NEEDS if variant == "openvino-int8" else (variant,)):
+    for package in E.PACKAGES[variant]:
         pytest.importorskip(package)
     x, y = _frames(5, 1), _frames(5, 2)
     ref = Predictor(nets, "cpu", "fp32", batch_size=3)
@@ -215,7 +215,8 @@ def test_network_digest_is_the_weights_content():
 
 
 def test_exports_are_cached_by_the_weights(nets, cache):
-    pytest.importorskip("onnxruntime")
+    for package in E.PACKAGES["onnxruntime"]:
+        pytest.importorskip(package)
     x = _frames(2, 1)
     Predictor(nets, "cpu", "fp32", engine="onnxruntime").disparity(x)
     files = sorted(p.name for p in (cache / "engines").glob("*.onnx"))
@@ -260,7 +261,8 @@ def test_run_records_and_says_the_engine(data_root, tmp_path, capsys, monkeypatc
 
 
 def test_predict_engine_flag(data_root, tmp_path, capsys):
-    pytest.importorskip("openvino")
+    for package in E.PACKAGES["openvino"]:
+        pytest.importorskip(package)
     out = tmp_path / "pred"
     ckpt = _checkpoint(tmp_path / "w.ckpt")
     code = main(["predict", "--weights", str(ckpt), "--input", "synthetic/tiny", "--data-root", str(data_root),
