@@ -399,6 +399,9 @@ class Predictor:
     def _auto(self, name: str, inputs: tuple[torch.Tensor, ...], shape: list[int]):
         """(runner or None, decision) for ``engine="auto"``: the cached choice for this CPU, weights,
         network and shape, else a measurement of every installed variant on ``inputs``."""
+        if not any(E.available(v) for v in E.AUTO_VARIANTS):
+            return None, E.EngineDecision(name, "torch", "auto", "no other engine installed (pip install "
+                                          "'recon[engines]'); PyTorch", shape)
         torch_precision = self.precision + ("+compile" if self.compile else "")
         key = E.choice_key(E.cpu_model(), self._digest(name), name, shape, torch.get_num_threads(), torch_precision)
         cached = E.read_choice(key)

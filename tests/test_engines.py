@@ -109,7 +109,16 @@ def test_failing_export_falls_back_to_pytorch(nets, monkeypatch, engine):
     torch.testing.assert_close(d, Predictor(nets, "cpu", "fp32").disparity(x), rtol=0, atol=0)
 
 
-def test_engines_run_on_cpu_only(nets):
+def test_auto_without_engines_is_pytorch_unmeasured(nets, monkeypatch, cache):
+    monkeypatch.setattr(E, "missing_packages", lambda v: [] if v == "torch" else ["openvino"])
+    monkeypatch.setattr(E, "measure", lambda *a, **k: pytest.fail("nothing to measure"))
+    p = Predictor(nets, "cpu", "fp32", engine="auto")
+    p.disparity(_frames(2, 1))
+    assert p.engine_decisions["depth"].variant == "torch" and "no other engine installed" in p.notices[0]
+    assert not cache.exists() or not list(cache.rglob("*"))  # nothing exported or cached
+
+
+def test_torch_engine_decides_nothing(nets):
     p = Predictor(nets, "cpu", "fp32", engine="torch")
     p.disparity(_frames(1, 1))
     assert p.engine_decisions == {} and p.notices == []  # torch: nothing decided, nothing said
