@@ -38,8 +38,6 @@ from torch import nn
 from recon import geometry
 from recon.io import atomic_path, cache_root, write_json_atomic
 
-EngineChoice = Literal["auto", "torch", "onnxruntime", "openvino"]
-ENGINES: tuple[str, ...] = ("auto", "torch", "onnxruntime", "openvino")
 VARIANTS: tuple[str, ...] = ("torch", "onnxruntime", "openvino", "openvino-int8")
 # what ``auto`` measures besides PyTorch: not int8, whose error on held-out frames exceeded the
 # tolerance (benchmarks/inference.py --engines, demo model: depth Abs Rel 0.8 % calibrated on real

@@ -295,6 +295,15 @@ def test_bad_engine_exits_2(command, capsys):
     assert code == 2 and "tensorrt" in capsys.readouterr().err
 
 
+def test_the_cli_choices_are_the_predictors():
+    import typing
+
+    from pipelines.engine_option import ENGINE_NAMES
+    from recon.inference import Engine
+
+    assert set(ENGINE_NAMES) == set(typing.get_args(Engine)) and ENGINE_NAMES[0] == "torch"
+
+
 def test_bad_engine_in_python_is_a_recon_error(nets):
     from recon.errors import ReconError
 
