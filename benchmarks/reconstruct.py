@@ -112,6 +112,7 @@ def main() -> int:
     from recon.checkpoints import save_checkpoint
     from recon.data import resolve_data_root
     from recon.io import write_json_atomic
+    from recon.provenance import display_path
     from recon.synth import SynthConfig, generate
 
     size = (320, 256)
@@ -127,7 +128,7 @@ def main() -> int:
         generate(SynthConfig(frames=n_max, width=size[0], height=size[1], seed=0), seq_dir, progress=True)
 
     results = {"command": " ".join([Path(sys.executable).name, *sys.argv]), "machine": _machine(),
-               "sequence": str(seq_dir), "size": list(size), "runs": []}
+               "sequence": display_path(seq_dir), "size": list(size), "runs": []}
     results["baseline"] = _baseline(size)
     print(f"baseline: {results['baseline']['frames_per_s']:.2f} frames/s", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
