@@ -58,6 +58,8 @@ from recon.lock import MARKER, claim_output, output_lock
 from recon.progress import progress_bar
 from recon.provenance import display_path, provenance
 from recon.validate import output_folder
+from recon.data import open_sequence
+from recon import validate as V
 
 OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timestamps.npy", "png",
                 "mask.png")  # + predict.json
@@ -133,8 +135,6 @@ def colorize_disparity(disp: np.ndarray) -> np.ndarray:
 
 def open_input(cfg: PredictConfig):
     """The sequence ``cfg.input`` names, opened without requiring intrinsics."""
-    from recon.data import open_sequence
-
     return open_sequence(cfg.input, cfg.data_root, intrinsics=cfg.intrinsics, undistort=cfg.undistort,
                          require_intrinsics=False)
 
@@ -306,7 +306,6 @@ def _working_view(cfg: PredictConfig, seq, size: tuple[int, int]):
 def predict(cfg: PredictConfig) -> dict:
     """Run DepthNet (every frame) and PoseNet (consecutive pairs) and write the outputs; returns
     the summary also written to ``predict.json``."""
-    from recon import validate as V
 
     V.at_least("--batch-size", cfg.batch_size, 1)
     V.positive("--pose-scale", cfg.pose_scale)

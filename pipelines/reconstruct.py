@@ -52,13 +52,15 @@ from recon.io import write_json_atomic, writing
 from recon.progress import progress_bar
 from recon.provenance import Provenance
 from recon.quality import Quality
+from recon.data import resolve_data_root
+from recon.synth import SynthConfig, generate, sequence_is_current
+from recon.tracking import ModelTracker, track_frames
 
 __all__ = ["RunConfig", "RunSummary", "reconstruct", "ensure_demo_sequence", "DEMO_SEQUENCE", "DEMO_WEIGHTS"]
 
 
 class StageTimer:
     """Wall time per named stage (``start`` / ``lap``)."""
-
     # With the sinks on their own thread (``RunPlan.sink_queue``), fusion / writing / recording /
     # evaluation are that thread's time, overlapping the others; ``sink_wait`` is the time the
     # stream waited for it (a full queue, and the end of the run).
@@ -82,8 +84,6 @@ def ensure_demo_sequence(data_root: str | None = None, verbose: bool = True, pro
     """The demo's synthetic sequence folder, generated first if missing or made by another
     version of the generator (the demo model is trained on the current one); ``progress``: the
     generator's bar (``recon run --no-progress`` hides it)."""
-    from recon.data import resolve_data_root
-    from recon.synth import SynthConfig, generate, sequence_is_current
 
     folder = resolve_data_root(data_root) / "synthetic" / "demo"
     if not sequence_is_current(folder):
@@ -155,7 +155,6 @@ def _say(cfg: RunConfig, msg: str) -> None:
 @dataclass
 class _Sinks:
     """The sinks of one run (``pipelines.run_sinks``); evaluation / recording may be off (None)."""
-
     depth: DepthSink
     trajectory: TrajectorySink
     fusion: FusionSink
@@ -183,7 +182,6 @@ def _open_sinks(plan: RunPlan, staged) -> _Sinks:
 
 def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> RunSummary:
     """Stream the estimates through the sinks, then write the outputs into ``staged``."""
-
     sinks = _open_sinks(plan, staged)
     factor_log: list[float] = []
     try:
@@ -207,7 +205,6 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
 
 def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Quality:
     """The run's GT-free quality (``pipelines.run_quality``), also logged to the recording."""
-
     t = timer.start()
     quality = run_quality(plan, sinks.consistency.result(), run_heldout(plan),
                           tracker.summary() if tracker is not None else None)
@@ -254,7 +251,6 @@ def _consume(plan: RunPlan, stream, tracker, sinks: list[Sink], timer: StageTime
 
 def _finish(plan: RunPlan, staged, sinks: _Sinks, timer: StageTimer) -> Surface:
     """Extract the surface, and let every sink finish with it (the files go into ``staged``)."""
-
     t = timer.start()
     surface = sinks.fusion.surface()
     t = timer.lap("fusion", t)
@@ -272,7 +268,6 @@ def _tracked(plan: RunPlan, stream, fusion, timer: StageTimer):
     (``recon.tracking``), or unchanged (tracker None) with ``--tracking none`` or GT poses."""
     if plan.cfg.tracking.method == "none" or plan.pose_source == "gt":
         return stream, None
-    from recon.tracking import ModelTracker, track_frames
 
     posenet = None
     if plan.posenet_on_demand:

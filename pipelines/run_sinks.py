@@ -56,6 +56,8 @@ from recon.pointcloud import (
 )
 from recon.trajectory import write_tum
 from recon.validate import output_folder
+from recon import viz
+from recon import evaluation as ev
 
 STAGING_PREFIX = ".recon-partial-"
 # Everything a run may publish: a re-run into the same folder removes what it does not write again.
@@ -68,14 +70,12 @@ OUTPUT_DIRS = ("depth",)
 @dataclass(frozen=True)
 class Surface:
     """What the fusion made of the run: the mesh and the fused point cloud (run units)."""
-
     mesh: Mesh
     cloud: PointCloud
 
 
 class Sink(Protocol):
     """A consumer of the frame stream (see the module docstring)."""
-
     stage: str  # the ``StageTimer`` stage its time counts to
 
     def consume(self, est: FrameEstimate) -> None: ...
@@ -528,8 +528,6 @@ class RecordingSink:
     stage = "recording"
 
     def __init__(self, plan: RunPlan, path: Path, fusion: FusionSink, trajectory: TrajectorySink):
-        from recon import viz
-
         self.viz, self.plan, self.cfg, self.path = viz, plan, plan.cfg.recording, Path(path)
         self.fusion, self.trajectory = fusion, trajectory
         with writing(self.path, "the rerun recording"):
@@ -676,8 +674,6 @@ class EvaluationSink:
         self.result = self._metrics(surface.mesh, self.trajectory)
 
     def _metrics(self, mesh, trajectory: TrajectorySink) -> RunEvaluation:
-        from recon import evaluation as ev
-
         plan, cfg = self.plan, self.plan.cfg.evaluation
         depth = self.depth.result() if self.depth.n_frames else None
         pose = None

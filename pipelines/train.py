@@ -82,6 +82,8 @@ from recon.provenance import provenance
 from recon.training.batch import collate
 from recon.training.dataset import SnippetDataset, data_report, skip_notice, use_training_intrinsics
 from recon.validate import output_folder
+from recon.data import open_sequence
+from nets import Networks
 
 LATEST = "latest.ckpt"
 FINAL = "final.ckpt"
@@ -94,7 +96,6 @@ PROVENANCE = "provenance.json"
 @dataclass
 class TrainResult:
     """What ``train`` returns (serialisable with ``to_dict``)."""
-
     run_dir: str | None
     final_checkpoint: str | None
     global_step: int
@@ -108,7 +109,6 @@ class TrainResult:
     """``NOTICE: ...`` lines for the user (skipped targets, a lock taken over, what --overwrite replaced)."""
     networks: object = field(default=None, repr=False, compare=False)
     """The trained ``nets.Networks`` (eval mode), for notebooks and tests; not serialised."""
-
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "networks"}
 
@@ -116,7 +116,6 @@ class TrainResult:
 @dataclass
 class TrainState:
     """Where a run is: stage index, epoch within the stage, batches done in that epoch."""
-
     stage: int = 0
     epoch: int = 0
     batch: int = 0
@@ -254,7 +253,6 @@ class EpochBatches(torch.utils.data.Sampler):
 
 class _EpochItems(torch.utils.data.Dataset):
     """Dataset indexed by (epoch, index): sets the wrapped datasets' epoch before loading."""
-
     def __init__(self, parts: list):
         self.parts = parts
         self.offsets = np.cumsum([0] + [len(p) for p in parts])
@@ -273,7 +271,6 @@ class _EpochItems(torch.utils.data.Dataset):
 def build_train_dataset(cfg: TrainConfig) -> _EpochItems:
     """The training snippets of ``cfg.data`` (camera: ``data.intrinsics``); ``.report`` is the
     account of targets and skipped targets (``recon.training.dataset.data_report``)."""
-    from recon.data import open_sequence
 
     dc = cfg.data
     if not dc.train:
@@ -315,7 +312,6 @@ def training_masks(spec: str, size: tuple[int, int]):
 
 def _report_data(report: dict, main: bool, notices: list[str]) -> None:
     """Note once per run (rank 0) how many training targets were skipped and why."""
-
     notice = skip_notice(report)
     if main and notice:
         notices.append(f"NOTICE: {notice} (details: {DATA_REPORT})")
@@ -364,7 +360,6 @@ def _full_state(state: TrainState, optimizers: dict, schedulers: dict, scaler) -
 
 def load_network_states(path: str | Path) -> dict[str, torch.Tensor]:
     """A project checkpoint's weights as one flat dict ``{"<network>.<key>": tensor}``."""
-
     ckpt = safe_load(path)
     return {f"{net}.{k}": v for net, state in ckpt["networks"].items() for k, v in state.items()}
 
@@ -429,8 +424,6 @@ def _load_optimizers(ckpt: dict, optimizers: dict, schedulers: dict, scaler) -> 
 
 def _init_networks(cfg: TrainConfig, d: Dist):
     """Seeded random init, then ImageNet encoders (``init.imagenet``), then ``init.weights``."""
-    from nets import Networks
-
     torch.manual_seed(cfg.seed)
     networks = Networks(cfg.nets)
     _init_imagenet(networks, cfg, d)
@@ -479,7 +472,6 @@ def validate(networks, cfg: TrainConfig, device: torch.device, autocast) -> dict
     there is none."""
     if not cfg.data.val:
         return None
-    from recon.data import open_sequence
 
     ev = DepthEvaluator(DepthProtocol(), pred_kind="sigmoid", label="validation")
     was_training = networks.depth.training
@@ -665,7 +657,6 @@ def _backward_and_step(total: torch.Tensor, opt, scaler, grad_clip: float | None
 
 def _provenance(cfg: TrainConfig, resume_step: int | None) -> dict:
     """What wrote this run (``provenance.json``; rewritten on resume, with the step resumed from)."""
-
     out = provenance(weights=cfg.init.weights) if cfg.init.weights else provenance()
     out["resumed_from_step"] = resume_step
     return out
@@ -770,7 +761,6 @@ def _is_run_file(name: str) -> bool:
 @dataclass
 class _Session:
     """What one ``train`` call sets up once and every stage uses (nothing process-wide)."""
-
     cfg: TrainConfig
     d: Dist
     device: torch.device
@@ -787,7 +777,6 @@ class _Session:
     progress: bool = False
     compiled: object = None
     """The networks' compiled forwards (``pipelines.objective.CompiledNetworks``, ``device.compile_networks``) or None."""
-
     def log(self, record: dict) -> None:
         if self.files is not None:
             self.files.log(record)
@@ -818,7 +807,6 @@ def _load_or_init_networks(cfg: TrainConfig, ckpt: dict | None, d: Dist):
     seeded initialisation (``_init_networks``)."""
     if ckpt is None:
         return _init_networks(cfg, d)
-    from nets import Networks
 
     networks = Networks(cfg.nets)
     for name, module in networks.present().items():
@@ -958,7 +946,6 @@ def _run_stage(sess: _Session, plan: StagePlan, pos: _Position, stop_after: int 
 @dataclass
 class _Rate:
     """Samples seen since the last log record, for samples/s."""
-
     since: float = field(default_factory=time.time)
     samples: int = 0
 

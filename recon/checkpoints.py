@@ -29,6 +29,7 @@ from recon.config import from_dict
 from recon.errors import ReconError
 from recon.io import atomic_path
 from recon.provenance import display_path, path_from, sha256_weights
+from nets import NetConfig, Networks
 
 FORMAT = "recon-checkpoint"
 VERSION = 1
@@ -219,8 +220,6 @@ def _detect_encoder(state: dict, fname: str) -> tuple[int, float]:
 
 
 def _load_reference_folder(folder: Path, overrides: dict) -> tuple[Any, dict]:
-    from nets import NetConfig, Networks
-
     if not (folder / "encoder.pth").is_file():
         raise ReconError(f"{folder}: no encoder.pth in this folder; pass a Monodepth2/AF-SfMLearner weights folder "
                          f"(encoder.pth, depth.pth, pose_encoder.pth, pose.pth) or a recon checkpoint file")
@@ -336,8 +335,6 @@ def _check_state(module, state: dict, label: str) -> None:
 
 
 def _load_project(path: Path, ckpt: dict, overrides: dict) -> tuple[Any, dict]:
-    from nets import NetConfig, Networks
-
     version = ckpt.get("version")
     if not isinstance(version, int) or version > VERSION:
         raise ReconError(f"{path}: checkpoint format version {version!r} is newer than this recon supports "

@@ -355,7 +355,7 @@ def test_demo_sequence_is_regenerated_when_made_by_an_older_generator(tmp_path, 
     import recon.synth as synth
 
     calls = []
-    monkeypatch.setattr(synth, "generate", lambda cfg, folder, progress=True, overwrite=False: calls.append(overwrite))
+    monkeypatch.setattr(R, "generate", lambda cfg, folder, progress=True, overwrite=False: calls.append(overwrite))
     folder = tmp_path / "synthetic" / "demo"
     folder.mkdir(parents=True)
     (folder / "sequence.json").write_text(json.dumps({"version": synth.GENERATOR_VERSION}))

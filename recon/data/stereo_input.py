@@ -30,6 +30,7 @@ from recon.data.types import Sequence
 from recon.data.video import VIDEO_SUFFIXES, VideoSequence
 from recon.errors import ReconError
 from recon.provenance import display_path
+from recon.data import open_folder
 
 STEREO_LAYOUTS = ("side-by-side", "top-bottom")
 
@@ -172,7 +173,6 @@ def open_stereo(path: str | Path, *, right: str | None = None, layout: str | Non
     missing entry, a right view whose frame count or size differs from the left's, an odd side
     to split, and a calibration for another aspect ratio.
     """
-    from recon.data import open_folder
 
     check_stereo_options(right, layout, calibration)
     calib = read_stereo_calibration(calibration)
