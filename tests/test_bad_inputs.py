@@ -100,6 +100,9 @@ def env(tmp_path_factory) -> dict:
         unwritable = root / "read_only"
         unwritable.mkdir()
         unwritable.chmod(0o555)
+    foreign = root / "foreign"  # somebody's folder: recon must not write into it without --overwrite
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("not recon's\n")
     return {"root": root, "data": data, "ckpt": ckpt, "jpgs": jpgs, "unwritable": unwritable}
 
 
@@ -229,6 +232,14 @@ def _cases(env) -> list[tuple[str, list[str], list[str]]]:
         ("missing_required", ["predict", "--weights", ck], ["--input", "recon predict --help"]),
         ("bad_choice", ["run", "--device", "tpu"], ["tpu", "recon run --help"]),
         ("bad_engine", ["run", "--engine", "tensorrt"], ["tensorrt", "recon run --help"]),
+        ("predict_bad_engine", pred + ["--out", str(R / "w" / "p"), "--engine", "tensorrt"],
+         ["tensorrt", "recon predict --help"]),
+        ("mesh_units_cm", oracle + ["--mesh-units", "cm"], ["cm", "recon run --help"]),
+        ("stereo_layout_bad", oracle + ["--stereo", "left-right"], ["left-right", "recon run --help"]),
+        # the overwrite policy: a folder holding files recon did not write is left alone
+        ("run_into_a_foreign_folder", oracle[:-1] + [str(R / "foreign")], [str(R / "foreign"), "--overwrite"]),
+        ("synth_into_a_foreign_folder", ["synth", "--out", str(R / "foreign"), "--frames", "2", "--no-progress"],
+         [str(R / "foreign"), "--overwrite"]),
     ]
 
 
