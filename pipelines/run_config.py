@@ -51,7 +51,14 @@ class FusionConfig:
     voxel_size: float | None = option(None, "TSDF voxel edge", default_text="median depth / 80, clamped to "
                                       "0.25-4 mm in metric units")
     truncation: float | None = option(None, "TSDF truncation distance", default_text="5 voxels")
-    block_count: int = option(20000, "TSDF voxel budget in blocks of 16^3 voxels (~80 kB each)")
+    block_count: int = option(20000, "TSDF memory budget in voxel blocks of 16^3 voxels (80 kB each: 1.6 GB at "
+                                     "the default); the TSDF never allocates more, and a budget larger than the "
+                                     "machine's memory is refused up front")
+    on_full: Literal["stop", "evict"] = option(
+        "stop", "when a frame's blocks do not fit in --block-count: stop = end the run with an error that says "
+                "the room needed (nothing is written); evict = first drop the blocks integrated longest ago, so a "
+                "long video runs in bounded memory (mesh.ply then holds the recently seen part of the scene, "
+                "points.ply all of it; summary.json counts the evicted blocks)", flag="tsdf-full")
     min_weight: float | None = option(None, "marching-cubes weight threshold (frames that saw a voxel)",
                                       default_text="min(3, keyframes)")
     points_voxel: float | None = option(None, "points.ply voxel size", default_text="the TSDF voxel")

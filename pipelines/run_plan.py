@@ -37,6 +37,7 @@ from recon.data.stereo_input import check_stereo_options
 from recon.data.types import Sequence
 from recon.errors import ReconError
 from recon.fov import FieldOfView, resolve_fov
+from recon.fusion import check_budget
 from recon.geometry import DEPTH_CAP_MM
 from recon.inference import Predictor
 from recon.stereo import estimate_stereo_scale
@@ -222,6 +223,8 @@ def validate(cfg: RunConfig) -> None:
                                  ("--eval-samples", cfg.evaluation.samples, 1),
                                  ("--read-ahead", cfg.read_ahead, 0), ("--sink-queue", cfg.sink_queue, 0)):
         V.at_least(flag, value, minimum)
+    icp = cfg.tracking.method.startswith("icp") and cfg.pose_source != "gt"
+    check_budget(cfg.fusion.block_count, 2 if icp else 1)  # a budget the machine cannot hold: refused now
     if cfg.sink_queue and cfg.tracking.method.startswith("icp") and cfg.pose_source != "gt":
         raise ReconError(f"--sink-queue {cfg.sink_queue} with --tracking {cfg.tracking.method}: ICP aligns each "
                          "frame to the model fused so far, so the sinks cannot run behind; leave --sink-queue "

@@ -39,7 +39,7 @@ from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (dep
 from pipelines.run_summary import FusionInfo, MeshEvaluation, RunEvaluation
 from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
-from recon.fusion import Mesh, TSDFVolume, default_voxel_size
+from recon.fusion import Mesh, TSDFBudgetError, TSDFVolume, budget_bytes, default_voxel_size
 from recon.geometry import vertex_normals_np
 from recon.io import replace_together, writing
 from recon.lock import MARKER, FolderLock, claim_output
@@ -343,6 +343,15 @@ class DepthSink:
 
 
 # --------------------------------------------------------------------------- fusion
+def budget_error(plan: RunPlan, index: int, fused: int, exc: TSDFBudgetError) -> ReconError:
+    """The one-line error of a TSDF over its budget (``--tsdf-full stop``): where the run stopped,
+    and what the scene would need at the rate it grew so far."""
+    rate = f"; at the rate so far the {plan.frames} frames would need about " \
+           f"{int(exc.needed * plan.frames / max(1, index + 1))}" if index + 1 < plan.frames else ""
+    return ReconError(f"{plan.name} frame {index} of {plan.frames} ({fused} keyframes fused): {exc}{rate}; "
+                      "nothing was written")
+
+
 class FusionSink:
     """Integrates keyframes into a TSDF sized from the first keyframe with depth, and keeps a
     voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count)."""
@@ -369,7 +378,7 @@ class FusionSink:
         self.median_depth = float(np.median(valid))
         self.voxel = cfg.voxel_size or default_voxel_size(self.median_depth, metric=plan.scale.units.metric)
         depth_max = plan.max_depth if np.isfinite(plan.max_depth) else 1e3 * self.median_depth
-        self.tsdf = TSDFVolume(self.voxel, cfg.truncation, cfg.block_count, depth_max, plan.cfg.device)
+        self.tsdf = TSDFVolume(self.voxel, cfg.truncation, cfg.block_count, depth_max, plan.cfg.device, cfg.on_full)
         # Back-project every step-th pixel: the cloud keeps one point per voxel anyway.
         points_voxel = cfg.points_voxel or self.voxel
         self.step = pixel_step(points_voxel, self.median_depth, float(max(plan.K[0, 0], plan.K[1, 1])))
@@ -388,7 +397,11 @@ class FusionSink:
         if self.tsdf is None and not self._start(est.depth):
             return
         d = self.fuse_depth(est.depth)
-        if self.tsdf.integrate(d, est.image, self.plan.K, est.T_world_cam):
+        try:
+            fused = self.tsdf.integrate(d, est.image, self.plan.K, est.T_world_cam)
+        except TSDFBudgetError as exc:
+            raise budget_error(self.plan, est.index, len(self.keyframes), exc) from None
+        if fused:
             self.keyframes.append(est.index)
         cloud = self.rays.world_points(d, est.image, est.T_world_cam, self.plan.max_depth)
         self.points.add(cloud)
@@ -433,7 +446,9 @@ class FusionSink:
         fcfg = self.plan.cfg.fusion
         return FusionInfo(units=self.plan.scale.units.name, voxel_size=self.voxel, truncation=self.tsdf.truncation,
                           median_depth_first_keyframe=self.median_depth, block_count=fcfg.block_count,
-                          active_blocks=self.tsdf.active_blocks, device=str(self.tsdf.device), stride=fcfg.stride,
+                          active_blocks=self.tsdf.active_blocks, allocated_blocks=self.tsdf.capacity,
+                          budget_mib=round(budget_bytes(fcfg.block_count) / 2**20, 1), on_full=fcfg.on_full,
+                          evicted_blocks=self.tsdf.evicted, device=str(self.tsdf.device), stride=fcfg.stride,
                           max_depth=self.plan.max_depth if np.isfinite(self.plan.max_depth) else None,
                           keyframes_fused=len(self.keyframes),
                           min_weight=fcfg.min_weight if fcfg.min_weight is not None else float(min(3, self.tsdf.frames)),
@@ -521,10 +536,18 @@ class RecordingSink:
     the trajectory so far, the scale factor, and (every N-th keyframe) AFNet/OFNet outputs.
 
     Images, depth and clouds are logged per frame; the small per-frame data (camera poses, the
-    trajectory and keyframe poses so far, the scalars) is kept (bytes a frame) and sent in one
-    batch per entity by ``finish`` (``recon.viz.send_*``), which spares rerun a chunk per frame."""
+    trajectory and keyframe-pose snapshots, the scalars) is kept and sent in batches
+    (``recon.viz.send_*``, a chunk per entity each) every ``FLUSH_EVERY`` frames and at the end,
+    which spares rerun a chunk per frame and keeps what waits bounded (~60 bytes a value). A
+    snapshot of the trajectory (or of the keyframe poses) holds at most ``PATH_POINTS`` (or
+    ``KEYFRAME_ARROWS``) of them, evenly thinned (``recon.viz.thinned``): each one drawing the
+    whole path made a 20,000-frame recording quadratic in the frame count; the path at the last
+    frame holds every camera centre."""
 
-    TRAJECTORY_EVERY = 10  # keyframes between trajectory updates (each logs the whole path so far)
+    TRAJECTORY_EVERY = 10  # keyframes between trajectory snapshots (each draws the path so far)
+    FLUSH_EVERY = 500  # frames between sends of the batched data
+    PATH_POINTS = 2000  # camera centres in a trajectory snapshot, at most (all in the last one)
+    KEYFRAME_ARROWS = 500  # keyframe poses in a keyframe snapshot, at most
     stage = "recording"
 
     def __init__(self, plan: RunPlan, path: Path, fusion: FusionSink, trajectory: TrajectorySink):
@@ -537,11 +560,13 @@ class RecordingSink:
             viz.log_mask(self.rec, plan.mask)
         self.units_per_metre = 1000.0 if plan.scale.units.metric else 1.0
         self.logged = 0
-        # batched until finish: (frame, T_world_cam) of logged cameras, frames of trajectory / keyframe-pose
-        # snapshots (with the keyframes of each), and name -> (frames, values) of every scalar series
+        self.consumed = 0
+        # sent every FLUSH_EVERY frames: (frame, T_world_cam) of logged cameras, frames of trajectory
+        # snapshots, (frame, keyframes fused by then) of keyframe-pose snapshots, and name -> (frames,
+        # values) of every scalar series
         self._poses: list[tuple[int, np.ndarray]] = []
         self._path_frames: list[int] = []
-        self._keyframe_rows: list[tuple[int, list[int], float]] = []
+        self._keyframe_rows: list[tuple[int, int]] = []
         self._scalars: dict[str, tuple[list[int], list[float]]] = {}
         self.appearance = (self.cfg.appearance and plan.weights is not None and plan.weights.has_flow_nets)
 
@@ -549,6 +574,9 @@ class RecordingSink:
         self._log_keyframe(est)
         if est.tracking is not None:
             self._log_tracking(est, est.tracking)
+        self.consumed += 1
+        if self.consumed % self.FLUSH_EVERY == 0:
+            self._send_batches()
 
     def _log_keyframe(self, est: FrameEstimate) -> None:
         cloud = self.fusion.cloud_of(est.index)
@@ -582,27 +610,34 @@ class RecordingSink:
             if np.isfinite(diag[name]):
                 self._scalar(f"tracking/{name}", est.index, diag[name])
         if fusion.keyframes and fusion.keyframes[-1] == est.index and self.logged % self.TRAJECTORY_EVERY == 1:
-            self._keyframe_rows.append((est.index, list(fusion.keyframes), 2.0 * fusion.voxel))
+            self._keyframe_rows.append((est.index, len(fusion.keyframes)))
 
     def _scalar(self, name: str, frame: int, value: float) -> None:
         frames, values = self._scalars.setdefault(name, ([], []))
         frames.append(int(frame))
         values.append(float(value))
 
-    def _send_batches(self, trajectory: TrajectorySink) -> None:
-        """Everything kept for ``finish``, one ``recon.viz.send_*`` call per entity."""
-        viz, rec, T = self.viz, self.rec, trajectory.T_world
+    def _send_batches(self, last: bool = False) -> None:
+        """What was kept since the last send, one ``recon.viz.send_*`` call per entity; ``last``:
+        the end of the run, which adds the whole path at the last frame."""
+        viz, rec, trajectory = self.viz, self.rec, self.trajectory
+        T, kept = trajectory.T_world, trajectory.present  # frames skipped as bad have no pose
         if self._poses:
             viz.send_camera_poses(rec, [f for f, _ in self._poses], np.stack([t for _, t in self._poses]))
-        last = self.plan.frames - 1  # the whole path at the last frame, after the snapshots so far
-        kept = trajectory.present  # frames skipped as bad have no pose
-        viz.send_trajectory(rec, [*self._path_frames, last],
-                            [T[: f + 1][kept[: f + 1], :3, 3] for f in self._path_frames] + [T[kept, :3, 3]])
+        paths = [viz.thinned(T[: f + 1][kept[: f + 1], :3, 3], self.PATH_POINTS) for f in self._path_frames]
+        frames = list(self._path_frames)
+        if last:
+            frames.append(self.plan.frames - 1)
+            paths.append(T[kept, :3, 3])
+        viz.send_trajectory(rec, frames, paths)
         if self._keyframe_rows:
-            frames, keyframes, lengths = zip(*self._keyframe_rows)  # one arrow length: 2 voxels
-            viz.send_keyframe_poses(rec, frames, [T[k] for k in keyframes], lengths[-1])
+            keyframes = self.fusion.keyframes
+            viz.send_keyframe_poses(rec, [f for f, _ in self._keyframe_rows],
+                                    [viz.thinned(T[keyframes[:n]], self.KEYFRAME_ARROWS) for _, n in self._keyframe_rows],
+                                    2.0 * self.fusion.voxel)  # one arrow length: 2 voxels
         for name, (frames, values) in self._scalars.items():
             viz.send_scalars(rec, name, frames, values)
+        self._poses, self._path_frames, self._keyframe_rows, self._scalars = [], [], [], {}
 
     def _log_appearance(self, est: FrameEstimate) -> None:
         import torch
@@ -614,7 +649,7 @@ class RecordingSink:
 
     def finish(self, surface: Surface) -> None:
         mesh = surface.mesh
-        self._send_batches(self.trajectory)
+        self._send_batches(last=True)
         self.viz.set_frame(self.rec, self.plan.frames - 1)
         self.viz.log_mesh(self.rec, mesh.vertices, mesh.faces, mesh.colors)
         rec, self.rec = self.rec, None

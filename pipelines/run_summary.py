@@ -129,6 +129,10 @@ class FusionInfo:
     median_depth_first_keyframe: float | None
     block_count: int
     active_blocks: int
+    allocated_blocks: int  # the hash map's capacity (<= block_count): the TSDF's memory, 80 kB a block
+    budget_mib: float  # block_count x 80 kB
+    on_full: str  # --tsdf-full: stop | evict
+    evicted_blocks: int
     device: str
     stride: int
     max_depth: float | None

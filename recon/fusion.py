@@ -11,11 +11,24 @@ unlike integration, finds no surface at mm scale: ``ray_cast`` callers rescale; 
 Defaults derived from the scene (``default_voxel_size``): voxel = median depth / 80, clamped to
 0.25-4 mm in mm (about 1 mm for SCARED's 50-100 mm working distance), truncation = 5 voxels.
 The settings of a run are ``pipelines.run_config.FusionConfig``.
+
+Memory budget (``block_count``): Open3D's hash map, left alone, doubles its capacity whenever the
+blocks held plus one frame's candidate blocks would not fit (so a grid of 16,385 blocks holds
+32,768 blocks of memory, and the rehash copies the blocks held first: ~3x the budget at the
+peak). Here the grid starts at ``block_count / 2^k`` and ``integrate`` reserves the room itself,
+doubling up to ``block_count`` and never past it: the TSDF takes at most ``block_count x
+BLOCK_BYTES`` (80 kB a block), 1.5x that while its last growth copies the blocks held (and holds
+up to ``block_count - 1`` blocks: Open3D needs one free). A frame whose new blocks would not fit
+either stops the run (``on_full = "stop"``: ``TSDFBudgetError``, which says how many blocks it
+needed) or first evicts the blocks integrated longest ago (``"evict"``: the mesh then keeps the
+recently seen part of the scene; ``evicted`` counts them).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -23,6 +36,60 @@ from recon.errors import ReconError
 from recon.geometry import DEPTH_CAP_MM, invert_transform_np
 
 BLOCK_RESOLUTION = 16  # voxels per block edge (Open3D's default)
+VOXEL_BYTES = 4 + 4 + 3 * 4  # float32 tsdf, weight and RGB colour
+BLOCK_BYTES = BLOCK_RESOLUTION ** 3 * VOXEL_BYTES  # 81,920 bytes: the values of one block
+EVICT_SHARE = 8  # evict mode: make room for 1 / EVICT_SHARE of the budget at once (not a few blocks a frame)
+OnFull = Literal["stop", "evict"]
+
+
+class TSDFBudgetError(ReconError):
+    """A frame needs more voxel blocks than the TSDF's budget; ``needed``: the blocks it would hold."""
+
+    def __init__(self, message: str, needed: int, budget: int):
+        super().__init__(message)
+        self.needed, self.budget = int(needed), int(budget)
+
+
+def budget_bytes(block_count: int) -> int:
+    """Bytes of the values of ``block_count`` voxel blocks (the TSDF's memory at its budget)."""
+    return int(block_count) * BLOCK_BYTES
+
+
+def physical_memory_bytes() -> int | None:
+    """The machine's physical memory in bytes (None where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_budget(block_count: int, volumes: int = 1) -> None:
+    """Refuse up front a TSDF budget that this machine cannot hold: ``volumes`` TSDFs of
+    ``block_count`` blocks each (ICP tracking keeps a second one) over its physical memory."""
+    need, have = volumes * budget_bytes(block_count), physical_memory_bytes()
+    if have is not None and need > have:
+        both = f" ({volumes} TSDFs: fusion and the ICP tracking model)" if volumes > 1 else ""
+        raise ReconError(f"--block-count {block_count}: a TSDF budget of {need / 2**30:.1f} GiB{both}, more than "
+                         f"this machine's {have / 2**30:.1f} GiB of memory; lower --block-count (at most "
+                         f"{have // (volumes * BLOCK_BYTES)}) or use a larger --voxel-size")
+
+
+def initial_capacity(block_count: int, initial: int) -> int:
+    """The grid's first capacity: ``block_count`` halved (rounding up) while the half is still at
+    least ``initial``, so that doubling reaches ``block_count`` exactly."""
+    c = int(block_count)
+    while (c + 1) // 2 >= initial and c > 1:
+        c = (c + 1) // 2
+    return c
+
+
+def grown_capacity(capacity: int, needed: int, block_count: int) -> int:
+    """The capacity to reserve for ``needed`` blocks: ``capacity`` doubled until it holds them,
+    capped at ``block_count``; ``needed`` <= ``block_count``."""
+    c = max(1, int(capacity))
+    while c < needed:
+        c = min(2 * c, int(block_count))
+    return c
 
 
 @dataclass
@@ -63,12 +130,12 @@ def open3d_device(device: str):
 class TSDFVolume:
     """A growing TSDF (attributes tsdf, weight, color) over a sparse voxel-block hash map."""
 
-    # Blocks allocated at the start: 4096 took 0.19 s and 335 MB here before the first frame, while
-    # 320x256 runs use ~100-1,000 blocks (each is 16^3 voxels x 20 bytes = 80 kB).
+    # Blocks allocated at the start (at least; ``initial_capacity``): 4096 took 0.19 s and 335 MB
+    # here before the first frame, while 320x256 runs use ~100-1,000 blocks (80 kB each).
     INITIAL_BLOCKS = 512
 
     def __init__(self, voxel_size: float, truncation: float | None = None, block_count: int = 20000,
-                 max_depth: float = DEPTH_CAP_MM, device: str = "cpu"):
+                 max_depth: float = DEPTH_CAP_MM, device: str = "cpu", on_full: OnFull = "stop"):
         import open3d as o3d
         import open3d.core as o3c
 
@@ -78,17 +145,25 @@ class TSDFVolume:
         self.truncation = float(truncation) if truncation is not None else 5.0 * self.voxel_size
         if self.truncation < self.voxel_size:
             raise ReconError(f"truncation {self.truncation} mm is below the voxel size {self.voxel_size} mm; raise --truncation")
+        if int(block_count) < 1:
+            raise ReconError(f"--block-count {block_count}: must be at least 1")
+        if on_full not in ("stop", "evict"):
+            raise ValueError(f"on_full {on_full!r}: expected 'stop' or 'evict'")
         self.block_count = int(block_count)
+        self.on_full = on_full
         self.max_depth = float(max_depth)
         self.device = open3d_device(device)
         self.frames = 0
+        self.evicted = 0  # blocks evicted (on_full "evict")
         self._o3d, self._o3c = o3d, o3c
-        # Start small and let the hash map grow (the TSDF and mesh do not depend on the start: a
-        # test checks); the budget is enforced in ``integrate``.
+        # Start small and grow up to the budget (the TSDF and mesh do not depend on the start: a
+        # test checks); ``_make_room`` reserves the room before each frame.
         self._grid = o3d.t.geometry.VoxelBlockGrid(
             ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32), ((1), (1), (3)),
             voxel_size=self.voxel_size, block_resolution=BLOCK_RESOLUTION,
-            block_count=min(self.block_count, self.INITIAL_BLOCKS), device=self.device)
+            block_count=initial_capacity(self.block_count, self.INITIAL_BLOCKS), device=self.device)
+        # evict mode: per buffer index, the number of the frame that last touched its block
+        self._last_seen = np.zeros(self.capacity, np.int64) if on_full == "evict" else None
 
     def _tensor(self, array: np.ndarray):
         """A float32 numpy array as an Open3D tensor on the grid's device; on the CPU it shares the
@@ -99,6 +174,73 @@ class TSDFVolume:
     @property
     def active_blocks(self) -> int:
         return int(self._grid.hashmap().size())
+
+    @property
+    def capacity(self) -> int:
+        """Blocks the hash map has memory for (<= ``block_count``)."""
+        return int(self._grid.hashmap().capacity())
+
+    def _make_room(self, blocks) -> int:
+        """Make room for the frame's candidate ``blocks`` ((n, 3) block coordinates) and return how
+        many of them one Open3D ``integrate`` call may take. Open3D grows (doubles) its hash map
+        whenever the blocks held plus all the blocks of a call, new or not, exceed its capacity;
+        here the capacity grows up to ``block_count`` only, and near it a frame is integrated in
+        chunks that fit (the voxels of each block are updated alone, so the TSDF is the same)."""
+        h = self._grid.hashmap()
+        n, size = int(blocks.shape[0]), int(h.size())
+        new = n - int(h.find(blocks)[1].to(self._o3c.int64).sum().item())
+        if size + new >= self.block_count and self.on_full == "evict":
+            self._evict(blocks, size + new - self.block_count + 1 + self.block_count // EVICT_SHARE)
+            size = int(h.size())
+        need = size + new  # blocks held after this frame; Open3D keeps one free to activate any
+        if need >= self.block_count:
+            evicted = " with every block out of view evicted" if self.on_full == "evict" else ""
+            raise TSDFBudgetError(
+                f"the TSDF needs {need} voxel blocks ({size} held + {new} new in this frame{evicted}), over its "
+                f"budget of {self.block_count} ({budget_bytes(self.block_count) / 2**20:.0f} MiB, one block kept "
+                f"free; {BLOCK_RESOLUTION}^3 voxels of {self.voxel_size:g} each); raise --block-count to at least "
+                f"{need + 1}, use a larger --voxel-size (2x: ~4x fewer blocks)"
+                + ("" if evicted else ", or --tsdf-full evict"), need + 1, self.block_count)
+        if need + n > int(h.capacity()):
+            self._reserve(grown_capacity(int(h.capacity()), min(need + n, self.block_count), self.block_count))
+        return max(1, min(n, int(h.capacity()) - need))
+
+    def _reserve(self, capacity: int) -> None:
+        """Grow the hash map to ``capacity`` blocks (a rehash: the buffers are renumbered, so the
+        evict mode's ``_last_seen`` follows the blocks by their keys)."""
+        o3c, h = self._o3c, self._grid.hashmap()
+        if self._last_seen is None or int(h.size()) == 0:
+            h.reserve(int(capacity))
+            if self._last_seen is not None:
+                self._last_seen = np.zeros(self.capacity, np.int64)
+            return
+        active = h.active_buf_indices().to(o3c.int64)
+        keys = h.key_tensor()[active]  # a copy
+        seen = self._last_seen[active.cpu().numpy()]
+        h.reserve(int(capacity))
+        buf, found = h.find(keys)
+        found = found.cpu().numpy()
+        self._last_seen = np.zeros(self.capacity, np.int64)
+        self._last_seen[buf.to(o3c.int64).cpu().numpy()[found]] = seen[found]
+
+    def _evict(self, in_view, count: int) -> None:
+        """Erase up to ``count`` blocks, those integrated longest ago, none of ``in_view``, their
+        values zeroed first (Open3D reuses the buffers of erased blocks as they are)."""
+        o3c, h = self._o3c, self._grid.hashmap()
+        active = h.active_buf_indices().to(o3c.int64).cpu().numpy()
+        buf, found = h.find(in_view)
+        keep = buf.to(o3c.int64).cpu().numpy()[found.cpu().numpy()]
+        candidates = np.setdiff1d(active, keep)
+        order = np.argsort(self._last_seen[candidates], kind="stable")
+        chosen = candidates[order[:max(0, min(int(count), len(candidates)))]]
+        if not len(chosen):
+            return
+        idx = o3c.Tensor(chosen, o3c.int64, self.device)
+        for name in ("tsdf", "weight", "color"):
+            self._grid.attribute(name)[idx] = 0
+        h.erase(h.key_tensor()[idx])
+        self._last_seen[chosen] = 0
+        self.evicted += len(chosen)
 
     def integrate(self, depth: np.ndarray, image: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> bool:
         """Fuse one frame. depth: (H, W) mm (0 = unknown); image: (H, W, 3) RGB [0, 1];
@@ -120,12 +262,15 @@ class TSDFVolume:
         blocks = self._grid.compute_unique_block_coordinates(depth_img, K_t, T_cam_world, 1.0, self.max_depth, mult)
         if blocks.shape[0] == 0:
             return False
-        self._grid.integrate(blocks, depth_img, color_img, K_t, K_t, T_cam_world, 1.0, self.max_depth, mult)
+        step = self._make_room(blocks)  # TSDFBudgetError when the budget cannot hold them
+        n = int(blocks.shape[0])
+        for a in range(0, n, step):
+            chunk = blocks if step >= n else blocks[a:a + step]
+            self._grid.integrate(chunk, depth_img, color_img, K_t, K_t, T_cam_world, 1.0, self.max_depth, mult)
         self.frames += 1
-        if self.active_blocks > self.block_count:
-            raise ReconError(
-                f"the scene needs more than {self.block_count} voxel blocks ({BLOCK_RESOLUTION}^3 voxels of "
-                f"{self.voxel_size:g} mm); raise --block-count or use a larger --voxel-size")
+        if self._last_seen is not None:
+            buf, found = self._grid.hashmap().find(blocks)
+            self._last_seen[buf.to(o3c.int64).cpu().numpy()[found.cpu().numpy()]] = self.frames
         return True
 
     def ray_cast(self, K: np.ndarray, T_world_cam: np.ndarray, size: tuple[int, int], depth_hint: np.ndarray,

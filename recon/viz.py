@@ -16,8 +16,10 @@ RDF, the run's units: millimetres, or relative units), on the ``frame`` timeline
 * ``flow/appearance``, ``flow/optical``, ``flow/visibility``, ``flow/refined``: AFNet/OFNet outputs
 
 Time series and small per-frame data (scalars, camera poses, the growing trajectory, the keyframe
-poses) go out in batches (``send_*``: ``rr.send_columns``, one chunk per entity) rather than one
-``log`` call per frame, which made one chunk each; images, depth and clouds are logged per frame.
+poses) go out in batches (``send_*``: ``rr.send_columns``, one chunk per entity and batch) rather
+than one ``log`` call per frame, which made one chunk each; images, depth and clouds are logged
+per frame. A long run's trajectory and keyframe snapshots are ``thinned`` (at most a few thousand
+points each; the last trajectory has them all).
 """
 
 from __future__ import annotations
@@ -198,6 +200,19 @@ def log_camera(rec: rr.RecordingStream, T_world_cam: np.ndarray | None, image: n
 def log_scalar(rec: rr.RecordingStream, name: str, value: float) -> None:
     """One value on a time series at ``metrics/<name>`` (e.g. the per-frame scale factor)."""
     rec.log(f"metrics/{name}", rr.Scalars([float(value)]))
+
+
+def thinned(items: np.ndarray, limit: int) -> np.ndarray:
+    """At most ``limit`` (>= 2) of ``items`` (n, ...), evenly spaced, the first and the last always
+    kept: every ``ceil((n - 1) / (limit - 1))``-th from the first, and the last. ``items`` itself
+    when there are no more than ``limit``."""
+    items = np.asarray(items)
+    n, limit = len(items), max(2, int(limit))
+    if n <= limit:
+        return items
+    step = -(-(n - 1) // (limit - 1))
+    keep = np.arange(0, n, step)
+    return items[np.append(keep, n - 1) if keep[-1] != n - 1 else keep]
 
 
 def _frames(frames) -> list:

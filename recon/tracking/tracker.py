@@ -183,16 +183,17 @@ class ModelTracker:
             return
         if self.model is None:
             self.start_model(fusion.voxel, fusion.tsdf.truncation, fusion.tsdf.max_depth, fusion.median_depth,
-                             fusion.plan.cfg.fusion.block_count)
+                             fusion.tsdf.block_count, fusion.tsdf.on_full)
         self.fuse(fusion.fuse_depth(est.depth), est.image, est.T_world_cam)
 
     def start_model(self, voxel: float, truncation: float, max_depth: float, median_depth: float,
-                    block_count: int = 20000) -> None:
-        """Create the model TSDF: lengths in run units, scaled by TRACK_MEDIAN_DEPTH / median_depth."""
+                    block_count: int = 20000, on_full: str = "stop") -> None:
+        """Create the model TSDF: lengths in run units, scaled by TRACK_MEDIAN_DEPTH / median_depth;
+        the fusion's budget and its policy when full (``recon.fusion.TSDFVolume``)."""
 
         self.to_track = TRACK_MEDIAN_DEPTH / median_depth
         s = self.to_track
-        self.model = TSDFVolume(voxel * s, truncation * s, block_count, max_depth * s, self.device)
+        self.model = TSDFVolume(voxel * s, truncation * s, block_count, max_depth * s, self.device, on_full)
 
     def fuse(self, depth: np.ndarray, image: np.ndarray, T_world_cam: np.ndarray) -> None:
         """depth: (H, W) run units (0 = unknown); image: (H, W, 3) [0, 1]; T_world_cam: (4, 4) run units."""

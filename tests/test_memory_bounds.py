@@ -1,0 +1,224 @@
+"""Long inputs in bounded memory (issue 28 item 1): the mechanisms, not the machine's numbers.
+
+* the TSDF's budget (``--block-count``) is real: the hash map never allocates past it (Open3D,
+  left alone, doubles its capacity), a frame that does not fit stops the run with the room it
+  needed (``--tsdf-full stop``) or evicts the blocks seen longest ago (``evict``); a budget over
+  the machine's memory is refused before anything is opened;
+* the recording's batched series are sent every ``RecordingSink.FLUSH_EVERY`` frames, and a
+  trajectory snapshot holds at most ``PATH_POINTS`` camera centres.
+
+The references are independent of the code under test: a plain Open3D ``VoxelBlockGrid`` fed the
+same frames (its candidate blocks per frame, its mesh), closed-form plane geometry, hand-counted
+chunks and thinned indices.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from recon.errors import ReconError
+
+H, W = 48, 64
+K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
+
+
+def _pose(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def _sweep(n: int, step: float = 16.0, z: float = 80.0):
+    """(depth, image, T_world_cam) of a camera sliding along x over the fronto-parallel plane Z = z."""
+    rng = np.random.default_rng(0)
+    return [(np.full((H, W), z, np.float32), rng.random((H, W, 3), dtype=np.float32), _pose(step * k))
+            for k in range(n)]
+
+
+def _plain_grid_sizes(views, voxel: float = 1.0, trunc: float = 5.0):
+    """Open3D's own grid (room for everything) fed ``views``: the blocks it holds after each frame,
+    and the grid itself."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from recon.geometry import invert_transform_np
+
+    grid = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32,) * 3, ((1), (1), (3)),
+                                         voxel_size=voxel, block_resolution=16, block_count=20000,
+                                         device=o3c.Device("CPU:0"))
+    Kt, sizes = o3c.Tensor(K), []
+    for depth, image, T in views:
+        d, c = o3d.t.geometry.Image(o3c.Tensor(depth.copy())), o3d.t.geometry.Image(o3c.Tensor(image.copy()))
+        Tcw = o3c.Tensor(invert_transform_np(T))
+        blocks = grid.compute_unique_block_coordinates(d, Kt, Tcw, 1.0, 150.0, trunc / voxel)
+        grid.integrate(blocks, d, c, Kt, Kt, Tcw, 1.0, 150.0, trunc / voxel)
+        sizes.append(int(grid.hashmap().size()))
+    return sizes, grid
+
+
+def test_the_tsdf_never_allocates_past_its_budget_and_stops_with_the_room_it_needs(monkeypatch):
+    """The budget holds the plain grid's final blocks plus the one Open3D keeps free: every frame
+    fits, the hash map never holds more, the last frames are integrated in chunks, and the mesh is
+    the plain grid's. One block less: the frame that reaches it stops, naming what it needed."""
+    from recon.fusion import Mesh, TSDFBudgetError, TSDFVolume, canonical_mesh
+
+    monkeypatch.setattr(TSDFVolume, "INITIAL_BLOCKS", 8)  # start small: the grid has to grow
+    views = _sweep(10)
+    sizes, plain = _plain_grid_sizes(views)
+    budget = sizes[-1] + 1
+    assert budget & (budget - 1)  # not a power of two: doubling from 8 would overshoot it
+
+    vol = TSDFVolume(1.0, 5.0, budget, 150.0)
+    for depth, image, T in views:
+        assert vol.integrate(depth, image, K, T)
+        assert vol.capacity <= budget
+    assert vol.active_blocks == sizes[-1] and vol.capacity == budget
+    ref = plain.extract_triangle_mesh(weight_threshold=2.5)
+    ref = canonical_mesh(Mesh(ref.vertex.positions.numpy().astype(np.float32),
+                              ref.triangle.indices.numpy().astype(np.int32),
+                              np.clip(ref.vertex.colors.numpy().astype(np.float32), 0, 1)))
+    mesh = vol.extract_mesh()
+    assert len(mesh.faces) > 100
+    assert np.array_equal(mesh.vertices, ref.vertices) and np.array_equal(mesh.faces, ref.faces)
+    assert np.array_equal(mesh.colors, ref.colors)
+
+    tight = TSDFVolume(1.0, 5.0, budget - 1, 150.0)
+    for k, (depth, image, T) in enumerate(views[:-1]):
+        assert tight.integrate(depth, image, K, T)
+        assert tight.capacity <= budget - 1
+    with pytest.raises(TSDFBudgetError, match="--block-count") as err:
+        depth, image, T = views[-1]
+        tight.integrate(depth, image, K, T)
+    assert err.value.needed == budget and err.value.budget == budget - 1
+    assert f"needs {sizes[-1]} voxel blocks ({sizes[-2]} held + {sizes[-1] - sizes[-2]} new" in str(err.value)
+    assert f"at least {budget}" in str(err.value)
+    assert tight.capacity <= budget - 1 and tight.active_blocks == sizes[-2]
+
+
+def test_evict_mode_keeps_the_recent_scene_within_the_budget_and_reuses_no_stale_voxels():
+    """Out along x over Z = 80 mm, then back over Z = 90 mm: the budget holds a few frames, so the
+    blocks of the way out are evicted (oldest first). Where the camera started, the mesh is the
+    plane of the way back only: an evicted block's voxels, reused by Open3D as they are, would
+    put back part of the old plane."""
+    from recon.fusion import TSDFVolume
+
+    out = _sweep(14)
+    back = [(np.full((H, W), 90.0, np.float32), image, T) for _, image, T in reversed(_sweep(14))]
+    budget = 150
+    vol = TSDFVolume(1.0, 5.0, budget, 150.0, on_full="evict")
+    for depth, image, T in out + back:
+        assert vol.integrate(depth, image, K, T)
+        assert vol.capacity <= budget and vol.active_blocks <= budget
+    assert vol.evicted > 0
+    mesh = vol.extract_mesh(min_weight=1)
+    v = mesh.vertices
+    start = v[:, 0] < 40.0  # seen from the first and the last camera (x = 0) only
+    assert start.sum() > 100
+    assert np.abs(v[start, 2] - 90.0).max() < 0.2  # closed form: the plane Z = 90 mm
+
+
+def test_a_tsdf_over_its_budget_stops_the_run_with_one_line_and_no_output(tmp_path, capsys):
+    from recon.cli import main
+    from recon.synth import SynthConfig, generate
+
+    generate(SynthConfig(frames=6, width=64, height=48, seed=2), tmp_path / "data" / "synthetic" / "t",
+             progress=False)
+    out = tmp_path / "out"
+    base = ["run", "--sequence", "synthetic/t", "--data-root", str(tmp_path / "data"), "--depth-source", "gt",
+            "--pose-source", "gt", "--voxel-size", "1", "--no-progress", "--no-eval", "--no-recording"]
+    assert main([*base, "--out", str(out), "--block-count", "4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--block-count" in err[0] and "voxel blocks" in err[0] and "frame 0 of 6" in err[0]
+    assert not out.exists()  # the run made the folder and took it away again
+
+    ok = tmp_path / "evict"
+    assert main([*base, "--out", str(ok), "--block-count", "50", "--tsdf-full", "evict"]) == 0
+    fusion = json.loads((ok / "summary.json").read_text())["fusion"]
+    assert fusion["on_full"] == "evict" and fusion["block_count"] == 50 and fusion["evicted_blocks"] > 0
+    assert fusion["allocated_blocks"] <= 50 and fusion["active_blocks"] < 50
+    assert fusion["budget_mib"] == pytest.approx(50 * 16 ** 3 * 20 / 2 ** 20, abs=0.05)
+
+
+def test_a_budget_over_the_machine_memory_is_refused_up_front(tmp_path, capsys, monkeypatch):
+    import recon.fusion
+    from recon.cli import main
+    from recon.synth import SynthConfig, generate
+
+    generate(SynthConfig(frames=3, width=64, height=48, seed=2), tmp_path / "data" / "synthetic" / "t",
+             progress=False)
+    monkeypatch.setattr(recon.fusion, "physical_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
+    base = ["run", "--sequence", "synthetic/t", "--data-root", str(tmp_path / "data"), "--depth-source", "gt",
+            "--no-progress", "--no-eval", "--no-recording"]
+    out = tmp_path / "out"
+    # 20,000 blocks x 16^3 voxels x 20 bytes = 1.53 GiB > 1 GiB
+    assert main([*base, "--pose-source", "gt", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--block-count 20000" in err[0] and "1.5 GiB" in err[0] and "1.0 GiB" in err[0]
+    assert not out.exists()
+    # 8,000 blocks = 0.61 GiB fit once, not twice (ICP tracking keeps a second TSDF of the same budget)
+    assert main([*base, "--pose-source", "gt", "--out", str(out), "--block-count", "8000"]) == 0
+    assert main([*base, "--weights", "demo", "--tracking", "icp", "--out", str(tmp_path / "icp"),
+                 "--block-count", "8000"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "1.2 GiB" in err[0] and "2 TSDFs" in err[0]
+    assert not (tmp_path / "icp").exists()
+
+
+# --------------------------------------------------------------------------- the recording
+def test_thinned_keeps_the_ends_and_at_most_the_limit():
+    from recon.viz import thinned
+
+    a = np.arange(10)
+    assert thinned(a, 4).tolist() == [0, 3, 6, 9]  # step ceil(9 / 3) = 3
+    assert thinned(np.arange(11), 4).tolist() == [0, 4, 8, 10]  # step ceil(10 / 3) = 4, then the last
+    assert thinned(a, 10) is not None and thinned(a, 10).tolist() == a.tolist()
+    assert thinned(np.arange(2001), 2000).tolist()[-3:] == [1996, 1998, 2000]
+    assert all(len(thinned(np.arange(n), m)) <= m for n in range(1, 60) for m in range(2, 12))
+
+
+def test_the_recording_sends_its_batches_every_flush_every_frames(tmp_path, monkeypatch):
+    """24 frames, a batch every 5: the camera poses arrive in 5 chunks (frames 0-4, ..., 20-23),
+    every frame once; the trajectory snapshots (every 10th keyframe, and the last frame) hold at
+    most PATH_POINTS = 4 centres, evenly thinned, the last all 24: those of trajectory.txt."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    from pipelines.run_sinks import RecordingSink
+    from recon.cli import main
+    from recon.synth import SynthConfig, generate
+    from recon.trajectory import read_tum
+
+    monkeypatch.setattr(RecordingSink, "FLUSH_EVERY", 5)
+    monkeypatch.setattr(RecordingSink, "PATH_POINTS", 4)
+    N = 24
+    generate(SynthConfig(frames=N, width=64, height=48, seed=3), tmp_path / "data" / "synthetic" / "t",
+             progress=False)
+    out = tmp_path / "out"
+    assert main(["run", "--sequence", "synthetic/t", "--data-root", str(tmp_path / "data"), "--out", str(out),
+                 "--depth-source", "gt", "--pose-source", "gt", "--voxel-size", "1", "--no-progress",
+                 "--no-eval"]) == 0
+    pose_chunks, pose_frames, paths = [], [], {}
+    for chunk in RrdReader(str(out / "recording.rrd")).store().stream():
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        rb = {n: batch.column(n).to_pylist() for n in batch.schema.names
+              if not pa.types.is_timestamp(batch.schema.field(n).type)}
+        if chunk.entity_path == "/world/camera" and "Transform3D:translation" in rb:
+            pose_chunks.append(sorted(rb["frame"]))
+            pose_frames += rb["frame"]
+        elif chunk.entity_path == "/world/trajectory":
+            for f, strips in zip(rb["frame"], rb["LineStrips3D:strips"]):
+                paths[f] = np.asarray(strips[0], np.float64)
+    assert sorted(pose_chunks) == [list(range(a, min(a + 5, N))) for a in range(0, N, 5)]
+    assert sorted(pose_frames) == list(range(N))
+    _, T = read_tum(out / "trajectory.txt")  # mm (the run's units)
+    centres = T[:, :3, 3]
+    assert sorted(paths) == [0, 10, 20, N - 1]
+    np.testing.assert_allclose(paths[0], centres[:1], atol=1e-3)
+    np.testing.assert_allclose(paths[10], centres[[0, 4, 8, 10]], atol=1e-3)  # step ceil(10 / 3) = 4
+    np.testing.assert_allclose(paths[20], centres[[0, 7, 14, 20]], atol=1e-3)  # step ceil(20 / 3) = 7
+    np.testing.assert_allclose(paths[N - 1], centres, atol=1e-3)  # the whole path at the end
