@@ -2,7 +2,8 @@
 
 * ``ConsistencySink`` consumes the frame stream (after tracking) and compares each keyframe's
   depth with the previous keyframe's, both ways, with the run's poses
-  (``recon.quality.depth_consistency_error``); it keeps one keyframe in memory.
+  (``recon.quality.depth_consistency_error``); it keeps one keyframe and two frames' errors in
+  memory (the pooled errors wait on disk: ``recon.quality.PooledErrors``).
 * ``run_heldout`` is the held-out photometric error of the weights the run uses
   (``pipelines.adapt.heldout_error`` on every ``--adapt-holdout``-th frame; the adaptation's own
   measurement when ``--adapt`` ran).
@@ -32,7 +33,12 @@ MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread): ~10 ms a pai
 
 class ConsistencySink:
     """Multi-view depth consistency of consecutive keyframes with depth, as the stream passes
-    (a ``pipelines.run_sinks.Sink``; ``result()`` once the stream is done)."""
+    (a ``pipelines.run_sinks.Sink``; ``result()`` once the stream is done).
+
+    Memory: a keyframe's errors are summarised (median, share) as soon as no later pair can add
+    to them, so at most two frames' errors wait in memory; the pooled statistics of all of them
+    come from ``recon.quality.PooledErrors`` (a temporary file of 4 bytes a compared pixel: up to
+    ~100 MB for ``MAX_PAIRS`` pairs at 320x256, where holding them took twice that in memory)."""
 
     stage = "evaluation"
 
@@ -42,7 +48,10 @@ class ConsistencySink:
         self.every = max(1, math.ceil(keyframes / MAX_PAIRS))
         self.prev = None  # (index, depth, T_world_cam) of the last keyframe with depth
         self.count = 0
-        self.errors: dict[int, list[np.ndarray]] = {}
+        self.pairs = 0  # error maps computed (two a pair)
+        self._pending: dict[int, list[np.ndarray]] = {}  # frames whose errors a later pair may add to
+        self._per_frame: dict[int, tuple[float | None, float | None]] = {}  # frame -> (median, share)
+        self.pooled = Q.PooledErrors()
 
     def consume(self, est) -> None:
         if not est.is_keyframe or est.depth is None or est.T_world_cam is None:
@@ -52,30 +61,36 @@ class ConsistencySink:
             (i, d_i, T_i), (j, d_j, T_j) = cur, self.prev
             for (a, da, Ta), (db, Tb) in (((i, d_i, T_i), (d_j, T_j)), ((j, d_j, T_j), (d_i, T_i))):
                 e = Q.depth_consistency_error(da, db, Q.relative_motion(Ta, Tb), self.K, self.mask)
-                self.errors.setdefault(a, []).append(e[np.isfinite(e)].astype(np.float32))
+                e = e[np.isfinite(e)].astype(np.float32)
+                self._pending.setdefault(a, []).append(e)
+                self.pooled.add(e)
+                self.pairs += 1
+        self._summarise(keep=est.index)  # only this keyframe can be paired again (with the next)
         self.prev = cur
         self.count += 1
+
+    def _summarise(self, keep: int | None = None) -> None:
+        """The per-frame median and share of every pending frame but ``keep``; their errors dropped."""
+        for f in [f for f in self._pending if f != keep]:
+            med, share, _ = Q.consistency_stats(np.concatenate(self._pending.pop(f)))
+            self._per_frame[f] = (None if not math.isfinite(med) else round(med, 5),
+                                  None if not math.isfinite(share) else round(share, 4))
 
     def finish(self, surface=None) -> None:
         pass
 
     def close(self) -> None:
-        pass
+        self.pooled.close()
 
     def result(self) -> Q.Consistency:
-        frames = sorted(self.errors)
-        medians, shares, pooled = [], [], []
-        for f in frames:
-            e = np.concatenate(self.errors[f])
-            med, share, _ = Q.consistency_stats(e)
-            medians.append(None if not math.isfinite(med) else round(med, 5))
-            shares.append(None if not math.isfinite(share) else round(share, 4))
-            pooled.append(e)
-        med, share, _ = Q.consistency_stats(np.concatenate(pooled) if pooled else np.zeros(0))
+        self._summarise()
+        frames = sorted(self._per_frame)
+        med, share, _ = self.pooled.stats()
         return Q.Consistency(median=None if not math.isfinite(med) else med,
                              share=None if not math.isfinite(share) else share,
-                             pairs=sum(len(v) for v in self.errors.values()), frames=frames,
-                             per_frame_median=medians, per_frame_share=shares)
+                             pairs=self.pairs, frames=frames,
+                             per_frame_median=[self._per_frame[f][0] for f in frames],
+                             per_frame_share=[self._per_frame[f][1] for f in frames])
 
 
 def run_heldout(plan) -> Q.HeldOutError | None:

@@ -144,6 +144,69 @@ def consistency_stats(error: np.ndarray, threshold: float = CONSISTENCY_THRESHOL
     return float(np.median(e)), float(np.mean(e <= threshold)), int(e.size)
 
 
+class PooledErrors:
+    """Non-negative errors pooled in bounded memory, for ``consistency_stats`` of all of them: the
+    values wait in a temporary file (4 bytes each), and the median is selected exactly in two
+    passes over their float32 bit patterns (non-negative float32 values sort as their uint32
+    patterns: the high 16 bits pick the bin holding the rank, the low 16 the value), 65,536 bins
+    a pass. The same numbers as ``consistency_stats`` of the concatenated values; ``close()``
+    removes the file."""
+
+    CHUNK = 1 << 20  # values read at once
+
+    def __init__(self, threshold: float = CONSISTENCY_THRESHOLD):
+        import tempfile
+
+        self.threshold = float(threshold)
+        self.count = 0
+        self.within = 0  # values <= threshold
+        self._file = tempfile.TemporaryFile()
+
+    def add(self, values: np.ndarray) -> None:
+        """values: any shape; the finite ones are kept as float32 (they must not be negative)."""
+        v = np.asarray(values, np.float32).ravel()
+        v = v[np.isfinite(v)]
+        if np.any(v < 0):
+            raise ValueError("PooledErrors holds non-negative values only")
+        self._file.write(np.ascontiguousarray(v).tobytes())
+        self.count += int(v.size)
+        self.within += int(np.count_nonzero(v.astype(np.float64) <= self.threshold))
+
+    def _patterns(self):
+        self._file.flush()
+        self._file.seek(0)
+        while True:
+            buf = self._file.read(4 * self.CHUNK)
+            if not buf:
+                return
+            yield np.frombuffer(buf, np.uint32) & np.uint32(0x7FFFFFFF)  # -0.0 -> 0.0
+
+    def _kth(self, k: int) -> float:
+        """The value of 0-based rank ``k`` in sorted order."""
+        high = np.zeros(1 << 16, np.int64)
+        for c in self._patterns():
+            high += np.bincount(c >> 16, minlength=1 << 16)
+        cum = np.cumsum(high)
+        hi = int(np.searchsorted(cum, k, side="right"))
+        rank = k - (int(cum[hi - 1]) if hi else 0)
+        low = np.zeros(1 << 16, np.int64)
+        for c in self._patterns():
+            low += np.bincount(c[(c >> 16) == hi] & np.uint32(0xFFFF), minlength=1 << 16)
+        lo = int(np.searchsorted(np.cumsum(low), rank, side="right"))
+        return float(np.array([(hi << 16) | lo], np.uint32).view(np.float32)[0])
+
+    def stats(self) -> tuple[float, float, int]:
+        """(median, share of values <= threshold, count) as ``consistency_stats`` gives them."""
+        n = self.count
+        if not n:
+            return float("nan"), float("nan"), 0
+        median = self._kth(n // 2) if n % 2 else (self._kth(n // 2 - 1) + self._kth(n // 2)) / 2.0
+        return median, self.within / n, n
+
+    def close(self) -> None:
+        self._file.close()
+
+
 def relative_motion(T_world_i: np.ndarray, T_world_j: np.ndarray) -> np.ndarray:
     """T_j_i = inv(T_world_j) T_world_i (4, 4): camera-i points into camera j, from camera-to-world poses."""
     return geometry.invert_transform_np(np.asarray(T_world_j, np.float64)) @ np.asarray(T_world_i, np.float64)

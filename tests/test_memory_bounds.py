@@ -222,3 +222,62 @@ def test_the_recording_sends_its_batches_every_flush_every_frames(tmp_path, monk
     np.testing.assert_allclose(paths[10], centres[[0, 4, 8, 10]], atol=1e-3)  # step ceil(10 / 3) = 4
     np.testing.assert_allclose(paths[20], centres[[0, 7, 14, 20]], atol=1e-3)  # step ceil(20 / 3) = 7
     np.testing.assert_allclose(paths[N - 1], centres, atol=1e-3)  # the whole path at the end
+
+
+# --------------------------------------------------------------------------- the consistency check
+def test_pooled_errors_give_numpys_median_and_share(monkeypatch):
+    """Odd and even counts, ties, zeros, -0.0, values across many octaves and read in small chunks:
+    the median and the share are numpy's on the concatenation, bit for bit."""
+    from recon.quality import CONSISTENCY_THRESHOLD, PooledErrors
+
+    monkeypatch.setattr(PooledErrors, "CHUNK", 7)
+    rng = np.random.default_rng(5)
+    parts = [rng.exponential(0.03, 101).astype(np.float32), np.zeros(40, np.float32),
+             np.full(13, 0.05, np.float32), np.array([-0.0, np.nan, np.inf], np.float32),
+             (10.0 ** rng.uniform(-8, 3, 57)).astype(np.float32)]
+    for n_parts in range(1, len(parts) + 1):
+        pooled = PooledErrors()
+        for p in parts[:n_parts]:
+            pooled.add(p)
+        ref = np.concatenate(parts[:n_parts]).astype(np.float64)
+        ref = ref[np.isfinite(ref)]
+        median, share, count = pooled.stats()
+        assert count == ref.size
+        assert median == float(np.median(ref)) and share == float(np.mean(ref <= CONSISTENCY_THRESHOLD))
+        pooled.close()
+    assert PooledErrors().stats()[2] == 0
+
+
+def test_the_consistency_sink_holds_two_frames_errors_and_reports_what_holding_all_gave():
+    """A 12-keyframe stream (a tilted plane, slightly wrong depth, a camera sliding along x): at
+    most two frames' error maps wait in memory, and the report equals the statistics of every
+    error map held until the end (computed here with ``consistency_stats`` on the concatenations)."""
+    from types import SimpleNamespace
+
+    from pipelines.run_quality import ConsistencySink
+    from recon import quality as Q
+
+    h, w = 24, 32
+    Kc = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    yy, xx = np.mgrid[0:h, 0:w]
+    plan = SimpleNamespace(K=Kc, mask=None, frames=12, cfg=SimpleNamespace(fusion=SimpleNamespace(stride=1)))
+    sink = ConsistencySink(plan)
+    rng = np.random.default_rng(1)
+    frames, held = [], {}
+    for i in range(12):
+        depth = (60.0 + 0.3 * xx + 0.1 * yy) * (1.0 + 0.02 * rng.standard_normal((h, w)))
+        frames.append((i, depth, _pose(1.5 * i)))
+        sink.consume(SimpleNamespace(index=i, is_keyframe=True, depth=depth, T_world_cam=_pose(1.5 * i)))
+        assert len(sink._pending) <= 1 and sum(len(v) for v in sink._pending.values()) <= 2
+    for (i, d_i, T_i), (j, d_j, T_j) in zip(frames[1:], frames[:-1]):  # every pair (12 <= MAX_PAIRS)
+        for a, da, Ta, db, Tb in ((i, d_i, T_i, d_j, T_j), (j, d_j, T_j, d_i, T_i)):
+            e = Q.depth_consistency_error(da, db, Q.relative_motion(Ta, Tb), Kc)
+            held.setdefault(a, []).append(e[np.isfinite(e)].astype(np.float32))
+    res = sink.result()
+    assert res.frames == list(range(12)) and res.pairs == 22
+    for f, med, share in zip(res.frames, res.per_frame_median, res.per_frame_share):
+        m, s, _ = Q.consistency_stats(np.concatenate(held[f]))
+        assert med == round(m, 5) and share == round(s, 4)
+    m, s, _ = Q.consistency_stats(np.concatenate([e for f in sorted(held) for e in held[f]]))
+    assert res.median == m and res.share == s and 0.0 < s < 1.0
+    sink.close()
