@@ -57,8 +57,8 @@ class FusionConfig:
     on_full: Literal["stop", "evict"] = option(
         "stop", "when a frame's blocks do not fit in --block-count: stop = end the run with an error that says "
                 "the room needed (nothing is written); evict = first drop the blocks integrated longest ago, so a "
-                "long video runs in bounded memory (mesh.ply then holds the recently seen part of the scene, "
-                "points.ply all of it; summary.json counts the evicted blocks)", flag="tsdf-full")
+                "long video runs in bounded memory (mesh.ply and points.ply then hold the recently seen part of "
+                "the scene; summary.json counts the evicted blocks)", flag="tsdf-full")
     min_weight: float | None = option(None, "marching-cubes weight threshold (frames that saw a voxel)",
                                       default_text="min(3, keyframes)")
     points_voxel: float | None = option(None, "points.ply voxel size", default_text="the TSDF voxel")

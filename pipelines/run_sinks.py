@@ -39,7 +39,7 @@ from pipelines.run_stream import FrameEstimate, depth_to_png  # noqa: F401  (dep
 from pipelines.run_summary import FusionInfo, MeshEvaluation, RunEvaluation
 from recon.errors import ReconError
 from recon.evaluation import DepthEvaluator, DepthProtocol
-from recon.fusion import Mesh, TSDFBudgetError, TSDFVolume, budget_bytes, default_voxel_size
+from recon.fusion import BLOCK_RESOLUTION, Mesh, TSDFBudgetError, TSDFVolume, budget_bytes, default_voxel_size
 from recon.geometry import vertex_normals_np
 from recon.io import replace_together, writing
 from recon.lock import MARKER, FolderLock, claim_output
@@ -354,7 +354,8 @@ def budget_error(plan: RunPlan, index: int, fused: int, exc: TSDFBudgetError) ->
 
 class FusionSink:
     """Integrates keyframes into a TSDF sized from the first keyframe with depth, and keeps a
-    voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count)."""
+    voxel-merged point cloud (one point per voxel: bounded by the scene, not the frame count; with
+    ``--tsdf-full evict`` by the TSDF's budget: the cloud keeps the voxels of the blocks held)."""
 
     POINTS_MERGE_EVERY = 200_000
     stage = "fusion"
@@ -367,8 +368,9 @@ class FusionSink:
         self.step = 1
         self.points = None
         self.rays: PixelRays | None = None
-        self.keyframes: list[int] = []
+        self.keyframes: list[int] = []  # 36 bytes a keyframe
         self.median_depth: float | None = None
+        self._evicted = 0
 
     def _start(self, depth: np.ndarray) -> bool:
         cfg, plan = self.plan.cfg.fusion, self.plan
@@ -403,6 +405,9 @@ class FusionSink:
             raise budget_error(self.plan, est.index, len(self.keyframes), exc) from None
         if fused:
             self.keyframes.append(est.index)
+        if self.tsdf.evicted != self._evicted:  # --tsdf-full evict: the cloud follows the blocks held
+            self._evicted = self.tsdf.evicted
+            self.points.keep_within(self.tsdf.resident_blocks(), BLOCK_RESOLUTION * self.tsdf.voxel_size)
         cloud = self.rays.world_points(d, est.image, est.T_world_cam, self.plan.max_depth)
         self.points.add(cloud)
         self.last_cloud = (est.index, cloud)

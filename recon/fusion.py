@@ -180,6 +180,13 @@ class TSDFVolume:
         """Blocks the hash map has memory for (<= ``block_count``)."""
         return int(self._grid.hashmap().capacity())
 
+    def resident_blocks(self) -> np.ndarray:
+        """(B, 3) int64 coordinates of the blocks held (block b spans ``[b, b + 1) x 16`` voxels)."""
+        h = self._grid.hashmap()
+        if int(h.size()) == 0:
+            return np.zeros((0, 3), np.int64)
+        return h.key_tensor()[h.active_buf_indices().to(self._o3c.int64)].cpu().numpy().astype(np.int64)
+
     def _make_room(self, blocks) -> int:
         """Make room for the frame's candidate ``blocks`` ((n, 3) block coordinates) and return how
         many of them one Open3D ``integrate`` call may take. Open3D grows (doubles) its hash map
@@ -189,8 +196,8 @@ class TSDFVolume:
         h = self._grid.hashmap()
         n, size = int(blocks.shape[0]), int(h.size())
         new = n - int(h.find(blocks)[1].to(self._o3c.int64).sum().item())
-        if size + new >= self.block_count and self.on_full == "evict":
-            self._evict(blocks, size + new - self.block_count + 1 + self.block_count // EVICT_SHARE)
+        if size + new + n > self.block_count and self.on_full == "evict":  # room for one call
+            self._evict(blocks, size + new + n - self.block_count + self.block_count // EVICT_SHARE)
             size = int(h.size())
         need = size + new  # blocks held after this frame; Open3D keeps one free to activate any
         if need >= self.block_count:

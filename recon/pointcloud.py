@@ -118,6 +118,12 @@ def sum_by_group(group: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.bincount(group, weights=values[:, k], minlength=n) for k in range(values.shape[1])], axis=1)
 
 
+def _block_code(ijk: np.ndarray) -> np.ndarray:
+    """(N, 3) int64 cube coordinates (|c| < 2^20) -> (N,) int64 codes, one per cube."""
+    c = ijk + (1 << 20)
+    return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
 class VoxelCloudAccumulator:
     """A fused cloud that stays one point per voxel, so memory follows the scene, not the frame count.
 
@@ -156,6 +162,19 @@ class VoxelCloudAccumulator:
         count = np.bincount(inverse, weights=np.concatenate([self._count, np.ones(len(pts), np.int64)]), minlength=n)
         # (float64 sums of integer counts are exact far beyond any cloud's size)
         self._keys, self._sum_pts, self._sum_col, self._count = uniq, sum_pts, sum_col, count.astype(np.int64)
+
+    def keep_within(self, blocks: np.ndarray, block_edge: float) -> None:
+        """Drop every voxel whose mean point lies outside the cubes of edge ``block_edge`` at the
+        integer coordinates ``blocks`` ((B, 3): cube b spans ``[b, b + 1) * block_edge``): the
+        cloud then follows a TSDF whose other blocks were evicted."""
+        self._merge()
+        if not len(self._count):
+            return
+        mean = self._sum_pts / self._count[:, None]
+        keep = np.isin(_block_code(np.floor(mean / float(block_edge)).astype(np.int64)),
+                       _block_code(np.asarray(blocks, np.int64).reshape(-1, 3)))
+        self._keys, self._sum_pts, self._sum_col, self._count = (
+            self._keys[keep], self._sum_pts[keep], self._sum_col[keep], self._count[keep])
 
     def cloud(self) -> PointCloud:
         """The fused cloud: (M, 3) mean point and colour per voxel."""

@@ -281,3 +281,17 @@ def test_the_consistency_sink_holds_two_frames_errors_and_reports_what_holding_a
     m, s, _ = Q.consistency_stats(np.concatenate([e for f in sorted(held) for e in held[f]]))
     assert res.median == m and res.share == s and 0.0 < s < 1.0
     sink.close()
+
+
+def test_the_cloud_keeps_the_voxels_of_the_blocks_held():
+    from recon.pointcloud import PointCloud, VoxelCloudAccumulator
+
+    acc = VoxelCloudAccumulator(1.0, merge_every=3)
+    pts = np.array([[0.5, 0.5, 0.5], [15.5, 3.0, 1.0], [16.5, 0.5, 0.5], [-0.5, 2.0, 2.0], [1.0, 1.0, 40.0]],
+                   np.float32)
+    acc.add(PointCloud(pts[:2], np.ones((2, 3), np.float32)))
+    acc.add(PointCloud(pts[2:], np.ones((3, 3), np.float32)))  # a merge, then more pending
+    # blocks of edge 16: (0, 0, 0) holds the first two, (1, 0, 0) the third, (-1, 0, 0) the fourth, (0, 0, 2) the last
+    acc.keep_within(np.array([[0, 0, 0], [0, 0, 2]]), 16.0)
+    kept = acc.cloud().points
+    assert sorted(map(tuple, kept.tolist())) == sorted(map(tuple, pts[[0, 1, 4]].tolist()))
