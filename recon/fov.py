@@ -405,16 +405,22 @@ def sample_positions(n: int, count: int = SAMPLE_FRAMES) -> list[int]:
 def fov_of_sequence(seq, n: int | None = None) -> FieldOfView:
     """``detect_fov`` on ``SAMPLE_FRAMES`` frames spread over the first ``n`` frames of ``seq``
     (a ``recon.data.types.Sequence``), read at the frames' native size (undistorted as the run
-    reads them) and analysed at ``analysis_size``; the mask is at the native size."""
+    reads them) and analysed at ``analysis_size``; the mask is at the native size. Each frame is
+    shrunk as it is read: one native frame is held at a time (24 of 4K float32 frames took 2.4 GB)."""
 
     n = len(seq) if n is None else min(int(n), len(seq))
-    frames = [image for image in (_image_or_none(seq, i) for i in sample_positions(n)) if image is not None]
-    if not frames:  # every sampled frame skipped as bad: the first readable one
-        frames = [first_image(seq)]
-    size = (frames[0].shape[1], frames[0].shape[0])
-    small = analysis_size(size)
-    images = [resize_image(image, small) for image in frames]
-    return detect_fov(np.stack(images), size, source=f"detected on {len(frames)} frames")
+    size, images = None, []
+    for image in (_image_or_none(seq, i) for i in sample_positions(n)):
+        if image is None:
+            continue
+        size = size or (image.shape[1], image.shape[0])
+        images.append(resize_image(image, analysis_size(size)))
+        del image
+    if not images:  # every sampled frame skipped as bad: the first readable one
+        first = first_image(seq)
+        size = (first.shape[1], first.shape[0])
+        images = [resize_image(first, analysis_size(size))]
+    return detect_fov(np.stack(images), size, source=f"detected on {len(images)} frames")
 
 
 def _image_or_none(seq, i: int) -> np.ndarray | None:

@@ -295,3 +295,47 @@ def test_the_cloud_keeps_the_voxels_of_the_blocks_held():
     acc.keep_within(np.array([[0, 0, 0], [0, 0, 2]]), 16.0)
     kept = acc.cloud().points
     assert sorted(map(tuple, kept.tolist())) == sorted(map(tuple, pts[[0, 1, 4]].tolist()))
+
+
+def test_field_of_view_detection_holds_one_native_frame_at_a_time():
+    """``--mask auto`` samples 24 frames at the native size: each is shrunk as it is read (the
+    frames handed out are tracked by weak references: at most one is alive at a read), and the
+    mask is the one detected from the shrunk frames all held."""
+    import weakref
+    from types import SimpleNamespace
+
+    from recon.data.images import resize_image
+    from recon.fov import analysis_size, detect_fov, fov_of_sequence, sample_positions
+
+    class Tracked(np.ndarray):
+        pass
+
+    handed, most = [], [0]
+    Hn, Wn = 270, 480
+    yy, xx = np.mgrid[0:Hn, 0:Wn]
+    inside = (xx - 240.0) ** 2 + (yy - 135.0) ** 2 < 120.0 ** 2  # a scope's round view
+
+    def image(i):
+        rng = np.random.default_rng(i)
+        return np.where(inside[..., None], 0.3 + 0.5 * rng.random((Hn, Wn, 3)), 0.0).astype(np.float32)
+
+    class Seq:
+        name = "fake"
+
+        def __len__(self):
+            return 100
+
+        def frame(self, i, with_depth=False):
+            most[0] = max(most[0], sum(r() is not None for r in handed) + 1)
+            img = image(i).view(Tracked)
+            handed.append(weakref.ref(img))
+            return SimpleNamespace(image=img)
+
+    fov = fov_of_sequence(Seq(), 100)
+    assert most[0] == 1
+    positions = sample_positions(100)
+    assert len(positions) > 5
+    small = analysis_size((Wn, Hn))
+    ref = detect_fov(np.stack([resize_image(image(i), small) for i in positions]), (Wn, Hn),
+                     source=f"detected on {len(positions)} frames")
+    assert fov.shape == ref.shape == "circle" and np.array_equal(fov.mask, ref.mask)
