@@ -582,6 +582,7 @@ class RecordingSink:
         self.consumed += 1
         if self.consumed % self.FLUSH_EVERY == 0:
             self._send_batches()
+            self.viz.drain(self.rec)  # and nothing waits in rerun's queues past the bound either
 
     def _log_keyframe(self, est: FrameEstimate) -> None:
         cloud = self.fusion.cloud_of(est.index)

@@ -128,6 +128,13 @@ def close_recording(rec: rr.RecordingStream) -> None:
             pump.close()
 
 
+def drain(rec: rr.RecordingStream) -> None:
+    """Wait until everything logged so far is written to the sinks: rerun encodes and writes on its
+    own threads, and what they have not written yet waits in memory (a long run that logs faster
+    than the file sink writes grew by ~200 MB over 20,000 frames). The file stays open."""
+    rec.flush()
+
+
 def set_frame(rec: rr.RecordingStream, index: int) -> None:
     rec.set_time("frame", sequence=int(index))
 

@@ -191,8 +191,12 @@ def test_the_recording_sends_its_batches_every_flush_every_frames(tmp_path, monk
     from recon.synth import SynthConfig, generate
     from recon.trajectory import read_tum
 
+    from recon import viz
+
     monkeypatch.setattr(RecordingSink, "FLUSH_EVERY", 5)
     monkeypatch.setattr(RecordingSink, "PATH_POINTS", 4)
+    drained, drain = [], viz.drain
+    monkeypatch.setattr(viz, "drain", lambda rec: (drained.append(1), drain(rec)))
     N = 24
     generate(SynthConfig(frames=N, width=64, height=48, seed=3), tmp_path / "data" / "synthetic" / "t",
              progress=False)
@@ -213,6 +217,7 @@ def test_the_recording_sends_its_batches_every_flush_every_frames(tmp_path, monk
         elif chunk.entity_path == "/world/trajectory":
             for f, strips in zip(rb["frame"], rb["LineStrips3D:strips"]):
                 paths[f] = np.asarray(strips[0], np.float64)
+    assert len(drained) == N // 5  # rerun's queues drained at every bound (and closed at the end)
     assert sorted(pose_chunks) == [list(range(a, min(a + 5, N))) for a in range(0, N, 5)]
     assert sorted(pose_frames) == list(range(N))
     _, T = read_tum(out / "trajectory.txt")  # mm (the run's units)
