@@ -73,7 +73,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _requested_command(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` invokes (its first word that names one), None for none."""
+    return next((a for a in argv if a in COMMANDS), None)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with ``only``, every command is listed but only that one gets its
+    options (its module's ``add_arguments``), so ``recon CMD ...`` and ``recon --help`` do not
+    import what the other commands' option defaults need (``eval-depth``'s pull in torch)."""
     parser = _Parser(
         prog="recon",
         description="Endoscopic depth, ego-motion and 3D reconstruction with appearance flow "
@@ -92,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show full tracebacks on errors")
-        module.add_arguments(p)
+        if only is None or name == only:
+            module.add_arguments(p)
         p.set_defaults(_module=module, _parser=p)
     return parser
 
@@ -154,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = "--debug" in argv
     try:
         _quiet_native_decoders()
-        parser = build_parser()
+        parser = build_parser(only=_requested_command(argv) or "")
         if not argv:  # bare `recon`: say what there is (`make demo` runs `recon run`)
             parser.print_help()
             return 0

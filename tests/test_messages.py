@@ -169,10 +169,9 @@ def test_every_command_with_a_bar_takes_no_progress(command):
 
 def test_the_first_demo_run_honours_no_progress(tmp_path, monkeypatch):
     import pipelines.reconstruct as R
-    import recon.synth as synth
 
     calls = []
-    monkeypatch.setattr(synth, "generate", lambda cfg, folder, progress=True, overwrite=False: calls.append(progress))
+    monkeypatch.setattr(R, "generate", lambda cfg, folder, progress=True, overwrite=False: calls.append(progress))
     R.ensure_demo_sequence(str(tmp_path), verbose=True, progress=False)
     R.ensure_demo_sequence(str(tmp_path), verbose=True)
     assert calls == [False, True]
