@@ -47,6 +47,7 @@ import numpy as np
 
 from pipelines.run_plan import MM
 from recon import metrics as M
+from recon.cliargs import option
 from recon.data.scared import open_split
 from recon.data.video import VIDEO_SUFFIXES
 from recon.errors import ReconError
@@ -60,7 +61,7 @@ from recon.pngtext import png_text
 from recon.progress import progress_bar
 from recon.validate import writable_file
 from recon.stats import ci95, paired_tests
-from recon.trajectory import (DEFAULT_MAX_DIFF_S, Trajectory, associate, check_poses, motions_from_trajectory,
+from recon.trajectory import (DEFAULT_MAX_DIFF_S, NOMINAL_FPS, Trajectory, associate, check_poses, motions_from_trajectory,
                               read_trajectory, sequence_timestamps, write_tum)
 from recon import validate as V
 
@@ -84,18 +85,52 @@ MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb")
 
 
 # --------------------------------------------------------------------------- configs
+def _min_depth_option():
+    return option(DepthProtocol.min_depth, "GT valid above this (mm); predictions clamped to it")
+
+
+def _max_depth_option():
+    return option(DepthProtocol.max_depth, "GT valid below this (mm); 150 SCARED/Hamlyn, 180 SERV-CT")
+
+
+def _median_scaling_option():
+    return option(DepthProtocol.median_scaling, "per-frame median(gt) / median(pred) scale (--no-median-scaling: "
+                  "compare absolute depths)")
+
+
+def _data_root_option():
+    return option(None, "data root for sequence specs", default_text="$RECON_DATA, else ./data")
+
+
+def _progress_option():
+    return option(True, "a progress bar over the frames (drawn only when stderr is a terminal)")
+
+
+def _undistort_option():
+    return option(True, "a sequence's GT undistorted like recon's inputs (when its calibration has distortion "
+                  "coefficients, as recon predict / run undistort their frames); --no-undistort: as stored, the "
+                  "reference's protocol")
+
+
+# --pred-kind has its own spellings on the command line (--disp, --scaled-disp: recon.commands.eval_depth)
+PRED_KIND_HELP = "depth | sigmoid (DepthNet's disparity) | disparity (scaled, the reference's saved file)"
+
+
 @dataclass
 class DepthEvalConfig:
-    pred: str  # prediction: .npy/.npz stack, `recon predict` or `recon run` folder
-    gt: str  # GT: .npy stack, .npz (key data / arr_0) or sequence spec / folder
-    min_depth: float = DepthProtocol.min_depth  # GT valid above this (mm); predictions clamped to it
-    max_depth: float = DepthProtocol.max_depth  # GT valid below this (mm); 150 SCARED/Hamlyn, 180 SERV-CT
-    median_scaling: bool = DepthProtocol.median_scaling  # per-frame median(gt)/median(pred) scale
-    pred_kind: str = "depth"  # depth | sigmoid (DepthNet's disparity) | disparity (scaled, the reference's saved file)
-    compare: str | None = None  # a second prediction (same pred_kind) for paired tests
-    data_root: str | None = None  # root for sequence specs
-    undistort: bool = True  # a sequence GT undistorted like recon's inputs (False: raw, as the reference)
-    progress: bool = True  # a progress bar over the frames (on a terminal)
+    """``recon eval-depth``'s settings; each field declares its flag (``recon.cliargs``)."""
+
+    pred: str = option(help="predicted depth: .npy/.npz stack or recon predict/run output folder")
+    gt: str = option(help="GT depth: .npy stack, .npz (key data) or sequence spec (scared/d1k1, folder)")
+    min_depth: float = _min_depth_option()
+    max_depth: float = _max_depth_option()
+    median_scaling: bool = _median_scaling_option()
+    pred_kind: str = option("depth", PRED_KIND_HELP, cli=False)
+    compare: str | None = option(None, "second prediction (same kind): paired t-test and Wilcoxon p-values per "
+                                 "metric", metavar="P2")
+    data_root: str | None = _data_root_option()
+    undistort: bool = _undistort_option()
+    progress: bool = _progress_option()
 
     @property
     def protocol(self) -> DepthProtocol:
@@ -104,35 +139,52 @@ class DepthEvalConfig:
 
 @dataclass
 class PoseEvalConfig:
-    pred: str  # predicted trajectory
-    gt: str  # GT trajectory or sequence spec
-    snippet: int | None = None  # positions per full window of the snippet metrics; None: the reference's track_length (5)
-    relative: bool = False  # pred is relative motions (recon predict's poses.npy)
-    gt_relative: bool = False  # GT array is relative motions (the reference's / export-gt's pose export)
-    t_max_diff: float = DEFAULT_MAX_DIFF_S  # association by timestamp: max difference, seconds (evo's default)
-    fps: float | None = None  # clock of a sequence's GT frames; None: the sequence's own (recon.trajectory.sequence_timestamps)
-    allow_subset: bool = False  # accept an association that pairs fewer than MIN_ASSOCIATED of the poses
-    plot: str | None = None  # write a PNG of the aligned trajectories here
-    data_root: str | None = None
+    """``recon eval-pose``'s settings; each field declares its flag (``recon.cliargs``)."""
+
+    pred: str = option(help="predicted trajectory (TUM, KITTI, .npy/.npz, run/predict folder)")
+    gt: str = option(help="GT trajectory (TUM, KITTI, .npy/.npz, or sequence spec with GT poses)")
+    snippet: int | None = option(None, "positions per full snippet window (the reference's track_length)",
+                                 default_text=str(SNIPPET_TRACK_LENGTH))
+    relative: bool = option(False, "--pred array holds relative motions (recon predict's poses.npy)")
+    gt_relative: bool = option(False, "--gt array holds relative motions (reference / export-gt pose exports)")
+    t_max_diff: float = option(DEFAULT_MAX_DIFF_S, "association by timestamp: max difference in seconds "
+                               "(evo's default)")
+    fps: float | None = option(None, "frame rate giving a sequence's GT frames their timestamps",
+                               default_text=f"the sequence's own: a video's, a synthetic tree's, else {NOMINAL_FPS:g}; "
+                                            "the clock recon run uses")
+    allow_subset: bool = option(False, "evaluate the associated poses even when fewer than 90 % of the predicted "
+                                "poses find a GT pose (refused otherwise: a clock mismatch would evaluate a silent "
+                                "subset)")
+    plot: str | None = option(None, "draw the Sim(3)-aligned trajectories (top and side views) into this PNG",
+                              metavar="OUT.png")
+    data_root: str | None = _data_root_option()
 
 
 @dataclass
 class PointCloudEvalConfig:
-    pred: str  # depth prediction (as DepthEvalConfig.pred), or a mesh / point cloud file
-    gt: str  # GT depth (as DepthEvalConfig.gt), or a mesh / point cloud file (e.g. SCARED point_cloud.obj)
-    tau: float = 1.0  # F-score threshold, mm
-    min_depth: float = DepthProtocol.min_depth
-    max_depth: float = DepthProtocol.max_depth
-    median_scaling: bool = DepthProtocol.median_scaling
-    pred_kind: str = "depth"
-    intrinsics: str | None = None  # K file; default: the sequence's K, else the SCARED normalised K
-    samples: int = DEFAULT_SURFACE_SAMPLES  # surface mode: samples per mesh
-    seed: int = 0  # surface mode: sampling seed (pred; GT uses seed + 1)
-    crop_margin: float | None = DEFAULT_CROP_MARGIN_MM  # surface mode: GT cropped to pred's bbox + this (mm); None: no crop
-    stride: int = 1  # depth mode: use every stride-th pixel (both clouds) for speed; 1 = all
-    data_root: str | None = None
-    undistort: bool = True  # a sequence GT undistorted like recon's inputs (False: raw, as the reference)
-    progress: bool = True  # a progress bar over the frames (on a terminal)
+    """``recon eval-pointcloud``'s settings; each field declares its flag (``recon.cliargs``)."""
+
+    pred: str = option(help="predicted depth (as eval-depth), or a mesh / point cloud (.ply/.obj)")
+    gt: str = option(help="GT depth (as eval-depth), or a GT mesh / point cloud (.ply/.obj)")
+    tau: float = option(1.0, "F-score distance threshold in mm")
+    min_depth: float = _min_depth_option()
+    max_depth: float = _max_depth_option()
+    median_scaling: bool = _median_scaling_option()
+    pred_kind: str = option("depth", PRED_KIND_HELP, cli=False)
+    intrinsics: str | None = option(None, "K at the GT resolution", metavar="FILE",
+                                    default_text="the sequence's K, else the SCARED normalised K")
+    samples: int = option(DEFAULT_SURFACE_SAMPLES, "surface mode: samples per mesh")
+    seed: int = option(0, "surface mode: sampling seed (pred; GT uses seed + 1)")
+    # --crop-margin MM / --no-crop (None): recon.commands.eval_pointcloud
+    crop_margin: float | None = option(DEFAULT_CROP_MARGIN_MM, "surface mode: crop the GT to the prediction's "
+                                       "bounding box grown by this (mm); None: no crop", cli=False)
+    stride: int = option(1, "depth mode: keep every STRIDE-th pixel of both clouds (K adjusted); 2-4 speeds up "
+                         "full-resolution SCARED frames 4-16x; accuracy is biased up by the sparser GT cloud (about "
+                         "the GT pixel spacing)")
+    data_root: str | None = _data_root_option()
+    undistort: bool = _undistort_option()
+    progress: bool = _progress_option()
+
 
     @property
     def protocol(self) -> DepthProtocol:

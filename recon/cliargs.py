@@ -66,12 +66,21 @@ def _default_text(f: dataclasses.Field, value: Any) -> str | None:
     return str(value)
 
 
+def _field_default(f: dataclasses.Field) -> Any:
+    """A field's default value (``dataclasses.MISSING`` for a required field)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return dataclasses.MISSING
+
+
 def _leaf_fields(cls: type, prefix: str = "") -> typing.Iterator[tuple[str, dataclasses.Field, Any, Any]]:
-    """(dotted path, field, type, default value) of every CLI leaf field of ``cls``."""
+    """(dotted path, field, type, default value) of every CLI leaf field of ``cls``; a required
+    field (no default) has the value ``dataclasses.MISSING`` and becomes a required flag."""
     hints = get_type_hints(cls)
-    base = cls()
     for f in dataclasses.fields(cls):
-        value = getattr(base, f.name)
+        value = _field_default(f)
         if dataclasses.is_dataclass(value):
             yield from _leaf_fields(type(value), prefix + f.name + _SEP)
         elif f.metadata.get("cli", True) and "help" in f.metadata:
@@ -96,11 +105,14 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, group_title
             raise ValueError(f"two config fields declare the flag {flag}")
         seen.add(flag)
         help_text = f.metadata["help"]
-        shown = _default_text(f, value)
+        required = value is dataclasses.MISSING
+        shown = None if required else _default_text(f, value)
         if shown is not None:
             help_text += f" (default: {shown})"
         help_text = help_text.replace("%", "%%")
         kwargs: dict[str, Any] = {"dest": path, "default": argparse.SUPPRESS, "help": help_text}
+        if required:
+            kwargs["required"] = True
         inner, _ = _strip_optional(tp)
         if inner is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
@@ -148,5 +160,11 @@ def overlay(cfg: Any, values: dict[str, Any]) -> Any:
 
 
 def config_from_args(cls: type, args: argparse.Namespace, base: Any | None = None) -> Any:
-    """``base`` (default: ``cls()``) with the flags the user typed applied."""
-    return overlay(base if base is not None else cls(), given_values(args, cls))
+    """``base`` (default: ``cls()``, with its required fields from the flags) with the flags the
+    user typed applied."""
+    values = given_values(args, cls)
+    if base is None:
+        required = {f.name: values.pop(f.name) for f in dataclasses.fields(cls)
+                    if _field_default(f) is dataclasses.MISSING and f.name in values}
+        base = cls(**required)
+    return overlay(base, values)

@@ -89,3 +89,21 @@ def test_run_config_file_then_flags(tmp_path):
     args = build_parser().parse_args(["run", "--config", str(tmp_path / "run.yaml"), "--stride", "2"])
     cfg = build_config(args)
     assert cfg.sequence == "clip.mp4" and cfg.fusion.stride == 2 and cfg.fusion.voxel_size == 0.7
+
+
+@dataclass
+class _Required:
+    pred: str = option(help="the prediction")
+    tau: float = option(1.0, "a threshold")
+
+
+def test_a_field_without_default_is_a_required_flag(capsys):
+    p = argparse.ArgumentParser(prog="t")
+    add_config_arguments(p, _Required)
+    cfg = config_from_args(_Required, p.parse_args(["--pred", "x.npy", "--tau", "2"]))
+    assert (cfg.pred, cfg.tau) == ("x.npy", 2.0)
+    assert config_from_args(_Required, p.parse_args(["--pred", "y"])).tau == 1.0
+    with pytest.raises(SystemExit):
+        p.parse_args(["--tau", "2"])
+    assert "--pred" in capsys.readouterr().err
+    assert "(default" not in p.format_help().split("--pred PRED")[1].split("--tau")[0]

@@ -35,30 +35,25 @@ Exit status 2 on unusable input (different frame counts, unreadable files, no ev
 def add_arguments(parser) -> None:
     import argparse
 
-    from recon.commands.info import add_progress_argument
-    from recon.metrics import DepthProtocol
+    from pipelines.evaluate import DepthEvalConfig
+    from recon.cliargs import add_config_arguments
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--pred", required=True, help="predicted depth: .npy/.npz stack or recon predict/run output folder")
-    parser.add_argument("--gt", required=True, help="GT depth: .npy stack, .npz (key data) or sequence spec (scared/d1k1, folder)")
-    parser.add_argument("--min-depth", type=float, default=DepthProtocol.min_depth,
-                        help=f"GT valid above this (mm); predictions clamped to it (default {DepthProtocol.min_depth:g})")
-    parser.add_argument("--max-depth", type=float, default=DepthProtocol.max_depth,
-                        help=f"GT valid below this (mm); 150 SCARED/Hamlyn, 180 SERV-CT (default {DepthProtocol.max_depth:g})")
-    parser.add_argument("--no-median-scaling", action="store_true", help="compare absolute depths (no per-frame median scale)")
+    add_config_arguments(parser, DepthEvalConfig)
+    add_pred_kind_arguments(parser)
+    parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
+
+
+def add_pred_kind_arguments(parser) -> None:
+    """--disp / --scaled-disp: the command line's spelling of ``pred_kind`` (default depth)."""
     kind = parser.add_mutually_exclusive_group()
     kind.add_argument("--disp", action="store_true",
-                      help="prediction is DepthNet's sigmoid disparity (disp_to_depth min 0.1, max 150; resized as disparity)")
+                      help="prediction is DepthNet's sigmoid disparity (disp_to_depth min 0.1, max 150; resized as "
+                           "disparity)")
     kind.add_argument("--scaled-disp", action="store_true",
-                      help="prediction is scaled disparity 1/depth, e.g. the reference's --save_pred_disps .npy (resized as disparity)")
-    parser.add_argument("--compare", metavar="P2", help="second prediction (same kind): paired t-test and Wilcoxon p-values per metric")
-    parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
-    parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
-    add_progress_argument(parser)
-    parser.add_argument("--no-undistort", dest="undistort", action="store_false",
-                        help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
-                             "calibration has distortion coefficients, as recon predict / run undistort their frames")
+                      help="prediction is scaled disparity 1/depth, e.g. the reference's --save_pred_disps .npy "
+                           "(resized as disparity)")
 
 
 def pred_kind(args) -> str:
@@ -67,16 +62,17 @@ def pred_kind(args) -> str:
 
 
 def run(args) -> int:
+    import dataclasses
+
     from pipelines.evaluate import DepthEvalConfig, evaluate_depth, markdown_table
+    from recon.cliargs import config_from_args
     from recon.io import write_json_atomic
     from recon.metrics import DEPTH_METRICS
     from recon.validate import writable_file
 
     if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
         writable_file("--json", args.json)
-    cfg = DepthEvalConfig(pred=args.pred, gt=args.gt, min_depth=args.min_depth, max_depth=args.max_depth,
-                          median_scaling=not args.no_median_scaling, pred_kind=pred_kind(args), compare=args.compare,
-                          data_root=args.data_root, undistort=args.undistort, progress=args.progress)
+    cfg = dataclasses.replace(config_from_args(DepthEvalConfig, args), pred_kind=pred_kind(args))
     result = evaluate_depth(cfg)
     if args.json:
         write_json_atomic(args.json, result)

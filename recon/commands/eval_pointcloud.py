@@ -36,48 +36,28 @@ Exit status 2 on unusable input (unreadable or empty clouds, no GT inside the cr
 def add_arguments(parser) -> None:
     import argparse
 
-    from recon.commands.info import add_progress_argument
-    from recon.evaluation import DEFAULT_CROP_MARGIN_MM, DEFAULT_SURFACE_SAMPLES
-    from recon.metrics import DepthProtocol
+    from pipelines.evaluate import PointCloudEvalConfig
+    from recon.cliargs import add_config_arguments
+    from recon.commands.eval_depth import add_pred_kind_arguments
+    from recon.evaluation import DEFAULT_CROP_MARGIN_MM
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--pred", required=True, help="predicted depth (as eval-depth), or a mesh / point cloud (.ply/.obj)")
-    parser.add_argument("--gt", required=True, help="GT depth (as eval-depth), or a GT mesh / point cloud (.ply/.obj)")
-    parser.add_argument("--tau", type=float, default=1.0, help="F-score distance threshold in mm (default 1.0)")
-    parser.add_argument("--min-depth", type=float, default=DepthProtocol.min_depth,
-                        help=f"GT valid above this (mm) (default {DepthProtocol.min_depth:g})")
-    parser.add_argument("--max-depth", type=float, default=DepthProtocol.max_depth,
-                        help=f"GT valid below this (mm) (default {DepthProtocol.max_depth:g})")
-    parser.add_argument("--no-median-scaling", action="store_true", help="use absolute predicted depths")
-    kind = parser.add_mutually_exclusive_group()
-    kind.add_argument("--disp", action="store_true", help="prediction is DepthNet's sigmoid disparity")
-    kind.add_argument("--scaled-disp", action="store_true", help="prediction is scaled disparity 1/depth (the reference's saved file)")
-    parser.add_argument("--intrinsics", metavar="FILE", help="K at the GT resolution (default: sequence K, else SCARED normalised K)")
-    parser.add_argument("--stride", type=int, default=1,
-                        help="depth mode: keep every STRIDE-th pixel of both clouds (K adjusted); 2-4 speeds up full-resolution "
-                             "SCARED frames 4-16x; accuracy is biased up by the sparser GT cloud (about the GT pixel spacing) (default 1)")
-    parser.add_argument("--samples", type=int, default=DEFAULT_SURFACE_SAMPLES,
-                        help=f"surface mode: samples per mesh (default {DEFAULT_SURFACE_SAMPLES})")
-    parser.add_argument("--seed", type=int, default=0, help="surface mode: sampling seed (default 0)")
-    crop = parser.add_mutually_exclusive_group()
+    add_config_arguments(parser, PointCloudEvalConfig)
+    add_pred_kind_arguments(parser)
+    crop = parser.add_mutually_exclusive_group()  # crop_margin: a length, or None (--no-crop)
     crop.add_argument("--crop-margin", type=float, default=DEFAULT_CROP_MARGIN_MM, metavar="MM",
-                      help=f"surface mode: crop the GT to the prediction's bounding box grown by MM (default {DEFAULT_CROP_MARGIN_MM:g})")
+                      help=f"surface mode: crop the GT to the prediction's bounding box grown by MM (default "
+                           f"{DEFAULT_CROP_MARGIN_MM:g})")
     crop.add_argument("--no-crop", action="store_true", help="surface mode: use all of the GT")
-    parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
-    add_progress_argument(parser)
-    parser.add_argument("--no-undistort", dest="undistort", action="store_false",
-                        help="GT of a sequence as stored (the reference's protocol); default: undistorted when the "
-                             "calibration has distortion coefficients, as recon predict / run undistort their frames")
 
 
 def run(args) -> int:
-    from pipelines.evaluate import (
-        PointCloudEvalConfig,
-        evaluate_pointcloud,
-        markdown_table,
-    )
+    import dataclasses
+
+    from pipelines.evaluate import PointCloudEvalConfig, evaluate_pointcloud, markdown_table
+    from recon.cliargs import config_from_args
     from recon.commands.eval_depth import pred_kind
     from recon.io import write_json_atomic
     from recon.metrics import CLOUD_METRICS, POINTCLOUD_METRICS
@@ -85,12 +65,8 @@ def run(args) -> int:
 
     if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
         writable_file("--json", args.json)
-    cfg = PointCloudEvalConfig(pred=args.pred, gt=args.gt, tau=args.tau, min_depth=args.min_depth,
-                               max_depth=args.max_depth, median_scaling=not args.no_median_scaling,
-                               pred_kind=pred_kind(args), intrinsics=args.intrinsics, samples=args.samples,
-                               seed=args.seed, crop_margin=None if args.no_crop else args.crop_margin,
-                               stride=args.stride, data_root=args.data_root, undistort=args.undistort,
-                               progress=args.progress)
+    cfg = dataclasses.replace(config_from_args(PointCloudEvalConfig, args), pred_kind=pred_kind(args),
+                              crop_margin=None if args.no_crop else args.crop_margin)
     r = evaluate_pointcloud(cfg)
     if args.json:
         write_json_atomic(args.json, r)

@@ -39,40 +39,24 @@ Exit status 2 on unusable input (unknown format, lengths that cannot be paired, 
 def add_arguments(parser) -> None:
     import argparse
 
-    from recon.evaluation import SNIPPET_TRACK_LENGTH
-    from recon.trajectory import DEFAULT_MAX_DIFF_S, NOMINAL_FPS
+    from pipelines.evaluate import PoseEvalConfig
+    from recon.cliargs import add_config_arguments
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--pred", required=True, help="predicted trajectory (TUM, KITTI, .npy/.npz, run/predict folder)")
-    parser.add_argument("--gt", required=True, help="GT trajectory (TUM, KITTI, .npy/.npz, or sequence spec with GT poses)")
-    parser.add_argument("--snippet", type=int, default=None,
-                        help=f"positions per full snippet window (the reference's track_length, default {SNIPPET_TRACK_LENGTH})")
-    parser.add_argument("--relative", action="store_true", help="--pred array holds relative motions (recon predict's poses.npy)")
-    parser.add_argument("--gt-relative", action="store_true", help="--gt array holds relative motions (reference / export-gt pose exports)")
-    parser.add_argument("--t-max-diff", type=float, default=DEFAULT_MAX_DIFF_S,
-                        help=f"association by timestamp: max difference in seconds (evo's default {DEFAULT_MAX_DIFF_S})")
-    parser.add_argument("--fps", type=float, default=None,
-                        help=f"frame rate giving a sequence's GT frames their timestamps (default: the sequence's own: "
-                             f"a video's, a synthetic tree's, else {NOMINAL_FPS:g}; the clock recon run uses)")
-    parser.add_argument("--allow-subset", action="store_true",
-                        help="evaluate the associated poses even when fewer than 90 %% of the predicted poses find a GT pose "
-                             "(refused otherwise: a clock mismatch would evaluate a silent subset)")
-    parser.add_argument("--plot", metavar="OUT.png", help="draw the Sim(3)-aligned trajectories (top and side views)")
-    parser.add_argument("--data-root", help="data root for sequence specs (default $RECON_DATA, else ./data)")
+    add_config_arguments(parser, PoseEvalConfig)
     parser.add_argument("--json", metavar="OUT", help="write all results to this JSON file (atomically)")
 
 
 def run(args) -> int:
     from pipelines.evaluate import PoseEvalConfig, evaluate_pose
+    from recon.cliargs import config_from_args
     from recon.io import write_json_atomic
     from recon.validate import writable_file
 
     if args.json:  # checked before the evaluation runs: nothing is computed for an unwritable file
         writable_file("--json", args.json)
-    cfg = PoseEvalConfig(pred=args.pred, gt=args.gt, snippet=args.snippet, relative=args.relative,
-                         gt_relative=args.gt_relative, t_max_diff=args.t_max_diff, fps=args.fps, plot=args.plot,
-                         data_root=args.data_root, allow_subset=args.allow_subset)
+    cfg = config_from_args(PoseEvalConfig, args)
     r = evaluate_pose(cfg)
     if args.json:
         write_json_atomic(args.json, r)
