@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from pipelines.view_options import FitChoice, fit_option, mask_option
+from pipelines.view_options import FitChoice, data_root_option, fit_option, mask_option, undistort_option
 from recon import validate as V
 from recon.cliargs import option
 from recon.config import parse_size
@@ -65,7 +65,7 @@ class AdaptCommandConfig:
                            default_text="required")
     intrinsics: str | None = option(None, "camera intrinsics (a 3x3 text file, calibration YAML/JSON, or "
                                           "fx,fy,cx,cy); overrides the sequence's own", metavar="SPEC")
-    data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
+    data_root: str | None = data_root_option()
     weights: str | None = option(None, "source weights: a recon checkpoint, a reference weights folder, or "
                                  "demo (the shipped demo model)", default_text="demo")
     out: str | None = option(None, "where to write the adapted checkpoint (the weights and their provenance)",
@@ -74,7 +74,7 @@ class AdaptCommandConfig:
                                           default_text="the size the weights were trained at")
     max_frames: int | None = option(None, "use only the first N frames", flag="frames", metavar="N")
     device: Literal["auto", "cpu", "cuda"] = option("auto", "device for the networks")
-    undistort: bool = option(True, "undistort frames when distortion coefficients are known")
+    undistort: bool = undistort_option()
     mask: str = mask_option()
     fit: FitChoice = fit_option()
     progress: bool = option(True, "show a progress bar (on a terminal)")

@@ -37,13 +37,18 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from pipelines.engine_option import EngineName, engine_option
 from pipelines.view_info import fov_info, view_info
+from pipelines.view_options import (FitChoice, data_root_option, fit_option, intrinsics_option, mask_option,
+                                    undistort_option)
+from recon.cliargs import option
 from recon import geometry
 from recon.checkpoints import load_weights
 from recon.config import parse_size as parse_wxh
@@ -54,7 +59,7 @@ from recon.fov import resolve_fov
 from recon.geometry import disp_to_depth
 from recon.inference import Predictor, resolve_device
 from recon.io import current_umask, replace_together, write_image, write_json_atomic, writing
-from recon.lock import MARKER, claim_output, output_lock
+from recon.lock import MARKER, claim_output, output_lock, overwrite_option
 from recon.progress import progress_bar
 from recon.provenance import display_path, provenance
 from recon.validate import output_folder
@@ -67,46 +72,38 @@ OUTPUT_NAMES = ("disp.npy", "depth.npy", "poses.npy", "pose_frames.npy", "timest
 
 @dataclass
 class PredictConfig:
-    weights: str
-    """Reference weights folder (encoder.pth, depth.pth, ...) or a recon checkpoint file."""
-    input: str
-    """A video, an image or image folder (natural order: 2 before 10), or a sequence spec/folder."""
-    out: str
-    """Output folder."""
-    size: tuple[int, int] | None = None
-    """Network input size (W, H), multiples of 32; None: the size the weights were trained at."""
-    device: str = "auto"
-    """auto | cpu | cuda."""
-    precision: str = "auto"
-    """auto | fp32 | bf16 | fp16 (see recon.inference.resolve_precision)."""
-    engine: str = "torch"
-    """What runs the networks on CPU: torch | auto | onnxruntime | openvino | openvino-int8
-    (``pipelines.engine_option.ENGINE_HELP``)."""
-    batch_size: int = 8
-    """Frames per forward pass."""
-    png: bool = False
-    """Also write colour-mapped disparity PNGs."""
-    pose_scale: float | None = None
-    """PoseNet output scale; None: the checkpoint's (0.001 for reference folders; 0.01 for Monodepth2 weights)."""
-    monodepth2: bool = False
-    """Weights are Monodepth2's: inputs normalised inside the encoders, pose scale 0.01 by default."""
-    progress: bool = True
-    """Show a progress bar."""
-    data_root: str | None = None
-    """Data root for specs (None: $RECON_DATA, else ./data)."""
-    intrinsics: str | None = None
-    """Intrinsics replacing the input's own (file or fx,fy,cx,cy); only used to undistort here."""
-    undistort: bool = True
-    """Undistort frames when distortion coefficients are known."""
-    mask: str = "auto"
-    """The field of view, as ``recon run --mask`` (``pipelines.view_options.MASK_HELP``): auto | none | a PNG."""
-    fit: str = "crop"
-    """Frames of another aspect than ``size``: crop | pad, as ``recon run --fit``."""
-    overwrite: bool = False
-    """Replace an ``out`` that holds anything but an earlier ``recon predict`` output (``recon.lock.claim_output``)."""
-    bad_frames: BadFrameConfig = field(default_factory=BadFrameConfig)
-    """Frames that cannot be used: skipped (NaN rows, no motion to or from them) or an error
-    (``recon.data.badframes``)."""
+    """``recon predict``'s settings; each field declares its flag (``recon.cliargs``)."""
+
+    weights: str = option(help="reference weights folder, recon checkpoint (.ckpt/.pth), or demo (the shipped demo "
+                          "model); loaded with torch.load(weights_only=True), files that would run code are refused")
+    input: str = option(help="a video, an image, a folder of ordered frames (png/jpg/bmp, natural sort order), or a "
+                        "sequence spec/folder as for `recon run --sequence`", aliases=("--sequence", "-s"))
+    out: str = option(help="output folder (created if missing; see --overwrite)")
+    size: tuple[int, int] | None = option(None, "network input size, multiples of 32", metavar="WxH",
+                                          parse=lambda text: parse_network_size(text),
+                                          default_text="the size the weights were trained at (a reference folder's "
+                                                       "encoder.pth width/height, a recon checkpoint's training "
+                                                       "size), else 320x256")
+    device: Literal["auto", "cpu", "cuda"] = option("auto", "auto = cuda when available, else cpu")
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = option(
+        "auto", "auto = bf16 on CPUs with AVX512-BF16/AMX and on CUDA (fp16 on older GPUs), else fp32; fp32 = exact "
+        "reference arithmetic")
+    engine: EngineName = engine_option()
+    batch_size: int = option(8, "frames per forward pass")
+    png: bool = option(False, "also write colour-mapped disparity PNGs to OUT/png/")
+    pose_scale: float | None = option(None, "PoseNet output scale: 0.001 for AF-SfMLearner weights (used for "
+                                      "reference folders when not given; a recon checkpoint keeps its own), 0.01 for "
+                                      "Monodepth2 weights")
+    monodepth2: bool = option(False, "weights are Monodepth2's own: normalise inputs with (x - 0.45) / 0.225 inside "
+                              "the encoders as Monodepth2 does, and use pose scale 0.01 unless --pose-scale is given")
+    progress: bool = option(True, "show a progress bar (drawn only when stderr is a terminal)")
+    data_root: str | None = data_root_option()
+    intrinsics: str | None = intrinsics_option()
+    undistort: bool = undistort_option()
+    mask: str = mask_option()
+    fit: FitChoice = fit_option()
+    overwrite: bool = overwrite_option()
+    bad_frames: BadFrameConfig = option(default_factory=BadFrameConfig)
 
 
 def parse_network_size(text: str) -> tuple[int, int]:

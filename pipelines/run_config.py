@@ -15,7 +15,8 @@ from typing import Literal
 
 from pipelines.adapt_config import AdaptConfig
 from pipelines.engine_option import EngineName, engine_option
-from pipelines.view_options import FitChoice, StereoInputConfig, fit_option, mask_option
+from pipelines.view_options import (FitChoice, StereoInputConfig, data_root_option, fit_option, mask_option,
+                                    undistort_option)
 from recon.cliargs import option
 from recon.config import parse_size
 from recon.lock import overwrite_option
@@ -148,7 +149,7 @@ class RunConfig:
     intrinsics: str | None = option(None, "camera intrinsics: a 3x3 text file, an OpenCV calibration YAML/XML, a "
                                           "JSON {fx, fy, cx, cy[, dist], width, height} or fx,fy,cx,cy inline; "
                                           "overrides the sequence's own calibration", metavar="SPEC")
-    data_root: str | None = option(None, "data root for specs", default_text="$RECON_DATA, else ./data")
+    data_root: str | None = data_root_option()
     weights: str | None = option(None, "recon checkpoint, reference (AF-SfMLearner/Monodepth2) weights folder, "
                                  "or demo (the shipped demo model)", default_text="demo")
     out: str | None = option(None, "output folder", default_text="outputs/<sequence name>")
@@ -159,7 +160,7 @@ class RunConfig:
     engine: EngineName = engine_option()
     depth_source: Literal["net", "gt"] = option("net", "depth from DepthNet, or the sequence's GT (a check of the pipeline)")
     pose_source: Literal["net", "gt"] = option("net", "poses from PoseNet, or the sequence's GT (a check of the pipeline)")
-    undistort: bool = option(True, "undistort frames when distortion coefficients are known")
+    undistort: bool = undistort_option()
     size: tuple[int, int] | None = option(None, "working resolution WxH", parse=parse_size, metavar="WxH",
                                           default_text="the size the weights were trained at; native in "
                                                        "GT-input mode")

@@ -20,6 +20,46 @@ FIT_HELP = ("frames whose aspect differs from the working size: crop = the large
 FitChoice = Literal["crop", "pad"]
 
 
+def data_root_option():
+    """The ``--data-root`` field: where sequence specs are looked up."""
+    return option(None, "data root that specs are looked up in", default_text="$RECON_DATA, else ./data")
+
+
+def intrinsics_option():
+    """The ``--intrinsics`` field: a camera replacing the sequence's own."""
+    return option(None, "camera intrinsics replacing the sequence's own: a 3x3 text matrix, an OpenCV YAML/XML "
+                  "calibration (M1/D1, camera_matrix/distortion_coefficients), a JSON {fx, fy, cx, cy[, dist], "
+                  "width, height}, or fx,fy,cx,cy inline; values for another resolution are rescaled",
+                  metavar="FILE|fx,fy,cx,cy")
+
+
+def undistort_option():
+    """The ``--undistort`` / ``--no-undistort`` field."""
+    return option(True, "undistort frames when distortion coefficients are known (--no-undistort: as recorded)")
+
+
+@dataclass
+class InputOptions:
+    """How a ``--sequence`` / ``--input`` spec is opened, for the commands without a config of
+    their own (``recon info``)."""
+
+    data_root: str | None = data_root_option()
+    intrinsics: str | None = intrinsics_option()
+    undistort: bool = undistort_option()
+
+
+def progress_option():
+    """The ``--progress`` / ``--no-progress`` field."""
+    return option(True, "show a progress bar (drawn only when stderr is a terminal)")
+
+
+@dataclass
+class ProgressOptions:
+    """``--no-progress`` for the commands without a config of their own (``info``, ``export-gt``)."""
+
+    progress: bool = progress_option()
+
+
 def mask_option():
     """The ``--mask`` field (default ``auto``)."""
     return option("auto", MASK_HELP, metavar="auto|none|FILE")

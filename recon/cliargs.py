@@ -29,16 +29,18 @@ _SEP = "."  # dest = dotted path of the field in the config
 
 def option(default: Any = dataclasses.MISSING, help: str = "", *, flag: str | None = None,
            metavar: str | None = None, parse: Callable[[str], Any] | None = None,
-           default_text: str | None = None, cli: bool = True, default_factory: Any = dataclasses.MISSING):
+           default_text: str | None = None, cli: bool = True, default_factory: Any = dataclasses.MISSING,
+           aliases: tuple[str, ...] = ()):
     """A dataclass field with its CLI flag's description.
 
     help: one line; flag: the flag name without dashes (default: the field name with ``-``);
     parse: str -> value for types argparse cannot convert (e.g. ``WxH``); default_text: what
     the help shows as the default (e.g. how a ``None`` default is derived); cli: False for
-    fields that are not flags (set from YAML or Python only).
+    fields that are not flags (set from YAML or Python only); aliases: other spellings of the
+    flag, with their dashes (``("--sequence", "-s")``). No default: a required flag.
     """
     meta = {"help": help, "flag": flag, "metavar": metavar, "parse": parse, "default_text": default_text,
-            "cli": cli}
+            "cli": cli, "aliases": tuple(aliases)}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -125,7 +127,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, group_title
                 kwargs["type"] = inner
             if "choices" not in kwargs:
                 kwargs["metavar"] = f.metadata.get("metavar") or f.name.upper()
-        target.add_argument(flag, **kwargs)
+        target.add_argument(flag, *f.metadata.get("aliases", ()), **kwargs)
 
 
 def _argparse_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:

@@ -81,8 +81,9 @@ def test_predict_single_image_has_no_poses(setup, tmp_path):
 def test_predict_bad_inputs(setup, tmp_path, capsys):
     _, _, weights, frames = setup
     base = ["predict", "--weights", str(weights), "--out", str(tmp_path / "o"), "--no-progress"]
-    assert main(base + ["--input", str(frames), "--size", "60x32"]) == 2
-    assert "multiples of 32" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # a flag's value: refused by the parser, as recon run's --size
+        main(base + ["--input", str(frames), "--size", "60x32"])
+    assert exit_.value.code == 2 and "multiples of 32" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main(base + ["--input", str(tmp_path / "empty")]) == 2
     assert "no images" in capsys.readouterr().err

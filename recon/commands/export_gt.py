@@ -47,9 +47,10 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from pipelines.evaluate import export_gt
+    from recon.commands.info import show_progress
 
     r = export_gt(args.sequence, args.out, poses=args.poses, fps=args.fps, data_root=args.data_root,
-                  split=args.split, undistort=getattr(args, "undistort", True), progress=args.progress)
+                  split=args.split, undistort=getattr(args, "undistort", True), progress=show_progress(args))
     for notice in r["notices"]:
         print(f"NOTICE: {notice}", file=sys.stderr)
     what = f"{r['lines']} split lines" if r["lines"] is not None else f"{r['frames']} frames"

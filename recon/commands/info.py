@@ -12,24 +12,32 @@ DESCRIPTION = (
 
 
 def add_input_arguments(parser) -> None:
-    """--data-root, --intrinsics and --no-undistort: how a --sequence/--input spec is opened
-    (shared by the commands that read sequences)."""
-    parser.add_argument("--data-root", default=None,
-                        help="data root that specs are looked up in (default: $RECON_DATA, else ./data)")
-    parser.add_argument("--intrinsics", default=None, metavar="FILE|fx,fy,cx,cy",
-                        help="camera intrinsics replacing the sequence's own: a 3x3 text matrix, an OpenCV "
-                             "YAML/XML calibration (M1/D1, camera_matrix/distortion_coefficients), a JSON "
-                             "{fx, fy, cx, cy[, dist], width, height}, or fx,fy,cx,cy inline; values for "
-                             "another resolution are rescaled")
-    parser.add_argument("--no-undistort", dest="undistort", action="store_false",
-                        help="read frames as recorded even when distortion coefficients are known "
-                             "(by default they are undistorted)")
+    """--data-root, --intrinsics and --(no-)undistort (``pipelines.view_options.InputOptions``):
+    how a --sequence spec is opened."""
+    from pipelines.view_options import InputOptions
+    from recon.cliargs import add_config_arguments
+
+    add_config_arguments(parser, InputOptions)
+
+
+def input_options(args):
+    """The ``InputOptions`` of the flags given."""
+    from pipelines.view_options import InputOptions
+    from recon.cliargs import config_from_args
+
+    return config_from_args(InputOptions, args)
 
 
 def add_progress_argument(parser) -> None:
-    """--no-progress (dest ``progress``), for the commands whose progress bar is not a config field."""
-    parser.add_argument("--no-progress", dest="progress", action="store_false",
-                        help="hide the progress bar (drawn only when stderr is a terminal)")
+    """--(no-)progress (``pipelines.view_options.ProgressOptions``), for the commands without a config."""
+    from pipelines.view_options import ProgressOptions
+    from recon.cliargs import add_config_arguments
+
+    add_config_arguments(parser, ProgressOptions)
+
+
+def show_progress(args) -> bool:
+    return getattr(args, "progress", True)
 
 
 def add_bad_frame_arguments(parser) -> None:
@@ -98,12 +106,13 @@ def run(args) -> int:
     from recon.data.badframes import guard_frames
 
     stereo = config_from_args(StereoInputConfig, args)
-    seq = open_sequence(args.sequence, args.data_root, intrinsics=args.intrinsics, undistort=args.undistort,
+    inp = input_options(args)
+    seq = open_sequence(args.sequence, inp.data_root, intrinsics=inp.intrinsics, undistort=inp.undistort,
                         **stereo.kwargs())
     guard_frames(seq, bad_frame_config(args))  # a video's undecodable frames already count here
     summary = seq.summary()
     if args.check:
-        summary["check"] = check_sequence(seq, progress=args.progress)
+        summary["check"] = check_sequence(seq, progress=show_progress(args))
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0

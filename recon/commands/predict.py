@@ -22,60 +22,17 @@ DESCRIPTION = (
 
 
 def add_arguments(parser) -> None:
-    from pipelines.engine_option import ENGINE_HELP, ENGINE_NAMES
-    from pipelines.view_options import FIT_HELP, MASK_HELP
+    from pipelines.predict import PredictConfig
     from recon.cliargs import add_config_arguments
-    from recon.commands.info import add_bad_frame_arguments, add_input_arguments
-    from recon.lock import OutputOptions
 
-    parser.add_argument("--weights", required=True,
-                        help="reference weights folder, recon checkpoint (.ckpt/.pth), or demo (the shipped demo model); loaded with "
-                             "torch.load(weights_only=True), files that would run code are refused")
-    parser.add_argument("--input", "--sequence", "-s", dest="input", required=True,
-                        help="a video, an image, a folder of ordered frames (png/jpg/bmp, natural sort order), or "
-                             "a sequence spec/folder as for `recon run --sequence`")
-    parser.add_argument("--out", required=True, help="output folder (created if missing; see --overwrite)")
-    add_config_arguments(parser, OutputOptions)
-    parser.add_argument("--size", default=None, metavar="WxH",
-                        help="network input size, multiples of 32; default: the size the weights were trained at "
-                             "(a reference folder's encoder.pth width/height, a recon checkpoint's training size), "
-                             "else 320x256")
-    parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
-                        help="auto = cuda when available, else cpu")
-    parser.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16", "fp16"],
-                        help="auto = bf16 on CPUs with AVX512-BF16/AMX and on CUDA (fp16 on older GPUs), else "
-                             "fp32; fp32 = exact reference arithmetic")
-    parser.add_argument("--batch-size", type=int, default=8, help="frames per forward pass")
-    parser.add_argument("--engine", default="torch", choices=ENGINE_NAMES, help=ENGINE_HELP.replace("%", "%%"))
-    parser.add_argument("--png", action="store_true", help="also write colour-mapped disparity PNGs to OUT/png/")
-    parser.add_argument("--pose-scale", type=float, default=None,
-                        help="PoseNet output scale: 0.001 for AF-SfMLearner weights (used for reference folders "
-                             "when not given; a recon checkpoint keeps its own), 0.01 for Monodepth2 weights")
-    parser.add_argument("--monodepth2", action="store_true",
-                        help="weights are Monodepth2's own: normalise inputs with (x - 0.45) / 0.225 inside the "
-                             "encoders as Monodepth2 does, and use pose scale 0.01 unless --pose-scale is given")
-    parser.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
-    parser.add_argument("--mask", default="auto", metavar="auto|none|FILE", help=MASK_HELP.replace("%", "%%"))
-    parser.add_argument("--fit", default="crop", choices=["crop", "pad"], help=FIT_HELP)
-    add_input_arguments(parser)
-    add_bad_frame_arguments(parser)
+    add_config_arguments(parser, PredictConfig, {"bad_frames": "broken frames"})
 
 
 def run(args) -> int:
-    from pipelines.predict import PredictConfig, parse_network_size, predict
+    from pipelines.predict import PredictConfig, predict
     from recon.cliargs import config_from_args
-    from recon.commands.info import bad_frame_config
-    from recon.lock import OutputOptions
 
-    cfg = PredictConfig(
-        weights=args.weights, input=args.input, out=args.out,
-        size=parse_network_size(args.size) if args.size else None,
-        device=args.device, precision=args.precision, batch_size=args.batch_size, engine=args.engine,
-        png=args.png, pose_scale=args.pose_scale, monodepth2=args.monodepth2, progress=args.progress,
-        data_root=args.data_root, intrinsics=args.intrinsics, undistort=args.undistort, mask=args.mask, fit=args.fit,
-        overwrite=config_from_args(OutputOptions, args).overwrite,
-        bad_frames=bad_frame_config(args),
-    )
+    cfg = config_from_args(PredictConfig, args)
     summary = predict(cfg)
     for notice in summary["notices"]:
         print(f"NOTICE: {notice}", file=sys.stderr)
