@@ -19,7 +19,6 @@ import json
 import numpy as np
 import pytest
 
-from recon.errors import ReconError
 
 H, W = 48, 64
 K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
