@@ -321,12 +321,15 @@ def test_renderer_tilted_plane_closed_form_and_misses():
     assert (img[misses] == 0).all() and img[hits].mean() > 10
 
 
-def test_cli_names_match_library():
-    import recon.commands.synth as cmd
+def test_cli_names_match_library(capsys):
+    """The flags are SynthOptions' fields: --help lists the generator's own names."""
     import recon.synth as synth
 
-    assert (cmd.SCENES, cmd.LIGHTINGS, cmd.LAYOUTS, cmd.FORMATS) == \
-        (synth.SCENES, synth.LIGHTING_NAMES, synth.LAYOUTS, synth.FORMATS)
+    with pytest.raises(SystemExit):
+        main(["synth", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for names in (synth.SCENES, synth.LIGHTING_NAMES, synth.LAYOUTS, synth.FORMATS, synth.FOVS):
+        assert "{" + ",".join(names) + "}" in text, names
 
 
 # ----------------------------------------------------------------------------- anti-aliasing

@@ -10,49 +10,12 @@ DESCRIPTION = (
     "(--gt-dir keeps the same frames' SCARED tree elsewhere for evaluation)."
 )
 
-# the valid names (validated, with a one-line error, by recon.synth.SynthConfig.validate)
-SCENES = ("abdomen", "colon")
-LIGHTINGS = ("constant", "endoscope", "severe", "wet")
-LAYOUTS = ("scared", "scared-download")
-FORMATS = ("tree", "video")
-
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--out", required=True, metavar="DIR",
-                        help="output folder (see --overwrite; it applies to --gt-dir too)")
-    parser.add_argument("--scene", default="abdomen", metavar="{" + ",".join(SCENES) + "}",
-                        help="abdomen: tissue surface with folds seen from 40-110 mm; "
-                             "colon: tube with haustral folds traversed from inside")
-    parser.add_argument("--lighting", default="endoscope", metavar="{" + ",".join(LIGHTINGS) + "}",
-                        help="constant: albedo only, brightness constancy holds exactly; endoscope: light at the "
-                             "camera with inverse-square falloff, Lambert + specular, vignetting; severe: plus "
-                             "auto-exposure changes, stronger speculars and interreflection-like ambient light; wet: as "
-                             "severe with a water film's sharp, saturating glints that flow over the tissue")
-    parser.add_argument("--frames", type=int, default=60, help="number of frames")
-    parser.add_argument("--size", default="320x256", metavar="WxH", help="image size in pixels (even, 32-4096)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of scene, texture, trajectory and noise")
-    parser.add_argument("--layout", default="scared", metavar="{" + ",".join(LAYOUTS) + "}",
-                        help="scared: extracted PNG/TIFF/JSON tree (image_02/data/...); scared-download: "
-                             "data/rgb.mp4 (left over right view) with frame_data.tar.gz and scene_points.tar.gz")
-    parser.add_argument("--format", default="tree", metavar="{" + ",".join(FORMATS) + "}", dest="output_format",
-                        help="tree: the SCARED tree of --layout with all GT; video: only --out/clip.mp4 (left view, "
-                             "mp4v, 25 fps) and --out/K.txt (3x3 intrinsics at the video's size), no GT")
-    parser.add_argument("--gt-dir", default=None, metavar="DIR",
-                        help="with --format video: also write the same frames' SCARED tree (--layout, all GT) "
-                             "into DIR, outside --out, for evaluating against the hidden GT")
-    parser.add_argument("--fov", default="none", choices=["none", "circle"],
-                        help="none: the whole image sees the scene; circle: a scope's field of view, a disc with a "
-                             "soft edge, extra vignetting and a dark border, its GT mask written as fov_mask.png "
-                             "beside the tree / clip (255 = inside)")
-    parser.add_argument("--intermediates", action="store_true",
-                        help="also write the GT optical flow, visibility mask and brightness change of every "
-                             "adjacent frame pair, both directions, into the tree's intermediates/ folder "
-                             "(pair_TTTTTT_SSSSSS.npz; data/README.md; read with recon.synth.intermediates)")
     from recon.cliargs import add_config_arguments
-    from recon.lock import OutputOptions
+    from recon.synth import SynthOptions
 
-    add_config_arguments(parser, OutputOptions)
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_config_arguments(parser, SynthOptions)
 
 
 def run(args) -> int:
@@ -62,28 +25,26 @@ def run(args) -> int:
     from pathlib import Path
 
     from recon.cliargs import config_from_args
-    from recon.lock import OutputOptions
-    from recon.synth import SynthConfig, generate, parse_synth_size
+    from recon.synth import SynthOptions, generate
     from recon.synth.writer import VIDEO_FPS
 
-    width, height = parse_synth_size(args.size)
-    cfg = SynthConfig(scene=args.scene, lighting=args.lighting, frames=args.frames, width=width, height=height,
-                      seed=args.seed, layout=args.layout, fov=getattr(args, "fov", "none")).validate()
+    opts = config_from_args(SynthOptions, args)
+    cfg = opts.synth_config()
+    width, height = cfg.width, cfg.height
     start = time.perf_counter()
-    overwrite = config_from_args(OutputOptions, args).overwrite
 
     def say(notice: str) -> None:  # what --overwrite replaced
         print(f"NOTICE: {notice}", file=sys.stderr)
 
-    out = generate(cfg, args.out, progress=not args.no_progress, overwrite=overwrite, output_format=args.output_format,
-                   gt_dir=args.gt_dir, intermediates=getattr(args, "intermediates", False), say=say)
+    out = generate(cfg, opts.out, progress=opts.progress, overwrite=opts.overwrite, output_format=opts.output_format,
+                   gt_dir=opts.gt_dir, intermediates=opts.intermediates, say=say)
     what = f"{cfg.frames} frames {width}x{height}, scene {cfg.scene}, lighting {cfg.lighting}, seed {cfg.seed}"
     took = f"{time.perf_counter() - start:.1f} s"
-    if args.output_format == "video":
+    if opts.output_format == "video":
         print(f"wrote {out / 'clip.mp4'} and {out / 'K.txt'} (no GT) in {took}: {what}, {VIDEO_FPS:g} fps")
-        if args.gt_dir is None:
+        if opts.gt_dir is None:
             return 0
-        tree = Path(args.gt_dir)
+        tree = Path(opts.gt_dir)
         print(f"  GT of the same frames: {tree} ({cfg.layout} layout)")
     else:
         tree = out

@@ -28,9 +28,10 @@ from typing import Literal, get_args
 
 import numpy as np
 
+from recon.cliargs import option
 from recon.errors import ReconError
 from recon.io import replace_together, writing
-from recon.lock import MARKER, claim_output, output_entries, output_lock
+from recon.lock import MARKER, claim_output, output_entries, output_lock, overwrite_option
 from recon.synth.fov import apply_fov, fov_geometry, fov_mask, fov_weights, write_fov_mask
 from recon.synth.writer import VIDEO_FPS
 
@@ -105,6 +106,46 @@ def parse_synth_size(text: str) -> tuple[int, int]:
     w, h = parse_wxh(text)
     SynthConfig(width=w, height=h).validate()
     return w, h
+
+
+@dataclass
+class SynthOptions:
+    """``recon synth``'s settings; each field declares its flag (``recon.cliargs``). Names are
+    checked by ``SynthConfig.validate`` (one line naming the value), not by the parser."""
+
+    out: str = option(help="output folder (see --overwrite; it applies to --gt-dir too)", metavar="DIR")
+    scene: str = option("abdomen", "abdomen: tissue surface with folds seen from 40-110 mm; colon: tube with haustral "
+                        "folds traversed from inside", metavar="{" + ",".join(SCENES) + "}")
+    lighting: str = option("endoscope", "constant: albedo only, brightness constancy holds exactly; endoscope: light "
+                           "at the camera with inverse-square falloff, Lambert + specular, vignetting; severe: plus "
+                           "auto-exposure changes, stronger speculars and interreflection-like ambient light; wet: as "
+                           "severe with a water film's sharp, saturating glints that flow over the tissue",
+                           metavar="{" + ",".join(LIGHTING_NAMES) + "}")
+    frames: int = option(60, "number of frames")
+    size: str = option("320x256", "image size in pixels (even, 32-4096)", metavar="WxH")
+    seed: int = option(0, "seed of scene, texture, trajectory and noise")
+    layout: str = option("scared", "scared: extracted PNG/TIFF/JSON tree (image_02/data/...); scared-download: "
+                         "data/rgb.mp4 (left over right view) with frame_data.tar.gz and scene_points.tar.gz",
+                         metavar="{" + ",".join(LAYOUTS) + "}")
+    output_format: str = option("tree", "tree: the SCARED tree of --layout with all GT; video: only --out/clip.mp4 "
+                                "(left view, mp4v, 25 fps) and --out/K.txt (3x3 intrinsics at the video's size), no GT",
+                                flag="format", metavar="{" + ",".join(FORMATS) + "}")
+    gt_dir: str | None = option(None, "with --format video: also write the same frames' SCARED tree (--layout, all "
+                                "GT) into DIR, outside --out, for evaluating against the hidden GT", metavar="DIR")
+    fov: FovName = option("none", "none: the whole image sees the scene; circle: a scope's field of view, a disc "
+                          "with a soft edge, extra vignetting and a dark border, its GT mask written as fov_mask.png "
+                          "beside the tree / clip (255 = inside)")
+    intermediates: bool = option(False, "also write the GT optical flow, visibility mask and brightness change of "
+                                 "every adjacent frame pair, both directions, into the tree's intermediates/ folder "
+                                 "(pair_TTTTTT_SSSSSS.npz; data/README.md; read with recon.synth.intermediates)")
+    overwrite: bool = overwrite_option()
+    progress: bool = option(True, "show a progress bar (drawn only when stderr is a terminal)")
+
+    def synth_config(self) -> SynthConfig:
+        """The generator's ``SynthConfig`` (validated: ReconError naming a bad value)."""
+        width, height = parse_synth_size(self.size)
+        return SynthConfig(scene=self.scene, lighting=self.lighting, frames=self.frames, width=width, height=height,
+                           seed=self.seed, layout=self.layout, fov=self.fov).validate()
 
 
 # --------------------------------------------------------------------------- scene set-up
