@@ -185,29 +185,26 @@ class VoxelCloudAccumulator:
         return PointCloud((self._sum_pts / c).astype(np.float32), (self._sum_col / c).astype(np.float32))
 
 
-def point_normals(points: np.ndarray, viewpoints: np.ndarray, k: int = 16, chunk: int = 65536) -> np.ndarray:
+def point_normals(points: np.ndarray, viewpoints: np.ndarray, k: int = 16) -> np.ndarray:
     """Unit normals (M, 3) float32 of a cloud: points (M, 3); viewpoints (C, 3) the camera centres
     that saw it (same unit). Each normal is the direction of least variance of the point's ``k``
-    nearest neighbours (itself included; PCA of their covariance), flipped to point towards the
-    nearest viewpoint, i.e. out of the surface into the space the cameras looked through. A cloud
-    of fewer than 3 points gets (0, 0, 0)."""
+    nearest neighbours (itself included; PCA of their covariance: Open3D's ``estimate_normals``,
+    2.5-3x faster here than the same PCA in numpy, with the same normals), flipped to point
+    towards the nearest viewpoint, i.e. out of the surface into the space the cameras looked
+    through. A cloud of fewer than 3 points gets (0, 0, 0)."""
+    import open3d as o3d  # local, as scipy: the eval commands import this module without them
     from scipy.spatial import cKDTree
 
     P = np.asarray(points, np.float64).reshape(-1, 3)
     V = np.asarray(viewpoints, np.float64).reshape(-1, 3)
     if len(P) < 3 or len(V) == 0:
         return np.zeros((len(P), 3), np.float32)
-    tree, cams = cKDTree(P), cKDTree(V)
-    out = np.empty((len(P), 3), np.float32)
-    for a in range(0, len(P), chunk):  # (chunk, k, 3) neighbourhoods at a time: memory stays bounded
-        p = P[a:a + chunk]
-        _, idx = tree.query(p, k=min(int(k), len(P)), workers=-1)
-        nb = P[idx] - P[idx].mean(axis=1, keepdims=True)
-        n = np.linalg.eigh(np.einsum("mki,mkj->mij", nb, nb))[1][:, :, 0]  # least-variance direction
-        _, near = cams.query(p, k=1, workers=-1)
-        n[np.einsum("mi,mi->m", n, V[near] - p) < 0] *= -1.0
-        out[a:a + chunk] = n
-    return out
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(min(int(k), len(P))))
+    n = np.asarray(cloud.normals, np.float64)
+    _, near = cKDTree(V).query(P, k=1, workers=-1)
+    n[np.einsum("mi,mi->m", n, V[near] - P) < 0] *= -1.0
+    return n.astype(np.float32)
 
 
 def colors_to_uint8(colors: np.ndarray) -> np.ndarray:

@@ -176,7 +176,7 @@ def test_point_normals_of_a_sphere_seen_from_inside_and_a_plane_from_above():
     d = rng.normal(size=(4000, 3))
     on_sphere = 20.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
     inward = -on_sphere / 20.0  # an endoscope inside: the normals point at the centre camera
-    n = point_normals(on_sphere, np.zeros((1, 3)), k=12, chunk=1000)
+    n = point_normals(on_sphere, np.zeros((1, 3)), k=12)
     assert n.dtype == np.float32 and np.einsum("ij,ij->i", n, inward).min() > 0.95
     outside = point_normals(on_sphere, np.array([[0, 0, 500.0], [0, 0, -500.0]]), k=12)  # nearest camera wins
     outward = on_sphere / 20.0  # each hemisphere's camera is outside it: the normals point out
