@@ -290,12 +290,37 @@ def _predict(networks, batch):
     return depth, motions
 
 
+def heldout_photometric(target: torch.Tensor, sources: dict[int, torch.Tensor], depth: torch.Tensor,
+                        motions: dict[int, torch.Tensor], K: torch.Tensor, valid_mask: torch.Tensor | None = None,
+                        alpha: float = 0.85) -> torch.Tensor:
+    """The held-out photometric error of each target (see the module docstring), from its depth and
+    motions: (B,) photometric units, NaN for a target without a valid pixel.
+
+    target: (B, 3, H, W) in [0, 1] (0 outside the field of view); sources: offset -> (B, 3, H, W)
+    the same way; depth: (B, 1, H, W) network units; motions: offset -> T_src_tgt (B, 4, 4) (target
+    camera -> source camera, PoseNet(source, target) not inverted); K: (B, 3, 3) px at (W, H);
+    valid_mask: (B, 1, H, W) in {0, 1}, the field of view eroded by one pixel (``masked_batch``),
+    None = every pixel. Per target: the mean over valid pixels (in view of the source, in the field
+    of view of both frames) of the minimum over sources of Phi(warped source, raw target)."""
+    points = geometry.backproject(depth, K)
+    warped, valid = [], []
+    for o, T in motions.items():
+        pix, z = geometry.project(geometry.transform_points(T.to(points.dtype), points), K)
+        warped.append(geometry.sample(sources[o], pix, padding_mode="border"))
+        v = in_view_mask(pix, z)
+        if valid_mask is not None:
+            v = v * valid_mask * (geometry.sample(valid_mask, pix, padding_mode="zeros") > 0.999)
+        valid.append(v)
+    err, ok = Q.min_photometric_error(target, warped, valid, alpha)
+    return Q.frame_means(err, ok)
+
+
 @torch.no_grad()
 def heldout_error(networks, dataset, device="cpu", mask: np.ndarray | None = None, batch_size: int = 8,
                   alpha: float = 0.85) -> Q.HeldOutError:
-    """The held-out photometric error of ``networks`` (eval mode) on ``dataset``'s targets (see the
-    module docstring): per target the mean over valid pixels (in the source's view, in the field
-    of view of both frames) of the minimum over sources of Phi(warped source, raw target)."""
+    """The held-out photometric error of ``networks`` (eval mode, fp32) on ``dataset``'s targets
+    (``heldout_photometric``; ``pipelines.run_quality.HeldOutSink`` measures the same on a run's
+    stream, with the run's own engine and precision)."""
 
     was = {n: m.training for n, m in networks.present().items()}
     networks.eval()
@@ -306,24 +331,21 @@ def heldout_error(networks, dataset, device="cpu", mask: np.ndarray | None = Non
         for batch in _batches(dataset, list(range(len(dataset))), batch_size, device, m):
             depth, motions = _predict(networks, batch)
             K = batch.K[:, 0, :3, :3].float()
-            points = geometry.backproject(depth, K)
-            warped, valid = [], []
-            for o, T in motions.items():
-                pix, z = geometry.project(geometry.transform_points(T, points), K)
-                warped.append(geometry.sample(batch.images[o], pix, padding_mode="border"))
-                v = in_view_mask(pix, z)
-                if batch.valid_mask is not None:
-                    v = v * batch.valid_mask * (geometry.sample(batch.valid_mask, pix, padding_mode="zeros") > 0.999)
-                valid.append(v)
-            err, ok = Q.min_photometric_error(batch.images[0], warped, valid, alpha)
-            per_frame += [float(x) for x in Q.frame_means(err, ok).cpu()]
+            means = heldout_photometric(batch.images[0], {o: batch.images[o] for o in motions}, depth, motions, K,
+                                        batch.valid_mask, alpha)
+            per_frame += [float(x) for x in means.cpu()]
     finally:
         for n, mod in networks.present().items():
             mod.train(was[n])
     frames = [int(seq_t) for _, seq_t in dataset.items]
+    return heldout_result(frames, per_frame)
+
+
+def heldout_result(frames: list[int], per_frame: list[float]) -> Q.HeldOutError:
+    """``HeldOutError`` of per-target values (the mean over the finite ones; NaN when none is)."""
     finite = [x for x in per_frame if math.isfinite(x)]
-    return Q.HeldOutError(mean=float(np.mean(finite)) if finite else float("nan"), frames=frames,
-                          per_frame=per_frame)
+    return Q.HeldOutError(mean=float(np.mean(finite)) if finite else float("nan"), frames=list(frames),
+                          per_frame=list(per_frame))
 
 
 @torch.no_grad()

@@ -38,7 +38,7 @@ import numpy as np
 
 from pipelines.run_config import DEMO_SEQUENCE, RunConfig
 from pipelines.run_plan import DEMO_WEIGHTS, RunPlan, make_plan
-from pipelines.run_quality import ConsistencySink, run_heldout, run_quality
+from pipelines.run_quality import ConsistencySink, HeldOutSink, run_heldout, run_quality
 from pipelines.run_summary import (PATHS_NOTE, CompileInfo, EngineInfo, InputInfo, MeshStats, PerFrameFactors, RunEvaluation,
                                    RunSummary, ScaleInfo, fov_info, paths_for_file, view_info)
 from pipelines.run_sinks import (DepthSink, EvaluationSink, FusionSink, RecordingSink, Sink, SinkThread, StagedOutput,
@@ -160,6 +160,7 @@ class _Sinks:
     fusion: FusionSink
     surface: SurfaceSink
     consistency: ConsistencySink
+    heldout: HeldOutSink | None
     evaluation: EvaluationSink | None
     recording: RecordingSink | None
 
@@ -167,14 +168,16 @@ class _Sinks:
         """Every sink that is on, in the order each frame and the end reach them (the recording
         and the evaluation read the fusion's and the trajectory's state of the same frame)."""
         return [s for s in (self.depth, self.trajectory, self.fusion, self.surface, self.consistency,
-                            self.evaluation, self.recording) if s is not None]
+                            self.heldout, self.evaluation, self.recording) if s is not None]
 
 
 def _open_sinks(plan: RunPlan, staged) -> _Sinks:
     cfg = plan.cfg
     evaluate = cfg.evaluation.enabled and (plan.seq.has_depth or plan.seq.has_poses)
     depth, trajectory, fusion = DepthSink(plan, staged), TrajectorySink(plan, staged), FusionSink(plan)
-    return _Sinks(depth, trajectory, fusion, SurfaceSink(plan, staged, trajectory, fusion), ConsistencySink(plan),
+    # the held-out check of the run's weights (an adaptation brings its own measurement)
+    heldout = HeldOutSink(plan) if plan.weights is not None and plan.adaptation is None else None
+    return _Sinks(depth, trajectory, fusion, SurfaceSink(plan, staged, trajectory, fusion), ConsistencySink(plan), heldout,
                   EvaluationSink(plan, fusion, trajectory) if evaluate else None,
                   RecordingSink(plan, staged.path("recording.rrd"), fusion, trajectory)
                   if cfg.recording.enabled else None)
@@ -206,7 +209,7 @@ def _run_stages(plan: RunPlan, staged, timer: StageTimer, t_start: float) -> Run
 def _quality(plan: RunPlan, sinks: _Sinks, tracker, timer: StageTimer) -> Quality:
     """The run's GT-free quality (``pipelines.run_quality``), also logged to the recording."""
     t = timer.start()
-    quality = run_quality(plan, sinks.consistency.result(), run_heldout(plan),
+    quality = run_quality(plan, sinks.consistency.result(), run_heldout(plan, sinks.heldout),
                           tracker.summary() if tracker is not None else None)
     t = timer.lap("evaluation", t)
     if sinks.recording is not None and sinks.recording.rec is not None:

@@ -4,9 +4,11 @@
   depth with the previous keyframe's, both ways, with the run's poses
   (``recon.quality.depth_consistency_error``); it keeps one keyframe and two frames' errors in
   memory (the pooled errors wait on disk: ``recon.quality.PooledErrors``).
-* ``run_heldout`` is the held-out photometric error of the weights the run uses
-  (``pipelines.adapt.heldout_error`` on every ``--adapt-holdout``-th frame; the adaptation's own
-  measurement when ``--adapt`` ran).
+* ``HeldOutSink`` measures the held-out photometric error of the weights the run uses on the
+  stream itself (``pipelines.adapt.heldout_photometric`` on every ``--adapt-holdout``-th frame and
+  its two neighbours, through the run's engine and precision; the depth is the stream's own where
+  the network saw the same pixels), so no frame is read twice; ``run_heldout`` takes the
+  adaptation's own measurement instead when ``--adapt`` ran.
 * ``run_quality`` puts them together with the share of frames tracked and the share masked.
 
 What the numbers tell (``benchmarks/results/adapt.json``, ``quality_vs_gt``): over a run, the
@@ -22,12 +24,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
-from pipelines.adapt import WorkingFrames, _datasets, heldout_error
+from pipelines.adapt import heldout_photometric, heldout_positions, heldout_result
+from recon import losses as L
 from recon import quality as Q
 from recon.errors import ReconError
 from recon.tracking import TrackingSummary
 
+HELDOUT_BATCH_BYTES = 24 << 20  # images of held-out targets waiting for one batched measurement
 MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread): ~10 ms a pair at 320x256 on 2 cores
 
 
@@ -93,21 +98,85 @@ class ConsistencySink:
                              per_frame_share=[self._per_frame[f][1] for f in frames])
 
 
-def run_heldout(plan) -> Q.HeldOutError | None:
-    """The held-out photometric error of the weights ``plan`` uses (None without networks or with
-    too few frames); the adaptation's own measurement when ``--adapt`` ran."""
+class HeldOutSink:
+    """The held-out photometric error of the run's weights, measured as the stream passes (a
+    ``pipelines.run_sinks.Sink``; ``result()`` once the stream is done).
+
+    Targets are ``pipelines.adapt.heldout_positions`` of the run's frames whose two neighbours are
+    in the stream too (not skipped as bad). Per target: DepthNet's depth (the stream's own when
+    there is no field-of-view mask: the network saw these very pixels; otherwise DepthNet on the
+    masked target, as ``heldout_error`` feeds it), PoseNet(source, target) for both neighbours,
+    through the run's ``Predictor`` (engine, precision). The same quantity as
+    ``pipelines.adapt.heldout_error`` on the same frames (``tests/test_run_quality.py``), without
+    reading them again. Memory: the last three frames and up to a batch of waiting targets
+    (``HELDOUT_BATCH_BYTES``)."""
+
+    stage = "evaluation"
+
+    def __init__(self, plan):
+        self.plan = plan
+        self.targets = set(heldout_positions(plan.frames, plan.cfg.adaptation.holdout_every))
+        W, H = plan.size
+        self.batch = int(np.clip(HELDOUT_BATCH_BYTES // (3 * 3 * 4 * W * H), 1, 8))
+        dev = plan.predictor.device
+        self.K = torch.as_tensor(np.asarray(plan.K, np.float32)[:3, :3], device=dev)
+        self.mask = None if plan.mask is None else torch.from_numpy(np.asarray(plan.mask, np.float32))[None, None].to(dev)
+        self._window: list = []  # the last three estimates
+        self._waiting: list[tuple] = []  # (previous, target, next) estimates of unmeasured targets
+        self.frames: list[int] = []
+        self.per_frame: list[float] = []
+
+    def consume(self, est) -> None:
+        self._window = [*self._window[-2:], est]
+        if len(self._window) < 3:
+            return
+        a, t, b = self._window
+        if t.index in self.targets and a.index == t.index - 1 and b.index == t.index + 1:
+            self._waiting.append((a, t, b))
+            if len(self._waiting) >= self.batch:
+                self._measure()
+
+    def _measure(self) -> None:
+        if not self._waiting:
+            return
+        P = self.plan.predictor
+        as_t = lambda k: torch.from_numpy(np.stack([w[k].image for w in self._waiting])).permute(0, 3, 1, 2).to(P.device)  # noqa: E731
+        prev, tgt, nxt = as_t(0), as_t(1), as_t(2)
+        valid = None
+        if self.mask is not None:  # masked pixels 0 in every input, out of every measure (``masked_batch``)
+            prev, tgt, nxt = prev * self.mask, tgt * self.mask, nxt * self.mask
+            valid = L.erode_mask(self.mask).expand(len(self._waiting), 1, -1, -1)
+        if self.mask is None and all(w[1].net_depth is not None for w in self._waiting):
+            depth = torch.from_numpy(np.stack([w[1].net_depth for w in self._waiting]))[:, None].float().to(P.device)
+        else:
+            depth = P.depth(tgt)
+        motions = {-1: P.relative_poses(prev, tgt).float(), 1: P.relative_poses(nxt, tgt).float()}
+        K = self.K.expand(len(self._waiting), 3, 3)
+        means = heldout_photometric(tgt, {-1: prev, 1: nxt}, depth.float(), motions, K, valid)
+        self.frames += [w[1].index for w in self._waiting]
+        self.per_frame += [float(x) for x in means.cpu()]
+        self._waiting = []
+
+    def finish(self, surface=None) -> None:
+        self._measure()
+
+    def close(self) -> None:
+        self._window, self._waiting = [], []
+
+    def result(self) -> Q.HeldOutError | None:
+        """None when no held-out target was measured (a clip too short for one)."""
+        self._measure()
+        return heldout_result(self.frames, self.per_frame) if self.frames else None
+
+
+def run_heldout(plan, sink: HeldOutSink | None) -> Q.HeldOutError | None:
+    """The held-out photometric error of the weights ``plan`` uses: the adaptation's own
+    measurement when ``--adapt`` ran, else ``sink``'s (None without networks)."""
 
     ad = plan.adaptation
     if ad is not None:
         return ad.after if ad.accepted else ad.before
-    if plan.weights is None:
-        return None
-
-    try:  # the frames as the run sees them (working view and camera)
-        _, test = _datasets(WorkingFrames(plan), plan.frames, plan.size, plan.cfg.adaptation.holdout_every, 0)
-    except ReconError:
-        return None  # a clip too short for a held-out target
-    return heldout_error(plan.weights.networks, test, plan.predictor.device, plan.mask)
+    return sink.result() if sink is not None else None
 
 
 def run_quality(plan, consistency: Q.Consistency, heldout: Q.HeldOutError | None,

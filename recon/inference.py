@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import threading
 import time
 import typing
 import warnings
@@ -47,7 +48,11 @@ def cpu_has_bf16() -> bool:
     except OSError:
         flags = ""
     if "amx_bf16" in flags or "avx512_bf16" in flags:
-        return True
+        # and oneDNN may use it: ONEDNN_MAX_CPU_ISA=AVX2 (what an AVX2-only CPU runs) turns it off
+        try:
+            return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            return True
     # without /proc/cpuinfo (macOS, Windows): oneDNN's own check
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()) and torch.backends.cpu.get_cpu_capability() != "DEFAULT"
@@ -308,6 +313,9 @@ class Predictor:
                                                  and self.precision == "bf16"))
         self._nets: dict[str, nn.Module] = {}
         self._eager: dict[str, nn.Module] = {}
+        # one network call at a time: a run's sinks may call it from their thread (recordings of the
+        # flows, the held-out check) while the stream does; engine runners are not thread-safe
+        self._lock = threading.RLock()
         self._compiled: dict[str, Callable] = {}
         self.compile_error: str | None = None  # set when compilation failed and eager took over
         self.compile_seconds = 0.0  # wall time of the first (compiling) call of each compiled network and shape
@@ -334,12 +342,13 @@ class Predictor:
     def _run(self, name: str, *inputs: torch.Tensor):
         """The network's inference outputs (see ``_Outputs``) for one batch of inputs (images
         as given, any device): through the chosen engine (``engine``), else PyTorch."""
-        if self.engine != "torch" and name in ENGINE_NETWORKS:
-            runner = self._engine_runner(name, inputs)
-            if runner is not None:
-                out = runner(*inputs)
-                return out[0] if name != "pose" else (out[0], out[1])
-        return self._torch_run(name, *inputs)
+        with self._lock:
+            if self.engine != "torch" and name in ENGINE_NETWORKS:
+                runner = self._engine_runner(name, inputs)
+                if runner is not None:
+                    out = runner(*inputs)
+                    return out[0] if name != "pose" else (out[0], out[1])
+            return self._torch_run(name, *inputs)
 
     def _torch_run(self, name: str, *inputs: torch.Tensor):
         """PyTorch's inference outputs: compiled for full batches when ``compile`` is on, else eager."""

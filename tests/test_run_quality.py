@@ -78,3 +78,47 @@ def test_quality_in_the_recording(tmp_path):
     paths = {str(p) for p in rr.chunk.RrdReader(str(path)).store().schema().entity_paths()}
     assert {"/metrics/quality/consistency_error", "/metrics/quality/consistent_share",
             "/metrics/quality/heldout_photometric", "/quality"} <= paths
+
+
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_heldout_sink_measures_what_heldout_error_measures(with_mask):
+    """The stream-side held-out check (no frame read twice, the stream's own depth where the network
+    saw the same pixels) against ``heldout_error`` on a dataset that reads the frames again."""
+    import dataclasses
+
+    from pipelines.adapt import WorkingFrames, _datasets, heldout_error
+    from pipelines.run_config import DEMO_SEQUENCE, RunConfig
+    from pipelines.run_plan import make_plan
+    from pipelines.run_quality import HeldOutSink
+    from pipelines.run_stream import estimate_frames
+
+    plan = make_plan(RunConfig(sequence=DEMO_SEQUENCE, max_frames=24, precision="fp32", progress=False, verbose=False))
+    if with_mask:  # a circular field of view at the working size
+        W, H = plan.size
+        v, u = np.mgrid[:H, :W]
+        plan = dataclasses.replace(plan, mask=(u - W / 2) ** 2 + (v - H / 2) ** 2 < (0.45 * W) ** 2)
+    sink = HeldOutSink(plan)
+    for est in estimate_frames(plan):
+        sink.consume(est)
+    got = sink.result()
+    _, test = _datasets(WorkingFrames(plan), plan.frames, plan.size, plan.cfg.adaptation.holdout_every, 0)
+    want = heldout_error(plan.weights.networks, test, mask=plan.mask)
+    assert got.frames == want.frames == [5, 15]
+    assert got.per_frame == pytest.approx(want.per_frame, rel=1e-4)
+    assert 0 < got.mean < 1
+
+
+def test_heldout_sink_skips_targets_without_both_neighbours():
+    """A held-out target next to a frame skipped as bad is not measured (as ``_datasets`` leaves it out)."""
+    from pipelines.run_quality import HeldOutSink
+
+    calls = []
+    predictor = SimpleNamespace(device="cpu", depth=lambda x: calls.append("depth"),
+                                relative_poses=lambda s, t: calls.append("pose"))
+    plan = SimpleNamespace(frames=30, size=(W, H), K=K, mask=None, predictor=predictor,
+                           cfg=SimpleNamespace(adaptation=SimpleNamespace(holdout_every=10)))
+    sink = HeldOutSink(plan)
+    for i in [0, 1, 2, 3, 4, 5, 7, 8]:  # frame 6 skipped: target 5 has no next neighbour
+        sink.consume(FrameEstimate(index=i, timestamp=i / 25, image=np.zeros((H, W, 3), np.float32),
+                                   T_world_cam=None, is_keyframe=True))
+    assert sink._waiting == [] and sink.result() is None and calls == []
