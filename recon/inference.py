@@ -5,7 +5,11 @@
 each network with BatchNorm folded into the preceding convolutions, weights and activations
 in the reduced precision and channels_last memory layout (casting the whole network measured
 faster here than ``torch.autocast``, which re-casts the weights on every call; keeping the heads
-in float32 cost ~20% speed for little accuracy). "fp32" runs the networks as they are. Every output is float32 (poses float64) on the input's device.
+in float32 cost ~20% speed for little accuracy). "fp32" runs the same inference copy in float32:
+the networks' own arithmetic up to rounding (folding moves outputs by ~2e-7 relative), and on a
+CPU without bf16 1.2-1.6x the networks as they are (``benchmarks/layer_profile.py``: unfolded
+BatchNorm, an NCHW layout oneDNN reorders around every convolution, and the three coarse heads
+inference never reads). Every output is float32 (poses float64) on the input's device.
 ``Predictor(compile=True)`` additionally runs full batches through ``torch.compile`` (see there).
 ``Predictor(engine=...)`` runs DepthNet and PoseNet on CPU through another inference engine
 (``recon.engines``: ONNX Runtime, OpenVINO, OpenVINO int8) or lets ``auto`` measure which is fastest
@@ -333,10 +337,7 @@ class Predictor:
             if module is None:
                 raise ReconError(f"these weights have no {name} network (AFNet/OFNet missing?); use weights that "
                                  f"include it")
-            if self.precision == "fp32":
-                self._nets[name] = module.to(self.device).eval()
-            else:
-                self._nets[name] = _fast_copy(module, self.dtype, self.device)
+            self._nets[name] = _fast_copy(module, self.dtype, self.device)
         return self._nets[name]
 
     def _run(self, name: str, *inputs: torch.Tensor):
@@ -357,10 +358,8 @@ class Predictor:
         if self.compile and self.compile_error is None and inputs[0].shape[0] == self.batch_size:
             try:
                 if name not in self._compiled:
-                    dtype = None if self.precision == "fp32" else self.dtype  # fp32: inputs as _prep gives them
-                    self._compiled[name] = compile_outputs(_Outputs(name, _compile_ready(self._net(name)), dtype))
-                inputs = tuple(self._prep(x) if self.precision == "fp32" else x.to(self.device, non_blocking=True)
-                               for x in inputs)
+                    self._compiled[name] = compile_outputs(_Outputs(name, _compile_ready(self._net(name)), self.dtype))
+                inputs = tuple(x.to(self.device, non_blocking=True) for x in inputs)
                 key = (name, tuple(inputs[0].shape))
                 if key in self._compiled_shapes:
                     return self._compiled[name](*inputs)
@@ -478,10 +477,7 @@ class Predictor:
         return E.openvino_runner(int8_path, threads, "fp32")
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.to(self.device, non_blocking=True)
-        if self.precision == "fp32":
-            return x.float()
-        return x.to(self.dtype).contiguous(memory_format=torch.channels_last)
+        return x.to(self.device, non_blocking=True).to(self.dtype).contiguous(memory_format=torch.channels_last)
 
     @staticmethod
     def _check(images: torch.Tensor, name: str = "images") -> None:
