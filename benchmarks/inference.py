@@ -4,12 +4,14 @@ compiled fast path.
     .venv/bin/python benchmarks/inference.py --out benchmarks/results/inference.json [--weights W]
 
 Full-width ResNet-18 networks at 320x256, batch 1 and 8, medians of --repeats timed runs after
-a warm-up; "fp32" is the networks as they are (the reference implementation's arithmetic),
-"fast" is ``recon.inference.Predictor``'s auto precision for the device, "compiled" the same with
+a warm-up; "reference" is the networks as they are, eager fp32, one frame at a time (the
+reference implementation's loop: ``Reference``, the baseline of every ``*_vs_reference`` ratio,
+measured in the same rounds), "fp32" is ``recon.inference.Predictor``'s fp32 path (the inference
+copy: BatchNorm folded, channels_last), "fast" is ``recon.inference.Predictor``'s auto precision for the device, "compiled" the same with
 ``compile=True`` (torch.compile, inductor with weight freezing; its first full batch per network
 and batch size is timed separately as "compile_s", with inductor's on-disk cache in a fresh
 temporary folder unless --warm-cache, so the figure is what a first run on a machine pays).
-Each timed round runs fp32, fast and compiled in turn (the machine is shared: compare within a
+Each timed round runs reference, fp32, fast and compiled in turn (the machine is shared: compare within a
 run). Also reports the Abs Rel of fast-path and compiled depth against fp32 depth. Without --weights the networks have random weights, with
 the depth head's bias set so the disparity is small (~0.001, depth ~60), as trained endoscopy
 models produce, so bf16 rounding is not hidden by a disparity near 0.5.
@@ -50,7 +52,29 @@ from recon import engines as E  # noqa: E402
 from recon.checkpoints import DEMO_WEIGHTS  # noqa: E402
 from recon.io import write_json_atomic  # noqa: E402
 
-REFERENCE_FP32_BATCH1 = {"depth_frames_per_s": 13.0, "pose_pairs_per_s": 12.0}  # issue 3, this machine
+
+
+class Reference:
+    """The baseline of every ratio, measured in the same run: the networks as they are (unfolded
+    BatchNorm, every decoder head), fp32, eager, one frame (pair) at a time: the reference
+    implementation's inference loop. ``batch_size`` is accepted and ignored."""
+
+    def __init__(self, nets):
+        self.nets, self.batch_size = nets, 1
+
+    @torch.inference_mode()
+    def disparity(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.nets.depth(x[i:i + 1]).disp[0] for i in range(len(x))])
+
+    @torch.inference_mode()
+    def pose_vectors(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = [self.nets.pose(x[i:i + 1], y[i:i + 1]) for i in range(len(x))]
+        return torch.cat([o.axis_angle for o in out]), torch.cat([o.translation for o in out])
+
+    def relative_poses(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        from recon.geometry import pose_vec_to_matrix
+
+        return pose_vec_to_matrix(*self.pose_vectors(x, y))
 
 
 def _time(fn, repeats: int) -> float:
@@ -127,7 +151,8 @@ def main(argv=None) -> int:
     batches = [int(b) for b in args.batches.split(",")]
     images = torch.rand(max(batches), 3, H, W)
     other = torch.rand(max(batches), 3, H, W)
-    predictors = {"fp32": Predictor(nets, args.device, "fp32"), "fast": Predictor(nets, args.device, "auto")}
+    predictors = {"reference": Reference(nets), "fp32": Predictor(nets, args.device, "fp32"),
+                  "fast": Predictor(nets, args.device, "auto")}
     if not args.no_compile:
         predictors["compiled"] = Predictor(nets, args.device, "auto", compile=True)
 
@@ -148,10 +173,13 @@ def main(argv=None) -> int:
         for n in predictors:
             row[f"{n}_depth_frames_per_s"] = round(b / depth_s[n], 2)
             row[f"{n}_pose_pairs_per_s"] = round(b / pose_s[n], 2)
-        for n in [k for k in predictors if k != "fp32"]:
+        for n in [k for k in predictors if k not in ("fp32", "reference")]:
             prefix = "speedup" if n == "fast" else f"{n}_speedup"
             row[f"{prefix}_depth"] = round(row[f"{n}_depth_frames_per_s"] / row["fp32_depth_frames_per_s"], 2)
             row[f"{prefix}_pose"] = round(row[f"{n}_pose_pairs_per_s"] / row["fp32_pose_pairs_per_s"], 2)
+        for n in [k for k in predictors if k != "reference"]:
+            row[f"{n}_vs_reference_depth"] = round(depth_s["reference"] / depth_s[n], 2)
+            row[f"{n}_vs_reference_pose"] = round(pose_s["reference"] / pose_s[n], 2)
         if "compiled" in predictors:
             row["compiled_vs_fast_depth"] = round(row["compiled_depth_frames_per_s"] / row["fast_depth_frames_per_s"], 2)
             row["compiled_vs_fast_pose"] = round(row["compiled_pose_pairs_per_s"] / row["fast_pose_pairs_per_s"], 2)
@@ -170,7 +198,7 @@ def main(argv=None) -> int:
                  "compiled_vs_fast_depth_abs_rel": float(((dcomp - dfast).abs() / dfast).mean()),
                  "compile_error": pc.compile_error,
                  "inductor_cache": "warm (default folder)" if args.warm_cache else "fresh temporary folder"}
-    best = {k: max(r[f"fast_{k}"] for r in results) for k in REFERENCE_FP32_BATCH1}
+    kinds = {"depth": "depth_frames_per_s", "pose": "pose_pairs_per_s"}
     report = {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "machine_at_start": start_machine,
@@ -183,12 +211,11 @@ def main(argv=None) -> int:
         "results": results,
         "fast_vs_fp32_depth_abs_rel": abs_rel,
         **extra,
-        "reference_fp32_batch1": REFERENCE_FP32_BATCH1,
-        "best_fast_vs_reference": {k: round(best[k] / REFERENCE_FP32_BATCH1[k], 2) for k in best},
-        **({"best_compiled_vs_reference": {k: round(max(r[f"compiled_{k}"] for r in results) / v, 2)
-                                           for k, v in REFERENCE_FP32_BATCH1.items()}} if "compiled" in predictors else {}),
-        "note": "shared 2-core machine: compare numbers within one run (fp32, fast and compiled measured "
-                "interleaved, round by round)",
+        "reference": Reference.__doc__.split(":")[0].strip() + " (measured in the same rounds)",
+        **{f"best_{n}_vs_reference": {k: max(r[f"{n}_vs_reference_{k}"] for r in results) for k in kinds}
+           for n in predictors if n != "reference"},
+        "note": "shared 2-core machine: compare numbers within one run (reference, fp32, fast and compiled "
+                "measured interleaved, round by round)",
     }
     write_json_atomic(args.out, report)
     print(json.dumps(report, indent=2))
@@ -277,7 +304,7 @@ def engines_main(args) -> int:
             variants["openvino_int8_synth"] = ("openvino-int8", "fp32", synth_calib)
             if real is not None:
                 variants["openvino_int8_real"] = ("openvino-int8", "fp32", real[:CALIBRATION_FRAMES])
-        predictors = {}
+        predictors = {"reference": Reference(nets)}
         for n, (engine, precision, calib) in variants.items():
             if calib is not None:  # a fresh int8 model per calibration set
                 os.environ["RECON_CACHE"] = tempfile.mkdtemp(prefix=f"recon_engines_{n}_")
@@ -290,11 +317,11 @@ def engines_main(args) -> int:
         # accuracy on held-out frames
         held = {"synthetic": held_synth, **({"real": real[CALIBRATION_FRAMES:]} if real is not None else {})}
         for kind, frames in held.items():
-            with torch.inference_mode():
-                ref = predictors["fp32"]
-                d32, p32 = ref.disparity(frames), ref._run("pose", frames[1:], frames[:-1])
+            with torch.inference_mode():  # against the networks as they are, fp32
+                ref = predictors["reference"]
+                d32, p32 = ref.disparity(frames), ref.pose_vectors(frames[1:], frames[:-1])
                 for n, p in predictors.items():
-                    if n == "fp32":
+                    if n == "reference":
                         continue
                     e = _depth_errors(p.disparity(frames), d32)
                     e["pose_rel_err"] = round(E.output_error("pose", p._run("pose", frames[1:], frames[:-1]), p32), 6)
@@ -311,12 +338,15 @@ def engines_main(args) -> int:
                 row[f"{n}_depth_frames_per_s"] = round(b / depth_s[n], 2)
                 row[f"{n}_pose_pairs_per_s"] = round(b / pose_s[n], 2)
             for n in predictors:
-                if n != "fp32":
+                if n not in ("fp32", "reference"):
                     row[f"{n}_vs_fp32_depth"] = round(depth_s["fp32"] / depth_s[n], 2)
                     row[f"{n}_vs_fp32_pose"] = round(pose_s["fp32"] / pose_s[n], 2)
+                if n != "reference":
+                    row[f"{n}_vs_reference_depth"] = round(depth_s["reference"] / depth_s[n], 2)
+                    row[f"{n}_vs_reference_pose"] = round(pose_s["reference"] / pose_s[n], 2)
             print(row, flush=True)
             rows.append(row)
-        for n, p in predictors.items():
+        for n, p in ((n, p) for n, p in predictors.items() if n != "reference"):
             fallbacks = [d.to_dict() for d in p.engine_decisions.values() if d.variant != variants[n][0]]
             if fallbacks:
                 setup[f"{W}x{H}_{n}_fell_back"] = fallbacks
@@ -328,8 +358,9 @@ def engines_main(args) -> int:
         "held_out": "synthetic: recon synth seed 1 (calibration: seed 0), 16 frames; real: sinus_dev frames 17-35 "
                     "(calibration: frames 1-16), centre-cropped and resized",
         "results": rows, "errors_vs_fp32": errors, "setup": setup,
+        "reference": Reference.__doc__.split(":")[0].strip() + " (measured in the same rounds)",
         "note": "shared 2-core machine: compare within one run (engines interleaved round by round); ratios "
-                "to fp32 measured in the same rounds",
+                "to fp32 and to the reference measured in the same rounds; errors against the reference",
     }
     write_json_atomic(args.out, report)
     print(json.dumps({k: report[k] for k in ("errors_vs_fp32", "setup")}, indent=1))

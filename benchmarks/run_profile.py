@@ -273,6 +273,9 @@ def main() -> int:
                     help="profile this git commit as 'current' instead of the working tree (whose other, "
                          "uncommitted edits then stay out of the comparison)")
     ap.add_argument("--tracking", default=None, help="tracking.method of every run (default: each code's own default)")
+    ap.add_argument("--precision", default=None,
+                    help="precision of every run (default: each code's own auto). fp32 under an ISA cap "
+                         "(ONEDNN_MAX_CPU_ISA=AVX2): older code read bf16 from /proc/cpuinfo and would emulate it")
     ap.add_argument("--clip", default=None, help="folder with clip.mp4 + K.txt (default: rendered into a temp folder)")
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "run_profile.json"))
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -325,6 +328,8 @@ def main() -> int:
                            "evaluation": {"enabled": False}, "scale": {"mode": "relative"}}
                     if args.tracking:
                         cfg["tracking"] = {"method": args.tracking}
+                    if args.precision:
+                        cfg["precision"] = args.precision
                     if mode == "fast":
                         cfg.update(fusion={"stride": args.stride}, depth_on_keyframes_only=True)
                     spec = {"code_root": str(root), "threads": args.threads, "cfg": cfg}
