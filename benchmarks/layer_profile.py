@@ -9,12 +9,15 @@ Full-width ResNet-18 networks (random weights: speed does not depend on them) at
 ``--precision fp32`` (the networks as they are, the reference's arithmetic) and in the inference
 copy (``recon.inference._fast_copy``: BatchNorm folded, channels_last, only the scale-0 head; fp32,
 and bf16 where the CPU has it natively). Each leaf module is timed by forward hooks (CPU work is
-synchronous), median over --repeats passes after a warm-up; its arithmetic (multiply-adds of
-convolutions and linear layers) gives its GFLOP/s. Two peaks frame the numbers, both measured in
-the same run with the same threads and ISA: a large fp32 matrix product (``torch.mm``, 2048^3; the
-best dense arithmetic PyTorch reaches here) and memory bandwidth (a 256 MiB copy). A layer's
-"roofline_ms" is max(its FLOPs / the matmul peak, its bytes read and written / the bandwidth):
-the time it would take at the machine's limit; "x_roofline" how far above that it runs.
+synchronous), the fastest of --repeats passes after a warm-up (the minimum, not the median: on a
+shared VM the other tenants only ever add time); its arithmetic (multiply-adds of
+convolutions and linear layers) gives its GFLOP/s. The peaks are measured in the same run with the
+same threads and ISA: arithmetic per precision, the best of a large matrix product (``torch.mm``,
+2048^3) and of the fastest layer of any variant in that precision (oneDNN's convolutions beat
+``torch.mm`` here; the ISA's nominal peak needs the clock, which a VM does not state), and memory
+bandwidth (a 256 MiB copy). A layer's "roofline_ms" is max(its FLOPs / that peak, its bytes read
+and written / the bandwidth): the time it would take at the rate this machine demonstrably
+reaches; "x_roofline" how far above that it runs. A network's roofline is the sum over layers.
 
 Writes JSON with the command, the machine (CPU model, flags, torch's CPU capability), the peaks
 and per network and variant: total ms, the roofline total, and the layers sorted by time.
@@ -23,10 +26,8 @@ and per network and variant: total ms, the roofline total, and the layers sorted
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -56,7 +57,7 @@ def machine() -> dict:
 
 
 def matmul_peak(dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:
-    """GFLOP/s of an n^3 matrix product (median)."""
+    """GFLOP/s of an n^3 matrix product (the fastest of ``repeats``)."""
     a, b = torch.rand(n, n, dtype=dtype), torch.rand(n, n, dtype=dtype)
     torch.mm(a, b)
     ts = []
@@ -64,11 +65,11 @@ def matmul_peak(dtype=torch.float32, n: int = 2048, repeats: int = 5) -> float:
         t = time.perf_counter()
         torch.mm(a, b)
         ts.append(time.perf_counter() - t)
-    return 2 * n ** 3 / statistics.median(ts) / 1e9
+    return 2 * n ** 3 / min(ts) / 1e9
 
 
 def bandwidth(mib: int = 256, repeats: int = 5) -> float:
-    """GB/s of a large copy (bytes read + written)."""
+    """GB/s of a large copy (bytes read + written; the fastest of ``repeats``)."""
     a = torch.empty(mib << 18, dtype=torch.float32).fill_(1.0)
     b = torch.empty_like(a)
     b.copy_(a)
@@ -77,7 +78,7 @@ def bandwidth(mib: int = 256, repeats: int = 5) -> float:
         t = time.perf_counter()
         b.copy_(a)
         ts.append(time.perf_counter() - t)
-    return 2 * a.numel() * 4 / statistics.median(ts) / 1e9
+    return 2 * a.numel() * 4 / min(ts) / 1e9
 
 
 def _macs(mod: nn.Module, out: torch.Tensor) -> int:
@@ -90,7 +91,7 @@ def _macs(mod: nn.Module, out: torch.Tensor) -> int:
 
 
 def profile(module: nn.Module, call, repeats: int) -> dict[str, dict]:
-    """Per leaf module: median ms, GMAC, bytes in + out, output shape."""
+    """Per leaf module: its fastest ms over ``repeats`` passes, GMAC, bytes in + out, output shape."""
     leaves = {n: m for n, m in module.named_modules() if not list(m.children()) and n}
     times: dict[str, list[float]] = {n: [] for n in leaves}
     info: dict[str, dict] = {}
@@ -120,7 +121,9 @@ def profile(module: nn.Module, call, repeats: int) -> dict[str, dict]:
     finally:
         for h in hooks:
             h.remove()
-    return {n: {**info.get(n, {"type": type(leaves[n]).__name__}), "ms": 1e3 * statistics.median(t), "calls": len(t) // repeats}
+    calls = {n: len(t) // repeats for n, t in times.items()}  # a module called k times a pass: k per pass
+    return {n: {**info.get(n, {"type": type(leaves[n]).__name__}),
+                "ms": 1e3 * min(sum(t[r * calls[n]:(r + 1) * calls[n]]) for r in range(repeats)), "calls": calls[n]}
             for n, t in times.items() if t}
 
 
@@ -132,7 +135,7 @@ def timed(call, repeats: int) -> float:
             t = time.perf_counter()
             call()
             ts.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(ts)
+    return 1e3 * min(ts)
 
 
 def main() -> int:
@@ -158,39 +161,53 @@ def main() -> int:
     variants["inference copy fp32"] = lambda m: _fast_copy(m, torch.float32, torch.device("cpu"))
     if cpu_has_bf16():
         variants["inference copy bf16"] = lambda m: _fast_copy(m, torch.bfloat16, torch.device("cpu"))
+    profiled: dict[tuple[str, str], tuple[float, dict]] = {}
     for name in ("depth", "pose"):
         for label, make in variants.items():
             mod = make(getattr(nets, name))
             dtype = None if label == "reference fp32" else (torch.bfloat16 if "bf16" in label else torch.float32)
             outputs = _Outputs(name, mod, dtype)
             call = (lambda: outputs(x)) if name == "depth" else (lambda: outputs(x, x))
-            total = timed(call, args.repeats)
-            layers = profile(mod, call, args.repeats)
-            for v in layers.values():
-                flops_ms = 2e3 * v.get("gmac", 0) / peak
-                bytes_ms = 1e3 * v.get("bytes", 0) / (bw * 1e9)
-                v["roofline_ms"] = round(max(flops_ms, bytes_ms), 4)
-                v["bound"] = "compute" if flops_ms >= bytes_ms else "memory"
-                v["x_roofline"] = round(v["ms"] / v["roofline_ms"], 2) if v["roofline_ms"] > 0 else None
-                v["gflops"] = round(2 * v.get("gmac", 0) / (v["ms"] / 1e3), 1) if v.get("gmac") else None
-                v["ms"] = round(v["ms"], 4)
-            by_type: dict[str, float] = {}
-            for v in layers.values():
-                by_type[v["type"]] = by_type.get(v["type"], 0.0) + v["ms"]
-            gmac = sum(v.get("gmac", 0) for v in layers.values())
-            roof = sum(v["roofline_ms"] for v in layers.values())
-            hooked = sum(v["ms"] for v in layers.values())
-            top = sorted(layers.items(), key=lambda kv: -kv[1]["ms"])[:args.top]
-            entry = {"total_ms": round(total, 2), "frames_per_s": round(args.batch * 1e3 / total, 2),
-                     "gmac_per_frame": round(gmac / args.batch, 3), "roofline_ms": round(roof, 2),
-                     "roofline_frames_per_s": round(args.batch * 1e3 / roof, 2) if roof else None,
-                     "in_layers_ms": round(hooked, 2), "outside_layers_ms": round(total - hooked, 2),
-                     "ms_by_type": {k: round(v, 2) for k, v in sorted(by_type.items(), key=lambda kv: -kv[1])},
-                     "layers": [{"name": n, **v} for n, v in top]}
-            result["networks"].setdefault(name, {})[label] = entry
-            print(f"{name:5s} {label:20s} {entry['frames_per_s']:6.2f} f/s ({total:.0f} ms a batch; roofline "
-                  f"{entry['roofline_frames_per_s']} f/s; {gmac / args.batch:.2f} GMAC a frame); by type {entry['ms_by_type']}",
-                  flush=True)
+            profiled[name, label] = (timed(call, args.repeats), profile(mod, call, args.repeats))
+    # the arithmetic peak per precision: the matmul, or the fastest layer of that precision if faster
+    peaks = {"fp32": peak, "bf16": 0.0}
+    for (name, label), (_, layers) in profiled.items():
+        p = "bf16" if "bf16" in label else "fp32"
+        for v in layers.values():
+            if v.get("gmac"):
+                peaks[p] = max(peaks[p], 2 * v["gmac"] / (v["ms"] / 1e3))
+    result["peaks"].update({f"{p}_best_gflops": round(v, 1) for p, v in peaks.items() if v})
+    print(f"arithmetic peaks reached: {', '.join(f'{p} {v:.0f} GFLOP/s' for p, v in peaks.items() if v)}", flush=True)
+    for (name, label), (total, layers) in profiled.items():
+        top_rate = peaks["bf16" if "bf16" in label else "fp32"]
+        for v in layers.values():
+            flops_ms = 2e3 * v.get("gmac", 0) / top_rate
+            bytes_ms = 1e3 * v.get("bytes", 0) / (bw * 1e9)
+            v["roofline_ms"] = round(max(flops_ms, bytes_ms), 4)
+            v["bound"] = "compute" if flops_ms >= bytes_ms else "memory"
+            v["x_roofline"] = round(v["ms"] / v["roofline_ms"], 2) if v["roofline_ms"] > 0 else None
+            v["gflops"] = round(2 * v.get("gmac", 0) / (v["ms"] / 1e3), 1) if v.get("gmac") else None
+            v["ms"] = round(v["ms"], 4)
+        by_type: dict[str, float] = {}
+        for v in layers.values():
+            by_type[v["type"]] = by_type.get(v["type"], 0.0) + v["ms"]
+        gmac = sum(v.get("gmac", 0) for v in layers.values())
+        roof = sum(v["roofline_ms"] for v in layers.values())
+        hooked = sum(v["ms"] for v in layers.values())
+        conv_ms = sum(v["ms"] for v in layers.values() if v.get("gmac"))
+        top = sorted(layers.items(), key=lambda kv: -kv[1]["ms"])[:args.top]
+        entry = {"total_ms": round(total, 2), "frames_per_s": round(args.batch * 1e3 / total, 2),
+                 "gmac_per_frame": round(gmac / args.batch, 3), "roofline_ms": round(roof, 2),
+                 "roofline_frames_per_s": round(args.batch * 1e3 / roof, 2) if roof else None,
+                 "x_roofline": round(total / roof, 2) if roof else None,
+                 "conv_gflops": round(2 * gmac / (conv_ms / 1e3), 1) if conv_ms else None,
+                 "in_layers_ms": round(hooked, 2), "outside_layers_ms": round(total - hooked, 2),
+                 "ms_by_type": {k: round(v, 2) for k, v in sorted(by_type.items(), key=lambda kv: -kv[1])},
+                 "layers": [{"name": n, **v} for n, v in top]}
+        result["networks"].setdefault(name, {})[label] = entry
+        print(f"{name:5s} {label:20s} {entry['frames_per_s']:6.2f} f/s ({total:.0f} ms a batch; roofline "
+              f"{entry['roofline_frames_per_s']} f/s, {entry['x_roofline']}x; convolutions at {entry['conv_gflops']} "
+              f"GFLOP/s; {gmac / args.batch:.2f} GMAC a frame); by type {entry['ms_by_type']}", flush=True)
     result["machine_at_end"] = {"load_average_1_5_15min": [round(v, 2) for v in os.getloadavg()]}
     write_json_atomic(args.out, result)
     print(f"wrote {args.out}")

@@ -29,7 +29,6 @@ import torch
 from pipelines.adapt import heldout_photometric, heldout_positions, heldout_result
 from recon import losses as L
 from recon import quality as Q
-from recon.errors import ReconError
 from recon.tracking import TrackingSummary
 
 HELDOUT_BATCH_BYTES = 24 << 20  # images of held-out targets waiting for one batched measurement
@@ -98,31 +97,44 @@ class ConsistencySink:
                              per_frame_share=[self._per_frame[f][1] for f in frames])
 
 
+def heldout_targets(plan) -> set[int]:
+    """The frames ``HeldOutSink`` measures: ``pipelines.adapt.heldout_positions`` of the run, each
+    moved to the first frame at or after it that DepthNet runs on (``--depth-on-keyframes-only``:
+    the next keyframe), so the check adds no DepthNet pass of its own there; the positions
+    themselves where every frame has depth or none has."""
+    positions = heldout_positions(plan.frames, plan.cfg.adaptation.holdout_every)
+    runs = getattr(plan, "runs_depth_on", None)
+    if runs is None or all(runs(t) for t in positions) or not any(runs(t) for t in range(plan.frames)):
+        return set(positions)
+    moved = (next((u for u in range(t, plan.frames - 1) if runs(u)), None) for t in positions)
+    return {u for u in moved if u is not None and u >= 1}
+
+
 class HeldOutSink:
     """The held-out photometric error of the run's weights, measured as the stream passes (a
     ``pipelines.run_sinks.Sink``; ``result()`` once the stream is done).
 
-    Targets are ``pipelines.adapt.heldout_positions`` of the run's frames whose two neighbours are
-    in the stream too (not skipped as bad). Per target: DepthNet's depth (the stream's own when
+    Targets are ``heldout_targets`` whose two neighbours are in the stream too (not skipped as bad). Per target: DepthNet's depth (the stream's own when
     there is no field-of-view mask: the network saw these very pixels; otherwise DepthNet on the
     masked target, as ``heldout_error`` feeds it), PoseNet(source, target) for both neighbours,
     through the run's ``Predictor`` (engine, precision). The same quantity as
     ``pipelines.adapt.heldout_error`` on the same frames (``tests/test_run_quality.py``), without
-    reading them again. Memory: the last three frames and up to a batch of waiting targets
-    (``HELDOUT_BATCH_BYTES``)."""
+    reading them again. Memory: the last three estimates and the images of up to a batch of
+    waiting targets (``HELDOUT_BATCH_BYTES``)."""
 
     stage = "evaluation"
 
     def __init__(self, plan):
         self.plan = plan
-        self.targets = set(heldout_positions(plan.frames, plan.cfg.adaptation.holdout_every))
+        self.targets = heldout_targets(plan)
         W, H = plan.size
         self.batch = int(np.clip(HELDOUT_BATCH_BYTES // (3 * 3 * 4 * W * H), 1, 8))
         dev = plan.predictor.device
         self.K = torch.as_tensor(np.asarray(plan.K, np.float32)[:3, :3], device=dev)
         self.mask = None if plan.mask is None else torch.from_numpy(np.asarray(plan.mask, np.float32))[None, None].to(dev)
         self._window: list = []  # the last three estimates
-        self._waiting: list[tuple] = []  # (previous, target, next) estimates of unmeasured targets
+        # per unmeasured target: (previous image, its image, next image, its index, its net_depth or None)
+        self._waiting: list[tuple] = []
         self.frames: list[int] = []
         self.per_frame: list[float] = []
 
@@ -132,7 +144,7 @@ class HeldOutSink:
             return
         a, t, b = self._window
         if t.index in self.targets and a.index == t.index - 1 and b.index == t.index + 1:
-            self._waiting.append((a, t, b))
+            self._waiting.append((a.image, t.image, b.image, t.index, t.net_depth))  # not the whole estimates
             if len(self._waiting) >= self.batch:
                 self._measure()
 
@@ -140,20 +152,20 @@ class HeldOutSink:
         if not self._waiting:
             return
         P = self.plan.predictor
-        as_t = lambda k: torch.from_numpy(np.stack([w[k].image for w in self._waiting])).permute(0, 3, 1, 2).to(P.device)  # noqa: E731
+        as_t = lambda k: torch.from_numpy(np.stack([w[k] for w in self._waiting])).permute(0, 3, 1, 2).to(P.device)  # noqa: E731
         prev, tgt, nxt = as_t(0), as_t(1), as_t(2)
         valid = None
         if self.mask is not None:  # masked pixels 0 in every input, out of every measure (``masked_batch``)
             prev, tgt, nxt = prev * self.mask, tgt * self.mask, nxt * self.mask
             valid = L.erode_mask(self.mask).expand(len(self._waiting), 1, -1, -1)
-        if self.mask is None and all(w[1].net_depth is not None for w in self._waiting):
-            depth = torch.from_numpy(np.stack([w[1].net_depth for w in self._waiting]))[:, None].float().to(P.device)
+        if self.mask is None and all(w[4] is not None for w in self._waiting):
+            depth = torch.from_numpy(np.stack([w[4] for w in self._waiting]))[:, None].float().to(P.device)
         else:
             depth = P.depth(tgt)
         motions = {-1: P.relative_poses(prev, tgt).float(), 1: P.relative_poses(nxt, tgt).float()}
         K = self.K.expand(len(self._waiting), 3, 3)
         means = heldout_photometric(tgt, {-1: prev, 1: nxt}, depth.float(), motions, K, valid)
-        self.frames += [w[1].index for w in self._waiting]
+        self.frames += [w[3] for w in self._waiting]
         self.per_frame += [float(x) for x in means.cpu()]
         self._waiting = []
 

@@ -122,3 +122,17 @@ def test_heldout_sink_skips_targets_without_both_neighbours():
         sink.consume(FrameEstimate(index=i, timestamp=i / 25, image=np.zeros((H, W, 3), np.float32),
                                    T_world_cam=None, is_keyframe=True))
     assert sink._waiting == [] and sink.result() is None and calls == []
+
+
+def test_heldout_targets_move_to_frames_with_depth():
+    from pipelines.run_quality import heldout_targets
+
+    def plan(frames, stride, keyframes_only):
+        return SimpleNamespace(frames=frames, cfg=SimpleNamespace(adaptation=SimpleNamespace(holdout_every=10)),
+                               runs_depth_on=lambda i: (i % stride == 0) or not keyframes_only)
+
+    assert heldout_targets(plan(40, 1, False)) == {5, 15, 25, 35}  # every frame has depth: the positions
+    assert heldout_targets(plan(40, 4, False)) == {5, 15, 25, 35}
+    assert heldout_targets(plan(40, 4, True)) == {8, 16, 28, 36}  # the next keyframe of 5, 15, 25, 35
+    # 25 has no keyframe at or after it that has a next neighbour (24 < 25, 32 > n - 2 = 28): dropped
+    assert heldout_targets(plan(30, 8, True)) == {8, 16}
