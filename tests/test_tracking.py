@@ -391,14 +391,16 @@ def test_run_with_motion_init_runs_posenet_on_demand_only(data_root, tmp_path, m
     motion = json.loads((_run(data_root, tmp_path / "m", "--weights", str(ckpt), "--depth-source", "gt")
                          / "summary.json").read_text())  # the default init
     tr = motion["tracking"]
-    # frame 1's PoseNet motion, and one per fallback (frame 1 falling back reuses its own)
-    assert tr["init"] == "motion" and sum(calls) == tr["posenet_pairs"]
+    # frame 1's PoseNet motion, and one per fallback (frame 1 falling back reuses its own); besides
+    # the tracking, the held-out quality check runs PoseNet on each held-out target's two neighbours
+    checks = 2 * len(motion["quality"]["heldout_photometric"]["frames"])
+    assert tr["init"] == "motion" and sum(calls) == tr["posenet_pairs"] + checks
     assert tr["fallbacks"] <= tr["posenet_pairs"] <= 1 + tr["fallbacks"]
     assert motion["timings_s"]["pose"] < 0.05
     calls.clear()
     posenet = json.loads((_run(data_root, tmp_path / "p", "--weights", str(ckpt), "--depth-source", "gt",
                                "--track-init", "posenet") / "summary.json").read_text())
-    assert sum(calls) == N - 1 and posenet["tracking"]["init"] == "posenet"
+    assert sum(calls) == N - 1 + 2 * len(posenet["quality"]["heldout_photometric"]["frames"]) and posenet["tracking"]["init"] == "posenet"
     a, b = motion["evaluation"]["pose"]["ate_sim3"], posenet["evaluation"]["pose"]["ate_sim3"]
     assert a <= 1.2 * b + 0.05, (a, b)
 
