@@ -114,9 +114,10 @@ class HeldOutSink:
     """The held-out photometric error of the run's weights, measured as the stream passes (a
     ``pipelines.run_sinks.Sink``; ``result()`` once the stream is done).
 
-    Targets are ``heldout_targets`` whose two neighbours are in the stream too (not skipped as bad). Per target: DepthNet's depth (the stream's own when
-    there is no field-of-view mask: the network saw these very pixels; otherwise DepthNet on the
-    masked target, as ``heldout_error`` feeds it), PoseNet(source, target) for both neighbours,
+    Targets are ``heldout_targets`` whose two neighbours are in the stream too (not skipped as
+    bad). Per target: DepthNet's depth (the stream's own when there is no field-of-view mask: the
+    network saw these very pixels; otherwise DepthNet on the masked target, as ``heldout_error``
+    feeds it), PoseNet(source, target) for both neighbours,
     through the run's ``Predictor`` (engine, precision). The same quantity as
     ``pipelines.adapt.heldout_error`` on the same frames (``tests/test_run_quality.py``), without
     reading them again. Memory: the last three estimates and the images of up to a batch of
