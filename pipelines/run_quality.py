@@ -2,7 +2,7 @@
 
 * ``ConsistencySink`` consumes the frame stream (after tracking) and compares each keyframe's
   depth with the previous keyframe's, both ways, with the run's poses
-  (``recon.quality.depth_consistency_error``); it keeps one keyframe and two frames' errors in
+  (``recon.quality.depth_consistency_error``, on every ``PIXEL_STEP``-th pixel); it keeps one keyframe and two frames' errors in
   memory (the pooled errors wait on disk: ``recon.quality.PooledErrors``).
 * ``HeldOutSink`` measures the held-out photometric error of the weights the run uses on the
   stream itself (``pipelines.adapt.heldout_photometric`` on every ``--adapt-holdout``-th frame and
@@ -32,7 +32,12 @@ from recon import quality as Q
 from recon.tracking import TrackingSummary
 
 HELDOUT_BATCH_BYTES = 24 << 20  # images of held-out targets waiting for one batched measurement
-MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread): ~10 ms a pair at 320x256 on 2 cores
+MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread)
+# the consistency is computed on every PIXEL_STEP-th pixel of each axis (depth sampled, K scaled):
+# a quarter of the pixels, ~4x less time (at 320x256, 2 cores: ~10 ms a pair at every pixel, 16 %
+# of a stride-1 frame); on 16 demo frames the median 0.0107 -> 0.0106 and the share within 5 %
+# 0.984 -> 0.983 (tests/test_run_quality.py holds them within 5 % / 0.02)
+PIXEL_STEP = 2
 
 
 class ConsistencySink:
@@ -42,12 +47,14 @@ class ConsistencySink:
     Memory: a keyframe's errors are summarised (median, share) as soon as no later pair can add
     to them, so at most two frames' errors wait in memory; the pooled statistics of all of them
     come from ``recon.quality.PooledErrors`` (a temporary file of 4 bytes a compared pixel: up to
-    ~100 MB for ``MAX_PAIRS`` pairs at 320x256, where holding them took twice that in memory)."""
+    ~25 MB for ``MAX_PAIRS`` pairs at 320x256, where holding them took twice that in memory)."""
 
     stage = "evaluation"
 
     def __init__(self, plan):
-        self.K, self.mask = plan.K, plan.mask
+        step = PIXEL_STEP
+        self.K = np.diag([1.0 / step, 1.0 / step, 1.0]) @ np.asarray(plan.K, np.float64)[:3, :3]
+        self.mask = None if plan.mask is None else np.asarray(plan.mask, bool)[::step, ::step]
         keyframes = max(1, math.ceil(plan.frames / max(1, plan.cfg.fusion.stride)))
         self.every = max(1, math.ceil(keyframes / MAX_PAIRS))
         self.prev = None  # (index, depth, T_world_cam) of the last keyframe with depth
@@ -60,7 +67,8 @@ class ConsistencySink:
     def consume(self, est) -> None:
         if not est.is_keyframe or est.depth is None or est.T_world_cam is None:
             return
-        cur = (est.index, np.asarray(est.depth, np.float64), np.asarray(est.T_world_cam, np.float64))
+        cur = (est.index, np.asarray(est.depth[::PIXEL_STEP, ::PIXEL_STEP], np.float64),
+               np.asarray(est.T_world_cam, np.float64))
         if self.prev is not None and self.count % self.every == 0:
             (i, d_i, T_i), (j, d_j, T_j) = cur, self.prev
             for (a, da, Ta), (db, Tb) in (((i, d_i, T_i), (d_j, T_j)), ((j, d_j, T_j), (d_i, T_i))):

@@ -136,3 +136,27 @@ def test_heldout_targets_move_to_frames_with_depth():
     assert heldout_targets(plan(40, 4, True)) == {8, 16, 28, 36}  # the next keyframe of 5, 15, 25, 35
     # 25 has no keyframe at or after it that has a next neighbour (24 < 25, 32 > n - 2 = 28): dropped
     assert heldout_targets(plan(30, 8, True)) == {8, 16}
+
+
+def test_consistency_on_every_second_pixel_keeps_the_statistics(monkeypatch):
+    """The sink's quarter of the pixels (``PIXEL_STEP`` 2) against every pixel, on the demo model's
+    depth and PoseNet's chained poses (real errors, not a hand-built plane)."""
+    import pipelines.run_quality as RQ
+    from pipelines.run_config import DEMO_SEQUENCE, RunConfig
+    from pipelines.run_plan import make_plan
+    from pipelines.run_stream import estimate_frames
+
+    cfg = RunConfig(sequence=DEMO_SEQUENCE, max_frames=16, precision="fp32", progress=False, verbose=False)
+    cfg.tracking.method = "none"  # the stream then chains PoseNet's motions itself
+    plan = make_plan(cfg)
+    ests = list(estimate_frames(plan))
+    out = {}
+    for step in (1, 2):
+        monkeypatch.setattr(RQ, "PIXEL_STEP", step)
+        out[step] = _consistency(ests, plan)
+    full, quarter = out[1], out[2]
+    assert quarter.frames == full.frames and quarter.pairs == full.pairs
+    assert 0.005 < full.median < 0.5  # the model's depth is not exactly consistent: a real test
+    assert quarter.median == pytest.approx(full.median, rel=0.05)
+    assert quarter.share == pytest.approx(full.share, abs=0.02)
+    assert np.corrcoef(quarter.per_frame_median, full.per_frame_median)[0, 1] > 0.95
