@@ -286,19 +286,28 @@ class PlyElement:
     properties: tuple[tuple[str, ...], ...]
 
 
-def read_ply_header(path: str | Path) -> tuple[str, list[PlyElement], int]:
-    """(format, elements, header length in bytes) of the PLY file ``path``; ReconError naming it
-    when it has no complete PLY header."""
-    path = Path(path)
+def _ply_header_lines(path: Path) -> tuple[list[str], int] | None:
+    """(the header's lines before ``end_header``, header length in bytes) of a PLY file, None when
+    ``path`` has no complete PLY header (the one place that finds it)."""
     with open(path, "rb") as f:
         head = f.read(1 << 16)
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
-        raise ReconError(f"{path}: not a PLY file (no 'ply' ... 'end_header' header); pass a .ply/.obj mesh or point cloud")
+        return None
     nl = head.find(b"\n", end)
-    length = len(head) if nl < 0 else nl + 1
+    return head[:end].decode("ascii", errors="replace").splitlines(), len(head) if nl < 0 else nl + 1
+
+
+def read_ply_header(path: str | Path) -> tuple[str, list[PlyElement], int]:
+    """(format, elements, header length in bytes) of the PLY file ``path``; ReconError naming it
+    when it has no complete PLY header."""
+    path = Path(path)
+    header = _ply_header_lines(path)
+    if header is None:
+        raise ReconError(f"{path}: not a PLY file (no 'ply' ... 'end_header' header); pass a .ply/.obj mesh or point cloud")
+    lines, length = header
     fmt, elements = "", []
-    for line in head[:end].decode("ascii", errors="replace").splitlines():
+    for line in lines:
         words = line.split()
         if not words:
             continue
@@ -369,13 +378,10 @@ def ply_units(path: str | Path) -> str | None:
     """The unit a PLY file's header states in ``write_ply``'s comment (``mm``, ``m``, ``relative``),
     or None when it states none (not a recon file, or not a PLY)."""
     try:
-        with open(path, "rb") as f:
-            head = f.read(4096)
+        header = _ply_header_lines(Path(path))
     except OSError:
         return None
-    if not head.startswith(b"ply"):
-        return None
-    for line in head.split(b"end_header", 1)[0].decode("ascii", "replace").splitlines():
+    for line in header[0] if header is not None else []:
         if line.startswith(PLY_UNITS_COMMENT) and line.endswith(")"):
             return line[len(PLY_UNITS_COMMENT):-1]
     return None
