@@ -38,6 +38,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from nets import NetConfig, Networks  # noqa: E402
+from recon.allocator import tune_for_large_tensors  # noqa: E402
 from recon.inference import _fast_copy, _Outputs, cpu_has_bf16  # noqa: E402
 from recon.io import write_json_atomic  # noqa: E402
 
@@ -148,6 +149,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/layers.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    tune_for_large_tensors()  # as recon's Predictor does on CPU (RECON_MALLOC=default: not)
     W, H = (int(v) for v in args.size.lower().split("x"))
     torch.manual_seed(0)
     nets = Networks(NetConfig(use_af=False, use_of=False)).eval()

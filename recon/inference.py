@@ -34,6 +34,7 @@ from torch import nn
 
 from nets.decoders import ConvBlock, Head
 from recon import engines as E
+from recon.allocator import tune_for_large_tensors
 from recon import geometry
 from recon.errors import ReconError
 from recon.losses import calibrate_brightness, visibility_mask
@@ -310,6 +311,8 @@ class Predictor:
             raise ReconError(f"--engine {engine}: unknown; use {', '.join(typing.get_args(Engine))}")
         self.networks = networks.eval()
         self.device = resolve_device(device)
+        if self.device.type == "cpu":
+            tune_for_large_tensors()  # batch 8 at 320x256: 1.1-1.6x (recon.allocator)
         self.precision = resolve_precision(precision, self.device)
         self.dtype = PRECISION_DTYPES[self.precision]
         self.batch_size = batch_size
