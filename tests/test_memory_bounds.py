@@ -258,7 +258,7 @@ def test_the_consistency_sink_holds_two_frames_errors_and_reports_what_holding_a
     error map held until the end (computed here with ``consistency_stats`` on the concatenations)."""
     from types import SimpleNamespace
 
-    from pipelines.run_quality import ConsistencySink
+    from pipelines.run_quality import PIXEL_STEP, ConsistencySink
     from recon import quality as Q
 
     h, w = 24, 32
@@ -273,9 +273,11 @@ def test_the_consistency_sink_holds_two_frames_errors_and_reports_what_holding_a
         frames.append((i, depth, _pose(1.5 * i)))
         sink.consume(SimpleNamespace(index=i, is_keyframe=True, depth=depth, T_world_cam=_pose(1.5 * i)))
         assert len(sink._pending) <= 1 and sum(len(v) for v in sink._pending.values()) <= 2
+    st = PIXEL_STEP  # the sink compares every st-th pixel of each axis (K scaled)
+    Ks = np.diag([1 / st, 1 / st, 1.0]) @ Kc
     for (i, d_i, T_i), (j, d_j, T_j) in zip(frames[1:], frames[:-1]):  # every pair (12 <= MAX_PAIRS)
         for a, da, Ta, db, Tb in ((i, d_i, T_i, d_j, T_j), (j, d_j, T_j, d_i, T_i)):
-            e = Q.depth_consistency_error(da, db, Q.relative_motion(Ta, Tb), Kc)
+            e = Q.depth_consistency_error(da[::st, ::st], db[::st, ::st], Q.relative_motion(Ta, Tb), Ks)
             held.setdefault(a, []).append(e[np.isfinite(e)].astype(np.float32))
     res = sink.result()
     assert res.frames == list(range(12)) and res.pairs == 22
