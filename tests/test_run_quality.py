@@ -80,19 +80,38 @@ def test_quality_in_the_recording(tmp_path):
             "/metrics/quality/heldout_photometric", "/quality"} <= paths
 
 
+@pytest.fixture(scope="module")
+def synth_clip(tmp_path_factory):
+    """24 frames of ``recon synth`` at the demo model's size (no data root needed)."""
+    from recon.synth import SynthConfig, generate
+
+    folder = tmp_path_factory.mktemp("synth") / "clip"
+    generate(SynthConfig(frames=24, seed=3), folder, progress=False)
+    return str(folder)
+
+
+def _demo_plan(sequence: str, frames: int, **kw):
+    from pipelines.run_config import RunConfig
+    from pipelines.run_plan import make_plan
+
+    cfg = RunConfig(sequence=sequence, weights="demo", max_frames=frames, precision="fp32", progress=False,
+                    verbose=False)
+    for k, v in kw.items():
+        setattr(cfg.tracking, k, v)
+    return make_plan(cfg)
+
+
 @pytest.mark.parametrize("with_mask", [False, True])
-def test_heldout_sink_measures_what_heldout_error_measures(with_mask):
+def test_heldout_sink_measures_what_heldout_error_measures(with_mask, synth_clip):
     """The stream-side held-out check (no frame read twice, the stream's own depth where the network
     saw the same pixels) against ``heldout_error`` on a dataset that reads the frames again."""
     import dataclasses
 
     from pipelines.adapt import WorkingFrames, _datasets, heldout_error
-    from pipelines.run_config import DEMO_SEQUENCE, RunConfig
-    from pipelines.run_plan import make_plan
     from pipelines.run_quality import HeldOutSink
     from pipelines.run_stream import estimate_frames
 
-    plan = make_plan(RunConfig(sequence=DEMO_SEQUENCE, max_frames=24, precision="fp32", progress=False, verbose=False))
+    plan = _demo_plan(synth_clip, 24)
     if with_mask:  # a circular field of view at the working size
         W, H = plan.size
         v, u = np.mgrid[:H, :W]
@@ -138,17 +157,13 @@ def test_heldout_targets_move_to_frames_with_depth():
     assert heldout_targets(plan(30, 8, True)) == {8, 16}
 
 
-def test_consistency_on_every_second_pixel_keeps_the_statistics(monkeypatch):
+def test_consistency_on_every_second_pixel_keeps_the_statistics(monkeypatch, synth_clip):
     """The sink's quarter of the pixels (``PIXEL_STEP`` 2) against every pixel, on the demo model's
-    depth and PoseNet's chained poses (real errors, not a hand-built plane)."""
+    depth and PoseNet's chained poses on a synthetic clip (real errors, not a hand-built plane)."""
     import pipelines.run_quality as RQ
-    from pipelines.run_config import DEMO_SEQUENCE, RunConfig
-    from pipelines.run_plan import make_plan
     from pipelines.run_stream import estimate_frames
 
-    cfg = RunConfig(sequence=DEMO_SEQUENCE, max_frames=16, precision="fp32", progress=False, verbose=False)
-    cfg.tracking.method = "none"  # the stream then chains PoseNet's motions itself
-    plan = make_plan(cfg)
+    plan = _demo_plan(synth_clip, 16, method="none")  # untracked: the stream chains PoseNet's motions itself
     ests = list(estimate_frames(plan))
     out = {}
     for step in (1, 2):
