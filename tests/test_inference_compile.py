@@ -1,5 +1,6 @@
-"""Predictor(compile=...): the torch.compile path gives the eager path's outputs, and a compiler
-failure falls back to eager with one warning."""
+"""Predictor's paths: fp32 runs the inference copy (BatchNorm folded, channels_last, scale-0 head
+only) with the networks' own outputs up to rounding; compile=... gives the eager path's outputs,
+and a compiler failure falls back to eager with one warning."""
 
 import warnings
 
@@ -24,6 +25,23 @@ def _nets(seed: int) -> Networks:
                 m.weight.uniform_(0.5, 1.5)
                 m.bias.uniform_(-0.1, 0.1)
     return nets
+
+
+def test_fp32_predictor_gives_the_networks_outputs():
+    from recon.geometry import disp_to_depth, pose_vec_to_matrix
+
+    nets = _nets(0)
+    x, y = torch.rand(3, 3, 64, 96), torch.rand(3, 3, 64, 96)
+    p = Predictor(nets, "cpu", "fp32", batch_size=2)
+    with torch.no_grad():
+        disp = nets.depth(x).disp[0]
+        pose = nets.pose(x, y)
+    torch.testing.assert_close(p.disparity(x), disp, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(p.depth(x), disp_to_depth(disp)[1], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(p.relative_poses(x, y), pose_vec_to_matrix(pose.axis_angle.double(), pose.translation.double()),
+                               rtol=1e-5, atol=1e-6)
+    # a copy: the networks themselves stay as they are (training them later is not affected)
+    assert p._nets["depth"] is not nets.depth and any(isinstance(m, torch.nn.BatchNorm2d) for m in nets.depth.modules())
 
 
 @pytest.mark.slow  # the first torch.compile in a process takes ~30-50 s on 2 cores
