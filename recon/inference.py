@@ -34,8 +34,8 @@ from torch import nn
 
 from nets.decoders import ConvBlock, Head
 from recon import engines as E
-from recon.allocator import tune_for_large_tensors
 from recon import geometry
+from recon.allocator import tune_for_large_tensors
 from recon.errors import ReconError
 from recon.losses import calibrate_brightness, visibility_mask
 
@@ -312,7 +312,7 @@ class Predictor:
         self.networks = networks.eval()
         self.device = resolve_device(device)
         if self.device.type == "cpu":
-            tune_for_large_tensors()  # batch 8 at 320x256: 1.1-1.6x (recon.allocator)
+            tune_for_large_tensors()  # DepthNet batch 8 at 320x256: 1.2-1.3x (recon.allocator)
         self.precision = resolve_precision(precision, self.device)
         self.dtype = PRECISION_DTYPES[self.precision]
         self.batch_size = batch_size
