@@ -32,6 +32,10 @@ from recon import quality as Q
 from recon.tracking import TrackingSummary
 
 HELDOUT_BATCH_BYTES = 24 << 20  # images of held-out targets waiting for one batched measurement
+# held-out targets measured at most (evenly spread over the held-out positions): each costs two
+# PoseNet passes (and a DepthNet pass with a field-of-view mask), which on a long fast-path run
+# would add ~0.2 PoseNet passes a frame; the mean of 100 is as stable as the mean of thousands
+MAX_HELDOUT = 100
 MAX_PAIRS = 200  # keyframe pairs compared at most (evenly spread)
 # the consistency is computed on every PIXEL_STEP-th pixel of each axis (depth sampled, K scaled):
 # a quarter of the pixels, ~4x less time (at 320x256, 2 cores: ~10 ms a pair at every pixel, 16 %
@@ -106,11 +110,12 @@ class ConsistencySink:
 
 
 def heldout_targets(plan) -> set[int]:
-    """The frames ``HeldOutSink`` measures: ``pipelines.adapt.heldout_positions`` of the run, each
-    moved to the first frame at or after it that DepthNet runs on (``--depth-on-keyframes-only``:
+    """The frames ``HeldOutSink`` measures: ``pipelines.adapt.heldout_positions`` of the run (at most
+    ``MAX_HELDOUT``, evenly spread), each moved to the first frame at or after it that DepthNet runs on (``--depth-on-keyframes-only``:
     the next keyframe), so the check adds no DepthNet pass of its own there; the positions
     themselves where every frame has depth or none has."""
     positions = heldout_positions(plan.frames, plan.cfg.adaptation.holdout_every)
+    positions = positions[::max(1, math.ceil(len(positions) / MAX_HELDOUT))]
     runs = getattr(plan, "runs_depth_on", None)
     if runs is None or all(runs(t) for t in positions) or not any(runs(t) for t in range(plan.frames)):
         return set(positions)

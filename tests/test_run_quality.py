@@ -155,6 +155,9 @@ def test_heldout_targets_move_to_frames_with_depth():
     assert heldout_targets(plan(40, 4, True)) == {8, 16, 28, 36}  # the next keyframe of 5, 15, 25, 35
     # 25 has no keyframe at or after it that has a next neighbour (24 < 25, 32 > n - 2 = 28): dropped
     assert heldout_targets(plan(30, 8, True)) == {8, 16}
+    # a long run: at most MAX_HELDOUT (100) of its 2,000 positions 5, 15, ...: every 20th, 200 frames apart
+    long = sorted(heldout_targets(plan(20000, 1, False)))
+    assert len(long) == 100 and long[:2] == [5, 205] and set(np.diff(long)) == {200}
 
 
 def test_consistency_on_every_second_pixel_keeps_the_statistics(monkeypatch, synth_clip):
