@@ -26,7 +26,7 @@ import math
 import numpy as np
 import torch
 
-from pipelines.adapt import heldout_photometric, heldout_positions, heldout_result
+from pipelines.adapt import _mask_tensor, heldout_photometric, heldout_positions, heldout_result
 from recon import losses as L
 from recon import quality as Q
 from recon.tracking import TrackingSummary
@@ -111,9 +111,9 @@ class ConsistencySink:
 
 def heldout_targets(plan) -> set[int]:
     """The frames ``HeldOutSink`` measures: ``pipelines.adapt.heldout_positions`` of the run (at most
-    ``MAX_HELDOUT``, evenly spread), each moved to the first frame at or after it that DepthNet runs on (``--depth-on-keyframes-only``:
-    the next keyframe), so the check adds no DepthNet pass of its own there; the positions
-    themselves where every frame has depth or none has."""
+    ``MAX_HELDOUT``, evenly spread), each moved to the first frame at or after it that DepthNet runs
+    on (``--depth-on-keyframes-only``: the next keyframe), so the check adds no DepthNet pass of its
+    own there; the positions themselves where every frame has depth or none has."""
     positions = heldout_positions(plan.frames, plan.cfg.adaptation.holdout_every)
     positions = positions[::max(1, math.ceil(len(positions) / MAX_HELDOUT))]
     runs = getattr(plan, "runs_depth_on", None)
@@ -130,8 +130,8 @@ class HeldOutSink:
     Targets are ``heldout_targets`` whose two neighbours are in the stream too (not skipped as
     bad). Per target: DepthNet's depth (the stream's own when there is no field-of-view mask: the
     network saw these very pixels; otherwise DepthNet on the masked target, as ``heldout_error``
-    feeds it), PoseNet(source, target) for both neighbours,
-    through the run's ``Predictor`` (engine, precision). The same quantity as
+    feeds it), PoseNet(source, target) for both neighbours, through the run's ``Predictor``
+    (engine, precision). The same quantity as
     ``pipelines.adapt.heldout_error`` on the same frames (``tests/test_run_quality.py``), without
     reading them again. Memory: the last three estimates and the images of up to a batch of
     waiting targets (``HELDOUT_BATCH_BYTES``)."""
@@ -145,7 +145,7 @@ class HeldOutSink:
         self.batch = int(np.clip(HELDOUT_BATCH_BYTES // (3 * 3 * 4 * W * H), 1, 8))
         dev = plan.predictor.device
         self.K = torch.as_tensor(np.asarray(plan.K, np.float32)[:3, :3], device=dev)
-        self.mask = None if plan.mask is None else torch.from_numpy(np.asarray(plan.mask, np.float32))[None, None].to(dev)
+        self.mask = _mask_tensor(plan.mask, plan.size, dev)  # (1, 1, H, W) or None, as the adaptation's
         self._window: list = []  # the last three estimates
         # per unmeasured target: (previous image, its image, next image, its index, its net_depth or None)
         self._waiting: list[tuple] = []
